@@ -1,0 +1,123 @@
+"""``craft collect``: teleoperated demonstrations of a task, one raw file per episode.
+
+Episodes are independent and deterministic in their seed, so a collect that was killed resumes
+from the finished files in its work directory, and worker processes give the same files as a
+serial run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from stages.data import raw
+from stages.errors import BadInput
+from stages.progress import ProgressFn, no_progress
+
+OPERATORS = ("scripted",)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """task: registry name; episodes: how many; seed: first episode seed (seeds ``seed + i``);
+    variant: scene variant; operator: who drives the leader; camera_size: rendered pixels."""
+
+    task: str = "shaft_in_hole"
+    episodes: int = 50
+    seed: int = 0
+    variant: str = "nominal"
+    operator: str = "scripted"
+    camera_size: int = 128
+
+    def __post_init__(self) -> None:
+        from stages.tasks import check_variant, get_task
+
+        check_variant(get_task(self.task), self.variant)
+        if self.episodes < 1:
+            raise BadInput(f"collect: episodes must be >= 1, got {self.episodes}")
+        if self.operator not in OPERATORS:
+            raise BadInput(f"collect: unknown operator {self.operator!r}; known: {', '.join(OPERATORS)}")
+        if not 16 <= self.camera_size <= 256:
+            raise BadInput(f"collect: camera_size must be in [16, 256], got {self.camera_size}")
+
+
+def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
+        progress: ProgressFn | None = None, workers: int = 1) -> Path:
+    """Collect ``config.episodes`` episodes into ``out_dir/episodes``; write ``summary.json``."""
+    progress = progress or no_progress
+    episodes_dir = out_dir / "episodes"
+    episodes_dir.mkdir(parents=True, exist_ok=True)
+    seeds = [config.seed + i for i in range(config.episodes)]
+    todo = [s for s in seeds if raw.read_attrs(raw.episode_path(episodes_dir, s)) is None]
+    start = time.perf_counter()
+    done = len(seeds) - len(todo)
+    progress(done, len(seeds), f"collect {config.task}: {done} resumed")
+    if workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(min(workers, len(todo))) as pool:
+            for _ in pool.map(_collect_one, [(asdict(config), episodes_dir, s) for s in todo]):
+                done += 1
+                progress(done, len(seeds), f"collect {config.task}")
+    else:
+        for seed in todo:
+            _collect_one((asdict(config), episodes_dir, seed))
+            done += 1
+            progress(done, len(seeds), f"collect {config.task}")
+    records = [raw.read_attrs(raw.episode_path(episodes_dir, s)) for s in seeds]
+    summary = _summary(config, records, time.perf_counter() - start, len(seeds) - len(todo))
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return out_dir
+
+
+def _summary(config: CollectConfig, records: list[dict[str, Any] | None], wall_s: float,
+             resumed: int) -> dict[str, Any]:
+    ok = [r for r in records if r is not None]
+    successes = sum(bool(r["success"]) for r in ok)
+    return {
+        "task": config.task, "variant": config.variant, "operator": config.operator,
+        "episodes": len(ok), "successes": successes,
+        "success_rate": successes / max(len(ok), 1),
+        "seeds": [int(r["seed"]) for r in ok],
+        "failed_seeds": [int(r["seed"]) for r in ok if not r["success"]],
+        "sim_s": round(sum(float(r["duration_s"]) for r in ok), 3),
+        "wall_s": round(wall_s, 3), "resumed": resumed,
+    }
+
+
+_ENVS: dict[tuple, Any] = {}
+
+
+def _collect_one(job: tuple[dict, Path, int]) -> None:
+    """Teleoperate the episode of ``seed`` and write its raw file (runs in a worker, too)."""
+    from stages import seeds as seed_streams
+    from stages.env import Env
+    from stages.tasks import get_task
+    from stages.teleop import CAMERA_RATE_HZ, FOLLOWER_RATE_HZ, LEADER_RATE_HZ, run_episode
+
+    config_dict, episodes_dir, seed = job
+    config = CollectConfig(**config_dict)
+    task = get_task(config.task)
+    key = (config.task, config.variant, config.camera_size)
+    env = _ENVS.get(key)
+    if env is None:
+        env = _ENVS[key] = Env(task, config.variant, config.camera_size)
+    env.reset(seed, split="train")
+    operator = task.make_operator(env, seed_streams.rng("train", seed, seed_streams.OPERATOR))
+    streams = run_episode(env, operator)
+    attrs = {
+        "task": task.name, "variant": config.variant, "instruction": task.instruction,
+        "seed": seed, "success": env.success(), "operator": config.operator,
+        "duration_s": env.time_s,
+        "env_args": {
+            "rates": {"follower": FOLLOWER_RATE_HZ, "leader": LEADER_RATE_HZ,
+                      "camera": CAMERA_RATE_HZ, "control": 1.0 / env.dt_s},
+            "cameras": list(streams.cameras), "camera_size": config.camera_size,
+            "robot": "panda (example-robot-data URDF)",
+        },
+        "metrics": json.dumps(env.metrics()),
+        "phases": json.dumps(streams.phases),
+    }
+    raw.write_episode(raw.episode_path(episodes_dir, seed), streams.arrays(), attrs)

@@ -1,0 +1,62 @@
+"""The raw episode file that collect writes and convert reads (docs/ARCHITECTURE.md).
+
+One HDF5 file per episode, each stream at its own rate with its own timestamps:
+``/follower`` (500 Hz), ``/leader`` (250 Hz), ``/camera/<name>`` (30 Hz). Written to a temp
+name and renamed, so a file that exists is whole.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RAW_SCHEMA = "craft-raw/1"
+
+
+def episode_path(episodes_dir: Path, seed: int) -> Path:
+    return episodes_dir / f"episode_{seed:06d}.h5"
+
+
+def write_episode(path: Path, streams: dict[str, dict[str, np.ndarray]], attrs: dict[str, Any]) -> None:
+    """Write ``streams`` (``{"follower": {...}, "leader": {...}, "camera/<name>": {...}}``).
+
+    Images (``rgb``) are stored one frame per chunk, gzip-compressed; everything is
+    fletcher32-checksummed. ``attrs`` go on the root; dicts are stored as JSON.
+    """
+    import h5py
+
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["schema"] = RAW_SCHEMA
+            for key, value in attrs.items():
+                f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
+            for group, fields in streams.items():
+                g = f.require_group(group)
+                for name, array in fields.items():
+                    if name == "rgb":
+                        g.create_dataset(name, data=array, chunks=(1, *array.shape[1:]),
+                                         compression="gzip", compression_opts=1, fletcher32=True)
+                    else:
+                        dtype = np.float64 if name == "t" else np.float32
+                        g.create_dataset(name, data=np.asarray(array, dtype=dtype), fletcher32=True)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_attrs(path: Path) -> dict[str, Any] | None:
+    """The root attributes of a finished episode file, or None if it is unreadable."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("schema") != RAW_SCHEMA:
+                return None
+            return {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+    except OSError:
+        return None

@@ -1,0 +1,72 @@
+"""Forward and inverse kinematics of the tcp frame with Pinocchio.
+
+IK is damped least squares on the SE(3) log error (Pinocchio's CLIK example), acting on the
+7 arm joints only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.robot import NQ_ARM, TCP_FRAME
+
+
+class Kinematics:
+    """FK/IK of ``panda_hand_tcp`` on one Pinocchio model."""
+
+    def __init__(self, model):
+        import pinocchio as pin
+
+        self._pin = pin
+        self.model, self.data = model, model.createData()
+        self.frame_id = model.getFrameId(TCP_FRAME)
+
+    def tcp(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(W_p_tcp [m] (3,), W_R_tcp (3, 3)) at the configuration ``q`` (9,)."""
+        pin = self._pin
+        pin.framesForwardKinematics(self.model, self.data, q)
+        oMf = self.data.oMf[self.frame_id]
+        return oMf.translation.copy(), oMf.rotation.copy()
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """Tcp Jacobian in the world-aligned frame, shape (6, 7): rows (v, w)."""
+        pin = self._pin
+        J = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id,
+                                     pin.LOCAL_WORLD_ALIGNED)
+        return J[:, :NQ_ARM]
+
+    def solve(
+        self, q0: np.ndarray, W_p_des: np.ndarray, W_R_des: np.ndarray,
+        iters: int = 50, tol: float = 1e-7, damping: float = 1e-6,
+    ) -> np.ndarray:
+        """Joint configuration (9,) placing the tcp at the pose, warm-started from ``q0`` (9,)."""
+        pin = self._pin
+        oMdes = pin.SE3(W_R_des, W_p_des)
+        q = q0.copy()
+        for _ in range(iters):
+            pin.framesForwardKinematics(self.model, self.data, q)
+            iMd = self.data.oMf[self.frame_id].actInv(oMdes)
+            err = pin.log6(iMd).vector
+            if np.linalg.norm(err) < tol:
+                break
+            J = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id, pin.LOCAL)
+            J = -pin.Jlog6(iMd.inverse()) @ J[:, :NQ_ARM]
+            dq = -J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), err)
+            q[:NQ_ARM] += dq
+            q[:NQ_ARM] = np.clip(q[:NQ_ARM], self.model.lowerPositionLimit[:NQ_ARM],
+                                 self.model.upperPositionLimit[:NQ_ARM])
+        return q
+
+
+def felt_force(jacobian: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """The wrench at the tcp that explains joint torques ``tau`` (7,): ``pinv(J^T) tau``, (6,)."""
+    return np.linalg.lstsq(jacobian.T, tau, rcond=1e-3)[0]
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """Rotation about world z by ``yaw`` [rad]."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+GRIPPER_DOWN = np.diag([1.0, -1.0, -1.0])  # W_R_tcp with the tool pointing down

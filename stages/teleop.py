@@ -1,0 +1,139 @@
+"""Leader-follower teleoperation with force feedback, in simulation.
+
+The leader is a homologous arm (the same kinematic model, Pinocchio dynamics, motors that cancel
+its gravity). A scripted operator holds it like a person would: a joint-space spring toward the
+configuration its intent maps to (IK of a tcp pose). The follower tracks the leader's joint state
+under impedance control; the follower's external torque is replayed on the leader's joints
+(force feedback), so the operator feels contact and reacts.
+
+Each stream is recorded at its own rate with its own timestamps (DESIGN.md, raw episode file).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stages.control import critical_damping
+from stages.env import Env
+from stages.kinematics import Kinematics, felt_force
+from stages.robot import NQ_ARM, pinocchio_model
+from stages.tasks.base import Operator, OperatorView
+
+OPERATOR_STIFFNESS = np.array([400.0, 400.0, 400.0, 400.0, 150.0, 100.0, 40.0])  # [N m/rad]
+FEEDBACK_GAIN = 1.0  # [-] share of the follower's tau_ext replayed on the leader
+OPERATOR_RATE_HZ = 100.0
+FOLLOWER_RATE_HZ = 500.0
+LEADER_RATE_HZ = 250.0
+CAMERA_RATE_HZ = 30.0
+
+
+class Leader:
+    """The leader arm: 9-dof Pinocchio model, semi-implicit Euler at ``dt_s``."""
+
+    def __init__(self, dt_s: float):
+        import pinocchio as pin
+
+        self._pin = pin
+        self.model = pinocchio_model(None)
+        self.data = self.model.createData()
+        self.dt_s = dt_s
+        self.q = np.zeros(self.model.nq)
+        self.qd = np.zeros(self.model.nv)
+        self.qdd = np.zeros(self.model.nv)
+
+    def reset(self, q_arm: np.ndarray, finger_m: float) -> None:
+        self.q[:] = np.r_[q_arm, finger_m, finger_m]
+        self.qd[:] = 0.0
+        self.qdd[:] = 0.0
+
+    def step(self, tau_hand: np.ndarray, tau_feedback: np.ndarray) -> None:
+        """Advance under the operator's torque and the feedback torque (7,), gravity cancelled."""
+        pin = self._pin
+        tau = pin.computeGeneralizedGravity(self.model, self.data, self.q)
+        tau[:NQ_ARM] += tau_hand + tau_feedback
+        tau -= np.asarray(self.model.damping) * self.qd
+        self.qdd = pin.aba(self.model, self.data, self.q, self.qd, tau)
+        self.qdd[NQ_ARM:] = 0.0  # the leader's gripper is a trigger, not simulated
+        self.qd += self.qdd * self.dt_s
+        self.q += self.qd * self.dt_s
+
+    def inertia_diag(self) -> np.ndarray:
+        return self._pin.crba(self.model, self.data, self.q).diagonal()[:NQ_ARM]
+
+
+@dataclass
+class Streams:
+    """Multi-rate recordings of one episode: ``{stream: {field: list of samples}}``."""
+
+    follower: dict[str, list] = field(default_factory=dict)
+    leader: dict[str, list] = field(default_factory=dict)
+    cameras: dict[str, dict[str, list]] = field(default_factory=dict)
+    phases: list[tuple[float, str]] = field(default_factory=list)
+
+    @staticmethod
+    def _add(stream: dict[str, list], **samples) -> None:
+        for key, value in samples.items():
+            stream.setdefault(key, []).append(np.array(value, copy=True))
+
+    def arrays(self) -> dict[str, dict[str, np.ndarray]]:
+        """The streams as arrays, ``{"follower": {...}, "leader": {...}, "camera/<name>": ...}``."""
+        out = {"follower": {k: np.stack(v) for k, v in self.follower.items()},
+               "leader": {k: np.stack(v) for k, v in self.leader.items()}}
+        for name, stream in self.cameras.items():
+            out[f"camera/{name}"] = {k: np.stack(v) for k, v in stream.items()}
+        return out
+
+
+def _every(rate_hz: float, dt_s: float) -> int:
+    return max(1, round(1.0 / (rate_hz * dt_s)))
+
+
+def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
+    """Teleoperate one episode of ``env`` (already reset) until the operator is done or time is up."""
+    dt = env.dt_s
+    leader = Leader(dt)
+    leader.reset(env.follower.q[:NQ_ARM], env.follower.q[NQ_ARM])
+    leader_kin = Kinematics(leader.model)
+    streams = Streams()
+    q_intent = leader.q.copy()
+    finger = float(env.follower.q[NQ_ARM])
+    tau_fb = np.zeros(NQ_ARM)
+    op_every = _every(OPERATOR_RATE_HZ, dt)
+    fol_every, lead_every = _every(FOLLOWER_RATE_HZ, dt), _every(LEADER_RATE_HZ, dt)
+    n_ticks = round(env.task.max_duration_s / dt)
+    next_frame_s = 0.0
+    phase = ""
+    for tick in range(n_ticks):
+        t = tick * dt
+        if tick % op_every == 0:
+            W_p, _ = leader_kin.tcp(leader.q)
+            felt = felt_force(leader_kin.jacobian(leader.q), tau_fb)[:3]
+            command = operator.act(OperatorView(t, W_p, felt, env.follower.tcp_pos))
+            if command.done:
+                break
+            q_intent = leader_kin.solve(q_intent, command.W_p_tcp, command.W_R_tcp, iters=20)
+            finger = command.finger_m
+            if command.phase != phase:
+                phase = command.phase
+                streams.phases.append((t, phase))
+        damping = critical_damping(OPERATOR_STIFFNESS, leader.inertia_diag(), 1.0)
+        tau_hand = OPERATOR_STIFFNESS * (q_intent[:NQ_ARM] - leader.q[:NQ_ARM]) - damping * leader.qd[:NQ_ARM]
+        tau_fb = FEEDBACK_GAIN * env.follower.tau_ext
+        leader.step(tau_hand, tau_fb)
+        if record and tick % lead_every == 0:
+            Streams._add(streams.leader, t=t, q=leader.q[:NQ_ARM], gripper=finger,
+                         tau_feedback=tau_fb)
+        env.tick(leader.q[:NQ_ARM], leader.qd[:NQ_ARM], leader.qdd[:NQ_ARM], finger)
+        if record and tick % fol_every == 0:
+            obs = env.lowdim()
+            Streams._add(streams.follower, t=env.time_s, q=obs["robot0_joint_pos"],
+                         dq=obs["robot0_joint_vel"], tau=obs["robot0_joint_torque"],
+                         tau_ext=obs["robot0_tau_ext"], gripper_qpos=obs["robot0_gripper_qpos"],
+                         eef_pos=obs["robot0_eef_pos"])
+        if record and env.renderer is not None and env.time_s >= next_frame_s - 1e-9:
+            for name, frame in env.render().items():
+                Streams._add(streams.cameras.setdefault(name, {}), t=env.time_s, rgb=frame)
+            next_frame_s += 1.0 / CAMERA_RATE_HZ
+    return streams

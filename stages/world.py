@@ -1,0 +1,98 @@
+"""The MuJoCo world: table, lights, a third-person camera, the robot, a task's objects.
+
+World geoms use ``contype = conaffinity = 3``: they touch the robot (``2, 1``) and each other,
+the robot never touches itself. Rendering uses ``offsamples=0 shadowsize=0`` (DESIGN.md: 60 ms a
+frame otherwise).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from stages import robot
+
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+TIMESTEP_S = 0.001  # [s] the 1 kHz control and physics step
+WORLD_CONTYPE = 3
+ROBOT_PREFIX = "robot/"  # names of the robot's joints, bodies, actuators in the world
+
+SCENE_XML = """
+<mujoco model="craft">
+  <option timestep="{dt}" integrator="implicitfast" impratio="10" cone="elliptic"/>
+  <visual>
+    <quality offsamples="0" shadowsize="0"/>
+    <global offwidth="256" offheight="256"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/>
+  </visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="64" height="64"
+             rgb1="0.55 0.42 0.3" rgb2="0.5 0.38 0.27"/>
+    <material name="table" texture="grid" texrepeat="6 6"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.45 0.5 0.58" rgb2="0.12 0.12 0.15"
+             width="32" height="32"/>
+  </asset>
+  <worldbody>
+    <light name="key" pos="0.6 -0.6 1.6" dir="-0.2 0.4 -1" diffuse="0.6 0.6 0.6"/>
+    <geom name="table" type="box" pos="0.45 0 -0.02" size="0.55 0.6 0.02" material="table"
+          contype="3" conaffinity="3" friction="0.6 0.005 0.0001"/>
+    <camera name="agentview" pos="1.05 0 0.7" xyaxes="0 1 0 -0.707 0 0.707" fovy="50"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def build_model(
+    payload: robot.Payload | None,
+    add_objects: Callable[[object], None] | None = None,
+):
+    """Compile the world with the robot attached at the origin.
+
+    add_objects: called with the scene's ``MjSpec`` to add a task's bodies and geoms.
+    Returns the compiled ``mujoco.MjModel``.
+    """
+    import mujoco
+
+    scene = mujoco.MjSpec.from_string(SCENE_XML.format(dt=TIMESTEP_S))
+    frame = scene.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
+    scene.attach(robot.mujoco_spec(payload), frame=frame, prefix=ROBOT_PREFIX)
+    if add_objects is not None:
+        add_objects(scene)
+    return scene.compile()
+
+
+class Renderer:
+    """Offscreen RGB renderer for the two cameras, at ``size`` x ``size`` pixels."""
+
+    def __init__(self, model, size: int):
+        import mujoco
+
+        self._mj = mujoco
+        self.size = size
+        self._renderer = mujoco.Renderer(model, height=size, width=size)
+        self._option = mujoco.MjvOption()
+        self._option.geomgroup[:] = [1, 1, 1, 1, 0, 0]  # hide group 4 (sites, markers)
+        self._cam_ids = {name: camera_id(model, name) for name in CAMERAS}
+
+    def render(self, data) -> dict[str, np.ndarray]:
+        """RGB frames, ``{camera: uint8 (size, size, 3)}``."""
+        frames = {}
+        for name, cam_id in self._cam_ids.items():
+            self._renderer.update_scene(data, camera=cam_id, scene_option=self._option)
+            frames[name] = self._renderer.render().copy()
+        return frames
+
+    def close(self) -> None:
+        self._renderer.close()
+
+
+def camera_id(model, name: str) -> int:
+    """Id of a world camera or of a robot camera (which carries the robot prefix)."""
+    import mujoco
+
+    for full in (name, ROBOT_PREFIX + name):
+        cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, full)
+        if cam_id >= 0:
+            return cam_id
+    raise KeyError(f"no camera {name!r} in the model")
