@@ -1,0 +1,186 @@
+"""``craft eval``: closed-loop rollouts of a trained policy in the simulation it was trained for.
+
+Scenes come from the evaluation seed stream (:mod:`stages.seeds`), disjoint from every
+demonstration's. The policy sees what convert gave it in training: the same cameras at the
+same raw size, resized by the same function, and the same low-dim keys. Each trial runs until
+the task's own success check holds or the task's time is up. Trials are independent and
+seeded, so worker processes give the same outcomes as a serial run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stages.errors import BadInput
+from stages.progress import ProgressFn, no_progress
+
+RESULTS_FILE = "results.json"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """task: "" = the checkpoint's task; variant: scene variant; trials: 0 = the paper's count
+    for the variant; seed: first evaluation seed (seeds ``seed + i`` of the eval stream);
+    action_steps: actions of each predicted chunk executed before predicting again;
+    videos: trials (the first ones) recorded as mp4; max_duration_s: 0 = the task's limit."""
+
+    task: str = ""
+    variant: str = "nominal"
+    trials: int = 0
+    seed: int = 0
+    action_steps: int = 8
+    videos: int = 2
+    max_duration_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.trials < 0:
+            raise BadInput(f"eval: trials must be >= 0 (0 = the protocol's count), got {self.trials}")
+        if self.action_steps < 1:
+            raise BadInput(f"eval: action_steps must be >= 1, got {self.action_steps}")
+        if self.videos < 0:
+            raise BadInput(f"eval: videos must be >= 0, got {self.videos}")
+
+
+def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, Any]]:
+    """(task name, trial count, policy meta) for ``config`` on ``checkpoint``."""
+    from stages.policy.checkpoint import load_model
+    from stages.tasks import check_variant, get_task
+
+    _, _, ckpt_config = load_model(checkpoint)
+    meta = ckpt_config["meta"]
+    task = get_task(config.task or meta["task"])
+    check_variant(task, config.variant)
+    return task.name, config.trials or task.trials[config.variant], ckpt_config
+
+
+def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
+        progress: ProgressFn | None = None, workers: int = 1) -> Path:
+    """Roll out ``inputs["checkpoint"]``; write ``results.json``, traces and videos."""
+    progress = progress or no_progress
+    checkpoint = Path(inputs["checkpoint"])
+    task_name, trials, ckpt_config = resolve(config, checkpoint)
+    seeds = [config.seed + i for i in range(trials)]
+    (out_dir / "traces").mkdir(parents=True, exist_ok=True)
+    (out_dir / "videos").mkdir(exist_ok=True)
+    jobs = [(asdict(config), str(checkpoint), task_name, s, i < config.videos, str(out_dir))
+            for i, s in enumerate(seeds)]
+    start = time.perf_counter()
+    records: list[dict[str, Any]] = []
+    progress(0, trials, f"eval {task_name}/{config.variant}")
+    if workers > 1 and trials > 1:
+        with ProcessPoolExecutor(min(workers, trials), initializer=_one_thread) as pool:
+            for record in pool.map(_trial, jobs):
+                records.append(record)
+                progress(len(records), trials, _progress_text(task_name, config, records))
+    else:
+        for job in jobs:
+            records.append(_trial(job))
+            progress(len(records), trials, _progress_text(task_name, config, records))
+    results = _results(config, task_name, ckpt_config, checkpoint, records,
+                       time.perf_counter() - start)
+    (out_dir / RESULTS_FILE).write_text(json.dumps(results, indent=2))
+    summary = {k: results[k] for k in ("task", "variant", "policy", "train_variant", "trials",
+                                       "successes", "success_rate", "wilson95", "wall_s")}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return out_dir
+
+
+def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
+    return f"eval {task}/{config.variant}: {sum(r['success'] for r in records)}/{len(records)} ok"
+
+
+def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dict[str, Any]:
+    from stages.metrics import wilson_interval
+
+    successes = sum(r["success"] for r in records)
+    metrics_path = checkpoint / "metrics.jsonl"
+    train = ckpt_config.get("train", {})
+    return {
+        "task": task_name, "variant": config.variant,
+        "policy": train.get("policy", ckpt_config["meta"].get("policy", "flow")),
+        "train_variant": ckpt_config["meta"]["variant"],
+        "trials": len(records), "successes": successes,
+        "success_rate": successes / max(len(records), 1),
+        "wilson95": list(wilson_interval(successes, len(records))),
+        "seeds": [r["seed"] for r in records], "seed_stream": "eval",
+        "trial_records": records,
+        "checkpoint": {"path": str(checkpoint), "train_variant": ckpt_config["meta"]["variant"],
+                       "policy": train.get("policy", "flow"), "steps": train.get("steps"),
+                       "metrics_path": str(metrics_path) if metrics_path.exists() else None},
+        "wall_s": round(wall_s, 3),
+    }
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+_CACHE: dict[tuple, Any] = {}
+
+
+def _trial(job: tuple) -> dict[str, Any]:
+    """One closed-loop rollout; returns its record (runs in a worker, too)."""
+    from stages.data.images import resize_images
+    from stages.env import Env
+    from stages.policy import load_policy
+    from stages.tasks import get_task
+
+    config_dict, checkpoint, task_name, seed, video, out_dir = job
+    config = EvalConfig(**config_dict)
+    key = (checkpoint, task_name, config.variant)
+    if key not in _CACHE:
+        policy = load_policy(Path(checkpoint))
+        env = Env(get_task(task_name), config.variant, int(policy.meta["camera_size"]))
+        _CACHE.clear()
+        _CACHE[key] = (policy, env)
+    policy, env = _CACHE[key]
+    size, dt = int(policy.meta["image_size"]), 1.0 / float(policy.meta["rate_hz"])
+    obs = env.reset(seed, split="eval")
+    policy.reset(seed)
+    trace: dict[str, list] = {"t": [], "tau": [], "tau_ext": [], "q": []}
+    frames: list[np.ndarray] = []
+    time_to_success = None
+    limit_s = config.max_duration_s or env.task.max_duration_s
+    while env.time_s < limit_s and time_to_success is None:
+        model_obs = dict(obs)
+        for name in ("agentview_image", "robot0_eye_in_hand_image"):
+            model_obs[name] = resize_images(obs[name][None], size)[0]
+        chunk = policy.predict(model_obs)
+        for action in chunk[: config.action_steps]:
+            obs = env.step(action, dt)
+            trace["t"].append(env.time_s)
+            trace["tau"].append(obs["robot0_joint_torque"])
+            trace["tau_ext"].append(obs["robot0_tau_ext"])
+            trace["q"].append(obs["robot0_joint_pos"])
+            if video:
+                frames.append(np.concatenate([obs["agentview_image"],
+                                              obs["robot0_eye_in_hand_image"]], axis=1))
+            if env.success():
+                time_to_success = env.time_s
+                break
+    np.savez(Path(out_dir) / "traces" / f"trial_{seed:06d}.npz",
+             **{k: np.asarray(v, dtype=np.float32) for k, v in trace.items()})
+    if video and frames:
+        _write_video(Path(out_dir) / "videos" / f"trial_{seed:06d}.mp4", frames, 1.0 / dt)
+    return {"seed": seed, "success": time_to_success is not None,
+            "time_s": round(env.time_s, 3),
+            "time_to_success_s": None if time_to_success is None else round(time_to_success, 3),
+            **{k: round(float(v), 5) for k, v in env.metrics().items() if k != "time_s"}}
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    import imageio.v2 as imageio
+
+    with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1,
+                            ffmpeg_log_level="error") as writer:
+        for frame in frames:
+            writer.append_data(frame)

@@ -1,0 +1,78 @@
+"""Every task builds, resets and steps without NaN; success checks are true and false when due."""
+
+import numpy as np
+import pytest
+
+from stages import seeds
+from stages.env import Env
+from stages.errors import UnknownName
+from stages.tasks import TASKS, get_task
+from stages.teleop import run_episode
+
+CASES = [(name, variant) for name, task in TASKS.items() for variant in task.variants]
+
+
+@pytest.mark.parametrize(("name", "variant"), CASES)
+def test_build_reset_step_no_nan(name, variant):
+    env = Env(get_task(name), variant, camera_size=32)
+    obs = env.reset(0)
+    action = np.r_[obs["robot0_joint_pos"], obs["robot0_gripper_qpos"][0]]
+    for _ in range(5):
+        obs = env.step(action, 0.05)
+    for key, value in obs.items():
+        assert np.all(np.isfinite(value)), key
+    assert obs["agentview_image"].shape == (32, 32, 3)
+    assert obs["agentview_image"].std() > 0  # a real picture, not a blank
+    env.close()
+
+
+def test_unknown_task_lists_the_known_ones():
+    with pytest.raises(UnknownName, match="shaft_in_hole"):
+        get_task("peg_in_hole")
+
+
+def test_shaft_success_true_on_scripted_insertion_false_when_idle():
+    task = get_task("shaft_in_hole")
+    env = Env(task, render=False)
+    env.reset(3, split="train")
+    assert not env.success()  # start: high above the fixture
+    operator = task.make_operator(env, seeds.rng("train", 3, seeds.OPERATOR))
+    streams = run_episode(env, operator, record=False)
+    assert env.success(), env.metrics()
+    assert env.metrics()["depth_m"] >= 0.025
+    phases = [p for _, p in streams.phases]
+    assert phases[0] == "approach" and "insert" in phases
+    # a clear failure: the same scene, the arm left where it starts
+    env.reset(3, split="train")
+    obs = env.observe()
+    action = np.r_[obs["robot0_joint_pos"], 0.0095]
+    env.step(action, 1.0)
+    assert not env.success()
+
+
+def test_jam_is_plain_in_tau_ext():
+    """Pressing the shaft on the fixture's top face (off the hole) shows in tau_ext."""
+    from stages.kinematics import GRIPPER_DOWN
+    from stages.tasks.shaft_in_hole import FIXTURE_HEIGHT_M, FIXTURE_HALF_M, TIP_M
+
+    env = Env(get_task("shaft_in_hole"), render=False)
+    env.reset(0)
+    hole = env.state["hole_pos"]
+    on_wall = hole + np.array([0.0, (FIXTURE_HALF_M + 0.0105) / 2, 0.0])
+    q0 = env.follower.q.copy()
+    above = env.kinematics.solve(q0, np.r_[on_wall[:2], FIXTURE_HEIGHT_M + TIP_M + 0.01],
+                                 GRIPPER_DOWN, iters=200)[:7]
+    pressed = env.kinematics.solve(q0, np.r_[on_wall[:2], FIXTURE_HEIGHT_M + TIP_M - 0.004],
+                                   GRIPPER_DOWN, iters=200)[:7]
+    env.step(np.r_[above, 0.0095], 1.5)
+    free = np.abs(env.follower.tau_ext).max()
+    env.step(np.r_[pressed, 0.0095], 1.0)
+    env.step(np.r_[pressed, 0.0095], 0.5)
+    assert free < 0.5
+    from stages.kinematics import felt_force
+    from stages.tasks.shaft_in_hole import _contact_force_norm
+
+    force = felt_force(env.kinematics.jacobian(env.follower.q), env.follower.tau_ext)[:3]
+    truth = _contact_force_norm(env, "robot/shaft")
+    assert force[2] > 5.0, force  # the fixture pushes the shaft up
+    assert abs(np.linalg.norm(force) - truth) < 0.1 * truth, (force, truth)
