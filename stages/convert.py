@@ -1,0 +1,322 @@
+"""Stage ``convert``: raw multi-rate episodes -> one dataset.hdf5 on the policy clock.
+
+For each raw episode (``episodes/episode_*.h5``, format in docs/ARCHITECTURE.md):
+
+- the policy clock ``t_k = t_start + k / rate_hz`` starts at the latest first-sample time of all
+  streams and ends at the earliest last-sample time of the follower and leader streams;
+- joint signals (follower q, dq, tau, tau_ext, gripper_qpos, eef_pos; leader q) are linearly
+  interpolated at ``t_k``; the gripper command and camera frames take the last sample at or
+  before ``t_k`` (zero-order hold, never a future sample);
+- ``actions = [leader q (7), leader gripper command (1)]``; frames are area-resized to
+  ``image_size``; timestamps are ``t_k`` (seconds since episode start);
+- failed episodes are dropped unless ``successful_only=False``; demos are split into train and
+  valid by a seeded permutation.
+
+The result is written with :class:`stages.data.schema.DatasetWriter` and checked by
+:func:`stages.data.schema.validate_dataset` before the stage returns.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from stages.data import schema, sync
+from stages.data.images import resize_images
+from stages.errors import BadInput
+from stages.progress import ProgressFn, no_progress
+
+RAW_SCHEMA = "craft-raw/1"
+CAMERA_OBS_KEYS = {  # raw camera name -> dataset obs key
+    "agentview": "agentview_image",
+    "robot0_eye_in_hand": "robot0_eye_in_hand_image",
+}
+FOLLOWER_OBS_KEYS = {  # raw /follower dataset -> dataset obs key (all interpolated)
+    "q": "robot0_joint_pos",
+    "dq": "robot0_joint_vel",
+    "tau": "robot0_joint_torque",
+    "tau_ext": "robot0_tau_ext",
+    "gripper_qpos": "robot0_gripper_qpos",
+    "eef_pos": "robot0_eef_pos",
+}
+SYNC_METHOD = {
+    "clock": "t_k = t_start + k/rate_hz, t_start = latest first sample of all streams, "
+    "t_end = earliest last sample of the follower and leader streams",
+    "joint signals": "linear interpolation (follower q, dq, tau, tau_ext, gripper_qpos, "
+    "eef_pos; leader q)",
+    "gripper command, images": "last sample at or before t_k (zero-order hold)",
+    "images": "area-averaged resize to image_size",
+}
+
+
+@dataclass(frozen=True)
+class ConvertConfig:
+    """Configuration of ``convert``.
+
+    rate_hz: policy rate [Hz]. image_size: side of the square dataset images [px].
+    successful_only: drop episodes whose operator failed. valid_fraction: share of the kept demos
+    in the valid mask, in [0, 1). seed: seed of the train/valid permutation.
+    """
+
+    rate_hz: float = 20.0
+    image_size: int = 96
+    successful_only: bool = True
+    valid_fraction: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if (
+            isinstance(self.rate_hz, bool)
+            or not isinstance(self.rate_hz, (int, float))
+            or not math.isfinite(self.rate_hz)
+            or not 0 < self.rate_hz <= 500
+        ):
+            raise BadInput(f"convert.rate_hz must be a number in (0, 500] Hz, got {self.rate_hz!r}")
+        if not _is_int(self.image_size) or not 8 <= self.image_size <= 1024:
+            raise BadInput(
+                f"convert.image_size must be an integer in [8, 1024] px, got {self.image_size!r}"
+            )
+        if not isinstance(self.successful_only, bool):
+            raise BadInput(
+                f"convert.successful_only must be true or false, got {self.successful_only!r}"
+            )
+        if (
+            isinstance(self.valid_fraction, bool)
+            or not isinstance(self.valid_fraction, (int, float))
+            or not 0 <= self.valid_fraction < 1
+        ):
+            raise BadInput(
+                f"convert.valid_fraction must be a number in [0, 1), got {self.valid_fraction!r}"
+            )
+        if not _is_int(self.seed) or self.seed < 0:
+            raise BadInput(f"convert.seed must be a non-negative integer, got {self.seed!r}")
+        # one canonical form, so that `--rate 20` and `rate_hz = 20.0` give one cache key
+        object.__setattr__(self, "rate_hz", float(self.rate_hz))
+        object.__setattr__(self, "valid_fraction", float(self.valid_fraction))
+        object.__setattr__(self, "image_size", int(self.image_size))
+        object.__setattr__(self, "seed", int(self.seed))
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+@dataclass(frozen=True)
+class _Episode:
+    path: Path
+    attrs: dict[str, Any]
+    env_args: dict[str, Any]
+
+
+def run(
+    config: ConvertConfig,
+    inputs: dict[str, Path],
+    out_dir: Path,
+    progress: ProgressFn | None = None,
+) -> Path:
+    """Convert ``inputs["raw"]`` (a collect artifact) into ``out_dir/dataset.hdf5``.
+
+    Returns the path of the dataset. Writes ``out_dir/summary.json``. Raises ``BadInput`` when
+    the raw dir has no episodes, an episode file is truncated or malformed (naming it), or no
+    episode is left after dropping the failed ones.
+    """
+    progress = progress or no_progress
+    if "raw" not in inputs:
+        raise BadInput(f"convert needs an input 'raw', got {sorted(inputs)}")
+    raw_dir = Path(inputs["raw"])
+    files = sorted((raw_dir / "episodes").glob("episode_*.h5"), key=_episode_sort_key)
+    if not files:
+        raise BadInput(f"{raw_dir}: no raw episodes (expected episodes/episode_*.h5)")
+
+    episodes = [_read_header(p) for p in files]
+    _check_consistent(episodes)
+    kept = [e for e in episodes if e.attrs["success"] or not config.successful_only]
+    dropped_failed = len(episodes) - len(kept)
+    if not kept:
+        raise BadInput(
+            f"{raw_dir}: none of the {len(episodes)} episodes succeeded; "
+            "nothing to convert (set successful_only = false to keep failed demos)"
+        )
+    valid_idx = _valid_indices(len(kept), config.valid_fraction, config.seed)
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset_path = out_dir / "dataset.hdf5"
+    for stale in out_dir.glob(f"{dataset_path.name}.tmp-*"):  # left by a killed earlier run
+        stale.unlink()
+    first = episodes[0]
+    instructions = sorted({str(e.attrs["instruction"]) for e in kept})
+    env_args = {
+        "task": str(first.attrs["task"]),
+        "variant": str(first.attrs["variant"]),
+        "rate_hz": float(config.rate_hz),
+        "image_size": int(config.image_size),
+        "camera_size": first.env_args.get("camera_size"),
+        "cameras": list(CAMERA_OBS_KEYS),
+        "camera_obs_keys": dict(CAMERA_OBS_KEYS),
+        "robot": first.env_args.get("robot"),
+        "instruction": instructions[0],
+        "instructions": instructions,
+        "raw_rates": first.env_args.get("rates"),
+        "sync": SYNC_METHOD,
+    }
+    samples = 0
+    progress(0, len(kept), "convert")
+    with schema.DatasetWriter(dataset_path) as writer:
+        writer.set_env_args(env_args)
+        for i, ep in enumerate(kept):
+            obs, actions, times = _sync_episode(ep.path, config)
+            attrs = {
+                "task": str(ep.attrs["task"]),
+                "instruction": str(ep.attrs["instruction"]),
+                "seed": int(ep.attrs["seed"]),
+                "success": bool(ep.attrs["success"]),
+                "operator": str(ep.attrs["operator"]),
+            }
+            split = schema.VALID if i in valid_idx else schema.TRAIN
+            writer.add_demo(schema.demo_name(i), obs, actions, times, attrs, split=split)
+            samples += len(times)
+            progress(i + 1, len(kept), f"convert {ep.path.name}")
+    info = schema.validate_dataset(dataset_path)
+
+    summary = {
+        "dataset": str(dataset_path),
+        "task": env_args["task"],
+        "variant": env_args["variant"],
+        "demos": len(episodes),
+        "kept": len(kept),
+        "dropped_failed": dropped_failed,
+        "train": len(info.train_demos),
+        "valid": len(info.valid_demos),
+        "samples": samples,
+        "rate_hz": float(config.rate_hz),
+        "image_size": int(config.image_size),
+        "sync": SYNC_METHOD,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return dataset_path
+
+
+def _episode_sort_key(p: Path) -> tuple[int, str]:
+    suffix = p.stem.rsplit("_", 1)[-1]
+    return (int(suffix), p.name) if suffix.isdigit() else (1 << 62, p.name)
+
+
+def _read_header(path: Path) -> _Episode:
+    """The root attrs of a raw episode; BadInput naming the file if it cannot be read."""
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = {k: _py(v) for k, v in f.attrs.items()}
+    except OSError as e:
+        raise BadInput(f"{path}: not an HDF5 file or truncated ({_one_line(e)})") from None
+    if attrs.get("schema") != RAW_SCHEMA:
+        raise BadInput(f"{path}: raw schema {attrs.get('schema')!r}, expected {RAW_SCHEMA!r}")
+    for key in ("task", "variant", "instruction", "seed", "success", "operator"):
+        if key not in attrs:
+            raise BadInput(f"{path}: missing attr '{key}'")
+    try:
+        env_args = json.loads(attrs.get("env_args", "{}"))
+    except ValueError:
+        raise BadInput(f"{path}: attr env_args is not JSON") from None
+    return _Episode(path=path, attrs=attrs, env_args=env_args if isinstance(env_args, dict) else {})
+
+
+def _check_consistent(episodes: list[_Episode]) -> None:
+    for key in ("task", "variant"):
+        values = sorted({str(e.attrs[key]) for e in episodes})
+        if len(values) > 1:
+            raise BadInput(f"raw episodes mix {key}s {values}; convert one {key} at a time")
+
+
+def _valid_indices(n: int, valid_fraction: float, seed: int) -> set[int]:
+    """Indices of the valid demos: a seeded permutation; at least one train demo, and at least
+    one valid demo when there are two or more and ``valid_fraction > 0``."""
+    if n < 2 or valid_fraction <= 0:
+        return set()
+    n_valid = min(n - 1, max(1, math.floor(valid_fraction * n + 0.5)))
+    perm = np.random.default_rng(seed).permutation(n)
+    return {int(i) for i in perm[:n_valid]}
+
+
+def _sync_episode(
+    path: Path, config: ConvertConfig
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Read one raw episode and resample it on the policy clock: (obs, actions [T, 8], t [T])."""
+    try:
+        with h5py.File(path, "r") as f:
+            return _sync_open_episode(f, config)
+    except OSError as e:
+        raise BadInput(f"{path}: unreadable, truncated or corrupt ({_one_line(e)})") from None
+    except (KeyError, ValueError) as e:
+        raise BadInput(f"{path}: {_one_line(e)}") from None
+
+
+def _sync_open_episode(
+    f: h5py.File, config: ConvertConfig
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    def get(key: str) -> np.ndarray:
+        if key not in f:
+            raise ValueError(f"missing key '/{key}'")
+        return f[key][()]
+
+    t_follower = get("follower/t")
+    t_leader = get("leader/t")
+    t_cameras = {name: get(f"camera/{name}/t") for name in CAMERA_OBS_KEYS}
+    t_start, t_end = sync.common_window([t_follower, t_leader], list(t_cameras.values()))
+    times = sync.policy_times(t_start, t_end, config.rate_hz)
+    if len(times) < 2:
+        raise ValueError(f"streams overlap only on [{t_start:.3f}, {t_end:.3f}] s")
+
+    obs: dict[str, np.ndarray] = {}
+    for raw_key, obs_key in FOLLOWER_OBS_KEYS.items():
+        x = get(f"follower/{raw_key}")
+        _check_width(f"follower/{raw_key}", x, schema.OBS_LOWDIM_KEYS[obs_key])
+        obs[obs_key] = sync.interp_signal(t_follower, x, times).astype(np.float32)
+    q_leader = get("leader/q")
+    _check_width("leader/q", q_leader, schema.ACTION_DIM - 1)
+    gripper = get("leader/gripper").reshape(len(t_leader), -1)[:, :1]  # (M, 1)
+    actions = np.concatenate(
+        [
+            sync.interp_signal(t_leader, q_leader, times),
+            gripper[sync.last_before(t_leader, times)],
+        ],
+        axis=1,
+    ).astype(np.float32)
+    for name, obs_key in CAMERA_OBS_KEYS.items():
+        if f"camera/{name}/rgb" not in f:
+            raise ValueError(f"missing key '/camera/{name}/rgb'")
+        idx = sync.last_before(t_cameras[name], times)
+        frames = _read_frames(f[f"camera/{name}/rgb"], len(t_cameras[name]), idx)
+        obs[obs_key] = resize_images(frames, config.image_size)
+    return obs, actions, times
+
+
+def _read_frames(rgb: h5py.Dataset, n_times: int, idx: np.ndarray) -> np.ndarray:
+    """The frames ``rgb[idx]`` (uint8 [T, H, W, 3]); one episode's frames fit in memory."""
+    if rgb.shape[0] != n_times:
+        raise ValueError(f"'{rgb.name}' has {rgb.shape[0]} frames but {n_times} timestamps")
+    return np.asarray(rgb[()])[idx]
+
+
+def _check_width(key: str, x: np.ndarray, dim: int) -> None:
+    if x.ndim != 2 or x.shape[1] != dim:
+        raise ValueError(f"'/{key}' has shape {x.shape}, expected (N, {dim})")
+
+
+def _py(v: Any) -> Any:
+    """An HDF5 attr value as a plain Python value."""
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())

@@ -1,0 +1,501 @@
+"""The HDF5 dataset contract (robomimic-style): every key name, the writer and the one validator.
+
+Layout (fixed by DESIGN.md; ``SCHEMA_VERSION`` bumps on any change)::
+
+    /data                    attrs: total, env_args (JSON), schema_version
+    /data/demo_<i>           attrs: num_samples, task, instruction, seed, success, operator
+      actions                float32 [T, 8]   q_d (7) [rad] + gripper command (1)
+      obs/<image key>        uint8   [T, H, W, 3]   one frame per chunk, gzip
+      obs/<lowdim key>       float32 [T, D]   D from ``OBS_LOWDIM_KEYS``
+      timestamps             float64 [T]      [s] since episode start, strictly increasing
+      rewards                float32 [T]      1 at the last step of a successful demo, else 0
+      dones                  uint8   [T]      1 at the last step
+    /mask/train, /mask/valid demo names (fixed-length bytes)
+    /stats/actions/{mean,std,min,max}        float32 [8], over the train demos
+    /stats/obs/<lowdim key>/{mean,std,min,max}  float32 [D], over the train demos
+
+``std`` is the population standard deviation and may be 0 for a constant signal: consumers
+floor it before dividing. Both convert (after writing) and train (before reading) call
+:func:`validate_dataset`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, final
+
+import h5py
+import numpy as np
+
+from stages.errors import BadInput
+
+SCHEMA_VERSION = 1
+
+# --- key names --------------------------------------------------------------------------------
+DATA = "data"
+MASK = "mask"
+STATS = "stats"
+ACTIONS = "actions"
+OBS = "obs"
+TIMESTAMPS = "timestamps"
+REWARDS = "rewards"
+DONES = "dones"
+TRAIN = "train"
+VALID = "valid"
+STAT_NAMES = ("mean", "std", "min", "max")
+
+OBS_IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
+OBS_LOWDIM_KEYS = {
+    "robot0_joint_pos": 7,  # [rad]
+    "robot0_joint_vel": 7,  # [rad/s]
+    "robot0_joint_torque": 7,  # [N·m] applied at the follower joints, after limits
+    "robot0_tau_ext": 7,  # [N·m] estimated torque the environment exerts on the joints
+    "robot0_gripper_qpos": 2,  # [m] finger joint positions
+    "robot0_eef_pos": 3,  # [m] end-effector position in the world frame
+}
+ACTION_DIM = 8
+
+# attrs every demo group carries (besides num_samples, which the writer sets)
+DEMO_ATTRS = ("task", "instruction", "seed", "success", "operator")
+DATA_ATTRS = ("total", "env_args", "schema_version")
+
+_GZIP_LEVEL = 4
+
+
+def demo_name(i: int) -> str:
+    """The group name of the i-th demo: ``demo_<i>``."""
+    return f"demo_{i}"
+
+
+def stat_dims() -> dict[str, int]:
+    """The keys of the statistics (``"actions"``, ``"obs/<lowdim key>"``) and their widths."""
+    return {ACTIONS: ACTION_DIM, **{f"{OBS}/{k}": d for k, d in OBS_LOWDIM_KEYS.items()}}
+
+
+def _demo_sort_key(name: str) -> tuple[int, str]:
+    suffix = name.rsplit("_", 1)[-1]
+    return (int(suffix), name) if suffix.isdigit() else (1 << 62, name)
+
+
+class _RunningStats:
+    """Per-dimension mean/variance/min/max over streamed [T, D] blocks (Chan et al. merge)."""
+
+    def __init__(self, dim: int):
+        self.n = 0
+        self.mean = np.zeros(dim, np.float64)
+        self.m2 = np.zeros(dim, np.float64)  # sum of squared deviations from the mean
+        self.min = np.full(dim, np.inf)
+        self.max = np.full(dim, -np.inf)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64).reshape(len(x), -1)  # (T, D)
+        n_b = len(x)
+        if n_b == 0:
+            return
+        mean_b = x.mean(axis=0)
+        m2_b = ((x - mean_b) ** 2).sum(axis=0)
+        n = self.n + n_b
+        delta = mean_b - self.mean
+        self.mean = self.mean + delta * (n_b / n)
+        self.m2 = self.m2 + m2_b + delta**2 * (self.n * n_b / n)
+        self.n = n
+        self.min = np.minimum(self.min, x.min(axis=0))
+        self.max = np.maximum(self.max, x.max(axis=0))
+
+    def result(self) -> dict[str, np.ndarray]:
+        std = np.sqrt(self.m2 / self.n)
+        return {
+            "mean": self.mean.astype(np.float32),
+            "std": std.astype(np.float32),
+            "min": self.min.astype(np.float32),
+            "max": self.max.astype(np.float32),
+        }
+
+
+@final
+class DatasetWriter:
+    """Streams demos into a dataset file; publishes it atomically on a clean exit.
+
+    Writes ``<path>.tmp-<pid>`` and ``os.replace``s it onto ``path`` when the ``with`` block
+    ends without an exception (or on :meth:`close`); on an exception the temp file is deleted.
+    Only the normalisation statistics are kept in memory, so demos can be added one at a time.
+
+    Example::
+
+        with DatasetWriter(out / "dataset.hdf5") as w:
+            w.set_env_args({"task": "shaft_in_hole", ...})
+            w.add_demo("demo_0", obs, actions, timestamps, attrs)
+    """
+
+    def __init__(self, path: str | os.PathLike[str]):
+        self.path = Path(path)
+        self.tmp_path = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self._file: h5py.File | None = h5py.File(self.tmp_path, "w")
+        self._data = self._file.create_group(DATA)
+        self._env_args: dict[str, Any] = {}
+        self._names: dict[str, list[str]] = {TRAIN: [], VALID: []}
+        self._total = 0
+        self._stats = {key: _RunningStats(d) for key, d in stat_dims().items()}
+
+    # context manager ---------------------------------------------------------------------------
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    # public API --------------------------------------------------------------------------------
+    def set_env_args(self, env_args: dict[str, Any]) -> None:
+        """Set ``/data`` attr ``env_args`` (stored as JSON; must be JSON-serialisable)."""
+        json.dumps(env_args)  # fail here, not at close
+        self._env_args = dict(env_args)
+
+    def add_demo(
+        self,
+        name: str,
+        obs: dict[str, np.ndarray],
+        actions: np.ndarray,
+        timestamps: np.ndarray,
+        attrs: dict[str, Any],
+        *,
+        split: str = TRAIN,
+        rewards: np.ndarray | None = None,
+        dones: np.ndarray | None = None,
+    ) -> None:
+        """Write one demo group ``/data/<name>``.
+
+        obs: every key of ``OBS_IMAGE_KEYS`` (uint8 [T, H, W, 3]) and ``OBS_LOWDIM_KEYS``
+            ([T, D], stored float32); other keys are rejected.
+        actions: [T, 8] (stored float32). timestamps: [T] seconds, strictly increasing.
+        attrs: ``task, instruction, seed, success, operator`` (``num_samples`` is set here).
+        split: ``"train"`` or ``"valid"``; only train demos enter the statistics.
+        rewards/dones: default to 1 at the last step (rewards only if ``attrs["success"]``).
+        """
+        f = self._require_open()
+        if split not in self._names:
+            raise ValueError(f"split must be 'train' or 'valid', got {split!r}")
+        if name in self._data:
+            raise ValueError(f"demo {name!r} written twice")
+        missing = [a for a in DEMO_ATTRS if a not in attrs]
+        if missing:
+            raise ValueError(f"{name}: missing attrs {missing}")
+        actions = np.asarray(actions, np.float32)
+        timestamps = np.asarray(timestamps, np.float64)
+        n = len(timestamps)
+        if n == 0 or timestamps.shape != (n,):
+            raise ValueError(f"{name}: timestamps must be a non-empty 1-D array")
+        if not np.all(np.diff(timestamps) > 0):
+            raise ValueError(f"{name}: timestamps are not strictly increasing")
+        if actions.shape != (n, ACTION_DIM):
+            raise ValueError(f"{name}: actions shape {actions.shape}, expected {(n, ACTION_DIM)}")
+        expected = set(OBS_IMAGE_KEYS) | set(OBS_LOWDIM_KEYS)
+        if set(obs) != expected:
+            raise ValueError(
+                f"{name}: obs keys missing {sorted(expected - set(obs))}, "
+                f"unknown {sorted(set(obs) - expected)}"
+            )
+        lowdim = {k: np.asarray(obs[k], np.float32) for k in OBS_LOWDIM_KEYS}
+        for k, d in OBS_LOWDIM_KEYS.items():
+            if lowdim[k].shape != (n, d):
+                raise ValueError(f"{name}: obs/{k} shape {lowdim[k].shape}, expected {(n, d)}")
+        for k in OBS_IMAGE_KEYS:
+            img = obs[k]
+            if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != n or img.shape[3] != 3:
+                raise ValueError(
+                    f"{name}: obs/{k} must be uint8 [{n}, H, W, 3], got {img.dtype} {img.shape}"
+                )
+        if rewards is None:
+            rewards = np.zeros(n, np.float32)
+            rewards[-1] = 1.0 if attrs["success"] else 0.0
+        if dones is None:
+            dones = np.zeros(n, np.uint8)
+            dones[-1] = 1
+
+        g = self._data.create_group(name)
+        _write(g, ACTIONS, actions)
+        _write(g, TIMESTAMPS, timestamps)
+        _write(g, REWARDS, np.asarray(rewards, np.float32))
+        _write(g, DONES, np.asarray(dones, np.uint8))
+        og = g.create_group(OBS)
+        for k in OBS_IMAGE_KEYS:
+            img = obs[k]
+            og.create_dataset(
+                k,
+                data=img,
+                chunks=(1, *img.shape[1:]),
+                compression="gzip",
+                compression_opts=_GZIP_LEVEL,
+                shuffle=False,
+                fletcher32=True,
+            )
+        for k, v in lowdim.items():
+            _write(og, k, v)
+        for a in DEMO_ATTRS:
+            g.attrs[a] = attrs[a]
+        g.attrs["num_samples"] = n
+        f.flush()
+
+        self._names[split].append(name)
+        self._total += n
+        if split == TRAIN:
+            self._stats[ACTIONS].update(actions)
+            for k, v in lowdim.items():
+                self._stats[f"{OBS}/{k}"].update(v)
+
+    def close(self) -> Path:
+        """Write the dataset attrs, masks and statistics, and publish the file. Returns its path."""
+        f = self._require_open()
+        try:
+            if not self._names[TRAIN]:
+                raise ValueError("a dataset needs at least one train demo")
+            self._data.attrs["total"] = self._total
+            self._data.attrs["env_args"] = json.dumps(self._env_args, sort_keys=True)
+            self._data.attrs["schema_version"] = SCHEMA_VERSION
+            mask = f.create_group(MASK)
+            for split, names in self._names.items():
+                arr = np.array([s.encode() for s in names], dtype=f"S{_max_len(names)}")
+                mask.create_dataset(
+                    split, data=arr, maxshape=(None,), chunks=(64,), fletcher32=True
+                )
+            stats = f.create_group(STATS)
+            for key, rs in self._stats.items():
+                sg = stats.create_group(key)
+                for stat, value in rs.result().items():
+                    _write(sg, stat, value)
+        except BaseException:
+            self.abort()
+            raise
+        f.close()
+        self._file = None
+        os.replace(self.tmp_path, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Close and delete the temp file; the target path is left untouched."""
+        if self._file is not None:
+            try:
+                self._file.close()
+            finally:
+                self._file = None
+        self.tmp_path.unlink(missing_ok=True)
+
+    def _require_open(self) -> h5py.File:
+        if self._file is None:
+            raise ValueError(f"DatasetWriter for {self.path} is closed")
+        return self._file
+
+
+def _max_len(names: list[str]) -> int:
+    return max([len(s.encode()) for s in names] + [1])
+
+
+def _write(group: h5py.Group, key: str, value: np.ndarray) -> None:
+    """A chunked, checksummed dataset (fletcher32 needs chunks)."""
+    group.create_dataset(key, data=value, chunks=True, fletcher32=True)
+
+
+# --- reading ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What :func:`validate_dataset` learned about a dataset file."""
+
+    path: Path
+    num_demos: int
+    total_samples: int
+    env_args: dict[str, Any]
+    train_demos: tuple[str, ...]
+    valid_demos: tuple[str, ...]
+    image_size: int  # H = W of every image key [px]
+    demos: tuple[str, ...] = ()  # every demo group, in index order
+
+
+def read_stats(
+    h5file_or_path: h5py.File | str | os.PathLike[str],
+) -> dict[str, dict[str, np.ndarray]]:
+    """Normalisation statistics: ``{"actions": {...}, "obs/<key>": {...}}``, each with
+    ``mean, std, min, max`` float32 [D] computed over the train demos."""
+    if isinstance(h5file_or_path, h5py.File):
+        return _read_stats(h5file_or_path)
+    with h5py.File(h5file_or_path, "r") as f:
+        return _read_stats(f)
+
+
+def _read_stats(f: h5py.File) -> dict[str, dict[str, np.ndarray]]:
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for key in stat_dims():
+        out[key] = {}
+        for s in STAT_NAMES:
+            skey = f"{STATS}/{key}/{s}"
+            if skey not in f:
+                raise BadInput(f"{f.filename}: missing key '/{skey}'")
+            out[key][s] = f[skey][()]
+    return out
+
+
+def validate_dataset(path: str | os.PathLike[str], *, check_data: bool = False) -> DatasetInfo:
+    """Check a dataset file against the contract; raise :class:`BadInput` (one line) if not.
+
+    Checks structure, dtypes and shapes of every demo, the timestamps, ``num_samples`` and
+    ``total``, the schema version, the masks (train non-empty) and the statistics. A truncated
+    file fails at open. With ``check_data`` every dataset is also read in full, which verifies
+    its fletcher32 checksums (slower: decompresses every image).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such dataset file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise BadInput(f"{path}: not an HDF5 file or truncated ({_one_line(e)})") from None
+    try:
+        with f:
+            return _validate(path, f, check_data)
+    except (TypeError, ValueError) as e:  # an attr of the wrong type
+        raise BadInput(f"{path}: malformed dataset ({_one_line(e)})") from None
+    except OSError as e:  # a damaged chunk or checksum mismatch while reading
+        raise BadInput(
+            f"{path}: unreadable data, file truncated or corrupt ({_one_line(e)})"
+        ) from None
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
+    def fail(msg: str) -> BadInput:
+        return BadInput(f"{path}: {msg}")
+
+    if DATA not in f:
+        raise fail(f"missing group '/{DATA}'")
+    data = f[DATA]
+    for a in DATA_ATTRS:
+        if a not in data.attrs:
+            raise fail(f"missing attr '{a}' of /{DATA}")
+    version = int(data.attrs["schema_version"])
+    if version != SCHEMA_VERSION:
+        raise fail(f"schema version {version}, this craft reads version {SCHEMA_VERSION}")
+    try:
+        env_args = json.loads(data.attrs["env_args"])
+    except (TypeError, ValueError) as e:
+        raise fail(f"/{DATA} attr env_args is not JSON ({_one_line(e)})") from None
+    if not isinstance(env_args, dict):
+        raise fail(f"/{DATA} attr env_args is not a JSON object")
+
+    demos = tuple(sorted(data.keys(), key=_demo_sort_key))
+    if not demos:
+        raise fail("no demos under /data")
+    image_hw: tuple[int, int] | None = None
+    total = 0
+    for name in demos:
+        if not isinstance(data[name], h5py.Group):
+            raise fail(f"/{DATA}/{name} is not a group")
+        n, hw = _validate_demo(data[name], name, fail)
+        if check_data:
+            data[name].visititems(_read_dataset)
+        if image_hw is None:
+            image_hw = hw
+        elif hw != image_hw:
+            raise fail(f"{name}: image size {hw}, other demos have {image_hw}")
+        total += n
+    if int(data.attrs["total"]) != total:
+        raise fail(f"/{DATA} attr total = {int(data.attrs['total'])}, demos hold {total} samples")
+
+    masks: dict[str, tuple[str, ...]] = {}
+    for split in (TRAIN, VALID):
+        key = f"{MASK}/{split}"
+        if key not in f:
+            raise fail(f"missing key '/{key}'")
+        names = tuple(s.decode() if isinstance(s, bytes) else str(s) for s in f[key][()])
+        unknown = [s for s in names if s not in data]
+        if unknown:
+            raise fail(f"/{key} names demos that do not exist: {unknown[:5]}")
+        masks[split] = names
+    if not masks[TRAIN]:
+        raise fail(f"/{MASK}/{TRAIN} is empty (training needs at least one demo)")
+
+    for key, dim in stat_dims().items():
+        for s in STAT_NAMES:
+            skey = f"{STATS}/{key}/{s}"
+            if skey not in f:
+                raise fail(f"missing key '/{skey}'")
+            if f[skey].shape != (dim,):
+                raise fail(f"/{skey} shape {f[skey].shape}, expected {(dim,)}")
+
+    assert image_hw is not None
+    if image_hw[0] != image_hw[1]:
+        raise fail(f"images are {image_hw[0]}x{image_hw[1]}, expected square")
+    return DatasetInfo(
+        path=path,
+        num_demos=len(demos),
+        total_samples=total,
+        env_args=env_args,
+        train_demos=masks[TRAIN],
+        valid_demos=masks[VALID],
+        image_size=image_hw[0],
+        demos=demos,
+    )
+
+
+def _read_dataset(_name: str, obj: h5py.HLObject) -> None:
+    """Read a dataset chunk by chunk (h5py verifies each chunk's checksum); skip groups."""
+    if isinstance(obj, h5py.Dataset):
+        step = obj.chunks[0] if obj.chunks else max(1, len(obj))
+        for i in range(0, len(obj), step):
+            obj[i : i + step]
+
+
+def _validate_demo(g: h5py.Group, name: str, fail: Any) -> tuple[int, tuple[int, int]]:
+    """Check one demo group; return (num_samples, image (H, W))."""
+    for a in ("num_samples", *DEMO_ATTRS):
+        if a not in g.attrs:
+            raise fail(f"{name}: missing attr '{a}'")
+    n = int(g.attrs["num_samples"])
+
+    def dataset(key: str, dtype: type, shape: tuple[int, ...] | None) -> h5py.Dataset:
+        if key not in g or not isinstance(g[key], h5py.Dataset):
+            raise fail(f"{name}: missing key '{key}'")
+        ds = g[key]
+        if ds.dtype != np.dtype(dtype):
+            raise fail(f"{name}: '{key}' has dtype {ds.dtype}, expected {np.dtype(dtype)}")
+        if ds.ndim == 0 or ds.shape[0] != n:
+            got = ds.shape[0] if ds.ndim else 0
+            raise fail(f"{name}: '{key}' has {got} samples, num_samples = {n}")
+        if shape is not None and ds.shape != shape:
+            raise fail(f"{name}: '{key}' has shape {ds.shape}, expected {shape}")
+        return ds
+
+    if n < 1:
+        raise fail(f"{name}: num_samples = {n}")
+    dataset(ACTIONS, np.float32, (n, ACTION_DIM))
+    t = dataset(TIMESTAMPS, np.float64, (n,))[()]
+    if not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
+        bad = int(np.argmax(~(np.diff(t) > 0))) + 1 if n > 1 else 0
+        raise fail(f"{name}: timestamps not strictly increasing (at index {bad})")
+    dataset(REWARDS, np.float32, (n,))
+    dataset(DONES, np.uint8, (n,))
+    for k, d in OBS_LOWDIM_KEYS.items():
+        dataset(f"{OBS}/{k}", np.float32, (n, d))
+    hw: tuple[int, int] | None = None
+    for k in OBS_IMAGE_KEYS:
+        ds = dataset(f"{OBS}/{k}", np.uint8, None)
+        if ds.ndim != 4 or ds.shape[3] != 3:
+            raise fail(f"{name}: '{OBS}/{k}' has shape {ds.shape}, expected ({n}, H, W, 3)")
+        if hw is None:
+            hw = (ds.shape[1], ds.shape[2])
+        elif (ds.shape[1], ds.shape[2]) != hw:
+            raise fail(f"{name}: '{OBS}/{k}' is {ds.shape[1]}x{ds.shape[2]}, other camera {hw}")
+    assert hw is not None
+    return n, hw
