@@ -1,0 +1,34 @@
+# craft: two commands on a fresh machine.
+#   make demo   create .venv, install, run the quickstart recipe end to end
+#   make test   create .venv, install, run the test suite
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export MUJOCO_GL ?= egl
+export HF_HUB_OFFLINE := 1
+
+.PHONY: setup demo test bench lint clean
+
+setup: $(VENV)/.installed
+
+# torch first, pinned to the CPU build; the package's range admits it, so nothing else is pulled.
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+demo: setup
+	$(VENV)/bin/craft run recipes/quickstart.toml
+
+test: setup
+	$(PY) -m pytest
+
+bench: setup
+	$(PY) benchmarks/control_step.py
+
+lint: setup
+	$(VENV)/bin/ruff check craft_cli stages tests benchmarks
+
+clean:
+	rm -rf .craft
