@@ -1,0 +1,677 @@
+"""The content-addressed stage cache (DESIGN.md, "Stage cache contract").
+
+Layout of a cache directory::
+
+    <cache>/CACHEDIR.TAG                   marks the directory as a craft cache (gc refuses without it)
+    <cache>/<stage>/<key[:16]>/            one artifact: the stage's files + manifest.json (written last)
+    <cache>/.work/<stage>-<key>/           the work dir a stage writes into; kept after a crash (resume)
+    <cache>/.locks/<key>.lock              fcntl.flock: one run of a key at a time
+    <cache>/.corrupt/                      entries that failed `verify`, kept for inspection until gc
+
+The key of a stage run is the sha256 of the canonical JSON of :func:`key_material`: the stage
+name, its schema version, ``asdict(config)``, the *keys* of its input artifacts (read from their
+manifests), the package version and a digest of the package source. Because an input's digest is
+its upstream key, every key of a pipeline can be computed before anything runs (``--dry-run``).
+
+A stage function has the signature ``run(config, inputs, out_dir, progress=None, **runtime)``;
+the cache takes it as an argument, so this module imports no stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import enum
+import errno
+import fcntl
+import functools
+import hashlib
+import importlib.util
+import json
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from stages.errors import BadInput, CraftError, StageFailed
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "craft-manifest/1"
+SUMMARY = "summary.json"
+KEY_PREFIX_LEN = 16  # hex characters of the key in an artifact's directory name
+SOURCE_PACKAGES = ("craft_cli", "stages")
+CACHEDIR_TAG = "CACHEDIR.TAG"
+_TAG_TEXT = (
+    "Signature: 8a477f597d28d172789f06886806bc55\n"
+    "# This file is a cache directory tag created by craft (the stage cache).\n"
+    "# For information about cache directory tags, see https://bford.info/cachedir/\n"
+)
+_CHUNK = 1 << 20  # [bytes] read size when hashing
+
+StageFn = Callable[..., Any]
+InputPaths = Mapping[str, "Path | Sequence[Path]"]
+InputKeys = Mapping[str, "str | Sequence[str]"]
+
+
+# --------------------------------------------------------------------------------------------
+# keys
+
+
+def package_version() -> str:
+    """The version of the craft package (part of every key)."""
+    from craft_cli import __version__
+
+    return __version__
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """sha256 over every ``.py`` file of ``craft_cli/`` and ``stages/`` (path + bytes), once per process."""
+    h = hashlib.sha256()
+    for package in SOURCE_PACKAGES:
+        spec = importlib.util.find_spec(package)
+        roots = list(spec.submodule_search_locations or []) if spec else []
+        for root in map(Path, roots):
+            for path in sorted(root.rglob("*.py")):
+                h.update(f"{package}/{path.relative_to(root).as_posix()}\0".encode())
+                h.update(path.read_bytes())
+                h.update(b"\0")
+    return h.hexdigest()
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    raise TypeError(f"cannot put {type(obj).__name__} {obj!r} into a cache key")
+
+
+def canonical_json(obj: Any) -> str:
+    """The one serialisation that keys are computed from: sorted keys, no whitespace."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                      default=_json_default, allow_nan=True)
+
+
+def config_dict(config: Any) -> dict[str, Any]:
+    """``asdict(config)`` normalised through JSON (tuples become lists), as stored in manifests."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        raw: Any = dataclasses.asdict(config)
+    elif isinstance(config, Mapping):
+        raw = dict(config)
+    else:
+        raise TypeError(f"a stage config must be a dataclass or a mapping, got {type(config).__name__}")
+    return json.loads(canonical_json(raw))
+
+
+def key_material(stage: str, config: Any, input_keys: InputKeys,
+                 schema_version: int | str = 1) -> dict[str, Any]:
+    """Everything a stage's output depends on; :func:`compute_key` hashes it."""
+    inputs = {name: (k if isinstance(k, str) else list(k)) for name, k in input_keys.items()}
+    return {
+        "stage": stage,
+        "schema_version": schema_version,
+        "config": config_dict(config),
+        "inputs": inputs,
+        "package_version": package_version(),
+        "source_digest": source_digest(),
+    }
+
+
+def compute_key(stage: str, config: Any, input_keys: InputKeys,
+                schema_version: int | str = 1) -> str:
+    """The cache key (64 hex chars) of running ``stage`` with ``config`` on inputs of these keys."""
+    material = key_material(stage, config, input_keys, schema_version)
+    return hashlib.sha256(canonical_json(material).encode()).hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# files
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _walk_files(root: Path) -> list[Path]:
+    """Every regular file under ``root`` except the manifest, sorted by relative path."""
+    files = [p for p in root.rglob("*") if p.is_file() and p.relative_to(root).as_posix() != MANIFEST]
+    return sorted(files, key=lambda p: p.relative_to(root).as_posix())
+
+
+def hash_tree(root: Path) -> dict[str, dict[str, Any]]:
+    """``{relative posix path: {"sha256": hex, "size": bytes}}`` for every file under ``root``."""
+    return {p.relative_to(root).as_posix(): {"sha256": sha256_file(p), "size": p.stat().st_size}
+            for p in _walk_files(root)}
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to a temp file beside ``path``, fsync, then ``os.replace``."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=2, sort_keys=True, default=_json_default)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(artifact: Path) -> dict[str, Any] | None:
+    """The parsed manifest of an artifact directory, or None when it has none (not an artifact)."""
+    try:
+        with open(Path(artifact) / MANIFEST, encoding="utf-8") as f:
+            manifest = json.load(f)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except (OSError, ValueError):
+        return None
+    return manifest if isinstance(manifest, dict) and "key" in manifest else None
+
+
+def read_summary(artifact: Path) -> dict[str, Any]:
+    """The stage's ``summary.json`` of an artifact ({} when it wrote none)."""
+    try:
+        with open(Path(artifact) / SUMMARY, encoding="utf-8") as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    return summary if isinstance(summary, dict) else {"summary": summary}
+
+
+def _cheap_check(artifact: Path, manifest: Mapping[str, Any]) -> str | None:
+    """None when every listed file exists with its listed size, else what is wrong."""
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        return "manifest lists no files"
+    for rel, meta in files.items():
+        try:
+            size = (artifact / rel).stat().st_size
+        except OSError:
+            return f"{rel}: missing"
+        if isinstance(meta, dict) and size != meta.get("size"):
+            return f"{rel}: size {size} != {meta.get('size')}"
+    return None
+
+
+def dir_size(path: Path) -> int:
+    total = 0
+    for p in Path(path).rglob("*"):
+        try:
+            if p.is_file() and not p.is_symlink():
+                total += p.stat().st_size
+        except OSError:
+            pass
+    return total
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+# --------------------------------------------------------------------------------------------
+# locks
+
+
+@contextmanager
+def file_lock(path: Path, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
+    """Hold an exclusive ``fcntl.flock`` on ``path`` (created if absent) for the ``with`` body.
+
+    ``on_wait`` is called once if the lock is busy, before blocking. The lock file may be
+    removed by ``gc`` between our open and our lock; re-open until the locked inode is the one
+    the path names.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    waited = False
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                    raise
+                if on_wait is not None and not waited:
+                    on_wait()
+                waited = True
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            try:
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+        except BaseException:
+            os.close(fd)
+            raise
+        os.close(fd)
+    try:
+        yield
+    finally:
+        os.close(fd)  # closing the last descriptor releases the flock
+
+
+def _try_lock(path: Path) -> int | None:
+    """A non-blocking flock on an existing lock file: its fd, or None when busy / absent."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+# --------------------------------------------------------------------------------------------
+# the cache
+
+
+@dataclasses.dataclass(frozen=True)
+class Outcome:
+    """What :meth:`Cache.run` did: the artifact directory, its key, and whether it was a hit."""
+
+    path: Path
+    key: str
+    hit: bool
+    stage: str
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        return read_summary(self.path)
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One artifact of the cache, as listed by ``craft cache ls``."""
+
+    stage: str
+    key: str
+    path: Path
+    config: dict[str, Any]
+    size: int
+    created: str
+    wall_s: float | None
+    manifest: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """A cache entry that failed ``verify``: where it was, what is wrong, where it went."""
+
+    stage: str
+    key: str
+    path: Path
+    message: str
+    moved_to: Path | None = None
+
+    @property
+    def entry(self) -> str:
+        return f"{self.stage}/{self.key[:KEY_PREFIX_LEN]}" if self.key else str(self.path)
+
+
+class Cache:
+    """A stage cache rooted at ``root`` (created on first write)."""
+
+    def __init__(self, root: Path | str, log: Callable[[str], None] | None = None):
+        self.root = Path(root).absolute()
+        self.log = log or (lambda message: None)
+
+    # -- paths ---------------------------------------------------------------------------------
+    def artifact_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / key[:KEY_PREFIX_LEN]
+
+    def work_dir(self, stage: str, key: str) -> Path:
+        return self.root / ".work" / f"{stage}-{key}"
+
+    def lock_path(self, key: str) -> Path:
+        return self.root / ".locks" / f"{key}.lock"
+
+    def ensure_root(self) -> None:
+        """Create the cache directory and its CACHEDIR.TAG."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        tag = self.root / CACHEDIR_TAG
+        if not tag.exists():
+            tag.write_text(_TAG_TEXT)
+
+    def is_cache(self) -> bool:
+        return (self.root / CACHEDIR_TAG).is_file()
+
+    # -- keys ----------------------------------------------------------------------------------
+    @staticmethod
+    def input_key(path: Path | str) -> str:
+        """The key of an input artifact, read from its manifest (BadInput if it is none)."""
+        manifest = read_manifest(Path(path))
+        if manifest is None:
+            raise BadInput(f"{path} is not a craft artifact (no {MANIFEST}); "
+                           "pass a directory that a craft stage produced")
+        return str(manifest["key"])
+
+    def input_keys(self, inputs: InputPaths) -> dict[str, str | list[str]]:
+        keys: dict[str, str | list[str]] = {}
+        for name, value in inputs.items():
+            if isinstance(value, (str, os.PathLike)):
+                keys[name] = self.input_key(Path(value))
+            else:
+                keys[name] = [self.input_key(Path(v)) for v in value]
+        return keys
+
+    def _rel(self, path: Path) -> str:
+        path = Path(path).absolute()
+        try:
+            return path.relative_to(self.root).as_posix()
+        except ValueError:
+            return str(path)
+
+    # -- lookup --------------------------------------------------------------------------------
+    def lookup(self, stage: str, key: str) -> Path | None:
+        """The artifact directory of ``key`` if it is a valid artifact (cheap check), else None."""
+        path = self.artifact_dir(stage, key)
+        manifest = read_manifest(path)
+        if manifest is None or manifest.get("key") != key:
+            return None
+        if _cheap_check(path, manifest) is not None:
+            return None
+        return path
+
+    def explain(self, stage: str, key: str, material: Mapping[str, Any]) -> str:
+        """Why ``key`` is a miss, judged against the stage's existing artifacts.
+
+        One of "no artifact", "config changed: a, b", "input changed", "code changed",
+        "incomplete artifact" (a directory without a valid manifest), possibly followed by
+        "(partial work to resume)" when a work dir of this key exists.
+        """
+        path = self.artifact_dir(stage, key)
+        reason = "no artifact"
+        if path.exists():
+            reason = "incomplete or corrupt artifact"
+        else:
+            best: tuple[int, str] | None = None
+            for entry in self.entries(stage):
+                m = entry.manifest
+                same_config = m.get("config") == material["config"]
+                same_inputs = _manifest_input_keys(m) == material["inputs"]
+                if same_config and same_inputs:
+                    candidate = (0, "code changed")
+                elif same_inputs:
+                    changed = _changed_fields(m.get("config") or {}, material["config"])
+                    candidate = (len(changed), "config changed: " + ", ".join(changed))
+                elif same_config:
+                    candidate = (100, "input changed")
+                else:
+                    continue
+                if best is None or candidate[0] < best[0]:
+                    best = candidate
+            if best is not None:
+                reason = best[1]
+        if self.work_dir(stage, key).is_dir():
+            reason += " (partial work to resume)"
+        return reason
+
+    # -- run -----------------------------------------------------------------------------------
+    def run(self, stage: str, fn: StageFn, config: Any, inputs: InputPaths | None = None, *,
+            progress: Callable[[int, int, str], None] | None = None,
+            schema_version: int | str = 1, **runtime: Any) -> Outcome:
+        """Run ``fn(config, inputs, out_dir, progress=..., **runtime)`` through the cache.
+
+        A hit returns at once. On a miss the stage runs in the work dir under the key's lock;
+        after it returns its files are hashed, the work dir is moved into place and the manifest
+        written last. Runtime keywords (``resume``, ``workers``) are not part of the key.
+        A :class:`CraftError` from the stage passes through; any other exception becomes
+        :class:`StageFailed`. Either way nothing is published and the work dir stays.
+        """
+        inputs = dict(inputs or {})
+        input_keys = self.input_keys(inputs)
+        material = key_material(stage, config, input_keys, schema_version)
+        key = hashlib.sha256(canonical_json(material).encode()).hexdigest()
+        found = self.lookup(stage, key)
+        if found is not None:
+            return Outcome(found, key, True, stage)
+
+        self.ensure_root()
+        short = f"{stage}/{key[:KEY_PREFIX_LEN]}"
+        with file_lock(self.lock_path(key),
+                       on_wait=lambda: self.log(f"{short}: waiting for another run of this key")):
+            found = self.lookup(stage, key)
+            if found is not None:
+                return Outcome(found, key, True, stage)
+            work = self.work_dir(stage, key)
+            work.mkdir(parents=True, exist_ok=True)
+            start, t0 = _now(), time.perf_counter()
+            call_inputs = {name: (Path(v) if isinstance(v, (str, os.PathLike))
+                                  else [Path(p) for p in v]) for name, v in inputs.items()}
+            try:
+                fn(config, call_inputs, work, progress=progress, **runtime)
+            except CraftError:
+                raise
+            except Exception as exc:
+                raise StageFailed(f"stage {stage} failed: {type(exc).__name__}: {exc} "
+                                  f"(partial work kept in {work})") from exc
+            wall_s = time.perf_counter() - t0
+            end = _now()
+            files = hash_tree(work)
+            manifest = {
+                "format": MANIFEST_FORMAT,
+                "key": key,
+                "stage": stage,
+                "schema_version": schema_version,
+                "config": material["config"],
+                "inputs": self._manifest_inputs(inputs, input_keys),
+                "package_version": material["package_version"],
+                "source_digest": material["source_digest"],
+                "files": files,
+                "total_bytes": sum(f["size"] for f in files.values()),
+                "timings": {"start": start, "end": end, "wall_s": round(wall_s, 6)},
+                "created": end,
+            }
+            final = self._publish(stage, key, work)
+            self._write_manifest(final, manifest)
+        return Outcome(final, key, False, stage)
+
+    def _manifest_inputs(self, inputs: InputPaths, keys: Mapping[str, Any]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name, value in inputs.items():
+            if isinstance(value, (str, os.PathLike)):
+                out[name] = {"key": keys[name], "path": self._rel(Path(value))}
+            else:
+                out[name] = [{"key": k, "path": self._rel(Path(p))} for k, p in zip(keys[name], value)]
+        return out
+
+    def _publish(self, stage: str, key: str, work: Path) -> Path:
+        final = self.artifact_dir(stage, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():  # a stale directory without a valid manifest: move it out of the way
+            other = read_manifest(final)
+            if other is not None and other.get("key") != key and _cheap_check(final, other) is None:
+                raise StageFailed(f"key prefix collision at {final}: {other.get('key')} vs {key}")
+            self._discard(final)
+        os.replace(work, final)
+        return final
+
+    def _write_manifest(self, artifact: Path, manifest: Mapping[str, Any]) -> None:
+        _write_json_atomic(artifact / MANIFEST, manifest)
+
+    def _discard(self, path: Path) -> None:
+        trash = self.root / ".trash" / f"{path.name}-{uuid.uuid4().hex[:8]}"
+        trash.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+
+    # -- listing, verify, gc ----------------------------------------------------------------
+    def stage_dirs(self) -> list[Path]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def entries(self, stage: str | None = None) -> list[Entry]:
+        """Every directory with a manifest, oldest first (no hashing)."""
+        out = []
+        for stage_dir in self.stage_dirs():
+            if stage is not None and stage_dir.name != stage:
+                continue
+            for path in sorted(p for p in stage_dir.iterdir() if p.is_dir()):
+                manifest = read_manifest(path)
+                if manifest is None:
+                    continue
+                timings = manifest.get("timings") or {}
+                out.append(Entry(
+                    stage=str(manifest.get("stage", stage_dir.name)),
+                    key=str(manifest["key"]),
+                    path=path,
+                    config=manifest.get("config") or {},
+                    size=int(manifest.get("total_bytes") or 0),
+                    created=str(manifest.get("created", "")),
+                    wall_s=timings.get("wall_s"),
+                    manifest=manifest,
+                ))
+        return sorted(out, key=lambda e: (e.created, e.stage, e.key))
+
+    def find(self, prefix: str, stage: str | None = None) -> Path | None:
+        """The one artifact (of ``stage``, if given) whose key starts with ``prefix`` (>= 4 hex)."""
+        prefix = prefix.lower()
+        if len(prefix) < 4 or any(c not in "0123456789abcdef" for c in prefix):
+            return None
+        hits = [e.path for e in self.entries(stage) if e.key.startswith(prefix)]
+        if len(hits) > 1:
+            raise BadInput(f"key prefix {prefix!r} is ambiguous: {', '.join(map(str, hits))}")
+        return hits[0] if hits else None
+
+    def verify(self, quarantine: bool = True,
+               progress: Callable[[int, int, str], None] | None = None) -> tuple[int, list[Problem]]:
+        """Re-hash every file of every artifact; return (artifacts checked, problems).
+
+        Each corrupt entry is moved to ``<cache>/.corrupt/`` (``quarantine``), so it is never
+        used as a hit and the next run rebuilds it. A stage directory without a valid manifest
+        is not an artifact and is left to ``gc``.
+        """
+        problems: list[Problem] = []
+        candidates = [(stage_dir, p) for stage_dir in self.stage_dirs()
+                      for p in sorted(stage_dir.iterdir()) if (p / MANIFEST).exists()]
+        for i, (stage_dir, path) in enumerate(candidates):
+            if progress is not None:
+                progress(i, len(candidates), f"verify {stage_dir.name}/{path.name}")
+            manifest = read_manifest(path)
+            if manifest is None:
+                problems.append(Problem(stage_dir.name, "", path, "unreadable manifest.json"))
+                continue
+            message = _verify_files(path, manifest)
+            if message is not None:
+                problems.append(Problem(str(manifest.get("stage", stage_dir.name)),
+                                        str(manifest["key"]), path, message))
+        if progress is not None:
+            progress(len(candidates), len(candidates), "verify")
+        if quarantine:
+            problems = [dataclasses.replace(p, moved_to=self._quarantine(p.path)) for p in problems]
+        return len(candidates), problems
+
+    def _quarantine(self, path: Path) -> Path:
+        dest = self.root / ".corrupt" / f"{path.parent.name}-{path.name}-{uuid.uuid4().hex[:6]}"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, dest)
+        return dest
+
+    def gc(self, dry_run: bool = False) -> list[tuple[Path, int, str]]:
+        """Remove work dirs, quarantined and stale entries: everything that is not a valid artifact.
+
+        Returns ``(path, bytes, why)`` for each thing removed (or that would be, with
+        ``dry_run``). Work dirs of a key whose lock is held by a running stage are kept.
+        Refuses to touch a directory that has no CACHEDIR.TAG.
+        """
+        if not self.root.exists():
+            return []
+        if not self.is_cache():
+            raise BadInput(f"{self.root} is not a craft cache (no {CACHEDIR_TAG}); refusing to gc")
+        doomed: list[tuple[Path, int, str]] = []
+        held: list[int] = []
+        try:
+            work_root = self.root / ".work"
+            for work in sorted(work_root.iterdir()) if work_root.is_dir() else []:
+                key = work.name.rpartition("-")[2]
+                fd = _try_lock(self.lock_path(key)) if self.lock_path(key).exists() else -1
+                if fd is None:
+                    continue  # a run of this key is in progress
+                if fd >= 0:
+                    held.append(fd)
+                doomed.append((work, dir_size(work), "work dir"))
+            for name, why in ((".corrupt", "failed verify"), (".trash", "trash")):
+                for path in sorted((self.root / name).iterdir()) if (self.root / name).is_dir() else []:
+                    doomed.append((path, dir_size(path), why))
+            for stage_dir in self.stage_dirs():
+                for path in sorted(stage_dir.iterdir()):
+                    manifest = read_manifest(path) if path.is_dir() else None
+                    if manifest is None:
+                        doomed.append((path, dir_size(path) if path.is_dir() else path.stat().st_size,
+                                       "not an artifact (no manifest)"))
+                    elif (problem := _cheap_check(path, manifest)) is not None:
+                        doomed.append((path, dir_size(path), f"incomplete artifact ({problem})"))
+                    else:
+                        for tmp in path.glob(f".{MANIFEST}.*.tmp"):
+                            doomed.append((tmp, tmp.stat().st_size, "temp file"))
+            if not dry_run:
+                for path, _, _ in doomed:
+                    if path.is_dir() and not path.is_symlink():
+                        shutil.rmtree(path, ignore_errors=True)
+                    else:
+                        path.unlink(missing_ok=True)
+        finally:
+            for fd in held:
+                os.close(fd)
+        if not dry_run:
+            self._gc_locks()
+        return doomed
+
+    def _gc_locks(self) -> None:
+        """Unlink lock files that nobody holds and whose key has no work dir."""
+        lock_root = self.root / ".locks"
+        working = {p.name.rpartition("-")[2] for p in (self.root / ".work").glob("*")}
+        for lock in lock_root.glob("*.lock") if lock_root.is_dir() else []:
+            if lock.stem in working:
+                continue
+            fd = _try_lock(lock)
+            if fd is None:
+                continue
+            try:
+                lock.unlink(missing_ok=True)
+            finally:
+                os.close(fd)
+
+
+def _verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        return "manifest lists no files"
+    for rel, meta in sorted(files.items()):
+        target = path / rel
+        if not target.is_file():
+            return f"{rel}: missing"
+        digest = sha256_file(target)
+        if digest != meta.get("sha256"):
+            return f"{rel}: sha256 {digest[:12]} != manifest {str(meta.get('sha256'))[:12]}"
+    extra = sorted({p.relative_to(path).as_posix() for p in _walk_files(path)} - set(files))
+    if extra:
+        return f"{extra[0]}: not in the manifest" + (f" (and {len(extra) - 1} more)" if len(extra) > 1 else "")
+    return None
+
+
+def _manifest_input_keys(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, value in (manifest.get("inputs") or {}).items():
+        out[name] = value["key"] if isinstance(value, dict) else [v["key"] for v in value]
+    return out
+
+
+def _changed_fields(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))

@@ -1,0 +1,118 @@
+"""Terminal output: progress bars and notes on stderr, so stdout's last line stays the artifact path.
+
+Rich is imported when a :class:`StageConsole` is entered, never at ``craft --help``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from craft_cli.cache import KEY_PREFIX_LEN, Outcome
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
+
+ProgressFn = Callable[[int, int, str], None]
+
+
+def error_line(message: str) -> None:
+    """The one line a failed command prints (stderr)."""
+    text = " ".join(str(message).split()) or "failed"
+    print(f"error: {text}", file=sys.stderr, flush=True)
+
+
+class StageConsole:
+    """Progress bars for stage runs on stderr; a note line per finished stage.
+
+    Use as a context manager; :meth:`progress` gives the callback a stage calls as
+    ``progress(done, total, description)`` (``total`` 0: unknown). A bar appears on the first
+    call, so a cache hit shows none.
+    """
+
+    def __init__(self, quiet: bool = False):
+        self.quiet = quiet
+        self._progress: Any = None
+        self._tasks: dict[str, Any] = {}
+        self._started: dict[str, float] = {}
+
+    def __enter__(self) -> Self:
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            SpinnerColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.console = Console(stderr=True, highlight=False)
+        self._progress = Progress(
+            SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TimeElapsedColumn(), TimeRemainingColumn(), console=self.console,
+            disable=self.quiet or not self.console.is_terminal, transient=False)
+        self._progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._progress.stop()
+
+    def note(self, message: str) -> None:
+        if not self.quiet:
+            self.console.print(message, markup=False, highlight=False, soft_wrap=True)
+
+    def progress(self, label: str) -> ProgressFn:
+        self._started[label] = time.perf_counter()
+
+        def update(done: int, total: int, description: str = "") -> None:
+            text = f"{label}: {description}" if description else label
+            if label not in self._tasks:
+                self._tasks[label] = self._progress.add_task(text, total=total or None)
+            self._progress.update(self._tasks[label], completed=done, total=total or None,
+                                  description=text)
+
+        return update
+
+    def finished(self, label: str, outcome: Outcome) -> None:
+        task = self._tasks.pop(label, None)
+        if task is not None:
+            self._progress.remove_task(task)
+        where = f"{outcome.stage}/{outcome.key[:KEY_PREFIX_LEN]}"
+        if outcome.hit:
+            self.note(f"  cached  {label}  [{where}]")
+        else:
+            wall = time.perf_counter() - self._started.get(label, time.perf_counter())
+            self.note(f"  built   {label}  [{where}] in {_duration(wall)}")
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    minutes, secs = divmod(round(seconds), 60)
+    return f"{minutes} min {secs:02d} s" if minutes < 60 else f"{minutes // 60} h {minutes % 60:02d} min"
+
+
+def human_size(n: int) -> str:
+    size = float(n)
+    for unit in ("B", "KB", "MB", "GB"):
+        if size < 1024 or unit == "GB":
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{size:.1f} GB"
+
+
+def stdout_table(columns: list[str], rows: list[list[str]], title: str | None = None) -> None:
+    """A rich table on stdout (width follows the terminal; no wrapping of pipes' output)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(*columns, title=title, box=None, pad_edge=False, header_style="bold")
+    for row in rows:
+        table.add_row(*row)
+    console = Console(highlight=False, soft_wrap=False,
+                      width=None if sys.stdout.isatty() else 200)
+    console.print(table)

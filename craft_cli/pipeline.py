@@ -1,0 +1,265 @@
+"""``craft run``: a recipe expanded into stage runs, each through the cache.
+
+The chain is collect (per task) -> convert (per task) -> train (per task x policy x variant x
+seed) -> eval (per checkpoint x eval variant, on the checkpoint's own task) -> report (all eval
+results). Keys are computed for the whole plan before anything runs: an input's digest is its
+upstream key, so a dry run knows exactly what a real run would hit.
+
+Stage modules are imported lazily through :func:`load_stage`; tests pass their own loader.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from craft_cli import cache as cache_mod
+from craft_cli.cache import Cache, Outcome
+from craft_cli.recipe import Recipe, check_names
+from stages.errors import BadInput, StageFailed
+
+# stage name -> (module, config class, input names); "results" is a list input.
+STAGES: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "collect": ("stages.collect", "CollectConfig", ()),
+    "convert": ("stages.convert", "ConvertConfig", ("raw",)),
+    "train": ("stages.train", "TrainConfig", ("dataset",)),
+    "eval": ("stages.evaluate", "EvalConfig", ("checkpoint",)),
+    "report": ("stages.report", "ReportConfig", ("results",)),
+}
+
+
+@dataclass(frozen=True)
+class StageImpl:
+    """A stage's config class and run function (``run(config, inputs, out_dir, progress, **rt)``)."""
+
+    name: str
+    config_cls: type
+    run: Callable[..., Any]
+    schema_version: int | str = 1
+
+
+StageLoader = Callable[[str], StageImpl]
+
+
+def load_stage(name: str) -> StageImpl:
+    """Import ``stages.<module>`` of a stage (lazily: it may import torch or mujoco)."""
+    if name not in STAGES:
+        raise BadInput(f"unknown stage {name!r}; known: {', '.join(STAGES)}")
+    module_name, config_name, _ = STAGES[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and (exc.name == module_name or module_name.startswith(exc.name + ".")):
+            raise StageFailed(f"stage {name} is not available: no module {module_name}") from exc
+        raise
+    try:
+        return StageImpl(name, getattr(module, config_name), module.run,
+                         getattr(module, "SCHEMA_VERSION", 1))
+    except AttributeError as exc:
+        raise StageFailed(f"stage {name}: {module_name} lacks {exc.name or exc}") from exc
+
+
+def load_tasks() -> Mapping[str, Any] | None:
+    """The task registry ``stages.tasks.TASKS`` (name -> task), or None while it does not exist."""
+    try:
+        module = importlib.import_module("stages.tasks")
+    except ModuleNotFoundError:
+        return None
+    tasks = getattr(module, "TASKS", None)
+    return tasks if isinstance(tasks, Mapping) and tasks else None
+
+
+def config_fields(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls)) if dataclasses.is_dataclass(cls) else ()
+
+
+def make_config(impl: StageImpl, values: Mapping[str, Any], options: Mapping[str, Any] | None = None,
+                where: str = "") -> Any:
+    """Build ``impl.config_cls`` from ``values`` (None = the config's default) and ``options``.
+
+    ``options`` are the recipe's free-form ``[<stage>.options]``; an unknown one or one that
+    repeats a main key is BadInput naming the field and listing the config's fields. A BadInput
+    from the config's own validation is prefixed with ``where`` (e.g. "recipe q.toml: [train]").
+    """
+    options = dict(options or {})
+    prefix = f"{where}: " if where else ""
+    allowed = config_fields(impl.config_cls)
+    kwargs = {k: v for k, v in values.items() if v is not None}
+    if allowed:
+        for name in list(kwargs) + list(options):
+            if name not in allowed:
+                raise BadInput(f"{prefix}{impl.config_cls.__name__} has no field {name!r}; "
+                               f"fields: {', '.join(allowed)}")
+    for name in options:
+        if name in kwargs:
+            raise BadInput(f"{prefix}option {name!r} is a main key of the table; set it there")
+    try:
+        return impl.config_cls(**kwargs, **options)
+    except BadInput as exc:
+        raise BadInput(f"{prefix}{exc}") from None
+    except TypeError as exc:
+        raise BadInput(f"{prefix}bad value for {impl.config_cls.__name__}: {exc}") from None
+
+
+def default_trials(tasks: Mapping[str, Any] | None, task: str, variant: str) -> int | None:
+    """The task registry's trial count for ``variant`` of ``task`` (None when unknown)."""
+    if tasks is None or task not in tasks:
+        return None
+    trials = getattr(tasks[task], "trials", None)
+    return trials.get(variant) if isinstance(trials, Mapping) else None
+
+
+# --------------------------------------------------------------------------------------------
+# the plan
+
+
+@dataclass
+class Step:
+    """One stage run of a plan; ``inputs`` name the ids of upstream steps."""
+
+    id: str
+    stage: str
+    config: Any
+    inputs: dict[str, str | list[str]] = field(default_factory=dict)
+    runtime: dict[str, Any] = field(default_factory=dict)
+    key: str = ""
+    material: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Plan:
+    recipe: Recipe
+    steps: list[Step]
+    impls: dict[str, StageImpl]
+
+    def step(self, step_id: str) -> Step:
+        return next(s for s in self.steps if s.id == step_id)
+
+    @property
+    def final(self) -> Step:
+        return self.steps[-1]
+
+
+@dataclass(frozen=True)
+class StepStatus:
+    step: Step
+    hit: bool
+    path: Path
+    reason: str  # "" for a hit
+
+
+_UNSET: Any = object()
+
+
+def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
+                tasks: Mapping[str, Any] | None = _UNSET) -> Plan:
+    """Expand a recipe into stage runs with their configs and keys; nothing runs.
+
+    ``loader`` maps a stage name to its :class:`StageImpl` (default: :func:`load_stage`);
+    ``tasks`` is the task registry (default: :func:`load_tasks`; None skips name checks).
+    Every config is built here, so a bad name or value fails before any work.
+    """
+    if tasks is _UNSET:
+        tasks = load_tasks()
+    check_names(recipe, tasks)
+    loader = loader or load_stage
+    impls = {name: loader(name) for name in STAGES}
+    src = recipe.source
+    steps: list[Step] = []
+    results: list[str] = []
+    c, v, t, e = recipe.collect, recipe.convert, recipe.train, recipe.eval
+    for task in c.tasks:
+        collect = Step(f"collect {task}", "collect", make_config(
+            impls["collect"], {"task": task, "episodes": c.episodes, "seed": c.seed,
+                               "variant": c.variant, "operator": c.operator,
+                               "camera_size": c.camera_size},
+            c.options, f"recipe {src}: [collect]"), runtime={"workers": c.workers})
+        convert_values = {"rate_hz": v.rate, "image_size": v.image_size}
+        if "seed" in config_fields(impls["convert"].config_cls):
+            convert_values["seed"] = recipe.seed
+        convert = Step(f"convert {task}", "convert", make_config(
+            impls["convert"], convert_values, v.options, f"recipe {src}: [convert]"),
+            inputs={"raw": collect.id})
+        steps += [collect, convert]
+        for policy in t.policies:
+            for variant in t.variants:
+                for seed in t.seeds:
+                    run_name = f"{task} {policy}/{variant} seed {seed}"
+                    train = Step(f"train {run_name}", "train", make_config(
+                        impls["train"], {"policy": policy, "variant": variant, "steps": t.steps,
+                                         "seed": seed}, t.options, f"recipe {src}: [train]"),
+                        inputs={"dataset": convert.id})
+                    steps.append(train)
+                    for ev in e.variants:
+                        trials = e.trials or default_trials(tasks, task, ev)
+                        evaluate = Step(f"eval {run_name} @ {ev}", "eval", make_config(
+                            impls["eval"], {"task": task, "variant": ev, "trials": trials,
+                                            "seed": e.seed}, e.options, f"recipe {src}: [eval]"),
+                            inputs={"checkpoint": train.id}, runtime={"workers": e.workers})
+                        steps.append(evaluate)
+                        results.append(evaluate.id)
+    report_values = {"title": recipe.report.title}
+    steps.append(Step(f"report {recipe.name}", "report", make_config(
+        impls["report"], report_values, recipe.report.options, f"recipe {src}: [report]"),
+        inputs={"results": results}))
+    _assign_keys(steps, impls)
+    return Plan(recipe, steps, impls)
+
+
+def _assign_keys(steps: Iterable[Step], impls: Mapping[str, StageImpl]) -> None:
+    by_id: dict[str, Step] = {}
+    for step in steps:
+        input_keys = {name: (by_id[ref].key if isinstance(ref, str) else [by_id[r].key for r in ref])
+                      for name, ref in step.inputs.items()}
+        step.material = cache_mod.key_material(step.stage, step.config, input_keys,
+                                               impls[step.stage].schema_version)
+        step.key = cache_mod.compute_key(step.stage, step.config, input_keys,
+                                         impls[step.stage].schema_version)
+        by_id[step.id] = step
+
+
+def status(plan: Plan, cache: Cache) -> list[StepStatus]:
+    """Hit or miss (and why) of every step, without running anything."""
+    out = []
+    for step in plan.steps:
+        path = cache.lookup(step.stage, step.key)
+        if path is not None:
+            out.append(StepStatus(step, True, path, ""))
+        else:
+            out.append(StepStatus(step, False, cache.artifact_dir(step.stage, step.key),
+                                  cache.explain(step.stage, step.key, step.material)))
+    return out
+
+
+class Reporter:
+    """What :func:`execute` tells the user; the CLI's console implements it."""
+
+    def progress(self, step: Step) -> Callable[[int, int, str], None] | None:
+        return None
+
+    def done(self, step: Step, outcome: Outcome) -> None:
+        pass
+
+
+def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None) -> list[Outcome]:
+    """Run every step of the plan through the cache, in order; the last outcome is the report."""
+    reporter = reporter or Reporter()
+    paths: dict[str, Path] = {}
+    outcomes = []
+    for step in plan.steps:
+        inputs = {name: (paths[ref] if isinstance(ref, str) else [paths[r] for r in ref])
+                  for name, ref in step.inputs.items()}
+        impl = plan.impls[step.stage]
+        outcome = cache.run(step.stage, impl.run, step.config, inputs,
+                            progress=reporter.progress(step), schema_version=impl.schema_version,
+                            **step.runtime)
+        if outcome.key != step.key:  # the plan's keys and the cache's must be one function
+            raise StageFailed(f"{step.id}: planned key {step.key[:16]} != cache key {outcome.key[:16]}")
+        paths[step.id] = outcome.path
+        outcomes.append(outcome)
+        reporter.done(step, outcome)
+    return outcomes

@@ -1,0 +1,296 @@
+"""TOML recipes -> frozen dataclasses, validated; every error names the key and its table.
+
+A recipe describes one whole run of the chain (see ``recipes/quickstart.toml`` for a commented
+example)::
+
+    name = "quickstart"          # optional; defaults to the file's stem
+    seed = 0                     # default seed of collect and train
+    [collect]  task | tasks, episodes, seed, variant, operator, camera_size, workers
+    [convert]  rate, image_size
+    [train]    policy | policies, variant | variants, steps, seed | seeds
+    [eval]     variant | variants, trials, seed, workers
+    [report]   title
+    [<stage>.options]            # any further field of the stage's config dataclass, passed as is
+
+Every table but ``[collect]`` is optional. Singular and plural forms (``task``/``tasks``) are
+alternatives; setting both is an error. The expansion into stage runs lives in ``pipeline.py``.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from stages.errors import BadInput
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+# CLI defaults, shared with app.py so a recipe and a command line mean the same thing.
+DEFAULT_EPISODES = 50
+DEFAULT_VARIANT = "nominal"
+DEFAULT_OPERATOR = "scripted"
+DEFAULT_CAMERA_SIZE = 128  # [px]
+DEFAULT_RATE_HZ = 20.0  # [Hz]
+DEFAULT_IMAGE_SIZE = 96  # [px]
+DEFAULT_POLICY = "flow"
+DEFAULT_TRAIN_VARIANT = "craft"
+DEFAULT_EVAL_SEED = 1000  # held-out: disjoint from the collection seeds
+DEFAULT_WORKERS = 1
+
+
+@dataclass(frozen=True)
+class CollectSpec:
+    tasks: tuple[str, ...]
+    episodes: int = DEFAULT_EPISODES
+    seed: int = 0
+    variant: str = DEFAULT_VARIANT
+    operator: str = DEFAULT_OPERATOR
+    camera_size: int = DEFAULT_CAMERA_SIZE
+    workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ConvertSpec:
+    rate: float = DEFAULT_RATE_HZ
+    image_size: int = DEFAULT_IMAGE_SIZE
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    policies: tuple[str, ...] = (DEFAULT_POLICY,)
+    variants: tuple[str, ...] = (DEFAULT_TRAIN_VARIANT,)
+    steps: int | None = None  # None: the TrainConfig default
+    seeds: tuple[int, ...] = (0,)
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    variants: tuple[str, ...] = (DEFAULT_VARIANT,)
+    trials: int | None = None  # None: the task's trial count for the variant
+    seed: int = DEFAULT_EVAL_SEED
+    workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ReportSpec:
+    title: str | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A validated recipe; ``source`` is the file it came from (for messages)."""
+
+    source: str
+    name: str
+    seed: int
+    collect: CollectSpec
+    convert: ConvertSpec = field(default_factory=ConvertSpec)
+    train: TrainSpec = field(default_factory=TrainSpec)
+    eval: EvalSpec = field(default_factory=EvalSpec)
+    report: ReportSpec = field(default_factory=ReportSpec)
+
+
+# --------------------------------------------------------------------------------------------
+# value types: (description for messages, check)
+
+
+def _toml_type(value: Any) -> str:
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int):
+        return "integer"
+    if isinstance(value, float):
+        return "float"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, list):
+        return "array"
+    if isinstance(value, dict):
+        return "table"
+    return type(value).__name__
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "int": ("an integer", _is_int),
+    "number": ("a number", lambda v: _is_int(v) or isinstance(v, float)),
+    "str": ("a string", lambda v: isinstance(v, str)),
+    "strs": ("an array of strings", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
+    "ints": ("an array of integers", lambda v: isinstance(v, list) and all(_is_int(x) for x in v)),
+    "table": ("a table", lambda v: isinstance(v, dict)),
+}
+
+# table -> key -> (type, minimum or None); "" is the top level.
+_SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
+    "": {"name": ("str", None), "seed": ("int", 0), "collect": ("table", None),
+         "convert": ("table", None), "train": ("table", None), "eval": ("table", None),
+         "report": ("table", None)},
+    "collect": {"task": ("str", None), "tasks": ("strs", None), "episodes": ("int", 1),
+                "seed": ("int", 0), "variant": ("str", None), "operator": ("str", None),
+                "camera_size": ("int", 8), "workers": ("int", 1), "options": ("table", None)},
+    "convert": {"rate": ("number", None), "image_size": ("int", 8), "options": ("table", None)},
+    "train": {"policy": ("str", None), "policies": ("strs", None), "variant": ("str", None),
+              "variants": ("strs", None), "steps": ("int", 1), "seed": ("int", 0),
+              "seeds": ("ints", None), "options": ("table", None)},
+    "eval": {"variant": ("str", None), "variants": ("strs", None), "trials": ("int", 1),
+             "seed": ("int", 0), "workers": ("int", 1), "options": ("table", None)},
+    "report": {"title": ("str", None), "options": ("table", None)},
+}
+
+
+class _Table:
+    """One validated TOML table; every error names the recipe, the table and the key."""
+
+    def __init__(self, source: str, name: str, data: Mapping[str, Any]):
+        self.source, self.name, self.data = source, name, data
+        schema = _SCHEMA[name]
+        for key in data:
+            if key not in schema:
+                self._unknown(key, sorted(schema))
+        for key, value in data.items():
+            kind, minimum = schema[key]
+            label, ok = _TYPES[kind]
+            if not ok(value):
+                got = _toml_type(value)
+                if isinstance(value, list) and got == "array":
+                    got = "an array of " + ", ".join(sorted({_toml_type(x) for x in value}) or ["nothing"])
+                else:
+                    got = f"{got} {value!r}" if not isinstance(value, dict) else got
+                raise self.error(f"{self.where(key)} must be {label}, got {got}")
+            if kind in ("strs", "ints"):
+                if not value:
+                    raise self.error(f"{self.where(key)} must not be empty")
+                dupes = sorted({str(x) for x in value if value.count(x) > 1})
+                if dupes:
+                    raise self.error(f"{self.where(key)} lists {', '.join(dupes)} more than once")
+            if kind == "ints" and any(x < 0 for x in value):
+                raise self.error(f"{self.where(key)} must hold integers >= 0, got {value!r}")
+            if kind == "number" and value <= 0:
+                raise self.error(f"{self.where(key)} must be > 0, got {value!r}")
+            if minimum is not None and value < minimum:
+                raise self.error(f"{self.where(key)} must be >= {minimum:g}, got {value!r}")
+
+    def where(self, key: str) -> str:
+        return f"'{key}' in [{self.name}]" if self.name else f"'{key}'"
+
+    def error(self, message: str) -> BadInput:
+        return BadInput(f"recipe {self.source}: {message}")
+
+    def _unknown(self, key: str, allowed: list[str]) -> None:
+        close = difflib.get_close_matches(key, allowed, n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        place = f"in [{self.name}]" if self.name else "at the top level"
+        raise self.error(f"unknown key '{key}' {place}{hint}; allowed: {', '.join(allowed)}")
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return self.data.get(key, default)
+
+    def one_or_many(self, singular: str, plural: str, default: tuple | None) -> tuple | None:
+        """The value of ``singular`` (as a 1-tuple) or ``plural``; both set is an error."""
+        if singular in self.data and plural in self.data:
+            raise self.error(f"[{self.name}] sets both '{singular}' and '{plural}'; use one")
+        if singular in self.data:
+            return (self.data[singular],)
+        if plural in self.data:
+            return tuple(self.data[plural])
+        return default
+
+    def options(self) -> dict[str, Any]:
+        return dict(self.data.get("options", {}))
+
+
+def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recipe") -> Recipe:
+    """Parse and validate recipe TOML text (``source`` names it in messages)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"recipe {source}: not valid TOML: {exc}") from None
+    top = _Table(source, "", data)
+    seed = top.get("seed", 0)
+    tables = {name: _Table(source, name, top.get(name, {})) for name in _SCHEMA if name}
+
+    c = tables["collect"]
+    if "collect" not in data:
+        raise top.error("missing table [collect] (it needs at least 'task')")
+    tasks = c.one_or_many("task", "tasks", None)
+    if tasks is None:
+        raise c.error("missing key 'task' (or 'tasks') in [collect]")
+    collect = CollectSpec(
+        tasks=tasks, episodes=c.get("episodes", DEFAULT_EPISODES), seed=c.get("seed", seed),
+        variant=c.get("variant", DEFAULT_VARIANT), operator=c.get("operator", DEFAULT_OPERATOR),
+        camera_size=c.get("camera_size", DEFAULT_CAMERA_SIZE),
+        workers=c.get("workers", DEFAULT_WORKERS), options=c.options())
+
+    v = tables["convert"]
+    convert = ConvertSpec(rate=float(v.get("rate", DEFAULT_RATE_HZ)),
+                          image_size=v.get("image_size", DEFAULT_IMAGE_SIZE), options=v.options())
+
+    t = tables["train"]
+    train = TrainSpec(
+        policies=t.one_or_many("policy", "policies", (DEFAULT_POLICY,)),
+        variants=t.one_or_many("variant", "variants", (DEFAULT_TRAIN_VARIANT,)),
+        steps=t.get("steps"), seeds=t.one_or_many("seed", "seeds", (seed,)), options=t.options())
+
+    e = tables["eval"]
+    evaluate = EvalSpec(
+        variants=e.one_or_many("variant", "variants", (DEFAULT_VARIANT,)),
+        trials=e.get("trials"), seed=e.get("seed", DEFAULT_EVAL_SEED),
+        workers=e.get("workers", DEFAULT_WORKERS), options=e.options())
+
+    r = tables["report"]
+    report = ReportSpec(title=r.get("title"), options=r.options())
+
+    return Recipe(source=source, name=top.get("name", default_name), seed=seed, collect=collect,
+                  convert=convert, train=train, eval=evaluate, report=report)
+
+
+def load_recipe(path: Path | str) -> Recipe:
+    """Read and validate a recipe file; BadInput (exit 2) names the file and the offending key."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise BadInput(f"recipe {path}: no such file") from None
+    except IsADirectoryError:
+        raise BadInput(f"recipe {path}: is a directory, not a TOML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInput(f"recipe {path}: cannot read: {exc}") from None
+    return parse_recipe(text, source=str(path), default_name=path.stem)
+
+
+def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
+    """Check task names and the task variants the recipe asks for against the task registry.
+
+    ``tasks`` is the registry (name -> task with ``.variants``); None skips the check (the
+    registry could not be imported). Policy and training-variant names are checked by the
+    stage configs when the pipeline builds them, before anything runs.
+    """
+    if tasks is None:
+        return
+    for name in recipe.collect.tasks:
+        if name not in tasks:
+            raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [collect]; "
+                           f"known: {', '.join(sorted(tasks))}")
+        known = tuple(getattr(tasks[name], "variants", ()) or ())
+        if not known:
+            continue
+        for table, variants in (("collect", (recipe.collect.variant,)),
+                                ("eval", recipe.eval.variants)):
+            for variant in variants:
+                if variant not in known:
+                    raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in "
+                                   f"[{table}] for task {name!r}; known: {', '.join(known)}")

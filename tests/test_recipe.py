@@ -1,0 +1,127 @@
+"""Recipe loading and validation: every error names the key, its table and what is allowed."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from craft_cli.recipe import Recipe, check_names, load_recipe, parse_recipe
+from stages.errors import BadInput
+
+QUICKSTART = Path(__file__).resolve().parents[1] / "recipes" / "quickstart.toml"
+
+MINIMAL = """
+[collect]
+task = "peg"
+"""
+
+
+def parse(text: str) -> Recipe:
+    return parse_recipe(text, source="r.toml")
+
+
+def error(text: str) -> str:
+    with pytest.raises(BadInput) as info:
+        parse(text)
+    message = str(info.value)
+    assert message.startswith("recipe r.toml: ") and "\n" not in message
+    return message
+
+
+def test_quickstart_loads_and_has_a_plain_steps_line() -> None:
+    recipe = load_recipe(QUICKSTART)
+    assert recipe.name == "quickstart"
+    assert recipe.collect.tasks == ("shaft_in_hole",)
+    assert recipe.train.variants == ("craft", "base") and recipe.train.policies == ("flow",)
+    assert recipe.eval.variants == ("nominal",)
+    assert re.search(r"^steps = \d+$", QUICKSTART.read_text(), re.MULTILINE)
+    assert recipe.train.steps == int(re.search(r"^steps = (\d+)$", QUICKSTART.read_text(),
+                                               re.MULTILINE).group(1))
+
+
+def test_defaults() -> None:
+    recipe = parse("seed = 3\n" + MINIMAL)
+    assert recipe.name == "recipe" and recipe.seed == 3
+    assert recipe.collect.seed == 3 and recipe.collect.episodes == 50
+    assert recipe.collect.variant == "nominal" and recipe.collect.camera_size == 128
+    assert recipe.convert.rate == 20.0 and isinstance(recipe.convert.rate, float)
+    assert recipe.train.seeds == (3,) and recipe.train.steps is None
+    assert recipe.eval.seed == 1000 and recipe.eval.trials is None and recipe.eval.workers == 1
+    assert load_recipe(QUICKSTART).name == "quickstart"
+
+
+def test_plural_forms_and_options() -> None:
+    recipe = parse("""
+[collect]
+tasks = ["peg", "usb"]
+[train]
+policies = ["flow", "diffusion"]
+seeds = [0, 1]
+[train.options]
+batch_size = 16
+[eval]
+variant = "ood-object"
+""")
+    assert recipe.collect.tasks == ("peg", "usb")
+    assert recipe.train.policies == ("flow", "diffusion") and recipe.train.seeds == (0, 1)
+    assert recipe.train.options == {"batch_size": 16}
+    assert recipe.eval.variants == ("ood-object",)
+
+
+def test_unknown_key_names_the_key_its_table_and_the_allowed_keys() -> None:
+    message = error(MINIMAL + "[train]\nstpes = 300\n")
+    assert "unknown key 'stpes' in [train]" in message
+    assert "did you mean 'steps'?" in message
+    assert "allowed: " in message and "steps" in message and "variants" in message
+
+
+def test_unknown_top_level_key_and_table() -> None:
+    assert "unknown key 'sed' at the top level" in error("sed = 1\n" + MINIMAL)
+    message = error(MINIMAL + "[trian]\nsteps = 3\n")
+    assert "unknown key 'trian' at the top level" in message and "did you mean 'train'?" in message
+
+
+def test_wrong_type_names_the_key_the_expected_and_the_got_type() -> None:
+    message = error(MINIMAL + '[train]\nsteps = "300"\n')
+    assert "'steps' in [train] must be an integer, got string '300'" in message
+    assert "must be an array of strings, got an array of integer" in error(
+        MINIMAL + "[train]\nvariants = [1, 2]\n")
+    assert "'episodes' in [collect] must be an integer, got float 2.5" in error(
+        MINIMAL + "episodes = 2.5\n")
+    assert "'seed' must be an integer, got boolean True" in error("seed = true\n" + MINIMAL)
+    assert "'collect' must be a table" in error('collect = "peg"\n')
+
+
+def test_values_out_of_range_are_named() -> None:
+    assert "'episodes' in [collect] must be >= 1, got 0" in error(MINIMAL + "episodes = 0\n")
+    assert "'rate' in [convert] must be > 0" in error(MINIMAL + "[convert]\nrate = 0\n")
+    assert "'variants' in [train] must not be empty" in error(MINIMAL + "[train]\nvariants = []\n")
+    assert "lists craft more than once" in error(MINIMAL + '[train]\nvariants = ["craft", "craft"]\n')
+
+
+def test_missing_required_fields_are_named() -> None:
+    assert "missing table [collect]" in error('name = "x"\n')
+    assert "missing key 'task' (or 'tasks') in [collect]" in error("[collect]\nepisodes = 3\n")
+    assert "sets both 'task' and 'tasks'" in error('[collect]\ntask = "a"\ntasks = ["b"]\n')
+
+
+def test_bad_toml_and_missing_files(tmp_path: Path) -> None:
+    assert "not valid TOML" in error("[collect\ntask = 1\n")
+    with pytest.raises(BadInput, match="no such file"):
+        load_recipe(tmp_path / "nope.toml")
+    with pytest.raises(BadInput, match="is a directory"):
+        load_recipe(tmp_path)
+
+
+def test_check_names_against_a_registry() -> None:
+    registry = {"peg": SimpleNamespace(name="peg", variants=("nominal", "ood-object"),
+                                       trials={"nominal": 20})}
+    check_names(parse(MINIMAL), registry)
+    check_names(parse(MINIMAL), None)  # no registry: nothing to check against
+    with pytest.raises(BadInput, match=r"unknown task 'usb' in \[collect\]; known: peg"):
+        check_names(parse('[collect]\ntask = "usb"\n'), registry)
+    with pytest.raises(BadInput, match=r"unknown variant 'ood-task' in \[eval\] for task 'peg'"):
+        check_names(parse(MINIMAL + '[eval]\nvariant = "ood-task"\n'), registry)
