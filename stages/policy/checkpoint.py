@@ -1,0 +1,167 @@
+"""Checkpoints without pickle, and the inference-side :class:`Policy`.
+
+A checkpoint directory holds
+    model.safetensors   the network's state dict (weights + normalisation buffers) and
+                        ``language.embeddings`` (N, 384): one row per training instruction
+    config.json         {"format", "model": ModelConfig, "train": TrainConfig, "variant",
+                         "env_args", "instructions": [N texts], "meta": {...}}
+Training additionally writes ``optimizer.safetensors`` (Adam moments, param groups and the
+sampling generator's state in the metadata) into its periodic checkpoints.
+Every file is written to a temporary name and ``os.replace``d.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from stages.errors import BadInput
+from stages.policy.model import FlowPolicyNet, ModelConfig
+
+FORMAT = "craft-policy/1"
+MODEL_FILE, CONFIG_FILE, OPTIM_FILE = "model.safetensors", "config.json", "optimizer.safetensors"
+LANG_KEY = "language.embeddings"
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    tmp = _tmp(path)
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def _save_tensors_atomic(path: Path, tensors: dict, metadata: dict | None = None) -> None:
+    tmp = _tmp(path)
+    save_file(
+        {k: v.detach().contiguous().clone() for k, v in tensors.items()},
+        str(tmp),
+        metadata=metadata,
+    )
+    os.replace(tmp, path)
+
+
+def save_model(ckpt_dir: Path, net: FlowPolicyNet, embeddings: torch.Tensor, config: dict) -> None:
+    """Write model.safetensors and config.json (``config`` must already hold everything but
+    the format tag and the model dims)."""
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    tensors = dict(net.state_dict())
+    tensors[LANG_KEY] = embeddings
+    _save_tensors_atomic(ckpt_dir / MODEL_FILE, tensors)
+    model_cfg = {**dataclasses.asdict(net.cfg), "cameras": list(net.cfg.cameras)}
+    write_json_atomic(ckpt_dir / CONFIG_FILE, {**config, "format": FORMAT, "model": model_cfg})
+
+
+def load_model(ckpt_dir: Path) -> tuple[FlowPolicyNet, torch.Tensor, dict]:
+    """-> (network in eval mode, instruction embeddings (N, 384), config.json contents)."""
+    ckpt_dir = Path(ckpt_dir)
+    try:
+        config = json.loads((ckpt_dir / CONFIG_FILE).read_text())
+        tensors = load_file(str(ckpt_dir / MODEL_FILE))
+    except (OSError, ValueError) as e:  # missing file, bad JSON, truncated safetensors
+        raise BadInput(f"not a policy checkpoint: {ckpt_dir} ({e})") from e
+    if config.get("format") != FORMAT:
+        raise BadInput(
+            f"{ckpt_dir / CONFIG_FILE}: format {config.get('format')!r}, expected {FORMAT!r}"
+        )
+    embeddings = tensors.pop(LANG_KEY)
+    net = FlowPolicyNet(ModelConfig.from_json(config["model"]))
+    net.load_state_dict(tensors)
+    return net.eval(), embeddings, config
+
+
+def save_optimizer(
+    path: Path, optimizer: torch.optim.Optimizer, generator: torch.Generator, extra: dict
+) -> None:
+    """Adam(W) state as flat tensors; param groups, generator state and ``extra`` as metadata."""
+    sd = optimizer.state_dict()
+    tensors = {
+        f"state.{i}.{name}": torch.as_tensor(v)
+        for i, st in sd["state"].items()
+        for name, v in st.items()
+    }
+    tensors["generator"] = generator.get_state()
+    meta = {"param_groups": json.dumps(sd["param_groups"]), "extra": json.dumps(extra)}
+    _save_tensors_atomic(path, tensors, meta)
+
+
+def load_optimizer(
+    path: Path, optimizer: torch.optim.Optimizer, generator: torch.Generator
+) -> dict:
+    """Restore what :func:`save_optimizer` wrote; returns its ``extra``."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not iterable)
+    generator.set_state(tensors.pop("generator"))
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        _, i, name = key.split(".", 2)
+        state.setdefault(int(i), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    return json.loads(meta["extra"])
+
+
+class Policy:
+    """A trained policy for closed-loop use: ``reset(seed)`` then ``predict(obs)`` each step.
+
+    meta: rate_hz, image_size, camera_size, task, variant, chunk, instruction (the training
+    instruction used when predict gets none).
+    """
+
+    def __init__(self, net: FlowPolicyNet, embeddings: torch.Tensor, config: dict):
+        self.net = net.eval()
+        self.config = config
+        self._embeddings = {text: embeddings[i] for i, text in enumerate(config["instructions"])}
+        self.meta = dict(config["meta"])
+        self._generator = torch.Generator().manual_seed(0)
+
+    def reset(self, seed: int = 0) -> None:
+        """Start an episode: re-seed the flow sampler's noise (same seed -> same actions)."""
+        self._generator = torch.Generator().manual_seed(int(seed))
+
+    def _language(self, instruction: str | None) -> torch.Tensor:
+        text = self.meta["instruction"] if instruction is None else instruction
+        if text not in self._embeddings:  # unseen instruction: embed it (slow import, once)
+            from stages.policy.language import embed_instructions
+
+            self._embeddings[text] = torch.from_numpy(embed_instructions([text])[0])
+        return self._embeddings[text]
+
+    def predict(self, obs: dict[str, np.ndarray], instruction: str | None = None) -> np.ndarray:
+        """One observation -> action chunk float32 (H, 8) in dataset units (q_d [rad], gripper).
+
+        obs: HDF5 obs keys -> arrays of one time step: images uint8 (S, S, 3) with
+        S = meta["image_size"], the proprioception key float (P,).
+        """
+        cfg, size = self.net.cfg, self.meta.get("image_size")
+        missing = [k for k in (*cfg.cameras, cfg.proprio_key) if k not in obs]
+        if missing:
+            raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")
+        images = {}
+        for key in cfg.cameras:
+            img = np.asarray(obs[key])
+            if img.dtype != np.uint8 or img.ndim != 3 or (size and img.shape[:2] != (size, size)):
+                raise BadInput(
+                    f"{key}: expected uint8 ({size}, {size}, 3), got {img.dtype} {img.shape}"
+                )
+            images[key] = torch.from_numpy(np.ascontiguousarray(img))[None]  # (1, S, S, 3)
+        proprio = torch.as_tensor(np.asarray(obs[cfg.proprio_key], np.float32))[None]  # (1, P)
+        lang = self._language(instruction)[None]  # (1, 384)
+        chunk = self.net.sample(images, lang, proprio, self._generator)  # (1, H, 8)
+        return chunk[0].numpy().astype(np.float32)
+
+
+def load_policy(checkpoint_dir: Path) -> Policy:
+    """The policy saved in ``checkpoint_dir`` (a train artifact); BadInput if it is not one."""
+    net, embeddings, config = load_model(Path(checkpoint_dir))
+    return Policy(net, embeddings, config)

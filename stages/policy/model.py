@@ -1,0 +1,134 @@
+"""The policy network: a π0-style vision-language-action model in miniature.
+
+    cameras ─► CNN (one per camera) ───────────┐
+    instruction ─► MiniLM (frozen) ─► linear ──┴► MLP ─► F ─► VIB | linear ─► F_c ─► token
+    proprioception (τ or q) ─► normalise ─► MLP ─────────────────────────────────► token
+    [F_c token, proprio token] ─► action expert (flow matching) ─► action chunk (H, 8)
+
+The proprioception token never passes through the bottleneck: that is the point of CRAFT, the
+KL squeezes vision and language while force flows freely. The network owns the normalisation
+statistics (buffers saved with the weights), so it takes and returns dataset units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from stages.policy.encoders import ConvEncoder, mlp
+from stages.policy.flow import ActionExpert, euler_sample, flow_matching_loss
+from stages.policy.vib import VIB, NoBottleneck
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every number needed to rebuild the network (saved as JSON next to the weights)."""
+
+    cameras: tuple[str, ...]
+    proprio_key: str
+    proprio_dim: int
+    vib: bool
+    action_dim: int = 8
+    horizon: int = 16  # H, the action chunk [steps at the policy rate]
+    image_feat_dim: int = 128
+    cnn_width: int = 32
+    lang_dim: int = 384
+    lang_proj_dim: int = 64
+    fused_dim: int = 256  # F
+    bottleneck_dim: int = 64  # F_c
+    d_model: int = 128
+    heads: int = 4
+    layers: int = 2
+    flow_steps: int = 10  # Euler steps at inference
+
+    @staticmethod
+    def from_json(d: dict) -> ModelConfig:
+        return ModelConfig(**{**d, "cameras": tuple(d["cameras"])})
+
+
+def images_to_float(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float32 (B, 3, H, W) in [0, 1]."""
+    return images.permute(0, 3, 1, 2).to(torch.float32) / 255.0
+
+
+class FlowPolicyNet(nn.Module):
+    """π0-style VLA in miniature. Inputs are dataset units; see :meth:`encode` for shapes."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.image_encoders = nn.ModuleDict(
+            {k: ConvEncoder(cfg.image_feat_dim, cfg.cnn_width) for k in cfg.cameras}
+        )
+        self.lang_proj = nn.Linear(cfg.lang_dim, cfg.lang_proj_dim)
+        fuse_in = len(cfg.cameras) * cfg.image_feat_dim + cfg.lang_proj_dim
+        self.fuse = mlp(fuse_in, cfg.fused_dim, cfg.fused_dim)
+        bottleneck = VIB if cfg.vib else NoBottleneck
+        self.bottleneck = bottleneck(cfg.fused_dim, cfg.bottleneck_dim)
+        self.vl_token = nn.Linear(cfg.bottleneck_dim, cfg.d_model)
+        self.proprio_token = mlp(cfg.proprio_dim, cfg.d_model, cfg.d_model)
+        self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.d_model, cfg.heads, cfg.layers)
+        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    def set_normalization(self, action_mean, action_std, proprio_mean, proprio_std) -> None:
+        """Per-dimension stats in dataset units; std is floored at 1e-3 (constant dims -> 0)."""
+        for name, value in (
+            ("action_mean", action_mean),
+            ("action_std", action_std),
+            ("proprio_mean", proprio_mean),
+            ("proprio_std", proprio_std),
+        ):
+            t = torch.as_tensor(value, dtype=torch.float32).reshape(-1)
+            if name.endswith("std"):
+                t = t.clamp_min(1e-3)
+            getattr(self, name).copy_(t)
+
+    def encode(
+        self,
+        images: dict[str, torch.Tensor],
+        language: torch.Tensor,
+        proprio: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> context tokens (B, 2, d) and per-sample KL (B,).
+
+        images: camera key -> uint8 (B, H, W, 3); language: (B, 384) sentence embeddings;
+        proprio: (B, P) in dataset units (N·m for torque, rad for joint positions).
+        """
+        feats = [self.image_encoders[k](images_to_float(images[k])) for k in self.cfg.cameras]
+        feats.append(self.lang_proj(language))  # (B, lang_proj_dim)
+        f = self.fuse(torch.cat(feats, dim=-1))  # (B, F)
+        f_c, kl = self.bottleneck(f, generator)  # (B, F_c), (B,)
+        p = (proprio - self.proprio_mean) / self.proprio_std  # (B, P)
+        context = torch.stack([self.vl_token(f_c), self.proprio_token(p)], dim=1)  # (B, 2, d)
+        return context, kl
+
+    def loss(
+        self, batch: dict, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (flow-matching task loss, KL averaged over the batch), both scalars.
+
+        batch: "images" {key: uint8 (B, H, W, 3)}, "language" (B, 384), "proprio" (B, P),
+        "actions" (B, H, 8) dataset units, "mask" (B, H) bool (False on end-of-demo padding).
+        """
+        context, kl = self.encode(batch["images"], batch["language"], batch["proprio"], generator)
+        actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
+        task = flow_matching_loss(self.expert, context, actions, batch["mask"], generator)
+        return task, kl.mean()
+
+    @torch.no_grad()
+    def sample(
+        self,
+        images: dict[str, torch.Tensor],
+        language: torch.Tensor,
+        proprio: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """-> action chunk (B, H, 8) in dataset units (the VIB uses μ outside training)."""
+        context, _ = self.encode(images, language, proprio, generator)
+        a = euler_sample(self.expert, context, self.cfg.action_dim, self.cfg.flow_steps, generator)
+        return a * self.action_std + self.action_mean

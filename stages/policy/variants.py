@@ -1,0 +1,48 @@
+"""The experimental grid as data: backbones (``POLICIES``) and variants (``VARIANTS``).
+
+Torch-free, so the CLI can list the names without importing torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from stages.errors import UnknownName
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the experimental grid: which proprioception, and whether the VIB is on.
+
+    A new variant is a new row (e.g. ``vib``: vib=True, proprio q; ``force``: vib=False,
+    proprio τ); a new *kind* of change (FACTR's image blur) is a new field here, read by
+    the training loop.
+    """
+
+    name: str
+    vib: bool  # bottleneck (with the λ(t) KL curriculum) on the fused vision-language features
+    proprio: str  # HDF5 obs key fed as the proprioception token
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("craft", vib=True, proprio="robot0_joint_torque"),
+        Variant("base", vib=False, proprio="robot0_joint_pos"),
+    )
+}
+
+POLICIES = ("flow",)  # backbones; RDT-style "diffusion" and ACT are further rows
+
+
+def get_variant(name: str) -> Variant:
+    """The variant called ``name``; UnknownName listing the variants otherwise."""
+    if name not in VARIANTS:
+        raise UnknownName("variant", name, VARIANTS)
+    return VARIANTS[name]
+
+
+def check_policy(name: str) -> str:
+    if name not in POLICIES:
+        raise UnknownName("policy", name, POLICIES)
+    return name

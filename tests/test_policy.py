@@ -1,0 +1,216 @@
+"""The policy network, its checkpoint round trip, the variants table and the language encoder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stages.data import schema
+from stages.errors import BadInput, UnknownName
+from stages.policy import VARIANTS, get_variant, load_policy
+from stages.policy.checkpoint import load_optimizer, save_model, save_optimizer
+from stages.policy.flow import euler_sample, flow_matching_loss
+from stages.policy.model import FlowPolicyNet, ModelConfig
+from stages.policy.variants import check_policy
+
+SIZE, H, B = 32, 4, 3
+
+
+def _net(vib: bool = True, proprio: str = "robot0_joint_torque", seed: int = 0) -> FlowPolicyNet:
+    torch.manual_seed(seed)
+    cfg = ModelConfig(
+        cameras=schema.OBS_IMAGE_KEYS,
+        proprio_key=proprio,
+        proprio_dim=7,
+        vib=vib,
+        horizon=H,
+        d_model=32,
+        heads=2,
+        cnn_width=16,
+        image_feat_dim=32,
+        fused_dim=64,
+        bottleneck_dim=16,
+    )
+    net = FlowPolicyNet(cfg)
+    net.set_normalization(np.linspace(-1, 1, 8), np.full(8, 0.5), np.zeros(7), np.full(7, 3.0))
+    return net
+
+
+def _inputs(seed: int = 0, b: int = B) -> tuple[dict, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    images = {
+        k: torch.randint(0, 256, (b, SIZE, SIZE, 3), generator=g, dtype=torch.uint8)
+        for k in schema.OBS_IMAGE_KEYS
+    }
+    return images, torch.randn(b, 384, generator=g), torch.randn(b, 7, generator=g) * 3
+
+
+def test_shapes_and_loss_is_finite() -> None:
+    net = _net()
+    images, lang, proprio = _inputs()
+    context, kl = net.encode(images, lang, proprio)
+    assert context.shape == (B, 2, 32) and kl.shape == (B,)
+    batch = {
+        "images": images,
+        "language": lang,
+        "proprio": proprio,
+        "actions": torch.randn(B, H, 8),
+        "mask": torch.ones(B, H, dtype=torch.bool),
+    }
+    task, kl_mean = net.loss(batch, torch.Generator().manual_seed(0))
+    assert task.ndim == kl_mean.ndim == 0 and torch.isfinite(task) and kl_mean > 0
+    net.eval()
+    assert net.sample(images, lang, proprio).shape == (B, H, 8)
+
+
+def test_padding_mask_removes_padded_steps_from_the_loss() -> None:
+    class Zero(torch.nn.Module):  # v = 0: the loss is the masked mean of (A − ε)²
+        def forward(self, x, t, context):
+            return torch.zeros_like(x)
+
+    actions = torch.randn(B, H, 8)
+    mask = torch.ones(B, H, dtype=torch.bool)
+    mask[:, -1] = False
+    losses = []
+    for last in (0.0, 1e3):  # whatever sits in the padded step must not matter
+        a = actions.clone()
+        a[:, -1] = last
+        gen = torch.Generator().manual_seed(0)
+        losses.append(flow_matching_loss(Zero(), torch.zeros(B, 2, 4), a, mask, gen))
+    noise = torch.randn((B, H, 8), generator=torch.Generator().manual_seed(0))
+    expected = (actions - noise)[:, :-1].square().mean()
+    torch.testing.assert_close(losses[0], expected)
+    torch.testing.assert_close(losses[1], expected)
+
+
+def test_proprio_never_passes_through_the_vib() -> None:
+    net = _net(vib=True).eval()
+    seen = []
+    net.bottleneck.register_forward_hook(lambda mod, args, out: seen.append(args[0].clone()))
+    images, lang, proprio = _inputs()
+    a = net.sample(images, lang, proprio, torch.Generator().manual_seed(0))
+    b = net.sample(images, lang, proprio + 5.0, torch.Generator().manual_seed(0))
+    assert torch.equal(seen[0], seen[1]), "the bottleneck's input changed with proprioception"
+    assert not torch.allclose(a, b), "the actions ignore proprioception"
+    # and no gradient path from proprioception into μ, log σ²
+    p = proprio.clone().requires_grad_()
+    net.train()
+    net.encode(images, lang, p)
+    mu = net.bottleneck.mu(seen[-1])
+    assert not mu.requires_grad or torch.autograd.grad(mu.sum(), p, allow_unused=True)[0] is None
+
+
+def test_euler_sampler_integrates_a_known_flow() -> None:
+    class Constant(torch.nn.Module):  # v = target − x0 transports N(0, I) noise to ``target``
+        horizon = 2
+
+        def forward(self, x, t, context):
+            return torch.full_like(x, 3.0)
+
+    x = euler_sample(
+        Constant(), torch.zeros(4, 1, 1), 5, steps=10, generator=torch.Generator().manual_seed(0)
+    )
+    x0 = torch.randn((4, 2, 5), generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(x, x0 + 3.0)
+
+
+def _obs(seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    obs = {k: rng.normal(size=d).astype(np.float32) for k, d in schema.OBS_LOWDIM_KEYS.items()}
+    for k in schema.OBS_IMAGE_KEYS:
+        obs[k] = rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    return obs
+
+
+def _config(variant: str = "craft") -> dict:
+    meta = {
+        "rate_hz": 10,
+        "image_size": SIZE,
+        "camera_size": 64,
+        "task": "shaft_in_hole",
+        "variant": variant,
+        "policy": "flow",
+        "chunk": H,
+        "instruction": "a",
+    }
+    return {"train": {}, "variant": {}, "env_args": {}, "instructions": ["a", "b"], "meta": meta}
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(tmp_path: Path) -> None:
+    net = _net().eval()
+    emb = torch.nn.functional.normalize(torch.randn(2, 384), dim=-1)
+    save_model(tmp_path, net, emb, _config())
+    policy = load_policy(tmp_path)
+    assert policy.meta["chunk"] == H and policy.meta["image_size"] == SIZE
+    obs = _obs()
+    policy.reset(seed=3)
+    got = policy.predict(obs)
+    assert got.shape == (H, 8) and got.dtype == np.float32
+    images = {k: torch.from_numpy(obs[k])[None] for k in schema.OBS_IMAGE_KEYS}
+    proprio = torch.from_numpy(obs["robot0_joint_torque"])[None]
+    want = net.sample(images, emb[:1], proprio, torch.Generator().manual_seed(3))[0].numpy()
+    np.testing.assert_array_equal(got, want)
+    policy.reset(seed=3)
+    np.testing.assert_array_equal(policy.predict(obs), got)
+    assert not np.array_equal(policy.predict(obs, instruction="b"), got)
+    policy.reset(seed=4)
+    assert not np.array_equal(policy.predict(obs), got)
+
+
+def test_predict_rejects_wrong_observations(tmp_path: Path) -> None:
+    save_model(tmp_path, _net(), torch.zeros(2, 384), _config())
+    policy = load_policy(tmp_path)
+    obs = _obs()
+    obs["agentview_image"] = np.zeros((SIZE + 1, SIZE + 1, 3), np.uint8)
+    with pytest.raises(BadInput, match="agentview_image"):
+        policy.predict(obs)
+    del obs["robot0_joint_torque"]
+    with pytest.raises(BadInput, match="robot0_joint_torque"):
+        policy.predict(obs)
+
+
+def test_load_policy_rejects_a_directory_without_checkpoint(tmp_path: Path) -> None:
+    with pytest.raises(BadInput, match="not a policy checkpoint"):
+        load_policy(tmp_path)
+
+
+def test_optimizer_state_round_trips(tmp_path: Path) -> None:
+    net = _net()
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    images, lang, proprio = _inputs()
+    net.encode(images, lang, proprio)[0].sum().backward()
+    opt.step()
+    gen = torch.Generator().manual_seed(5)
+    save_optimizer(tmp_path / "o.safetensors", opt, gen, {"step": 1})
+    expected_draw = torch.rand(3, generator=gen)
+    opt2 = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    gen2 = torch.Generator()
+    assert load_optimizer(tmp_path / "o.safetensors", opt2, gen2) == {"step": 1}
+    torch.testing.assert_close(torch.rand(3, generator=gen2), expected_draw)
+    state1, state2 = opt.state_dict()["state"], opt2.state_dict()["state"]
+    assert sorted(state1) == sorted(state2)
+    for i, s1 in state1.items():
+        for key in s1:
+            torch.testing.assert_close(s1[key], state2[i][key])
+
+
+def test_variants_table() -> None:
+    assert get_variant("craft").vib and get_variant("craft").proprio == "robot0_joint_torque"
+    assert not get_variant("base").vib and get_variant("base").proprio == "robot0_joint_pos"
+    assert all(v.proprio in schema.OBS_LOWDIM_KEYS for v in VARIANTS.values())
+    with pytest.raises(UnknownName, match="craft"):
+        get_variant("nope")
+    with pytest.raises(UnknownName, match="flow"):
+        check_policy("nope")
+
+
+def test_language_encoder_embeds_offline_to_a_unit_vector() -> None:
+    from stages.policy.language import EMBED_DIM, embed_instructions
+
+    v = embed_instructions(["insert the shaft into the hole", "wipe the whiteboard"])
+    assert v.shape == (2, EMBED_DIM) == (2, 384) and v.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
+    assert float(v[0] @ v[1]) < 0.99

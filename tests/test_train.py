@@ -1,0 +1,174 @@
+"""The train stage end to end on a tiny synthetic dataset (2 demos x 30 steps, 32x32 images)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from policy_data import make_dataset
+from safetensors.torch import load_file
+
+from stages.errors import BadInput, UnknownName
+from stages.policy import load_policy
+from stages.policy.dataset import load_demos, random_shift, window_batch
+from stages.train import TrainConfig, run
+
+TINY = TrainConfig(steps=60, batch_size=8, chunk=4, warmup_steps=5, checkpoints=3)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("dataset")
+    make_dataset(d / "dataset.hdf5", demos=2, steps=30, size=32, valid=1)
+    return d
+
+
+def _weights(out: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(out / "model.safetensors"))
+
+
+def _metrics(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("variant", ["craft", "base"])
+def test_training_lowers_the_task_loss(dataset: Path, tmp_path: Path, variant: str) -> None:
+    calls = []
+    config = dataclasses.replace(TINY, variant=variant)
+    out = run(
+        config,
+        {"dataset": dataset},
+        tmp_path / "out",
+        progress=lambda done, total, text: calls.append((done, total, text)),
+        threads=1,  # tiny ops: one thread is fastest and immune to a busy CPU
+    )
+    records = _metrics(out)
+    assert [r["step"] for r in records] == list(range(config.steps))
+    assert set(records[0]) >= {"step", "loss", "task_loss", "kl", "lambda", "lr", "wall_s"}
+    first = np.mean([r["task_loss"] for r in records[:5]])
+    last = np.mean([r["task_loss"] for r in records[-10:]])
+    assert last < 0.7 * first, (first, last)
+    assert calls[-1][:2] == (config.steps, config.steps) and "kl" in calls[-1][2]
+    if variant == "craft":
+        assert records[0]["lambda"] == config.lambda_init and records[0]["kl"] > 0
+        assert records[-1]["lambda"] < records[0]["lambda"]
+    else:
+        assert all(r["kl"] == 0 and r["lambda"] == 0 for r in records)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == config.steps and summary["params"] > 0
+    assert summary["valid_task_loss"] is not None and summary["wall_s"] > 0
+    assert not (out / "checkpoints").exists()
+
+    policy = load_policy(out)
+    assert policy.meta["variant"] == variant and policy.meta["chunk"] == config.chunk
+    assert policy.meta["image_size"] == 32 and policy.meta["rate_hz"] == 10
+    policy.reset(0)
+    obs = _first_obs(dataset)
+    chunk = policy.predict(obs)
+    assert chunk.shape == (config.chunk, 8) and np.isfinite(chunk).all()
+    policy.reset(0)
+    np.testing.assert_array_equal(policy.predict(obs), chunk)
+
+
+def _first_obs(dataset: Path) -> dict[str, np.ndarray]:
+    import h5py
+
+    with h5py.File(dataset / "dataset.hdf5") as f:
+        g = f["data/demo_0/obs"]
+        return {k: g[k][0] for k in g}
+
+
+def test_same_seed_gives_identical_weights(dataset: Path, tmp_path: Path) -> None:
+    config = dataclasses.replace(TINY, steps=15)
+    threads = torch.get_num_threads()
+    a = _weights(run(config, {"dataset": dataset}, tmp_path / "a", threads=1))
+    b = _weights(run(config, {"dataset": dataset}, tmp_path / "b", threads=1))
+    c_config = dataclasses.replace(config, seed=1)
+    c = _weights(run(c_config, {"dataset": dataset}, tmp_path / "c", threads=1))
+    assert torch.get_num_threads() == threads  # the stage restores torch's settings
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_after_a_kill_reaches_the_same_weights(dataset: Path, tmp_path: Path) -> None:
+    config = dataclasses.replace(TINY, steps=12, checkpoints=3)  # checkpoints at 4, 8, 12
+    whole = run(config, {"dataset": dataset}, tmp_path / "whole", threads=1)
+
+    def kill_at_10(done: int, total: int, text: str) -> None:
+        if done == 10:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run(config, {"dataset": dataset}, tmp_path / "part", progress=kill_at_10, threads=1)
+    assert [p.name for p in (tmp_path / "part" / "checkpoints").iterdir()] == ["step_0000008"]
+    part = run(config, {"dataset": dataset}, tmp_path / "part", resume=True, threads=1)
+    assert [r["step"] for r in _metrics(part)] == list(range(12))
+    a, b = _weights(whole), _weights(part)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_force_path_survives_a_closed_bottleneck(dataset: Path, tmp_path: Path) -> None:
+    """λ huge for the whole run: F_c is squeezed to the prior, yet torque still drives actions."""
+    config = dataclasses.replace(TINY, steps=80, lambda_init=1e4, t_decay=1e9)
+    out = run(config, {"dataset": dataset}, tmp_path / "out", threads=1)
+    records = _metrics(out)
+    assert np.mean([r["kl"] for r in records[-10:]]) < 0.05
+    policy = load_policy(out)
+    obs = _first_obs(dataset)
+    policy.reset(0)
+    a = policy.predict(obs)
+    obs["robot0_joint_torque"] = obs["robot0_joint_torque"] + 5.0
+    policy.reset(0)
+    b = policy.predict(obs)
+    assert np.abs(a - b).max() > 1e-3
+
+
+def test_windows_pad_the_end_of_a_demo_with_its_last_action(dataset: Path) -> None:
+    from stages.data.schema import validate_dataset
+
+    info = validate_dataset(dataset / "dataset.hdf5")
+    demos = load_demos(info.path, info.train_demos, "robot0_joint_torque")
+    assert len(demos) == 60 and demos.instructions == ("insert the shaft into the hole",)
+    batch = window_batch(demos, torch.tensor([27, 30]), 5, torch.zeros(1, 384))
+    assert batch["mask"].tolist() == [[True] * 3 + [False] * 2, [True] * 5]
+    np.testing.assert_array_equal(batch["actions"][0, 3:], demos.actions[[29, 29]])
+    np.testing.assert_array_equal(batch["actions"][1], demos.actions[30:35])
+    shifted = random_shift(batch["images"]["agentview_image"], 4, torch.Generator())
+    assert shifted.shape == batch["images"]["agentview_image"].shape
+    assert shifted.dtype == torch.uint8
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("steps", 0),
+        ("batch_size", 1.5),
+        ("lr", 0.0),
+        ("lambda_init", -1.0),
+        ("t_decay", 0),
+        ("chunk", True),
+        ("image_shift", -1),
+        ("grad_clip", float("nan")),
+    ],
+)
+def test_config_errors_name_the_field(field: str, value) -> None:
+    with pytest.raises(BadInput, match=f"train.{field}"):
+        TrainConfig(**{field: value})
+
+
+def test_unknown_names_and_missing_dataset(tmp_path: Path) -> None:
+    with pytest.raises(UnknownName, match="variant 'nope'.*base, craft"):
+        TrainConfig(variant="nope")
+    with pytest.raises(UnknownName, match="policy"):
+        TrainConfig(policy="nope")
+    with pytest.raises(BadInput, match="no such dataset"):
+        run(TINY, {"dataset": tmp_path}, tmp_path / "out")
