@@ -206,6 +206,8 @@ def _emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) 
     for key, value in summary.items():
         if isinstance(value, (str, int, float, bool)) or value is None:
             text = f"{value:.4g}" if isinstance(value, float) else str(value)
+            if isinstance(value, str) and value and (outcome.path / value).is_file():
+                text = str(outcome.path / value)  # summaries name files relative to the artifact
             typer.echo(f"{key}: {text}")
     typer.echo(str(outcome.path))
 
@@ -608,6 +610,9 @@ def main() -> None:
     """Console-script entry point (``craft``)."""
     # Offscreen rendering on headless machines (DESIGN.md); set before anything imports mujoco.
     os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the language model ships in a package
+    # torch's OpenMP threads spin while waiting; on a shared 2-core machine that costs 5-50x
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         app()
     except CraftError as exc:  # raised outside a command (should not happen): same contract

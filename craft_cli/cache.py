@@ -217,7 +217,7 @@ def dir_size(path: Path) -> int:
 
 
 def _now() -> str:
-    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
+    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
 
 
 # --------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from craft_cli.cache import KEY_PREFIX_LEN, Outcome
 
 if TYPE_CHECKING:
-    from typing_extensions import Self
+    from typing import Self
 
 ProgressFn = Callable[[int, int, str], None]
 

@@ -186,7 +186,7 @@ def run(
     info = schema.validate_dataset(dataset_path)
 
     summary = {
-        "dataset": str(dataset_path),
+        "dataset": dataset_path.name,  # relative to the artifact directory
         "task": env_args["task"],
         "variant": env_args["variant"],
         "demos": len(episodes),

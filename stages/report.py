@@ -109,9 +109,10 @@ def run(
     md_path.write_text(_markdown(config.title, results, notes))
     html_path.write_text(_html(config.title, results, notes, [success_png, training_png]))
     summary = {
-        "report": str(md_path),
-        "html": str(html_path),
-        "figures": [str(success_png), str(training_png)],
+        # relative to the artifact directory: the work dir is renamed when it is published
+        "report": md_path.name,
+        "html": html_path.name,
+        "figures": [success_png.name, training_png.name],
         "rows": [
             {
                 "task": r.task,

@@ -86,7 +86,7 @@ def mujoco_spec(payload: Payload | None = None):
     """
     import mujoco
 
-    text = re.sub(r"<visual>.*?</visual>", "", urdf_text(), flags=re.S)  # one mesh per link
+    text = re.sub(r"<visual>.*?</visual>", "", urdf_text(), flags=re.DOTALL)  # one mesh per link
     spec = mujoco.MjSpec.from_string(text)
     spec.compiler.fusestatic = False  # keep panda_hand and panda_hand_tcp as bodies
     effort = _effort_limits()
@@ -135,7 +135,7 @@ def mujoco_spec(payload: Payload | None = None):
 @cache
 def _effort_limits() -> dict[str, float]:
     """Joint torque limits [N m] from the URDF."""
-    found = re.findall(r'<joint name="(panda_joint\d)".*?<limit effort="([\d.]+)"', urdf_text(), re.S)
+    found = re.findall(r'<joint name="(panda_joint\d)".*?<limit effort="([\d.]+)"', urdf_text(), re.DOTALL)
     return {name: float(effort) for name, effort in found}
 
 

@@ -1,9 +1,9 @@
 """The external-torque observer against physics: rest, and MuJoCo's own contact forces."""
 
-import mujoco
 import numpy as np
 
 from stages import robot, world
+from stages.contact import contact_joint_torque
 from stages.kinematics import GRIPPER_DOWN, Kinematics
 from stages.sim import Follower
 
@@ -22,25 +22,6 @@ def test_at_rest_tau_plus_tau_ext_is_gravity():
     assert np.abs(follower.tau_ext).max() < 0.05
 
 
-def _contact_joint_torque(follower) -> np.ndarray:
-    """Ground truth: sum over contacts of J_c^T f_c on the robot (mj_contactForce)."""
-    model, data = follower.model, follower.data
-    tau = np.zeros(model.nv)
-    wrench = np.zeros(6)
-    for i in range(data.ncon):
-        contact = data.contact[i]
-        mujoco.mj_contactForce(model, data, i, wrench)
-        f_world = contact.frame.reshape(3, 3).T @ wrench[:3]  # force on geom2 from geom1
-        for geom, sign in ((contact.geom1, -1.0), (contact.geom2, 1.0)):
-            body = model.geom_bodyid[geom]
-            if body == 0:
-                continue
-            jacp = np.zeros((3, model.nv))
-            mujoco.mj_jac(model, data, jacp, None, contact.pos, body)
-            tau += sign * jacp.T @ f_world
-    return tau[follower.dof_idx[:7]]
-
-
 def test_press_on_the_table_matches_mujoco_contact_forces():
     follower = Follower(world.build_model(None), None)
     kin = Kinematics(follower.pin_model)
@@ -51,7 +32,7 @@ def test_press_on_the_table_matches_mujoco_contact_forces():
     for k in range(2500):
         s = min(1.0, k / 1000)
         follower.step((1 - s) * q_up + s * q_down, np.zeros(7), np.zeros(7), 0.02)
-    truth = _contact_joint_torque(follower)
+    truth = contact_joint_torque(follower.model, follower.data, follower.dof_idx[:7])
     assert np.linalg.norm(truth) > 5.0  # it really presses
     rel = np.linalg.norm(follower.tau_ext - truth) / np.linalg.norm(truth)
     assert rel < 0.05, (rel, follower.tau_ext, truth)

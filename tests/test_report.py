@@ -95,7 +95,7 @@ def test_report_has_table_and_figures(tmp_path: Path) -> None:
     page = (out / "report.html").read_text()
     assert "data:image/png;base64," in page and "<table>" in page
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["report"] == str(md) and len(summary["rows"]) == 3
+    assert summary["report"] == md.name and len(summary["rows"]) == 3
     assert calls[-1][0] == calls[-1][1]
 
 

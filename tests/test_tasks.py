@@ -53,7 +53,7 @@ def test_shaft_success_true_on_scripted_insertion_false_when_idle():
 def test_jam_is_plain_in_tau_ext():
     """Pressing the shaft on the fixture's top face (off the hole) shows in tau_ext."""
     from stages.kinematics import GRIPPER_DOWN
-    from stages.tasks.shaft_in_hole import FIXTURE_HEIGHT_M, FIXTURE_HALF_M, TIP_M
+    from stages.tasks.shaft_in_hole import FIXTURE_HALF_M, FIXTURE_HEIGHT_M, TIP_M
 
     env = Env(get_task("shaft_in_hole"), render=False)
     env.reset(0)
@@ -69,10 +69,10 @@ def test_jam_is_plain_in_tau_ext():
     env.step(np.r_[pressed, 0.0095], 1.0)
     env.step(np.r_[pressed, 0.0095], 0.5)
     assert free < 0.5
+    from stages.contact import geom_contact_force
     from stages.kinematics import felt_force
-    from stages.tasks.shaft_in_hole import _contact_force_norm
 
     force = felt_force(env.kinematics.jacobian(env.follower.q), env.follower.tau_ext)[:3]
-    truth = _contact_force_norm(env, "robot/shaft")
+    truth = np.linalg.norm(geom_contact_force(env.model, env.data, env.model.geom("robot/shaft").id))
     assert force[2] > 5.0, force  # the fixture pushes the shaft up
     assert abs(np.linalg.norm(force) - truth) < 0.1 * truth, (force, truth)

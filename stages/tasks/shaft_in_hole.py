@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stages import world
+from stages.contact import geom_contact_force
 from stages.kinematics import GRIPPER_DOWN, rot_z
 from stages.robot import HOME_Q, Payload
 from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
@@ -26,6 +27,7 @@ FIXTURE_HALF_M = 0.04  # [m] outer half width
 FIXTURE_HEIGHT_M = 0.04  # [m]
 SUCCESS_DEPTH_M = 0.025  # [m] tip below the top face
 TIP_M = SHAFT_OFFSET_M + SHAFT_LENGTH_M / 2  # [m] tip along the tcp z axis
+SHAFT = Payload("shaft", (SHAFT_HALF_M, SHAFT_HALF_M, SHAFT_LENGTH_M / 2), SHAFT_OFFSET_M, 0.05)
 
 
 def _wall_boxes() -> list[tuple[list[float], list[float]]]:
@@ -42,8 +44,7 @@ class ShaftInHole(Task):
     instruction: str = "insert the shaft into the hole"
     variants: tuple[str, ...] = ("nominal",)
     trials: dict[str, int] = field(default_factory=lambda: {"nominal": 20})
-    payload: Payload | None = Payload("shaft", (SHAFT_HALF_M, SHAFT_HALF_M, SHAFT_LENGTH_M / 2),
-                                      SHAFT_OFFSET_M, 0.05)
+    payload: Payload | None = SHAFT
     max_duration_s: float = 14.0
     torque_reveals: str = ("contact with the rim, sliding on the top face, dropping into the hole "
                            "and jamming: millimetres in the image, newtons in tau_ext")
@@ -90,25 +91,11 @@ class ShaftInHole(Task):
 
     def on_tick(self, env) -> None:
         if round(env.time_s / env.dt_s) % 10 == 0:
-            env.peak_force_n = max(env.peak_force_n, _contact_force_norm(env, "robot/shaft"))
+            force = geom_contact_force(env.model, env.data, env.model.geom("robot/shaft").id)
+            env.peak_force_n = max(env.peak_force_n, float(np.linalg.norm(force)))
 
     def make_operator(self, env, rng: np.random.Generator) -> Operator:
         return ShaftOperator(env.state["hole_pos"], env.state["hole_yaw"], env.follower.tcp_pos, rng)
-
-
-def _contact_force_norm(env, geom_name: str) -> float:
-    """Norm of the total contact force on one geom [N] (ground truth, for metrics only)."""
-    import mujoco
-
-    gid = env.model.geom(geom_name).id
-    total = np.zeros(3)
-    wrench = np.zeros(6)
-    for i in range(env.data.ncon):
-        contact = env.data.contact[i]
-        if gid in (contact.geom1, contact.geom2):
-            mujoco.mj_contactForce(env.model, env.data, i, wrench)
-            total += contact.frame.reshape(3, 3).T @ wrench[:3]
-    return float(np.linalg.norm(total))
 
 
 class ShaftOperator(Operator):

@@ -1,0 +1,116 @@
+"""The whole chain for real, tiny: collect -> convert -> train -> eval -> report in a temp dir.
+
+Then the cache contract on real stages: a second run is all hits, one changed field re-runs
+exactly what is downstream of it, an altered file is caught by ``cache verify``, and bad input
+exits 2 with one line.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+RECIPE = """
+name = "tiny"
+seed = 0
+[collect]
+task = "shaft_in_hole"
+episodes = 2
+camera_size = 32
+[convert]
+rate = 20
+image_size = 32
+[train]
+variants = ["craft"]
+steps = {steps}
+[train.options]
+batch_size = 8
+[eval]
+trials = 2
+[eval.options]
+max_duration_s = 1.5
+videos = 1
+[report]
+title = "tiny"
+"""
+
+
+def craft(cache: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "CRAFT_CACHE_DIR": str(cache), "MUJOCO_GL": "egl"}
+    return subprocess.run([sys.executable, "-m", "craft_cli", *args], check=False,
+                          capture_output=True, text=True, env=env, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    recipe = root / "tiny.toml"
+    recipe.write_text(RECIPE.format(steps=6))
+    first = craft(root / "cache", "run", str(recipe), "--json")
+    assert first.returncode == 0, first.stderr
+    return root, recipe, json.loads(first.stdout.strip().splitlines()[-1])
+
+
+def test_every_stage_builds_and_the_report_exists(tiny):
+    _, _, result = tiny
+    assert [s["stage"] for s in result["steps"]] == ["collect", "convert", "train", "eval", "report"]
+    assert not any(s["hit"] for s in result["steps"])
+    report = Path(result["artifact"])
+    assert report.parent.name == "report" and (report / "manifest.json").exists()
+    text = (report / "report.md").read_text()
+    assert "shaft_in_hole" in text and "craft" in text
+    evaluation = Path(result["steps"][3]["artifact"])
+    results = json.loads((evaluation / "results.json").read_text())
+    assert results["trials"] == 2 and len(results["wilson95"]) == 2
+    assert results["seed_stream"] == "eval"
+    assert list((evaluation / "videos").glob("*.mp4"))
+
+
+def test_second_run_is_all_hits(tiny):
+    root, recipe, result = tiny
+    again = craft(root / "cache", "run", str(recipe), "--json")
+    assert again.returncode == 0, again.stderr
+    steps = json.loads(again.stdout.strip().splitlines()[-1])["steps"]
+    assert all(s["hit"] for s in steps)
+    assert steps[-1]["artifact"] == result["artifact"]
+
+
+def test_changing_steps_reruns_exactly_downstream(tiny):
+    root, _, _ = tiny
+    changed = root / "changed.toml"
+    changed.write_text(RECIPE.format(steps=7))
+    plan = craft(root / "cache", "run", str(changed), "--dry-run", "--json")
+    assert plan.returncode == 0, plan.stderr
+    hits = {s["stage"]: s["hit"] for s in json.loads(plan.stdout)["steps"]}
+    assert hits == {"collect": True, "convert": True, "train": False, "eval": False,
+                    "report": False}
+
+
+def test_verify_names_an_altered_file(tiny):
+    root, _, result = tiny
+    assert craft(root / "cache", "cache", "verify").returncode == 0
+    dataset = Path(result["steps"][1]["artifact"]) / "summary.json"
+    dataset.write_text(dataset.read_text() + " ")
+    check = craft(root / "cache", "cache", "verify")
+    assert check.returncode != 0
+    assert "convert/" in check.stdout + check.stderr
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path):
+    truncated = tmp_path / "dataset.hdf5"
+    truncated.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)
+    cases = [
+        ("collect", "no_such_task"),
+        ("train", str(tmp_path / "missing")),
+        ("train", str(truncated)),
+    ]
+    for args in cases:
+        out = craft(tmp_path / "cache", *args)
+        assert out.returncode == 2, (args, out.stderr)
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:"), (args, out.stderr)
+        assert "Traceback" not in out.stderr
+    assert "shaft_in_hole" in craft(tmp_path / "cache", "collect", "no_such_task").stderr
