@@ -294,9 +294,10 @@ def train(
     ctx: typer.Context,
     dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
                                            help="A convert artifact (directory or key prefix).")],
-    policy: Annotated[str, typer.Option(help="Action head: flow | diffusion | act.")] = "flow",
+    policy: Annotated[str, typer.Option(help="Action head: flow (pi0-style flow matching).")] = "flow",
     variant: Annotated[str, typer.Option(
-        help="craft (VIB + torque) | base | vib | force | factr.")] = "craft",
+        help="craft (VIB + torque) | base (joint positions) | vib (VIB + positions) | "
+             "force (torque, no VIB).")] = "craft",
     steps: Annotated[int | None, typer.Option(
         min=1, show_default=False, help="Optimizer steps (default: the TrainConfig default).")] = None,
     seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,

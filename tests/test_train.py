@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 from stages.errors import BadInput, UnknownName
 from stages.policy import load_policy
 from stages.policy.dataset import load_demos, random_shift, window_batch
+from stages.policy.variants import VARIANTS
 from stages.train import TrainConfig, run
 
 TINY = TrainConfig(steps=60, batch_size=8, chunk=4, warmup_steps=5, checkpoints=3)
@@ -35,7 +36,7 @@ def _metrics(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 
-@pytest.mark.parametrize("variant", ["craft", "base"])
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_training_lowers_the_task_loss(dataset: Path, tmp_path: Path, variant: str) -> None:
     calls = []
     config = dataclasses.replace(TINY, variant=variant)
@@ -53,7 +54,7 @@ def test_training_lowers_the_task_loss(dataset: Path, tmp_path: Path, variant: s
     last = np.mean([r["task_loss"] for r in records[-10:]])
     assert last < 0.7 * first, (first, last)
     assert calls[-1][:2] == (config.steps, config.steps) and "kl" in calls[-1][2]
-    if variant == "craft":
+    if VARIANTS[variant].vib:
         assert records[0]["lambda"] == config.lambda_init and records[0]["kl"] > 0
         assert records[-1]["lambda"] < records[0]["lambda"]
     else:

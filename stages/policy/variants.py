@@ -29,6 +29,8 @@ VARIANTS: dict[str, Variant] = {
     for v in (
         Variant("craft", vib=True, proprio="robot0_joint_torque"),
         Variant("base", vib=False, proprio="robot0_joint_pos"),
+        Variant("vib", vib=True, proprio="robot0_joint_pos"),  # ablation: + VIB
+        Variant("force", vib=False, proprio="robot0_joint_torque"),  # ablation: + force only
     )
 }
 
