@@ -597,9 +597,10 @@ def tasks(
         raise CraftError("the task registry (stages.tasks.TASKS) is not available")
     items = [registry[name] for name in sorted(registry)]
     if opts.json:
-        typer.echo(json.dumps([{"name": t.name, "variants": list(t.variants),
-                                "trials": dict(t.trials), "instruction": t.instruction}
-                               for t in items]))
+        typer.echo(json.dumps({"tasks": [
+            {"name": t.name, "variants": list(t.variants), "trials": dict(t.trials),
+             "instruction": t.instruction, "torque_reveals": getattr(t, "torque_reveals", "")}
+            for t in items]}))
         return
     rows = [[t.name, ", ".join(t.variants),
              ", ".join(f"{v} {n}" for v, n in dict(t.trials).items()), t.instruction]

@@ -19,6 +19,7 @@ from stages.errors import BadInput
 from stages.progress import ProgressFn, no_progress
 
 OPERATORS = ("scripted",)
+PREVIEW_FILE = "preview.png"
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,8 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
             progress(done, len(seeds), f"collect {config.task}")
     records = [raw.read_attrs(raw.episode_path(episodes_dir, s)) for s in seeds]
     summary = _summary(config, records, time.perf_counter() - start, len(seeds) - len(todo))
+    if (out_dir / PREVIEW_FILE).exists():
+        summary["preview"] = PREVIEW_FILE
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return out_dir
 
@@ -120,4 +123,19 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
         "metrics": json.dumps(env.metrics()),
         "phases": json.dumps(streams.phases),
     }
-    raw.write_episode(raw.episode_path(episodes_dir, seed), streams.arrays(), attrs)
+    arrays = streams.arrays()
+    raw.write_episode(raw.episode_path(episodes_dir, seed), arrays, attrs)
+    if seed == config.seed:
+        write_preview(episodes_dir.parent / PREVIEW_FILE, arrays)
+
+
+def write_preview(path: Path, arrays: dict[str, dict]) -> None:
+    """A PNG of every camera (columns) at the episode's first and last frame (rows)."""
+    import imageio.v2 as imageio
+    import numpy as np
+
+    cameras = [arrays[k]["rgb"] for k in sorted(arrays) if k.startswith("camera/")]
+    rows = [np.concatenate([rgb[i] for rgb in cameras], axis=1) for i in (0, -1)]
+    grid = np.concatenate(rows, axis=0)
+    scale = max(1, 256 // grid.shape[0])  # small cameras: enlarge so a person can see them
+    imageio.imwrite(path, np.repeat(np.repeat(grid, scale, axis=0), scale, axis=1))

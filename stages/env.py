@@ -21,7 +21,8 @@ class Env:
     def __init__(self, task: Task, variant: str = "nominal", camera_size: int = 128,
                  render: bool = True):
         self.task, self.variant, self.camera_size = task, variant, camera_size
-        self.model = world.build_model(task.payload, lambda spec: task.add_objects(spec, variant))
+        self.model = world.build_model(task.payload, lambda spec: task.add_objects(spec, variant),
+                                       lambda spec: task.add_tool(spec, variant))
         self.follower = Follower(self.model, task.payload)
         self.kinematics = Kinematics(self.follower.pin_model)
         self.renderer = world.Renderer(self.model, camera_size) if render else None

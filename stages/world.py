@@ -46,17 +46,24 @@ SCENE_XML = """
 def build_model(
     payload: robot.Payload | None,
     add_objects: Callable[[object], None] | None = None,
+    add_tool: Callable[[object], None] | None = None,
 ):
     """Compile the world with the robot attached at the origin.
 
-    add_objects: called with the scene's ``MjSpec`` to add a task's bodies and geoms.
-    Returns the compiled ``mujoco.MjModel``.
+    add_objects: called with the scene's ``MjSpec`` to add a task's bodies and geoms (and to
+    change ``spec.option`` where a task needs it).
+    add_tool: called with the robot's ``MjSpec`` before it is attached, to add non-rigid tool
+    parts to the ``panda_hand_tcp`` body (rigid ones belong in ``payload``, which Pinocchio
+    models too). Returns the compiled ``mujoco.MjModel``.
     """
     import mujoco
 
     scene = mujoco.MjSpec.from_string(SCENE_XML.format(dt=TIMESTEP_S))
     frame = scene.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
-    scene.attach(robot.mujoco_spec(payload), frame=frame, prefix=ROBOT_PREFIX)
+    robot_spec = robot.mujoco_spec(payload)
+    if add_tool is not None:
+        add_tool(robot_spec)
+    scene.attach(robot_spec, frame=frame, prefix=ROBOT_PREFIX)
     if add_objects is not None:
         add_objects(scene)
     return scene.compile()

@@ -283,9 +283,10 @@ def test_cache_ls_verify_gc(calls: Calls) -> None:
 def test_tasks_lists_the_registry(calls: Calls) -> None:
     result = craft("tasks", "--json")
     assert result.exit_code == 0
-    assert json.loads(result.stdout) == [{"name": "peg", "variants": ["nominal", "ood-object"],
-                                          "trials": {"nominal": 4, "ood-object": 3},
-                                          "instruction": "insert the peg"}]
+    (task,) = json.loads(result.stdout)["tasks"]
+    assert {k: task[k] for k in ("name", "variants", "trials", "instruction")} == {
+        "name": "peg", "variants": ["nominal", "ood-object"],
+        "trials": {"nominal": 4, "ood-object": 3}, "instruction": "insert the peg"}
     assert "insert the peg" in craft("tasks").stdout
 
 

@@ -64,9 +64,13 @@ class Task(ABC):
     def add_objects(self, spec, variant: str) -> None:
         """Add the task's bodies to the scene ``MjSpec``."""
 
+    def add_tool(self, robot_spec, variant: str) -> None:
+        """Add non-rigid tool parts to the robot's ``panda_hand_tcp`` body (default: none)."""
+
     @abstractmethod
     def reset(self, env: Env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        """Randomise the scene in ``env``; return the arm's start (q (7,), finger opening [m])."""
+        """Randomise the scene in ``env`` (poses, and the look: :mod:`stages.visuals`);
+        return the arm's start (q (7,), finger opening [m])."""
 
     @abstractmethod
     def success(self, env: Env) -> bool:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages import world
+from stages import visuals, world
 from stages.contact import geom_contact_force
 from stages.kinematics import GRIPPER_DOWN, rot_z
 from stages.robot import HOME_Q, Payload
@@ -70,6 +70,9 @@ class ShaftInHole(Task):
         mujoco.mju_euler2Quat(quat, np.array([0.0, 0.0, yaw]), "xyz")
         env.data.mocap_quat[mocap] = quat
         env.state.update(hole_pos=pos, hole_yaw=yaw)
+        visuals.jitter_lights(env.model, rng)
+        visuals.jitter_material(env.model, "table", rng)
+        visuals.jitter_rgba(env.model, visuals.geoms_of_body(env.model, "fixture"), rng)
         start = np.array([rng.uniform(0.38, 0.46), rng.uniform(-0.05, 0.05), 0.22])
         q = env.kinematics.solve(np.r_[HOME_Q, 0.01, 0.01], start, GRIPPER_DOWN, iters=200)
         return q[:7], 0.0095
