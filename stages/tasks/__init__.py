@@ -1,12 +1,34 @@
-"""The task registry: ``get_task(name)``; ``TASKS`` maps every name to its task."""
+"""The task registry: ``get_task(name)``; ``TASKS`` maps every name to its task.
+
+Each module in this package that defines ``TASK`` (a :class:`Task`) is registered; modules
+whose names start with ``_`` are skipped (work in progress). Order: the paper's, then by name.
+"""
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
+
 from stages.errors import UnknownName
 from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
-from stages.tasks.shaft_in_hole import ShaftInHole
 
-TASKS: dict[str, Task] = {task.name: task for task in (ShaftInHole(),)}
+PAPER_ORDER = ("usb_insertion", "shaft_in_hole", "flip_carton", "wipe_whiteboard",
+               "roll_plasticine")
+
+
+def _discover() -> dict[str, Task]:
+    found: dict[str, Task] = {}
+    for info in pkgutil.iter_modules(__path__):
+        if info.name.startswith("_") or info.name == "base":
+            continue
+        task = getattr(importlib.import_module(f"{__name__}.{info.name}"), "TASK", None)
+        if isinstance(task, Task):
+            found[task.name] = task
+    rank = {name: i for i, name in enumerate(PAPER_ORDER)}
+    return dict(sorted(found.items(), key=lambda kv: (rank.get(kv[0], len(rank)), kv[0])))
+
+
+TASKS: dict[str, Task] = _discover()
 
 
 def get_task(name: str) -> Task:

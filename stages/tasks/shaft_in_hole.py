@@ -198,3 +198,6 @@ class ShaftOperator(Operator):
 
     def _radius(self) -> float:
         return self.SPIRAL_PITCH_M * self.theta / (2 * np.pi)
+
+
+TASK = ShaftInHole()
