@@ -114,3 +114,27 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
         assert len(lines) == 1 and lines[0].startswith("error:"), (args, out.stderr)
         assert "Traceback" not in out.stderr
     assert "shaft_in_hole" in craft(tmp_path / "cache", "collect", "no_such_task").stderr
+
+
+def test_killed_collect_leaves_no_artifact_and_resumes(tmp_path):
+    """SIGKILL a collect after its first episode: nothing is published, the re-run resumes."""
+    import signal
+    import time
+
+    cache = tmp_path / "cache"
+    env = {**os.environ, "CRAFT_CACHE_DIR": str(cache), "MUJOCO_GL": "egl"}
+    args = [sys.executable, "-m", "craft_cli", "collect", "shaft_in_hole", "--episodes", "3",
+            "--camera-size", "32"]
+    proc = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(cache.glob(".work/collect-*/episodes/episode_*.h5")):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not list(cache.glob("collect/*/manifest.json"))  # no half-written artifact
+    out = craft(cache, "collect", "shaft_in_hole", "--episodes", "3", "--camera-size", "32",
+                "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["resumed"] >= 1 and summary["episodes"] == 3
