@@ -37,7 +37,7 @@ SCENE_XML = """
     <light name="key" pos="0.6 -0.6 1.6" dir="-0.2 0.4 -1" diffuse="0.6 0.6 0.6"/>
     <geom name="table" type="box" pos="0.45 0 -0.02" size="0.55 0.6 0.02" material="table"
           contype="3" conaffinity="3" friction="0.6 0.005 0.0001"/>
-    <camera name="agentview" pos="1.05 0 0.7" xyaxes="0 1 0 -0.707 0 0.707" fovy="50"/>
+    <camera name="agentview" pos="0.95 0 0.6" xyaxes="0 1 0 -0.774 0 0.633" fovy="42"/>
   </worldbody>
 </mujoco>
 """
