@@ -22,7 +22,6 @@ from stages.robot import NQ_ARM, pinocchio_model
 from stages.tasks.base import Operator, OperatorView
 
 OPERATOR_STIFFNESS = np.array([400.0, 400.0, 400.0, 400.0, 150.0, 100.0, 40.0])  # [N m/rad]
-FEEDBACK_GAIN = 1.0  # [-] share of the follower's tau_ext replayed on the leader
 OPERATOR_RATE_HZ = 100.0
 FOLLOWER_RATE_HZ = 500.0
 LEADER_RATE_HZ = 250.0
@@ -109,7 +108,10 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
         t = tick * dt
         if tick % op_every == 0:
             W_p, _ = leader_kin.tcp(leader.q)
-            felt = felt_force(leader_kin.jacobian(leader.q), tau_fb)[:3]
+            # what the hand feels, scaled back to the follower's contact force [N]
+            gain = env.task.feedback_gain
+            felt = (felt_force(leader_kin.jacobian(leader.q), tau_fb)[:3] / gain if gain > 0
+                    else np.zeros(3))
             command = operator.act(OperatorView(t, W_p, felt, env.follower.tcp_pos))
             if command.done:
                 break
@@ -120,7 +122,7 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
                 streams.phases.append((t, phase))
         damping = critical_damping(OPERATOR_STIFFNESS, leader.inertia_diag(), 1.0)
         tau_hand = OPERATOR_STIFFNESS * (q_intent[:NQ_ARM] - leader.q[:NQ_ARM]) - damping * leader.qd[:NQ_ARM]
-        tau_fb = FEEDBACK_GAIN * env.follower.tau_ext
+        tau_fb = env.task.feedback_gain * env.follower.tau_ext
         leader.step(tau_hand, tau_fb)
         if record and tick % lead_every == 0:
             Streams._add(streams.leader, t=t, q=leader.q[:NQ_ARM], gripper=finger,

@@ -59,6 +59,7 @@ class Task(ABC):
     payload: Payload | None = None
     max_duration_s: float = 15.0
     torque_reveals: str = ""
+    feedback_gain: float = 1.0  # [-] share of the follower's tau_ext replayed on the leader
 
     @abstractmethod
     def add_objects(self, spec, variant: str) -> None:

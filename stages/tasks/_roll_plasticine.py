@@ -1,0 +1,299 @@
+"""Rolling plasticine: a plastic blob rolled into a long cylinder under a flat palm.
+
+The blob is a flex body (tetrahedra, viscoplastic: ``<elasticity yield=...>``), a Ø20x30 mm
+cylinder lying on the table at a seeded pose; the robot holds a flat palm (a rigid payload).
+The operator lowers the palm onto the blob until it feels it, then rolls it back and forth
+across its axis while the gap between palm and table closes stroke by stroke, easing off when
+the felt force passes a cap, and lifts. Success, after the lift: length / (volume-equivalent)
+diameter >= 3, a round cross-section, the volume kept and no degenerate elements.
+What the torque reveals: whether the palm is rolling the log (a few newtons, the flow
+threshold) or crushing it (force rising past the cap): a millimetre of palm height, invisible
+at 96x96, is the difference between a log and a pancake.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stages import visuals, world
+from stages.contact import geom_contact_force
+from stages.kinematics import GRIPPER_DOWN, rot_z
+from stages.robot import HOME_Q, Payload
+from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
+
+BLOB_RADIUS_M = 0.010  # [m] of the meshed cylinder
+BLOB_LENGTH_M = 0.030  # [m]
+VERTEX_RADIUS_M = 0.0005  # [m] collision radius of the flex vertices
+BLOB_MASS_KG = 0.014
+BLOB_HOME = np.array([0.5, 0.0, BLOB_RADIUS_M + VERTEX_RADIUS_M])  # [m] compiled pose (axis along y)
+TIMESTEP_S = 0.002  # [s] plasticity needs the discrete integrator; 2 ms halves the cost
+CONTACT = {"condim": 3, "friction": [1.0, 0.005, 0.0001], "solref": [0.001, 1.0],
+           "solimp": [0.99, 0.9999, 0.0002, 0.5, 2.0]}
+PALM_HALF_M = (0.03, 0.04, 0.004)  # [m] palm box half extents in the tcp frame
+PALM = Payload("palm", PALM_HALF_M, 0.012, 0.1, rgba=(0.6, 0.62, 0.66, 1.0))
+PALM_BOTTOM_M = PALM.offset_m + PALM_HALF_M[2]  # [m] palm's underside along the tcp z axis
+CLAY_CONTYPE = 4  # the clay touches only the table and the palm (not the arm's meshes: 3x cheaper)
+COLOURS = {"nominal": (0.85, 0.42, 0.25), "ood-object": (0.25, 0.45, 0.9)}  # clay rgb
+
+# success thresholds (DESIGN.md "Plasticine")
+MIN_LD = 3.0
+MAX_OVALITY = 1.15
+MIN_VOLUME_RATIO = 0.97
+MIN_TET_QUALITY = 0.1
+MAX_PALM_FORCE_N = 15.0
+LIFTED_M = 0.005  # [m] palm underside at least this far above the log's top
+
+
+def cylinder_mesh(radius: float = BLOB_RADIUS_M, length: float = BLOB_LENGTH_M,
+                  layers: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """A tetrahedral cylinder along y, centred at the origin.
+
+    Each section has 19 points (centre, 6 at radius/2, 12 at radius) and 24 triangles; each
+    layer of prisms splits into 3 tets by vertex index so neighbours share faces. Returns
+    vertices (N, 3) [m] and tets (M, 4) with positive volume (133 and 432 for 7 layers).
+    """
+    section = [(0.0, 0.0)]
+    for r, n in ((radius / 2, 6), (radius, 12)):
+        section += [(r * np.cos(2 * np.pi * k / n), r * np.sin(2 * np.pi * k / n)) for k in range(n)]
+    tris = [(0, 1 + k, 1 + (k + 1) % 6) for k in range(6)]
+    for k in range(6):
+        i0, i1 = 1 + k, 1 + (k + 1) % 6
+        o0, o1, o2 = 7 + 2 * k, 7 + (2 * k + 1) % 12, 7 + (2 * k + 2) % 12
+        tris += [(i0, o0, o1), (i0, o1, i1), (i1, o1, o2)]
+    n2 = len(section)
+    verts = np.array([(x, y, z) for y in np.linspace(-length / 2, length / 2, layers)
+                      for (x, z) in section])
+    tets = []
+    for layer in range(layers - 1):
+        lo, hi = layer * n2, (layer + 1) * n2
+        for tri in tris:
+            i, j, k = sorted(tri)
+            for tet in ((lo + i, lo + j, lo + k, hi + k), (lo + i, lo + j, hi + j, hi + k),
+                        (lo + i, hi + i, hi + j, hi + k)):
+                if tet_volumes(verts, np.array([tet]))[0] < 0:
+                    tet = (tet[0], tet[2], tet[1], tet[3])
+                tets.append(tet)
+    return verts, np.array(tets)
+
+
+def tet_volumes(x: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volumes [m^3] of tets (M, 4) over vertices x (N, 3)."""
+    p = x[tets]
+    return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6
+
+
+def tet_quality(x: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """``6 sqrt(2) V / l_rms^3``: 1 for a regular tet, 0 (or below) for a flat (inverted) one."""
+    p = x[tets]
+    edges = [p[:, a] - p[:, b] for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))]
+    l_rms = np.sqrt(sum((e ** 2).sum(1) for e in edges) / 6)
+    return 6 * np.sqrt(2) * tet_volumes(x, tets) / l_rms ** 3
+
+
+MESH_VERTS, MESH_TETS = cylinder_mesh()
+OUTER = np.array([i for i in range(len(MESH_VERTS)) if i % 19 >= 7])  # surface ring vertices
+
+
+def log_shape(x: np.ndarray) -> dict[str, float]:
+    """Shape of the deformed blob from its vertices x (N, 3) [m].
+
+    The axis is the principal direction; length along it; diameter from the volume
+    (D = sqrt(4 V / (pi L))); ovality sqrt(l1 / l2) of the cross-section's second moments
+    (surface vertices of the middle 60 %); volume ratio against the undeformed mesh.
+    """
+    volume = float(tet_volumes(x, MESH_TETS).sum())
+    centre = x.mean(0)
+    axis = np.linalg.svd(x - centre, full_matrices=False)[2][0]
+    along = (x - centre) @ axis
+    length = float(np.ptp(along))
+    diameter = float(np.sqrt(4 * volume / (np.pi * length))) if volume > 0 else 0.0
+    ring = OUTER[np.abs(along[OUTER]) < 0.3 * length]
+    radial = (x[ring] - centre) - np.outer(along[ring], axis)
+    moments = np.linalg.eigvalsh(np.cov(radial.T))[1:]  # the cross-section's two
+    quality = tet_quality(x, MESH_TETS)
+    return {"length_m": length, "diameter_m": diameter,
+            "l_over_d": length / diameter if diameter > 0 else 0.0,
+            "ovality": float(np.sqrt(moments[1] / max(moments[0], 1e-12))),
+            "volume_ratio": volume / float(tet_volumes(MESH_VERTS, MESH_TETS).sum()),
+            "min_tet_quality": float(quality.min()), "inverted_tets": float((quality <= 0).sum()),
+            "top_z_m": float(x[:, 2].max())}
+
+
+def _flex_xml(rgb: tuple[float, float, float]) -> str:
+    contact = " ".join(f'{k}="{" ".join(map(str, np.atleast_1d(v)))}"' for k, v in CONTACT.items())
+    points = " ".join(f"{c:.6f}" for c in (MESH_VERTS + BLOB_HOME).ravel())
+    elements = " ".join(map(str, MESH_TETS.ravel()))
+    return f"""<mujoco><worldbody>
+  <flexcomp name="clay" type="direct" dim="3" radius="{VERTEX_RADIUS_M}" mass="{BLOB_MASS_KG}"
+            rgba="{rgb[0]} {rgb[1]} {rgb[2]} 1" point="{points}" element="{elements}">
+    <contact {contact} selfcollide="none" contype="{CLAY_CONTYPE}" conaffinity="{CLAY_CONTYPE}"/>
+    <edge equality="false"/>
+    <elasticity young="3e6" poisson="0.3" damping="0.03" yield="0.00333"/>
+  </flexcomp></worldbody></mujoco>"""
+
+
+def _set_contact(geom) -> None:
+    geom.condim, geom.priority = CONTACT["condim"], 1
+    geom.friction, geom.solref, geom.solimp = CONTACT["friction"], CONTACT["solref"], CONTACT["solimp"]
+
+
+@dataclass
+class RollPlasticine(Task):
+    name: str = "roll_plasticine"
+    instruction: str = "roll the plasticine into a long cylinder"
+    variants: tuple[str, ...] = ("nominal", "ood-object")
+    trials: dict[str, int] = field(default_factory=lambda: {"nominal": 12, "ood-object": 20})
+    payload: Payload | None = PALM
+    max_duration_s: float = 38.0
+    torque_reveals: str = ("whether the palm rolls the log (a few newtons, the flow threshold) "
+                           "or crushes it (force rising past the cap): a millimetre of palm "
+                           "height, invisible at 96x96, plain in tau_ext")
+
+    def add_objects(self, spec, variant: str) -> None:
+        import mujoco
+
+        spec.option.timestep = TIMESTEP_S
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_DISCRETE
+        spec.option.solver = mujoco.mjtSolver.mjSOL_CG
+        spec.option.iterations = 100
+        table = spec.geom("table")
+        _set_contact(table)
+        table.contype = table.conaffinity = world.WORLD_CONTYPE | CLAY_CONTYPE
+        clay = mujoco.MjSpec.from_string(_flex_xml(COLOURS[variant]))
+        spec.attach(clay, frame=spec.worldbody.add_frame(), prefix="clay/")
+
+    def add_tool(self, robot_spec, variant: str) -> None:
+        palm = robot_spec.geom(PALM.name)
+        _set_contact(palm)
+        palm.conaffinity |= CLAY_CONTYPE
+
+    def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        model = env.model
+        pos = np.array([rng.uniform(0.46, 0.54), rng.uniform(-0.06, 0.06), BLOB_HOME[2]])
+        yaw = float(rng.uniform(-0.3, 0.3))
+        bodies = model.flex_vertbodyid[model.flex_vertadr[0]: model.flex_vertadr[0] + model.flex_vertnum[0]]
+        target = (rot_z(yaw) @ MESH_VERTS.T).T + pos
+        for body, p in zip(bodies, target, strict=True):
+            adr = model.jnt_qposadr[model.body_jntadr[body]]
+            env.data.qpos[adr: adr + 3] = p - model.body_pos[body]
+        env.state.update(blob_pos=pos, blob_yaw=yaw)
+        visuals.jitter_lights(model, rng)
+        visuals.jitter_material(model, "table", rng)
+        base = np.array(COLOURS[env.variant])
+        model.flex_rgba[0, :3] = np.clip(base + rng.uniform(-0.08, 0.08, 3), 0.0, 1.0)
+        start = pos + np.array([rng.uniform(-0.04, 0.0), rng.uniform(-0.03, 0.03), 0.0])
+        start[2] = 0.09
+        q = env.kinematics.solve(np.r_[HOME_Q, 0.0, 0.0], start, rot_z(yaw) @ GRIPPER_DOWN, iters=200)
+        return q[:7], 0.0
+
+    # success -------------------------------------------------------------------------------
+    def _palm_bottom_z(self, env) -> float:
+        return float(env.follower.tcp_pos[2] - PALM_BOTTOM_M)
+
+    def metrics(self, env) -> dict[str, float]:
+        shape = log_shape(env.data.flexvert_xpos.copy())
+        shape["palm_clearance_m"] = self._palm_bottom_z(env) - shape["top_z_m"]
+        return shape
+
+    def success(self, env) -> bool:
+        m = self.metrics(env)
+        return bool(m["palm_clearance_m"] > LIFTED_M and m["l_over_d"] >= MIN_LD
+                    and m["ovality"] <= MAX_OVALITY and m["volume_ratio"] >= MIN_VOLUME_RATIO
+                    and m["inverted_tets"] == 0 and m["min_tet_quality"] >= MIN_TET_QUALITY
+                    and env.peak_force_n <= MAX_PALM_FORCE_N)
+
+    def on_tick(self, env) -> None:
+        if round(env.time_s / env.dt_s) % 5 == 0:
+            force = geom_contact_force(env.model, env.data, env.model.geom("robot/palm").id)
+            env.peak_force_n = max(env.peak_force_n, float(np.linalg.norm(force)))
+
+    def make_operator(self, env, rng: np.random.Generator) -> Operator:
+        return RollOperator(env.state["blob_pos"], env.state["blob_yaw"], env.follower.tcp_pos, rng)
+
+
+class RollOperator(Operator):
+    """Approach, lower until the palm feels the blob, roll with a closing gap, ease off, lift.
+
+    Perception: the blob's pose and the palm's height with sub-millimetre error. Feel: the
+    upward force on the palm (the flow threshold ~3-4 N; above CAP_N the log is being crushed).
+    """
+
+    TOUCH_N = 1.0  # [N] upward feel that means "the palm is on the blob"
+    CAP_N = 5.5  # [N] ease off above this
+    STROKE_M = 0.025  # [m] half amplitude of a stroke
+    STROKE_S = 2.0  # [s] one stroke (one way)
+    START_GAP_M = 0.0205  # [m] palm-to-table gap at the first stroke
+    END_GAP_M = 0.0160  # [m] at the last
+    DONE_TOL_M = 0.0004  # [m] the gap seen close enough to the end gap: lift
+    STROKES = 13
+    GAP_GAIN = 0.05  # [-] per tick, visual correction of the hand's height
+    PRESS_M_S = 0.002  # [m/s] the fastest the hand presses down
+    EASE_M_S = 0.004  # [m/s] how fast it eases off above the cap
+
+    def __init__(self, blob_pos, blob_yaw, tcp_start, rng: np.random.Generator):
+        self.rng = rng
+        self.centre = np.asarray(blob_pos, float) + np.r_[np.clip(rng.normal(0, 0.001, 2), -0.002, 0.002), 0]
+        self.yaw = float(blob_yaw) + float(np.clip(rng.normal(0, 0.02), -0.05, 0.05))
+        self.R = rot_z(self.yaw) @ GRIPPER_DOWN
+        self.across = rot_z(self.yaw)[:2, 0]  # the rolling direction, across the log's axis
+        self.eye_bias_m = float(np.clip(rng.normal(0, 0.0002), -0.0005, 0.0005))  # palm height
+        self.start = np.asarray(tcp_start, float)
+        self.phase, self.t_phase = "approach", 0.0
+        self.fz = 0.0  # [N] felt upward force, low-passed
+        self.z_tcp = 0.0  # [m] the hand's height
+        self.eased = 0  # ticks spent easing off
+        self.t_roll = 0.0
+        self.peak_fz = 0.0
+
+    def _goto(self, phase: str, t: float) -> None:
+        self.phase, self.t_phase = phase, t
+
+    def _hand(self, offset_m: float, z: float) -> np.ndarray:
+        return np.r_[self.centre[:2] + offset_m * self.across, z]
+
+    def act(self, view: OperatorView) -> OperatorCommand:
+        t = view.time_s
+        self.fz = 0.8 * self.fz + 0.2 * float(view.felt_force[2])  # ~50 ms lag, like a hand
+        gap_seen = view.follower_tcp_pos[2] - PALM_BOTTOM_M + self.eye_bias_m
+        if self.phase == "approach":
+            s = min(1.0, (t - self.t_phase) / 1.5)
+            s = s * s * s * (10 - 15 * s + 6 * s * s)  # minimum jerk
+            goal = self._hand(-self.STROKE_M, 0.030 + PALM_BOTTOM_M)
+            pos = (1 - s) * self.start + s * goal
+            if s >= 1.0:
+                self.z_tcp = goal[2]
+                self._goto("descend", t)
+            return OperatorCommand(pos, self.R, 0.0, phase=self.phase)
+        if self.phase == "descend":  # lower beside the blob's top until the palm is at the start gap
+            self.z_tcp -= 0.01 / 100.0
+            if gap_seen <= self.START_GAP_M + 0.002:
+                self._goto("roll", t)
+                self.t_roll = t
+            return OperatorCommand(self._hand(-self.STROKE_M, self.z_tcp), self.R, 0.0, phase=self.phase)
+        if self.phase == "roll":
+            tau = (t - self.t_roll) / self.STROKE_S  # strokes done
+            k = min(1.0, tau / self.STROKES)
+            gap_goal = self.START_GAP_M + k * (self.END_GAP_M - self.START_GAP_M)
+            at_end = tau >= self.STROKES and (tau % 1.0) < 0.02
+            if at_end and (gap_seen < self.END_GAP_M + self.DONE_TOL_M or tau >= self.STROKES + 3):
+                self._goto("lift", t)
+            if self.fz > self.CAP_N:  # crushing, not rolling: ease off at once
+                self.z_tcp += self.EASE_M_S / 100.0
+                self.eased += 1
+            else:  # follow the gap schedule by eye, never faster than a slow press
+                step = self.GAP_GAIN * (gap_goal - gap_seen)
+                self.z_tcp += float(np.clip(step, -self.PRESS_M_S / 100.0, self.EASE_M_S / 100.0))
+            self.peak_fz = max(self.peak_fz, self.fz)
+            offset = -self.STROKE_M * np.cos(np.pi * tau)  # one stroke: -A -> +A, the next back
+            return OperatorCommand(self._hand(offset, self.z_tcp), self.R, 0.0, phase=self.phase)
+        if self.phase == "lift":
+            self.z_tcp += 0.03 / 100.0
+            if t - self.t_phase > 1.0:
+                return OperatorCommand(view.leader_tcp_pos, self.R, 0.0, done=True, phase="done")
+        end = -self.STROKE_M * np.cos(np.pi * round((t - self.t_roll) / self.STROKE_S))
+        return OperatorCommand(self._hand(end, self.z_tcp), self.R, 0.0, phase=self.phase)
+
+
+TASK = RollPlasticine()

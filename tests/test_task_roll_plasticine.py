@@ -1,0 +1,108 @@
+"""roll_plasticine: the flex blob builds and steps with the robot; the shape metric; force is real.
+
+A full scripted episode takes ~30 s of simulated time (about a minute of wall time), too slow
+for the unit tests: the success check is shown on the metric itself (the undeformed blob fails
+L/D, a mesh stretched into a log passes it) and on an idle arm (fails); the scripted success
+rate is measured with ``craft collect roll_plasticine`` (README).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages import seeds
+from stages.contact import geom_contact_force
+from stages.env import Env
+from stages.kinematics import GRIPPER_DOWN
+from stages.tasks import _roll_plasticine as rp  # work in progress: not yet registered
+
+TASK_NAME = "roll_plasticine"
+
+
+def _task():
+    return rp.TASK
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = Env(_task(), "nominal", camera_size=32, render=False)
+    yield e
+    e.close()
+
+
+@pytest.mark.parametrize("variant", ["nominal", "ood-object"])
+def test_builds_resets_steps_without_nan(variant):
+    task = _task()
+    e = Env(task, variant, camera_size=32, render=True)
+    obs = e.reset(3, split="train")
+    for _ in range(3):
+        obs = e.step(np.r_[obs["robot0_joint_pos"], 0.0], 0.02)
+    assert all(np.isfinite(v).all() for v in obs.values())
+    assert np.isfinite(e.data.flexvert_xpos).all()
+    assert obs["agentview_image"].shape == (32, 32, 3)
+    e.close()
+
+
+def test_reset_places_the_blob_from_the_seed(env):
+    env.reset(1, split="train")
+    a = env.data.flexvert_xpos.mean(0).copy()
+    env.reset(2, split="train")
+    b = env.data.flexvert_xpos.mean(0).copy()
+    env.reset(1, split="train")
+    assert np.allclose(env.data.flexvert_xpos.mean(0), a, atol=1e-6)
+    assert np.linalg.norm(a[:2] - b[:2]) > 1e-3
+    assert np.allclose(a[:2], env.state["blob_pos"][:2], atol=1e-4)
+
+
+def test_shape_metric_tells_a_log_from_a_blob():
+
+    blob = rp.log_shape(rp.MESH_VERTS)
+    assert blob["l_over_d"] == pytest.approx(1.53, abs=0.02)
+    assert blob["volume_ratio"] == pytest.approx(1.0) and blob["inverted_tets"] == 0
+    s = 1.6  # stretch along the axis, shrink across it at constant volume
+    log = rp.log_shape(rp.MESH_VERTS * np.array([1 / np.sqrt(s), s, 1 / np.sqrt(s)]))
+    assert log["l_over_d"] > rp.MIN_LD and log["volume_ratio"] == pytest.approx(1.0)
+    assert log["ovality"] == pytest.approx(1.0, abs=0.01)
+    flat = rp.log_shape(rp.MESH_VERTS * np.array([1.3, s, 1 / (1.3 * s)]))
+    assert flat["ovality"] > rp.MAX_OVALITY
+
+
+def test_idle_arm_fails(env):
+    env.reset(0, split="train")
+    q = env.follower.q[:7].copy()
+    env.step(np.r_[q, 0.0], 0.2)
+    assert not env.success()
+
+
+def test_palm_press_is_felt_in_tau_ext(env):
+    """Press the palm on the blob: the observer's tau_ext matches the contact ground truth and
+    is clearly larger than in free air."""
+    from stages.contact import contact_joint_torque
+    from stages.kinematics import rot_z
+
+    env.reset(0, split="train")
+    centre, yaw = env.state["blob_pos"], env.state["blob_yaw"]
+    R = rot_z(yaw) @ GRIPPER_DOWN
+    q = np.r_[env.follower.q[:7], 0.0, 0.0]
+    free_tau = None
+    for gap_m in (0.030, 0.024, 0.0185):  # the blob's top is at ~20.5 mm
+        target = np.r_[centre[:2], gap_m + rp.PALM_BOTTOM_M]
+        q = env.kinematics.solve(q, target, R, iters=100)
+        env.step(np.r_[q[:7], 0.0], 0.3)
+        if free_tau is None:
+            free_tau = env.follower.tau_ext.copy()
+    env.step(np.r_[q[:7], 0.0], 0.1)
+    palm_force = geom_contact_force(env.model, env.data, env.model.geom("robot/palm").id)
+    truth = contact_joint_torque(env.model, env.data, env.follower.dof_idx[:7])
+    tau_ext = env.follower.tau_ext
+    assert np.linalg.norm(palm_force) > 2.0  # pressing on the clay
+    assert np.linalg.norm(tau_ext - truth) < 0.25 * np.linalg.norm(truth)
+    assert np.linalg.norm(tau_ext) > 5 * np.linalg.norm(free_tau) + 0.1
+
+
+def test_operator_is_deterministic_per_seed(env):
+    env.reset(0, split="train")
+    a = _task().make_operator(env, seeds.rng("train", 0, seeds.OPERATOR))
+    b = _task().make_operator(env, seeds.rng("train", 0, seeds.OPERATOR))
+    assert np.allclose(a.centre, b.centre) and a.yaw == b.yaw
