@@ -1,0 +1,351 @@
+"""Wipe a whiteboard: a compliant eraser pad, a marked area of dirt on a board.
+
+The board is a thin white box on a mocap body, flat on the table (nominal) or tilted 10-20 deg
+on a wedge (``ood-task``). Its marked area is a grid of non-colliding dark cells (boxes:
+cylinders render ten times slower). The eraser is a rigid holder in the gripper (a
+:class:`Payload`, in Pinocchio and MuJoCo) and a felt pad below it on a slide joint along the tcp
+z axis (3000 N/m, 30 N s/m; a rigid pad gives 20 +- 18 N, DESIGN.md), added in ``add_tool``; its
+small mass shows up in tau_ext, as a real tool's would.
+
+Wiping physics (:meth:`WipeWhiteboard.on_tick`): a cell is wiped when the pad presses on the
+board with a normal force above ``CLEAR_N`` (MuJoCo contact ground truth) and the pad's face is
+within ``CLEAR_GAP_M`` of the board at the cell. Success (the paper's criterion): at least 90% of
+the marked area wiped. What the torque reveals: a pad that skims the board (a few newtons) and
+one that presses (10 N) look the same at 96x96, and the dirt left behind is a few pixels; the
+normal force is plain in tau_ext.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stages import visuals, world
+from stages.kinematics import GRIPPER_DOWN, rot_z
+from stages.robot import HOME_Q, Payload
+from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
+
+BOARD_HALF_M = (0.15, 0.19, 0.008)  # [m] half extents of the board plate (x, y, thickness)
+AREA_HALF_M = (0.07, 0.09)  # [m] half extents of the marked area on the board (board frame)
+CELL_M = 0.02  # [m] side of one dirt cell (each box costs render time: ~20 us a camera)
+HOLDER_HALF_M = (0.012, 0.02, 0.018)  # [m] the eraser's rigid handle, tcp frame (slim:
+# the wrist camera looks past it)
+PAD_HALF_M = (0.04, 0.025, 0.007)  # [m] the felt pad, tcp frame
+PAD_CENTRE_M = HOLDER_HALF_M[2] + 0.002 + PAD_HALF_M[2]  # [m] along the tcp z axis, at rest
+PAD_FACE_M = PAD_CENTRE_M + PAD_HALF_M[2]  # [m] the pad's face along the tcp z axis, at rest
+PAD_STIFFNESS = 3000.0  # [N/m] of the pad's slide joint
+PAD_DAMPING = 30.0  # [N s/m]
+PAD_TILT_STIFFNESS = 1.5  # [N m/rad] the felt conforms to the board: two soft hinges
+PAD_TILT_DAMPING = 0.02  # [N m s/rad]
+PAD_MASS_KG = 0.03
+CLEAR_N = 6.0  # [N] pad normal force that wipes the dirt under it
+CLEAR_GAP_M = 0.001  # [m] the pad's face must be this close to the board at a cell
+CLEAR_EVERY = 5  # [ticks] how often the wiping physics runs
+SUCCESS_COVERAGE = 0.9
+TILT_RANGE_RAD = (np.deg2rad(10.0), np.deg2rad(20.0))  # ood-task: the board on a wedge
+DIRT_RGB = (0.12, 0.1, 0.3)
+HOLDER = Payload("eraser", HOLDER_HALF_M, 0.0, 0.08, rgba=(0.15, 0.25, 0.6, 1.0))
+FINGER_M = HOLDER_HALF_M[1] - 0.001  # [m] per finger: holding the holder
+
+
+def _cells() -> np.ndarray:
+    """Centres of the dirt cells in the marked area's frame [m], shape (N, 2)."""
+    nx, ny = round(2 * AREA_HALF_M[0] / CELL_M), round(2 * AREA_HALF_M[1] / CELL_M)
+    xs = (np.arange(nx) + 0.5) * CELL_M - AREA_HALF_M[0]
+    ys = (np.arange(ny) + 0.5) * CELL_M - AREA_HALF_M[1]
+    return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+CELLS = _cells()
+
+
+def rot_y(angle: float) -> np.ndarray:
+    """Rotation about world y by ``angle`` [rad]."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def board_rotation(yaw: float, tilt: float) -> np.ndarray:
+    """W_R_board: yaw about z, then the far edge (+x) raised by ``tilt`` [rad] (faces the robot)."""
+    return rot_z(yaw) @ rot_y(-tilt)
+
+
+@dataclass
+class WipeWhiteboard(Task):
+    name: str = "wipe_whiteboard"
+    instruction: str = "wipe the marked area of the whiteboard clean"
+    variants: tuple[str, ...] = ("nominal", "ood-task")
+    trials: dict[str, int] = field(default_factory=lambda: {"nominal": 12, "ood-task": 10})
+    payload: Payload | None = HOLDER
+    max_duration_s: float = 24.0
+    torque_reveals: str = ("how hard the eraser presses: skimming the board (dirt stays) and "
+                           "pressing 10 N (dirt wiped) look alike at 96x96, a few pixels of dirt "
+                           "left behind, but differ by newtons in tau_ext")
+
+    # scene ---------------------------------------------------------------------------------
+    def add_objects(self, spec, variant: str) -> None:
+        import mujoco
+
+        box = mujoco.mjtGeom.mjGEOM_BOX
+        board = spec.worldbody.add_body(name="board", mocap=True)  # frame: centre of the top face
+        board.add_geom(name="board_plate", type=box, pos=[0.0, 0.0, -BOARD_HALF_M[2]],
+                       size=list(BOARD_HALF_M), rgba=[0.93, 0.94, 0.95, 1.0],
+                       contype=world.WORLD_CONTYPE, conaffinity=world.WORLD_CONTYPE,
+                       solref=[0.004, 1.0], friction=[0.3, 0.005, 0.0001])
+        half = CELL_M / 2
+        for i, (x, y) in enumerate(CELLS):
+            board.add_geom(name=f"dirt{i}", type=box, pos=[x, y, 0.0003],
+                           size=[half, half, 0.0003], rgba=[*DIRT_RGB, 1.0], contype=0,
+                           conaffinity=0, group=2, density=0.0)
+        if variant == "ood-task":
+            wedge = spec.worldbody.add_body(name="wedge", mocap=True)
+            wedge.add_geom(name="wedge_block", type=box, size=[0.03, BOARD_HALF_M[1], 0.05],
+                           rgba=[0.45, 0.3, 0.18, 1.0], contype=0, conaffinity=0)
+
+    def add_tool(self, robot_spec, variant: str) -> None:
+        import mujoco
+
+        tcp = robot_spec.body("panda_hand_tcp")
+        pad = tcp.add_body(name="pad", pos=[0.0, 0.0, PAD_CENTRE_M])
+        pad.mass = PAD_MASS_KG
+        pad.inertia = Payload("pad", PAD_HALF_M, 0.0, PAD_MASS_KG).inertia_diag()
+        pad.explicitinertial = True
+        pad.add_joint(name="pad_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0],
+                      stiffness=PAD_STIFFNESS, damping=PAD_DAMPING, range=[-0.012, 0.004],
+                      limited=1)
+        for name, axis in (("pad_roll", [1.0, 0.0, 0.0]), ("pad_pitch", [0.0, 1.0, 0.0])):
+            pad.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis,
+                          stiffness=PAD_TILT_STIFFNESS, damping=PAD_TILT_DAMPING,
+                          armature=1e-4, range=[-0.25, 0.25], limited=1)
+        pad.add_geom(name="eraser_pad", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(PAD_HALF_M),
+                     rgba=[0.85, 0.85, 0.8, 1.0], contype=2, conaffinity=1, group=1,
+                     solref=[0.004, 1.0], friction=[0.3, 0.005, 0.0001], density=0.0)
+
+    def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        import mujoco
+
+        model = env.model
+        tilt = rng.uniform(*TILT_RANGE_RAD) if env.variant == "ood-task" else 0.0
+        yaw = rng.uniform(-0.2, 0.2)
+        R = board_rotation(yaw, tilt)
+        centre_xy = np.array([rng.uniform(0.48, 0.56), rng.uniform(-0.08, 0.08)])
+        # the near edge rests on the table; sink the plate a few mm to vary the top's height
+        top_z = rng.uniform(0.011, 0.016) / np.cos(tilt) + BOARD_HALF_M[0] * np.sin(tilt)
+        W_p_board = np.r_[centre_xy, top_z]
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, R.reshape(-1))
+        mocap = model.body("board").mocapid[0]
+        env.data.mocap_pos[mocap], env.data.mocap_quat[mocap] = W_p_board, quat
+        if env.variant == "ood-task":
+            far = W_p_board + R @ np.array([BOARD_HALF_M[0] - 0.04, 0.0, -2 * BOARD_HALF_M[2]])
+            wedge = model.body("wedge").mocapid[0]
+            env.data.mocap_pos[wedge] = [far[0], far[1], far[2] - 0.05]
+            mujoco.mju_mat2Quat(quat, rot_z(yaw).reshape(-1))
+            env.data.mocap_quat[wedge] = quat
+        # the marked area: a little off the board's centre; every cell dirty again
+        area_xy = rng.uniform(-0.02, 0.02, 2)
+        dirt = self._dirt_ids(model)
+        model.geom_pos[dirt, :2] = CELLS + area_xy
+        visuals.jitter_lights(model, rng)
+        visuals.jitter_material(model, "table", rng)
+        visuals.jitter_rgba(model, [model.geom("board_plate").id], rng, amount=0.04)
+        visuals.jitter_rgba(model, list(dirt), rng, amount=0.08)
+        visuals.jitter_rgba(model, [model.geom("robot/eraser_pad").id], rng, amount=0.1)
+        model.geom_rgba[dirt, 3] = 1.0
+        env.state.update(board_pos=W_p_board, board_rot=R, board_yaw=yaw, board_tilt=tilt,
+                         area_xy=area_xy, cleared=np.zeros(len(CELLS), dtype=bool),
+                         wipe_force_n=0.0)
+        start = np.array([rng.uniform(0.38, 0.45), rng.uniform(-0.05, 0.05), 0.25])
+        q = env.kinematics.solve(np.r_[HOME_Q, FINGER_M, FINGER_M], start, GRIPPER_DOWN, iters=200)
+        return q[:7], FINGER_M
+
+    @staticmethod
+    def _dirt_ids(model) -> np.ndarray:
+        start = model.geom("dirt0").id
+        return np.arange(start, start + len(CELLS))
+
+    # wiping physics and success --------------------------------------------------------------
+    def pad_normal_force(self, env) -> float:
+        """Normal force of the board on the pad [N] (MuJoCo contact ground truth)."""
+        import mujoco
+
+        model, data = env.model, env.data
+        pad, plate = model.geom("robot/eraser_pad").id, model.geom("board_plate").id
+        wrench = np.zeros(6)
+        total = 0.0
+        for i in range(data.ncon):
+            contact = data.contact[i]
+            if {contact.geom1, contact.geom2} == {pad, plate}:
+                mujoco.mj_contactForce(model, data, i, wrench)
+                total += wrench[0]  # along the contact normal
+        return total
+
+    def on_tick(self, env) -> None:
+        tick = round(env.time_s / env.dt_s)
+        if tick % CLEAR_EVERY:
+            return
+        force = self.pad_normal_force(env)
+        env.peak_force_n = max(env.peak_force_n, force)
+        env.state["wipe_force_n"] = force
+        if force < CLEAR_N:
+            return
+        model, data = env.model, env.data
+        pad = model.geom("robot/eraser_pad").id
+        W_R_pad = data.geom_xmat[pad].reshape(3, 3)
+        R, p = env.state["board_rot"], env.state["board_pos"]
+        cells = CELLS + env.state["area_xy"]
+        W_cells = p + np.c_[cells, np.zeros(len(cells))] @ R.T  # (N, 3) on the top face
+        local = (W_cells - data.geom_xpos[pad]) @ W_R_pad  # cell centres in the pad frame
+        inside = (np.abs(local[:, 0]) < PAD_HALF_M[0]) & (np.abs(local[:, 1]) < PAD_HALF_M[1])
+        # the pad's face runs along local z = +half; the gap to the board along the pad normal
+        gap = local[:, 2] - PAD_HALF_M[2]
+        wiped = inside & (gap < CLEAR_GAP_M) & ~env.state["cleared"]
+        if wiped.any():
+            env.state["cleared"] |= wiped
+            model.geom_rgba[self._dirt_ids(model)[wiped], 3] = 0.0
+
+    def coverage(self, env) -> float:
+        return float(env.state["cleared"].mean())
+
+    def success(self, env) -> bool:
+        return self.coverage(env) >= SUCCESS_COVERAGE
+
+    def metrics(self, env) -> dict[str, float]:
+        return {"coverage": self.coverage(env),
+                "board_tilt_deg": float(np.rad2deg(env.state["board_tilt"]))}
+
+    def make_operator(self, env, rng: np.random.Generator) -> Operator:
+        s = env.state
+        return WipeOperator(s["board_pos"], s["board_yaw"], s["board_tilt"], s["area_xy"],
+                            env.follower.tcp_pos, rng)
+
+
+class WipeOperator(Operator):
+    """Approach, lower until the pad is felt on the board, then wipe a boustrophedon over the
+    marked area while regulating the felt normal force by the commanded depth.
+
+    Perception: the board pose with millimetre and sub-degree error (its height is uncertain by a
+    few mm, which at the pad's 3 kN/m is the whole force range). Feel: the force fed back to the
+    leader, low-passed, tared in free air, projected on the estimated board normal.
+    """
+
+    TOUCH_N = 2.0  # [N] felt normal force that means "the pad is on the board"
+    TARGET_N = 11.0  # [N] pressure to keep while wiping (band ~8-15 N)
+    DEPTH_GAIN = 0.0025  # [m/(N s)] integral gain of depth on the force error
+    HOVER_M = 0.03  # [m] above the board before lowering
+    LOWER_SPEED = 0.015  # [m/s]
+    WIPE_SPEED = 0.06  # [m/s] along the path
+    STEER_GAIN = 0.05  # [-] share of the seen in-plane error corrected each 10 ms
+    LANE_X_M = (-0.045, 0.0, 0.045)  # [m] lanes across the marked area (board x)
+    SWEEP_Y_M = AREA_HALF_M[1] - PAD_HALF_M[1] + 0.012  # [m] the pad centre runs to +- this
+
+    def __init__(self, board_pos, board_yaw, board_tilt, area_xy, tcp_start,
+                 rng: np.random.Generator, target_n: float | None = None):
+        self.rng = rng
+        err = np.clip(rng.normal(0.0, [0.0015, 0.0015, 0.002]), -0.004, 0.004)
+        self.p_board = np.asarray(board_pos) + err
+        self.yaw = float(board_yaw) + float(np.clip(rng.normal(0.0, 0.01), -0.02, 0.02))
+        self.tilt = float(board_tilt) + float(np.clip(rng.normal(0.0, 0.01), -0.02, 0.02))
+        self.R_board = board_rotation(self.yaw, self.tilt)
+        self.normal = self.R_board[:, 2]
+        self.R_tool = self.R_board @ GRIPPER_DOWN  # the pad's face parallel to the board
+        self.area_xy = np.asarray(area_xy) + np.clip(rng.normal(0.0, 0.0015, 2), -0.004, 0.004)
+        self.target_n = self.TARGET_N if target_n is None else target_n
+        self.start = np.asarray(tcp_start, dtype=float)
+        self.path = self._path()
+        self.s = 0.0  # [m] arc length travelled along the path
+        self.phase, self.t_phase = "approach", 0.0
+        self.height = self.HOVER_M  # [m] the pad face's commanded height above the board estimate
+        self.f = np.zeros(3)  # [N] felt force, low-passed
+        self.bias = np.zeros(3)  # [N] felt in free air (the pad's weight), tared
+        self.fn = 0.0  # [N] felt normal force
+        self.correction = np.zeros(2)  # [m] visual correction of the hand, board plane
+        self.eye_bias = np.clip(rng.normal(0.0, 0.001, 2), -0.002, 0.002)  # [m] seeing the pad
+
+    def _path(self) -> np.ndarray:
+        """Boustrophedon waypoints of the pad centre in the board frame [m], shape (K, 2)."""
+        points = []
+        for i, x in enumerate(self.LANE_X_M):
+            ys = (-self.SWEEP_Y_M, self.SWEEP_Y_M) if i % 2 == 0 else (self.SWEEP_Y_M, -self.SWEEP_Y_M)
+            points += [(x, ys[0]), (x, ys[1])]
+        return np.array(points) + self.area_xy
+
+    def _along(self, s: float) -> tuple[np.ndarray, bool]:
+        """The path point at arc length ``s`` and whether the path is finished."""
+        for a, b in zip(self.path[:-1], self.path[1:], strict=True):
+            length = float(np.linalg.norm(b - a))
+            if s <= length:
+                return a + (b - a) * (s / length), False
+            s -= length
+        return self.path[-1], True
+
+    def _tcp(self, xy: np.ndarray, height: float) -> np.ndarray:
+        """The tcp target that puts the pad's face (at rest) ``height`` above board point ``xy``."""
+        on_board = self.p_board + self.R_board @ np.r_[xy, 0.0]
+        return on_board + self.normal * (height + PAD_FACE_M)
+
+    def _goto(self, phase: str, t: float) -> None:
+        self.phase, self.t_phase = phase, t
+
+    def act(self, view: OperatorView) -> OperatorCommand:
+        t, dt = view.time_s, 1.0 / 100.0
+        self.f = 0.8 * self.f + 0.2 * np.asarray(view.felt_force)  # what a hand feels: ~50 ms lag
+        self.fn = float((self.f - self.bias) @ self.normal)
+        first, _ = self._along(0.0)
+        if self.phase == "approach":
+            u = min(1.0, (t - self.t_phase) / 2.0)
+            u = u * u * u * (10 - 15 * u + 6 * u * u)  # minimum jerk
+            pos = (1 - u) * self.start + u * self._tcp(first, self.HOVER_M)
+            R = self.R_tool if u >= 1.0 else _slerp(GRIPPER_DOWN, self.R_tool, u)
+            if t - self.t_phase > 2.4:  # settled in free air: tare what the hand feels
+                self.bias = self.f.copy()
+                self._goto("lower", t)
+            return OperatorCommand(pos, R, FINGER_M, phase=self.phase)
+        xy = first
+        if self.phase == "lower":
+            self.height -= self.LOWER_SPEED * dt
+            if self.fn > self.TOUCH_N:
+                self._goto("press", t)
+        elif self.phase in ("press", "wipe"):
+            self.height -= self.DEPTH_GAIN * (self.target_n - self.fn) * dt
+            self.height = float(np.clip(self.height, -0.03, self.HOVER_M))
+            if self.phase == "press" and (t - self.t_phase > 1.0 or
+                                          abs(self.fn - self.target_n) < 2.0):
+                self._goto("wipe", t)
+            if self.phase == "wipe":
+                self.s += self.WIPE_SPEED * dt
+                xy, finished = self._along(self.s)
+                if finished:
+                    self._goto("lift", t)
+        if self.phase == "lift":
+            xy, _ = self._along(self.s)
+            self.height += 0.05 * dt
+            if self.height > 0.02:
+                return OperatorCommand(view.leader_tcp_pos, self.R_tool, FINGER_M, done=True,
+                                       phase="done")
+        # watch the eraser and steer it onto the path: pressing and friction push it aside
+        seen = self.R_board.T @ (view.follower_tcp_pos - self.p_board)
+        self.correction += self.STEER_GAIN * (xy - (seen[:2] + self.eye_bias))
+        self.correction = np.clip(self.correction, -0.04, 0.04)
+        return OperatorCommand(self._tcp(xy + self.correction, self.height), self.R_tool,
+                               FINGER_M, phase=self.phase)
+
+
+def _slerp(R0: np.ndarray, R1: np.ndarray, u: float) -> np.ndarray:
+    """Rotation a share ``u`` of the way from ``R0`` to ``R1`` (about their relative axis)."""
+    import mujoco
+
+    rel = R0.T @ R1
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, rel.reshape(-1))
+    vel = np.zeros(3)
+    mujoco.mju_quat2Vel(vel, quat, 1.0)
+    step = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(step, vel / max(np.linalg.norm(vel), 1e-12), np.linalg.norm(vel) * u)
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, step)
+    return R0 @ mat.reshape(3, 3)
+
+
+TASK = WipeWhiteboard()
