@@ -6,18 +6,20 @@ episode's look depends only on its seed, never on the episodes before it.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
-_BASE: dict[int, dict[str, np.ndarray]] = {}
+# the compiled look of each live model; weak keys, so a freed model's entry goes with it
+_BASE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _base(model) -> dict[str, np.ndarray]:
-    key = id(model)
-    if key not in _BASE:
-        _BASE[key] = {"light_diffuse": model.light_diffuse.copy(),
-                      "light_pos": model.light_pos.copy(),
-                      "geom_rgba": model.geom_rgba.copy(), "mat_rgba": model.mat_rgba.copy()}
-    return _BASE[key]
+    if model not in _BASE:
+        _BASE[model] = {"light_diffuse": model.light_diffuse.copy(),
+                        "light_pos": model.light_pos.copy(),
+                        "geom_rgba": model.geom_rgba.copy(), "mat_rgba": model.mat_rgba.copy()}
+    return _BASE[model]
 
 
 def jitter_lights(model, rng: np.random.Generator, brightness: float = 0.25,
