@@ -1,9 +1,8 @@
-"""roll_plasticine: the flex blob builds and steps with the robot; the shape metric; force is real.
+"""roll_plasticine: the flex blob builds and steps with the robot; the shape metric; force is
+real; a scripted episode rolls a log that passes the success check.
 
-A full scripted episode takes ~30 s of simulated time (about a minute of wall time), too slow
-for the unit tests: the success check is shown on the metric itself (the undeformed blob fails
-L/D, a mesh stretched into a log passes it) and on an idle arm (fails); the scripted success
-rate is measured with ``craft collect roll_plasticine`` (README).
+A full scripted episode is ~29 s of simulated time and costs 55-125 s of wall time on this
+(loaded, 2-core) machine: that single test is marked ``slow``; the rest take a few seconds.
 """
 
 from __future__ import annotations
@@ -14,14 +13,16 @@ import pytest
 from stages import seeds
 from stages.contact import geom_contact_force
 from stages.env import Env
-from stages.kinematics import GRIPPER_DOWN
-from stages.tasks import _roll_plasticine as rp  # work in progress: not yet registered
+from stages.kinematics import GRIPPER_DOWN, rot_z
+from stages.tasks import get_task
+from stages.tasks import roll_plasticine as rp
+from stages.teleop import run_episode
 
 TASK_NAME = "roll_plasticine"
 
 
 def _task():
-    return rp.TASK
+    return get_task(TASK_NAME)
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +80,6 @@ def test_palm_press_is_felt_in_tau_ext(env):
     """Press the palm on the blob: the observer's tau_ext matches the contact ground truth and
     is clearly larger than in free air."""
     from stages.contact import contact_joint_torque
-    from stages.kinematics import rot_z
 
     env.reset(0, split="train")
     centre, yaw = env.state["blob_pos"], env.state["blob_yaw"]
@@ -106,3 +106,34 @@ def test_operator_is_deterministic_per_seed(env):
     a = _task().make_operator(env, seeds.rng("train", 0, seeds.OPERATOR))
     b = _task().make_operator(env, seeds.rng("train", 0, seeds.OPERATOR))
     assert np.allclose(a.centre, b.centre) and a.yaw == b.yaw
+
+
+def test_operator_strokes_across_the_logs_current_axis():
+    """The operator looks at the log at each stroke's end: a log turned by 0.2 rad turns the
+    strokes after it (halfway per look), and its length is read from the clay."""
+    yaw = 0.1
+    clay = (rot_z(yaw + 0.2) @ rp.MESH_VERTS.T).T + np.array([0.5, 0.0, 0.0105])
+    op = rp.RollOperator(np.array([0.5, 0.0, 0.0105]), yaw, np.array([0.45, 0.0, 0.1]),
+                         seeds.rng("train", 0, seeds.OPERATOR), look=lambda: clay)
+    before = op.yaw
+    op._look_at_log()
+    assert op.yaw - before == pytest.approx(0.1, abs=0.01)
+    for _ in range(8):
+        op._look_at_log()
+    assert op.yaw == pytest.approx(yaw + 0.2 + op.yaw_err, abs=2e-3)
+    assert abs(op.across @ rot_z(yaw + 0.2)[:2, 1]) < 0.06  # across the axis, within the eye's error
+    assert op.length_seen_m == pytest.approx(rp.BLOB_LENGTH_M, abs=0.0015)
+
+
+@pytest.mark.slow
+def test_scripted_episode_rolls_a_log(env):
+    """Seed 0: the operator rolls the blob into a log that passes every criterion, having felt
+    the clay (the felt force reached the flow threshold and the cap made it ease off)."""
+    seed = 0
+    env.reset(seed, split="train")
+    operator = _task().make_operator(env, seeds.rng("train", seed, seeds.OPERATOR))
+    run_episode(env, operator, record=False)
+    m = env.task.metrics(env)
+    assert env.success(), (m, env.peak_force_n)
+    assert m["l_over_d"] >= rp.MIN_LD and m["ovality"] <= rp.MAX_OVALITY
+    assert operator.peak_fz > 3.0 and operator.eased > 0
