@@ -294,27 +294,78 @@ def train(
     ctx: typer.Context,
     dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
                                            help="A convert artifact (directory or key prefix).")],
-    policy: Annotated[str, typer.Option(help="Action head: flow (pi0-style flow matching).")] = "flow",
+    policy: Annotated[str, typer.Option(
+        help="Backbone: flow (pi0-style flow matching, Euler sampling) | diffusion (RDT-style "
+             "diffusion transformer, DDPM/DDIM) | act (ACT-style chunking decoder, L1).")] = "flow",
     variant: Annotated[str, typer.Option(
         help="craft (VIB + torque) | base (joint positions) | vib (VIB + positions) | "
-             "force (torque, no VIB).")] = "craft",
+             "force (torque, no VIB) | factr (torque token, images blurred by a decaying "
+             "Gaussian curriculum).")] = "craft",
     steps: Annotated[int | None, typer.Option(
         min=1, show_default=False, help="Optimizer steps (default: the TrainConfig default).")] = None,
     seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
+    device: Annotated[str, typer.Option(
+        help="auto (CUDA when present, else CPU) | cpu | cuda | cuda:N. Not in the cache key.")
+    ] = "auto",
+    base: Annotated[str | None, typer.Option(
+        show_default=False, help="A pretrain artifact (craft pretrain) to fine-tune from.")] = None,
+    from_scratch: Annotated[bool, typer.Option(
+        "--from-scratch", help="Start from a random initialisation (the default without "
+                               "--base; refuses --base).")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Fine-tune a VLA-style policy on DATASET (the VIB curriculum of CRAFT for variant craft).
 
-    Per-step metrics (loss, task loss, KL, lambda) go to a file in the artifact; checkpoints
-    load without pickle. --resume is not part of the cache key. Prints the checkpoint's path.
+    Per-step metrics (loss, task loss, KL, lambda) and the modality-reliance diagnostic go to
+    files in the artifact; checkpoints load without pickle. --resume and --device are not part
+    of the cache key. Other TrainConfig fields (ema, lr_schedule, blur_*) are set in a recipe's
+    [train.options]. Prints the checkpoint's path.
     """
     opts = _options(ctx, cache_dir, json_, verbose)
+    if base is not None and from_scratch:
+        raise BadInput("--base and --from-scratch exclude each other")
     path = _artifact(_cache(opts), dataset, "convert", "DATASET")
+    inputs: dict[str, Any] = {"dataset": path}
+    if base is not None:
+        inputs["base"] = _artifact(_cache(opts), base, "pretrain", "--base")
+    runtime: dict[str, Any] = {"resume": resume}
+    if device != "auto":  # the stage's own default
+        runtime["device"] = device
     outcome = _run_stage(opts, "train", {"policy": policy, "variant": variant, "steps": steps,
-                                         "seed": seed}, {"dataset": path},
-                         f"train {policy}/{variant}", resume=resume)
+                                         "seed": seed}, inputs,
+                         f"train {policy}/{variant}", **runtime)
+    _emit(opts, outcome)
+
+
+@app.command()
+@_guard
+def pretrain(
+    ctx: typer.Context,
+    datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,
+                                                  help="Convert artifacts, one per task.")],
+    policy: Annotated[str, typer.Option(help="Backbone: flow | diffusion | act.")] = "flow",
+    steps: Annotated[int | None, typer.Option(
+        min=1, show_default=False, help="Optimizer steps (default: the PretrainConfig default).")
+    ] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
+    resume: Annotated[bool, typer.Option(
+        help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
+    device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Pretrain the base model on every DATASET with vision, language and joint positions only
+    (no force, no VIB), as the VLAs the paper fine-tunes. `craft train --base` starts from it.
+    Prints the checkpoint's path."""
+    opts = _options(ctx, cache_dir, json_, verbose)
+    cache = _cache(opts)
+    paths = [_artifact(cache, d, "convert", "DATASET") for d in datasets]
+    runtime: dict[str, Any] = {"resume": resume}
+    if device != "auto":
+        runtime["device"] = device
+    outcome = _run_stage(opts, "pretrain", {"policy": policy, "steps": steps, "seed": seed},
+                         {"datasets": paths}, f"pretrain {policy}", **runtime)
     _emit(opts, outcome)
 
 

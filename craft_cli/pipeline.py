@@ -1,7 +1,9 @@
 """``craft run``: a recipe expanded into stage runs, each through the cache.
 
-The chain is collect (per task) -> convert (per task) -> train (per task x policy x variant x
-seed) -> eval (per checkpoint x eval variant, on the checkpoint's own task) -> report (all eval
+The chain is collect (per task) -> convert (per task) -> [pretrain (per policy, over every
+task's dataset), when the recipe has a [pretrain] table] -> train (per task x policy x variant x
+seed, from the pretrained base unless [train] from_scratch) -> eval (per checkpoint x eval
+variant, on the checkpoint's own task) -> report (all eval
 results). Keys are computed for the whole plan before anything runs: an input's digest is its
 upstream key, so a dry run knows exactly what a real run would hit.
 
@@ -26,6 +28,7 @@ from stages.errors import BadInput, StageFailed
 STAGES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "collect": ("stages.collect", "CollectConfig", ()),
     "convert": ("stages.convert", "ConvertConfig", ("raw",)),
+    "pretrain": ("stages.pretrain", "PretrainConfig", ("datasets",)),
     "train": ("stages.train", "TrainConfig", ("dataset",)),
     "eval": ("stages.evaluate", "EvalConfig", ("checkpoint",)),
     "report": ("stages.report", "ReportConfig", ("results",)),
@@ -167,11 +170,12 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         tasks = load_tasks()
     check_names(recipe, tasks)
     loader = loader or load_stage
-    impls = {name: loader(name) for name in STAGES}
+    c, v, t, e, p = recipe.collect, recipe.convert, recipe.train, recipe.eval, recipe.pretrain
+    impls = {name: loader(name) for name in STAGES if name != "pretrain" or p.enabled}
     src = recipe.source
     steps: list[Step] = []
     results: list[str] = []
-    c, v, t, e = recipe.collect, recipe.convert, recipe.train, recipe.eval
+    converts: dict[str, Step] = {}
     for task in c.tasks:
         collect = Step(f"collect {task}", "collect", make_config(
             impls["collect"], {"task": task, "episodes": c.episodes, "seed": c.seed,
@@ -185,6 +189,18 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
             impls["convert"], convert_values, v.options, f"recipe {src}: [convert]"),
             inputs={"raw": collect.id})
         steps += [collect, convert]
+        converts[task] = convert
+    bases: dict[str, str] = {}  # policy -> its pretrain step
+    if p.enabled:
+        for policy in t.policies:
+            pretrain = Step(f"pretrain {policy}", "pretrain", make_config(
+                impls["pretrain"], {"policy": policy, "steps": p.steps, "seed": p.seed},
+                p.options, f"recipe {src}: [pretrain]"),
+                inputs={"datasets": [converts[task].id for task in c.tasks]})
+            steps.append(pretrain)
+            bases[policy] = pretrain.id
+    for task in c.tasks:
+        convert = converts[task]
         for policy in t.policies:
             for variant in t.variants:
                 for seed in t.seeds:
@@ -193,6 +209,8 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         impls["train"], {"policy": policy, "variant": variant, "steps": t.steps,
                                          "seed": seed}, t.options, f"recipe {src}: [train]"),
                         inputs={"dataset": convert.id})
+                    if policy in bases and not t.from_scratch:
+                        train.inputs["base"] = bases[policy]
                     steps.append(train)
                     for ev in e.variants:
                         trials = e.trials or default_trials(tasks, task, ev)

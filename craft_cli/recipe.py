@@ -7,7 +7,9 @@ example)::
     seed = 0                     # default seed of collect and train
     [collect]  task | tasks, episodes, seed, variant, operator, camera_size, workers
     [convert]  rate, image_size
-    [train]    policy | policies, variant | variants, steps, seed | seeds
+    [pretrain] steps, seed       # present: a base model over every task's dataset (per
+                                 # policy); training fine-tunes from it unless from_scratch
+    [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch
     [eval]     variant | variants, trials, seed, workers
     [report]   title
     [<stage>.options]            # any further field of the stage's config dataclass, passed as is
@@ -64,12 +66,21 @@ class ConvertSpec:
 
 
 @dataclass(frozen=True)
+class PretrainSpec:
+    enabled: bool = False  # the recipe has a [pretrain] table
+    steps: int | None = None  # None: the PretrainConfig default
+    seed: int = 0
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class TrainSpec:
     policies: tuple[str, ...] = (DEFAULT_POLICY,)
     variants: tuple[str, ...] = (DEFAULT_TRAIN_VARIANT,)
     steps: int | None = None  # None: the TrainConfig default
     seeds: tuple[int, ...] = (0,)
     options: Mapping[str, Any] = field(default_factory=dict)
+    from_scratch: bool = False  # with [pretrain]: do not start from the base model
 
 
 @dataclass(frozen=True)
@@ -97,6 +108,7 @@ class Recipe:
     collect: CollectSpec
     convert: ConvertSpec = field(default_factory=ConvertSpec)
     train: TrainSpec = field(default_factory=TrainSpec)
+    pretrain: PretrainSpec = field(default_factory=PretrainSpec)
     eval: EvalSpec = field(default_factory=EvalSpec)
     report: ReportSpec = field(default_factory=ReportSpec)
 
@@ -132,20 +144,22 @@ _TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "strs": ("an array of strings", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
     "ints": ("an array of integers", lambda v: isinstance(v, list) and all(_is_int(x) for x in v)),
     "table": ("a table", lambda v: isinstance(v, dict)),
+    "bool": ("true or false", lambda v: isinstance(v, bool)),
 }
 
 # table -> key -> (type, minimum or None); "" is the top level.
 _SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
     "": {"name": ("str", None), "seed": ("int", 0), "collect": ("table", None),
          "convert": ("table", None), "train": ("table", None), "eval": ("table", None),
-         "report": ("table", None)},
+         "report": ("table", None), "pretrain": ("table", None)},
+    "pretrain": {"steps": ("int", 1), "seed": ("int", 0), "options": ("table", None)},
     "collect": {"task": ("str", None), "tasks": ("strs", None), "episodes": ("int", 1),
                 "seed": ("int", 0), "variant": ("str", None), "operator": ("str", None),
                 "camera_size": ("int", 8), "workers": ("int", 1), "options": ("table", None)},
     "convert": {"rate": ("number", None), "image_size": ("int", 8), "options": ("table", None)},
     "train": {"policy": ("str", None), "policies": ("strs", None), "variant": ("str", None),
               "variants": ("strs", None), "steps": ("int", 1), "seed": ("int", 0),
-              "seeds": ("ints", None), "options": ("table", None)},
+              "seeds": ("ints", None), "options": ("table", None), "from_scratch": ("bool", None)},
     "eval": {"variant": ("str", None), "variants": ("strs", None), "trials": ("int", 1),
              "seed": ("int", 0), "workers": ("int", 1), "options": ("table", None)},
     "report": {"title": ("str", None), "options": ("table", None)},
@@ -243,7 +257,12 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
     train = TrainSpec(
         policies=t.one_or_many("policy", "policies", (DEFAULT_POLICY,)),
         variants=t.one_or_many("variant", "variants", (DEFAULT_TRAIN_VARIANT,)),
-        steps=t.get("steps"), seeds=t.one_or_many("seed", "seeds", (seed,)), options=t.options())
+        steps=t.get("steps"), seeds=t.one_or_many("seed", "seeds", (seed,)), options=t.options(),
+        from_scratch=t.get("from_scratch", False))
+
+    p = tables["pretrain"]
+    pretrain = PretrainSpec(enabled="pretrain" in data, steps=p.get("steps"),
+                            seed=p.get("seed", seed), options=p.options())
 
     e = tables["eval"]
     evaluate = EvalSpec(
@@ -255,7 +274,8 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
     report = ReportSpec(title=r.get("title"), options=r.options())
 
     return Recipe(source=source, name=top.get("name", default_name), seed=seed, collect=collect,
-                  convert=convert, train=train, eval=evaluate, report=report)
+                  convert=convert, train=train, pretrain=pretrain, eval=evaluate,
+                  report=report)
 
 
 def load_recipe(path: Path | str) -> Recipe:

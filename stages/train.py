@@ -2,15 +2,26 @@
 
     L = L_task + λ(t) · KL,   λ(t) = λ_init · exp(−t / T_decay)    (λ = 0 without a VIB)
 
-One loop for every variant; a variant only changes the network's proprioception key and
-whether the bottleneck is a VIB (``stages.policy.variants``). The artifact directory holds
+One loop for every backbone and variant: the backbone (``policy``: flow | diffusion | act) is
+the network's action head with its own loss and sampler (``stages.policy.heads``); a variant
+changes the proprioception key, whether the bottleneck is a VIB and whether the images are
+blurred by FACTR's curriculum (``stages.policy.variants``). The artifact directory holds
 
-    model.safetensors, config.json   the policy (``stages.policy.load_policy(out_dir)``)
+    model.safetensors, config.json   the policy (``stages.policy.load_policy(out_dir)``);
+                                     the EMA weights when ``ema`` > 0
     metrics.jsonl                    one JSON object per step: step, loss, task_loss, kl,
-                                     lambda, lr, wall_s (+ valid_task_loss at checkpoints)
-    summary.json                     final losses, steps, wall time, parameter count
+                                     lambda, lr, blur_sigma, data_s, compute_s, wall_s
+                                     (+ valid_task_loss at checkpoints)
+    reliance.jsonl                   the modality-reliance diagnostic at every checkpoint
+                                     (``stages.policy.reliance``): step, proprio, images, ...
+    summary.json                     final losses, steps, wall time, throughput, data share,
+                                     final reliance, parameter count
 While training, ``checkpoints/step_<n>/`` (weights, optimizer, sampler RNG) lets
 ``resume=True`` continue from the last one; it is removed when the run completes.
+
+Under ``torchrun`` (WORLD_SIZE > 1) the run is data-parallel (DDP; gloo on the CPU): every
+rank draws the same global batch and noise and trains on its slice; rank 0 writes the files.
+``python -m stages.train`` is the entry point for that (see :func:`main`).
 """
 
 from __future__ import annotations
@@ -24,7 +35,16 @@ from pathlib import Path
 from stages.errors import BadInput
 from stages.policy.variants import check_policy, get_variant
 from stages.progress import ProgressFn, no_progress
-from stages.schedules import vib_weight, warmup_lr
+from stages.schedules import (
+    BETA_SCHEDULES,
+    BLUR_SCHEDULES,
+    blur_sigma,
+    vib_weight,
+    warmup_cosine_lr,
+    warmup_lr,
+)
+
+LR_SCHEDULES = ("cosine", "constant")
 
 DATASET_FILE = "dataset.hdf5"
 CKPT_DIR = "checkpoints"
@@ -40,6 +60,8 @@ class TrainConfig:
     batch_size: int = 32
     lr: float = 3e-4  # AdamW peak learning rate, after a linear warm-up
     warmup_steps: int = 50
+    lr_schedule: str = "cosine"  # after the warm-up: cosine (decay to lr_min_ratio·lr) | constant
+    lr_min_ratio: float = 0.1  # the cosine decay's final lr / peak lr
     weight_decay: float = 1e-4
     grad_clip: float = 1.0  # max global gradient norm
     seed: int = 0
@@ -49,10 +71,26 @@ class TrainConfig:
     bottleneck_dim: int = 64  # width of F_c
     image_shift: int = 4  # random-shift augmentation [px]; 0 turns it off
     checkpoints: int = 10  # periodic checkpoints over the run (every steps/checkpoints)
+    ema: float = 0.0  # EMA decay of the weights (e.g. 0.999); 0 = off. On: the artifact's weights
+    blur_sigma: float = 5.0  # FACTR blur σ at the start [px at the dataset's image size] (factr)
+    blur_schedule: str = "linear"  # σ → 0: constant | linear | cosine | exponential | step
+    blur_hold: float = 0.0  # fraction of the run held at blur_sigma before the decay starts
+    diffusion_steps: int = 100  # DDPM noise levels K (diffusion backbone)
+    beta_schedule: str = "cosine"  # DDPM β schedule: cosine | linear (diffusion backbone)
+    sample_steps: int = 10  # Euler (flow) / DDIM (diffusion) steps at inference
+    reliance_windows: int = 64  # windows the modality-reliance diagnostic averages over
 
     def __post_init__(self) -> None:
         check_policy(self.policy)
         get_variant(self.variant)
+        for name, allowed in (
+            ("lr_schedule", LR_SCHEDULES),
+            ("blur_schedule", BLUR_SCHEDULES),
+            ("beta_schedule", BETA_SCHEDULES),
+        ):
+            if getattr(self, name) not in allowed:
+                raise BadInput(f"train.{name}: expected one of {', '.join(allowed)}, "
+                               f"got {getattr(self, name)!r}")
         ints = {
             "steps": 1,
             "batch_size": 1,
@@ -62,17 +100,27 @@ class TrainConfig:
             "bottleneck_dim": 1,
             "image_shift": 0,
             "checkpoints": 1,
+            "diffusion_steps": 1,
+            "sample_steps": 1,
+            "reliance_windows": 2,
         }
         for name, low in ints.items():
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise BadInput(f"train.{name}: expected an integer >= {low}, got {value!r}")
-        floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True}
+        floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True,
+                  "blur_sigma": True}
         for name, zero_ok in floats.items():
             value = getattr(self, name)
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)
             if not ok or not math.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
                 bound = ">= 0" if zero_ok else "> 0"
+                raise BadInput(f"train.{name}: expected a number {bound}, got {value!r}")
+        for name, top_open in (("lr_min_ratio", False), ("blur_hold", False), ("ema", True)):
+            value = getattr(self, name)
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not ok or not 0 <= value <= 1 or (top_open and value == 1):
+                bound = "in [0, 1)" if top_open else "in [0, 1]"
                 raise BadInput(f"train.{name}: expected a number {bound}, got {value!r}")
         if self.t_decay is not None and (
             not isinstance(self.t_decay, (int, float))
@@ -90,13 +138,38 @@ class TrainConfig:
     def checkpoint_every(self) -> int:
         return max(1, math.ceil(self.steps / self.checkpoints))
 
+    def lr_at(self, step: int) -> float:
+        if self.lr_schedule == "constant":
+            return warmup_lr(step, self.lr, self.warmup_steps)
+        return warmup_cosine_lr(step, self.lr, self.warmup_steps, self.steps, self.lr_min_ratio)
+
+    def blur_at(self, step: int) -> float:
+        """FACTR's blur σ [px] at ``step`` (0 unless the variant blurs)."""
+        if not get_variant(self.variant).blur:
+            return 0.0
+        return blur_sigma(step, self.steps, self.blur_sigma, self.blur_schedule, self.blur_hold)
+
 
 def dataset_path(inputs: dict) -> Path:
     """The dataset file of ``inputs["dataset"]`` (a convert artifact dir, or the file itself)."""
     if "dataset" not in inputs:
         raise BadInput(f"train needs input 'dataset'; got {sorted(inputs)}")
-    p = Path(inputs["dataset"])
+    return _dataset_file(inputs["dataset"])
+
+
+def _dataset_file(p) -> Path:
+    p = Path(p)
     return p / DATASET_FILE if p.is_dir() else p
+
+
+def dataset_paths(inputs: dict) -> list[Path]:
+    """``inputs["dataset"]`` (one) or ``inputs["datasets"]`` (a list: pretraining)."""
+    if "datasets" in inputs:
+        paths = [_dataset_file(p) for p in inputs["datasets"]]
+        if not paths:
+            raise BadInput("pretrain needs at least one dataset")
+        return paths
+    return [dataset_path(inputs)]
 
 
 def run(
@@ -106,62 +179,151 @@ def run(
     progress: ProgressFn | None = None,
     resume: bool = False,
     threads: int | None = None,
+    device: str = "auto",
+    embeddings=None,
 ) -> Path:
     """Train ``config`` on ``inputs["dataset"]`` into ``out_dir``; returns ``out_dir``.
 
     Runtime switches (not in the cache key): ``resume`` continues from the newest checkpoint in
     ``out_dir``; ``threads`` sets torch's intra-op threads (default: one per core; on a CPU
-    shared with other busy processes, 1 can be many times faster).
+    shared with other busy processes, 1 can be many times faster); ``device``: auto (CUDA when
+    present, else the CPU), cpu, cuda or cuda:N; ``embeddings``: the train split's instruction
+    embeddings (N, 384) in sorted-text order, if already computed (skips the language model).
+    inputs: "dataset" (a convert artifact) or "datasets" (a list of them, for pretraining);
+    optionally "base", a pretrain artifact the network starts from (else from scratch).
     """
     from stages.data.schema import validate_dataset
 
-    info = validate_dataset(dataset_path(inputs))
-    from stages.policy.trainer import TorchSettings  # torch: imported only when training
+    infos = [validate_dataset(p) for p in dataset_paths(inputs)]
+    info = infos[0] if len(infos) == 1 else infos
+    base = inputs.get("base")
+    from stages.policy import trainer  # torch: imported only when training
 
-    with TorchSettings(threads):
-        return _train(config, info, Path(out_dir), progress or no_progress, resume)
+    dev = trainer.resolve_device(device)
+    with trainer.TorchSettings(threads):
+        d = trainer.init_distributed(dev)
+        if d.world > 1 and dev.type == "cuda":
+            import torch
+
+            dev = torch.device("cuda", d.rank % torch.cuda.device_count())
+            torch.cuda.set_device(dev)
+        try:
+            return _train(config, info, Path(out_dir), progress or no_progress, resume, dev, d,
+                          embeddings, base)
+        finally:
+            if d.owns_group:
+                import torch.distributed as dist
+
+                dist.destroy_process_group()
 
 
-def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resume: bool) -> Path:
+def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resume: bool,
+           device, d, embeddings, base=None) -> Path:
     import torch
 
     from stages.policy import trainer
     from stages.policy.checkpoint import save_model
-    from stages.policy.dataset import window_batch
+    from stages.policy.dataset import gaussian_blur, window_batch
 
     variant = get_variant(config.variant)
     out_dir.mkdir(parents=True, exist_ok=True)
-    s = trainer.setup(config, variant, info)  # data in memory, network, optimizer, generator
+    # data in memory, network (on device, DDP-wrapped under torchrun), optimizer, generator
+    s = trainer.setup(config, variant, info, device, d, embeddings, base)
     start, wall_before = 0, 0.0
     if resume:
         start, wall_before = trainer.restore_latest(out_dir / CKPT_DIR, s)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     t0 = time.perf_counter() - wall_before
     s.net.train()
-    with trainer.MetricsLog(out_dir / "metrics.jsonl", keep_below=start) as metrics:
+    logs = (  # rank 0 writes every file
+        trainer.MetricsLog(out_dir / "metrics.jsonl", keep_below=start),
+        trainer.MetricsLog(out_dir / "reliance.jsonl", keep_below=start + 1 if start else 0),
+    ) if d.main else None
+    try:
         for step in range(start, config.steps):
             lam = vib_weight(step, config.lambda_init, config.t_decay_steps) if variant.vib else 0.0
-            lr = warmup_lr(step, config.lr, config.warmup_steps)
+            lr, sigma = config.lr_at(step), config.blur_at(step)
+            t_data = time.perf_counter()
             index = torch.randint(len(s.train), (config.batch_size,), generator=s.generator)
             batch = window_batch(
                 s.train, index, config.chunk, s.language, config.image_shift, s.generator
             )
-            losses = trainer.optimizer_step(s, batch, lam, lr, config.grad_clip)
-            record = {"step": step, **losses, "lambda": lam, "lr": lr}
-            record["wall_s"] = time.perf_counter() - t0
+            if sigma > 0:
+                batch["images"] = {k: gaussian_blur(v, sigma) for k, v in batch["images"].items()}
+            t_compute = time.perf_counter()
+            ema_decay = trainer.ema_decay(step, config.ema)
+            losses = trainer.optimizer_step(s, batch, lam, lr, config.grad_clip, ema_decay)
+            sync()
+            t_end = time.perf_counter()
+            record = {"step": step, **losses, "lambda": lam, "lr": lr, "blur_sigma": sigma,
+                      "data_s": t_compute - t_data, "compute_s": t_end - t_compute}
+            record["wall_s"] = t_end - t0
             done = step + 1
-            if done % config.checkpoint_every == 0 or done == config.steps:
-                if s.valid is not None:
-                    record["valid_task_loss"] = trainer.valid_loss(s, config)
-                metrics.append(record, flush=True)
-                trainer.save_checkpoint(out_dir / CKPT_DIR, done, s, record["wall_s"])
-            else:
-                metrics.append(record)
-            progress(
-                done, config.steps, f"loss {losses['loss']:.3f} kl {losses['kl']:.3f} λ {lam:.2e}"
-            )
+            at_checkpoint = done % config.checkpoint_every == 0 or done == config.steps
+            if logs is not None and at_checkpoint:
+                _checkpoint(s, config, logs, record, out_dir / CKPT_DIR, done)
+            elif logs is not None:
+                logs[0].append(record)
+            if at_checkpoint:
+                trainer.barrier(d)
+            text = f"loss {losses['loss']:.3f} kl {losses['kl']:.3f} λ {lam:.2e}"
+            progress(done, config.steps, text + (f" σ {sigma:.1f}px" if variant.blur else ""))
+    finally:
+        for log in logs or ():
+            log.close()
 
-    save_model(out_dir, s.net, s.language, s.ckpt_config)
-    summary = trainer.summarize(out_dir / "metrics.jsonl", config, s.net, len(s.train))
-    trainer.write_json(out_dir / "summary.json", summary)
-    shutil.rmtree(out_dir / CKPT_DIR, ignore_errors=True)
+    if d.main:
+        save_model(out_dir, s.net, s.language, s.ckpt_config, state=s.ema)
+        summary = trainer.summarize(out_dir / "metrics.jsonl", config, s.net, len(s.train),
+                                    out_dir / "reliance.jsonl")
+        trainer.write_json(out_dir / "summary.json", summary)
+        shutil.rmtree(out_dir / CKPT_DIR, ignore_errors=True)
+    trainer.barrier(d)
     return out_dir
+
+
+def _checkpoint(s, config: TrainConfig, logs, record: dict, root: Path, done: int) -> None:
+    """At the checkpoint cadence: validation loss and modality reliance (with the weights the
+    checkpoint stores: the EMA when on), both logs flushed, the checkpoint written."""
+    from stages.policy import trainer
+
+    if s.valid is not None:
+        with trainer.swapped_in(s.net, s.ema):
+            record["valid_task_loss"] = trainer.valid_loss(s, config)
+    logs[1].append({"step": done, **trainer.reliance(s, config)}, flush=True)
+    logs[0].append(record, flush=True)
+    trainer.save_checkpoint(root, done, s, record["wall_s"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``[torchrun ...] python -m stages.train DATASET OUT_DIR [--config JSON] [--resume]``.
+
+    Runs the stage outside the cache (for data-parallel training under torchrun, benchmarks
+    and tests). --config: a JSON object of TrainConfig fields; --embeddings: an .npy file of
+    the instruction embeddings (skips the language model in every process).
+    """
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m stages.train")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("out_dir", type=Path)
+    p.add_argument("--config", default="{}", help="JSON object of TrainConfig fields")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--embeddings", type=Path, default=None, help=".npy (N, 384)")
+    a = p.parse_args(argv)
+    config = TrainConfig(**json.loads(a.config))
+    embeddings = None
+    if a.embeddings is not None:
+        import numpy as np
+
+        embeddings = np.load(a.embeddings)
+    run(config, {"dataset": a.dataset}, a.out_dir, resume=a.resume, threads=a.threads,
+        device=a.device, embeddings=embeddings)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -66,6 +66,13 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class PretrainConfig:
+    policy: str = "flow"
+    steps: int = 100
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class ReportConfig:
     title: str | None = None
 
@@ -95,6 +102,7 @@ def fake_stages(calls: Calls, fail: str | None = None):
 
     impls = {"collect": make("collect", CollectConfig), "convert": make("convert", ConvertConfig),
              "train": make("train", TrainConfig), "eval": make("eval", EvalConfig),
+             "pretrain": make("pretrain", PretrainConfig),
              "report": make("report", ReportConfig)}
     return impls.__getitem__
 
@@ -149,6 +157,37 @@ def test_help_lists_every_command() -> None:
     for command in COMMANDS[:-2] + ["cache ls", "cache verify", "cache gc"]:
         sub = craft(*command.split(), "--help")
         assert sub.exit_code == 0 and "--cache-dir" in sub.stdout and "--json" in sub.stdout
+
+
+def test_train_help_lists_the_backbones_variants_and_resume() -> None:
+    from stages.policy.variants import POLICIES, VARIANTS
+
+    result = CliRunner().invoke(app, ["train", "--help"], env={"COLUMNS": "250"})
+    assert result.exit_code == 0
+    text = " ".join(result.stdout.split())
+    for name in (*POLICIES, *VARIANTS):
+        assert f"{name} (" in text, name
+    assert {"flow", "diffusion", "act"} <= set(POLICIES)
+    assert {"craft", "base", "vib", "force", "factr"} <= set(VARIANTS)
+    assert "--resume" in text and "--device" in text
+
+
+def test_pretrain_then_train_from_its_base(calls: Calls) -> None:
+    raw = Path(last_line(craft("collect", "peg", "--episodes", "2").stdout))
+    dataset = Path(last_line(craft("convert", str(raw)).stdout))
+    out = craft("pretrain", str(dataset), str(dataset), "--steps", "3", "--json")
+    assert out.exit_code == 0, out.output
+    summary = json.loads(out.stdout)
+    assert summary["stage"] == "pretrain"
+    assert summary["inputs"] == {"datasets": str([dataset, dataset])}
+    base = Path(summary["artifact"])
+    trained = craft("train", str(dataset), "--base", base.name[:8], "--json")
+    assert trained.exit_code == 0, trained.output
+    assert json.loads(trained.stdout)["inputs"] == {"dataset": str(dataset), "base": str(base)}
+    both = craft("train", str(dataset), "--base", str(base), "--from-scratch")
+    assert both.exit_code == 2 and "exclude each other" in both.stderr
+    wrong = craft("train", str(dataset), "--base", str(dataset))
+    assert wrong.exit_code == 2 and "expected pretrain" in wrong.stderr
 
 
 def test_importing_the_app_imports_no_heavy_module() -> None:

@@ -13,15 +13,19 @@ from stages.errors import BadInput, UnknownName
 from stages.policy import VARIANTS, get_variant, load_policy
 from stages.policy.checkpoint import load_optimizer, save_model, save_optimizer
 from stages.policy.flow import euler_sample, flow_matching_loss
+from stages.policy.heads import ACTHead, DiffusionHead, FlowHead
 from stages.policy.model import FlowPolicyNet, ModelConfig
-from stages.policy.variants import check_policy
+from stages.policy.variants import POLICIES, check_policy
 
 SIZE, H, B = 32, 4, 3
 
 
-def _net(vib: bool = True, proprio: str = "robot0_joint_torque", seed: int = 0) -> FlowPolicyNet:
+def _net(
+    vib: bool = True, proprio: str = "robot0_joint_torque", seed: int = 0, head: str = "flow"
+) -> FlowPolicyNet:
     torch.manual_seed(seed)
     cfg = ModelConfig(
+        head=head,
         cameras=schema.OBS_IMAGE_KEYS,
         proprio_key=proprio,
         proprio_dim=7,
@@ -139,8 +143,9 @@ def _config(variant: str = "craft") -> dict:
     return {"train": {}, "variant": {}, "env_args": {}, "instructions": ["a", "b"], "meta": meta}
 
 
-def test_checkpoint_round_trip_gives_identical_predictions(tmp_path: Path) -> None:
-    net = _net().eval()
+@pytest.mark.parametrize("head", POLICIES)
+def test_checkpoint_round_trip_gives_identical_predictions(tmp_path: Path, head: str) -> None:
+    net = _net(head=head).eval()
     emb = torch.nn.functional.normalize(torch.randn(2, 384), dim=-1)
     save_model(tmp_path, net, emb, _config())
     policy = load_policy(tmp_path)
@@ -156,8 +161,12 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path: Path) -> No
     policy.reset(seed=3)
     np.testing.assert_array_equal(policy.predict(obs), got)
     assert not np.array_equal(policy.predict(obs, instruction="b"), got)
+    assert policy.net.cfg.head == head and type(policy.net.expert) is type(net.expert)
     policy.reset(seed=4)
-    assert not np.array_equal(policy.predict(obs), got)
+    if head == "act":  # deterministic: the seed does not matter
+        np.testing.assert_array_equal(policy.predict(obs), got)
+    else:
+        assert not np.array_equal(policy.predict(obs), got)
 
 
 def test_predict_rejects_wrong_observations(tmp_path: Path) -> None:
@@ -214,3 +223,82 @@ def test_language_encoder_embeds_offline_to_a_unit_vector() -> None:
     assert v.shape == (2, EMBED_DIM) == (2, 384) and v.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
     assert float(v[0] @ v[1]) < 0.99
+
+
+@pytest.mark.parametrize("head", POLICIES)
+def test_every_head_attends_to_both_context_tokens(head: str) -> None:
+    """Each backbone's actions move when either the F_c token or the proprio token moves."""
+    net = _net(head=head).eval()
+    images, lang, proprio = _inputs()
+    context, _ = net.encode(images, lang, proprio)
+    base = net.expert.sample(context, torch.Generator().manual_seed(0))
+    assert base.shape == (B, H, 8)
+    for i in range(context.shape[1]):
+        moved = context.clone()
+        moved[:, i] += torch.randn(context.shape[-1])  # not a constant: LayerNorm removes it
+        other = net.expert.sample(moved, torch.Generator().manual_seed(0))
+        assert (other - base).abs().max() > 1e-4, f"{head} ignores context token {i}"
+
+
+def test_heads_are_the_named_modules_with_their_losses() -> None:
+    assert isinstance(_net(head="flow").expert, FlowHead)
+    assert isinstance(_net(head="diffusion").expert, DiffusionHead)
+    assert isinstance(_net(head="act").expert, ACTHead)
+    with pytest.raises(UnknownName, match="act, diffusion, flow"):
+        _net(head="nope")
+
+
+def test_act_head_is_an_l1_regression() -> None:
+    net = _net(head="act")
+    context = torch.randn(B, 2, 32)
+    actions = torch.randn(B, H, 8)
+    err = net.expert.error(context, actions, net.expert.draw(B, None))
+    torch.testing.assert_close(err, (net.expert(context) - actions).abs().mean(dim=-1))
+
+
+def test_ddim_sampler_returns_the_denoisers_x0_in_one_step() -> None:
+    """With a perfect x̂0 predictor, DDIM (η = 0) lands exactly on it whatever the noise."""
+    head = DiffusionHead(8, H, 32, 2, 1, train_steps=50, sample_steps=10)
+    target = torch.randn(B, H, 8)
+
+    class Oracle(torch.nn.Module):
+        def forward(self, x, t, context):
+            return target
+
+    head.denoiser = Oracle()
+    got = head.sample(torch.zeros(B, 2, 32), torch.Generator().manual_seed(0))
+    torch.testing.assert_close(got, target)
+
+
+def test_diffusion_loss_noises_with_the_schedule() -> None:
+    """x_k = √ᾱ A + √(1 − ᾱ) ε: at k with ᾱ ≈ 1 the denoiser sees (almost) the clean chunk."""
+    head = DiffusionHead(8, H, 32, 2, 1, train_steps=100, schedule="linear")
+    seen = []
+
+    class Spy(torch.nn.Module):
+        def forward(self, x, t, context):
+            seen.append((x, t))
+            return torch.zeros_like(x)
+
+    head.denoiser = Spy()
+    actions = torch.randn(B, H, 8)
+    draws = {"noise": torch.randn(B, H, 8), "k": torch.tensor([0, 50, 99])}
+    err = head.error(torch.zeros(B, 2, 32), actions, draws)
+    torch.testing.assert_close(err, actions.square().mean(dim=-1))
+    x, t = seen[0]
+    abar = head.alpha_bar[draws["k"]][:, None, None]
+    torch.testing.assert_close(x, abar.sqrt() * actions + (1 - abar).sqrt() * draws["noise"])
+    torch.testing.assert_close(t, torch.tensor([0.0, 0.5, 0.99]))
+    assert (x[0] - actions[0]).abs().max() < 0.15  # √(1 − ᾱ_0) = √β_0 ≈ 0.03
+
+
+def test_forward_with_predrawn_noise_equals_drawing_from_the_generator() -> None:
+    for head in POLICIES:
+        net = _net(head=head)
+        images, lang, proprio = _inputs()
+        batch = {"images": images, "language": lang, "proprio": proprio,
+                 "actions": torch.randn(B, H, 8), "mask": torch.ones(B, H, dtype=torch.bool)}
+        a = net.loss(batch, torch.Generator().manual_seed(1))
+        noise = net.draw_noise(B, torch.Generator().manual_seed(1))
+        b = net.loss({**batch, "noise": noise})
+        torch.testing.assert_close(a, b)

@@ -125,3 +125,34 @@ def test_check_names_against_a_registry() -> None:
         check_names(parse('[collect]\ntask = "usb"\n'), registry)
     with pytest.raises(BadInput, match=r"unknown variant 'ood-task' in \[eval\] for task 'peg'"):
         check_names(parse(MINIMAL + '[eval]\nvariant = "ood-task"\n'), registry)
+
+
+def test_pretrain_table_adds_a_base_per_policy_that_training_starts_from() -> None:
+    from craft_cli.pipeline import load_stage, plan_recipe
+
+    text = """
+[collect]
+tasks = ["shaft_in_hole", "usb_insertion"]
+[pretrain]
+steps = 5
+[train]
+policies = ["flow", "act"]
+steps = 3
+"""
+    plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
+    pretrains = [s for s in plan.steps if s.stage == "pretrain"]
+    assert [s.id for s in pretrains] == ["pretrain flow", "pretrain act"]
+    assert pretrains[0].inputs == {"datasets": ["convert shaft_in_hole", "convert usb_insertion"]}
+    assert pretrains[1].config.policy == "act" and pretrains[1].config.steps == 5
+    trains = [s for s in plan.steps if s.stage == "train"]
+    assert {s.inputs["base"] for s in trains} == {"pretrain flow", "pretrain act"}
+    assert all(s.inputs["base"] == f"pretrain {s.config.policy}" for s in trains)
+    scratch = plan_recipe(parse(text.replace("steps = 3", "steps = 3\nfrom_scratch = true")),
+                          loader=load_stage, tasks=None)
+    assert all("base" not in s.inputs for s in scratch.steps if s.stage == "train")
+    assert {s.stage for s in scratch.steps} >= {"pretrain"}
+    plain = plan_recipe(parse(text.replace("[pretrain]\nsteps = 5\n", "")), loader=load_stage,
+                        tasks=None)
+    assert "pretrain" not in {s.stage for s in plain.steps}
+    with pytest.raises(BadInput, match="from_scratch"):
+        parse(MINIMAL + "[train]\nfrom_scratch = 1\n")

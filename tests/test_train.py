@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 from stages.errors import BadInput, UnknownName
 from stages.policy import load_policy
 from stages.policy.dataset import load_demos, random_shift, window_batch
-from stages.policy.variants import VARIANTS
+from stages.policy.variants import POLICIES, VARIANTS
 from stages.train import TrainConfig, run
 
 TINY = TrainConfig(steps=60, batch_size=8, chunk=4, warmup_steps=5, checkpoints=3)
@@ -37,9 +37,12 @@ def _metrics(out: Path) -> list[dict]:
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_training_lowers_the_task_loss(dataset: Path, tmp_path: Path, variant: str) -> None:
+@pytest.mark.parametrize("backbone", POLICIES)
+def test_training_lowers_the_task_loss(
+    dataset: Path, tmp_path: Path, backbone: str, variant: str
+) -> None:
     calls = []
-    config = dataclasses.replace(TINY, variant=variant)
+    config = dataclasses.replace(TINY, policy=backbone, variant=variant)
     out = run(
         config,
         {"dataset": dataset},
@@ -59,12 +62,22 @@ def test_training_lowers_the_task_loss(dataset: Path, tmp_path: Path, variant: s
         assert records[-1]["lambda"] < records[0]["lambda"]
     else:
         assert all(r["kl"] == 0 and r["lambda"] == 0 for r in records)
+    if VARIANTS[variant].blur:  # FACTR: σ decays from blur_sigma to 0 over the run
+        assert records[0]["blur_sigma"] == config.blur_sigma and records[-1]["blur_sigma"] == 0
+    else:
+        assert all(r["blur_sigma"] == 0 for r in records)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == config.steps and summary["params"] > 0
     assert summary["valid_task_loss"] is not None and summary["wall_s"] > 0
+    assert summary["policy"] == backbone and 0 < summary["data_share"] < 1
     assert not (out / "checkpoints").exists()
+    reliance = [json.loads(line) for line in (out / "reliance.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in reliance] == [20, 40, 60]  # at the checkpoint cadence
+    assert all(r["proprio"] >= 0 and r["images"] >= 0 and r["split"] == "valid" for r in reliance)
+    assert summary["reliance_proprio"] == reliance[-1]["proprio"]
 
     policy = load_policy(out)
+    assert policy.net.cfg.head == backbone and policy.meta["policy"] == backbone
     assert policy.meta["variant"] == variant and policy.meta["chunk"] == config.chunk
     assert policy.meta["image_size"] == 32 and policy.meta["rate_hz"] == 10
     policy.reset(0)
@@ -100,8 +113,13 @@ class Killed(Exception):
     pass
 
 
-def test_resume_after_a_kill_reaches_the_same_weights(dataset: Path, tmp_path: Path) -> None:
-    config = dataclasses.replace(TINY, steps=12, checkpoints=3)  # checkpoints at 4, 8, 12
+@pytest.mark.parametrize("backbone", POLICIES)
+def test_resume_after_a_kill_reaches_the_same_weights(
+    dataset: Path, tmp_path: Path, backbone: str
+) -> None:
+    # checkpoints at 4, 8, 12; factr: the blur σ(t) must continue where it stopped too
+    config = dataclasses.replace(TINY, steps=12, checkpoints=3, policy=backbone, variant="factr"
+                                 if backbone == "act" else "craft")
     whole = run(config, {"dataset": dataset}, tmp_path / "whole", threads=1)
 
     def kill_at_10(done: int, total: int, text: str) -> None:
@@ -159,6 +177,12 @@ def test_windows_pad_the_end_of_a_demo_with_its_last_action(dataset: Path) -> No
         ("chunk", True),
         ("image_shift", -1),
         ("grad_clip", float("nan")),
+        ("ema", 1.0),
+        ("blur_schedule", "quadratic"),
+        ("blur_hold", 1.5),
+        ("lr_schedule", "step"),
+        ("beta_schedule", "sigmoid"),
+        ("blur_sigma", -1.0),
     ],
 )
 def test_config_errors_name_the_field(field: str, value) -> None:
@@ -173,3 +197,71 @@ def test_unknown_names_and_missing_dataset(tmp_path: Path) -> None:
         TrainConfig(policy="nope")
     with pytest.raises(BadInput, match="no such dataset"):
         run(TINY, {"dataset": tmp_path}, tmp_path / "out")
+
+
+def test_ema_checkpoint_holds_the_average_and_resume_keeps_it(
+    dataset: Path, tmp_path: Path
+) -> None:
+    config = dataclasses.replace(TINY, steps=12, checkpoints=3, ema=0.9)
+    plain = _weights(run(dataclasses.replace(config, ema=0.0), {"dataset": dataset},
+                         tmp_path / "plain", threads=1))
+    whole = _weights(run(config, {"dataset": dataset}, tmp_path / "whole", threads=1))
+    assert not all(torch.equal(plain[k], whole[k]) for k in plain)  # the EMA, not the raw weights
+
+    def kill_at_10(done: int, total: int, text: str) -> None:
+        if done == 10:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run(config, {"dataset": dataset}, tmp_path / "part", progress=kill_at_10, threads=1)
+    part = _weights(run(config, {"dataset": dataset}, tmp_path / "part", resume=True, threads=1))
+    assert all(torch.equal(whole[k], part[k]) for k in whole)
+
+
+def test_gaussian_blur_keeps_the_mean_and_smooths() -> None:
+    from stages.policy.dataset import gaussian_blur
+
+    g = torch.Generator().manual_seed(0)
+    img = torch.randint(0, 256, (2, 32, 32, 3), generator=g, dtype=torch.uint8)
+    assert gaussian_blur(img, 0.0) is img
+    blurred = gaussian_blur(img, 2.0)
+    assert blurred.shape == img.shape and blurred.dtype == torch.float32
+    flat = torch.full((1, 16, 16, 3), 77, dtype=torch.uint8)
+    torch.testing.assert_close(gaussian_blur(flat, 5.0), flat.float())  # constant stays constant
+    # interior mean preserved, high-frequency energy removed
+    torch.testing.assert_close(blurred[:, 8:-8, 8:-8].mean(), img[:, 8:-8, 8:-8].float().mean(),
+                               atol=3.0, rtol=0)
+    assert blurred.diff(dim=1).abs().mean() < 0.3 * img.float().diff(dim=1).abs().mean()
+
+
+def test_reliance_is_zero_for_an_input_the_network_ignores(dataset: Path) -> None:
+    from stages.data.schema import validate_dataset
+    from stages.policy.model import ModelConfig, PolicyNet
+    from stages.policy.reliance import modality_reliance
+
+    info = validate_dataset(dataset / "dataset.hdf5")
+    demos = load_demos(info.path, info.train_demos, "robot0_joint_torque")
+    torch.manual_seed(0)
+    net = PolicyNet(ModelConfig(cameras=("agentview_image", "robot0_eye_in_hand_image"),
+                                proprio_key="robot0_joint_torque", proprio_dim=7, vib=True,
+                                horizon=4, d_model=32, heads=2, cnn_width=16, image_feat_dim=32,
+                                fused_dim=64, bottleneck_dim=16, head="flow"))
+    with torch.no_grad():
+        for p in net.proprio_token.parameters():
+            p.zero_()  # the proprio token is a constant: torque cannot matter
+    r = modality_reliance(net, demos, torch.zeros(1, 384), 4, windows=16)
+    assert r["proprio"] == 0.0 and r["images"] > 0 and r["proprio_share"] == 0.0
+    assert net.training  # its mode is restored
+
+
+def test_device_auto_resolves_to_what_exists() -> None:
+    from stages.policy.trainer import resolve_device
+
+    want = "cuda" if torch.cuda.is_available() else "cpu"
+    assert resolve_device("auto").type == want and resolve_device(None).type == want
+    assert resolve_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(BadInput, match="CUDA is not available"):
+            resolve_device("cuda")
+    with pytest.raises(BadInput, match="device 'tpu9'"):
+        resolve_device("tpu9")

@@ -22,7 +22,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from stages.errors import BadInput
-from stages.policy.model import FlowPolicyNet, ModelConfig
+from stages.policy.model import ModelConfig, PolicyNet
 
 FORMAT = "craft-policy/1"
 MODEL_FILE, CONFIG_FILE, OPTIM_FILE = "model.safetensors", "config.json", "optimizer.safetensors"
@@ -39,28 +39,35 @@ def write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def _save_tensors_atomic(path: Path, tensors: dict, metadata: dict | None = None) -> None:
+def save_tensors_atomic(path: Path, tensors: dict, metadata: dict | None = None) -> None:
     tmp = _tmp(path)
     save_file(
-        {k: v.detach().contiguous().clone() for k, v in tensors.items()},
+        {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()},
         str(tmp),
         metadata=metadata,
     )
     os.replace(tmp, path)
 
 
-def save_model(ckpt_dir: Path, net: FlowPolicyNet, embeddings: torch.Tensor, config: dict) -> None:
+def save_model(
+    ckpt_dir: Path,
+    net: PolicyNet,
+    embeddings: torch.Tensor,
+    config: dict,
+    state: dict[str, torch.Tensor] | None = None,
+) -> None:
     """Write model.safetensors and config.json (``config`` must already hold everything but
-    the format tag and the model dims)."""
+    the format tag and the model dims). state: the weights to store instead of ``net``'s own
+    (e.g. their exponential moving average); same keys as ``net.state_dict()``."""
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    tensors = dict(net.state_dict())
-    tensors[LANG_KEY] = embeddings
-    _save_tensors_atomic(ckpt_dir / MODEL_FILE, tensors)
+    tensors = {k: v.cpu() for k, v in (state or net.state_dict()).items()}
+    tensors[LANG_KEY] = embeddings.cpu()
+    save_tensors_atomic(ckpt_dir / MODEL_FILE, tensors)
     model_cfg = {**dataclasses.asdict(net.cfg), "cameras": list(net.cfg.cameras)}
     write_json_atomic(ckpt_dir / CONFIG_FILE, {**config, "format": FORMAT, "model": model_cfg})
 
 
-def load_model(ckpt_dir: Path) -> tuple[FlowPolicyNet, torch.Tensor, dict]:
+def load_model(ckpt_dir: Path) -> tuple[PolicyNet, torch.Tensor, dict]:
     """-> (network in eval mode, instruction embeddings (N, 384), config.json contents)."""
     ckpt_dir = Path(ckpt_dir)
     try:
@@ -73,7 +80,7 @@ def load_model(ckpt_dir: Path) -> tuple[FlowPolicyNet, torch.Tensor, dict]:
             f"{ckpt_dir / CONFIG_FILE}: format {config.get('format')!r}, expected {FORMAT!r}"
         )
     embeddings = tensors.pop(LANG_KEY)
-    net = FlowPolicyNet(ModelConfig.from_json(config["model"]))
+    net = PolicyNet(ModelConfig.from_json(config["model"]))
     net.load_state_dict(tensors)
     return net.eval(), embeddings, config
 
@@ -84,13 +91,13 @@ def save_optimizer(
     """Adam(W) state as flat tensors; param groups, generator state and ``extra`` as metadata."""
     sd = optimizer.state_dict()
     tensors = {
-        f"state.{i}.{name}": torch.as_tensor(v)
+        f"state.{i}.{name}": torch.as_tensor(v).cpu()
         for i, st in sd["state"].items()
         for name, v in st.items()
     }
     tensors["generator"] = generator.get_state()
     meta = {"param_groups": json.dumps(sd["param_groups"]), "extra": json.dumps(extra)}
-    _save_tensors_atomic(path, tensors, meta)
+    save_tensors_atomic(path, tensors, meta)
 
 
 def load_optimizer(
@@ -114,11 +121,12 @@ def load_optimizer(
 class Policy:
     """A trained policy for closed-loop use: ``reset(seed)`` then ``predict(obs)`` each step.
 
-    meta: rate_hz, image_size, camera_size, task, variant, chunk, instruction (the training
-    instruction used when predict gets none).
+    meta: rate_hz, image_size, camera_size, task, variant, policy, chunk, instruction (the
+    training instruction used when predict gets none). The network stays on the CPU unless
+    moved (``policy.net.to(device)``); the sampling noise is drawn on the CPU either way.
     """
 
-    def __init__(self, net: FlowPolicyNet, embeddings: torch.Tensor, config: dict):
+    def __init__(self, net: PolicyNet, embeddings: torch.Tensor, config: dict):
         self.net = net.eval()
         self.config = config
         self._embeddings = {text: embeddings[i] for i, text in enumerate(config["instructions"])}
@@ -126,7 +134,7 @@ class Policy:
         self._generator = torch.Generator().manual_seed(0)
 
     def reset(self, seed: int = 0) -> None:
-        """Start an episode: re-seed the flow sampler's noise (same seed -> same actions)."""
+        """Start an episode: re-seed the sampler's noise (same seed -> same actions)."""
         self._generator = torch.Generator().manual_seed(int(seed))
 
     def _language(self, instruction: str | None) -> torch.Tensor:
@@ -143,7 +151,7 @@ class Policy:
         obs: HDF5 obs keys -> arrays of one time step: images uint8 (S, S, 3) with
         S = meta["image_size"], the proprioception key float (P,).
         """
-        cfg, size = self.net.cfg, self.meta.get("image_size")
+        cfg, size, dev = self.net.cfg, self.meta.get("image_size"), self.net.device
         missing = [k for k in (*cfg.cameras, cfg.proprio_key) if k not in obs]
         if missing:
             raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")
@@ -154,11 +162,11 @@ class Policy:
                 raise BadInput(
                     f"{key}: expected uint8 ({size}, {size}, 3), got {img.dtype} {img.shape}"
                 )
-            images[key] = torch.from_numpy(np.ascontiguousarray(img))[None]  # (1, S, S, 3)
+            images[key] = torch.from_numpy(np.ascontiguousarray(img))[None].to(dev)  # (1,S,S,3)
         proprio = torch.as_tensor(np.asarray(obs[cfg.proprio_key], np.float32))[None]  # (1, P)
         lang = self._language(instruction)[None]  # (1, 384)
-        chunk = self.net.sample(images, lang, proprio, self._generator)  # (1, H, 8)
-        return chunk[0].numpy().astype(np.float32)
+        chunk = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
+        return chunk[0].cpu().numpy().astype(np.float32)  # (H, 8)
 
 
 def load_policy(checkpoint_dir: Path) -> Policy:

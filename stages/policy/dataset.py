@@ -6,6 +6,7 @@ drawing a batch is a few fancy-indexing operations: no workers, no per-sample Py
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,8 +14,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from stages.data import schema
+from stages.errors import BadInput
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,38 @@ class Demos:
         """The most frequent instruction over samples (ties: the first in sorted order)."""
         counts = Counter(self.instruction.tolist())
         return self.instructions[max(sorted(counts), key=lambda i: counts[i])]
+
+
+def concat_demos(parts: list[Demos]) -> Demos:
+    """Several datasets' demos as one (pretraining over every task); instructions are merged
+    into one sorted vocabulary. Every part must have the same image keys and sizes."""
+    if len(parts) == 1:
+        return parts[0]
+    shapes = {tuple((k, v.shape[1:]) for k, v in sorted(p.images.items())) for p in parts}
+    if len(shapes) != 1:
+        raise BadInput(f"datasets differ in cameras or image sizes: {sorted(shapes)}")
+    vocab = tuple(sorted({t for p in parts for t in p.instructions}))
+    offsets = np.cumsum([0] + [len(p) for p in parts[:-1]])
+    return Demos(
+        images={k: np.concatenate([p.images[k] for p in parts]) for k in parts[0].images},
+        proprio=np.concatenate([p.proprio for p in parts]),
+        actions=np.concatenate([p.actions for p in parts]),
+        demo_end=np.concatenate([p.demo_end + o for p, o in zip(parts, offsets)]),
+        instruction=np.concatenate([
+            np.array([vocab.index(p.instructions[i]) for i in p.instruction], np.int64)
+            for p in parts
+        ]),
+        instructions=vocab,
+    )
+
+
+def demo_stats(demos: Demos) -> dict[str, dict[str, np.ndarray]]:
+    """Mean and std of the actions and the proprioception over ``demos``, in the layout of
+    ``schema.read_stats`` (keys "actions" and "proprio")."""
+    return {
+        name: {"mean": arr.mean(axis=0), "std": arr.std(axis=0)}
+        for name, arr in (("actions", demos.actions), ("proprio", demos.proprio))
+    }
 
 
 def _text(value) -> str:
@@ -94,6 +129,27 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
     return images[torch.arange(b)[:, None, None], rows[:, :, None], cols[:, None, :]]
 
 
+def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Blur each image with an isotropic Gaussian of std ``sigma`` [px] (FACTR's curriculum).
+
+    images: uint8 (B, S, S, 3) -> float32 (B, S, S, 3) in [0, 255] (the network takes both);
+    σ ≤ 0.05 px returns ``images`` unchanged. Separable kernel of radius ⌈3σ⌉, replicated
+    borders, so a constant image stays constant.
+    """
+    if sigma <= 0.05:
+        return images
+    _, h, w, c = images.shape
+    radius = min(math.ceil(3.0 * sigma), h - 1, w - 1)
+    x = torch.arange(-radius, radius + 1, dtype=torch.float32)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    k = k / k.sum()  # (2r + 1,)
+    img = images.permute(0, 3, 1, 2).to(torch.float32)  # (B, 3, S, S)
+    img = F.pad(img, (radius, radius, radius, radius), mode="replicate")
+    img = F.conv2d(img, k.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)  # along x
+    img = F.conv2d(img, k.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)  # along y
+    return img.permute(0, 2, 3, 1).contiguous()  # (B, S, S, 3)
+
+
 def window_batch(
     demos: Demos,
     index: torch.Tensor,
@@ -102,7 +158,7 @@ def window_batch(
     image_shift: int = 0,
     generator: torch.Generator | None = None,
 ) -> dict:
-    """The batch for sample indices ``index`` (B,), in the layout ``FlowPolicyNet.loss`` takes.
+    """The batch for sample indices ``index`` (B,), in the layout ``PolicyNet.loss`` takes.
 
     The chunk t..t+H−1 is cut at the demo's end and padded by repeating its last action;
     ``mask`` is False on the padding. language: (num_instructions, 384) embeddings.

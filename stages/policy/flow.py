@@ -22,7 +22,9 @@ from stages.policy.encoders import mlp
 def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     """Sinusoidal embedding of flow time t in [0, 1]: (B,) -> (B, dim)."""
     half = dim // 2
-    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=t.dtype) / half)  # (half,)
+    freqs = torch.exp(
+        -math.log(1000.0) * torch.arange(half, dtype=t.dtype, device=t.device) / half
+    )  # (half,)
     angles = 1000.0 * t[:, None] * freqs[None]  # (B, half)
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
@@ -75,15 +77,35 @@ def flow_matching_loss(
 
     context: (B, N, d); actions: (B, H, A) normalised; mask: (B, H) bool, False on padding.
     """
-    b = actions.shape[0]
-    noise = torch.randn(actions.shape, generator=generator, dtype=actions.dtype)  # (B, H, A)
-    t = torch.rand(b, generator=generator, dtype=actions.dtype)  # (B,)
+    draws = draw_flow_noise(actions.shape, generator, actions.dtype)
+    err = flow_matching_error(expert, context, actions, draws["noise"], draws["t"])  # (B, H)
+    m = mask.to(err.dtype)
+    return (err * m).sum() / m.sum().clamp_min(1.0)
+
+
+def draw_flow_noise(
+    shape: tuple[int, ...] | torch.Size,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> dict[str, torch.Tensor]:
+    """The random draws of one flow-matching loss, on the CPU: ε (B, H, A), then t (B,)."""
+    noise = torch.randn(tuple(shape), generator=generator, dtype=dtype)  # (B, H, A)
+    t = torch.rand(shape[0], generator=generator, dtype=dtype)  # (B,)
+    return {"noise": noise, "t": t}
+
+
+def flow_matching_error(
+    expert: nn.Module,
+    context: torch.Tensor,
+    actions: torch.Tensor,
+    noise: torch.Tensor,
+    t: torch.Tensor,
+) -> torch.Tensor:
+    """Per-step squared velocity error (B, H), averaged over action dims; no masking."""
     tt = t[:, None, None]
     x_t = (1.0 - tt) * noise + tt * actions  # (B, H, A)
     v = expert(x_t, t, context)  # (B, H, A)
-    err = (v - (actions - noise)).square().mean(dim=-1)  # (B, H)
-    m = mask.to(err.dtype)
-    return (err * m).sum() / m.sum().clamp_min(1.0)
+    return (v - (actions - noise)).square().mean(dim=-1)  # (B, H)
 
 
 @torch.no_grad()
@@ -97,8 +119,9 @@ def euler_sample(
     """Integrate the learned flow from noise (t=0) to actions (t=1): -> (B, H, A)."""
     b = context.shape[0]
     x = torch.randn((b, expert.horizon, action_dim), generator=generator, dtype=context.dtype)
+    x = x.to(context.device)  # drawn on the CPU: the same noise on every device
     dt = 1.0 / steps
     for k in range(steps):
-        t = torch.full((b,), k * dt, dtype=context.dtype)
+        t = torch.full((b,), k * dt, dtype=context.dtype, device=context.device)
         x = x + dt * expert(x, t, context)
     return x

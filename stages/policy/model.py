@@ -1,13 +1,14 @@
-"""The policy network: a π0-style vision-language-action model in miniature.
+"""The policy network: a VLA model in miniature, one trunk and a choice of action head.
 
     cameras ─► CNN (one per camera) ───────────┐
     instruction ─► MiniLM (frozen) ─► linear ──┴► MLP ─► F ─► VIB | linear ─► F_c ─► token
     proprioception (τ or q) ─► normalise ─► MLP ─────────────────────────────────► token
-    [F_c token, proprio token] ─► action expert (flow matching) ─► action chunk (H, 8)
+    [F_c token, proprio token] ─► action head (flow | diffusion | act) ─► action chunk (H, 8)
 
 The proprioception token never passes through the bottleneck: that is the point of CRAFT, the
 KL squeezes vision and language while force flows freely. The network owns the normalisation
-statistics (buffers saved with the weights), so it takes and returns dataset units.
+statistics (buffers saved with the weights), so it takes and returns dataset units. The head
+(``stages.policy.heads``) owns its loss and its sampler; everything else is shared.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import torch
 from torch import nn
 
 from stages.policy.encoders import ConvEncoder, mlp
-from stages.policy.flow import ActionExpert, euler_sample, flow_matching_loss
+from stages.policy.heads import make_head
 from stages.policy.vib import VIB, NoBottleneck
 
 
@@ -41,20 +42,25 @@ class ModelConfig:
     d_model: int = 128
     heads: int = 4
     layers: int = 2
-    flow_steps: int = 10  # Euler steps at inference
+    flow_steps: int = 10  # Euler steps at inference (flow)
+    head: str = "flow"  # the backbone's action head: flow | diffusion | act
+    diffusion_steps: int = 100  # DDPM noise levels K in training (diffusion)
+    ddim_steps: int = 10  # DDIM steps at inference (diffusion)
+    beta_schedule: str = "cosine"  # DDPM β schedule: cosine | linear (diffusion)
 
     @staticmethod
     def from_json(d: dict) -> ModelConfig:
+        """Inverse of ``dataclasses.asdict``; fields missing from older checkpoints default."""
         return ModelConfig(**{**d, "cameras": tuple(d["cameras"])})
 
 
 def images_to_float(images: torch.Tensor) -> torch.Tensor:
-    """uint8 (B, H, W, 3) -> float32 (B, 3, H, W) in [0, 1]."""
+    """uint8 (or float in [0, 255]) (B, H, W, 3) -> float32 (B, 3, H, W) in [0, 1]."""
     return images.permute(0, 3, 1, 2).to(torch.float32) / 255.0
 
 
-class FlowPolicyNet(nn.Module):
-    """π0-style VLA in miniature. Inputs are dataset units; see :meth:`encode` for shapes."""
+class PolicyNet(nn.Module):
+    """The VLA in miniature. Inputs are dataset units; see :meth:`encode` for shapes."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -69,10 +75,14 @@ class FlowPolicyNet(nn.Module):
         self.bottleneck = bottleneck(cfg.fused_dim, cfg.bottleneck_dim)
         self.vl_token = nn.Linear(cfg.bottleneck_dim, cfg.d_model)
         self.proprio_token = mlp(cfg.proprio_dim, cfg.d_model, cfg.d_model)
-        self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.d_model, cfg.heads, cfg.layers)
+        self.expert = make_head(cfg)  # named "expert" for the flow head's checkpoint keys
         for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    @property
+    def device(self) -> torch.device:
+        return self.action_mean.device
 
     def set_normalization(self, action_mean, action_std, proprio_mean, proprio_std) -> None:
         """Per-dimension stats in dataset units; std is floored at 1e-3 (constant dims -> 0)."""
@@ -93,32 +103,58 @@ class FlowPolicyNet(nn.Module):
         language: torch.Tensor,
         proprio: torch.Tensor,
         generator: torch.Generator | None = None,
+        eps: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> context tokens (B, 2, d) and per-sample KL (B,).
 
         images: camera key -> uint8 (B, H, W, 3); language: (B, 384) sentence embeddings;
-        proprio: (B, P) in dataset units (N·m for torque, rad for joint positions).
+        proprio: (B, P) in dataset units (N·m for torque, rad for joint positions);
+        eps: the VIB's ε (B, F_c) if drawn beforehand (else from ``generator``).
         """
         feats = [self.image_encoders[k](images_to_float(images[k])) for k in self.cfg.cameras]
         feats.append(self.lang_proj(language))  # (B, lang_proj_dim)
         f = self.fuse(torch.cat(feats, dim=-1))  # (B, F)
-        f_c, kl = self.bottleneck(f, generator)  # (B, F_c), (B,)
+        f_c, kl = self.bottleneck(f, generator, eps)  # (B, F_c), (B,)
         p = (proprio - self.proprio_mean) / self.proprio_std  # (B, P)
         context = torch.stack([self.vl_token(f_c), self.proprio_token(p)], dim=1)  # (B, 2, d)
         return context, kl
 
+    def draw_noise(self, b: int, generator: torch.Generator | None = None) -> dict:
+        """Every random draw of one loss evaluation for a batch of ``b``, on the CPU, batch
+        first (so one global draw can be sliced between data-parallel ranks)."""
+        draws = {"head": self.expert.draw(b, generator)}
+        if self.cfg.vib:
+            draws["vib"] = torch.randn((b, self.cfg.bottleneck_dim), generator=generator)
+        return draws
+
+    def forward(
+        self, batch: dict, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> per-sample masked task-error sum (B,), valid steps (B,) and KL (B,).
+
+        batch: "images" {key: uint8 (B, H, W, 3)}, "language" (B, 384), "proprio" (B, P),
+        "actions" (B, H, 8) dataset units, "mask" (B, H) bool (False on end-of-demo padding),
+        optionally "noise" (from :meth:`draw_noise`; drawn from ``generator`` otherwise).
+        """
+        b = batch["actions"].shape[0]
+        noise = batch.get("noise")
+        if noise is None:
+            noise = self.draw_noise(b, generator)
+        dev = self.device
+        eps = noise["vib"].to(dev) if "vib" in noise else None
+        context, kl = self.encode(batch["images"], batch["language"], batch["proprio"], None, eps)
+        actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
+        head_draws = {k: v.to(dev) for k, v in noise["head"].items()}
+        err = self.expert.error(context, actions, head_draws)  # (B, H)
+        m = batch["mask"].to(err.dtype)
+        return (err * m).sum(dim=1), m.sum(dim=1), kl
+
     def loss(
         self, batch: dict, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> (flow-matching task loss, KL averaged over the batch), both scalars.
-
-        batch: "images" {key: uint8 (B, H, W, 3)}, "language" (B, 384), "proprio" (B, P),
-        "actions" (B, H, 8) dataset units, "mask" (B, H) bool (False on end-of-demo padding).
-        """
-        context, kl = self.encode(batch["images"], batch["language"], batch["proprio"], generator)
-        actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
-        task = flow_matching_loss(self.expert, context, actions, batch["mask"], generator)
-        return task, kl.mean()
+        """-> (task loss: mean error over the valid steps, KL averaged over the batch)."""
+        err_sum, count, kl = self(batch, generator)
+        return err_sum.sum() / count.sum().clamp_min(1.0), kl.mean()
 
     @torch.no_grad()
     def sample(
@@ -130,5 +166,8 @@ class FlowPolicyNet(nn.Module):
     ) -> torch.Tensor:
         """-> action chunk (B, H, 8) in dataset units (the VIB uses μ outside training)."""
         context, _ = self.encode(images, language, proprio, generator)
-        a = euler_sample(self.expert, context, self.cfg.action_dim, self.cfg.flow_steps, generator)
+        a = self.expert.sample(context, generator)  # (B, H, A) normalised
         return a * self.action_std + self.action_mean
+
+
+FlowPolicyNet = PolicyNet  # the name before the heads were split out

@@ -22,6 +22,7 @@ class Variant:
     name: str
     vib: bool  # bottleneck (with the λ(t) KL curriculum) on the fused vision-language features
     proprio: str  # HDF5 obs key fed as the proprioception token
+    blur: bool = False  # FACTR's curriculum: training images blurred, σ decaying to 0
 
 
 VARIANTS: dict[str, Variant] = {
@@ -31,10 +32,14 @@ VARIANTS: dict[str, Variant] = {
         Variant("base", vib=False, proprio="robot0_joint_pos"),
         Variant("vib", vib=True, proprio="robot0_joint_pos"),  # ablation: + VIB
         Variant("force", vib=False, proprio="robot0_joint_torque"),  # ablation: + force only
+        # FACTR baseline: torque as a token, no VIB, vision blurred by a decaying curriculum
+        Variant("factr", vib=False, proprio="robot0_joint_torque", blur=True),
     )
 }
 
-POLICIES = ("flow",)  # backbones; RDT-style "diffusion" and ACT are further rows
+# backbones (action heads, stages.policy.heads): π0-style flow matching, RDT-style diffusion
+# transformer, ACT-style chunking decoder (the FACTR baseline's backbone)
+POLICIES = ("flow", "diffusion", "act")
 
 
 def get_variant(name: str) -> Variant:

@@ -34,14 +34,19 @@ class VIB(nn.Module):
         self.logvar = nn.Linear(in_dim, out_dim)
 
     def forward(
-        self, f: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        f: torch.Tensor,
+        generator: torch.Generator | None = None,
+        eps: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """eps: ε (B, D) drawn beforehand; None draws it (on the CPU) from ``generator``."""
         mu = self.mu(f)  # (B, D)
         logvar = self.logvar(f).clamp(-10.0, 10.0)  # (B, D)
         kl = gaussian_kl(mu, logvar)  # (B,)
         if not self.training:
             return mu, kl
-        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+        if eps is None:
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
         return mu + (0.5 * logvar).exp() * eps, kl
 
 
@@ -53,6 +58,9 @@ class NoBottleneck(nn.Module):
         self.proj = nn.Linear(in_dim, out_dim)
 
     def forward(
-        self, f: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        f: torch.Tensor,
+        generator: torch.Generator | None = None,
+        eps: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.proj(f), f.new_zeros(f.shape[0])

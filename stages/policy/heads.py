@@ -1,0 +1,184 @@
+"""Action heads ("backbones"): what turns the context tokens into an action chunk.
+
+Each head is a module with one contract, so the training loop never branches on the backbone:
+
+    draw(b, generator)               -> dict of the loss's random draws, on the CPU, batch first
+    error(context, actions, draws)   -> per-step task error (B, H), before masking
+    sample(context, generator)       -> normalised action chunk (B, H, A)
+
+context: (B, N, d) tokens [F_c, proprio]; actions: (B, H, A) normalised. Drawing the noise on
+the CPU from the loop's generator makes a run the same on any device and lets data-parallel
+ranks slice one global draw.
+
+    flow       π0-style action expert, conditional flow matching, Euler sampling  (flow.py)
+    diffusion  RDT-style diffusion transformer over the chunk, DDPM training (x0-prediction,
+               as RDT), DDIM sampling (η = 0)
+    act        ACT-style transformer: an encoder over the context tokens, H learned queries
+               decoded against it, L1 loss, deterministic
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from stages.policy.encoders import mlp
+from stages.policy.flow import (
+    ActionExpert,
+    draw_flow_noise,
+    euler_sample,
+    flow_matching_error,
+    time_embedding,
+)
+from stages.schedules import diffusion_alpha_bars
+
+
+def _encoder_layer(d_model: int, heads: int) -> nn.TransformerEncoderLayer:
+    return nn.TransformerEncoderLayer(
+        d_model, heads, 4 * d_model, dropout=0.0, activation="gelu", batch_first=True,
+        norm_first=True,
+    )
+
+
+def _decoder(d_model: int, heads: int, layers: int) -> nn.TransformerDecoder:
+    layer = nn.TransformerDecoderLayer(
+        d_model, heads, 4 * d_model, dropout=0.0, activation="gelu", batch_first=True,
+        norm_first=True,
+    )
+    return nn.TransformerDecoder(layer, layers)
+
+
+class FlowHead(ActionExpert):
+    """π0: the action expert attends (self-attention over [context, time, actions]) to the
+    context tokens; trained by flow matching, sampled in ``steps`` Euler steps."""
+
+    def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int,
+                 steps: int = 10):
+        super().__init__(action_dim, horizon, d_model, heads, layers)
+        self.action_dim, self.steps = action_dim, steps
+
+    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        return draw_flow_noise((b, self.horizon, self.action_dim), generator)
+
+    def error(self, context: torch.Tensor, actions: torch.Tensor, draws: dict) -> torch.Tensor:
+        return flow_matching_error(self, context, actions, draws["noise"], draws["t"])
+
+    @torch.no_grad()
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        return euler_sample(self, context, self.action_dim, self.steps, generator)
+
+
+class DiffusionTransformer(nn.Module):
+    """RDT-style denoiser: x̂0(x_k, k | context).
+
+    Tokens [timestep, H noisy actions] go through pre-norm blocks of self-attention,
+    cross-attention to the context tokens and an MLP (RDT alternates its condition between
+    image and language tokens; here both already sit in the context).
+    """
+
+    def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int):
+        super().__init__()
+        self.horizon, self.d_model = horizon, d_model
+        self.action_in = nn.Linear(action_dim, d_model)
+        self.pos = nn.Parameter(torch.randn(1, horizon + 1, d_model) * 0.02)
+        self.time_mlp = mlp(d_model, d_model, d_model)
+        self.blocks = _decoder(d_model, heads, layers)
+        self.norm = nn.LayerNorm(d_model)
+        self.action_out = nn.Linear(d_model, action_dim)
+
+    def forward(self, x_k: torch.Tensor, t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """x_k (B, H, A), t = k / K (B,), context (B, N, d) -> x̂0 (B, H, A)."""
+        time_tok = self.time_mlp(time_embedding(t, self.d_model))[:, None]  # (B, 1, d)
+        seq = torch.cat([time_tok, self.action_in(x_k)], dim=1) + self.pos  # (B, 1 + H, d)
+        out = self.norm(self.blocks(seq, context)[:, 1:])  # (B, H, d)
+        return self.action_out(out)
+
+
+class DiffusionHead(nn.Module):
+    """DDPM over the action chunk with ``train_steps`` noise levels; DDIM in ``sample_steps``.
+
+    Training: k ~ U{0..K−1}, x_k = √ᾱ_k · A + √(1 − ᾱ_k) · ε, loss ‖x̂0(x_k, k) − A‖².
+    Sampling (DDIM, η = 0) on the evenly spaced sub-sequence K−1 = k_0 > ... > k_{S−1} = 0:
+    ε̂ = (x − √ᾱ_k x̂0) / √(1 − ᾱ_k),  x ← √ᾱ_prev · x̂0 + √(1 − ᾱ_prev) · ε̂  (ᾱ_prev = 1 last).
+    """
+
+    def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int,
+                 train_steps: int = 100, sample_steps: int = 10, schedule: str = "cosine"):
+        super().__init__()
+        self.action_dim, self.horizon = action_dim, horizon
+        self.train_steps, self.sample_steps = train_steps, min(sample_steps, train_steps)
+        self.denoiser = DiffusionTransformer(action_dim, horizon, d_model, heads, layers)
+        abar = torch.tensor(diffusion_alpha_bars(train_steps, schedule), dtype=torch.float32)
+        self.register_buffer("alpha_bar", abar, persistent=False)  # rebuilt from the config
+
+    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        noise = torch.randn((b, self.horizon, self.action_dim), generator=generator)
+        k = torch.randint(self.train_steps, (b,), generator=generator)
+        return {"noise": noise, "k": k}
+
+    def error(self, context: torch.Tensor, actions: torch.Tensor, draws: dict) -> torch.Tensor:
+        k = draws["k"]
+        abar = self.alpha_bar[k][:, None, None]  # (B, 1, 1)
+        x_k = abar.sqrt() * actions + (1.0 - abar).sqrt() * draws["noise"]
+        x0 = self.denoiser(x_k, k.to(actions.dtype) / self.train_steps, context)
+        return (x0 - actions).square().mean(dim=-1)  # (B, H)
+
+    @torch.no_grad()
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        b, dev = context.shape[0], context.device
+        x = torch.randn((b, self.horizon, self.action_dim), generator=generator).to(dev)
+        ks = torch.linspace(self.train_steps - 1, 0, self.sample_steps).round().long().tolist()
+        for i, k in enumerate(ks):
+            abar = self.alpha_bar[k]
+            t = torch.full((b,), k / self.train_steps, device=dev)
+            x0 = self.denoiser(x, t, context)
+            eps = (x - abar.sqrt() * x0) / (1.0 - abar).sqrt().clamp_min(1e-6)
+            abar_prev = self.alpha_bar[ks[i + 1]] if i + 1 < len(ks) else abar.new_tensor(1.0)
+            x = abar_prev.sqrt() * x0 + (1.0 - abar_prev).sqrt() * eps
+        return x
+
+
+class ACTHead(nn.Module):
+    """ACT (Zhao et al. 2023) without its CVAE: the context tokens are encoded by a transformer
+    encoder, H learned queries cross-attend to them in a decoder, one linear layer reads out
+    the chunk. Deterministic; L1 loss (as ACT)."""
+
+    def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int):
+        super().__init__()
+        self.horizon = horizon
+        self.encoder = nn.TransformerEncoder(
+            _encoder_layer(d_model, heads), layers, enable_nested_tensor=False
+        )
+        self.queries = nn.Parameter(torch.randn(1, horizon, d_model) * 0.02)
+        self.decoder = _decoder(d_model, heads, layers)
+        self.norm = nn.LayerNorm(d_model)
+        self.action_out = nn.Linear(d_model, action_dim)
+
+    def forward(self, context: torch.Tensor) -> torch.Tensor:
+        memory = self.encoder(context)  # (B, N, d)
+        q = self.queries.expand(context.shape[0], -1, -1)  # (B, H, d)
+        return self.action_out(self.norm(self.decoder(q, memory)))  # (B, H, A)
+
+    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        return {}
+
+    def error(self, context: torch.Tensor, actions: torch.Tensor, draws: dict) -> torch.Tensor:
+        return (self(context) - actions).abs().mean(dim=-1)  # (B, H)
+
+    @torch.no_grad()
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        return self(context)
+
+
+def make_head(cfg) -> nn.Module:
+    """The head ``cfg.head`` (a ModelConfig) names."""
+    args = (cfg.action_dim, cfg.horizon, cfg.d_model, cfg.heads, cfg.layers)
+    if cfg.head == "flow":
+        return FlowHead(*args, steps=cfg.flow_steps)
+    if cfg.head == "diffusion":
+        return DiffusionHead(*args, cfg.diffusion_steps, cfg.ddim_steps, cfg.beta_schedule)
+    if cfg.head == "act":
+        return ACTHead(*args)
+    from stages.errors import UnknownName
+
+    raise UnknownName("policy", cfg.head, ("flow", "diffusion", "act"))

@@ -1,0 +1,86 @@
+"""The pretrain stage over several datasets, and fine-tuning that starts from it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from policy_data import make_dataset
+
+from stages.errors import BadInput
+from stages.policy import load_policy
+from stages.pretrain import PretrainConfig
+from stages.pretrain import run as pretrain
+from stages.train import TrainConfig
+from stages.train import run as train
+
+EMB = np.random.default_rng(0).normal(size=(1, 384)).astype(np.float32)  # one instruction
+TINY = {"steps": 20, "batch_size": 8, "chunk": 4, "warmup_steps": 2, "checkpoints": 2}
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    root = tmp_path_factory.mktemp("datasets")
+    return [make_dataset(root / f"t{i}" / "dataset.hdf5", demos=2, steps=30, size=32, valid=1,
+                         seed=i).parent for i in range(2)]
+
+
+def test_pretrain_then_fine_tune_from_it(datasets: list[Path], tmp_path: Path) -> None:
+    base = pretrain(PretrainConfig(**TINY), {"datasets": datasets}, tmp_path / "base",
+                    threads=1, embeddings=EMB)
+    summary = json.loads((base / "summary.json").read_text())
+    assert summary["variant"] == "base" and summary["train_samples"] == 2 * 60
+    base_policy = load_policy(base)
+    assert base_policy.net.cfg.proprio_key == "robot0_joint_pos" and not base_policy.net.cfg.vib
+    assert len(base_policy.config["meta"]["tasks"]) == 2
+
+    config = TrainConfig(variant="craft", **TINY)
+    tuned = train(config, {"dataset": datasets[0], "base": base}, tmp_path / "tuned", threads=1,
+                  embeddings=EMB)
+    tuned_config = json.loads((tuned / "config.json").read_text())
+    assert tuned_config["base"] is not None
+    scratch = train(config, {"dataset": datasets[0]}, tmp_path / "scratch", threads=1,
+                    embeddings=EMB)
+    assert json.loads((scratch / "config.json").read_text())["base"] is None
+    def early_loss(out: Path) -> float:
+        lines = (out / "metrics.jsonl").read_text().splitlines()[:5]
+        return float(np.mean([json.loads(x)["task_loss"] for x in lines]))
+
+    assert early_loss(tuned) < early_loss(scratch)  # the base already knows these actions
+
+
+def test_init_from_base_copies_the_trunk_not_the_force_token(
+    datasets: list[Path], tmp_path: Path
+) -> None:
+    from stages.data.schema import read_stats
+    from stages.policy.trainer import build_net, init_from_base
+    from stages.policy.variants import get_variant
+
+    base = pretrain(PretrainConfig(**{**TINY, "steps": 2}), {"datasets": datasets},
+                    tmp_path / "base", threads=1, embeddings=EMB)
+    base_sd = load_policy(base).net.state_dict()
+    config = TrainConfig(variant="craft", **TINY)
+    stats = read_stats(datasets[0] / "dataset.hdf5")
+    torch.manual_seed(1)
+    net = build_net(config, get_variant("craft"), stats)
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    init_from_base(net, base)
+    after = net.state_dict()
+    for k in after:
+        if k.startswith(("image_encoders.", "fuse.", "lang_proj.", "expert.", "vl_token.")):
+            assert torch.equal(after[k], base_sd[k]), k
+        if k.startswith(("proprio_token.", "bottleneck.logvar")) or k.endswith(("_mean", "_std")):
+            assert torch.equal(after[k], before[k]), k
+    assert torch.equal(after["bottleneck.mu.weight"], base_sd["bottleneck.proj.weight"])
+    other = build_net(dataclasses.replace(config, policy="act"), get_variant("craft"), stats)
+    with pytest.raises(BadInput, match="pretrained with other head"):
+        init_from_base(other, base)
+
+
+def test_pretrain_config_refuses_force() -> None:
+    with pytest.raises(BadInput, match="pretrain.variant"):
+        PretrainConfig(variant="craft")
