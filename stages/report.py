@@ -103,16 +103,20 @@ def run(
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
     _plot_success(results, success_png)
     _plot_training(curves, training_png)
+    reliance_png = out_dir / "reliance.png"
+    figures = [success_png, training_png]
+    if _plot_reliance(curves, reliance_png):
+        figures.append(reliance_png)
     progress(2, 3, "report: markdown")
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
-    md_path.write_text(_markdown(config.title, results, notes))
-    html_path.write_text(_html(config.title, results, notes, [success_png, training_png]))
+    md_path.write_text(_markdown(config.title, results, notes, reliance_png in figures))
+    html_path.write_text(_html(config.title, results, notes, figures))
     summary = {
         # relative to the artifact directory: the work dir is renamed when it is published
         "report": md_path.name,
         "html": html_path.name,
-        "figures": [success_png.name, training_png.name],
+        "figures": [f.name for f in figures],
         "rows": [
             {
                 "task": r.task,
@@ -230,8 +234,60 @@ def _load_curves(
         label = r.label if r.train_seed is None else f"{r.label} seed {r.train_seed}"
         while label in curves:  # two checkpoints of one variant: keep both apart
             label += "'"
+        series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
         curves[label] = series
     return curves, notes
+
+
+RELIANCE_KEYS = ("proprio", "images")
+
+
+def _load_reliance(path: Path) -> dict[str, tuple[list[float], list[float]]]:
+    """``reliance/<input>`` series from the train artifact's reliance.jsonl (may be absent)."""
+    series: dict[str, tuple[list[float], list[float]]] = {
+        f"reliance/{k}": ([], []) for k in RELIANCE_KEYS}
+    if not path.is_file():
+        return series
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and _is_number(rec.get("step")):
+            for key in RELIANCE_KEYS:
+                if _is_number(rec.get(key)):
+                    series[f"reliance/{key}"][0].append(float(rec["step"]))
+                    series[f"reliance/{key}"][1].append(float(rec[key]))
+    return series
+
+
+def _plot_reliance(
+    curves: dict[str, dict[str, tuple[list[float], list[float]]]], path: Path
+) -> bool:
+    """How much the actions move when torque/proprio vs images are swapped, over training.
+
+    Returns False (and writes nothing) when no checkpoint logged the diagnostic.
+    """
+    drawn = {label: s for label, s in curves.items() if s.get("reliance/proprio", ([], []))[0]}
+    if not drawn:
+        return False
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 4.0))
+    for i, (label, series) in enumerate(drawn.items()):
+        colour = f"C{i}"
+        for key, style in (("proprio", "-"), ("images", "--")):
+            steps, values = series[f"reliance/{key}"]
+            ax.plot(steps, values, style, color=colour, marker="o", markersize=3,
+                    label=f"{label}: swap {'proprio/torque' if key == 'proprio' else 'images'}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("action change (normalised L2)")
+    ax.set_title("modality reliance: what the actions depend on")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="x-small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
 
 
 def _is_number(x: object) -> bool:
@@ -390,7 +446,7 @@ def _details(results: list[_Result]) -> list[str]:
     return lines
 
 
-def _markdown(title: str, results: list[_Result], notes: list[str]) -> str:
+def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bool = False) -> str:
     rows = _rows(results)
     table = [
         "| " + " | ".join(_HEADER) + " |",
@@ -414,6 +470,9 @@ def _markdown(title: str, results: list[_Result], notes: list[str]) -> str:
         "",
         "![training curves](training.png)",
         "",
+        *(["How much the predicted actions change when the torque/proprioception input (solid)",
+           "or the images (dashed) are swapped for another sample's, over training:", "",
+           "![modality reliance](reliance.png)", ""] if reliance else []),
         *(f"- note: {n}" for n in notes),
         *([""] if notes else []),
         "## Paper context",

@@ -150,3 +150,19 @@ def test_training_seeds_are_pooled_in_the_plot(tmp_path: Path) -> None:
     text = md.read_text()
     assert "| 3/10 |" in text and "| 4/10 |" in text and "training seed 1" in text
     assert (tmp_path / "out" / "success.png").exists()
+
+
+def test_reliance_is_plotted_when_training_logged_it(tmp_path: Path) -> None:
+    art = write_results(tmp_path, "a", "craft", 3)
+    reliance = tmp_path / "train-a" / "reliance.jsonl"
+    reliance.write_text("\n".join(
+        json.dumps({"step": s, "proprio": 0.1 * s, "images": 0.01 * s}) for s in (5, 10, 15)))
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": [art]}, out)
+    assert (out / "reliance.png").read_bytes()[:4] == b"\x89PNG"
+    assert "reliance.png" in (out / "report.md").read_text()
+    assert "reliance.png" in json.loads((out / "summary.json").read_text())["figures"]
+    # without the diagnostic there is no empty figure
+    art_b = write_results(tmp_path / "b", "b", "base", 1)
+    report.run(report.ReportConfig(), {"results": [art_b]}, tmp_path / "report-b")
+    assert not (tmp_path / "report-b" / "reliance.png").exists()
