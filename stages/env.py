@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from stages import seeds, world
-from stages.kinematics import Kinematics
+from stages.kinematics import Kinematics, quat_z
 from stages.robot import NQ_ARM
 from stages.sim import Follower
 from stages.tasks.base import Task
@@ -55,6 +55,12 @@ class Env:
         self.time_s = 0.0
         self.peak_force_n = 0.0
         return self.observe()
+
+    def place_mocap(self, body: str, W_p: np.ndarray, yaw: float) -> None:
+        """Put the mocap body ``body`` at ``W_p`` [m], turned by ``yaw`` [rad] about world z."""
+        mocap = self.model.body(body).mocapid[0]
+        self.data.mocap_pos[mocap] = W_p
+        self.data.mocap_quat[mocap] = quat_z(yaw)
 
     def tick(self, q_des: np.ndarray, qd_des: np.ndarray, qdd_des: np.ndarray,
              finger_m: float) -> None:

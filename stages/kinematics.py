@@ -69,4 +69,9 @@ def rot_z(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def quat_z(yaw: float) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation about world z by ``yaw`` [rad]."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
 GRIPPER_DOWN = np.diag([1.0, -1.0, -1.0])  # W_R_tcp with the tool pointing down

@@ -60,15 +60,9 @@ class ShaftInHole(Task):
                           friction=[0.1, 0.005, 0.0001])
 
     def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        import mujoco
-
         pos = np.array([rng.uniform(0.45, 0.58), rng.uniform(-0.12, 0.12), 0.0])
         yaw = rng.uniform(-0.25, 0.25)
-        mocap = env.model.body("fixture").mocapid[0]
-        env.data.mocap_pos[mocap] = pos
-        quat = np.zeros(4)
-        mujoco.mju_euler2Quat(quat, np.array([0.0, 0.0, yaw]), "xyz")
-        env.data.mocap_quat[mocap] = quat
+        env.place_mocap("fixture", pos, yaw)
         env.state.update(hole_pos=pos, hole_yaw=yaw)
         visuals.jitter_lights(env.model, rng)
         visuals.jitter_material(env.model, "table", rng)

@@ -106,15 +106,9 @@ class UsbInsertion(Task):
                       friction=[0.3, 0.005, 0.0001])
 
     def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        import mujoco
-
         pos = np.array([rng.uniform(0.45, 0.58), rng.uniform(-0.12, 0.12), 0.0])
         yaw = rng.uniform(-0.3, 0.3)
-        mocap = env.model.body("socket").mocapid[0]
-        env.data.mocap_pos[mocap] = pos
-        quat = np.zeros(4)
-        mujoco.mju_euler2Quat(quat, np.array([0.0, 0.0, yaw]), "xyz")
-        env.data.mocap_quat[mocap] = quat
+        env.place_mocap("socket", pos, yaw)
         env.state.update(socket_pos=pos, socket_yaw=yaw, socket_top=SOCKET_TOP_M[env.variant])
         visuals.jitter_lights(env.model, rng)
         visuals.jitter_material(env.model, "table", rng)
