@@ -72,7 +72,9 @@ def test_key_changes_with_config_inputs_schema_and_code(cache: Cache, monkeypatc
     assert compute_key("other", Cfg(), {}) != base
     assert compute_key("fake", Cfg(), {"raw": "ab" * 32}) != base
     assert compute_key("fake", Cfg(), {}, schema_version=2) != base
-    monkeypatch.setattr(cache_mod, "source_digest", lambda: "edited")
+    import craft_cli.keys
+
+    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda: "edited")
     assert compute_key("fake", Cfg(), {}) != base
 
 
@@ -300,7 +302,9 @@ def test_explain_names_the_reason_for_a_miss(cache: Cache, monkeypatch) -> None:
     assert reason("new", Cfg(), {}) == "no artifact"
     assert reason("up", Cfg(n=4), {}) == "config changed: n"
     assert reason("down", Cfg(), {"raw": "f" * 64}) == "input changed"
-    monkeypatch.setattr(cache_mod, "source_digest", lambda: "edited")
+    import craft_cli.keys
+
+    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda: "edited")
     assert reason("up", Cfg(), {}) == "code changed"
 
 
