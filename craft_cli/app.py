@@ -232,6 +232,26 @@ def _check_variant(task: Any, variant: str) -> None:
                        f"known: {', '.join(known)}")
 
 
+BackendOpt = Annotated[str, typer.Option(
+    help="Where jobs run: local (worker processes) or dask (a Dask cluster; optional extra).")]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    show_default=False, help="Dask scheduler address (e.g. tcp://host:8786); with --backend "
+    "dask and none given, a local cluster of --workers processes on 127.0.0.1.")]
+
+
+def _backend_runtime(backend: str, scheduler: str | None) -> dict[str, Any]:
+    """Runtime keyword arguments for the backend (none for the default: local processes)."""
+    from stages.backends import check_backend
+
+    check_backend(backend, scheduler)
+    out: dict[str, Any] = {}
+    if backend != "local":
+        out["backend"] = backend
+    if scheduler:
+        out["scheduler"] = scheduler
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # stage commands
 
@@ -248,6 +268,7 @@ def collect(
     operator: Annotated[str, typer.Option(help="Who drives the leader arm.")] = "scripted",
     camera_size: Annotated[int, typer.Option(min=8, help="Rendered camera size [px].")] = 128,
     workers: Annotated[int, typer.Option(min=1, help="Parallel episode processes (not in the key).")] = 1,
+    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Record teleoperated demonstrations of TASK in simulation (leader-follower, force feedback).
@@ -261,7 +282,8 @@ def collect(
     _check_variant(spec, variant)
     outcome = _run_stage(opts, "collect", {
         "task": task, "episodes": episodes, "seed": seed, "variant": variant,
-        "operator": operator, "camera_size": camera_size}, {}, f"collect {task}", workers=workers)
+        "operator": operator, "camera_size": camera_size}, {}, f"collect {task}", workers=workers,
+        **_backend_runtime(backend, scheduler))
     _emit(opts, outcome)
 
 
@@ -383,6 +405,7 @@ def evaluate(
     seed: Annotated[int, typer.Option(
         min=0, help="First trial seed (keep it disjoint from the collection seeds).")] = 1000,
     workers: Annotated[int, typer.Option(min=1, help="Parallel rollout processes (not in the key).")] = 1,
+    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Roll out CKPT closed-loop in simulation; success from the task's own check.
@@ -401,7 +424,8 @@ def evaluate(
     trials = trials or default_trials({task: spec}, task, variant)
     outcome = _run_stage(opts, "eval", {"task": task, "variant": variant, "trials": trials,
                                         "seed": seed}, {"checkpoint": path},
-                         f"eval {task} @ {variant}", workers=workers)
+                         f"eval {task} @ {variant}", workers=workers,
+                         **_backend_runtime(backend, scheduler))
     _emit(opts, outcome)
 
 
@@ -519,6 +543,7 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
     final = statuses[-1]
     if opts.json:
         typer.echo(json.dumps({"dry_run": True, "recipe": plan.recipe.source,
+                               "skipped": list(getattr(plan, "skipped", [])),
                                "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
                                           "hit": s.hit, "reason": s.reason, "artifact": str(s.path)}
                                          for s in statuses],
@@ -527,6 +552,8 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
     rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
              s.reason] for s in statuses]
     stdout_table(["stage", "step", "key", "status", "reason"], rows)
+    for skipped in getattr(plan, "skipped", []):
+        typer.echo(f"skipped: {skipped}")
     misses = sum(not s.hit for s in statuses)
     typer.echo(f"{misses} of {len(statuses)} stages would run")
     typer.echo(str(final.path))

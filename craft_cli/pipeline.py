@@ -138,6 +138,7 @@ class Plan:
     recipe: Recipe
     steps: list[Step]
     impls: dict[str, StageImpl]
+    skipped: list[str] = field(default_factory=list)  # what the recipe asks for but cannot run
 
     def step(self, step_id: str) -> Step:
         return next(s for s in self.steps if s.id == step_id)
@@ -174,14 +175,21 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
     impls = {name: loader(name) for name in STAGES if name != "pretrain" or p.enabled}
     src = recipe.source
     steps: list[Step] = []
+    skipped: list[str] = []
     results: list[str] = []
+    for task in c.tasks:
+        for ev in e.variants:
+            if not task_has_variant(tasks, task, ev):
+                skipped.append(f"eval {task} @ {ev}: task {task} has no {ev!r} variant "
+                               "(its checkpoints are evaluated on its other variants)")
     converts: dict[str, Step] = {}
     for task in c.tasks:
         collect = Step(f"collect {task}", "collect", make_config(
             impls["collect"], {"task": task, "episodes": c.episodes, "seed": c.seed,
                                "variant": c.variant, "operator": c.operator,
                                "camera_size": c.camera_size},
-            c.options, f"recipe {src}: [collect]"), runtime={"workers": c.workers})
+            c.options, f"recipe {src}: [collect]"),
+            runtime={"workers": c.workers, **_backend_runtime(c)})
         convert_values = {"rate_hz": v.rate, "image_size": v.image_size}
         if "seed" in config_fields(impls["convert"].config_cls):
             convert_values["seed"] = recipe.seed
@@ -213,11 +221,14 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         train.inputs["base"] = bases[policy]
                     steps.append(train)
                     for ev in e.variants:
+                        if not task_has_variant(tasks, task, ev):
+                            continue
                         trials = e.trials or default_trials(tasks, task, ev)
                         evaluate = Step(f"eval {run_name} @ {ev}", "eval", make_config(
                             impls["eval"], {"task": task, "variant": ev, "trials": trials,
                                             "seed": e.seed}, e.options, f"recipe {src}: [eval]"),
-                            inputs={"checkpoint": train.id}, runtime={"workers": e.workers})
+                            inputs={"checkpoint": train.id},
+                            runtime={"workers": e.workers, **_backend_runtime(e)})
                         steps.append(evaluate)
                         results.append(evaluate.id)
     report_values = {"title": recipe.report.title}
@@ -225,7 +236,25 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         impls["report"], report_values, recipe.report.options, f"recipe {src}: [report]"),
         inputs={"results": results}))
     _assign_keys(steps, impls)
-    return Plan(recipe, steps, impls)
+    return Plan(recipe, steps, impls, skipped)
+
+
+def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -> bool:
+    """Whether ``task`` has the scene variant (True when the registry cannot tell)."""
+    if tasks is None or task not in tasks:
+        return True
+    known = tuple(getattr(tasks[task], "variants", ()) or ())
+    return not known or variant in known
+
+
+def _backend_runtime(spec: Any) -> dict[str, Any]:
+    """Runtime backend arguments of a collect/eval spec; none for the default (local)."""
+    out: dict[str, Any] = {}
+    if spec.backend != "local":
+        out["backend"] = spec.backend
+    if spec.scheduler:
+        out["scheduler"] = spec.scheduler
+    return out
 
 
 def _assign_keys(steps: Iterable[Step], impls: Mapping[str, StageImpl]) -> None:

@@ -5,12 +5,14 @@ example)::
 
     name = "quickstart"          # optional; defaults to the file's stem
     seed = 0                     # default seed of collect and train
-    [collect]  task | tasks, episodes, seed, variant, operator, camera_size, workers
+    [collect]  task | tasks, episodes, seed, variant, operator, camera_size, workers,
+               backend, scheduler   # runtime only (local | dask; a dask scheduler address)
     [convert]  rate, image_size
     [pretrain] steps, seed       # present: a base model over every task's dataset (per
                                  # policy); training fine-tunes from it unless from_scratch
     [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch
-    [eval]     variant | variants, trials, seed, workers
+    [eval]     variant | variants, trials, seed, workers, backend, scheduler
+               # an eval variant runs on the tasks that have it (others are skipped)
     [report]   title
     [<stage>.options]            # any further field of the stage's config dataclass, passed as is
 
@@ -56,6 +58,8 @@ class CollectSpec:
     camera_size: int = DEFAULT_CAMERA_SIZE
     workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
     options: Mapping[str, Any] = field(default_factory=dict)
+    backend: str = "local"  # runtime only: local | dask (stages.backends)
+    scheduler: str | None = None  # runtime only: dask scheduler address
 
 
 @dataclass(frozen=True)
@@ -90,6 +94,8 @@ class EvalSpec:
     seed: int = DEFAULT_EVAL_SEED
     workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
     options: Mapping[str, Any] = field(default_factory=dict)
+    backend: str = "local"  # runtime only: local | dask (stages.backends)
+    scheduler: str | None = None  # runtime only: dask scheduler address
 
 
 @dataclass(frozen=True)
@@ -155,13 +161,15 @@ _SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
     "pretrain": {"steps": ("int", 1), "seed": ("int", 0), "options": ("table", None)},
     "collect": {"task": ("str", None), "tasks": ("strs", None), "episodes": ("int", 1),
                 "seed": ("int", 0), "variant": ("str", None), "operator": ("str", None),
-                "camera_size": ("int", 8), "workers": ("int", 1), "options": ("table", None)},
+                "camera_size": ("int", 8), "workers": ("int", 1), "options": ("table", None),
+                "backend": ("str", None), "scheduler": ("str", None)},
     "convert": {"rate": ("number", None), "image_size": ("int", 8), "options": ("table", None)},
     "train": {"policy": ("str", None), "policies": ("strs", None), "variant": ("str", None),
               "variants": ("strs", None), "steps": ("int", 1), "seed": ("int", 0),
               "seeds": ("ints", None), "options": ("table", None), "from_scratch": ("bool", None)},
     "eval": {"variant": ("str", None), "variants": ("strs", None), "trials": ("int", 1),
-             "seed": ("int", 0), "workers": ("int", 1), "options": ("table", None)},
+             "seed": ("int", 0), "workers": ("int", 1), "options": ("table", None),
+             "backend": ("str", None), "scheduler": ("str", None)},
     "report": {"title": ("str", None), "options": ("table", None)},
 }
 
@@ -247,7 +255,8 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
         tasks=tasks, episodes=c.get("episodes", DEFAULT_EPISODES), seed=c.get("seed", seed),
         variant=c.get("variant", DEFAULT_VARIANT), operator=c.get("operator", DEFAULT_OPERATOR),
         camera_size=c.get("camera_size", DEFAULT_CAMERA_SIZE),
-        workers=c.get("workers", DEFAULT_WORKERS), options=c.options())
+        workers=c.get("workers", DEFAULT_WORKERS), options=c.options(),
+        backend=c.get("backend", "local"), scheduler=c.get("scheduler"))
 
     v = tables["convert"]
     convert = ConvertSpec(rate=float(v.get("rate", DEFAULT_RATE_HZ)),
@@ -268,7 +277,8 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
     evaluate = EvalSpec(
         variants=e.one_or_many("variant", "variants", (DEFAULT_VARIANT,)),
         trials=e.get("trials"), seed=e.get("seed", DEFAULT_EVAL_SEED),
-        workers=e.get("workers", DEFAULT_WORKERS), options=e.options())
+        workers=e.get("workers", DEFAULT_WORKERS), options=e.options(),
+        backend=e.get("backend", "local"), scheduler=e.get("scheduler"))
 
     r = tables["report"]
     report = ReportSpec(title=r.get("title"), options=r.options())
@@ -299,8 +309,32 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
     registry could not be imported). Policy and training-variant names are checked by the
     stage configs when the pipeline builds them, before anything runs.
     """
+    from stages.backends import check_backend
+
+    for table, spec in (("collect", recipe.collect), ("eval", recipe.eval)):
+        try:
+            check_backend(spec.backend, spec.scheduler)
+        except BadInput as exc:
+            raise BadInput(f"recipe {recipe.source}: [{table}] {exc}".replace(
+                "--scheduler", "'scheduler'").replace("--backend dask", "backend = \"dask\"")
+            ) from None
     if tasks is None:
         return
+    for name in recipe.collect.tasks:
+        if name not in tasks:
+            raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [collect]; "
+                           f"known: {', '.join(sorted(tasks))}")
+    names = recipe.collect.tasks
+    for variant in recipe.eval.variants:  # an eval variant must exist for at least one task;
+        # the pipeline evaluates each task on the variants it has and skips the others
+        if any(variant in (tuple(getattr(tasks[n], "variants", ()) or ()) or (variant,))
+               for n in names):
+            continue
+        known = sorted({v for n in names for v in (getattr(tasks[n], "variants", ()) or ())})
+        which = (f"task {names[0]!r}" if len(names) == 1
+                 else "any of the tasks " + ", ".join(repr(n) for n in names))
+        raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in [eval] for "
+                       f"{which}; known: {', '.join(known)}")
     for name in recipe.collect.tasks:
         if name not in tasks:
             raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [collect]; "
@@ -308,8 +342,7 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
         known = tuple(getattr(tasks[name], "variants", ()) or ())
         if not known:
             continue
-        for table, variants in (("collect", (recipe.collect.variant,)),
-                                ("eval", recipe.eval.variants)):
+        for table, variants in (("collect", (recipe.collect.variant,)),):
             for variant in variants:
                 if variant not in known:
                     raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in "

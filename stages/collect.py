@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -47,8 +46,15 @@ class CollectConfig:
 
 
 def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
-        progress: ProgressFn | None = None, workers: int = 1) -> Path:
-    """Collect ``config.episodes`` episodes into ``out_dir/episodes``; write ``summary.json``."""
+        progress: ProgressFn | None = None, workers: int = 1, backend: str = "local",
+        scheduler: str | None = None) -> Path:
+    """Collect ``config.episodes`` episodes into ``out_dir/episodes``; write ``summary.json``.
+
+    ``workers``/``backend``/``scheduler`` choose where episodes run (:mod:`stages.backends`).
+    On dask the workers must see ``out_dir`` (a shared file system)."""
+    from stages.backends import check_backend, map_jobs
+
+    check_backend(backend, scheduler)
     progress = progress or no_progress
     episodes_dir = out_dir / "episodes"
     episodes_dir.mkdir(parents=True, exist_ok=True)
@@ -57,16 +63,10 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
     start = time.perf_counter()
     done = len(seeds) - len(todo)
     progress(done, len(seeds), f"collect {config.task}: {done} resumed")
-    if workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(min(workers, len(todo))) as pool:
-            for _ in pool.map(_collect_one, [(asdict(config), episodes_dir, s) for s in todo]):
-                done += 1
-                progress(done, len(seeds), f"collect {config.task}")
-    else:
-        for seed in todo:
-            _collect_one((asdict(config), episodes_dir, seed))
-            done += 1
-            progress(done, len(seeds), f"collect {config.task}")
+    jobs = [(asdict(config), episodes_dir, s) for s in todo]
+    for _ in map_jobs(_collect_one, jobs, workers, backend, scheduler):
+        done += 1
+        progress(done, len(seeds), f"collect {config.task}")
     records = [raw.read_attrs(raw.episode_path(episodes_dir, s)) for s in seeds]
     summary = _summary(config, records, time.perf_counter() - start, len(seeds) - len(todo))
     if (out_dir / PREVIEW_FILE).exists():

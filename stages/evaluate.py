@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,10 @@ class EvalConfig:
     """task: "" = the checkpoint's task; variant: scene variant; trials: 0 = the paper's count
     for the variant; seed: first evaluation seed (seeds ``seed + i`` of the eval stream);
     action_steps: actions of each predicted chunk executed before predicting again;
-    videos: trials (the first ones) recorded as mp4; max_duration_s: 0 = the task's limit."""
+    videos: trials (the first ones) recorded as mp4; max_duration_s: 0 = the task's limit;
+    temporal_ensemble: 0 = off (execute ``action_steps`` of each chunk), else ACT's weight decay
+    m: predict every step and execute the mean of every chunk's prediction for that step,
+    weighted ``exp(-m·i)`` with i = 0 the oldest prediction (:func:`ensemble_action`)."""
 
     task: str = ""
     variant: str = "nominal"
@@ -38,6 +40,7 @@ class EvalConfig:
     action_steps: int = 8
     videos: int = 2
     max_duration_s: float = 0.0
+    temporal_ensemble: float = 0.0
 
     def __post_init__(self) -> None:
         if self.trials < 0:
@@ -46,6 +49,9 @@ class EvalConfig:
             raise BadInput(f"eval: action_steps must be >= 1, got {self.action_steps}")
         if self.videos < 0:
             raise BadInput(f"eval: videos must be >= 0, got {self.videos}")
+        if not self.temporal_ensemble >= 0:
+            raise BadInput(f"eval: temporal_ensemble must be >= 0 (0 = off), "
+                           f"got {self.temporal_ensemble}")
 
 
 def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, Any]]:
@@ -61,8 +67,15 @@ def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, A
 
 
 def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
-        progress: ProgressFn | None = None, workers: int = 1) -> Path:
-    """Roll out ``inputs["checkpoint"]``; write ``results.json``, traces and videos."""
+        progress: ProgressFn | None = None, workers: int = 1, backend: str = "local",
+        scheduler: str | None = None) -> Path:
+    """Roll out ``inputs["checkpoint"]``; write ``results.json``, traces and videos.
+
+    ``workers``/``backend``/``scheduler`` choose where trials run (:mod:`stages.backends`);
+    the outcomes are the same whatever they are."""
+    from stages.backends import check_backend, map_jobs
+
+    check_backend(backend, scheduler)
     progress = progress or no_progress
     checkpoint = Path(inputs["checkpoint"])
     task_name, trials, ckpt_config = resolve(config, checkpoint)
@@ -74,15 +87,10 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
     start = time.perf_counter()
     records: list[dict[str, Any]] = []
     progress(0, trials, f"eval {task_name}/{config.variant}")
-    if workers > 1 and trials > 1:
-        with ProcessPoolExecutor(min(workers, trials), initializer=_one_thread) as pool:
-            for record in pool.map(_trial, jobs):
-                records.append(record)
-                progress(len(records), trials, _progress_text(task_name, config, records))
-    else:
-        for job in jobs:
-            records.append(_trial(job))
-            progress(len(records), trials, _progress_text(task_name, config, records))
+    for record in map_jobs(_trial, jobs, workers, backend, scheduler, initializer=_one_thread
+                           if workers > 1 or backend != "local" else None):
+        records.append(record)
+        progress(len(records), trials, _progress_text(task_name, config, records))
     results = _results(config, task_name, ckpt_config, checkpoint, records,
                        time.perf_counter() - start)
     (out_dir / RESULTS_FILE).write_text(json.dumps(results, indent=2))
@@ -149,13 +157,22 @@ def _trial(job: tuple) -> dict[str, Any]:
     trace: dict[str, list] = {"t": [], "tau": [], "tau_ext": [], "q": []}
     frames: list[np.ndarray] = []
     time_to_success = None
+    chunks: list[tuple[int, np.ndarray]] = []  # (policy step it was predicted at, chunk)
+    step = 0  # policy steps executed
     limit_s = config.max_duration_s or env.task.max_duration_s
     while env.time_s < limit_s and time_to_success is None:
         model_obs = dict(obs)
         for name in ("agentview_image", "robot0_eye_in_hand_image"):
             model_obs[name] = resize_images(obs[name][None], size)[0]
         chunk = policy.predict(model_obs)
-        for action in chunk[: config.action_steps]:
+        if config.temporal_ensemble > 0:
+            chunks.append((step, chunk))
+            chunks = [(s0, c) for s0, c in chunks if step - s0 < len(c)]
+            todo = [ensemble_action([c[step - s0] for s0, c in chunks], config.temporal_ensemble)]
+        else:
+            todo = chunk[: config.action_steps]
+        for action in todo:
+            step += 1
             obs = env.step(action, dt)
             trace["t"].append(env.time_s)
             trace["tau"].append(obs["robot0_joint_torque"])
@@ -175,6 +192,17 @@ def _trial(job: tuple) -> dict[str, Any]:
             "time_s": round(env.time_s, 3),
             "time_to_success_s": None if time_to_success is None else round(time_to_success, 3),
             **{k: round(float(v), 5) for k, v in env.metrics().items() if k != "time_s"}}
+
+
+def ensemble_action(predictions: list[np.ndarray] | np.ndarray, m: float) -> np.ndarray:
+    """ACT's temporal ensemble: the predictions of one step's action by the overlapping chunks,
+    oldest first, averaged with weights ``w_i = exp(-m·i)`` normalised to sum 1 (m > 0 favours
+    the older predictions, as ACT; m = 0 is the plain mean)."""
+    preds = np.asarray(predictions, dtype=np.float64)
+    if preds.ndim != 2 or len(preds) == 0:
+        raise ValueError(f"need predictions of shape (n >= 1, A), got {preds.shape}")
+    weights = np.exp(-m * np.arange(len(preds)))
+    return (weights[:, None] * preds).sum(0) / weights.sum()
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:

@@ -107,16 +107,25 @@ def run(
     figures = [success_png, training_png]
     if _plot_reliance(curves, reliance_png):
         figures.append(reliance_png)
+    torque_png = out_dir / "torque.png"
+    torque_note = _plot_torque(results, torque_png)
+    if torque_note is None:
+        figures.append(torque_png)
+    else:
+        notes.append(torque_note)
+    tables = paper_tables(results)
     progress(2, 3, "report: markdown")
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
-    md_path.write_text(_markdown(config.title, results, notes, reliance_png in figures))
-    html_path.write_text(_html(config.title, results, notes, figures))
+    md_path.write_text(_markdown(config.title, results, notes, reliance_png in figures, tables,
+                                 torque_png in figures))
+    html_path.write_text(_html(config.title, results, notes, figures, tables))
     summary = {
         # relative to the artifact directory: the work dir is renamed when it is published
         "report": md_path.name,
         "html": html_path.name,
         "figures": [f.name for f in figures],
+        "tables": {t.name: {"rows": t.rows, "missing": t.missing} for t in tables},
         "rows": [
             {
                 "task": r.task,
@@ -446,7 +455,22 @@ def _details(results: list[_Result]) -> list[str]:
     return lines
 
 
-def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bool = False) -> str:
+def _md_table(header: tuple[str, ...] | list[str], rows: list[list[str]] | list[tuple[str, ...]]
+              ) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|",
+            *("| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in rows)]
+
+
+def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bool = False,
+              tables: list[PaperTable] | None = None, torque: bool = False) -> str:
+    paper: list[str] = []
+    for t in tables or []:
+        paper += [f"## {t.name}: {t.title}", "", t.caption, ""]
+        paper += [*_md_table(t.header, t.rows), ""] if t.rows else []
+        paper += [f"- missing: {m}" for m in t.missing] + ([""] if t.missing else [])
+    if torque:
+        paper += ["## Torque traces: a success and a failure (the paper's Fig. 5)", "",
+                  "![torque traces](torque.png)", ""]
     rows = _rows(results)
     table = [
         "| " + " | ".join(_HEADER) + " |",
@@ -456,7 +480,12 @@ def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bo
     parts = [
         f"# {title}",
         "",
-        "## Success rates",
+        "Simulated results (MuJoCo); the paper's columns are its real-robot numbers, for context.",
+        "Rates: successes/trials with the Wilson 95% interval; averages are the mean of the",
+        "per-task rates, with the pooled counts beside them.",
+        "",
+        *paper,
+        "## Success rates (every result; per-task bars as the paper's Fig. 4)",
         "",
         *table,
         "",
@@ -483,8 +512,18 @@ def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bo
     return "\n".join(parts)
 
 
-def _html(title: str, results: list[_Result], notes: list[str], figures: list[Path]) -> str:
+def _html(title: str, results: list[_Result], notes: list[str], figures: list[Path],
+          tables: list[PaperTable] | None = None) -> str:
     esc = html.escape
+    paper = ""
+    for t in tables or []:
+        paper += f"<h2>{esc(t.name)}: {esc(t.title)}</h2><p>{esc(t.caption)}</p>"
+        if t.rows:
+            paper += ("<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in t.header) + "</tr>"
+                      + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
+                                for row in t.rows) + "</table>")
+        if t.missing:
+            paper += "<ul>" + "".join(f"<li>missing: {esc(m)}</li>" for m in t.missing) + "</ul>"
     head = "".join(f"<th>{esc(h)}</th>" for h in _HEADER)
     body = "".join(
         "<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>" for row in _rows(results)
@@ -496,15 +535,221 @@ def _html(title: str, results: list[_Result], notes: list[str], figures: list[Pa
     )
     details = "".join(f"<li>{esc(line[2:])}</li>" for line in _details(results))
     note_items = "".join(f"<li>{esc(n)}</li>" for n in notes)
-    paper = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
+    paper_note = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
     return (
         "<!doctype html><html><head><meta charset='utf-8'>"
         f"<title>{esc(title)}</title><style>"
         "body{font-family:sans-serif;max-width:60em;margin:2em auto}"
         "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.3em .6em}"
         "img{max-width:100%}</style></head><body>"
-        f"<h1>{esc(title)}</h1><h2>Success rates</h2><table><tr>{head}</tr>{body}</table>"
+        f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2><table><tr>{head}</tr>{body}</table>"
         f"{imgs}<h2>Trials</h2><ul>{details}</ul>"
         + (f"<h2>Notes</h2><ul>{note_items}</ul>" if notes else "")
-        + f"<h2>Paper context</h2><p>{paper}</p></body></html>\n"
+        + f"<h2>Paper context</h2><p>{paper_note}</p></body></html>\n"
     )
+
+
+# --- the paper's tables -----------------------------------------------------------------------
+# The paper's real-robot numbers (DESIGN.md), in percent.
+PAPER_TABLE_I = {"flow": ("π0", 25.32, 60.68), "diffusion": ("RDT", 22.66, 48.32)}
+PAPER_TABLE_II = {  # (task, eval variant) -> (without, with) as (successes, trials)
+    ("usb_insertion", "ood-task"): ((1, 10), (4, 10)),
+    ("flip_carton", "ood-object"): ((10, 20), (15, 20)),
+    ("wipe_whiteboard", "ood-task"): ((2, 10), (6, 10)),
+    ("roll_plasticine", "ood-object"): ((2, 20), (12, 20)),
+}
+PAPER_TABLE_II_AVG = (22.5, 58.75)
+PAPER_TABLE_III = {"base": 20.0, "vib": 46.7, "craft": 56.7}
+ABLATION_ROWS = (("base", "base"), ("vib", "+VIB"), ("craft", "+VIB & force (CRAFT)"))
+
+
+@dataclass(frozen=True)
+class PaperTable:
+    """One of the paper's tables, filled only from the results given; ``missing`` names the
+    cells no result fills."""
+
+    name: str
+    title: str
+    caption: str
+    header: tuple[str, ...]
+    rows: list[list[str]]
+    missing: list[str]
+
+
+@dataclass(frozen=True)
+class _Cell:
+    successes: int
+    trials: int
+    train_seeds: tuple[int, ...]
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.trials if self.trials else 0.0
+
+    def text(self) -> str:
+        lo, hi = wilson_interval(self.successes, self.trials)
+        seeds = f"; train seeds {', '.join(map(str, self.train_seeds))}" if self.train_seeds else ""
+        return (f"{100 * self.rate:.1f}% ({self.successes}/{self.trials}, "
+                f"[{100 * lo:.1f}%, {100 * hi:.1f}%]{seeds})")
+
+
+def _cells(results: list[_Result]) -> dict[tuple[str, str, str, str], _Cell]:
+    """Pooled over training seeds: (task, eval variant, policy, train variant) -> cell."""
+    cells: dict[tuple[str, str, str, str], _Cell] = {}
+    for r in results:
+        key = (r.task, r.variant, r.policy, r.train_variant)
+        old = cells.get(key, _Cell(0, 0, ()))
+        seeds = old.train_seeds + ((r.train_seed,) if r.train_seed is not None else ())
+        cells[key] = _Cell(old.successes + r.successes, old.trials + r.trials,
+                           tuple(sorted(set(seeds))))
+    return cells
+
+
+def _average(cells: list[_Cell]) -> str:
+    """Mean of per-task rates, with the pooled counts and their Wilson interval."""
+    mean = sum(c.rate for c in cells) / len(cells)
+    s, n = sum(c.successes for c in cells), sum(c.trials for c in cells)
+    lo, hi = wilson_interval(s, n)
+    seeds = sorted({x for c in cells for x in c.train_seeds})
+    seed_text = f"; train seeds {', '.join(map(str, seeds))}" if seeds else ""
+    return (f"{100 * mean:.1f}% (mean of {len(cells)} tasks; pooled {s}/{n}, "
+            f"[{100 * lo:.1f}%, {100 * hi:.1f}%]{seed_text})")
+
+
+def _average_over_tasks(cells, variant: str, policy: str, train_variants: tuple[str, ...]
+                        ) -> tuple[list[str], dict[str, list[_Cell]]]:
+    """Tasks evaluated on ``variant`` for every one of ``train_variants`` of ``policy``, and the
+    cells of each train variant on them (the averages compare like with like)."""
+    tasks = sorted({k[0] for k in cells if k[1] == variant and k[2] == policy})
+    both = [t for t in tasks if all((t, variant, policy, v) in cells for v in train_variants)]
+    return both, {v: [cells[(t, variant, policy, v)] for t in both] for v in train_variants}
+
+
+def paper_tables(results: list[_Result]) -> list[PaperTable]:
+    """Tables I–III of the paper, from ``results`` only; missing cells are named."""
+    cells = _cells(results)
+    return [_table_i(cells), _table_ii(cells), _table_iii(cells)]
+
+
+def _table_i(cells) -> PaperTable:
+    rows, missing = [], []
+    for policy, (paper_name, p_without, p_with) in PAPER_TABLE_I.items():
+        tasks, by = _average_over_tasks(cells, "nominal", policy, ("base", "craft"))
+        if not tasks:
+            missing.append(f"{policy}: no task evaluated on nominal with both base and craft")
+            continue
+        delta = 100 * (sum(c.rate for c in by["craft"]) - sum(c.rate for c in by["base"])) / len(tasks)
+        rows.append([f"{policy} ({paper_name}-style)", ", ".join(tasks), _average(by["base"]),
+                     _average(by["craft"]), f"{delta:+.1f} pp",
+                     f"{p_without:.2f}% → {p_with:.2f}% ({p_with - p_without:+.2f} pp)"])
+    return PaperTable(
+        "Table I", "average success without and with CRAFT, per backbone",
+        "Nominal trials; without CRAFT = train variant base, with CRAFT = craft; the mean over "
+        "the tasks evaluated with both.",
+        ("backbone", "tasks", "without CRAFT", "with CRAFT", "Δ", "paper (real robot)"),
+        rows, missing)
+
+
+def _table_ii(cells) -> PaperTable:
+    rows, missing = [], []
+    ood = sorted({(k[0], k[1]) for k in cells if k[1] != "nominal" and k[2] == "flow"})
+    with_both = []
+    for task, variant in ood:
+        base, craft = cells.get((task, variant, "flow", "base")), cells.get((task, variant, "flow", "craft"))
+        for name, cell in (("base", base), ("craft", craft)):
+            if cell is None:
+                missing.append(f"{task} / {variant}: no flow/{name} result")
+        paper = PAPER_TABLE_II.get((task, variant))
+        paper_text = (f"{paper[0][0]}/{paper[0][1]} → {paper[1][0]}/{paper[1][1]}"
+                      if paper else "—")
+        rows.append([task, variant, base.text() if base else "missing",
+                     craft.text() if craft else "missing", paper_text])
+        if base and craft:
+            with_both.append((base, craft))
+    if with_both:
+        rows.append(["average", f"{len(with_both)} OOD cells", _average([b for b, _ in with_both]),
+                     _average([c for _, c in with_both]),
+                     f"{PAPER_TABLE_II_AVG[0]}% → {PAPER_TABLE_II_AVG[1]}%"])
+    if not ood:
+        missing.append("no out-of-distribution results of the flow backbone")
+    return PaperTable(
+        "Table II", "out-of-distribution success, flow (π0-style) backbone",
+        "OOD eval variants; without CRAFT = base, with CRAFT = craft.",
+        ("task", "OOD variant", "without CRAFT", "with CRAFT", "paper (real robot)"),
+        rows, missing)
+
+
+def _table_iii(cells) -> PaperTable:
+    rows, missing = [], []
+    variants = tuple(v for v, _ in ABLATION_ROWS)
+    tasks, by = _average_over_tasks(cells, "nominal", "flow", variants)
+    if tasks:
+        for variant, label in ABLATION_ROWS:
+            rows.append([label, variant, ", ".join(tasks), _average(by[variant]),
+                         f"{PAPER_TABLE_III[variant]:.1f}%"])
+    else:
+        present = {k[3] for k in cells if k[1] == "nominal" and k[2] == "flow"}
+        missing.append("no task evaluated on nominal with every one of flow/base, flow/vib and "
+                       f"flow/craft (present: {', '.join(sorted(present)) or 'none'})")
+    return PaperTable(
+        "Table III", "ablation: base, +VIB, +VIB & force",
+        "Flow backbone, nominal trials; the mean over the tasks evaluated with all three.",
+        ("model", "train variant", "tasks", "success", "paper (real robot)"), rows, missing)
+
+
+# --- the torque-trace figure (the paper's Fig. 5) ----------------------------------------------
+def _trace_path(r: _Result, seed: Any) -> Path | None:
+    if not isinstance(seed, int):
+        return None
+    path = r.source.parent / "traces" / f"trial_{seed:06d}.npz"
+    return path if path.is_file() else None
+
+
+def _pick_traces(results: list[_Result]) -> tuple[tuple[_Result, dict, Path], ...] | None:
+    """(result, record, trace) of a success and a failure: from one result where one has both
+    (CRAFT first), else from two results of one task."""
+    order = sorted(results, key=lambda r: (r.train_variant != "craft", r.variant != "nominal"))
+    found: dict[str, dict[bool, tuple]] = {}
+    for r in order:
+        mine: dict[bool, tuple] = {}
+        for rec in r.records:
+            ok = bool(rec.get("success"))
+            if ok not in mine and (path := _trace_path(r, rec.get("seed"))) is not None:
+                mine[ok] = (r, rec, path)
+        if len(mine) == 2:
+            return mine[True], mine[False]
+        for ok, item in mine.items():
+            found.setdefault(r.task, {}).setdefault(ok, item)
+    for pair in found.values():
+        if len(pair) == 2:
+            return pair[True], pair[False]
+    return None
+
+
+def _plot_torque(results: list[_Result], path: Path) -> str | None:
+    """Torque traces of a success and a failure; None when drawn, else why not."""
+    import numpy as np
+
+    picked = _pick_traces(results)
+    if picked is None:
+        return "no torque-trace figure: the results hold no traced success and failure of one task"
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(10.0, 5.5), sharex="col")
+    for col, (r, rec, trace) in enumerate(picked):
+        data = np.load(trace)
+        t = data["t"]
+        for row, (key, label) in enumerate((("tau_ext", "τ_ext [N·m]"), ("tau", "τ applied [N·m]"))):
+            ax = axes[row, col]
+            for j in range(data[key].shape[1] if data[key].ndim == 2 else 0):
+                ax.plot(t, data[key][:, j], linewidth=1.0, label=f"joint {j + 1}")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        outcome = "success" if rec.get("success") else "failure"
+        axes[0, col].set_title(f"{outcome}: {r.task}/{r.variant}, {r.label}, seed {rec.get('seed')}",
+                               fontsize="small")
+        axes[1, col].set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize="x-small", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return None

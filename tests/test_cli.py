@@ -263,6 +263,12 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
     assert evaluated.exit_code == 0, evaluated.output
     assert calls[-1] == ("eval", {"workers": 3})
     results = Path(last_line(evaluated.stdout))
+    on_dask = craft("eval", ckpt.name[:8], "--backend", "dask", "--scheduler",
+                    "tcp://127.0.0.1:8786")  # a runtime choice: the same key, a cache hit
+    assert on_dask.exit_code == 0 and Path(last_line(on_dask.stdout)) == results
+    bad = craft("eval", ckpt.name[:8], "--scheduler", "tcp://127.0.0.1:8786")
+    assert bad.exit_code == 2 and "needs --backend dask" in bad.output
+    assert craft("collect", "peg", "--backend", "ray").exit_code == 2
     manifest = json.loads((results / "manifest.json").read_text())
     assert manifest["config"] == {"task": "peg", "variant": "nominal", "trials": 4, "seed": 1000}
 

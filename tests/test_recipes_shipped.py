@@ -24,3 +24,36 @@ def test_tasks_recipe_covers_every_registered_task():
     plan = plan_recipe(load_recipe(Path(__file__).parents[1] / "recipes" / "tasks.toml"))
     collected = {step.config.task for step in plan.steps if step.stage == "collect"}
     assert collected == set(TASKS)
+
+
+def test_paper_recipe_evaluates_each_task_only_on_its_variants():
+    from stages.tasks import TASKS
+
+    plan = plan_recipe(load_recipe(Path(__file__).parents[1] / "recipes" / "paper.toml"))
+    evals = [s for s in plan.steps if s.stage == "eval"]
+    pairs = {(s.config.task, s.config.variant) for s in evals}
+    expected = {(name, v) for name, task in TASKS.items() for v in task.variants}
+    assert pairs == expected  # nominal everywhere, each task's own OOD variant, none invented
+    assert not any(task == "shaft_in_hole" and v != "nominal" for task, v in pairs)
+    assert all(s.config.trials == TASKS[s.config.task].trials[s.config.variant] for s in evals)
+    trains = [s for s in plan.steps if s.stage == "train"]
+    assert {s.config.policy for s in trains} == {"flow", "diffusion"}
+    assert {s.config.variant for s in trains} == {"base", "vib", "craft"}
+    assert {s.config.seed for s in trains} == {0, 1, 2}
+    assert all(s.config.episodes == 50 for s in plan.steps if s.stage == "collect")
+    skipped = " ".join(plan.skipped)
+    assert "eval shaft_in_hole @ ood-task" in skipped and "eval usb_insertion @ ood-object" in skipped
+    assert "usb_insertion @ ood-task" not in skipped
+
+
+def test_dry_run_lists_the_skipped_evaluations(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "CRAFT_CACHE_DIR": str(tmp_path / "cache")}
+    recipe = Path(__file__).parents[1] / "recipes" / "generalization.toml"
+    out = subprocess.run([sys.executable, "-m", "craft_cli", "run", str(recipe), "--dry-run"],
+                         check=False, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "skipped: eval flip_carton @ ood-task: task flip_carton has no 'ood-task'" in out.stdout

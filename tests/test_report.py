@@ -166,3 +166,69 @@ def test_reliance_is_plotted_when_training_logged_it(tmp_path: Path) -> None:
     art_b = write_results(tmp_path / "b", "b", "base", 1)
     report.run(report.ReportConfig(), {"results": [art_b]}, tmp_path / "report-b")
     assert not (tmp_path / "report-b" / "reliance.png").exists()
+
+
+def _fixture_result(root: Path, task: str, variant: str, policy: str, train_variant: str,
+                    successes: int, trials: int, train_seed: int | None = None,
+                    traces: bool = False) -> Path:
+    import numpy as np
+
+    art = root / f"{task}-{variant}-{policy}-{train_variant}-{train_seed}"
+    (art / "traces").mkdir(parents=True)
+    seeds = list(range(1000, 1000 + trials))
+    records = [{"seed": s, "success": i < successes, "time_s": 3.0, "peak_force_n": 12.0}
+               for i, s in enumerate(seeds)]
+    if traces:
+        t = np.linspace(0.05, 2.0, 40, dtype=np.float32)
+        for s in seeds:
+            tau = np.sin(t[:, None] * (1 + np.arange(7))).astype(np.float32)
+            np.savez(art / "traces" / f"trial_{s:06d}.npz", t=t, tau=tau, tau_ext=0.3 * tau, q=tau)
+    (art / "results.json").write_text(json.dumps({
+        "task": task, "variant": variant, "policy": policy, "train_variant": train_variant,
+        "trials": trials, "successes": successes, "seeds": seeds, "trial_records": records,
+        "checkpoint": {"path": str(root / "ckpt"), "policy": policy, "seed": train_seed,
+                       "train_variant": train_variant}}))
+    return art
+
+
+def test_report_from_a_fixture_has_every_paper_table(tmp_path: Path) -> None:
+    arts = []
+    for task, n in (("usb_insertion", 20), ("wipe_whiteboard", 12)):
+        for policy in ("flow", "diffusion"):
+            for tv, k in (("base", 4), ("craft", 9)):
+                for seed in (0, 1):
+                    arts.append(_fixture_result(tmp_path, task, "nominal", policy, tv, k, n, seed,
+                                                traces=(task, policy, tv) == ("usb_insertion",
+                                                                              "flow", "craft")))
+        arts.append(_fixture_result(tmp_path, task, "nominal", "flow", "vib", 6, n, 0))
+    arts.append(_fixture_result(tmp_path, "usb_insertion", "ood-task", "flow", "base", 1, 10))
+    arts.append(_fixture_result(tmp_path, "usb_insertion", "ood-task", "flow", "craft", 5, 10))
+    arts.append(_fixture_result(tmp_path, "flip_carton", "ood-object", "flow", "craft", 12, 20))
+    out = tmp_path / "report"
+    text = report.run(report.ReportConfig(title="paper"), {"results": arts}, out).read_text()
+    for name in ("Table I", "Table II", "Table III", "Fig. 4", "Fig. 5"):
+        assert name in text, name
+    # Table I: flow pooled over 2 seeds x 2 tasks: base 4/20 and 4/12 -> mean (20% + 33.3%) / 2
+    assert "26.7% (mean of 2 tasks; pooled 16/64," in text  # base, flow and diffusion alike
+    assert "| flow (π0-style) | usb_insertion, wipe_whiteboard |" in text
+    assert "25.32% → 60.68%" in text and "22.66% → 48.32%" in text
+    assert "train seeds 0, 1" in text
+    # Table II: the cell present, the missing one named, the paper's counts beside them
+    assert "| usb_insertion | ood-task | 10.0% (1/10, [" in text and "1/10 → 4/10" in text
+    assert "flip_carton / ood-object: no flow/base result" in text
+    # Table III: base, +VIB, +VIB & force with the paper's numbers
+    assert "| +VIB | vib |" in text and "46.7%" in text and "56.7%" in text
+    assert (out / "torque.png").read_bytes()[:4] == b"\x89PNG"
+    summary = json.loads((out / "summary.json").read_text())
+    assert "torque.png" in summary["figures"] and set(summary["tables"]) == {
+        "Table I", "Table II", "Table III"}
+    assert "Table III" in (out / "report.html").read_text()
+
+
+def test_paper_tables_with_missing_cells_say_so(tmp_path: Path) -> None:
+    art = _fixture_result(tmp_path, "shaft_in_hole", "nominal", "flow", "craft", 3, 20)
+    text = report.run(report.ReportConfig(), {"results": [art]}, tmp_path / "out").read_text()
+    assert "missing: flow: no task evaluated on nominal with both base and craft" in text
+    assert "missing: no out-of-distribution results of the flow backbone" in text
+    assert "missing: no task evaluated on nominal with every one of" in text
+    assert "no torque-trace figure" in text

@@ -1,0 +1,93 @@
+"""Where independent, seeded jobs (eval trials, collection episodes) run.
+
+``map_jobs(fn, jobs, ...)`` yields ``fn(job)`` for every job, in the jobs' order, whatever the
+backend:
+
+- ``local``: in this process (``workers`` <= 1) or a ``ProcessPoolExecutor`` of ``workers``
+  (spawned processes);
+- ``dask``: on a Dask cluster, ``distributed.Client(scheduler)`` (e.g. ``tcp://host:8786``; a
+  cluster made by dask-jobqueue or dask-kubernetes reaches SLURM or Kubernetes). With no
+  scheduler a ``LocalCluster`` of ``workers`` processes bound to 127.0.0.1 is started for the run.
+  Dask is an optional extra: ``pip install 'craft[dask]'``.
+
+Every job carries its own seed, so the outcomes do not depend on the backend. The backend and
+the scheduler are runtime choices, never part of a cache key.
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+from stages.errors import BadInput
+
+BACKENDS = ("local", "dask")
+
+
+def check_backend(backend: str, scheduler: str | None) -> None:
+    """BadInput for an unknown backend, or a scheduler without the dask backend."""
+    if backend not in BACKENDS:
+        raise BadInput(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
+    if scheduler and backend != "dask":
+        raise BadInput("--scheduler needs --backend dask")
+
+
+def _with_init(init: Callable[[], None] | None, fn: Callable[[Any], Any], job: Any) -> Any:
+    if init is not None:
+        init()
+    return fn(job)
+
+
+def map_jobs(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int = 1,
+             backend: str = "local", scheduler: str | None = None,
+             initializer: Callable[[], None] | None = None) -> Iterator[Any]:
+    """``fn(job)`` for each job, yielded in order as they finish in order.
+
+    ``fn`` and ``initializer`` must be importable module-level functions (they travel to worker
+    processes by reference); ``initializer`` runs once per local worker process, and before each
+    job on dask (it must be cheap and idempotent).
+    """
+    check_backend(backend, scheduler)
+    jobs = list(jobs)
+    if backend == "dask":
+        yield from _dask_map(fn, jobs, workers, scheduler, initializer)
+    elif workers > 1 and len(jobs) > 1:
+        # spawn, not fork: a process that has already run torch (threads, OpenMP) can
+        # deadlock in forked children
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context,
+                                 initializer=initializer) as pool:
+            yield from pool.map(fn, jobs)
+    else:
+        for job in jobs:
+            yield fn(job)
+
+
+def _dask_map(fn, jobs, workers, scheduler, initializer) -> Iterator[Any]:
+    try:
+        from distributed import Client, LocalCluster
+    except ModuleNotFoundError:
+        raise BadInput("the dask backend needs the optional extra: "
+                       "pip install 'dask[distributed]>=2024' (or craft[dask])") from None
+    cluster = None
+    try:
+        if scheduler:
+            client = Client(scheduler)
+        else:
+            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
+                                   host="127.0.0.1", dashboard_address=None, processes=True)
+            client = Client(cluster)
+    except (OSError, TimeoutError) as exc:
+        raise BadInput(f"cannot reach the dask scheduler {scheduler!r}: {exc}") from None
+    try:
+        task = functools.partial(_with_init, initializer, fn)
+        futures = client.map(task, jobs, pure=False)
+        for future in futures:
+            yield future.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

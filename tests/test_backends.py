@@ -1,0 +1,91 @@
+"""Where trials run does not change what they give: serial, worker processes and a Dask
+cluster (a LocalCluster bound to 127.0.0.1) give identical per-trial outcomes for the same seeds.
+Also ACT-style temporal ensembling of the action chunks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stages import evaluate
+from stages.backends import check_backend, map_jobs
+from stages.errors import BadInput
+from tests.policy_data import make_dataset
+
+TRIALS = 3
+EVAL = evaluate.EvalConfig(trials=TRIALS, seed=1000, videos=0, max_duration_s=0.6,
+                           action_steps=4)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    from stages import train
+
+    root = tmp_path_factory.mktemp("backends")
+    dataset = make_dataset(root / "dataset.hdf5", demos=2, steps=20)
+    out = root / "train"
+    out.mkdir()
+    config = train.TrainConfig(steps=4, batch_size=4, chunk=4, warmup_steps=1, checkpoints=1)
+    return Path(train.run(config, {"dataset": dataset}, out, threads=1))
+
+
+def _outcomes(out_dir: Path) -> list[dict]:
+    return json.loads((out_dir / "results.json").read_text())["trial_records"]
+
+
+def _eval(checkpoint: Path, out_dir: Path, config=EVAL, **runtime) -> list[dict]:
+    out_dir.mkdir()
+    evaluate.run(config, {"checkpoint": checkpoint}, out_dir, **runtime)
+    return _outcomes(out_dir)
+
+
+def test_serial_parallel_and_dask_give_identical_trials(checkpoint, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    serial = _eval(checkpoint, tmp_path / "serial")
+    assert [r["seed"] for r in serial] == [1000, 1001, 1002]
+    assert all({"success", "time_s", "peak_force_n"} <= set(r) for r in serial)
+    parallel = _eval(checkpoint, tmp_path / "parallel", workers=2)
+    assert parallel == serial
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1",
+                                  dashboard_address=None, processes=True) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        dask = _eval(checkpoint, tmp_path / "dask", backend="dask",
+                     scheduler=cluster.scheduler_address)
+    assert dask == serial
+    for name in ("parallel", "dask"):  # the torque traces, too
+        a = np.load(tmp_path / "serial" / "traces" / "trial_001001.npz")
+        b = np.load(tmp_path / name / "traces" / "trial_001001.npz")
+        assert all(np.array_equal(a[k], b[k]) for k in ("t", "tau", "tau_ext", "q"))
+
+
+def test_temporal_ensemble_runs_closed_loop(checkpoint, tmp_path):
+    config = evaluate.EvalConfig(trials=1, seed=1000, videos=0, max_duration_s=0.5,
+                                 temporal_ensemble=0.1)
+    records = _eval(checkpoint, tmp_path / "te", config)
+    assert len(records) == 1 and records[0]["time_s"] > 0
+
+
+def test_ensemble_action_is_the_exponentially_weighted_mean():
+    preds = np.array([[1.0, 0.0], [2.0, 4.0], [4.0, 8.0]])  # oldest first
+    m = 0.5
+    w = np.exp(-m * np.arange(3))
+    expected = (w[:, None] * preds).sum(0) / w.sum()
+    np.testing.assert_allclose(evaluate.ensemble_action(preds, m), expected)
+    np.testing.assert_allclose(evaluate.ensemble_action(preds, 0.0), preds.mean(0))
+    np.testing.assert_allclose(evaluate.ensemble_action(preds[:1], 3.0), preds[0])
+    assert evaluate.ensemble_action(preds, 50.0)[0] == pytest.approx(1.0)  # oldest dominates
+    with pytest.raises(ValueError):
+        evaluate.ensemble_action(np.zeros((0, 2)), m)
+    with pytest.raises(BadInput):
+        evaluate.EvalConfig(temporal_ensemble=-1.0)
+
+
+def test_backend_checks_and_local_order():
+    assert list(map_jobs(abs, [-3, 2, -1])) == [3, 2, 1]
+    with pytest.raises(BadInput, match="known: local, dask"):
+        check_backend("ray", None)
+    with pytest.raises(BadInput, match="needs --backend dask"):
+        check_backend("local", "tcp://127.0.0.1:8786")
