@@ -211,7 +211,9 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         convert = converts[task]
         for policy in t.policies:
             for variant in t.variants:
-                for seed in t.seeds:
+                if not t.trains(policy, variant):
+                    continue
+                for seed in t.seeds_for(variant):
                     run_name = f"{task} {policy}/{variant} seed {seed}"
                     train = Step(f"train {run_name}", "train", make_config(
                         impls["train"], {"policy": policy, "variant": variant, "steps": t.steps,
@@ -221,7 +223,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         train.inputs["base"] = bases[policy]
                     steps.append(train)
                     for ev in e.variants:
-                        if not task_has_variant(tasks, task, ev):
+                        if not task_has_variant(tasks, task, ev) or not e.evaluates(ev, policy):
                             continue
                         trials = e.trials or default_trials(tasks, task, ev)
                         evaluate = Step(f"eval {run_name} @ {ev}", "eval", make_config(

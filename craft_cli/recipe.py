@@ -10,8 +10,11 @@ example)::
     [convert]  rate, image_size
     [pretrain] steps, seed       # present: a base model over every task's dataset (per
                                  # policy); training fine-tunes from it unless from_scratch
-    [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch
-    [eval]     variant | variants, trials, seed, workers, backend, scheduler
+    [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch,
+               seeds_per_variant = {craft = [0, 1, 2]},   # per-variant overrides of the grid
+               policies_per_variant = {vib = ["flow"]}
+    [eval]     variant | variants, trials, seed, workers, backend, scheduler,
+               policies_per_variant = {ood-task = ["flow"]}  # backbones evaluated on a variant
                # an eval variant runs on the tasks that have it (others are skipped)
     [report]   title
     [<stage>.options]            # any further field of the stage's config dataclass, passed as is
@@ -85,6 +88,19 @@ class TrainSpec:
     seeds: tuple[int, ...] = (0,)
     options: Mapping[str, Any] = field(default_factory=dict)
     from_scratch: bool = False  # with [pretrain]: do not start from the base model
+    # variant -> its training seeds, overriding ``seeds`` for that variant (e.g. 3 seeds for
+    # the headline comparison only)
+    seeds_per_variant: Mapping[str, tuple[int, ...]] = field(default_factory=dict)
+
+    # variant -> the backbones it is trained on (default: every policy), e.g. the ablation's
+    # +VIB row on the π0-style backbone only
+    policies_per_variant: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def seeds_for(self, variant: str) -> tuple[int, ...]:
+        return self.seeds_per_variant.get(variant, self.seeds)
+
+    def trains(self, policy: str, variant: str) -> bool:
+        return policy in self.policies_per_variant.get(variant, (policy,))
 
 
 @dataclass(frozen=True)
@@ -96,6 +112,12 @@ class EvalSpec:
     options: Mapping[str, Any] = field(default_factory=dict)
     backend: str = "local"  # runtime only: local | dask (stages.backends)
     scheduler: str | None = None  # runtime only: dask scheduler address
+    # eval variant -> the backbones evaluated on it (default: every trained policy), e.g. OOD
+    # trials for the π0-style backbone only, as in the paper's Table II
+    policies_per_variant: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def evaluates(self, variant: str, policy: str) -> bool:
+        return policy in self.policies_per_variant.get(variant, (policy,))
 
 
 @dataclass(frozen=True)
@@ -151,6 +173,13 @@ _TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "ints": ("an array of integers", lambda v: isinstance(v, list) and all(_is_int(x) for x in v)),
     "table": ("a table", lambda v: isinstance(v, dict)),
     "bool": ("true or false", lambda v: isinstance(v, bool)),
+    "table_ints": ("a table of integer arrays (variant = [seeds])",
+                   lambda v: isinstance(v, dict) and all(
+                       isinstance(x, list) and all(_is_int(i) for i in x) for x in v.values())),
+    "table_strs": ("a table of string arrays (eval variant = [policies])",
+                   lambda v: isinstance(v, dict) and all(
+                       isinstance(x, list) and all(isinstance(i, str) for i in x)
+                       for x in v.values())),
 }
 
 # table -> key -> (type, minimum or None); "" is the top level.
@@ -166,10 +195,13 @@ _SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
     "convert": {"rate": ("number", None), "image_size": ("int", 8), "options": ("table", None)},
     "train": {"policy": ("str", None), "policies": ("strs", None), "variant": ("str", None),
               "variants": ("strs", None), "steps": ("int", 1), "seed": ("int", 0),
-              "seeds": ("ints", None), "options": ("table", None), "from_scratch": ("bool", None)},
+              "seeds": ("ints", None), "options": ("table", None), "from_scratch": ("bool", None),
+              "seeds_per_variant": ("table_ints", None),
+              "policies_per_variant": ("table_strs", None)},
     "eval": {"variant": ("str", None), "variants": ("strs", None), "trials": ("int", 1),
              "seed": ("int", 0), "workers": ("int", 1), "options": ("table", None),
-             "backend": ("str", None), "scheduler": ("str", None)},
+             "backend": ("str", None), "scheduler": ("str", None),
+             "policies_per_variant": ("table_strs", None)},
     "report": {"title": ("str", None), "options": ("table", None)},
 }
 
@@ -193,6 +225,17 @@ class _Table:
                 else:
                     got = f"{got} {value!r}" if not isinstance(value, dict) else got
                 raise self.error(f"{self.where(key)} must be {label}, got {got}")
+            if kind in ("table_ints", "table_strs"):
+                for sub, items in value.items():
+                    if not items:
+                        raise self.error(f"{self.where(key)}: '{sub}' must not be empty")
+                    dupes = sorted({str(x) for x in items if items.count(x) > 1})
+                    if dupes:
+                        raise self.error(f"{self.where(key)}: '{sub}' lists "
+                                         f"{', '.join(dupes)} more than once")
+                    if kind == "table_ints" and any(x < 0 for x in items):
+                        raise self.error(f"{self.where(key)}: '{sub}' must hold integers >= 0, "
+                                         f"got {items!r}")
             if kind in ("strs", "ints"):
                 if not value:
                     raise self.error(f"{self.where(key)} must not be empty")
@@ -231,6 +274,15 @@ class _Table:
             return tuple(self.data[plural])
         return default
 
+    def per_variant(self, key: str, variants: tuple[str, ...], what: str) -> dict[str, tuple]:
+        """A ``variant = [...]`` table whose keys must be among ``variants``."""
+        table = self.data.get(key, {})
+        for name in table:
+            if name not in variants:
+                raise self.error(f"{self.where(key)} names '{name}', not in {what} "
+                                 f"({', '.join(variants)})")
+        return {name: tuple(items) for name, items in table.items()}
+
     def options(self) -> dict[str, Any]:
         return dict(self.data.get("options", {}))
 
@@ -263,22 +315,30 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
                           image_size=v.get("image_size", DEFAULT_IMAGE_SIZE), options=v.options())
 
     t = tables["train"]
+    train_variants = t.one_or_many("variant", "variants", (DEFAULT_TRAIN_VARIANT,))
     train = TrainSpec(
-        policies=t.one_or_many("policy", "policies", (DEFAULT_POLICY,)),
-        variants=t.one_or_many("variant", "variants", (DEFAULT_TRAIN_VARIANT,)),
+        policies=t.one_or_many("policy", "policies", (DEFAULT_POLICY,)), variants=train_variants,
         steps=t.get("steps"), seeds=t.one_or_many("seed", "seeds", (seed,)), options=t.options(),
-        from_scratch=t.get("from_scratch", False))
+        from_scratch=t.get("from_scratch", False),
+        seeds_per_variant=t.per_variant("seeds_per_variant", train_variants, "[train] variants"),
+        policies_per_variant=t.per_variant("policies_per_variant", train_variants,
+                                           "[train] variants"))
+    _policies_known(t, train.policies_per_variant, train.policies)
 
     p = tables["pretrain"]
     pretrain = PretrainSpec(enabled="pretrain" in data, steps=p.get("steps"),
                             seed=p.get("seed", seed), options=p.options())
 
     e = tables["eval"]
+    eval_variants = e.one_or_many("variant", "variants", (DEFAULT_VARIANT,))
     evaluate = EvalSpec(
-        variants=e.one_or_many("variant", "variants", (DEFAULT_VARIANT,)),
+        variants=eval_variants,
         trials=e.get("trials"), seed=e.get("seed", DEFAULT_EVAL_SEED),
         workers=e.get("workers", DEFAULT_WORKERS), options=e.options(),
-        backend=e.get("backend", "local"), scheduler=e.get("scheduler"))
+        backend=e.get("backend", "local"), scheduler=e.get("scheduler"),
+        policies_per_variant=e.per_variant("policies_per_variant", eval_variants,
+                                           "[eval] variants"))
+    _policies_known(e, evaluate.policies_per_variant, train.policies)
 
     r = tables["report"]
     report = ReportSpec(title=r.get("title"), options=r.options())
@@ -286,6 +346,16 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
     return Recipe(source=source, name=top.get("name", default_name), seed=seed, collect=collect,
                   convert=convert, train=train, pretrain=pretrain, eval=evaluate,
                   report=report)
+
+
+def _policies_known(table: _Table, per_variant: Mapping[str, tuple[str, ...]],
+                    policies: tuple[str, ...]) -> None:
+    for variant, names in per_variant.items():
+        unknown = [p for p in names if p not in policies]
+        if unknown:
+            raise table.error(f"{table.where('policies_per_variant')}: '{variant}' names "
+                              f"{', '.join(unknown)}, not in [train] policies "
+                              f"({', '.join(policies)})")
 
 
 def load_recipe(path: Path | str) -> Recipe:

@@ -156,3 +156,38 @@ steps = 3
     assert "pretrain" not in {s.stage for s in plain.steps}
     with pytest.raises(BadInput, match="from_scratch"):
         parse(MINIMAL + "[train]\nfrom_scratch = 1\n")
+
+
+def test_per_variant_overrides_of_the_grid() -> None:
+    recipe = parse(MINIMAL + """
+[train]
+policies = ["flow", "diffusion"]
+variants = ["base", "vib", "craft"]
+seeds_per_variant = {base = [0, 1, 2], craft = [0, 1, 2]}
+policies_per_variant = {vib = ["flow"]}
+[eval]
+variants = ["nominal", "ood-task"]
+policies_per_variant = {ood-task = ["flow"]}
+""")
+    t, e = recipe.train, recipe.eval
+    assert t.seeds_for("craft") == (0, 1, 2) and t.seeds_for("vib") == (0,)
+    assert t.trains("flow", "vib") and not t.trains("diffusion", "vib")
+    assert t.trains("diffusion", "craft")
+    assert e.evaluates("ood-task", "flow") and not e.evaluates("ood-task", "diffusion")
+    assert e.evaluates("nominal", "diffusion")
+
+
+@pytest.mark.parametrize("body, expected", [
+    ('[train]\nvariants = ["base"]\nseeds_per_variant = {craft = [1]}\n',
+     "'seeds_per_variant' in [train] names 'craft', not in [train] variants (base)"),
+    ('[train]\nvariants = ["base"]\nseeds_per_variant = {base = []}\n',
+     "'seeds_per_variant' in [train]: 'base' must not be empty"),
+    ('[train]\nvariants = ["base"]\nseeds_per_variant = {base = ["a"]}\n',
+     "'seeds_per_variant' in [train] must be a table of integer arrays"),
+    ('[train]\npolicy = "flow"\nvariants = ["vib"]\npolicies_per_variant = {vib = ["rdt"]}\n',
+     "'policies_per_variant' in [train]: 'vib' names rdt, not in [train] policies (flow)"),
+    ('[eval]\nvariants = ["nominal"]\npolicies_per_variant = {ood-task = ["flow"]}\n',
+     "'policies_per_variant' in [eval] names 'ood-task', not in [eval] variants (nominal)"),
+])
+def test_per_variant_tables_name_the_bad_entry(body: str, expected: str) -> None:
+    assert expected in error(MINIMAL + body)

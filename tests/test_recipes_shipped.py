@@ -40,6 +40,15 @@ def test_paper_recipe_evaluates_each_task_only_on_its_variants():
     assert {s.config.policy for s in trains} == {"flow", "diffusion"}
     assert {s.config.variant for s in trains} == {"base", "vib", "craft"}
     assert {s.config.seed for s in trains} == {0, 1, 2}
+    seeds = {(s.config.policy, s.config.variant): set() for s in trains}
+    for s in trains:
+        seeds[(s.config.policy, s.config.variant)].add(s.config.seed)
+    assert seeds == {("flow", "base"): {0, 1, 2}, ("flow", "craft"): {0, 1, 2},
+                     ("diffusion", "base"): {0, 1, 2}, ("diffusion", "craft"): {0, 1, 2},
+                     ("flow", "vib"): {0}}  # 3 seeds for the headline; +VIB on π0 only
+    by_id = {s.id: s for s in trains}
+    ood = [by_id[s.inputs["checkpoint"]] for s in evals if s.config.variant != "nominal"]
+    assert ood and {t.config.policy for t in ood} == {"flow"}  # Table II: π0-style only
     assert all(s.config.episodes == 50 for s in plan.steps if s.stage == "collect")
     skipped = " ".join(plan.skipped)
     assert "eval shaft_in_hole @ ood-task" in skipped and "eval usb_insertion @ ood-object" in skipped
