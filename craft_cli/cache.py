@@ -20,20 +20,36 @@ the cache takes it as an argument, so this module imports no stage.
 from __future__ import annotations
 
 import dataclasses
-import datetime as dt
-import errno
-import fcntl
 import hashlib
-import json
 import os
 import shutil
 import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from craft_cli.cache_files import (  # noqa: F401  (re-exported: the cache's public API)
+    _CHUNK,
+    _TAG_TEXT,
+    CACHEDIR_TAG,
+    KEY_PREFIX_LEN,
+    MANIFEST,
+    MANIFEST_FORMAT,
+    SUMMARY,
+    _cheap_check,
+    _now,
+    _try_lock,
+    _walk_files,
+    _write_json_atomic,
+    dir_size,
+    file_lock,
+    hash_tree,
+    read_manifest,
+    read_summary,
+    sha256_file,
+)
+from craft_cli.cache_maintenance import CacheMaintenance, Problem, _verify_files  # noqa: F401
 from craft_cli.keys import (  # noqa: F401  (re-exported: the cache's public API)
     InputKeys,
     canonical_json,
@@ -46,163 +62,8 @@ from craft_cli.keys import (  # noqa: F401  (re-exported: the cache's public API
 )
 from stages.errors import BadInput, CraftError, StageFailed
 
-MANIFEST = "manifest.json"
-MANIFEST_FORMAT = "craft-manifest/1"
-SUMMARY = "summary.json"
-KEY_PREFIX_LEN = 16  # hex characters of the key in an artifact's directory name
-CACHEDIR_TAG = "CACHEDIR.TAG"
-_TAG_TEXT = (
-    "Signature: 8a477f597d28d172789f06886806bc55\n"
-    "# This file is a cache directory tag created by craft (the stage cache).\n"
-    "# For information about cache directory tags, see https://bford.info/cachedir/\n"
-)
-_CHUNK = 1 << 20  # [bytes] read size when hashing
-
 StageFn = Callable[..., Any]
 InputPaths = Mapping[str, "Path | Sequence[Path]"]
-
-
-# --------------------------------------------------------------------------------------------
-# files
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _walk_files(root: Path) -> list[Path]:
-    """Every regular file under ``root`` except the manifest, sorted by relative path."""
-    files = [p for p in root.rglob("*") if p.is_file() and p.relative_to(root).as_posix() != MANIFEST]
-    return sorted(files, key=lambda p: p.relative_to(root).as_posix())
-
-
-def hash_tree(root: Path) -> dict[str, dict[str, Any]]:
-    """``{relative posix path: {"sha256": hex, "size": bytes}}`` for every file under ``root``."""
-    return {p.relative_to(root).as_posix(): {"sha256": sha256_file(p), "size": p.stat().st_size}
-            for p in _walk_files(root)}
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to a temp file beside ``path``, fsync, then ``os.replace``."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=2, sort_keys=True, default=json_default)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def read_manifest(artifact: Path) -> dict[str, Any] | None:
-    """The parsed manifest of an artifact directory, or None when it has none (not an artifact)."""
-    try:
-        with open(Path(artifact) / MANIFEST, encoding="utf-8") as f:
-            manifest = json.load(f)
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    except (OSError, ValueError):
-        return None
-    return manifest if isinstance(manifest, dict) and "key" in manifest else None
-
-
-def read_summary(artifact: Path) -> dict[str, Any]:
-    """The stage's ``summary.json`` of an artifact ({} when it wrote none)."""
-    try:
-        with open(Path(artifact) / SUMMARY, encoding="utf-8") as f:
-            summary = json.load(f)
-    except (OSError, ValueError):
-        return {}
-    return summary if isinstance(summary, dict) else {"summary": summary}
-
-
-def _cheap_check(artifact: Path, manifest: Mapping[str, Any]) -> str | None:
-    """None when every listed file exists with its listed size, else what is wrong."""
-    files = manifest.get("files")
-    if not isinstance(files, dict):
-        return "manifest lists no files"
-    for rel, meta in files.items():
-        try:
-            size = (artifact / rel).stat().st_size
-        except OSError:
-            return f"{rel}: missing"
-        if isinstance(meta, dict) and size != meta.get("size"):
-            return f"{rel}: size {size} != {meta.get('size')}"
-    return None
-
-
-def dir_size(path: Path) -> int:
-    total = 0
-    for p in Path(path).rglob("*"):
-        try:
-            if p.is_file() and not p.is_symlink():
-                total += p.stat().st_size
-        except OSError:
-            pass
-    return total
-
-
-def _now() -> str:
-    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
-
-
-# --------------------------------------------------------------------------------------------
-# locks
-
-
-@contextmanager
-def file_lock(path: Path, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
-    """Hold an exclusive ``fcntl.flock`` on ``path`` (created if absent) for the ``with`` body.
-
-    ``on_wait`` is called once if the lock is busy, before blocking. The lock file may be
-    removed by ``gc`` between our open and our lock; re-open until the locked inode is the one
-    the path names.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    waited = False
-    while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                if exc.errno not in (errno.EAGAIN, errno.EACCES):
-                    raise
-                if on_wait is not None and not waited:
-                    on_wait()
-                waited = True
-                fcntl.flock(fd, fcntl.LOCK_EX)
-            try:
-                same = os.stat(path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-        except BaseException:
-            os.close(fd)
-            raise
-        os.close(fd)
-    try:
-        yield
-    finally:
-        os.close(fd)  # closing the last descriptor releases the flock
-
-
-def _try_lock(path: Path) -> int | None:
-    """A non-blocking flock on an existing lock file: its fd, or None when busy / absent."""
-    try:
-        fd = os.open(path, os.O_RDWR)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        return None
-    return fd
 
 
 # --------------------------------------------------------------------------------------------
@@ -237,22 +98,7 @@ class Entry:
     manifest: dict[str, Any]
 
 
-@dataclasses.dataclass(frozen=True)
-class Problem:
-    """A cache entry that failed ``verify``: where it was, what is wrong, where it went."""
-
-    stage: str
-    key: str
-    path: Path
-    message: str
-    moved_to: Path | None = None
-
-    @property
-    def entry(self) -> str:
-        return f"{self.stage}/{self.key[:KEY_PREFIX_LEN]}" if self.key else str(self.path)
-
-
-class Cache:
+class Cache(CacheMaintenance):
     """A stage cache rooted at ``root`` (created on first write)."""
 
     def __init__(self, root: Path | str, log: Callable[[str], None] | None = None):
@@ -439,7 +285,7 @@ class Cache:
         os.replace(path, trash)
         shutil.rmtree(trash, ignore_errors=True)
 
-    # -- listing, verify, gc ----------------------------------------------------------------
+    # -- listing (verify and gc: cache_maintenance.py) -----------------------------------------
     def stage_dirs(self) -> list[Path]:
         if not self.root.is_dir():
             return []
@@ -477,122 +323,6 @@ class Cache:
         if len(hits) > 1:
             raise BadInput(f"key prefix {prefix!r} is ambiguous: {', '.join(map(str, hits))}")
         return hits[0] if hits else None
-
-    def verify(self, quarantine: bool = True,
-               progress: Callable[[int, int, str], None] | None = None) -> tuple[int, list[Problem]]:
-        """Re-hash every file of every artifact; return (artifacts checked, problems).
-
-        Each corrupt entry is moved to ``<cache>/.corrupt/`` (``quarantine``), so it is never
-        used as a hit and the next run rebuilds it. A stage directory without a valid manifest
-        is not an artifact and is left to ``gc``.
-        """
-        problems: list[Problem] = []
-        candidates = [(stage_dir, p) for stage_dir in self.stage_dirs()
-                      for p in sorted(stage_dir.iterdir()) if (p / MANIFEST).exists()]
-        for i, (stage_dir, path) in enumerate(candidates):
-            if progress is not None:
-                progress(i, len(candidates), f"verify {stage_dir.name}/{path.name}")
-            manifest = read_manifest(path)
-            if manifest is None:
-                problems.append(Problem(stage_dir.name, "", path, "unreadable manifest.json"))
-                continue
-            message = _verify_files(path, manifest)
-            if message is not None:
-                problems.append(Problem(str(manifest.get("stage", stage_dir.name)),
-                                        str(manifest["key"]), path, message))
-        if progress is not None:
-            progress(len(candidates), len(candidates), "verify")
-        if quarantine:
-            problems = [dataclasses.replace(p, moved_to=self._quarantine(p.path)) for p in problems]
-        return len(candidates), problems
-
-    def _quarantine(self, path: Path) -> Path:
-        dest = self.root / ".corrupt" / f"{path.parent.name}-{path.name}-{uuid.uuid4().hex[:6]}"
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(path, dest)
-        return dest
-
-    def gc(self, dry_run: bool = False) -> list[tuple[Path, int, str]]:
-        """Remove work dirs, quarantined and stale entries: everything that is not a valid artifact.
-
-        Returns ``(path, bytes, why)`` for each thing removed (or that would be, with
-        ``dry_run``). Work dirs of a key whose lock is held by a running stage are kept.
-        Refuses to touch a directory that has no CACHEDIR.TAG.
-        """
-        if not self.root.exists():
-            return []
-        if not self.is_cache():
-            raise BadInput(f"{self.root} is not a craft cache (no {CACHEDIR_TAG}); refusing to gc")
-        doomed: list[tuple[Path, int, str]] = []
-        held: list[int] = []
-        try:
-            work_root = self.root / ".work"
-            for work in sorted(work_root.iterdir()) if work_root.is_dir() else []:
-                key = work.name.rpartition("-")[2]
-                fd = _try_lock(self.lock_path(key)) if self.lock_path(key).exists() else -1
-                if fd is None:
-                    continue  # a run of this key is in progress
-                if fd >= 0:
-                    held.append(fd)
-                doomed.append((work, dir_size(work), "work dir"))
-            for name, why in ((".corrupt", "failed verify"), (".trash", "trash")):
-                for path in sorted((self.root / name).iterdir()) if (self.root / name).is_dir() else []:
-                    doomed.append((path, dir_size(path), why))
-            for stage_dir in self.stage_dirs():
-                for path in sorted(stage_dir.iterdir()):
-                    manifest = read_manifest(path) if path.is_dir() else None
-                    if manifest is None:
-                        doomed.append((path, dir_size(path) if path.is_dir() else path.stat().st_size,
-                                       "not an artifact (no manifest)"))
-                    elif (problem := _cheap_check(path, manifest)) is not None:
-                        doomed.append((path, dir_size(path), f"incomplete artifact ({problem})"))
-                    else:
-                        for tmp in path.glob(f".{MANIFEST}.*.tmp"):
-                            doomed.append((tmp, tmp.stat().st_size, "temp file"))
-            if not dry_run:
-                for path, _, _ in doomed:
-                    if path.is_dir() and not path.is_symlink():
-                        shutil.rmtree(path, ignore_errors=True)
-                    else:
-                        path.unlink(missing_ok=True)
-        finally:
-            for fd in held:
-                os.close(fd)
-        if not dry_run:
-            self._gc_locks()
-        return doomed
-
-    def _gc_locks(self) -> None:
-        """Unlink lock files that nobody holds and whose key has no work dir."""
-        lock_root = self.root / ".locks"
-        working = {p.name.rpartition("-")[2] for p in (self.root / ".work").glob("*")}
-        for lock in lock_root.glob("*.lock") if lock_root.is_dir() else []:
-            if lock.stem in working:
-                continue
-            fd = _try_lock(lock)
-            if fd is None:
-                continue
-            try:
-                lock.unlink(missing_ok=True)
-            finally:
-                os.close(fd)
-
-
-def _verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
-    files = manifest.get("files")
-    if not isinstance(files, dict):
-        return "manifest lists no files"
-    for rel, meta in sorted(files.items()):
-        target = path / rel
-        if not target.is_file():
-            return f"{rel}: missing"
-        digest = sha256_file(target)
-        if digest != meta.get("sha256"):
-            return f"{rel}: sha256 {digest[:12]} != manifest {str(meta.get('sha256'))[:12]}"
-    extra = sorted({p.relative_to(path).as_posix() for p in _walk_files(path)} - set(files))
-    if extra:
-        return f"{extra[0]}: not in the manifest" + (f" (and {len(extra) - 1} more)" if len(extra) > 1 else "")
-    return None
 
 
 def _manifest_input_keys(manifest: Mapping[str, Any]) -> dict[str, Any]:

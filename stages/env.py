@@ -6,6 +6,7 @@ policy sees in evaluation is computed exactly as what it was trained on.
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from stages import seeds, world
@@ -56,11 +57,18 @@ class Env:
         self.peak_force_n = 0.0
         return self.observe()
 
-    def place_mocap(self, body: str, W_p: np.ndarray, yaw: float) -> None:
-        """Put the mocap body ``body`` at ``W_p`` [m], turned by ``yaw`` [rad] about world z."""
+    def place_mocap(self, body: str, W_p: np.ndarray, yaw: float = 0.0, *,
+                    W_R: np.ndarray | None = None) -> None:
+        """Put the mocap body ``body`` at ``W_p`` [m], turned by ``yaw`` [rad] about world z
+        or, when given, to the orientation ``W_R`` (3, 3)."""
         mocap = self.model.body(body).mocapid[0]
         self.data.mocap_pos[mocap] = W_p
-        self.data.mocap_quat[mocap] = quat_z(yaw)
+        if W_R is None:
+            self.data.mocap_quat[mocap] = quat_z(yaw)
+        else:
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, np.ascontiguousarray(W_R, dtype=float).reshape(-1))
+            self.data.mocap_quat[mocap] = quat
 
     def tick(self, q_des: np.ndarray, qd_des: np.ndarray, qdd_des: np.ndarray,
              finger_m: float) -> None:

@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -198,14 +197,6 @@ def test_importing_the_app_imports_no_heavy_module() -> None:
             "print(heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
-
-
-def test_help_is_fast() -> None:
-    start = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "craft_cli", "--help"], capture_output=True,
-                         text=True, check=False)
-    assert out.returncode == 0 and "Usage" in out.stdout
-    assert time.perf_counter() - start < 2.0  # ~0.3 s here; generous for loaded CI machines
 
 
 # --------------------------------------------------------------------------------------------

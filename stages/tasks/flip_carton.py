@@ -109,9 +109,7 @@ class FlipCarton(Task):
         joint = env.model.joint("carton")
         env.data.qpos[joint.qposadr[0]:joint.qposadr[0] + 7] = np.r_[centre, quat]
         env.data.qvel[joint.dofadr[0]:joint.dofadr[0] + 6] = 0.0
-        mocap = env.model.body("stop").mocapid[0]
-        env.data.mocap_pos[mocap] = np.r_[centre[:2], 0.0]
-        env.data.mocap_quat[mocap] = quat
+        env.place_mocap("stop", np.r_[centre[:2], 0.0], yaw)
         # what cannot be seen: the carton's mass and its friction, within a range
         gid = env.model.geom("carton").id
         scale = rng.uniform(0.85, 1.15)

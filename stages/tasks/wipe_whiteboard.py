@@ -123,8 +123,6 @@ class WipeWhiteboard(Task):
                      solref=[0.004, 1.0], friction=[0.3, 0.005, 0.0001], density=0.0)
 
     def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        import mujoco
-
         model = env.model
         tilt = rng.uniform(*TILT_RANGE_RAD) if env.variant == "ood-task" else 0.0
         yaw = rng.uniform(-0.2, 0.2)
@@ -133,16 +131,10 @@ class WipeWhiteboard(Task):
         # the near edge rests on the table; sink the plate a few mm to vary the top's height
         top_z = rng.uniform(0.011, 0.016) / np.cos(tilt) + BOARD_HALF_M[0] * np.sin(tilt)
         W_p_board = np.r_[centre_xy, top_z]
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, R.reshape(-1))
-        mocap = model.body("board").mocapid[0]
-        env.data.mocap_pos[mocap], env.data.mocap_quat[mocap] = W_p_board, quat
+        env.place_mocap("board", W_p_board, W_R=R)
         if env.variant == "ood-task":
             far = W_p_board + R @ np.array([BOARD_HALF_M[0] - 0.04, 0.0, -2 * BOARD_HALF_M[2]])
-            wedge = model.body("wedge").mocapid[0]
-            env.data.mocap_pos[wedge] = [far[0], far[1], far[2] - 0.05]
-            mujoco.mju_mat2Quat(quat, rot_z(yaw).reshape(-1))
-            env.data.mocap_quat[wedge] = quat
+            env.place_mocap("wedge", far - [0.0, 0.0, 0.05], yaw)
         # the marked area: a little off the board's centre; every cell dirty again
         area_xy = rng.uniform(-0.02, 0.02, 2)
         dirt = self._dirt_ids(model)

@@ -1,0 +1,176 @@
+"""Files and locks of the stage cache: constants of the layout, hashing, manifest and summary I/O,
+the cheap "every file is there with its size" check and the fcntl locks.
+
+Everything here is re-exported by :mod:`craft_cli.cache`; import it from there.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from craft_cli.keys import json_default
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "craft-manifest/1"
+SUMMARY = "summary.json"
+KEY_PREFIX_LEN = 16  # hex characters of the key in an artifact's directory name
+CACHEDIR_TAG = "CACHEDIR.TAG"
+_TAG_TEXT = (
+    "Signature: 8a477f597d28d172789f06886806bc55\n"
+    "# This file is a cache directory tag created by craft (the stage cache).\n"
+    "# For information about cache directory tags, see https://bford.info/cachedir/\n"
+)
+_CHUNK = 1 << 20  # [bytes] read size when hashing
+
+
+# --------------------------------------------------------------------------------------------
+# files
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _walk_files(root: Path) -> list[Path]:
+    """Every regular file under ``root`` except the manifest, sorted by relative path."""
+    files = [p for p in root.rglob("*") if p.is_file() and p.relative_to(root).as_posix() != MANIFEST]
+    return sorted(files, key=lambda p: p.relative_to(root).as_posix())
+
+
+def hash_tree(root: Path) -> dict[str, dict[str, Any]]:
+    """``{relative posix path: {"sha256": hex, "size": bytes}}`` for every file under ``root``."""
+    return {p.relative_to(root).as_posix(): {"sha256": sha256_file(p), "size": p.stat().st_size}
+            for p in _walk_files(root)}
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to a temp file beside ``path``, fsync, then ``os.replace``."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=2, sort_keys=True, default=json_default)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(artifact: Path) -> dict[str, Any] | None:
+    """The parsed manifest of an artifact directory, or None when it has none (not an artifact)."""
+    try:
+        with open(Path(artifact) / MANIFEST, encoding="utf-8") as f:
+            manifest = json.load(f)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except (OSError, ValueError):
+        return None
+    return manifest if isinstance(manifest, dict) and "key" in manifest else None
+
+
+def read_summary(artifact: Path) -> dict[str, Any]:
+    """The stage's ``summary.json`` of an artifact ({} when it wrote none)."""
+    try:
+        with open(Path(artifact) / SUMMARY, encoding="utf-8") as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    return summary if isinstance(summary, dict) else {"summary": summary}
+
+
+def _cheap_check(artifact: Path, manifest: Mapping[str, Any]) -> str | None:
+    """None when every listed file exists with its listed size, else what is wrong."""
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        return "manifest lists no files"
+    for rel, meta in files.items():
+        try:
+            size = (artifact / rel).stat().st_size
+        except OSError:
+            return f"{rel}: missing"
+        if isinstance(meta, dict) and size != meta.get("size"):
+            return f"{rel}: size {size} != {meta.get('size')}"
+    return None
+
+
+def dir_size(path: Path) -> int:
+    total = 0
+    for p in Path(path).rglob("*"):
+        try:
+            if p.is_file() and not p.is_symlink():
+                total += p.stat().st_size
+        except OSError:
+            pass
+    return total
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
+
+
+# --------------------------------------------------------------------------------------------
+# locks
+
+
+@contextmanager
+def file_lock(path: Path, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
+    """Hold an exclusive ``fcntl.flock`` on ``path`` (created if absent) for the ``with`` body.
+
+    ``on_wait`` is called once if the lock is busy, before blocking. The lock file may be
+    removed by ``gc`` between our open and our lock; re-open until the locked inode is the one
+    the path names.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    waited = False
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                    raise
+                if on_wait is not None and not waited:
+                    on_wait()
+                waited = True
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            try:
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+        except BaseException:
+            os.close(fd)
+            raise
+        os.close(fd)
+    try:
+        yield
+    finally:
+        os.close(fd)  # closing the last descriptor releases the flock
+
+
+def _try_lock(path: Path) -> int | None:
+    """A non-blocking flock on an existing lock file: its fd, or None when busy / absent."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd

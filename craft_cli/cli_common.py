@@ -1,0 +1,216 @@
+"""What the ``craft`` commands share: the common options, error handling and stage helpers.
+
+:func:`_guard` turns a CraftError into one ``error: ...`` line and its exit code (0 ok, 1 stage
+failure, 2 bad input); :func:`_run_stage` builds a stage's config and runs it through the cache;
+:func:`_emit` prints the summary (or JSON) and the artifact path as the last line. Only typer and
+``stages.errors`` are imported here; everything heavy is imported inside the functions.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
+
+import typer
+
+from stages.errors import BadInput, CraftError
+
+if TYPE_CHECKING:
+    from craft_cli.cache import Cache, Outcome
+
+DEFAULT_CACHE_DIR = ".craft"
+
+
+# --------------------------------------------------------------------------------------------
+# common options
+
+
+CacheDirOpt = Annotated[Path | None, typer.Option(
+    "--cache-dir", envvar="CRAFT_CACHE_DIR", show_default=False,
+    help="Stage cache directory (default: .craft/ in the working dir).")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one machine-readable JSON object.")]
+VerboseOpt = Annotated[bool, typer.Option("-v", "--verbose", help="More output; tracebacks on errors.")]
+
+
+@dataclass
+class Options:
+    cache_dir: Path | None = None
+    json: bool = False
+    verbose: bool = False
+
+    @property
+    def cache_root(self) -> Path:
+        return self.cache_dir if self.cache_dir is not None else Path(DEFAULT_CACHE_DIR)
+
+
+def _options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: bool) -> Options:
+    """Merge a command's common options with those given before the command (``craft -v run``)."""
+    root = ctx.find_root()
+    base = root.obj if isinstance(root.obj, Options) else Options()
+    merged = Options(cache_dir if cache_dir is not None else base.cache_dir,
+                     json_ or base.json, verbose or base.verbose)
+    root.obj = merged
+    if merged.verbose:
+        import logging
+
+        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                            format="%(levelname)s %(name)s: %(message)s")
+    return merged
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _guard(fn: F) -> F:
+    """Turn a CraftError into one ``error: ...`` line on stderr and its exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from craft_cli.console import error_line
+
+        ctx = kwargs.get("ctx")
+        try:
+            return fn(*args, **kwargs)
+        except CraftError as exc:
+            if _verbose(ctx, kwargs):
+                import traceback
+
+                traceback.print_exc(file=sys.stderr)
+            error_line(str(exc))
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            error_line("interrupted (partial work stays in the cache's .work/ and resumes)")
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort):
+            raise
+        except Exception as exc:
+            if type(exc).__module__.startswith(("click", "typer")):
+                raise
+            if _verbose(ctx, kwargs):
+                import traceback
+
+                traceback.print_exc(file=sys.stderr)
+                error_line(f"internal error: {type(exc).__name__}: {exc}")
+            else:
+                error_line(f"internal error: {type(exc).__name__}: {exc} (run with -v for the traceback)")
+            raise typer.Exit(1) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _verbose(ctx: Any, kwargs: dict[str, Any]) -> bool:
+    if kwargs.get("verbose"):
+        return True
+    root = ctx.find_root() if ctx is not None else None
+    return bool(root is not None and isinstance(root.obj, Options) and root.obj.verbose)
+
+
+# --------------------------------------------------------------------------------------------
+# helpers shared by the stage commands
+
+
+def _cache(opts: Options) -> Cache:
+    from craft_cli.cache import Cache
+
+    return Cache(opts.cache_root)
+
+
+def _artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
+    """Resolve a positional artifact argument: a directory (or a file in one), a path relative
+    to the cache, or a key prefix of a ``stage`` artifact. BadInput unless it is a ``stage``
+    artifact."""
+    from craft_cli.cache import read_manifest
+
+    candidates = [Path(ref), cache.root / ref]
+    path = next((p for p in candidates if p.is_dir()), None)
+    if path is None and Path(ref).is_file() and read_manifest(Path(ref).parent) is not None:
+        path = Path(ref).parent
+    if path is None:
+        path = cache.find(ref, stage)
+    if path is None:
+        raise BadInput(f"{what} {ref}: no such artifact directory (expected a {stage} artifact "
+                       f"in {cache.root}/{stage}/)")
+    manifest = read_manifest(path)
+    if manifest is None:
+        raise BadInput(f"{what} {ref}: not a craft artifact (no manifest.json)")
+    if manifest.get("stage") != stage:
+        raise BadInput(f"{what} {ref}: is a {manifest.get('stage')} artifact; expected {stage}")
+    return path.absolute()
+
+
+def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
+               label: str, **runtime: Any) -> Outcome:
+    """Build the config of ``stage`` from ``values`` and run it through the cache."""
+    from craft_cli.console import StageConsole
+    from craft_cli.pipeline import load_stage, make_config
+
+    impl = load_stage(stage)
+    config = make_config(impl, values)
+    cache = _cache(opts)
+    with StageConsole() as ui:
+        cache.log = ui.note
+        outcome = cache.run(stage, impl.run, config, inputs, progress=ui.progress(label),
+                            schema_version=impl.schema_version, **runtime)
+        ui.finished(label, outcome)
+    return outcome
+
+
+def _emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) -> None:
+    """The stage command's stdout: summary (or JSON), then the artifact path as the last line."""
+    summary = outcome.summary
+    if opts.json:
+        typer.echo(json.dumps({**summary, **(extra or {}), "artifact": str(outcome.path)},
+                              default=str))
+        return
+    for key, value in summary.items():
+        if isinstance(value, (str, int, float, bool)) or value is None:
+            text = f"{value:.4g}" if isinstance(value, float) else str(value)
+            if isinstance(value, str) and value and (outcome.path / value).is_file():
+                text = str(outcome.path / value)  # summaries name files relative to the artifact
+            typer.echo(f"{key}: {text}")
+    typer.echo(str(outcome.path))
+
+
+def _task(name: str) -> Any:
+    """The registry's task ``name`` (UnknownName lists those that exist)."""
+    from craft_cli.pipeline import load_tasks
+    from stages.errors import UnknownName
+
+    registry = load_tasks()
+    if registry is None:
+        raise CraftError("the task registry (stages.tasks.TASKS) is not available")
+    if name not in registry:
+        raise UnknownName("task", name, registry)
+    return registry[name]
+
+
+def _check_variant(task: Any, variant: str) -> None:
+    known = tuple(getattr(task, "variants", ()) or ())
+    if known and variant not in known:
+        raise BadInput(f"unknown variant {variant!r} of task {getattr(task, 'name', '?')}; "
+                       f"known: {', '.join(known)}")
+
+
+BackendOpt = Annotated[str, typer.Option(
+    help="Where jobs run: local (worker processes) or dask (a Dask cluster; optional extra).")]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    show_default=False, help="Dask scheduler address (e.g. tcp://host:8786); with --backend "
+    "dask and none given, a local cluster of --workers processes on 127.0.0.1.")]
+
+
+def _backend_runtime(backend: str, scheduler: str | None) -> dict[str, Any]:
+    """Runtime keyword arguments for the backend (none for the default: local processes)."""
+    from stages.backends import check_backend
+
+    check_backend(backend, scheduler)
+    out: dict[str, Any] = {}
+    if backend != "local":
+        out["backend"] = backend
+    if scheduler:
+        out["scheduler"] = scheduler
+    return out

@@ -1,0 +1,338 @@
+"""The stage commands of ``craft``: collect, convert, train, pretrain, eval, report and run.
+
+Each builds its stage's config, runs it through the cache and prints the artifact path as the
+last line of stdout (``--json``: the stage's summary.json plus ``"artifact"``). The functions are
+registered on the Typer app in :mod:`craft_cli.app`; torch, mujoco, the stage modules and rich
+are imported inside them only.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from craft_cli.cli_common import (
+    BackendOpt,
+    CacheDirOpt,
+    JsonOpt,
+    Options,
+    SchedulerOpt,
+    VerboseOpt,
+    _artifact,
+    _backend_runtime,
+    _cache,
+    _check_variant,
+    _emit,
+    _guard,
+    _options,
+    _run_stage,
+    _task,
+)
+from stages.errors import BadInput
+
+if TYPE_CHECKING:
+    from craft_cli.cache import Cache
+
+
+# --------------------------------------------------------------------------------------------
+# stage commands
+
+
+@_guard
+def collect(
+    ctx: typer.Context,
+    task: Annotated[str, typer.Argument(metavar="TASK", show_default=False,
+                                        help="Task name (see `craft tasks`).")],
+    episodes: Annotated[int, typer.Option(min=1, help="Demonstrations to record.")] = 50,
+    seed: Annotated[int, typer.Option(min=0, help="Collection seed (episode seeds derive from it).")] = 0,
+    variant: Annotated[str, typer.Option(help="Task variant: nominal or an OOD variant.")] = "nominal",
+    operator: Annotated[str, typer.Option(help="Who drives the leader arm.")] = "scripted",
+    camera_size: Annotated[int, typer.Option(min=8, help="Rendered camera size [px].")] = 128,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel episode processes (not in the key).")] = 1,
+    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Record teleoperated demonstrations of TASK in simulation (leader-follower, force feedback).
+
+    Writes one raw episode file per demonstration (joint state and torque at 500 Hz, both
+    cameras at 30 Hz, leader commands). A killed run resumes from its finished episodes.
+    Prints the operator's success rate, then the raw artifact's path.
+    """
+    opts = _options(ctx, cache_dir, json_, verbose)
+    spec = _task(task)
+    _check_variant(spec, variant)
+    outcome = _run_stage(opts, "collect", {
+        "task": task, "episodes": episodes, "seed": seed, "variant": variant,
+        "operator": operator, "camera_size": camera_size}, {}, f"collect {task}", workers=workers,
+        **_backend_runtime(backend, scheduler))
+    _emit(opts, outcome)
+
+
+@_guard
+def convert(
+    ctx: typer.Context,
+    raw: Annotated[str, typer.Argument(metavar="RAW", show_default=False,
+                                       help="A collect artifact (directory or key prefix).")],
+    rate: Annotated[float, typer.Option(min=0.1, help="Policy rate to resample to [Hz].")] = 20.0,
+    image_size: Annotated[int, typer.Option(min=8, help="Image size in the dataset [px].")] = 96,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Synchronise RAW's multi-rate streams to the policy rate and write dataset.hdf5.
+
+    Joint signals are interpolated at the policy ticks, images take the last frame before each
+    tick; images are resized; train/valid masks and normalisation statistics are added. The
+    file follows the robomimic-style layout of DESIGN.md. Prints the dataset artifact's path.
+    """
+    opts = _options(ctx, cache_dir, json_, verbose)
+    path = _artifact(_cache(opts), raw, "collect", "RAW")
+    outcome = _run_stage(opts, "convert", {"rate_hz": rate, "image_size": image_size},
+                         {"raw": path}, "convert")
+    _emit(opts, outcome)
+
+
+@_guard
+def train(
+    ctx: typer.Context,
+    dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
+                                           help="A convert artifact (directory or key prefix).")],
+    policy: Annotated[str, typer.Option(
+        help="Backbone: flow (pi0-style flow matching, Euler sampling) | diffusion (RDT-style "
+             "diffusion transformer, DDPM/DDIM) | act (ACT-style chunking decoder, L1).")] = "flow",
+    variant: Annotated[str, typer.Option(
+        help="craft (VIB + torque) | base (joint positions) | vib (VIB + positions) | "
+             "force (torque, no VIB) | factr (torque token, images blurred by a decaying "
+             "Gaussian curriculum).")] = "craft",
+    steps: Annotated[int | None, typer.Option(
+        min=1, show_default=False, help="Optimizer steps (default: the TrainConfig default).")] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
+    resume: Annotated[bool, typer.Option(
+        help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
+    device: Annotated[str, typer.Option(
+        help="auto (CUDA when present, else CPU) | cpu | cuda | cuda:N. Not in the cache key.")
+    ] = "auto",
+    base: Annotated[str | None, typer.Option(
+        show_default=False, help="A pretrain artifact (craft pretrain) to fine-tune from.")] = None,
+    from_scratch: Annotated[bool, typer.Option(
+        "--from-scratch", help="Start from a random initialisation (the default without "
+                               "--base; refuses --base).")] = False,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Fine-tune a VLA-style policy on DATASET (the VIB curriculum of CRAFT for variant craft).
+
+    Per-step metrics (loss, task loss, KL, lambda) and the modality-reliance diagnostic go to
+    files in the artifact; checkpoints load without pickle. --resume and --device are not part
+    of the cache key. Other TrainConfig fields (ema, lr_schedule, blur_*) are set in a recipe's
+    [train.options]. Prints the checkpoint's path.
+    """
+    opts = _options(ctx, cache_dir, json_, verbose)
+    if base is not None and from_scratch:
+        raise BadInput("--base and --from-scratch exclude each other")
+    path = _artifact(_cache(opts), dataset, "convert", "DATASET")
+    inputs: dict[str, Any] = {"dataset": path}
+    if base is not None:
+        inputs["base"] = _artifact(_cache(opts), base, "pretrain", "--base")
+    runtime: dict[str, Any] = {"resume": resume}
+    if device != "auto":  # the stage's own default
+        runtime["device"] = device
+    outcome = _run_stage(opts, "train", {"policy": policy, "variant": variant, "steps": steps,
+                                         "seed": seed}, inputs,
+                         f"train {policy}/{variant}", **runtime)
+    _emit(opts, outcome)
+
+
+@_guard
+def pretrain(
+    ctx: typer.Context,
+    datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,
+                                                  help="Convert artifacts, one per task.")],
+    policy: Annotated[str, typer.Option(help="Backbone: flow | diffusion | act.")] = "flow",
+    steps: Annotated[int | None, typer.Option(
+        min=1, show_default=False, help="Optimizer steps (default: the PretrainConfig default).")
+    ] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
+    resume: Annotated[bool, typer.Option(
+        help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
+    device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Pretrain the base model on every DATASET with vision, language and joint positions only
+    (no force, no VIB), as the VLAs the paper fine-tunes. `craft train --base` starts from it.
+    Prints the checkpoint's path."""
+    opts = _options(ctx, cache_dir, json_, verbose)
+    cache = _cache(opts)
+    paths = [_artifact(cache, d, "convert", "DATASET") for d in datasets]
+    runtime: dict[str, Any] = {"resume": resume}
+    if device != "auto":
+        runtime["device"] = device
+    outcome = _run_stage(opts, "pretrain", {"policy": policy, "steps": steps, "seed": seed},
+                         {"datasets": paths}, f"pretrain {policy}", **runtime)
+    _emit(opts, outcome)
+
+
+@_guard
+def evaluate(
+    ctx: typer.Context,
+    ckpt: Annotated[str, typer.Argument(metavar="CKPT", show_default=False,
+                                        help="A train artifact (directory or key prefix).")],
+    task: Annotated[str | None, typer.Option(
+        show_default=False, help="Task to roll out (default: the task CKPT was trained on).")] = None,
+    variant: Annotated[str, typer.Option(help="nominal | ood-object | ood-task.")] = "nominal",
+    trials: Annotated[int | None, typer.Option(
+        min=1, show_default=False, help="Rollouts (default: the task's count for the variant).")] = None,
+    seed: Annotated[int, typer.Option(
+        min=0, help="First trial seed (keep it disjoint from the collection seeds).")] = 1000,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel rollout processes (not in the key).")] = 1,
+    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Roll out CKPT closed-loop in simulation; success from the task's own check.
+
+    Writes a record per trial and results.json with the success rate and its Wilson 95%
+    interval. Prints the success rate, then the results artifact's path.
+    """
+    from craft_cli.pipeline import default_trials
+
+    opts = _options(ctx, cache_dir, json_, verbose)
+    cache = _cache(opts)
+    path = _artifact(cache, ckpt, "train", "CKPT")
+    task = task or _trained_task(cache, path)
+    spec = _task(task)
+    _check_variant(spec, variant)
+    trials = trials or default_trials({task: spec}, task, variant)
+    outcome = _run_stage(opts, "eval", {"task": task, "variant": variant, "trials": trials,
+                                        "seed": seed}, {"checkpoint": path},
+                         f"eval {task} @ {variant}", workers=workers,
+                         **_backend_runtime(backend, scheduler))
+    _emit(opts, outcome)
+
+
+def _trained_task(cache: Cache, artifact: Path) -> str:
+    """The collect task upstream of a checkpoint, found by walking the manifests' inputs."""
+    from craft_cli.cache import read_manifest
+
+    path: Path | None = artifact
+    for _ in range(8):
+        manifest = read_manifest(path) if path is not None else None
+        if manifest is None:
+            break
+        task = (manifest.get("config") or {}).get("task")
+        if isinstance(task, str):
+            return task
+        refs = [v for v in (manifest.get("inputs") or {}).values() if isinstance(v, dict)]
+        if not refs:
+            break
+        ref = Path(refs[0]["path"])
+        path = ref if ref.is_absolute() else cache.root / ref
+    raise BadInput(f"cannot tell which task {artifact} was trained on; pass --task")
+
+
+@_guard
+def report(
+    ctx: typer.Context,
+    results: Annotated[list[str], typer.Argument(metavar="RESULTS...", show_default=False,
+                                                 help="Eval artifacts (directories or key prefixes).")],
+    out: Annotated[Path | None, typer.Option(
+        show_default=False, help="Also copy the report's files into this directory.")] = None,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Write a Markdown report and PNG plots: success per variant with Wilson intervals,
+    training curves. Prints the report artifact's path."""
+    opts = _options(ctx, cache_dir, json_, verbose)
+    cache = _cache(opts)
+    paths = [_artifact(cache, r, "eval", "RESULTS") for r in results]
+    outcome = _run_stage(opts, "report", {}, {"results": paths}, "report")
+    extra = {}
+    if out is not None:
+        _export(outcome.path, out)
+        extra["exported"] = str(out.absolute())
+        print(f"copied the report to {out}", file=sys.stderr)
+    _emit(opts, outcome, extra)
+
+
+def _export(artifact: Path, out: Path) -> None:
+    import shutil
+
+    try:
+        shutil.copytree(artifact, out, dirs_exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"--out {out}: cannot copy the report there: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# craft run
+
+
+@_guard
+def run(
+    ctx: typer.Context,
+    recipe: Annotated[Path, typer.Argument(metavar="RECIPE.toml", show_default=False,
+                                           help="A recipe file (see recipes/quickstart.toml).")],
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="Show each stage's key and hit/miss (with the reason); run nothing.")] = False,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Run the whole chain of a recipe, every stage through the cache.
+
+    collect (per task) -> convert -> train (per policy x variant x seed) -> eval (per checkpoint x
+    eval variant) -> report. A second run of the same recipe is all cache hits; changing one
+    field re-runs exactly the stages downstream of it. Prints the report's path last.
+    """
+    from craft_cli import pipeline
+    from craft_cli.recipe import load_recipe
+
+    opts = _options(ctx, cache_dir, json_, verbose)
+    loaded = load_recipe(recipe)
+    plan = pipeline.plan_recipe(loaded)
+    cache = _cache(opts)
+    if dry_run:
+        _print_dry_run(opts, plan, pipeline.status(plan, cache))
+        return
+    from craft_cli.console import StageConsole
+
+    with StageConsole() as ui:
+        cache.log = ui.note
+        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui))
+    final = outcomes[-1]
+    steps = [{"id": s.id, "stage": s.stage, "key": o.key, "hit": o.hit, "artifact": str(o.path)}
+             for s, o in zip(plan.steps, outcomes)]
+    built = sum(not o.hit for o in outcomes)
+    print(f"{len(outcomes)} stages: {built} built, {len(outcomes) - built} cached", file=sys.stderr)
+    _emit(opts, final, {"steps": steps} if opts.json else None)
+
+
+class _ConsoleReporter:
+    def __init__(self, ui: Any):
+        self.ui = ui
+
+    def progress(self, step: Any) -> Any:
+        return self.ui.progress(step.id)
+
+    def done(self, step: Any, outcome: Any) -> None:
+        self.ui.finished(step.id, outcome)
+
+
+def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
+    from craft_cli.cache import KEY_PREFIX_LEN
+    from craft_cli.console import stdout_table
+
+    final = statuses[-1]
+    if opts.json:
+        typer.echo(json.dumps({"dry_run": True, "recipe": plan.recipe.source,
+                               "skipped": list(getattr(plan, "skipped", [])),
+                               "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
+                                          "hit": s.hit, "reason": s.reason, "artifact": str(s.path)}
+                                         for s in statuses],
+                               "artifact": str(final.path)}))
+        return
+    rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
+             s.reason] for s in statuses]
+    stdout_table(["stage", "step", "key", "status", "reason"], rows)
+    for skipped in getattr(plan, "skipped", []):
+        typer.echo(f"skipped: {skipped}")
+    misses = sum(not s.hit for s in statuses)
+    typer.echo(f"{misses} of {len(statuses)} stages would run")
+    typer.echo(str(final.path))

@@ -1,0 +1,137 @@
+"""The utility commands of ``craft``: ``cache ls``, ``cache verify``, ``cache gc`` and ``tasks``.
+
+Registered on the Typer app (and its ``cache`` group) in :mod:`craft_cli.app`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Annotated, Any
+
+import typer
+
+from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, _cache, _guard, _options
+from stages.errors import CraftError
+
+# --------------------------------------------------------------------------------------------
+# craft cache ...
+
+
+@_guard
+def cache_ls(
+    ctx: typer.Context,
+    stage: Annotated[str | None, typer.Option(show_default=False, help="Only this stage.")] = None,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """List the cache's artifacts: stage, key prefix, config, size, created."""
+    from craft_cli.cache import KEY_PREFIX_LEN
+    from craft_cli.console import human_size, stdout_table
+
+    opts = _options(ctx, cache_dir, json_, verbose)
+    entries = _cache(opts).entries(stage)
+    if opts.json:
+        typer.echo(json.dumps([{"stage": e.stage, "key": e.key, "path": str(e.path),
+                                "config": e.config, "size": e.size, "created": e.created,
+                                "wall_s": e.wall_s} for e in entries]))
+        return
+    if not entries:
+        print(f"no artifacts in {_cache(opts).root}", file=sys.stderr)
+        return
+    rows = [[e.stage, e.key[:KEY_PREFIX_LEN], _config_summary(e.config), human_size(e.size),
+             _local_time(e.created)] for e in entries]
+    stdout_table(["stage", "key", "config", "size", "created"], rows)
+
+
+def _config_summary(config: dict[str, Any], width: int = 70) -> str:
+    text = " ".join(f"{k}={v}" for k, v in config.items() if not isinstance(v, (dict, list)))
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def _local_time(iso: str) -> str:
+    import datetime as dt
+
+    try:
+        return dt.datetime.fromisoformat(iso).astimezone().strftime("%Y-%m-%d %H:%M")
+    except ValueError:
+        return iso
+
+
+@_guard
+def cache_verify(
+    ctx: typer.Context,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Re-hash every file of every artifact. A corrupt entry is named, moved to .corrupt/ (never
+    used again; the next run rebuilds it) and the command exits 1."""
+    opts = _options(ctx, cache_dir, json_, verbose)
+    cache = _cache(opts)
+    checked, problems = cache.verify()
+    if opts.json:
+        typer.echo(json.dumps({"checked": checked, "corrupt": [
+            {"entry": p.entry, "path": str(p.path), "problem": p.message,
+             "moved_to": str(p.moved_to) if p.moved_to else None} for p in problems]}))
+    else:
+        for p in problems:
+            typer.echo(f"corrupt {p.entry}: {p.message} (moved to {p.moved_to}; it will be rebuilt)")
+        typer.echo(f"verified {checked} artifacts: {checked - len(problems)} ok, "
+                   f"{len(problems)} corrupt")
+    if problems:
+        from craft_cli.console import error_line
+
+        error_line(f"{len(problems)} corrupt artifact(s): {', '.join(p.entry for p in problems)}")
+        raise typer.Exit(1)
+
+
+@_guard
+def cache_gc(
+    ctx: typer.Context,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="List what would go; delete nothing.")] = False,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Remove what is not a valid artifact: work dirs of crashed runs (their resumable partial
+    work, too), entries that failed verify, directories without a manifest."""
+    from craft_cli.console import human_size
+
+    opts = _options(ctx, cache_dir, json_, verbose)
+    cache = _cache(opts)
+    doomed = cache.gc(dry_run=dry_run)
+    total = sum(size for _, size, _ in doomed)
+    if opts.json:
+        typer.echo(json.dumps({"dry_run": dry_run, "bytes": total, "removed": [
+            {"path": str(p), "bytes": size, "why": why} for p, size, why in doomed]}))
+        return
+    for path, size, why in doomed:
+        typer.echo(f"{'would remove' if dry_run else 'removed'} {path} ({human_size(size)}, {why})")
+    typer.echo(f"{'would free' if dry_run else 'freed'} {human_size(total)} "
+               f"in {len(doomed)} item(s)")
+
+
+# --------------------------------------------------------------------------------------------
+# craft tasks
+
+
+@_guard
+def tasks(
+    ctx: typer.Context,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """List the task registry: each task's variants, trial counts and instruction."""
+    from craft_cli.console import stdout_table
+    from craft_cli.pipeline import load_tasks
+
+    opts = _options(ctx, cache_dir, json_, verbose)
+    registry = load_tasks()
+    if registry is None:
+        raise CraftError("the task registry (stages.tasks.TASKS) is not available")
+    items = [registry[name] for name in sorted(registry)]
+    if opts.json:
+        typer.echo(json.dumps({"tasks": [
+            {"name": t.name, "variants": list(t.variants), "trials": dict(t.trials),
+             "instruction": t.instruction, "torque_reveals": getattr(t, "torque_reveals", "")}
+            for t in items]}))
+        return
+    rows = [[t.name, ", ".join(t.variants),
+             ", ".join(f"{v} {n}" for v, n in dict(t.trials).items()), t.instruction]
+            for t in items]
+    stdout_table(["task", "variants", "trials", "instruction"], rows)

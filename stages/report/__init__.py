@@ -1,0 +1,132 @@
+"""Stage ``report``: eval results -> report.md (+ report.html) with success and training plots.
+
+Inputs are eval artifact directories, each with a ``results.json`` (written by ``evaluate``).
+Outputs in ``out_dir``: ``report.md``, ``report.html`` (self-contained, figures embedded),
+``success.png`` (success rate per train variant with Wilson 95% intervals), ``training.png``
+(loss, task loss, KL and λ over training steps per variant, from each checkpoint's
+``metrics.jsonl``) and ``summary.json``.
+
+The stage is split by concept: :mod:`.loading` (results.json, metrics/reliance logs),
+:mod:`.tables` (the paper's Tables I–III and numbers, pooling over training seeds),
+:mod:`.figures` (the PNGs) and :mod:`.text` (markdown and HTML); this module keeps the stage's
+config and :func:`run`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from stages.errors import BadInput
+from stages.progress import ProgressFn, no_progress
+from stages.report.figures import _plot_reliance, _plot_success, _plot_torque, _plot_training
+from stages.report.loading import RELIANCE_KEYS, TRAINING_CURVES, _load_curves, _load_result
+from stages.report.tables import (
+    ABLATION_ROWS,
+    PAPER_NOTE,
+    PAPER_TABLE_I,
+    PAPER_TABLE_II,
+    PAPER_TABLE_II_AVG,
+    PAPER_TABLE_III,
+    PaperTable,
+    paper_tables,
+)
+from stages.report.text import _html, _markdown
+
+__all__ = [
+    "ABLATION_ROWS",
+    "PAPER_NOTE",
+    "PAPER_TABLE_I",
+    "PAPER_TABLE_II",
+    "PAPER_TABLE_III",
+    "PAPER_TABLE_II_AVG",
+    "RELIANCE_KEYS",
+    "TRAINING_CURVES",
+    "PaperTable",
+    "ReportConfig",
+    "paper_tables",
+    "run",
+]
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """Configuration of ``report``. title: the report's heading."""
+
+    title: str = "craft report"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.title, str) or not self.title.strip() or "\n" in self.title:
+            raise BadInput(f"report.title must be a non-empty one-line string, got {self.title!r}")
+
+
+def run(
+    config: ReportConfig,
+    inputs: dict[str, Any],
+    out_dir: Path,
+    progress: ProgressFn | None = None,
+) -> Path:
+    """Write the report of ``inputs["results"]`` (eval artifact dirs) into ``out_dir``.
+
+    Returns the path of ``report.md``. Raises ``BadInput`` naming the file when a
+    ``results.json`` is missing or malformed.
+    """
+    progress = progress or no_progress
+    sources = inputs.get("results")
+    if isinstance(sources, (str, Path)):
+        sources = [sources]
+    if not sources:
+        raise BadInput("report needs at least one eval results artifact (inputs['results'])")
+    results = [_load_result(Path(p)) for p in sources]
+    results.sort(key=lambda r: (r.task, r.variant, r.policy, r.train_variant, str(r.source)))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    progress(0, 3, "report: results")
+
+    curves, notes = _load_curves(results)
+    progress(1, 3, "report: figures")
+    success_png, training_png = out_dir / "success.png", out_dir / "training.png"
+    _plot_success(results, success_png)
+    _plot_training(curves, training_png)
+    reliance_png = out_dir / "reliance.png"
+    figures = [success_png, training_png]
+    if _plot_reliance(curves, reliance_png):
+        figures.append(reliance_png)
+    torque_png = out_dir / "torque.png"
+    torque_note = _plot_torque(results, torque_png)
+    if torque_note is None:
+        figures.append(torque_png)
+    else:
+        notes.append(torque_note)
+    tables = paper_tables(results)
+    progress(2, 3, "report: markdown")
+
+    md_path, html_path = out_dir / "report.md", out_dir / "report.html"
+    md_path.write_text(_markdown(config.title, results, notes, reliance_png in figures, tables,
+                                 torque_png in figures))
+    html_path.write_text(_html(config.title, results, notes, figures, tables))
+    summary = {
+        # relative to the artifact directory: the work dir is renamed when it is published
+        "report": md_path.name,
+        "html": html_path.name,
+        "figures": [f.name for f in figures],
+        "tables": {t.name: {"rows": t.rows, "missing": t.missing} for t in tables},
+        "rows": [
+            {
+                "task": r.task,
+                "variant": r.variant,
+                "policy": r.policy,
+                "train_variant": r.train_variant,
+                "successes": r.successes,
+                "trials": r.trials,
+                "success_rate": r.rate,
+                "wilson95": list(r.wilson95),
+            }
+            for r in results
+        ],
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    progress(3, 3, "report")
+    return md_path

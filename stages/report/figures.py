@@ -1,0 +1,173 @@
+"""The report's figures: per-task success bars (the paper's Fig. 4), training curves,
+modality reliance over training and the torque traces of a success and a failure (Fig. 5).
+
+Each ``_plot_*`` writes one PNG (matplotlib, Agg backend, imported lazily).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from stages.metrics import wilson_interval
+from stages.report.loading import TRAINING_CURVES, _Result
+from stages.report.tables import _pooled
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# --- success, training and reliance figures ---------------------------------------------------
+def _plot_success(results: list[_Result], path: Path) -> None:
+    """Bars of the success rate per (policy/train variant), grouped by (task, eval variant).
+
+    Results sharing a bar (several training seeds) are pooled: their trials are summed and
+    the Wilson interval is that of the pooled counts."""
+    plt = _pyplot()
+    pooled = _pooled(results)
+    groups = sorted({(task, variant) for task, variant, _ in pooled})
+    labels = sorted({label for _, _, label in pooled})
+    width = 0.8 / len(labels)
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 + 1.4 * len(groups) * len(labels) ** 0.5), 3.6))
+    for j, label in enumerate(labels):
+        xs, ys, err_lo, err_hi = [], [], [], []
+        for g, (task, variant) in enumerate(groups):
+            if (task, variant, label) not in pooled:
+                continue
+            s, n = pooled[(task, variant, label)]
+            rate = s / n if n else 0.0
+            lo, hi = wilson_interval(s, n)
+            xs.append(g - 0.4 + width * (j + 0.5))
+            ys.append(rate)
+            err_lo.append(max(0.0, rate - lo))
+            err_hi.append(max(0.0, hi - rate))
+        ax.bar(xs, ys, width * 0.92, label=label, yerr=[err_lo, err_hi], capsize=3)
+    ax.set_xticks(range(len(groups)), [f"{t}\n{v}" for t, v in groups])
+    ax.set_ylim(0.0, 1.05)
+    ax.set_ylabel("success rate")
+    shared = " pooled over training seeds" if len(pooled) < len(results) else ""
+    ax.set_title(f"success rate (Wilson 95% interval){shared}")
+    ax.legend(fontsize="small", title="policy/train variant", title_fontsize="small")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_training(
+    curves: dict[str, dict[str, tuple[list[float], list[float]]]], path: Path
+) -> None:
+    """2x2 panels of the training metrics over steps, one line per checkpoint."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(9.0, 6.0), sharex=True)
+    for ax, (key, title) in zip(axes.flat, TRAINING_CURVES):
+        drawn = False
+        for label, series in curves.items():
+            steps, values = series[key]
+            if steps:
+                ax.plot(steps, values, label=label, linewidth=1.2)
+                drawn = True
+        if not drawn:
+            ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("step")
+    if any(any(s[0] for s in series.values()) for series in curves.values()):
+        axes[0, 0].legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_reliance(
+    curves: dict[str, dict[str, tuple[list[float], list[float]]]], path: Path
+) -> bool:
+    """How much the actions move when torque/proprio vs images are swapped, over training.
+
+    Returns False (and writes nothing) when no checkpoint logged the diagnostic.
+    """
+    drawn = {label: s for label, s in curves.items() if s.get("reliance/proprio", ([], []))[0]}
+    if not drawn:
+        return False
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 4.0))
+    for i, (label, series) in enumerate(drawn.items()):
+        colour = f"C{i}"
+        for key, style in (("proprio", "-"), ("images", "--")):
+            steps, values = series[f"reliance/{key}"]
+            ax.plot(steps, values, style, color=colour, marker="o", markersize=3,
+                    label=f"{label}: swap {'proprio/torque' if key == 'proprio' else 'images'}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("action change (normalised L2)")
+    ax.set_title("modality reliance: what the actions depend on")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="x-small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+# --- the torque-trace figure (the paper's Fig. 5) ----------------------------------------------
+def _trace_path(r: _Result, seed: Any) -> Path | None:
+    if not isinstance(seed, int):
+        return None
+    path = r.source.parent / "traces" / f"trial_{seed:06d}.npz"
+    return path if path.is_file() else None
+
+
+def _pick_traces(results: list[_Result]) -> tuple[tuple[_Result, dict, Path], ...] | None:
+    """(result, record, trace) of a success and a failure: from one result where one has both
+    (CRAFT first), else from two results of one task."""
+    order = sorted(results, key=lambda r: (r.train_variant != "craft", r.variant != "nominal"))
+    found: dict[str, dict[bool, tuple]] = {}
+    for r in order:
+        mine: dict[bool, tuple] = {}
+        for rec in r.records:
+            ok = bool(rec.get("success"))
+            if ok not in mine and (path := _trace_path(r, rec.get("seed"))) is not None:
+                mine[ok] = (r, rec, path)
+        if len(mine) == 2:
+            return mine[True], mine[False]
+        for ok, item in mine.items():
+            found.setdefault(r.task, {}).setdefault(ok, item)
+    for pair in found.values():
+        if len(pair) == 2:
+            return pair[True], pair[False]
+    return None
+
+
+def _plot_torque(results: list[_Result], path: Path) -> str | None:
+    """Torque traces of a success and a failure; None when drawn, else why not."""
+    import numpy as np
+
+    picked = _pick_traces(results)
+    if picked is None:
+        return "no torque-trace figure: the results hold no traced success and failure of one task"
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(10.0, 5.5), sharex="col")
+    for col, (r, rec, trace) in enumerate(picked):
+        data = np.load(trace)
+        t = data["t"]
+        for row, (key, label) in enumerate((("tau_ext", "τ_ext [N·m]"), ("tau", "τ applied [N·m]"))):
+            ax = axes[row, col]
+            for j in range(data[key].shape[1] if data[key].ndim == 2 else 0):
+                ax.plot(t, data[key][:, j], linewidth=1.0, label=f"joint {j + 1}")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        outcome = "success" if rec.get("success") else "failure"
+        axes[0, col].set_title(f"{outcome}: {r.task}/{r.variant}, {r.label}, seed {rec.get('seed')}",
+                               fontsize="small")
+        axes[1, col].set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize="x-small", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return None

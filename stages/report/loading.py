@@ -1,0 +1,178 @@
+"""Loading of ``report``'s inputs: eval ``results.json`` files and the training logs they name.
+
+:func:`_load_result` reads one eval artifact's ``results.json`` into a :class:`_Result`;
+:func:`_load_curves` reads each checkpoint's ``metrics.jsonl`` (and the ``reliance.jsonl`` beside
+it) into training curves. Malformed inputs raise ``BadInput`` naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from stages.errors import BadInput
+from stages.metrics import wilson_interval
+
+TRAINING_CURVES = (  # metrics.jsonl key -> plot title
+    ("loss", "loss"),
+    ("task_loss", "task loss"),
+    ("kl", "KL"),
+    ("lambda", "λ (VIB weight)"),
+)
+
+
+@dataclass(frozen=True)
+class _Result:
+    source: Path
+    task: str
+    variant: str  # the eval variant
+    policy: str
+    train_variant: str
+    trials: int
+    successes: int
+    wilson95: tuple[float, float]
+    seeds: tuple[Any, ...]
+    records: tuple[dict[str, Any], ...]
+    metrics_path: Path | None
+    steps: int | None
+    train_seed: int | None  # the checkpoint's training seed, where results.json gives it
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.trials if self.trials else 0.0
+
+    @property
+    def label(self) -> str:
+        return f"{self.policy}/{self.train_variant}"
+
+
+def _load_result(source: Path) -> _Result:
+    path = source if source.name == "results.json" else source / "results.json"
+    if not path.is_file():
+        raise BadInput(f"{path}: no such results file (expected an eval artifact directory)")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise BadInput(f"{path}: not valid JSON ({' '.join(str(e).split())})") from None
+    if not isinstance(data, dict):
+        raise BadInput(f"{path}: expected a JSON object")
+
+    def need(key: str, kind: type | tuple[type, ...]) -> Any:
+        if key not in data:
+            raise BadInput(f"{path}: missing key '{key}'")
+        value = data[key]
+        if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+            raise BadInput(f"{path}: '{key}' has type {type(value).__name__}")
+        return value
+
+    task, variant = need("task", str), need("variant", str)
+    policy, train_variant = need("policy", str), need("train_variant", str)
+    trials, successes = need("trials", int), need("successes", int)
+    if trials < 0 or not 0 <= successes <= trials:
+        raise BadInput(f"{path}: successes = {successes} with trials = {trials}")
+    wilson = data.get("wilson95")
+    if wilson is None:
+        wilson = wilson_interval(successes, trials)
+    elif (
+        not isinstance(wilson, list)
+        or len(wilson) != 2
+        or not all(isinstance(x, (int, float)) and 0 <= x <= 1 for x in wilson)
+    ):
+        raise BadInput(f"{path}: 'wilson95' must be [lo, hi] in [0, 1], got {wilson!r}")
+    seeds = data.get("seeds", [])
+    records = data.get("trial_records", [])
+    if not isinstance(seeds, list) or not isinstance(records, list):
+        raise BadInput(f"{path}: 'seeds' and 'trial_records' must be lists")
+    if not all(isinstance(r, dict) for r in records):
+        raise BadInput(f"{path}: 'trial_records' must be a list of objects")
+    ckpt = data.get("checkpoint") or {}
+    if not isinstance(ckpt, dict):
+        raise BadInput(f"{path}: 'checkpoint' must be an object")
+    metrics_path = ckpt.get("metrics_path")
+    return _Result(
+        source=path,
+        task=task,
+        variant=variant,
+        policy=policy,
+        train_variant=train_variant,
+        trials=trials,
+        successes=successes,
+        wilson95=(float(wilson[0]), float(wilson[1])),
+        seeds=tuple(seeds),
+        records=tuple(records),
+        metrics_path=Path(metrics_path) if isinstance(metrics_path, str) else None,
+        steps=ckpt.get("steps") if isinstance(ckpt.get("steps"), int) else None,
+        train_seed=ckpt.get("seed") if isinstance(ckpt.get("seed"), int) else None,
+    )
+
+
+def _load_curves(
+    results: list[_Result],
+) -> tuple[dict[str, dict[str, tuple[list[float], list[float]]]], list[str]]:
+    """Training curves per checkpoint label: {label: {metric: (steps, values)}}, and notes."""
+    curves: dict[str, dict[str, tuple[list[float], list[float]]]] = {}
+    notes: list[str] = []
+    seen: set[Path] = set()
+    for r in results:
+        if r.metrics_path is None or r.metrics_path in seen:
+            continue
+        seen.add(r.metrics_path)
+        if not r.metrics_path.is_file():
+            notes.append(f"training metrics of {r.label} not found at `{r.metrics_path}`")
+            continue
+        series: dict[str, tuple[list[float], list[float]]] = {
+            k: ([], []) for k, _ in TRAINING_CURVES
+        }
+        bad = 0
+        for line in r.metrics_path.read_text().splitlines():
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                bad += 1  # e.g. a line cut by a crash mid-write
+                continue
+            if not isinstance(rec, dict) or not _is_number(rec.get("step")):
+                continue
+            for key, _ in TRAINING_CURVES:
+                if _is_number(rec.get(key)):
+                    series[key][0].append(float(rec["step"]))
+                    series[key][1].append(float(rec[key]))
+        if bad:
+            notes.append(f"{bad} unreadable line(s) skipped in `{r.metrics_path}`")
+        label = r.label if r.train_seed is None else f"{r.label} seed {r.train_seed}"
+        while label in curves:  # two checkpoints of one variant: keep both apart
+            label += "'"
+        series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
+        curves[label] = series
+    return curves, notes
+
+
+RELIANCE_KEYS = ("proprio", "images")
+
+
+def _load_reliance(path: Path) -> dict[str, tuple[list[float], list[float]]]:
+    """``reliance/<input>`` series from the train artifact's reliance.jsonl (may be absent)."""
+    series: dict[str, tuple[list[float], list[float]]] = {
+        f"reliance/{k}": ([], []) for k in RELIANCE_KEYS}
+    if not path.is_file():
+        return series
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and _is_number(rec.get("step")):
+            for key in RELIANCE_KEYS:
+                if _is_number(rec.get(key)):
+                    series[f"reliance/{key}"][0].append(float(rec["step"]))
+                    series[f"reliance/{key}"][1].append(float(rec[key]))
+    return series
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+

@@ -1,0 +1,174 @@
+"""The report's text: ``report.md`` and the self-contained ``report.html``."""
+
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+from typing import Any
+
+from stages.report.loading import _is_number, _Result
+from stages.report.tables import PAPER_NOTE, PaperTable
+
+_HEADER = (
+    "task",
+    "eval variant",
+    "policy",
+    "train variant",
+    "successes/trials",
+    "rate",
+    "Wilson 95% CI",
+)
+
+
+def _rows(results: list[_Result]) -> list[tuple[str, ...]]:
+    return [
+        (
+            r.task,
+            r.variant,
+            r.policy,
+            r.train_variant,
+            f"{r.successes}/{r.trials}",
+            f"{100 * r.rate:.1f}%",
+            f"[{100 * r.wilson95[0]:.1f}%, {100 * r.wilson95[1]:.1f}%]",
+        )
+        for r in results
+    ]
+
+
+def _trial_stats(r: _Result) -> str:
+    """Mean time and peak force over the trials, where the records carry them."""
+    parts = []
+    for key, unit in (("time_s", "s"), ("peak_force_n", "N")):
+        values = [float(t[key]) for t in r.records if _is_number(t.get(key))]
+        if values:
+            parts.append(f"mean {key} {sum(values) / len(values):.2f} {unit}")
+    return ", ".join(parts)
+
+
+def _seed_text(seeds: tuple[Any, ...]) -> str:
+    """Seeds as compact ranges: ``1000–1019, 1030``."""
+    if not seeds:
+        return "—"
+    if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
+        return ", ".join(str(s) for s in seeds)
+    ordered = sorted(set(seeds))
+    spans, start, prev = [], ordered[0], ordered[0]
+    for s in [*ordered[1:], None]:
+        if s is not None and s == prev + 1:
+            prev = s
+            continue
+        spans.append(str(start) if start == prev else f"{start}–{prev}")
+        if s is not None:
+            start = prev = s
+    return ", ".join(spans)
+
+
+def _details(results: list[_Result]) -> list[str]:
+    lines = []
+    for r in results:
+        extra = _trial_stats(r)
+        steps = f", {r.steps} training steps" if r.steps is not None else ""
+        if r.train_seed is not None:
+            steps += f", training seed {r.train_seed}"
+        lines.append(
+            f"- {r.task} / {r.variant} / {r.label}{steps}: seeds {_seed_text(r.seeds)}"
+            + (f"; {extra}" if extra else "")
+            + f" (`{r.source}`)"
+        )
+    return lines
+
+
+def _md_table(header: tuple[str, ...] | list[str], rows: list[list[str]] | list[tuple[str, ...]]
+              ) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|",
+            *("| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in rows)]
+
+
+def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bool = False,
+              tables: list[PaperTable] | None = None, torque: bool = False) -> str:
+    paper: list[str] = []
+    for t in tables or []:
+        paper += [f"## {t.name}: {t.title}", "", t.caption, ""]
+        paper += [*_md_table(t.header, t.rows), ""] if t.rows else []
+        paper += [f"- missing: {m}" for m in t.missing] + ([""] if t.missing else [])
+    if torque:
+        paper += ["## Torque traces: a success and a failure (the paper's Fig. 5)", "",
+                  "![torque traces](torque.png)", ""]
+    rows = _rows(results)
+    table = [
+        "| " + " | ".join(_HEADER) + " |",
+        "|" + "|".join("---" for _ in _HEADER) + "|",
+        *("| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows),
+    ]
+    parts = [
+        f"# {title}",
+        "",
+        "Simulated results (MuJoCo); the paper's columns are its real-robot numbers, for context.",
+        "Rates: successes/trials with the Wilson 95% interval; averages are the mean of the",
+        "per-task rates, with the pooled counts beside them.",
+        "",
+        *paper,
+        "## Success rates (every result; per-task bars as the paper's Fig. 4)",
+        "",
+        *table,
+        "",
+        "![success rate per variant](success.png)",
+        "",
+        "## Trials",
+        "",
+        *_details(results),
+        "",
+        "## Training",
+        "",
+        "![training curves](training.png)",
+        "",
+        *(["How much the predicted actions change when the torque/proprioception input (solid)",
+           "or the images (dashed) are swapped for another sample's, over training:", "",
+           "![modality reliance](reliance.png)", ""] if reliance else []),
+        *(f"- note: {n}" for n in notes),
+        *([""] if notes else []),
+        "## Paper context",
+        "",
+        PAPER_NOTE,
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def _html(title: str, results: list[_Result], notes: list[str], figures: list[Path],
+          tables: list[PaperTable] | None = None) -> str:
+    esc = html.escape
+    paper = ""
+    for t in tables or []:
+        paper += f"<h2>{esc(t.name)}: {esc(t.title)}</h2><p>{esc(t.caption)}</p>"
+        if t.rows:
+            paper += ("<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in t.header) + "</tr>"
+                      + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
+                                for row in t.rows) + "</table>")
+        if t.missing:
+            paper += "<ul>" + "".join(f"<li>missing: {esc(m)}</li>" for m in t.missing) + "</ul>"
+    head = "".join(f"<th>{esc(h)}</th>" for h in _HEADER)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>" for row in _rows(results)
+    )
+    imgs = "".join(
+        f'<p><img alt="{esc(p.stem)}" src="data:image/png;base64,'
+        f'{base64.b64encode(p.read_bytes()).decode()}"></p>'
+        for p in figures
+    )
+    details = "".join(f"<li>{esc(line[2:])}</li>" for line in _details(results))
+    note_items = "".join(f"<li>{esc(n)}</li>" for n in notes)
+    paper_note = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
+    return (
+        "<!doctype html><html><head><meta charset='utf-8'>"
+        f"<title>{esc(title)}</title><style>"
+        "body{font-family:sans-serif;max-width:60em;margin:2em auto}"
+        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.3em .6em}"
+        "img{max-width:100%}</style></head><body>"
+        f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2><table><tr>{head}</tr>{body}</table>"
+        f"{imgs}<h2>Trials</h2><ul>{details}</ul>"
+        + (f"<h2>Notes</h2><ul>{note_items}</ul>" if notes else "")
+        + f"<h2>Paper context</h2><p>{paper_note}</p></body></html>\n"
+    )
+
