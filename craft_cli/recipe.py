@@ -25,12 +25,12 @@ alternatives; setting both is an error. The expansion into stage runs lives in `
 
 from __future__ import annotations
 
-import difflib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from craft_cli.recipe_table import Table
 from stages.errors import BadInput
 
 try:
@@ -141,48 +141,6 @@ class Recipe:
     report: ReportSpec = field(default_factory=ReportSpec)
 
 
-# --------------------------------------------------------------------------------------------
-# value types: (description for messages, check)
-
-
-def _toml_type(value: Any) -> str:
-    if isinstance(value, bool):
-        return "boolean"
-    if isinstance(value, int):
-        return "integer"
-    if isinstance(value, float):
-        return "float"
-    if isinstance(value, str):
-        return "string"
-    if isinstance(value, list):
-        return "array"
-    if isinstance(value, dict):
-        return "table"
-    return type(value).__name__
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
-    "int": ("an integer", _is_int),
-    "number": ("a number", lambda v: _is_int(v) or isinstance(v, float)),
-    "str": ("a string", lambda v: isinstance(v, str)),
-    "strs": ("an array of strings", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
-    "ints": ("an array of integers", lambda v: isinstance(v, list) and all(_is_int(x) for x in v)),
-    "table": ("a table", lambda v: isinstance(v, dict)),
-    "bool": ("true or false", lambda v: isinstance(v, bool)),
-    "table_ints": ("a table of integer arrays (variant = [seeds])",
-                   lambda v: isinstance(v, dict) and all(
-                       isinstance(x, list) and all(_is_int(i) for i in x) for x in v.values())),
-    "table_strs": ("a table of string arrays (eval variant = [policies])",
-                   lambda v: isinstance(v, dict) and all(
-                       isinstance(x, list) and all(isinstance(i, str) for i in x)
-                       for x in v.values())),
-}
-
-# table -> key -> (type, minimum or None); "" is the top level.
 _SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
     "": {"name": ("str", None), "seed": ("int", 0), "collect": ("table", None),
          "convert": ("table", None), "train": ("table", None), "eval": ("table", None),
@@ -206,96 +164,15 @@ _SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
 }
 
 
-class _Table:
-    """One validated TOML table; every error names the recipe, the table and the key."""
-
-    def __init__(self, source: str, name: str, data: Mapping[str, Any]):
-        self.source, self.name, self.data = source, name, data
-        schema = _SCHEMA[name]
-        for key in data:
-            if key not in schema:
-                self._unknown(key, sorted(schema))
-        for key, value in data.items():
-            kind, minimum = schema[key]
-            label, ok = _TYPES[kind]
-            if not ok(value):
-                got = _toml_type(value)
-                if isinstance(value, list) and got == "array":
-                    got = "an array of " + ", ".join(sorted({_toml_type(x) for x in value}) or ["nothing"])
-                else:
-                    got = f"{got} {value!r}" if not isinstance(value, dict) else got
-                raise self.error(f"{self.where(key)} must be {label}, got {got}")
-            if kind in ("table_ints", "table_strs"):
-                for sub, items in value.items():
-                    if not items:
-                        raise self.error(f"{self.where(key)}: '{sub}' must not be empty")
-                    dupes = sorted({str(x) for x in items if items.count(x) > 1})
-                    if dupes:
-                        raise self.error(f"{self.where(key)}: '{sub}' lists "
-                                         f"{', '.join(dupes)} more than once")
-                    if kind == "table_ints" and any(x < 0 for x in items):
-                        raise self.error(f"{self.where(key)}: '{sub}' must hold integers >= 0, "
-                                         f"got {items!r}")
-            if kind in ("strs", "ints"):
-                if not value:
-                    raise self.error(f"{self.where(key)} must not be empty")
-                dupes = sorted({str(x) for x in value if value.count(x) > 1})
-                if dupes:
-                    raise self.error(f"{self.where(key)} lists {', '.join(dupes)} more than once")
-            if kind == "ints" and any(x < 0 for x in value):
-                raise self.error(f"{self.where(key)} must hold integers >= 0, got {value!r}")
-            if kind == "number" and value <= 0:
-                raise self.error(f"{self.where(key)} must be > 0, got {value!r}")
-            if minimum is not None and value < minimum:
-                raise self.error(f"{self.where(key)} must be >= {minimum:g}, got {value!r}")
-
-    def where(self, key: str) -> str:
-        return f"'{key}' in [{self.name}]" if self.name else f"'{key}'"
-
-    def error(self, message: str) -> BadInput:
-        return BadInput(f"recipe {self.source}: {message}")
-
-    def _unknown(self, key: str, allowed: list[str]) -> None:
-        close = difflib.get_close_matches(key, allowed, n=1)
-        hint = f" (did you mean '{close[0]}'?)" if close else ""
-        place = f"in [{self.name}]" if self.name else "at the top level"
-        raise self.error(f"unknown key '{key}' {place}{hint}; allowed: {', '.join(allowed)}")
-
-    def get(self, key: str, default: Any = None) -> Any:
-        return self.data.get(key, default)
-
-    def one_or_many(self, singular: str, plural: str, default: tuple | None) -> tuple | None:
-        """The value of ``singular`` (as a 1-tuple) or ``plural``; both set is an error."""
-        if singular in self.data and plural in self.data:
-            raise self.error(f"[{self.name}] sets both '{singular}' and '{plural}'; use one")
-        if singular in self.data:
-            return (self.data[singular],)
-        if plural in self.data:
-            return tuple(self.data[plural])
-        return default
-
-    def per_variant(self, key: str, variants: tuple[str, ...], what: str) -> dict[str, tuple]:
-        """A ``variant = [...]`` table whose keys must be among ``variants``."""
-        table = self.data.get(key, {})
-        for name in table:
-            if name not in variants:
-                raise self.error(f"{self.where(key)} names '{name}', not in {what} "
-                                 f"({', '.join(variants)})")
-        return {name: tuple(items) for name, items in table.items()}
-
-    def options(self) -> dict[str, Any]:
-        return dict(self.data.get("options", {}))
-
-
 def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recipe") -> Recipe:
     """Parse and validate recipe TOML text (``source`` names it in messages)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"recipe {source}: not valid TOML: {exc}") from None
-    top = _Table(source, "", data)
+    top = Table(source, "", data, _SCHEMA[""])
     seed = top.get("seed", 0)
-    tables = {name: _Table(source, name, top.get(name, {})) for name in _SCHEMA if name}
+    tables = {name: Table(source, name, top.get(name, {}), _SCHEMA[name]) for name in _SCHEMA if name}
 
     c = tables["collect"]
     if "collect" not in data:
@@ -348,7 +225,7 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
                   report=report)
 
 
-def _policies_known(table: _Table, per_variant: Mapping[str, tuple[str, ...]],
+def _policies_known(table: Table, per_variant: Mapping[str, tuple[str, ...]],
                     policies: tuple[str, ...]) -> None:
     for variant, names in per_variant.items():
         unknown = [p for p in names if p not in policies]
