@@ -1,5 +1,5 @@
-"""roll_plasticine: the flex blob builds and steps with the robot; the shape metric; force is
-real; a scripted episode rolls a log that passes the success check.
+"""roll_plasticine (build/reset/step, the flex blob included: test_tasks.py): the shape metric;
+force is real; a scripted episode rolls a log that passes the success check.
 
 A full scripted episode is ~29 s of simulated time and costs 55-125 s of wall time on this
 (loaded, 2-core) machine: that single test is marked ``slow``; the rest take a few seconds.
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import idle_episode, scripted_episode
 
 from stages import seeds
 from stages.contact import geom_contact_force
@@ -16,7 +17,6 @@ from stages.env import Env
 from stages.kinematics import GRIPPER_DOWN, rot_z
 from stages.tasks import get_task
 from stages.tasks import roll_plasticine as rp
-from stages.teleop import run_episode
 
 TASK_NAME = "roll_plasticine"
 
@@ -29,19 +29,6 @@ def _task():
 def env():
     e = Env(_task(), "nominal", camera_size=32, render=False)
     yield e
-    e.close()
-
-
-@pytest.mark.parametrize("variant", ["nominal", "ood-object"])
-def test_builds_resets_steps_without_nan(variant):
-    task = _task()
-    e = Env(task, variant, camera_size=32, render=True)
-    obs = e.reset(3, split="train")
-    for _ in range(3):
-        obs = e.step(np.r_[obs["robot0_joint_pos"], 0.0], 0.02)
-    assert all(np.isfinite(v).all() for v in obs.values())
-    assert np.isfinite(e.data.flexvert_xpos).all()
-    assert obs["agentview_image"].shape == (32, 32, 3)
     e.close()
 
 
@@ -70,9 +57,7 @@ def test_shape_metric_tells_a_log_from_a_blob():
 
 
 def test_idle_arm_fails(env):
-    env.reset(0, split="train")
-    q = env.follower.q[:7].copy()
-    env.step(np.r_[q, 0.0], 0.2)
+    idle_episode(env, 0, 0.0, duration_s=0.2)
     assert not env.success()
 
 
@@ -131,8 +116,7 @@ def test_scripted_episode_rolls_a_log(env):
     the clay (the felt force reached the flow threshold and the cap made it ease off)."""
     seed = 0
     env.reset(seed, split="train")
-    operator = _task().make_operator(env, seeds.rng("train", seed, seeds.OPERATOR))
-    run_episode(env, operator, record=False)
+    operator, _ = scripted_episode(env, seed)
     m = env.task.metrics(env)
     assert env.success(), (m, env.peak_force_n)
     assert m["l_over_d"] >= rp.MIN_LD and m["ovality"] <= rp.MAX_OVALITY

@@ -1,48 +1,36 @@
-"""USB insertion: builds and steps for every variant; success true when seated, false when idle;
-the plug resting on the face 1 mm off the slot and the plug in the slot differ plainly in tau_ext."""
+"""USB insertion (build/reset/step: test_tasks.py): the socket height per variant; success true
+when seated, false when idle; the plug resting on the face 1 mm off the slot and the plug in the
+slot differ plainly in tau_ext."""
 
 import numpy as np
 import pytest
+from conftest import felt, idle_episode, scripted_episode
 
-from stages import seeds
 from stages.contact import geom_contact_force
 from stages.env import Env
-from stages.kinematics import GRIPPER_DOWN, felt_force, rot_z
+from stages.kinematics import GRIPPER_DOWN, rot_z
 from stages.tasks import get_task
 from stages.tasks.usb_insertion import FINGER_M, SOCKET_TOP_M, TIP_M
-from stages.teleop import run_episode
 
 TASK = get_task("usb_insertion")
 
 
 @pytest.mark.parametrize("variant", TASK.variants)
-def test_build_reset_step_no_nan(variant):
-    env = Env(TASK, variant, camera_size=32)
-    obs = env.reset(0)
-    action = np.r_[obs["robot0_joint_pos"], obs["robot0_gripper_qpos"][0]]
-    for _ in range(5):
-        obs = env.step(action, 0.05)
-    for key, value in obs.items():
-        assert np.all(np.isfinite(value)), key
-    assert obs["agentview_image"].std() > 0
+def test_socket_height_is_the_variants(variant):
+    env = Env(TASK, variant, render=False)
+    env.reset(0)
     assert env.state["socket_top"] == SOCKET_TOP_M[variant]
-    env.close()
 
 
 def test_success_true_when_seated_false_when_idle():
     env = Env(TASK, render=False)
     env.reset(1, split="train")
     assert not env.success()
-    operator = TASK.make_operator(env, seeds.rng("train", 1, seeds.OPERATOR))
-    streams = run_episode(env, operator, record=False)
+    _, phases = scripted_episode(env, 1)
     assert env.success(), env.metrics()
     assert env.metrics()["depth_m"] >= 0.011
-    phases = [p for _, p in streams.phases]
     assert phases[0] == "approach" and "insert" in phases and "seated" in phases
-    # a clear failure: the same scene, the arm left where it starts
-    env.reset(1, split="train")
-    obs = env.observe()
-    env.step(np.r_[obs["robot0_joint_pos"], FINGER_M], 1.0)
+    idle_episode(env, 1, FINGER_M)  # a clear failure: the same scene, the arm left where it starts
     assert not env.success()
 
 
@@ -57,7 +45,7 @@ def _press(env, offset_socket_xy):
     env.step(np.r_[above, FINGER_M], 1.5)
     env.step(np.r_[pressed, FINGER_M], 0.5)
     env.step(np.r_[pressed, FINGER_M], 0.5)
-    return felt_force(env.kinematics.jacobian(env.follower.q), env.follower.tau_ext)[:3]
+    return felt(env)[:3]
 
 
 def test_face_contact_1mm_off_the_slot_is_plain_in_tau_ext():

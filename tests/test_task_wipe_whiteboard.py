@@ -1,12 +1,12 @@
-"""wipe_whiteboard: builds and steps, wipes with the scripted operator, fails when idle or too
-light, and the felt normal force (from tau_ext) matches the contact solver's."""
+"""wipe_whiteboard (build/reset/step: test_tasks.py): wipes with the scripted operator, fails
+when idle or too light, and the felt normal force (from tau_ext) matches the contact solver's."""
 
 import numpy as np
 import pytest
+from conftest import felt, idle_episode, scripted_episode
 
 from stages import seeds
 from stages.env import Env
-from stages.kinematics import felt_force
 from stages.tasks import get_task
 from stages.tasks.wipe_whiteboard import CLEAR_N, PAD_FACE_M, SUCCESS_COVERAGE, WipeOperator
 from stages.teleop import run_episode
@@ -14,42 +14,33 @@ from stages.teleop import run_episode
 TASK = get_task("wipe_whiteboard")
 
 
-@pytest.mark.parametrize("variant", TASK.variants)
-def test_build_reset_step_no_nan(variant):
-    env = Env(TASK, variant, camera_size=32)
-    obs = env.reset(1)
-    action = np.r_[obs["robot0_joint_pos"], obs["robot0_gripper_qpos"][0]]
-    obs = env.step(action, 0.2)
-    for key, value in obs.items():
-        assert np.all(np.isfinite(value)), key
-    assert obs["agentview_image"].std() > 0
-    tilt = env.metrics()["board_tilt_deg"]
-    assert (tilt == 0.0) if variant == "nominal" else (10.0 <= tilt <= 20.0)
-    assert env.metrics()["coverage"] == 0.0  # nothing wiped yet
-    env.close()
-
-
 @pytest.mark.parametrize(("variant", "seed"), [("nominal", 0), ("ood-task", 0)])
 def test_scripted_wipe_succeeds(variant, seed):
     env = Env(TASK, variant, render=False)
     env.reset(seed, split="train")
-    operator = TASK.make_operator(env, seeds.rng("train", seed, seeds.OPERATOR))
-    streams = run_episode(env, operator, record=False)
+    _, phases = scripted_episode(env, seed)
     assert env.success(), env.metrics()
     assert env.metrics()["coverage"] >= SUCCESS_COVERAGE
-    assert [p for _, p in streams.phases][:4] == ["approach", "lower", "press", "wipe"]
+    assert phases[:4] == ["approach", "lower", "press", "wipe"]
     dirt = env.model.geom("dirt0").id
     assert env.model.geom_rgba[dirt, 3] == 0.0  # wiped cells are no longer drawn
     env.reset(seed, split="train")  # a new episode: all the dirt is back
     assert env.metrics()["coverage"] == 0.0 and env.model.geom_rgba[dirt, 3] == 1.0
 
 
-def test_idle_arm_and_light_touch_fail():
-    env = Env(TASK, render=False)
-    obs = env.reset(0, split="train")
-    env.step(np.r_[obs["robot0_joint_pos"], obs["robot0_gripper_qpos"][0]], 1.0)
+@pytest.mark.parametrize("variant", TASK.variants)
+def test_idle_arm_fails(variant):
+    env = Env(TASK, variant, render=False)
+    idle_episode(env, 0)
+    tilt = env.metrics()["board_tilt_deg"]
+    assert (tilt == 0.0) if variant == "nominal" else (10.0 <= tilt <= 20.0)
+    assert env.metrics()["coverage"] == 0.0  # nothing wiped
     assert not env.success()
-    # the same sweep with too little pressure (below CLEAR_N): the dirt stays
+
+
+def test_light_touch_fails():
+    """The scripted sweep with too little pressure (below CLEAR_N): the dirt stays."""
+    env = Env(TASK, render=False)
     env.reset(0, split="train")
     s = env.state
     light = WipeOperator(s["board_pos"], s["board_yaw"], s["board_tilt"], s["area_xy"],
@@ -75,8 +66,7 @@ def test_felt_normal_force_matches_contact_ground_truth():
                                  iters=200)[:7]
         env.step(np.r_[q, env.follower.q[7]], 1.5)
         env.step(np.r_[q, env.follower.q[7]], 0.5)
-        felt = felt_force(env.kinematics.jacobian(env.follower.q), env.follower.tau_ext)[2]
-        return float(felt), TASK.pad_normal_force(env)
+        return float(felt(env)[2]), TASK.pad_normal_force(env)
 
     free_felt, free_truth = settle(0.01)
     pressed_felt, pressed_truth = settle(-0.008)

@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
+from conftest import felt, idle_episode, scripted_episode
 
-from stages import seeds
 from stages.env import Env
 from stages.errors import UnknownName
 from stages.tasks import TASKS, get_task
-from stages.teleop import run_episode
 
 CASES = [(name, variant) for name, task in TASKS.items() for variant in task.variants]
 
@@ -21,6 +20,8 @@ def test_build_reset_step_no_nan(name, variant):
         obs = env.step(action, 0.05)
     for key, value in obs.items():
         assert np.all(np.isfinite(value)), key
+    for array in ("qpos", "qvel", "flexvert_xpos"):  # the MuJoCo state, deformables included
+        assert np.isfinite(getattr(env.data, array)).all(), array
     assert obs["agentview_image"].shape == (32, 32, 3)
     assert obs["agentview_image"].std() > 0  # a real picture, not a blank
     env.close()
@@ -32,21 +33,14 @@ def test_unknown_task_lists_the_known_ones():
 
 
 def test_shaft_success_true_on_scripted_insertion_false_when_idle():
-    task = get_task("shaft_in_hole")
-    env = Env(task, render=False)
+    env = Env(get_task("shaft_in_hole"), render=False)
     env.reset(3, split="train")
     assert not env.success()  # start: high above the fixture
-    operator = task.make_operator(env, seeds.rng("train", 3, seeds.OPERATOR))
-    streams = run_episode(env, operator, record=False)
+    _, phases = scripted_episode(env, 3)
     assert env.success(), env.metrics()
     assert env.metrics()["depth_m"] >= 0.025
-    phases = [p for _, p in streams.phases]
     assert phases[0] == "approach" and "insert" in phases
-    # a clear failure: the same scene, the arm left where it starts
-    env.reset(3, split="train")
-    obs = env.observe()
-    action = np.r_[obs["robot0_joint_pos"], 0.0095]
-    env.step(action, 1.0)
+    idle_episode(env, 3, 0.0095)  # a clear failure: the same scene, the arm left where it starts
     assert not env.success()
 
 
@@ -70,9 +64,8 @@ def test_jam_is_plain_in_tau_ext():
     env.step(np.r_[pressed, 0.0095], 0.5)
     assert free < 0.5
     from stages.contact import geom_contact_force
-    from stages.kinematics import felt_force
 
-    force = felt_force(env.kinematics.jacobian(env.follower.q), env.follower.tau_ext)[:3]
+    force = felt(env)[:3]
     truth = np.linalg.norm(geom_contact_force(env.model, env.data, env.model.geom("robot/shaft").id))
     assert force[2] > 5.0, force  # the fixture pushes the shaft up
     assert abs(np.linalg.norm(force) - truth) < 0.1 * truth, (force, truth)
