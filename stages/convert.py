@@ -13,7 +13,7 @@ For each raw episode (``episodes/episode_*.h5``, format in docs/ARCHITECTURE.md)
   valid by a seeded permutation.
 
 The result is written with :class:`stages.data.schema.DatasetWriter` and checked by
-:func:`stages.data.schema.validate_dataset` before the stage returns.
+:func:`stages.data.validate.validate_dataset` before the stage returns.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import numpy as np
 
 from stages.data import schema, sync
 from stages.data.images import resize_images
+from stages.data.validate import validate_dataset
 from stages.errors import BadInput
 from stages.progress import ProgressFn, no_progress
 
@@ -183,7 +184,7 @@ def run(
             writer.add_demo(schema.demo_name(i), obs, actions, times, attrs, split=split)
             samples += len(times)
             progress(i + 1, len(kept), f"convert {ep.path.name}")
-    info = schema.validate_dataset(dataset_path)
+    info = validate_dataset(dataset_path)
 
     summary = {
         "dataset": dataset_path.name,  # relative to the artifact directory

@@ -4,7 +4,7 @@ The paper fine-tunes VLAs pretrained on vision and language only. Here the base 
 same network trained on all tasks' demonstrations together with vision, language and joint
 positions (the ``base`` variant: no torque, no VIB), by the same loop as ``stages.train``.
 Fine-tuning starts from it when the train stage gets it as input ``base``
-(``stages.policy.trainer.init_from_base``): the trunk and the action head carry over; the
+(``stages.policy.build.init_from_base``): the trunk and the action head carry over; the
 torque token, the VIB's log σ² and the normalisation statistics are the fine-tuning's own.
 
     run(config, {"datasets": [convert artifact, ...]}, out_dir) -> out_dir

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stages.errors import BadInput
-from stages.policy.variants import check_policy, get_variant
+from stages.policy.variants import ACTION_MODES, check_policy, get_variant
 from stages.progress import ProgressFn, no_progress
 from stages.schedules import (
     BETA_SCHEDULES,
@@ -66,6 +66,9 @@ class TrainConfig:
     grad_clip: float = 1.0  # max global gradient norm
     seed: int = 0
     chunk: int = 16  # H, actions predicted per observation
+    # relative: the chunk's joint targets are predicted relative to the measured joint
+    # positions at the observation (stages.policy.dataset); absolute: as the dataset holds them
+    action_mode: str = "relative"
     lambda_init: float = 0.1  # λ(0), the initial KL weight (VIB variants only)
     t_decay: float | None = None  # T_decay [steps]; None: steps / 5
     bottleneck_dim: int = 64  # width of F_c
@@ -87,6 +90,7 @@ class TrainConfig:
             ("lr_schedule", LR_SCHEDULES),
             ("blur_schedule", BLUR_SCHEDULES),
             ("beta_schedule", BETA_SCHEDULES),
+            ("action_mode", ACTION_MODES),
         ):
             if getattr(self, name) not in allowed:
                 raise BadInput(f"train.{name}: expected one of {', '.join(allowed)}, "
@@ -192,7 +196,7 @@ def run(
     inputs: "dataset" (a convert artifact) or "datasets" (a list of them, for pretraining);
     optionally "base", a pretrain artifact the network starts from (else from scratch).
     """
-    from stages.data.schema import validate_dataset
+    from stages.data.validate import validate_dataset
 
     infos = [validate_dataset(p) for p in dataset_paths(inputs)]
     info = infos[0] if len(infos) == 1 else infos
@@ -221,8 +225,8 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
            device, d, embeddings, base=None) -> Path:
     import torch
 
-    from stages.policy import trainer
-    from stages.policy.checkpoint import save_model
+    from stages.policy import monitor, trainer
+    from stages.policy.checkpoint import restore_latest, save_model, write_json_atomic
     from stages.policy.dataset import gaussian_blur, window_batch
 
     variant = get_variant(config.variant)
@@ -231,13 +235,13 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     s = trainer.setup(config, variant, info, device, d, embeddings, base)
     start, wall_before = 0, 0.0
     if resume:
-        start, wall_before = trainer.restore_latest(out_dir / CKPT_DIR, s)
+        start, wall_before = restore_latest(out_dir / CKPT_DIR, s)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     t0 = time.perf_counter() - wall_before
     s.net.train()
     logs = (  # rank 0 writes every file
-        trainer.MetricsLog(out_dir / "metrics.jsonl", keep_below=start),
-        trainer.MetricsLog(out_dir / "reliance.jsonl", keep_below=start + 1 if start else 0),
+        monitor.MetricsLog(out_dir / "metrics.jsonl", keep_below=start),
+        monitor.MetricsLog(out_dir / "reliance.jsonl", keep_below=start + 1 if start else 0),
     ) if d.main else None
     try:
         for step in range(start, config.steps):
@@ -246,7 +250,8 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
             t_data = time.perf_counter()
             index = torch.randint(len(s.train), (config.batch_size,), generator=s.generator)
             batch = window_batch(
-                s.train, index, config.chunk, s.language, config.image_shift, s.generator
+                s.train, index, config.chunk, s.language, config.image_shift, s.generator,
+                config.action_mode,
             )
             if sigma > 0:
                 batch["images"] = {k: gaussian_blur(v, sigma) for k, v in batch["images"].items()}
@@ -274,9 +279,9 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
 
     if d.main:
         save_model(out_dir, s.net, s.language, s.ckpt_config, state=s.ema)
-        summary = trainer.summarize(out_dir / "metrics.jsonl", config, s.net, len(s.train),
+        summary = monitor.summarize(out_dir / "metrics.jsonl", config, s.net, len(s.train),
                                     out_dir / "reliance.jsonl")
-        trainer.write_json(out_dir / "summary.json", summary)
+        write_json_atomic(out_dir / "summary.json", summary)
         shutil.rmtree(out_dir / CKPT_DIR, ignore_errors=True)
     trainer.barrier(d)
     return out_dir
@@ -285,14 +290,15 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
 def _checkpoint(s, config: TrainConfig, logs, record: dict, root: Path, done: int) -> None:
     """At the checkpoint cadence: validation loss and modality reliance (with the weights the
     checkpoint stores: the EMA when on), both logs flushed, the checkpoint written."""
-    from stages.policy import trainer
+    from stages.policy import monitor, trainer
+    from stages.policy.checkpoint import save_checkpoint
 
     if s.valid is not None:
         with trainer.swapped_in(s.net, s.ema):
-            record["valid_task_loss"] = trainer.valid_loss(s, config)
-    logs[1].append({"step": done, **trainer.reliance(s, config)}, flush=True)
+            record["valid_task_loss"] = monitor.valid_loss(s, config)
+    logs[1].append({"step": done, **monitor.reliance(s, config)}, flush=True)
     logs[0].append(record, flush=True)
-    trainer.save_checkpoint(root, done, s, record["wall_s"])
+    save_checkpoint(root, done, s, record["wall_s"])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,7 +7,7 @@ import pytest
 from fake_raw import CAMERA_HZ, CAMERA_T0_S, follower_q, leader_q, write_raw_episode
 
 from stages import convert
-from stages.data import schema
+from stages.data.validate import validate_dataset
 from stages.errors import BadInput
 
 
@@ -26,7 +26,7 @@ def test_convert_tiny_episodes(raw_dir: Path, tmp_path: Path) -> None:
     cfg = convert.ConvertConfig(rate_hz=20.0, image_size=16, valid_fraction=0.34, seed=0)
     path = convert.run(cfg, {"raw": raw_dir}, out, progress=lambda *a: calls.append(a))
     assert path == out / "dataset.hdf5"
-    info = schema.validate_dataset(path)
+    info = validate_dataset(path)
     assert info.num_demos == 3  # the failed episode is dropped
     assert len(info.train_demos) == 2 and len(info.valid_demos) == 1
     assert info.image_size == 16 and info.env_args["rate_hz"] == 20.0
@@ -57,8 +57,8 @@ def test_convert_tiny_episodes(raw_dir: Path, tmp_path: Path) -> None:
 
 def test_keep_failed_and_determinism(raw_dir: Path, tmp_path: Path) -> None:
     cfg = convert.ConvertConfig(successful_only=False, image_size=16, valid_fraction=0.5, seed=3)
-    a = schema.validate_dataset(convert.run(cfg, {"raw": raw_dir}, tmp_path / "a"))
-    b = schema.validate_dataset(convert.run(cfg, {"raw": raw_dir}, tmp_path / "b"))
+    a = validate_dataset(convert.run(cfg, {"raw": raw_dir}, tmp_path / "a"))
+    b = validate_dataset(convert.run(cfg, {"raw": raw_dir}, tmp_path / "b"))
     assert a.num_demos == 4 and a.valid_demos == b.valid_demos and len(a.valid_demos) == 2
     with h5py.File(a.path) as f:
         failed = [d for d in a.demos if not f[f"data/{d}"].attrs["success"]]
@@ -68,7 +68,7 @@ def test_keep_failed_and_determinism(raw_dir: Path, tmp_path: Path) -> None:
 def test_single_demo_has_empty_valid(tmp_path: Path) -> None:
     raw = tmp_path / "raw"
     write_raw_episode(raw / "episodes", 7)
-    info = schema.validate_dataset(
+    info = validate_dataset(
         convert.run(convert.ConvertConfig(image_size=8), {"raw": raw}, tmp_path / "o")
     )
     assert info.train_demos == ("demo_0",) and info.valid_demos == ()

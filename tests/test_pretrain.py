@@ -57,7 +57,7 @@ def test_init_from_base_copies_the_trunk_not_the_force_token(
     datasets: list[Path], tmp_path: Path
 ) -> None:
     from stages.data.schema import read_stats
-    from stages.policy.trainer import build_net, init_from_base
+    from stages.policy.build import build_net, init_from_base
     from stages.policy.variants import get_variant
 
     base = pretrain(PretrainConfig(**{**TINY, "steps": 2}), {"datasets": datasets},

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from stages.data import schema
+from stages.data.validate import validate_dataset
 from stages.errors import BadInput
 
 ATTRS = {
@@ -41,7 +42,7 @@ def test_round_trip(tmp_path: Path) -> None:
     path = tmp_path / "dataset.hdf5"
     demos = write_dataset(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dataset.hdf5"]  # temp file renamed
-    info = schema.validate_dataset(path)
+    info = validate_dataset(path)
     assert info.num_demos == 3 and info.total_samples == 15 and info.image_size == 16
     assert info.train_demos == ("demo_0", "demo_1") and info.valid_demos == ("demo_2",)
     assert info.env_args == {"task": "shaft_in_hole", "rate_hz": 20.0}
@@ -107,16 +108,25 @@ def test_writer_rejects_bad_demo(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_schema_re_exports_the_validator() -> None:
+    from stages.data import validate
+
+    assert schema.validate_dataset is validate_dataset
+    assert schema.DatasetInfo is validate.DatasetInfo
+    with pytest.raises(AttributeError):
+        schema.no_such_name  # noqa: B018
+
+
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(BadInput, match="no such dataset file"):
-        schema.validate_dataset(tmp_path / "nope.hdf5")
+        validate_dataset(tmp_path / "nope.hdf5")
 
 
 def test_not_hdf5(tmp_path: Path) -> None:
     path = tmp_path / "dataset.hdf5"
     path.write_text("hello")
     with pytest.raises(BadInput, match="not an HDF5 file or truncated"):
-        schema.validate_dataset(path)
+        validate_dataset(path)
 
 
 def test_truncated_file(tmp_path: Path) -> None:
@@ -126,7 +136,7 @@ def test_truncated_file(tmp_path: Path) -> None:
     with open(path, "r+b") as f:
         f.truncate(size // 2)
     with pytest.raises(BadInput, match="truncated") as e:
-        schema.validate_dataset(path)
+        validate_dataset(path)
     assert "\n" not in str(e.value) and str(path) in str(e.value)
 
 
@@ -159,7 +169,7 @@ def test_validator_names_the_problem(tmp_path: Path, edit, message: str) -> None
     write_dataset(path)
     _edit(path, edit)
     with pytest.raises(BadInput, match=message.replace("/", ".")):
-        schema.validate_dataset(path)
+        validate_dataset(path)
 
 
 def _replace(f: h5py.File, key: str, value: np.ndarray) -> None:
@@ -177,7 +187,7 @@ def test_bad_timestamps(tmp_path: Path) -> None:
         ),
     )
     with pytest.raises(BadInput, match="demo_1: timestamps not strictly increasing"):
-        schema.validate_dataset(path)
+        validate_dataset(path)
 
 
 def test_wrong_dtype_and_shape(tmp_path: Path) -> None:
@@ -185,10 +195,10 @@ def test_wrong_dtype_and_shape(tmp_path: Path) -> None:
     write_dataset(path)
     _edit(path, lambda f: _replace(f, "data/demo_0/actions", np.zeros((5, 8), np.float64)))
     with pytest.raises(BadInput, match="demo_0: 'actions' has dtype float64"):
-        schema.validate_dataset(path)
+        validate_dataset(path)
     _edit(path, lambda f: _replace(f, "data/demo_0/actions", np.zeros((5, 6), np.float32)))
     with pytest.raises(BadInput, match=r"demo_0: 'actions' has shape \(5, 6\)"):
-        schema.validate_dataset(path)
+        validate_dataset(path)
 
 
 def test_empty_train_mask(tmp_path: Path) -> None:
@@ -196,7 +206,7 @@ def test_empty_train_mask(tmp_path: Path) -> None:
     write_dataset(path)
     _edit(path, lambda f: _replace(f, "mask/train", np.array([], dtype="S1")))
     with pytest.raises(BadInput, match="mask.train is empty"):
-        schema.validate_dataset(path)
+        validate_dataset(path)
 
 
 def test_check_data_catches_a_flipped_byte(tmp_path: Path) -> None:
@@ -204,12 +214,12 @@ def test_check_data_catches_a_flipped_byte(tmp_path: Path) -> None:
     write_dataset(path, lengths=(40, 5), valid=())
     with h5py.File(path) as f:
         offset = f["data/demo_0/obs/agentview_image"].id.get_chunk_info(20).byte_offset
-    schema.validate_dataset(path, check_data=True)
+    validate_dataset(path, check_data=True)
     with open(path, "r+b") as f:  # corrupt one image chunk in place, size unchanged
         f.seek(offset + 10)
         byte = f.read(1)
         f.seek(offset + 10)
         f.write(bytes([byte[0] ^ 0xFF]))
-    schema.validate_dataset(path)  # metadata is intact
+    validate_dataset(path)  # metadata is intact
     with pytest.raises(BadInput, match="truncated or corrupt"):
-        schema.validate_dataset(path, check_data=True)
+        validate_dataset(path, check_data=True)

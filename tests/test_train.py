@@ -152,7 +152,7 @@ def test_force_path_survives_a_closed_bottleneck(dataset: Path, tmp_path: Path) 
 
 
 def test_windows_pad_the_end_of_a_demo_with_its_last_action(dataset: Path) -> None:
-    from stages.data.schema import validate_dataset
+    from stages.data.validate import validate_dataset
 
     info = validate_dataset(dataset / "dataset.hdf5")
     demos = load_demos(info.path, info.train_demos, "robot0_joint_torque")
@@ -235,7 +235,7 @@ def test_gaussian_blur_keeps_the_mean_and_smooths() -> None:
 
 
 def test_reliance_is_zero_for_an_input_the_network_ignores(dataset: Path) -> None:
-    from stages.data.schema import validate_dataset
+    from stages.data.validate import validate_dataset
     from stages.policy.model import ModelConfig, PolicyNet
     from stages.policy.reliance import modality_reliance
 

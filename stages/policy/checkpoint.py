@@ -6,7 +6,8 @@ A checkpoint directory holds
     config.json         {"format", "model": ModelConfig, "train": TrainConfig, "variant",
                          "env_args", "instructions": [N texts], "meta": {...}}
 Training additionally writes ``optimizer.safetensors`` (Adam moments, param groups and the
-sampling generator's state in the metadata) into its periodic checkpoints.
+sampling generator's state in the metadata) and, with EMA on, ``ema.safetensors`` into its
+periodic checkpoints (:func:`save_checkpoint`; :func:`restore_latest` resumes from them).
 Every file is written to a temporary name and ``os.replace``d.
 """
 
@@ -15,18 +16,25 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
 from stages.errors import BadInput
+from stages.policy.dataset import JOINT_POS_KEY
 from stages.policy.model import ModelConfig, PolicyNet
+
+if TYPE_CHECKING:
+    from stages.policy.trainer import Setup
 
 FORMAT = "craft-policy/1"
 MODEL_FILE, CONFIG_FILE, OPTIM_FILE = "model.safetensors", "config.json", "optimizer.safetensors"
 LANG_KEY = "language.embeddings"
+EMA_FILE = "ema.safetensors"  # periodic checkpoints: the EMA weights (model.safetensors: raw)
 
 
 def _tmp(path: Path) -> Path:
@@ -118,6 +126,52 @@ def load_optimizer(
     return json.loads(meta["extra"])
 
 
+# --- periodic training checkpoints: checkpoints/step_<n>/ (one kept), for --resume ---------------
+def _step_dir(root: Path, step: int) -> Path:
+    return root / f"step_{step:07d}"
+
+
+def save_checkpoint(root: Path, step: int, s: Setup, wall_s: float) -> Path:
+    """Write ``root/step_<n>/`` atomically (temp dir + rename), then drop older ones."""
+    root.mkdir(parents=True, exist_ok=True)
+    final, tmp = _step_dir(root, step), root / f".tmp-step_{step:07d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_model(tmp, s.net, s.language, s.ckpt_config)
+    if s.ema is not None:
+        save_tensors_atomic(tmp / EMA_FILE, s.ema)
+    extra = {"step": step, "wall_s": wall_s}
+    save_optimizer(tmp / OPTIM_FILE, s.optimizer, s.generator, extra)
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    for old in root.glob("step_*"):
+        if old != final:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def restore_latest(root: Path, s: Setup) -> tuple[int, float]:
+    """Load the newest complete checkpoint under ``root`` -> (step, wall_s); (0, 0.0) if none.
+
+    BadInput if it was written by a different training config (a resume never mixes runs).
+    """
+    files = (MODEL_FILE, CONFIG_FILE, OPTIM_FILE)
+    if s.ema is not None:
+        files = (*files, EMA_FILE)
+    for d in sorted(root.glob("step_*"), reverse=True):
+        if not all((d / f).is_file() for f in files):
+            continue
+        saved, _, config = load_model(d)
+        if config["train"] != s.ckpt_config["train"] or saved.cfg != s.net.cfg:
+            raise BadInput(f"{d}: checkpoint of another training config; cannot resume from it")
+        s.net.load_state_dict(saved.state_dict())
+        if s.ema is not None:
+            for k, v in load_file(str(d / EMA_FILE)).items():
+                s.ema[k].copy_(v)
+        extra = load_optimizer(d / OPTIM_FILE, s.optimizer, s.generator)
+        return int(extra["step"]), float(extra["wall_s"])
+    return 0, 0.0
+
+
 class Policy:
     """A trained policy for closed-loop use: ``reset(seed)`` then ``predict(obs)`` each step.
 
@@ -149,10 +203,14 @@ class Policy:
         """One observation -> action chunk float32 (H, 8) in dataset units (q_d [rad], gripper).
 
         obs: HDF5 obs keys -> arrays of one time step: images uint8 (S, S, 3) with
-        S = meta["image_size"], the proprioception key float (P,).
+        S = meta["image_size"], the proprioception key float (P,), and for a policy trained on
+        relative actions (meta "action_mode") the measured joint positions, which the chunk's
+        joint targets are added to (the network itself need not see them).
         """
         cfg, size, dev = self.net.cfg, self.meta.get("image_size"), self.net.device
-        missing = [k for k in (*cfg.cameras, cfg.proprio_key) if k not in obs]
+        relative = self.meta.get("action_mode", "absolute") == "relative"
+        needed = (*cfg.cameras, cfg.proprio_key, *((JOINT_POS_KEY,) if relative else ()))
+        missing = [k for k in needed if k not in obs]
         if missing:
             raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")
         images = {}
@@ -166,7 +224,11 @@ class Policy:
         proprio = torch.as_tensor(np.asarray(obs[cfg.proprio_key], np.float32))[None]  # (1, P)
         lang = self._language(instruction)[None]  # (1, 384)
         chunk = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
-        return chunk[0].cpu().numpy().astype(np.float32)  # (H, 8)
+        chunk = chunk[0].cpu().numpy().astype(np.float32)  # (H, 8)
+        if relative:
+            q = np.asarray(obs[JOINT_POS_KEY], np.float32)  # (7,) [rad]
+            chunk[:, : len(q)] += q[None]
+        return chunk
 
 
 def load_policy(checkpoint_dir: Path) -> Policy:

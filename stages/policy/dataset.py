@@ -2,6 +2,12 @@
 
 The whole split is read once into flat arrays (every demo back to back; images stay uint8), so
 drawing a batch is a few fancy-indexing operations: no workers, no per-sample Python.
+
+Action modes: ``absolute`` chunks are the dataset's joint targets q_d [rad] as they are;
+``relative`` chunks hold q_d(t+k) − q(t), the targets relative to the joint positions measured
+at the observation (the gripper stays absolute). A policy whose input carries no joint
+positions (CRAFT's torque token) cannot know where the arm is except by eye, so absolute
+targets make it regress the arm's pose from images; relative ones ask only where to move.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from torch.nn import functional as F
 
 from stages.data import schema
 from stages.errors import BadInput
+from stages.policy.variants import ACTION_MODES
 
 
 @dataclass(frozen=True)
@@ -30,6 +37,7 @@ class Demos:
     demo_end: np.ndarray  # int64 (N,): exclusive end index of the sample's demo
     instruction: np.ndarray  # int64 (N,): index into ``instructions``
     instructions: tuple[str, ...]  # distinct instruction texts, sorted
+    joint_pos: np.ndarray  # float32 (N, 7): measured q, the reference of relative actions
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -55,6 +63,7 @@ def concat_demos(parts: list[Demos]) -> Demos:
         images={k: np.concatenate([p.images[k] for p in parts]) for k in parts[0].images},
         proprio=np.concatenate([p.proprio for p in parts]),
         actions=np.concatenate([p.actions for p in parts]),
+        joint_pos=np.concatenate([p.joint_pos for p in parts]),
         demo_end=np.concatenate([p.demo_end + o for p, o in zip(parts, offsets)]),
         instruction=np.concatenate([
             np.array([vocab.index(p.instructions[i]) for i in p.instruction], np.int64)
@@ -64,12 +73,42 @@ def concat_demos(parts: list[Demos]) -> Demos:
     )
 
 
-def demo_stats(demos: Demos) -> dict[str, dict[str, np.ndarray]]:
+JOINT_POS_KEY = "robot0_joint_pos"  # the measured q relative actions are taken against
+
+
+def chunk_actions(demos: Demos, idx: np.ndarray, horizon: int, mode: str = "absolute"
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The action chunks t..t+H−1 for the samples ``idx`` (B,) in action mode ``mode``.
+
+    The chunk is cut at the demo's end and padded by repeating its last action. ->
+    (actions float32 (B, H, 8), mask bool (B, H): False on the padding).
+    """
+    if mode not in ACTION_MODES:
+        raise BadInput(f"action mode {mode!r}: known {', '.join(ACTION_MODES)}")
+    steps = idx[:, None] + np.arange(horizon)[None]  # (B, H)
+    end = demos.demo_end[idx][:, None]  # (B, 1)
+    mask = steps < end
+    actions = demos.actions[np.minimum(steps, end - 1)]  # (B, H, 8)
+    if mode == "relative":
+        nq = demos.joint_pos.shape[1]
+        actions = actions.copy()
+        actions[..., :nq] -= demos.joint_pos[idx][:, None, :]
+    return actions, mask
+
+
+def demo_stats(demos: Demos, horizon: int = 1, mode: str = "absolute"
+               ) -> dict[str, dict[str, np.ndarray]]:
     """Mean and std of the actions and the proprioception over ``demos``, in the layout of
-    ``schema.read_stats`` (keys "actions" and "proprio")."""
+    ``schema.read_stats`` (keys "actions" and "proprio"). Relative actions depend on the
+    offset k in the chunk, so their statistics run over every (t, k < horizon) pair."""
+    if mode == "absolute":
+        actions = demos.actions
+    else:
+        chunks, mask = chunk_actions(demos, np.arange(len(demos)), horizon, mode)
+        actions = chunks[mask]  # (M, 8): the real (unpadded) entries
     return {
         name: {"mean": arr.mean(axis=0), "std": arr.std(axis=0)}
-        for name, arr in (("actions", demos.actions), ("proprio", demos.proprio))
+        for name, arr in (("actions", actions), ("proprio", demos.proprio))
     }
 
 
@@ -100,6 +139,7 @@ def load_demos(
         }
         proprio = np.empty((n_total, schema.OBS_LOWDIM_KEYS[proprio_key]), np.float32)
         actions = np.empty((n_total, schema.ACTION_DIM), np.float32)
+        joint_pos = np.empty((n_total, schema.OBS_LOWDIM_KEYS[JOINT_POS_KEY]), np.float32)
         demo_end = np.empty(n_total, np.int64)
         instruction = np.empty(n_total, np.int64)
         start = 0
@@ -109,10 +149,11 @@ def load_demos(
                 g[schema.OBS][k].read_direct(images[k], dest_sel=np.s_[start:end])
             proprio[start:end] = g[schema.OBS][proprio_key][()]
             actions[start:end] = g[schema.ACTIONS][()]
+            joint_pos[start:end] = g[schema.OBS][JOINT_POS_KEY][()]
             demo_end[start:end] = end
             instruction[start:end] = vocab.index(text) if text in vocab else 0
             start = end
-    return Demos(images, proprio, actions, demo_end, instruction, vocab)
+    return Demos(images, proprio, actions, demo_end, instruction, vocab, joint_pos)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
@@ -157,17 +198,15 @@ def window_batch(
     language: torch.Tensor,
     image_shift: int = 0,
     generator: torch.Generator | None = None,
+    action_mode: str = "absolute",
 ) -> dict:
     """The batch for sample indices ``index`` (B,), in the layout ``PolicyNet.loss`` takes.
 
-    The chunk t..t+H−1 is cut at the demo's end and padded by repeating its last action;
-    ``mask`` is False on the padding. language: (num_instructions, 384) embeddings.
+    The chunk t..t+H−1 in ``action_mode`` (:func:`chunk_actions`); ``mask`` is False on the
+    padding. language: (num_instructions, 384) embeddings.
     """
     idx = index.numpy()
-    steps = idx[:, None] + np.arange(horizon)[None]  # (B, H)
-    end = demos.demo_end[idx][:, None]  # (B, 1)
-    mask = steps < end  # (B, H)
-    steps = np.minimum(steps, end - 1)
+    actions, mask = chunk_actions(demos, idx, horizon, action_mode)
     images = {}
     for k, arr in demos.images.items():
         img = torch.from_numpy(arr[idx])  # (B, S, S, 3)
@@ -176,6 +215,6 @@ def window_batch(
         "images": images,
         "language": language[torch.from_numpy(demos.instruction[idx])],  # (B, 384)
         "proprio": torch.from_numpy(demos.proprio[idx]),  # (B, P)
-        "actions": torch.from_numpy(demos.actions[steps]),  # (B, H, 8)
+        "actions": torch.from_numpy(actions),  # (B, H, 8)
         "mask": torch.from_numpy(mask),  # (B, H)
     }

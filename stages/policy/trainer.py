@@ -1,14 +1,15 @@
-"""The training loop's helpers: torch settings, network construction, checkpoints, metrics.
+"""The training loop's helpers: torch settings, data parallelism, the run's state, one step.
 
-Kept out of ``stages/train.py`` so that the loop there reads in one screen.
+Kept out of ``stages/train.py`` so that the loop there reads in one screen. Network
+construction is in ``stages.policy.build``, the periodic checkpoints (save / resume) in
+``stages.policy.checkpoint``, the validation loss, reliance and the logs in
+``stages.policy.monitor``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,14 +18,10 @@ import torch
 
 from stages.data import schema
 from stages.errors import BadInput
-from stages.policy import checkpoint as ckpt
-from stages.policy.dataset import Demos, load_demos, window_batch
-from stages.policy.model import ModelConfig, PolicyNet
+from stages.policy.build import build_net, init_from_base, policy_meta
+from stages.policy.dataset import Demos, load_demos
+from stages.policy.model import PolicyNet
 from stages.policy.variants import Variant
-
-write_json = ckpt.write_json_atomic
-VALID_WINDOWS = 256  # fixed validation windows scored at each checkpoint
-EMA_FILE = "ema.safetensors"  # periodic checkpoints: the EMA weights (model.safetensors: raw)
 
 
 def resolve_device(device: str | None) -> torch.device:
@@ -176,12 +173,15 @@ def setup(
     else:
         both = demo_stats(train)
         stats = {schema.ACTIONS: both["actions"], f"{schema.OBS}/{variant.proprio}": both["proprio"]}
+    if config.action_mode != "absolute":  # the file's statistics are of the absolute targets
+        stats = {**stats,
+                 schema.ACTIONS: demo_stats(train, config.chunk, config.action_mode)["actions"]}
     with torch.random.fork_rng(devices=[]):  # seed the initialisation, leave the global RNG be
         torch.manual_seed(config.seed)
         net = build_net(config, variant, stats)
     base_key = None
     if base is not None:
-        base_key = init_from_base(net, Path(base))
+        base_key = init_from_base(net, Path(base), config.action_mode)
     net = net.to(device)
     model: torch.nn.Module = net
     if d.world > 1:
@@ -208,9 +208,10 @@ def setup(
                  model, ema)
 
 
-def _to(x, device: torch.device):
+def to_device(x, device: torch.device):
+    """``x`` (a tensor or a nested dict of them) on ``device``."""
     if isinstance(x, dict):
-        return {k: _to(v, device) for k, v in x.items()}
+        return {k: to_device(v, device) for k, v in x.items()}
     return x.to(device, non_blocking=True)
 
 
@@ -242,7 +243,7 @@ def optimizer_step(
     b = batch["actions"].shape[0]
     batch = {**batch, "noise": s.net.draw_noise(b, s.generator)}
     valid_steps = float(batch["mask"].sum().clamp_min(1))
-    local = _to(rank_slice(batch, s.dist), s.device)
+    local = to_device(rank_slice(batch, s.dist), s.device)
     model = s.model if s.model is not None else s.net
     err_sum, _, kl = model(local)
     w = s.dist.world
@@ -290,226 +291,3 @@ class swapped_in:
     def __exit__(self, *exc) -> None:
         if self.state is not None:
             self.net.load_state_dict(self._saved)
-
-
-def init_from_base(net: PolicyNet, base_dir: Path) -> str:
-    """Copy a pretrained network's weights into ``net`` (fine-tuning from a pretrain artifact).
-
-    Copied: every tensor whose name and shape agree, except the normalisation statistics (the
-    fine-tuning dataset's own), the proprioception token when the base saw another
-    proprioception key (joint positions vs torque), and the bottleneck when its kind differs;
-    a VIB on a base without one starts with μ = the base's projection (so F_c starts as the
-    pretrained feature) and a fresh log σ². -> the base's ``config.json`` "train" digest.
-    """
-    import hashlib
-
-    base, _, base_config = ckpt.load_model(base_dir)
-    mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim")
-                if getattr(base.cfg, f) != getattr(net.cfg, f)]
-    if mismatch:
-        raise BadInput(f"{base_dir}: pretrained with other {', '.join(mismatch)} "
-                       f"({', '.join(f'{f}={getattr(base.cfg, f)!r}' for f in mismatch)})")
-    src, dst = base.state_dict(), net.state_dict()
-    skip = ("action_mean", "action_std", "proprio_mean", "proprio_std")
-    same_proprio = base.cfg.proprio_key == net.cfg.proprio_key
-    same_bottleneck = base.cfg.vib == net.cfg.vib
-    with torch.no_grad():
-        for k, v in dst.items():
-            if k in skip or (k.startswith("proprio_token.") and not same_proprio):
-                continue
-            if k.startswith("bottleneck.") and not same_bottleneck:
-                continue
-            if k in src and src[k].shape == v.shape:
-                v.copy_(src[k])
-        if net.cfg.vib and not base.cfg.vib:  # VIB μ from the base's linear projection
-            dst["bottleneck.mu.weight"].copy_(src["bottleneck.proj.weight"])
-            dst["bottleneck.mu.bias"].copy_(src["bottleneck.proj.bias"])
-    text = json.dumps(base_config.get("train", {}), sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
-    """A freshly initialised network for ``config`` (drawn from torch's global RNG)."""
-    cfg = ModelConfig(
-        cameras=schema.OBS_IMAGE_KEYS,
-        proprio_key=variant.proprio,
-        proprio_dim=schema.OBS_LOWDIM_KEYS[variant.proprio],
-        vib=variant.vib,
-        action_dim=schema.ACTION_DIM,
-        horizon=config.chunk,
-        bottleneck_dim=config.bottleneck_dim,
-        head=config.policy,
-        flow_steps=config.sample_steps,
-        ddim_steps=config.sample_steps,
-        diffusion_steps=config.diffusion_steps,
-        beta_schedule=config.beta_schedule,
-    )
-    net = PolicyNet(cfg)
-    a, p = stats[schema.ACTIONS], stats[f"{schema.OBS}/{variant.proprio}"]
-    net.set_normalization(a["mean"], a["std"], p["mean"], p["std"])
-    return net
-
-
-def policy_meta(config, info, instruction: str) -> dict:
-    """What evaluation needs to run the policy (``Policy.meta``)."""
-    env = info.env_args
-    return {
-        "rate_hz": env.get("rate_hz"),
-        "image_size": info.image_size,
-        "camera_size": env.get("camera_size"),
-        "task": env.get("task"),
-        "variant": config.variant,
-        "policy": config.policy,
-        "chunk": config.chunk,
-        "instruction": instruction,
-    }
-
-
-class MetricsLog:
-    """``metrics.jsonl``: keeps the records with step < keep_below (0 = start afresh), appends."""
-
-    def __init__(self, path: Path, keep_below: int = 0):
-        kept: list[str] = []
-        if keep_below > 0 and path.exists():
-            for line in path.read_text().splitlines():
-                try:
-                    if json.loads(line)["step"] < keep_below:
-                        kept.append(line)
-                except (ValueError, KeyError, TypeError):  # a line cut by a kill
-                    break
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(line + "\n" for line in kept))
-        os.replace(tmp, path)
-        self._file = path.open("a")
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def append(self, record: dict, flush: bool = False) -> None:
-        self._file.write(json.dumps(record) + "\n")
-        if flush:
-            self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
-
-
-def _step_dir(root: Path, step: int) -> Path:
-    return root / f"step_{step:07d}"
-
-
-def save_checkpoint(root: Path, step: int, s: Setup, wall_s: float) -> Path:
-    """Write ``root/step_<n>/`` atomically (temp dir + rename), then drop older ones."""
-    root.mkdir(parents=True, exist_ok=True)
-    final, tmp = _step_dir(root, step), root / f".tmp-step_{step:07d}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    ckpt.save_model(tmp, s.net, s.language, s.ckpt_config)
-    if s.ema is not None:
-        ckpt.save_tensors_atomic(tmp / EMA_FILE, s.ema)
-    extra = {"step": step, "wall_s": wall_s}
-    ckpt.save_optimizer(tmp / ckpt.OPTIM_FILE, s.optimizer, s.generator, extra)
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    for old in root.glob("step_*"):
-        if old != final:
-            shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def restore_latest(root: Path, s: Setup) -> tuple[int, float]:
-    """Load the newest complete checkpoint under ``root`` -> (step, wall_s); (0, 0.0) if none.
-
-    BadInput if it was written by a different training config (a resume never mixes runs).
-    """
-    files = (ckpt.MODEL_FILE, ckpt.CONFIG_FILE, ckpt.OPTIM_FILE)
-    if s.ema is not None:
-        files = (*files, EMA_FILE)
-    for d in sorted(root.glob("step_*"), reverse=True):
-        if not all((d / f).is_file() for f in files):
-            continue
-        saved, _, config = ckpt.load_model(d)
-        if config["train"] != s.ckpt_config["train"] or saved.cfg != s.net.cfg:
-            raise BadInput(f"{d}: checkpoint of another training config; cannot resume from it")
-        s.net.load_state_dict(saved.state_dict())
-        if s.ema is not None:
-            from safetensors.torch import load_file
-
-            for k, v in load_file(str(d / EMA_FILE)).items():
-                s.ema[k].copy_(v)
-        extra = ckpt.load_optimizer(d / ckpt.OPTIM_FILE, s.optimizer, s.generator)
-        return int(extra["step"]), float(extra["wall_s"])
-    return 0, 0.0
-
-
-@torch.no_grad()
-def valid_loss(s: Setup, config) -> float:
-    """Task loss on fixed validation windows, fixed noise (comparable across checkpoints)."""
-    net, valid, language = s.net, s.valid, s.language
-    assert valid is not None
-    generator = torch.Generator().manual_seed(config.seed + 1)
-    n = min(VALID_WINDOWS, len(valid))
-    index = torch.from_numpy(np.linspace(0, len(valid) - 1, n).round().astype(np.int64))
-    was_training = net.training
-    net.eval()
-    total = 0.0
-    for chunk in index.split(64):
-        batch = _to(window_batch(valid, chunk, config.chunk, language), s.device)
-        task, _ = net.loss(batch, generator)
-        total += task.item() * len(chunk)
-    net.train(was_training)
-    return total / n
-
-
-def reliance(s: Setup, config) -> dict:
-    """The modality-reliance diagnostic (``stages.policy.reliance``) on the validation windows
-    (the train split's if there is none), with the weights the checkpoint stores."""
-    from stages.policy.reliance import modality_reliance
-
-    demos = s.valid if s.valid is not None else s.train
-    with swapped_in(s.net, s.ema) as net:
-        r = modality_reliance(net, demos, s.language, config.chunk, config.reliance_windows,
-                              seed=config.seed + 2)
-    return {**r, "split": "valid" if s.valid is not None else "train"}
-
-
-def summarize(
-    metrics_path: Path, config, net: PolicyNet, num_samples: int, reliance_path: Path
-) -> dict:
-    """summary.json: means over the last min(50, steps) steps, wall time, size of the model."""
-    records = [json.loads(line) for line in metrics_path.read_text().splitlines()]
-    tail = records[-min(50, len(records)) :]
-    wall_s = records[-1]["wall_s"]
-    valid = [r["valid_task_loss"] for r in records if "valid_task_loss" in r]
-
-    def mean(key: str) -> float:
-        return float(np.mean([r[key] for r in tail]))
-
-    data_s = float(sum(r.get("data_s", 0.0) for r in records))
-    compute_s = float(sum(r.get("compute_s", 0.0) for r in records))
-    rel = [json.loads(line) for line in reliance_path.read_text().splitlines()]
-
-    return {
-        "policy": config.policy,
-        "variant": config.variant,
-        "steps": config.steps,
-        "final_window": len(tail),
-        "final_loss": mean("loss"),
-        "final_task_loss": mean("task_loss"),
-        "final_kl": mean("kl"),
-        "final_lambda": records[-1]["lambda"],
-        "valid_task_loss": valid[-1] if valid else None,
-        "wall_s": wall_s,
-        "samples_per_s": config.steps * config.batch_size / max(wall_s, 1e-9),
-        "data_s": data_s,  # batch assembly: windows, random shift, FACTR blur
-        "compute_s": compute_s,  # noise draws, host->device, forward, backward, AdamW (+ EMA)
-        "data_share": data_s / max(data_s + compute_s, 1e-12),
-        "reliance_proprio": rel[-1]["proprio"] if rel else None,
-        "reliance_images": rel[-1]["images"] if rel else None,
-        "reliance_file": "reliance.jsonl",
-        "ema": config.ema,
-        "params": sum(p.numel() for p in net.parameters()),
-        "train_samples": num_samples,
-    }

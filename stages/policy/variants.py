@@ -49,6 +49,10 @@ def get_variant(name: str) -> Variant:
     return VARIANTS[name]
 
 
+# how an action chunk's joint targets are expressed (stages.policy.dataset.chunk_actions)
+ACTION_MODES = ("absolute", "relative")
+
+
 def check_policy(name: str) -> str:
     if name not in POLICIES:
         raise UnknownName("policy", name, POLICIES)

@@ -1,0 +1,215 @@
+"""The one validator of the HDF5 dataset contract (``stages.data.schema``).
+
+:func:`validate_dataset` checks a dataset file against the layout ``schema`` documents and
+names what is wrong in one line (:class:`BadInput`); convert calls it after writing, train
+before reading. ``stages.data.schema.validate_dataset`` / ``DatasetInfo`` are these.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from stages.data.schema import (
+    ACTION_DIM,
+    ACTIONS,
+    DATA,
+    DATA_ATTRS,
+    DEMO_ATTRS,
+    DONES,
+    MASK,
+    OBS,
+    OBS_IMAGE_KEYS,
+    OBS_LOWDIM_KEYS,
+    REWARDS,
+    SCHEMA_VERSION,
+    STAT_NAMES,
+    STATS,
+    TIMESTAMPS,
+    TRAIN,
+    VALID,
+    stat_dims,
+)
+from stages.errors import BadInput
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What :func:`validate_dataset` learned about a dataset file."""
+
+    path: Path
+    num_demos: int
+    total_samples: int
+    env_args: dict[str, Any]
+    train_demos: tuple[str, ...]
+    valid_demos: tuple[str, ...]
+    image_size: int  # H = W of every image key [px]
+    demos: tuple[str, ...] = ()  # every demo group, in index order
+
+
+def _demo_sort_key(name: str) -> tuple[int, str]:
+    suffix = name.rsplit("_", 1)[-1]
+    return (int(suffix), name) if suffix.isdigit() else (1 << 62, name)
+
+
+def validate_dataset(path: str | os.PathLike[str], *, check_data: bool = False) -> DatasetInfo:
+    """Check a dataset file against the contract; raise :class:`BadInput` (one line) if not.
+
+    Checks structure, dtypes and shapes of every demo, the timestamps, ``num_samples`` and
+    ``total``, the schema version, the masks (train non-empty) and the statistics. A truncated
+    file fails at open. With ``check_data`` every dataset is also read in full, which verifies
+    its fletcher32 checksums (slower: decompresses every image).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such dataset file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise BadInput(f"{path}: not an HDF5 file or truncated ({_one_line(e)})") from None
+    try:
+        with f:
+            return _validate(path, f, check_data)
+    except (TypeError, ValueError) as e:  # an attr of the wrong type
+        raise BadInput(f"{path}: malformed dataset ({_one_line(e)})") from None
+    except OSError as e:  # a damaged chunk or checksum mismatch while reading
+        raise BadInput(
+            f"{path}: unreadable data, file truncated or corrupt ({_one_line(e)})"
+        ) from None
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
+    def fail(msg: str) -> BadInput:
+        return BadInput(f"{path}: {msg}")
+
+    if DATA not in f:
+        raise fail(f"missing group '/{DATA}'")
+    data = f[DATA]
+    for a in DATA_ATTRS:
+        if a not in data.attrs:
+            raise fail(f"missing attr '{a}' of /{DATA}")
+    version = int(data.attrs["schema_version"])
+    if version != SCHEMA_VERSION:
+        raise fail(f"schema version {version}, this craft reads version {SCHEMA_VERSION}")
+    try:
+        env_args = json.loads(data.attrs["env_args"])
+    except (TypeError, ValueError) as e:
+        raise fail(f"/{DATA} attr env_args is not JSON ({_one_line(e)})") from None
+    if not isinstance(env_args, dict):
+        raise fail(f"/{DATA} attr env_args is not a JSON object")
+
+    demos = tuple(sorted(data.keys(), key=_demo_sort_key))
+    if not demos:
+        raise fail("no demos under /data")
+    image_hw: tuple[int, int] | None = None
+    total = 0
+    for name in demos:
+        if not isinstance(data[name], h5py.Group):
+            raise fail(f"/{DATA}/{name} is not a group")
+        n, hw = _validate_demo(data[name], name, fail)
+        if check_data:
+            data[name].visititems(_read_dataset)
+        if image_hw is None:
+            image_hw = hw
+        elif hw != image_hw:
+            raise fail(f"{name}: image size {hw}, other demos have {image_hw}")
+        total += n
+    if int(data.attrs["total"]) != total:
+        raise fail(f"/{DATA} attr total = {int(data.attrs['total'])}, demos hold {total} samples")
+
+    masks: dict[str, tuple[str, ...]] = {}
+    for split in (TRAIN, VALID):
+        key = f"{MASK}/{split}"
+        if key not in f:
+            raise fail(f"missing key '/{key}'")
+        names = tuple(s.decode() if isinstance(s, bytes) else str(s) for s in f[key][()])
+        unknown = [s for s in names if s not in data]
+        if unknown:
+            raise fail(f"/{key} names demos that do not exist: {unknown[:5]}")
+        masks[split] = names
+    if not masks[TRAIN]:
+        raise fail(f"/{MASK}/{TRAIN} is empty (training needs at least one demo)")
+
+    for key, dim in stat_dims().items():
+        for s in STAT_NAMES:
+            skey = f"{STATS}/{key}/{s}"
+            if skey not in f:
+                raise fail(f"missing key '/{skey}'")
+            if f[skey].shape != (dim,):
+                raise fail(f"/{skey} shape {f[skey].shape}, expected {(dim,)}")
+
+    assert image_hw is not None
+    if image_hw[0] != image_hw[1]:
+        raise fail(f"images are {image_hw[0]}x{image_hw[1]}, expected square")
+    return DatasetInfo(
+        path=path,
+        num_demos=len(demos),
+        total_samples=total,
+        env_args=env_args,
+        train_demos=masks[TRAIN],
+        valid_demos=masks[VALID],
+        image_size=image_hw[0],
+        demos=demos,
+    )
+
+
+def _read_dataset(_name: str, obj: h5py.HLObject) -> None:
+    """Read a dataset chunk by chunk (h5py verifies each chunk's checksum); skip groups."""
+    if isinstance(obj, h5py.Dataset):
+        step = obj.chunks[0] if obj.chunks else max(1, len(obj))
+        for i in range(0, len(obj), step):
+            obj[i : i + step]
+
+
+def _validate_demo(g: h5py.Group, name: str, fail: Any) -> tuple[int, tuple[int, int]]:
+    """Check one demo group; return (num_samples, image (H, W))."""
+    for a in ("num_samples", *DEMO_ATTRS):
+        if a not in g.attrs:
+            raise fail(f"{name}: missing attr '{a}'")
+    n = int(g.attrs["num_samples"])
+
+    def dataset(key: str, dtype: type, shape: tuple[int, ...] | None) -> h5py.Dataset:
+        if key not in g or not isinstance(g[key], h5py.Dataset):
+            raise fail(f"{name}: missing key '{key}'")
+        ds = g[key]
+        if ds.dtype != np.dtype(dtype):
+            raise fail(f"{name}: '{key}' has dtype {ds.dtype}, expected {np.dtype(dtype)}")
+        if ds.ndim == 0 or ds.shape[0] != n:
+            got = ds.shape[0] if ds.ndim else 0
+            raise fail(f"{name}: '{key}' has {got} samples, num_samples = {n}")
+        if shape is not None and ds.shape != shape:
+            raise fail(f"{name}: '{key}' has shape {ds.shape}, expected {shape}")
+        return ds
+
+    if n < 1:
+        raise fail(f"{name}: num_samples = {n}")
+    dataset(ACTIONS, np.float32, (n, ACTION_DIM))
+    t = dataset(TIMESTAMPS, np.float64, (n,))[()]
+    if not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
+        bad = int(np.argmax(~(np.diff(t) > 0))) + 1 if n > 1 else 0
+        raise fail(f"{name}: timestamps not strictly increasing (at index {bad})")
+    dataset(REWARDS, np.float32, (n,))
+    dataset(DONES, np.uint8, (n,))
+    for k, d in OBS_LOWDIM_KEYS.items():
+        dataset(f"{OBS}/{k}", np.float32, (n, d))
+    hw: tuple[int, int] | None = None
+    for k in OBS_IMAGE_KEYS:
+        ds = dataset(f"{OBS}/{k}", np.uint8, None)
+        if ds.ndim != 4 or ds.shape[3] != 3:
+            raise fail(f"{name}: '{OBS}/{k}' has shape {ds.shape}, expected ({n}, H, W, 3)")
+        if hw is None:
+            hw = (ds.shape[1], ds.shape[2])
+        elif (ds.shape[1], ds.shape[2]) != hw:
+            raise fail(f"{name}: '{OBS}/{k}' is {ds.shape[1]}x{ds.shape[2]}, other camera {hw}")
+    assert hw is not None
+    return n, hw

@@ -1,0 +1,94 @@
+"""Network construction: a fresh :class:`PolicyNet` for a training config, the warm start
+from a pretrain checkpoint, and the meta evaluation needs to run the policy."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from stages.data import schema
+from stages.errors import BadInput
+from stages.policy import checkpoint as ckpt
+from stages.policy.model import ModelConfig, PolicyNet
+from stages.policy.variants import Variant
+
+
+def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = None) -> str:
+    """Copy a pretrained network's weights into ``net`` (fine-tuning from a pretrain artifact).
+
+    Copied: every tensor whose name and shape agree, except the normalisation statistics (the
+    fine-tuning dataset's own), the proprioception token when the base saw another
+    proprioception key (joint positions vs torque), and the bottleneck when its kind differs;
+    a VIB on a base without one starts with μ = the base's projection (so F_c starts as the
+    pretrained feature) and a fresh log σ². action_mode: the fine-tuning's, which must be the
+    base's (its head learned that kind of target). -> the base's ``config.json`` "train" digest.
+    """
+    import hashlib
+
+    base, _, base_config = ckpt.load_model(base_dir)
+    mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim")
+                if getattr(base.cfg, f) != getattr(net.cfg, f)]
+    if mismatch:
+        raise BadInput(f"{base_dir}: pretrained with other {', '.join(mismatch)} "
+                       f"({', '.join(f'{f}={getattr(base.cfg, f)!r}' for f in mismatch)})")
+    base_mode = base_config.get("meta", {}).get("action_mode", "absolute")
+    if action_mode is not None and action_mode != base_mode:
+        raise BadInput(f"{base_dir}: pretrained on {base_mode} actions; this training uses "
+                       f"{action_mode} (set action_mode = {base_mode!r} or pretrain again)")
+    src, dst = base.state_dict(), net.state_dict()
+    skip = ("action_mean", "action_std", "proprio_mean", "proprio_std")
+    same_proprio = base.cfg.proprio_key == net.cfg.proprio_key
+    same_bottleneck = base.cfg.vib == net.cfg.vib
+    with torch.no_grad():
+        for k, v in dst.items():
+            if k in skip or (k.startswith("proprio_token.") and not same_proprio):
+                continue
+            if k.startswith("bottleneck.") and not same_bottleneck:
+                continue
+            if k in src and src[k].shape == v.shape:
+                v.copy_(src[k])
+        if net.cfg.vib and not base.cfg.vib:  # VIB μ from the base's linear projection
+            dst["bottleneck.mu.weight"].copy_(src["bottleneck.proj.weight"])
+            dst["bottleneck.mu.bias"].copy_(src["bottleneck.proj.bias"])
+    text = json.dumps(base_config.get("train", {}), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
+    """A freshly initialised network for ``config`` (drawn from torch's global RNG)."""
+    cfg = ModelConfig(
+        cameras=schema.OBS_IMAGE_KEYS,
+        proprio_key=variant.proprio,
+        proprio_dim=schema.OBS_LOWDIM_KEYS[variant.proprio],
+        vib=variant.vib,
+        action_dim=schema.ACTION_DIM,
+        horizon=config.chunk,
+        bottleneck_dim=config.bottleneck_dim,
+        head=config.policy,
+        flow_steps=config.sample_steps,
+        ddim_steps=config.sample_steps,
+        diffusion_steps=config.diffusion_steps,
+        beta_schedule=config.beta_schedule,
+    )
+    net = PolicyNet(cfg)
+    a, p = stats[schema.ACTIONS], stats[f"{schema.OBS}/{variant.proprio}"]
+    net.set_normalization(a["mean"], a["std"], p["mean"], p["std"])
+    return net
+
+
+def policy_meta(config, info, instruction: str) -> dict:
+    """What evaluation needs to run the policy (``Policy.meta``)."""
+    env = info.env_args
+    return {
+        "rate_hz": env.get("rate_hz"),
+        "image_size": info.image_size,
+        "camera_size": env.get("camera_size"),
+        "task": env.get("task"),
+        "variant": config.variant,
+        "policy": config.policy,
+        "chunk": config.chunk,
+        "action_mode": config.action_mode,
+        "instruction": instruction,
+    }

@@ -1,0 +1,122 @@
+"""What the training loop measures and records: ``metrics.jsonl`` / ``reliance.jsonl``
+(:class:`MetricsLog`), the validation loss and the modality reliance at each checkpoint, and
+``summary.json`` (:func:`summarize`)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stages.policy.dataset import window_batch
+from stages.policy.model import PolicyNet
+from stages.policy.trainer import Setup, swapped_in, to_device
+
+VALID_WINDOWS = 256  # fixed validation windows scored at each checkpoint
+
+
+class MetricsLog:
+    """``metrics.jsonl``: keeps the records with step < keep_below (0 = start afresh), appends."""
+
+    def __init__(self, path: Path, keep_below: int = 0):
+        kept: list[str] = []
+        if keep_below > 0 and path.exists():
+            for line in path.read_text().splitlines():
+                try:
+                    if json.loads(line)["step"] < keep_below:
+                        kept.append(line)
+                except (ValueError, KeyError, TypeError):  # a line cut by a kill
+                    break
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(line + "\n" for line in kept))
+        os.replace(tmp, path)
+        self._file = path.open("a")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def append(self, record: dict, flush: bool = False) -> None:
+        self._file.write(json.dumps(record) + "\n")
+        if flush:
+            self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@torch.no_grad()
+def valid_loss(s: Setup, config) -> float:
+    """Task loss on fixed validation windows, fixed noise (comparable across checkpoints)."""
+    net, valid, language = s.net, s.valid, s.language
+    assert valid is not None
+    generator = torch.Generator().manual_seed(config.seed + 1)
+    n = min(VALID_WINDOWS, len(valid))
+    index = torch.from_numpy(np.linspace(0, len(valid) - 1, n).round().astype(np.int64))
+    was_training = net.training
+    net.eval()
+    total = 0.0
+    for chunk in index.split(64):
+        batch = to_device(window_batch(valid, chunk, config.chunk, language,
+                                       action_mode=config.action_mode), s.device)
+        task, _ = net.loss(batch, generator)
+        total += task.item() * len(chunk)
+    net.train(was_training)
+    return total / n
+
+
+def reliance(s: Setup, config) -> dict:
+    """The modality-reliance diagnostic (``stages.policy.reliance``) on the validation windows
+    (the train split's if there is none), with the weights the checkpoint stores."""
+    from stages.policy.reliance import modality_reliance
+
+    demos = s.valid if s.valid is not None else s.train
+    with swapped_in(s.net, s.ema) as net:
+        r = modality_reliance(net, demos, s.language, config.chunk, config.reliance_windows,
+                              seed=config.seed + 2)
+    return {**r, "split": "valid" if s.valid is not None else "train"}
+
+
+def summarize(
+    metrics_path: Path, config, net: PolicyNet, num_samples: int, reliance_path: Path
+) -> dict:
+    """summary.json: means over the last min(50, steps) steps, wall time, size of the model."""
+    records = [json.loads(line) for line in metrics_path.read_text().splitlines()]
+    tail = records[-min(50, len(records)) :]
+    wall_s = records[-1]["wall_s"]
+    valid = [r["valid_task_loss"] for r in records if "valid_task_loss" in r]
+
+    def mean(key: str) -> float:
+        return float(np.mean([r[key] for r in tail]))
+
+    data_s = float(sum(r.get("data_s", 0.0) for r in records))
+    compute_s = float(sum(r.get("compute_s", 0.0) for r in records))
+    rel = [json.loads(line) for line in reliance_path.read_text().splitlines()]
+
+    return {
+        "policy": config.policy,
+        "variant": config.variant,
+        "steps": config.steps,
+        "final_window": len(tail),
+        "final_loss": mean("loss"),
+        "final_task_loss": mean("task_loss"),
+        "final_kl": mean("kl"),
+        "final_lambda": records[-1]["lambda"],
+        "valid_task_loss": valid[-1] if valid else None,
+        "wall_s": wall_s,
+        "samples_per_s": config.steps * config.batch_size / max(wall_s, 1e-9),
+        "data_s": data_s,  # batch assembly: windows, random shift, FACTR blur
+        "compute_s": compute_s,  # noise draws, host->device, forward, backward, AdamW (+ EMA)
+        "data_share": data_s / max(data_s + compute_s, 1e-12),
+        "reliance_proprio": rel[-1]["proprio"] if rel else None,
+        "reliance_images": rel[-1]["images"] if rel else None,
+        "reliance_file": "reliance.jsonl",
+        "ema": config.ema,
+        "params": sum(p.numel() for p in net.parameters()),
+        "train_samples": num_samples,
+    }
