@@ -142,15 +142,17 @@ def test_killed_collect_leaves_no_artifact_and_resumes(tmp_path):
 
 def test_a_pretrain_table_fine_tunes_from_the_base_model(tiny, tmp_path):
     """[pretrain] adds one pretrain stage per policy; train starts from it, upstream stays cached."""
-    root, recipe, _ = tiny
+    root, recipe, first = tiny
     with_base = tmp_path / "pretrained.toml"
     with_base.write_text(recipe.read_text().replace("[train]\n", "[pretrain]\nsteps = 4\n[train]\n"))
     out = craft(root / "cache", "run", str(with_base), "--json")
     assert out.returncode == 0, out.stderr
     steps = {s["stage"]: s for s in json.loads(out.stdout.strip().splitlines()[-1])["steps"]}
-    assert steps["collect"]["hit"] and steps["convert"]["hit"]  # same data as the tiny run
+    before = {s["stage"]: s for s in first["steps"]}
+    for stage in ("collect", "convert"):  # the same data as the tiny run (cached unless an
+        assert steps[stage]["artifact"] == before[stage]["artifact"]  # earlier test altered it)
     assert not steps["pretrain"]["hit"] and not steps["train"]["hit"]
     config = json.loads((Path(steps["train"]["artifact"]) / "config.json").read_text())
     assert config["base"]  # the digest of the pretrain checkpoint it started from
     pretrained = json.loads((Path(steps["pretrain"]["artifact"]) / "config.json").read_text())
-    assert pretrained["meta"]["tasks"] == ["shaft_in_hole"]
+    assert pretrained["train"]["variant"] == "base" and pretrained["train"]["steps"] == 4
