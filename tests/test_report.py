@@ -232,3 +232,17 @@ def test_paper_tables_with_missing_cells_say_so(tmp_path: Path) -> None:
     assert "missing: no out-of-distribution results of the flow backbone" in text
     assert "missing: no task evaluated on nominal with every one of" in text
     assert "no torque-trace figure" in text
+
+
+def test_task_progress_gives_the_mean_of_every_trial_metric(tmp_path: Path) -> None:
+    art = write_results(tmp_path, "a", "craft", successes=0, trials=4)
+    data = json.loads((art / "results.json").read_text())
+    for i, rec in enumerate(data["trial_records"]):
+        rec["depth_m"] = 0.001 * i  # 0, 1, 2, 3 mm: mean 1.5 mm, std 1.118 mm
+        rec["time_to_success_s"] = 3.0 if i == 0 else None
+    (art / "results.json").write_text(json.dumps(data))
+    out = tmp_path / "report"
+    text = report.run(report.ReportConfig(), {"results": [art]}, out).read_text()
+    assert "## Task progress" in text and "**shaft_in_hole**" in text
+    assert "| nominal | flow | craft | 20 ± 0 | 0.0015 ± 0.0011 | 3 ± 0 (n=1) |" in text
+    assert "<h2>Task progress" in (out / "report.html").read_text()

@@ -46,6 +46,40 @@ def _trial_stats(r: _Result) -> str:
     return ", ".join(parts)
 
 
+_NOT_METRICS = ("seed", "success", "time_s")  # trial-record fields that are not task metrics
+
+
+def _progress(results: list[_Result]) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
+    """Per task: (task, header, rows) with the mean ± std over the trials of every numeric
+    metric the trial records carry (depth, coverage, tilt, peak force, time to success...),
+    one row per result. They show how far the failing trials got, which a rate cannot."""
+    tasks: dict[str, list[_Result]] = {}
+    for r in results:
+        tasks.setdefault(r.task, []).append(r)
+    out = []
+    for task, rs in tasks.items():
+        keys = [k for k in dict.fromkeys(k for r in rs for t in r.records for k in t)
+                if k not in _NOT_METRICS
+                and any(_is_number(t.get(k)) for r in rs for t in r.records)]
+        if not keys:
+            continue
+        rows = []
+        for r in rs:
+            cells = []
+            for k in keys:
+                values = [float(t[k]) for t in r.records if _is_number(t.get(k))]
+                if not values:
+                    cells.append("—")
+                    continue
+                mean = sum(values) / len(values)
+                std = (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
+                n = f" (n={len(values)})" if len(values) != len(r.records) else ""
+                cells.append(f"{mean:.4g} ± {std:.2g}{n}")
+            rows.append((r.variant, r.policy, r.train_variant, *cells))
+        out.append((task, ("eval variant", "policy", "train variant", *keys), rows))
+    return out
+
+
 def _seed_text(seeds: tuple[Any, ...]) -> str:
     """Seeds as compact ranges: ``1000–1019, 1030``."""
     if not seeds:
@@ -85,6 +119,18 @@ def _md_table(header: tuple[str, ...] | list[str], rows: list[list[str]] | list[
             *("| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in rows)]
 
 
+def _progress_md(results: list[_Result]) -> list[str]:
+    tables = _progress(results)
+    if not tables:
+        return []
+    lines = ["## Task progress (mean ± std over the trials of each result)", "",
+             "Every numeric quantity the trial records carry; time_to_success_s over the "
+             "successful trials only (n).", ""]
+    for task, header, rows in tables:
+        lines += [f"**{task}**", "", *_md_table(header, rows), ""]
+    return lines
+
+
 def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bool = False,
               tables: list[PaperTable] | None = None, torque: bool = False) -> str:
     paper: list[str] = []
@@ -115,6 +161,7 @@ def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bo
         "",
         "![success rate per variant](success.png)",
         "",
+        *_progress_md(results),
         "## Trials",
         "",
         *_details(results),
@@ -158,6 +205,13 @@ def _html(title: str, results: list[_Result], notes: list[str], figures: list[Pa
         for p in figures
     )
     details = "".join(f"<li>{esc(line[2:])}</li>" for line in _details(results))
+    progress = "".join(
+        f"<h3>{esc(task)}</h3><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header)
+        + "</tr>" + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
+                            for row in rows) + "</table>"
+        for task, header, rows in _progress(results))
+    if progress:
+        progress = "<h2>Task progress (mean ± std over the trials)</h2>" + progress
     note_items = "".join(f"<li>{esc(n)}</li>" for n in notes)
     paper_note = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
     return (
@@ -167,7 +221,7 @@ def _html(title: str, results: list[_Result], notes: list[str], figures: list[Pa
         "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.3em .6em}"
         "img{max-width:100%}</style></head><body>"
         f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2><table><tr>{head}</tr>{body}</table>"
-        f"{imgs}<h2>Trials</h2><ul>{details}</ul>"
+        f"{imgs}{progress}<h2>Trials</h2><ul>{details}</ul>"
         + (f"<h2>Notes</h2><ul>{note_items}</ul>" if notes else "")
         + f"<h2>Paper context</h2><p>{paper_note}</p></body></html>\n"
     )
