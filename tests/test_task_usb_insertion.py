@@ -29,6 +29,7 @@ def test_success_true_when_seated_false_when_idle():
     _, phases = scripted_episode(env, 1)
     assert env.success(), env.metrics()
     assert env.metrics()["depth_m"] >= 0.011
+    assert env.metrics()["off_axis_m"] < 0.0005  # the slot's clearance is 0.3 mm per side
     assert phases[0] == "approach" and "insert" in phases and "seated" in phases
     idle_episode(env, 1, FINGER_M)  # a clear failure: the same scene, the arm left where it starts
     assert not env.success()

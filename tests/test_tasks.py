@@ -39,6 +39,7 @@ def test_shaft_success_true_on_scripted_insertion_false_when_idle():
     _, phases = scripted_episode(env, 3)
     assert env.success(), env.metrics()
     assert env.metrics()["depth_m"] >= 0.025
+    assert env.metrics()["off_axis_m"] < 0.0015  # 1 mm clearance in the 21 mm hole
     assert phases[0] == "approach" and "insert" in phases
     idle_episode(env, 3, 0.0095)  # a clear failure: the same scene, the arm left where it starts
     assert not env.success()

@@ -84,7 +84,9 @@ class ShaftInHole(Task):
         return bool(inside and z <= FIXTURE_HEIGHT_M - SUCCESS_DEPTH_M)
 
     def metrics(self, env) -> dict[str, float]:
-        return {"depth_m": float(FIXTURE_HEIGHT_M - self._tip_in_fixture(env)[2])}
+        x, y, z = self._tip_in_fixture(env)
+        # depth below the fixture's top, and how far off the hole's axis the tip is
+        return {"depth_m": float(FIXTURE_HEIGHT_M - z), "off_axis_m": float(np.hypot(x, y))}
 
     def on_tick(self, env) -> None:
         if round(env.time_s / env.dt_s) % 10 == 0:

@@ -130,7 +130,9 @@ class UsbInsertion(Task):
         return bool(inside and z <= env.state["socket_top"] - SUCCESS_DEPTH_M)
 
     def metrics(self, env) -> dict[str, float]:
-        return {"depth_m": float(env.state["socket_top"] - self._tip_in_socket(env)[2])}
+        x, y, z = self._tip_in_socket(env)
+        # depth below the socket's top, and how far off the slot's centre line the tip is
+        return {"depth_m": float(env.state["socket_top"] - z), "off_axis_m": float(np.hypot(x, y))}
 
     def on_tick(self, env) -> None:
         if round(env.time_s / env.dt_s) % 10 == 0:
