@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 
-.PHONY: setup demo test bench lint clean
+.PHONY: setup demo test bench lint clean results
 
 setup: $(VENV)/.installed
 
@@ -23,6 +23,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest
+
+# the measurement behind docs/results.md (~1.5 h on 2 cores); the report's files go to docs/results/
+results: setup
+	$(VENV)/bin/craft run recipes/paper_cpu.toml --out docs/results
 
 bench: setup
 	$(PY) benchmarks/control_step.py

@@ -273,6 +273,8 @@ def run(
                                            help="A recipe file (see recipes/quickstart.toml).")],
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", help="Show each stage's key and hit/miss (with the reason); run nothing.")] = False,
+    out: Annotated[Path | None, typer.Option(
+        show_default=False, help="Also copy the report's files into this directory.")] = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Run the whole chain of a recipe, every stage through the cache.
@@ -301,7 +303,12 @@ def run(
              for s, o in zip(plan.steps, outcomes)]
     built = sum(not o.hit for o in outcomes)
     print(f"{len(outcomes)} stages: {built} built, {len(outcomes) - built} cached", file=sys.stderr)
-    _emit(opts, final, {"steps": steps} if opts.json else None)
+    extra: dict[str, Any] = {"steps": steps} if opts.json else {}
+    if out is not None:
+        _export(final.path, out)
+        extra["exported"] = str(out.absolute())
+        print(f"copied the report to {out}", file=sys.stderr)
+    _emit(opts, final, extra or None)
 
 
 class _ConsoleReporter:

@@ -71,11 +71,13 @@ def test_every_stage_builds_and_the_report_exists(tiny):
 
 def test_second_run_is_all_hits(tiny):
     root, recipe, result = tiny
-    again = craft(root / "cache", "run", str(recipe), "--json")
+    again = craft(root / "cache", "run", str(recipe), "--json", "--out", str(root / "exported"))
     assert again.returncode == 0, again.stderr
     steps = json.loads(again.stdout.strip().splitlines()[-1])["steps"]
     assert all(s["hit"] for s in steps)
     assert steps[-1]["artifact"] == result["artifact"]
+    exported = (root / "exported" / "report.md").read_text()  # --out: the report's files, copied
+    assert exported == (Path(result["artifact"]) / "report.md").read_text()
 
 
 def test_changing_steps_reruns_exactly_downstream(tiny):
