@@ -9,8 +9,7 @@ import numpy as np
 
 
 def main() -> None:
-    from stages import robot, scenarios, world
-    from stages.sim import Follower
+    from stages import scenarios
     from stages.tasks import get_task
 
     M_mj, M_pin, g_mj, g_pin = scenarios.model_agreement(get_task("shaft_in_hole").payload, 20)
@@ -18,16 +17,7 @@ def main() -> None:
     print(f"Pinocchio vs MuJoCo (with the shaft payload), 20 random q: "
           f"max |dM| {dM:.1e} kg m^2, max |dg| {dg:.1e} N m")
 
-    f = Follower(world.build_model(None), None)
-    w, amp, dt = 2 * np.pi * 0.5, 0.3, f.model.opt.timestep
-    f.reset(robot.HOME_Q, 0.02)
-    f.data.qvel[f.dof_idx[:7]] = amp * w
-    err = 0.0
-    for k in range(4000):
-        t = k * dt
-        f.step(robot.HOME_Q + amp * np.sin(w * t), amp * w * np.cos(w * t) * np.ones(7),
-               -amp * w * w * np.sin(w * t) * np.ones(7), 0.02)
-        err = max(err, np.abs(f.q[:7] - (robot.HOME_Q + amp * np.sin(w * (t + dt)))).max())
+    err = scenarios.sine_tracking(4.0)
     print(f"tracking a 0.3 rad 0.5 Hz sine on all joints for 4 s: max error {err * 1e3:.3f} mrad")
 
     press = scenarios.press_on_the_table()

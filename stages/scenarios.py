@@ -70,3 +70,23 @@ def press_on_the_table() -> TablePress:
         follower.step((1 - s) * q_up + s * q_down, np.zeros(7), np.zeros(7), 0.02)
     truth = contact_joint_torque(follower.model, follower.data, follower.dof_idx[:7])
     return TablePress(follower.tau_ext.copy(), truth, kin.jacobian(follower.q))
+
+
+def sine_tracking(duration_s: float, amp_rad: float = 0.3, freq_hz: float = 0.5) -> float:
+    """Track ``amp·sin(2πft)`` about the home pose on every joint, bare arm, under the impedance
+    law; the command of time t is compared with q at t + dt. -> max |error| [rad]."""
+    follower = Follower(world.build_model(None), None)
+    w, dt = 2 * np.pi * freq_hz, follower.model.opt.timestep
+    follower.reset(robot.HOME_Q, 0.02)
+    follower.data.qvel[follower.dof_idx[:7]] = amp_rad * w  # start on the trajectory
+    err = 0.0
+    for k in range(round(duration_s / dt)):
+        t = k * dt
+        follower.step(robot.HOME_Q + amp_rad * np.sin(w * t),
+                      amp_rad * w * np.cos(w * t) * np.ones(7),
+                      -amp_rad * w * w * np.sin(w * t) * np.ones(7), 0.02)
+        if not np.all(np.isfinite(follower.q)):
+            return float("inf")
+        err = max(err, float(np.abs(follower.q[:7]
+                                    - (robot.HOME_Q + amp_rad * np.sin(w * (t + dt)))).max()))
+    return err

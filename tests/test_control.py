@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from stages import robot, world
+from stages import robot, scenarios, world
 from stages.control import STIFFNESS, critical_damping, impedance_torque
 from stages.sim import Follower
 
@@ -20,22 +20,9 @@ def test_impedance_law_identities():
 
 
 def test_tracks_a_sine_within_half_a_milliradian():
-    """0.3 rad, 0.5 Hz on every joint; the command of time t is compared with q at t + dt."""
-    follower = Follower(world.build_model(None), None)
-    w, amp = 2 * np.pi * 0.5, 0.3
-    dt = follower.model.opt.timestep
-    follower.reset(robot.HOME_Q, 0.02)
-    follower.data.qvel[follower.dof_idx[:7]] = amp * w  # start on the trajectory
-    errors = []
-    for k in range(2000):
-        t = k * dt
-        q_des = robot.HOME_Q + amp * np.sin(w * t)
-        qd_des = amp * w * np.cos(w * t) * np.ones(7)
-        qdd_des = -amp * w * w * np.sin(w * t) * np.ones(7)
-        follower.step(q_des, qd_des, qdd_des, 0.02)
-        errors.append(np.abs(follower.q[:7] - (robot.HOME_Q + amp * np.sin(w * (t + dt)))).max())
-    assert max(errors) < 5e-4, max(errors)
-    assert np.all(np.isfinite(follower.q))
+    """0.3 rad, 0.5 Hz on every joint for 2 s; the command of time t is compared with q at t + dt."""
+    err = scenarios.sine_tracking(2.0)
+    assert np.isfinite(err) and err < 5e-4, err
 
 
 def test_torques_are_clipped_at_the_urdf_limits():

@@ -124,8 +124,8 @@ def _progress_md(results: list[_Result]) -> list[str]:
     if not tables:
         return []
     lines = ["## Task progress (mean ± std over the trials of each result)", "",
-             "Every numeric quantity the trial records carry; time_to_success_s over the "
-             "successful trials only (n).", ""]
+             ("Every numeric quantity the trial records carry; time_to_success_s over the "
+             "successful trials only (n)."), ""]
     for task, header, rows in tables:
         lines += [f"**{task}**", "", *_md_table(header, rows), ""]
     return lines
