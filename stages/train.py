@@ -81,6 +81,8 @@ class TrainConfig:
     diffusion_steps: int = 100  # DDPM noise levels K (diffusion backbone)
     beta_schedule: str = "cosine"  # DDPM β schedule: cosine | linear (diffusion backbone)
     sample_steps: int = 10  # Euler (flow) / DDIM (diffusion) steps at inference
+    act_kl_weight: float = 10.0  # ACT's CVAE: weight of KL(q(z|chunk) ‖ N(0, I)); 0: no CVAE
+    act_latent_dim: int = 32  # ACT's CVAE: width of the latent z
     reliance_windows: int = 64  # windows the modality-reliance diagnostic averages over
 
     def __post_init__(self) -> None:
@@ -107,13 +109,14 @@ class TrainConfig:
             "diffusion_steps": 1,
             "sample_steps": 1,
             "reliance_windows": 2,
+            "act_latent_dim": 1,
         }
         for name, low in ints.items():
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise BadInput(f"train.{name}: expected an integer >= {low}, got {value!r}")
         floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True,
-                  "blur_sigma": True}
+                  "blur_sigma": True, "act_kl_weight": True}
         for name, zero_ok in floats.items():
             value = getattr(self, name)
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)

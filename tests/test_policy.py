@@ -21,7 +21,8 @@ SIZE, H, B = 32, 4, 3
 
 
 def _net(
-    vib: bool = True, proprio: str = "robot0_joint_torque", seed: int = 0, head: str = "flow"
+    vib: bool = True, proprio: str = "robot0_joint_torque", seed: int = 0, head: str = "flow",
+    **kw,
 ) -> FlowPolicyNet:
     torch.manual_seed(seed)
     cfg = ModelConfig(
@@ -37,6 +38,7 @@ def _net(
         image_feat_dim=32,
         fused_dim=64,
         bottleneck_dim=16,
+        **kw,
     )
     net = FlowPolicyNet(cfg)
     net.set_normalization(np.linspace(-1, 1, 8), np.full(8, 0.5), np.zeros(7), np.full(7, 3.0))
@@ -249,7 +251,7 @@ def test_heads_are_the_named_modules_with_their_losses() -> None:
 
 
 def test_act_head_is_an_l1_regression() -> None:
-    net = _net(head="act")
+    net = _net(head="act", act_kl_weight=0.0)  # without the CVAE (tests/test_act.py: with)
     context = torch.randn(B, 2, 32)
     actions = torch.randn(B, H, 8)
     err = net.expert.error(context, actions, net.expert.draw(B, None))

@@ -183,6 +183,9 @@ def test_windows_pad_the_end_of_a_demo_with_its_last_action(dataset: Path) -> No
         ("lr_schedule", "step"),
         ("beta_schedule", "sigmoid"),
         ("blur_sigma", -1.0),
+        ("act_kl_weight", -1.0),
+        ("act_kl_weight", float("inf")),
+        ("act_latent_dim", 0),
     ],
 )
 def test_config_errors_name_the_field(field: str, value) -> None:

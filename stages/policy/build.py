@@ -71,6 +71,8 @@ def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
         ddim_steps=config.sample_steps,
         diffusion_steps=config.diffusion_steps,
         beta_schedule=config.beta_schedule,
+        act_kl_weight=float(config.act_kl_weight),
+        act_latent_dim=config.act_latent_dim,
     )
     net = PolicyNet(cfg)
     a, p = stats[schema.ACTIONS], stats[f"{schema.OBS}/{variant.proprio}"]

@@ -6,15 +6,17 @@ Each head is a module with one contract, so the training loop never branches on 
     error(context, actions, draws)   -> per-step task error (B, H), before masking
     sample(context, generator)       -> normalised action chunk (B, H, A)
 
-context: (B, N, d) tokens [F_c, proprio]; actions: (B, H, A) normalised. Drawing the noise on
-the CPU from the loop's generator makes a run the same on any device and lets data-parallel
-ranks slice one global draw.
+context: (B, N, d) tokens [F_c, proprio]; actions: (B, H, A) normalised. The caller adds
+"mask" (B, H) bool (False on end-of-demo padding) to the draws for heads that read the whole
+chunk (act's CVAE). Drawing the noise on the CPU from the loop's generator makes a run the
+same on any device and lets data-parallel ranks slice one global draw.
 
     flow       π0-style action expert, conditional flow matching, Euler sampling  (flow.py)
     diffusion  RDT-style diffusion transformer over the chunk, DDPM training (x0-prediction,
                as RDT), DDIM sampling (η = 0)
     act        ACT-style transformer: an encoder over the context tokens, H learned queries
-               decoded against it, L1 loss, deterministic
+               decoded against it, L1 loss; ACT's CVAE in training (a latent z from the
+               chunk, one more memory token, + kl_weight · KL), z = 0 at inference
 """
 
 from __future__ import annotations
@@ -139,13 +141,27 @@ class DiffusionHead(nn.Module):
 
 
 class ACTHead(nn.Module):
-    """ACT (Zhao et al. 2023) without its CVAE: the context tokens are encoded by a transformer
-    encoder, H learned queries cross-attend to them in a decoder, one linear layer reads out
-    the chunk. Deterministic; L1 loss (as ACT)."""
+    """ACT (Zhao et al. 2023): the context tokens are encoded by a transformer encoder, H
+    learned queries cross-attend to them in a decoder, one linear layer reads out the chunk.
 
-    def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int):
+    With ``kl_weight`` > 0 the head is ACT's conditional VAE. In training a second, small
+    encoder reads [CLS, proprio token, H projected actions] (padded steps masked out) and gives
+    μ, log σ² of a ``latent_dim`` style variable z = μ + σ·ε (ε drawn by :meth:`draw`); z is
+    projected to one extra token the main encoder reads with the context, so the decoder
+    attends to it too. Loss (per valid step) = L1 + kl_weight · KL(N(μ, σ²) ‖ N(0, I)), the KL
+    summed over the latent dims. Outside training (and in :meth:`sample`) z = 0, the prior's
+    mean, so the policy stays deterministic. The posterior sees the proprio token detached
+    behind its own projection (ACT's posterior has its own state projection), so this
+    training-only branch does not shape the token the decoder uses. ``kl_weight`` = 0: no CVAE
+    (the deterministic L1 regression).
+    """
+
+    def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int,
+                 kl_weight: float = 10.0, latent_dim: int = 32, use_proprio: bool = True):
         super().__init__()
-        self.horizon = horizon
+        self.horizon, self.kl_weight, self.latent_dim = horizon, float(kl_weight), latent_dim
+        self.use_proprio = use_proprio
+        self.last_kl: torch.Tensor | None = None  # per-sample KL (B,) of the last error, detached
         self.encoder = nn.TransformerEncoder(
             _encoder_layer(d_model, heads), layers, enable_nested_tensor=False
         )
@@ -153,21 +169,70 @@ class ACTHead(nn.Module):
         self.decoder = _decoder(d_model, heads, layers)
         self.norm = nn.LayerNorm(d_model)
         self.action_out = nn.Linear(d_model, action_dim)
+        if self.kl_weight > 0:  # the CVAE: posterior encoder and latent -> memory token
+            prefix = 2 if use_proprio else 1  # [CLS, (proprio)]
+            self.cvae_cls = nn.Parameter(torch.randn(1, 1, d_model) * 0.02)
+            if use_proprio:
+                self.cvae_proprio = nn.Linear(d_model, d_model)
+            self.cvae_action = nn.Linear(action_dim, d_model)
+            self.cvae_pos = nn.Parameter(torch.randn(1, prefix + horizon, d_model) * 0.02)
+            self.cvae_encoder = nn.TransformerEncoder(
+                _encoder_layer(d_model, heads), layers, enable_nested_tensor=False
+            )
+            self.cvae_norm = nn.LayerNorm(d_model)
+            self.cvae_stats = nn.Linear(d_model, 2 * latent_dim)  # -> μ, log σ²
+            self.latent_token = nn.Linear(latent_dim, d_model)
 
-    def forward(self, context: torch.Tensor) -> torch.Tensor:
-        memory = self.encoder(context)  # (B, N, d)
+    def posterior(
+        self, context: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> μ, log σ² (B, latent_dim) of q(z | actions, proprio); mask (B, H) bool (True:
+        valid step) keeps padded steps out of the encoder's attention."""
+        b = actions.shape[0]
+        tokens = [self.cvae_cls.expand(b, -1, -1)]
+        if self.use_proprio:
+            tokens.append(self.cvae_proprio(context[:, -1:].detach()))  # the proprio token
+        prefix = len(tokens)
+        tokens.append(self.cvae_action(actions))  # (B, H, d)
+        seq = torch.cat(tokens, dim=1) + self.cvae_pos  # (B, prefix + H, d)
+        pad = None
+        if mask is not None:  # key_padding_mask: True = ignored
+            pad = torch.cat([mask.new_zeros(b, prefix), ~mask.to(torch.bool)], dim=1)
+        cls = self.cvae_norm(self.cvae_encoder(seq, src_key_padding_mask=pad)[:, 0])
+        mu, logvar = self.cvae_stats(cls).chunk(2, dim=-1)
+        return mu, logvar
+
+    def forward(self, context: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        """context (B, N, d), z (B, latent_dim) (None: 0, the prior's mean) -> chunk (B, H, A)."""
+        if self.kl_weight > 0:
+            if z is None:
+                z = context.new_zeros(context.shape[0], self.latent_dim)
+            context = torch.cat([self.latent_token(z)[:, None], context], dim=1)  # (B, 1+N, d)
+        memory = self.encoder(context)  # (B, N (+1), d)
         q = self.queries.expand(context.shape[0], -1, -1)  # (B, H, d)
         return self.action_out(self.norm(self.decoder(q, memory)))  # (B, H, A)
 
     def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
-        return {}
+        if self.kl_weight <= 0:
+            return {}
+        return {"latent": torch.randn((b, self.latent_dim), generator=generator)}
 
     def error(self, context: torch.Tensor, actions: torch.Tensor, draws: dict) -> torch.Tensor:
-        return (self(context) - actions).abs().mean(dim=-1)  # (B, H)
+        """-> |Â − A| averaged over the action dims, + kl_weight · KL on every step (B, H).
+        draws: "latent" ε (B, latent_dim); optionally "mask" (B, H) bool, the valid steps."""
+        if self.kl_weight <= 0 or not self.training:
+            self.last_kl = None
+            return (self(context) - actions).abs().mean(dim=-1)  # (B, H)
+        mu, logvar = self.posterior(context, actions, draws.get("mask"))
+        z = mu + (0.5 * logvar).exp() * draws["latent"].to(mu.dtype)
+        kl = 0.5 * (mu.square() + logvar.exp() - 1.0 - logvar).sum(dim=-1)  # (B,)
+        self.last_kl = kl.detach()
+        l1 = (self(context, z) - actions).abs().mean(dim=-1)  # (B, H)
+        return l1 + self.kl_weight * kl[:, None]
 
     @torch.no_grad()
     def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-        return self(context)
+        return self(context)  # z = 0
 
 
 def make_head(cfg) -> nn.Module:
@@ -178,7 +243,7 @@ def make_head(cfg) -> nn.Module:
     if cfg.head == "diffusion":
         return DiffusionHead(*args, cfg.diffusion_steps, cfg.ddim_steps, cfg.beta_schedule)
     if cfg.head == "act":
-        return ACTHead(*args)
+        return ACTHead(*args, kl_weight=cfg.act_kl_weight, latent_dim=cfg.act_latent_dim)
     from stages.errors import UnknownName
 
     raise UnknownName("policy", cfg.head, ("flow", "diffusion", "act"))

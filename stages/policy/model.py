@@ -47,11 +47,14 @@ class ModelConfig:
     diffusion_steps: int = 100  # DDPM noise levels K in training (diffusion)
     ddim_steps: int = 10  # DDIM steps at inference (diffusion)
     beta_schedule: str = "cosine"  # DDPM β schedule: cosine | linear (diffusion)
+    act_kl_weight: float = 10.0  # weight of the CVAE's KL (act); 0: no CVAE
+    act_latent_dim: int = 32  # the CVAE's latent z (act)
 
     @staticmethod
     def from_json(d: dict) -> ModelConfig:
-        """Inverse of ``dataclasses.asdict``; fields missing from older checkpoints default."""
-        return ModelConfig(**{**d, "cameras": tuple(d["cameras"])})
+        """Inverse of ``dataclasses.asdict``; fields missing from older checkpoints default,
+        except ``act_kl_weight``: a checkpoint from before the CVAE has none (0)."""
+        return ModelConfig(**{"act_kl_weight": 0.0, **d, "cameras": tuple(d["cameras"])})
 
 
 def images_to_float(images: torch.Tensor) -> torch.Tensor:
@@ -132,6 +135,10 @@ class PolicyNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> per-sample masked task-error sum (B,), valid steps (B,) and KL (B,).
 
+        The task error is the head's whole loss: for act with its CVAE, kl_weight · KL(z) is
+        added to every valid step (so the masked mean is L1 + kl_weight · KL, and the KL is in
+        ``task_loss``; ``net.expert.last_kl`` holds it alone); the KL returned is the VIB's.
+
         batch: "images" {key: uint8 (B, H, W, 3)}, "language" (B, 384), "proprio" (B, P),
         "actions" (B, H, 8) dataset units, "mask" (B, H) bool (False on end-of-demo padding),
         optionally "noise" (from :meth:`draw_noise`; drawn from ``generator`` otherwise).
@@ -145,7 +152,8 @@ class PolicyNet(nn.Module):
         context, kl = self.encode(batch["images"], batch["language"], batch["proprio"], None, eps)
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
         head_draws = {k: v.to(dev) for k, v in noise["head"].items()}
-        err = self.expert.error(context, actions, head_draws)  # (B, H)
+        head_draws["mask"] = batch["mask"].to(dev)  # e.g. act's CVAE masks its action tokens
+        err = self.expert.error(context, actions, head_draws)  # (B, H), + the head's own KL
         m = batch["mask"].to(err.dtype)
         return (err * m).sum(dim=1), m.sum(dim=1), kl
 

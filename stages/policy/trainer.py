@@ -256,8 +256,12 @@ def optimizer_step(
     s.optimizer.step()
     if s.ema is not None:
         update_ema(s.ema, s.net, ema_decay)
-    values = all_mean([loss.item(), task_loss.item(), kl_mean.item()], s.dist)
-    return dict(zip(("loss", "task_loss", "kl"), values))
+    names, scalars = ["loss", "task_loss", "kl"], [loss.item(), task_loss.item(), kl_mean.item()]
+    act_kl = getattr(s.net.expert, "last_kl", None)  # ACT's CVAE: inside task_loss, logged apart
+    if act_kl is not None:
+        names.append("act_kl")
+        scalars.append(float(act_kl.sum()) * (w / b))
+    return dict(zip(names, all_mean(scalars, s.dist)))
 
 
 @torch.no_grad()
