@@ -17,20 +17,14 @@ from stages.errors import BadInput
 # value types: (description for messages, check)
 
 
+# TOML's names for the Python types tomllib returns (bool before int: a bool is an int)
+_TOML_NAMES = ((bool, "boolean"), (int, "integer"), (float, "float"), (str, "string"),
+               (list, "array"), (dict, "table"))
+
+
 def _toml_type(value: Any) -> str:
-    if isinstance(value, bool):
-        return "boolean"
-    if isinstance(value, int):
-        return "integer"
-    if isinstance(value, float):
-        return "float"
-    if isinstance(value, str):
-        return "string"
-    if isinstance(value, list):
-        return "array"
-    if isinstance(value, dict):
-        return "table"
-    return type(value).__name__
+    return next((name for kind, name in _TOML_NAMES if isinstance(value, kind)),
+                type(value).__name__)
 
 
 def _is_int(v: Any) -> bool:
