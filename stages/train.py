@@ -283,7 +283,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     if d.main:
         save_model(out_dir, s.net, s.language, s.ckpt_config, state=s.ema)
         summary = monitor.summarize(out_dir / "metrics.jsonl", config, s.net, len(s.train),
-                                    out_dir / "reliance.jsonl")
+                                    out_dir / "reliance.jsonl", monitor.open_loop(s, config))
         write_json_atomic(out_dir / "summary.json", summary)
         shutil.rmtree(out_dir / CKPT_DIR, ignore_errors=True)
     trainer.barrier(d)

@@ -246,3 +246,15 @@ def test_task_progress_gives_the_mean_of_every_trial_metric(tmp_path: Path) -> N
     assert "## Task progress" in text and "**shaft_in_hole**" in text
     assert "| nominal | flow | craft | 20 ± 0 | 0.0015 ± 0.0011 | 3 ± 0 (n=1) |" in text
     assert "<h2>Task progress" in (out / "report.html").read_text()
+
+
+def test_checkpoints_table_reads_the_train_summary(tmp_path: Path) -> None:
+    art = write_results(tmp_path, "a", "craft", successes=1)
+    metrics = Path(json.loads((art / "results.json").read_text())["checkpoint"]["metrics_path"])
+    metrics.with_name("summary.json").write_text(json.dumps(
+        {"final_task_loss": 0.25, "open_loop_error_rad": 0.0061, "hold_error_rad": 0.0143}))
+    art_b = write_results(tmp_path, "b", "base", successes=0)  # its train summary is absent
+    text = report.run(report.ReportConfig(), {"results": [art, art_b]}, tmp_path / "r").read_text()
+    assert "## Checkpoints" in text
+    assert "| shaft_in_hole | flow/craft | 20 | 0.25 | — | 0.0061 | 0.0143 | — | — |" in text
+    assert "| shaft_in_hole | flow/base | 20 | — | — | — | — | — | — |" in text

@@ -268,3 +268,19 @@ def test_device_auto_resolves_to_what_exists() -> None:
             resolve_device("cuda")
     with pytest.raises(BadInput, match="device 'tpu9'"):
         resolve_device("tpu9")
+
+
+def test_summary_scores_the_policy_open_loop_against_holding_still(
+    dataset: Path, tmp_path: Path
+) -> None:
+    scores = {}
+    for mode in ("relative", "absolute"):
+        config = dataclasses.replace(TINY, steps=30, action_mode=mode)
+        out = run(config, {"dataset": dataset}, tmp_path / mode, threads=1)
+        scores[mode] = json.loads((out / "summary.json").read_text())
+    for s in scores.values():
+        assert s["open_loop_split"] == "valid" and 0 < s["open_loop_windows"] <= 64
+        assert np.isfinite(s["open_loop_error_rad"]) and s["open_loop_error_rad"] > 0
+    # holding still is scored on the same windows whatever the model predicts
+    assert scores["relative"]["hold_error_rad"] == scores["absolute"]["hold_error_rad"] > 0
+    assert scores["relative"]["open_loop_error_rad"] != scores["absolute"]["open_loop_error_rad"]

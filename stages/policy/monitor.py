@@ -82,10 +82,51 @@ def reliance(s: Setup, config) -> dict:
     return {**r, "split": "valid" if s.valid is not None else "train"}
 
 
+OPEN_LOOP_STEPS = 8  # chunk steps scored open loop: evaluation executes 8 per prediction
+
+
+@torch.no_grad()
+def open_loop(s: Setup, config, windows: int = 64) -> dict:
+    """The trained policy's joint targets against the demonstrator's, open loop, on fixed
+    windows of the validation demos (the train split's if there is none), with the weights
+    the artifact stores. Error of a window: the mean over the first ``OPEN_LOOP_STEPS`` chunk
+    steps of the largest joint error [rad]; ``hold_error_rad`` scores holding the measured q,
+    the baseline a policy must beat to be moving the arm the right way."""
+    demos = s.valid if s.valid is not None else s.train
+    n = min(windows, len(demos))
+    index = torch.from_numpy(np.linspace(0, len(demos) - 1, n).round().astype(np.int64))
+    batch = window_batch(demos, index, config.chunk, s.language)  # absolute targets
+    k = min(OPEN_LOOP_STEPS, config.chunk)
+    truth, mask = batch["actions"][:, :k, :7].numpy(), batch["mask"][:, :k].numpy()
+    q = demos.joint_pos[index.numpy()][:, None, :]  # (n, 1, 7)
+    generator = torch.Generator().manual_seed(config.seed + 3)
+    with swapped_in(s.net, s.ema) as net:
+        was_training = net.training
+        net.eval()
+        dev = s.device
+        chunk = net.sample({c: v.to(dev) for c, v in batch["images"].items()},
+                           batch["language"].to(dev), batch["proprio"].to(dev), generator)
+        net.train(was_training)
+    pred = chunk[:, :k, :7].cpu().numpy()
+    if config.action_mode == "relative":
+        pred = pred + q
+
+    def score(guess: np.ndarray) -> float:
+        per_step = np.abs(guess - truth).max(axis=2)  # (n, k) largest joint error
+        return float((per_step * mask).sum() / max(mask.sum(), 1))
+
+    return {"open_loop_error_rad": score(pred),
+            "hold_error_rad": score(np.broadcast_to(q, pred.shape)),
+            "open_loop_windows": n,
+            "open_loop_split": "valid" if s.valid is not None else "train"}
+
+
 def summarize(
-    metrics_path: Path, config, net: PolicyNet, num_samples: int, reliance_path: Path
+    metrics_path: Path, config, net: PolicyNet, num_samples: int, reliance_path: Path,
+    open_loop_scores: dict | None = None,
 ) -> dict:
-    """summary.json: means over the last min(50, steps) steps, wall time, size of the model."""
+    """summary.json: means over the last min(50, steps) steps, wall time, size of the model,
+    and the open-loop scores (:func:`open_loop`) when given."""
     records = [json.loads(line) for line in metrics_path.read_text().splitlines()]
     tail = records[-min(50, len(records)) :]
     wall_s = records[-1]["wall_s"]
@@ -119,4 +160,5 @@ def summarize(
         "ema": config.ema,
         "params": sum(p.numel() for p in net.parameters()),
         "train_samples": num_samples,
+        **(open_loop_scores or {}),
     }

@@ -151,6 +151,36 @@ def _load_curves(
     return curves, notes
 
 
+CHECKPOINT_COLUMNS = (  # train summary.json key -> column of the checkpoints table
+    ("final_task_loss", "task loss"),
+    ("valid_task_loss", "valid loss"),
+    ("open_loop_error_rad", "open-loop error [rad]"),
+    ("hold_error_rad", "hold-still error [rad]"),
+    ("reliance_proprio", "reliance: proprio"),
+    ("reliance_images", "reliance: images"),
+)
+
+
+def _load_checkpoints(results: list[_Result]) -> list[tuple[str, ...]]:
+    """One row per distinct checkpoint: task, policy/variant (seed), steps and the
+    ``CHECKPOINT_COLUMNS`` of the ``summary.json`` beside its metrics.jsonl ("—" if absent)."""
+    rows, seen = [], set()
+    for r in results:
+        if r.metrics_path is None or r.metrics_path in seen:
+            continue
+        seen.add(r.metrics_path)
+        try:
+            summary = json.loads(r.metrics_path.with_name("summary.json").read_text())
+        except (OSError, ValueError):
+            summary = {}
+        summary = summary if isinstance(summary, dict) else {}
+        label = r.label if r.train_seed is None else f"{r.label} seed {r.train_seed}"
+        rows.append((r.task, label, "—" if r.steps is None else str(r.steps),
+                     *(f"{summary[k]:.4g}" if _is_number(summary.get(k)) else "—"
+                       for k, _ in CHECKPOINT_COLUMNS)))
+    return rows
+
+
 RELIANCE_KEYS = ("proprio", "images")
 
 

@@ -7,7 +7,7 @@ import html
 from pathlib import Path
 from typing import Any
 
-from stages.report.loading import _is_number, _Result
+from stages.report.loading import CHECKPOINT_COLUMNS, _is_number, _load_checkpoints, _Result
 from stages.report.tables import PAPER_NOTE, PaperTable
 
 _HEADER = (
@@ -119,6 +119,20 @@ def _md_table(header: tuple[str, ...] | list[str], rows: list[list[str]] | list[
             *("| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in rows)]
 
 
+_CHECKPOINT_HEADER = ("task", "checkpoint", "steps", *(c for _, c in CHECKPOINT_COLUMNS))
+_CHECKPOINT_NOTE = ("Open loop on the validation demos: the largest joint error of the first 8 "
+                    "predicted targets, against the demonstrator's; holding the measured joint "
+                    "positions is the baseline to beat. Reliance: how much the actions move when "
+                    "that input is swapped for another window's.")
+
+
+def _checkpoints_md(results: list[_Result]) -> list[str]:
+    rows = _load_checkpoints(results)
+    if not rows:
+        return []
+    return ["## Checkpoints", "", _CHECKPOINT_NOTE, "", *_md_table(_CHECKPOINT_HEADER, rows), ""]
+
+
 def _progress_md(results: list[_Result]) -> list[str]:
     tables = _progress(results)
     if not tables:
@@ -168,6 +182,7 @@ def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bo
         "",
         "## Training",
         "",
+        *_checkpoints_md(results),
         "![training curves](training.png)",
         "",
         *(["How much the predicted actions change when the torque/proprioception input (solid)",
@@ -212,6 +227,12 @@ def _html(title: str, results: list[_Result], notes: list[str], figures: list[Pa
         for task, header, rows in _progress(results))
     if progress:
         progress = "<h2>Task progress (mean ± std over the trials)</h2>" + progress
+    ckpt_rows = _load_checkpoints(results)
+    if ckpt_rows:
+        progress += (f"<h2>Checkpoints</h2><p>{esc(_CHECKPOINT_NOTE)}</p><table><tr>"
+                     + "".join(f"<th>{esc(h)}</th>" for h in _CHECKPOINT_HEADER) + "</tr>"
+                     + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
+                               for row in ckpt_rows) + "</table>")
     note_items = "".join(f"<li>{esc(n)}</li>" for n in notes)
     paper_note = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
     return (
