@@ -284,3 +284,11 @@ def test_summary_scores_the_policy_open_loop_against_holding_still(
     # holding still is scored on the same windows whatever the model predicts
     assert scores["relative"]["hold_error_rad"] == scores["absolute"]["hold_error_rad"] > 0
     assert scores["relative"]["open_loop_error_rad"] != scores["absolute"]["open_loop_error_rad"]
+    # a saved checkpoint rescored from its files gives the numbers training wrote
+    from stages.policy.monitor import rescore
+
+    again = rescore(tmp_path / "relative", dataset)
+    assert again["open_loop_split"] == "valid" and again["open_loop_windows"] == scores[
+        "relative"]["open_loop_windows"]
+    for key in ("open_loop_error_rad", "hold_error_rad"):
+        assert again[key] == pytest.approx(scores["relative"][key], rel=1e-6), key

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stages.policy.dataset import window_batch
+from stages.policy.dataset import Demos, window_batch
 from stages.policy.model import PolicyNet
 from stages.policy.trainer import Setup, swapped_in, to_device
 
@@ -85,30 +85,37 @@ def reliance(s: Setup, config) -> dict:
 OPEN_LOOP_STEPS = 8  # chunk steps scored open loop: evaluation executes 8 per prediction
 
 
-@torch.no_grad()
 def open_loop(s: Setup, config, windows: int = 64) -> dict:
-    """The trained policy's joint targets against the demonstrator's, open loop, on fixed
-    windows of the validation demos (the train split's if there is none), with the weights
-    the artifact stores. Error of a window: the mean over the first ``OPEN_LOOP_STEPS`` chunk
+    """:func:`open_loop_scores` of the trained network (the weights the artifact stores) on
+    the validation demos (the train split's if there is none)."""
+    demos = s.valid if s.valid is not None else s.train
+    with swapped_in(s.net, s.ema) as net:
+        scores = open_loop_scores(net, demos, s.language, config.chunk, config.action_mode,
+                                  config.seed + 3, windows)
+    return {**scores, "open_loop_split": "valid" if s.valid is not None else "train"}
+
+
+@torch.no_grad()
+def open_loop_scores(net: PolicyNet, demos: Demos, language: torch.Tensor, chunk: int,
+                     action_mode: str, seed: int = 0, windows: int = 64) -> dict:
+    """The policy's joint targets against the demonstrator's, open loop, on ``windows`` fixed
+    windows of ``demos``. Error of a window: the mean over the first ``OPEN_LOOP_STEPS`` chunk
     steps of the largest joint error [rad]; ``hold_error_rad`` scores holding the measured q,
     the baseline a policy must beat to be moving the arm the right way."""
-    demos = s.valid if s.valid is not None else s.train
     n = min(windows, len(demos))
     index = torch.from_numpy(np.linspace(0, len(demos) - 1, n).round().astype(np.int64))
-    batch = window_batch(demos, index, config.chunk, s.language)  # absolute targets
-    k = min(OPEN_LOOP_STEPS, config.chunk)
+    batch = window_batch(demos, index, chunk, language)  # absolute targets
+    k = min(OPEN_LOOP_STEPS, chunk)
     truth, mask = batch["actions"][:, :k, :7].numpy(), batch["mask"][:, :k].numpy()
     q = demos.joint_pos[index.numpy()][:, None, :]  # (n, 1, 7)
-    generator = torch.Generator().manual_seed(config.seed + 3)
-    with swapped_in(s.net, s.ema) as net:
-        was_training = net.training
-        net.eval()
-        dev = s.device
-        chunk = net.sample({c: v.to(dev) for c, v in batch["images"].items()},
-                           batch["language"].to(dev), batch["proprio"].to(dev), generator)
-        net.train(was_training)
-    pred = chunk[:, :k, :7].cpu().numpy()
-    if config.action_mode == "relative":
+    was_training = net.training
+    net.eval()
+    dev = net.device
+    pred = net.sample({c: v.to(dev) for c, v in batch["images"].items()},
+                      batch["language"].to(dev), batch["proprio"].to(dev),
+                      torch.Generator().manual_seed(seed))[:, :k, :7].cpu().numpy()
+    net.train(was_training)
+    if action_mode == "relative":
         pred = pred + q
 
     def score(guess: np.ndarray) -> float:
@@ -116,9 +123,26 @@ def open_loop(s: Setup, config, windows: int = 64) -> dict:
         return float((per_step * mask).sum() / max(mask.sum(), 1))
 
     return {"open_loop_error_rad": score(pred),
-            "hold_error_rad": score(np.broadcast_to(q, pred.shape)),
-            "open_loop_windows": n,
-            "open_loop_split": "valid" if s.valid is not None else "train"}
+            "hold_error_rad": score(np.broadcast_to(q, pred.shape)), "open_loop_windows": n}
+
+
+def rescore(checkpoint: Path, dataset: Path, windows: int = 64) -> dict:
+    """:func:`open_loop_scores` of a saved policy on a dataset's validation demos (the train
+    split's if it has none), e.g. for checkpoints trained before the summary carried them."""
+    from stages.data.validate import validate_dataset
+    from stages.policy.checkpoint import load_model
+    from stages.policy.dataset import load_demos
+
+    net, embeddings, config = load_model(checkpoint)
+    path = Path(dataset)
+    info = validate_dataset(path / "dataset.hdf5" if path.is_dir() else path)
+    names = info.valid_demos or info.train_demos
+    demos = load_demos(info.path, names, net.cfg.proprio_key, tuple(config["instructions"]))
+    train = config.get("train", {})
+    mode = config.get("meta", {}).get("action_mode", "absolute")
+    scores = open_loop_scores(net, demos, embeddings, int(train.get("chunk", net.cfg.horizon)),
+                              mode, int(train.get("seed", 0)) + 3, windows)
+    return {**scores, "open_loop_split": "valid" if info.valid_demos else "train"}
 
 
 def summarize(
@@ -162,3 +186,9 @@ def summarize(
         "train_samples": num_samples,
         **(open_loop_scores or {}),
     }
+
+
+if __name__ == "__main__":  # python -m stages.policy.monitor CHECKPOINT DATASET
+    import sys
+
+    print(json.dumps(rescore(Path(sys.argv[1]), Path(sys.argv[2]))))
