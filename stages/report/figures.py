@@ -23,6 +23,13 @@ def _pyplot() -> Any:
     return plt
 
 
+def _save(plt: Any, fig: Any, path: Path) -> None:
+    """Lay out, write the PNG (110 dpi) and free the figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 # --- success, training and reliance figures ---------------------------------------------------
 def _plot_success(results: list[_Result], path: Path) -> None:
     """Bars of the success rate per (policy/train variant), grouped by (task, eval variant).
@@ -55,9 +62,7 @@ def _plot_success(results: list[_Result], path: Path) -> None:
     ax.set_title(f"success rate (Wilson 95% interval){shared}")
     ax.legend(fontsize="small", title="policy/train variant", title_fontsize="small")
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def _plot_training(
@@ -81,9 +86,7 @@ def _plot_training(
         ax.set_xlabel("step")
     if any(any(s[0] for s in series.values()) for series in curves.values()):
         axes[0, 0].legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def _plot_reliance(
@@ -109,9 +112,7 @@ def _plot_reliance(
     ax.set_title("modality reliance: what the actions depend on")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="x-small")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
     return True
 
 
@@ -167,7 +168,5 @@ def _plot_torque(results: list[_Result], path: Path) -> str | None:
                                fontsize="small")
         axes[1, col].set_xlabel("t [s]")
     axes[0, 0].legend(fontsize="x-small", ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
     return None

@@ -198,6 +198,14 @@ def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bo
     return "\n".join(parts)
 
 
+def _html_table(header: tuple[str, ...] | list[str], rows) -> str:
+    """One escaped HTML table (the HTML twin of :func:`_md_table`)."""
+    esc = html.escape
+    return ("<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>"
+            + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
+                      for row in rows) + "</table>")
+
+
 def _html(title: str, results: list[_Result], notes: list[str], figures: list[Path],
           tables: list[PaperTable] | None = None) -> str:
     esc = html.escape
@@ -205,34 +213,23 @@ def _html(title: str, results: list[_Result], notes: list[str], figures: list[Pa
     for t in tables or []:
         paper += f"<h2>{esc(t.name)}: {esc(t.title)}</h2><p>{esc(t.caption)}</p>"
         if t.rows:
-            paper += ("<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in t.header) + "</tr>"
-                      + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
-                                for row in t.rows) + "</table>")
+            paper += _html_table(t.header, t.rows)
         if t.missing:
             paper += "<ul>" + "".join(f"<li>missing: {esc(m)}</li>" for m in t.missing) + "</ul>"
-    head = "".join(f"<th>{esc(h)}</th>" for h in _HEADER)
-    body = "".join(
-        "<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>" for row in _rows(results)
-    )
     imgs = "".join(
         f'<p><img alt="{esc(p.stem)}" src="data:image/png;base64,'
         f'{base64.b64encode(p.read_bytes()).decode()}"></p>'
         for p in figures
     )
     details = "".join(f"<li>{esc(line[2:])}</li>" for line in _details(results))
-    progress = "".join(
-        f"<h3>{esc(task)}</h3><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header)
-        + "</tr>" + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
-                            for row in rows) + "</table>"
-        for task, header, rows in _progress(results))
-    if progress:
-        progress = "<h2>Task progress (mean ± std over the trials)</h2>" + progress
+    extra = "".join(f"<h3>{esc(task)}</h3>{_html_table(header, rows)}"
+                    for task, header, rows in _progress(results))
+    if extra:
+        extra = "<h2>Task progress (mean ± std over the trials)</h2>" + extra
     ckpt_rows = _load_checkpoints(results)
     if ckpt_rows:
-        progress += (f"<h2>Checkpoints</h2><p>{esc(_CHECKPOINT_NOTE)}</p><table><tr>"
-                     + "".join(f"<th>{esc(h)}</th>" for h in _CHECKPOINT_HEADER) + "</tr>"
-                     + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
-                               for row in ckpt_rows) + "</table>")
+        extra += (f"<h2>Checkpoints</h2><p>{esc(_CHECKPOINT_NOTE)}</p>"
+                  + _html_table(_CHECKPOINT_HEADER, ckpt_rows))
     note_items = "".join(f"<li>{esc(n)}</li>" for n in notes)
     paper_note = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
     return (
@@ -241,9 +238,8 @@ def _html(title: str, results: list[_Result], notes: list[str], figures: list[Pa
         "body{font-family:sans-serif;max-width:60em;margin:2em auto}"
         "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.3em .6em}"
         "img{max-width:100%}</style></head><body>"
-        f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2><table><tr>{head}</tr>{body}</table>"
-        f"{imgs}{progress}<h2>Trials</h2><ul>{details}</ul>"
+        f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2>{_html_table(_HEADER, _rows(results))}"
+        f"{imgs}{extra}<h2>Trials</h2><ul>{details}</ul>"
         + (f"<h2>Notes</h2><ul>{note_items}</ul>" if notes else "")
         + f"<h2>Paper context</h2><p>{paper_note}</p></body></html>\n"
     )
-
