@@ -1,6 +1,6 @@
 # craft: two commands on a fresh machine.
 #   make demo   create .venv, install, run the quickstart recipe end to end
-#   make test   create .venv, install, run the test suite
+#   make test   create .venv, install, run the test suite (in parallel, pytest-xdist)
 VENV ?= .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
@@ -21,8 +21,10 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(VENV)/bin/craft run recipes/quickstart.toml
 
+# the suite on every core (at most 4: each worker holds torch and MuJoCo); `pytest tests/x.py`
+# alone runs serially
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto --maxprocesses 4
 
 # the measurement behind docs/results.md (~1.5 h on 2 cores); the report's files go to docs/results/
 results: setup

@@ -52,6 +52,9 @@ def collect(
     variant: Annotated[str, typer.Option(help="Task variant: nominal or an OOD variant.")] = "nominal",
     operator: Annotated[str, typer.Option(help="Who drives the leader arm.")] = "scripted",
     camera_size: Annotated[int, typer.Option(min=8, help="Rendered camera size [px].")] = 128,
+    rate: Annotated[float, typer.Option(
+        min=0.1, help="Command rate [Hz]: the leader's joints are sent to the follower, and a "
+                      "policy trained on these demos acts, this often.")] = 20.0,
     workers: Annotated[int, typer.Option(min=1, help="Parallel episode processes (not in the key).")] = 1,
     backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
@@ -59,7 +62,8 @@ def collect(
     """Record teleoperated demonstrations of TASK in simulation (leader-follower, force feedback).
 
     Writes one raw episode file per demonstration (joint state and torque at 500 Hz, both
-    cameras at 30 Hz, leader commands). A killed run resumes from its finished episodes.
+    cameras at 30 Hz, the leader at 250 Hz, the commands the follower executed at --rate). A
+    killed run resumes from its finished episodes.
     Prints the operator's success rate, then the raw artifact's path.
     """
     opts = _options(ctx, cache_dir, json_, verbose)
@@ -67,7 +71,8 @@ def collect(
     _check_variant(spec, variant)
     outcome = _run_stage(opts, "collect", {
         "task": task, "episodes": episodes, "seed": seed, "variant": variant,
-        "operator": operator, "camera_size": camera_size}, {}, f"collect {task}", workers=workers,
+        "operator": operator, "camera_size": camera_size, "rate_hz": rate}, {}, f"collect {task}",
+        workers=workers,
         **_backend_runtime(backend, scheduler))
     _emit(opts, outcome)
 
@@ -77,14 +82,16 @@ def convert(
     ctx: typer.Context,
     raw: Annotated[str, typer.Argument(metavar="RAW", show_default=False,
                                        help="A collect artifact (directory or key prefix).")],
-    rate: Annotated[float, typer.Option(min=0.1, help="Policy rate to resample to [Hz].")] = 20.0,
+    rate: Annotated[float | None, typer.Option(
+        min=0.1, show_default=False,
+        help="Policy rate [Hz]: must be the demos' command rate (the default).")] = None,
     image_size: Annotated[int, typer.Option(min=8, help="Image size in the dataset [px].")] = 96,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Synchronise RAW's multi-rate streams to the policy rate and write dataset.hdf5.
 
-    Joint signals are interpolated at the policy ticks, images take the last frame before each
-    tick; images are resized; train/valid masks and normalisation statistics are added. The
+    The actions are the commands the follower executed at each policy tick; joint signals are
+    read at the ticks, images take the last frame at or before each tick and are resized; train/valid masks and normalisation statistics are added. The
     file follows the robomimic-style layout of DESIGN.md. Prints the dataset artifact's path.
     """
     opts = _options(ctx, cache_dir, json_, verbose)
@@ -103,9 +110,11 @@ def train(
         help="Backbone: flow (pi0-style flow matching, Euler sampling) | diffusion (RDT-style "
              "diffusion transformer, DDPM/DDIM) | act (ACT-style chunking decoder, L1).")] = "flow",
     variant: Annotated[str, typer.Option(
-        help="craft (VIB + torque) | base (joint positions) | vib (VIB + positions) | "
+        help="craft (VIB + torque: the paper's) | craft-q (VIB + torque + joint positions, "
+             "for absolute actions) | base (joint positions) | vib (VIB + positions) | "
              "force (torque, no VIB) | factr (torque token, images blurred by a decaying "
-             "Gaussian curriculum).")] = "craft",
+             "Gaussian curriculum) | privileged (base + the object's true pose: an upper "
+             "bound).")] = "craft",
     steps: Annotated[int | None, typer.Option(
         min=1, show_default=False, help="Optimizer steps (default: the TrainConfig default).")] = None,
     seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
@@ -183,8 +192,13 @@ def evaluate(
     variant: Annotated[str, typer.Option(help="nominal | ood-object | ood-task.")] = "nominal",
     trials: Annotated[int | None, typer.Option(
         min=1, show_default=False, help="Rollouts (default: the task's count for the variant).")] = None,
-    seed: Annotated[int, typer.Option(
-        min=0, help="First trial seed (keep it disjoint from the collection seeds).")] = 1000,
+    seed: Annotated[int | None, typer.Option(
+        min=0, show_default=False,
+        help="First trial seed of the split's stream (default: 1000 for eval, 0 for train: "
+             "the first demonstrations' scenes).")] = None,
+    split: Annotated[str, typer.Option(
+        help="eval: held-out scenes | train: the demonstrations' own scenes (the collection "
+             "seed stream), to tell 'cannot fit' from 'cannot generalise'.")] = "eval",
     workers: Annotated[int, typer.Option(min=1, help="Parallel rollout processes (not in the key).")] = 1,
     backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
@@ -195,6 +209,7 @@ def evaluate(
     interval. Prints the success rate, then the results artifact's path.
     """
     from craft_cli.pipeline import default_trials
+    from craft_cli.recipe import DEFAULT_EVAL_SEED
 
     opts = _options(ctx, cache_dir, json_, verbose)
     cache = _cache(opts)
@@ -203,8 +218,10 @@ def evaluate(
     spec = _task(task)
     _check_variant(spec, variant)
     trials = trials or default_trials({task: spec}, task, variant)
+    if seed is None:
+        seed = 0 if split == "train" else DEFAULT_EVAL_SEED
     outcome = _run_stage(opts, "eval", {"task": task, "variant": variant, "trials": trials,
-                                        "seed": seed}, {"checkpoint": path},
+                                        "seed": seed, "split": split}, {"checkpoint": path},
                          f"eval {task} @ {variant}", workers=workers,
                          **_backend_runtime(backend, scheduler))
     _emit(opts, outcome)

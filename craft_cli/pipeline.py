@@ -184,11 +184,13 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                                "(its checkpoints are evaluated on its other variants)")
     converts: dict[str, Step] = {}
     for task in c.tasks:
+        collect_values = {"task": task, "episodes": c.episodes, "seed": c.seed,
+                          "variant": c.variant, "operator": c.operator,
+                          "camera_size": c.camera_size}
+        if "rate_hz" in config_fields(impls["collect"].config_cls):
+            collect_values["rate_hz"] = v.rate  # the policy rate is the demos' command rate
         collect = Step(f"collect {task}", "collect", make_config(
-            impls["collect"], {"task": task, "episodes": c.episodes, "seed": c.seed,
-                               "variant": c.variant, "operator": c.operator,
-                               "camera_size": c.camera_size},
-            c.options, f"recipe {src}: [collect]"),
+            impls["collect"], collect_values, c.options, f"recipe {src}: [collect]"),
             runtime={"workers": c.workers, **_backend_runtime(c)})
         convert_values = {"rate_hz": v.rate, "image_size": v.image_size}
         if "seed" in config_fields(impls["convert"].config_cls):

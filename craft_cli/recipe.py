@@ -7,7 +7,7 @@ example)::
     seed = 0                     # default seed of collect and train
     [collect]  task | tasks, episodes, seed, variant, operator, camera_size, workers,
                backend, scheduler   # runtime only (local | dask; a dask scheduler address)
-    [convert]  rate, image_size
+    [convert]  rate, image_size  # rate: the policy rate = the demos' command rate (collect)
     [pretrain] steps, seed       # present: a base model over every task's dataset (per
                                  # policy); training fine-tunes from it unless from_scratch
     [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch,
@@ -25,6 +25,7 @@ alternatives; setting both is an error. The expansion into stage runs lives in `
 
 from __future__ import annotations
 
+import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,11 +33,6 @@ from typing import Any
 
 from craft_cli.recipe_table import Table
 from stages.errors import BadInput
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
 
 # CLI defaults, shared with app.py so a recipe and a command line mean the same thing.
 DEFAULT_EPISODES = 50

@@ -24,7 +24,9 @@ PREVIEW_FILE = "preview.png"
 @dataclass(frozen=True)
 class CollectConfig:
     """task: registry name; episodes: how many; seed: first episode seed (seeds ``seed + i``);
-    variant: scene variant; operator: who drives the leader; camera_size: rendered pixels."""
+    variant: scene variant; operator: who drives the leader; camera_size: rendered pixels;
+    rate_hz: the command rate, the leader's joints sent to the follower every 1/rate_hz s
+    (the action contract, :mod:`stages.command`): the policy rate of the dataset."""
 
     task: str = "shaft_in_hole"
     episodes: int = 50
@@ -32,6 +34,7 @@ class CollectConfig:
     variant: str = "nominal"
     operator: str = "scripted"
     camera_size: int = 128
+    rate_hz: float = 20.0
 
     def __post_init__(self) -> None:
         from stages.tasks import check_variant, get_task
@@ -43,6 +46,21 @@ class CollectConfig:
             raise BadInput(f"collect: unknown operator {self.operator!r}; known: {', '.join(OPERATORS)}")
         if not 16 <= self.camera_size <= 256:
             raise BadInput(f"collect: camera_size must be in [16, 256], got {self.camera_size}")
+        _check_rate(self.rate_hz, get_task(self.task))
+        object.__setattr__(self, "rate_hz", float(self.rate_hz))
+
+
+def _check_rate(rate_hz, task) -> None:
+    """BadInput unless ``rate_hz`` is a number whose period is whole physics steps of ``task``."""
+    from stages.command import ticks_per_period
+    from stages.world import TIMESTEP_S
+
+    if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)) or not 0 < rate_hz <= 100:
+        raise BadInput(f"collect: rate_hz must be a number in (0, 100] Hz, got {rate_hz!r}")
+    try:
+        ticks_per_period(float(rate_hz), task.timestep_s or TIMESTEP_S)
+    except ValueError as e:
+        raise BadInput(f"collect: rate_hz = {rate_hz}: {e}") from None
 
 
 def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
@@ -96,17 +114,17 @@ _ENVS: dict[tuple, Any] = {}
 def _collect_one(job: tuple[dict, Path, int]) -> None:
     """Teleoperate the episode of ``seed`` and write its raw file (runs in a worker, too)."""
     from stages import seeds as seed_streams
-    from stages.env import Env
+    from stages.env import CAMERA_RATE_HZ, Env
     from stages.tasks import get_task
-    from stages.teleop import CAMERA_RATE_HZ, FOLLOWER_RATE_HZ, LEADER_RATE_HZ, run_episode
+    from stages.teleop import FOLLOWER_RATE_HZ, LEADER_RATE_HZ, run_episode
 
     config_dict, episodes_dir, seed = job
     config = CollectConfig(**config_dict)
     task = get_task(config.task)
-    key = (config.task, config.variant, config.camera_size)
+    key = (config.task, config.variant, config.camera_size, config.rate_hz)
     env = _ENVS.get(key)
     if env is None:
-        env = _ENVS[key] = Env(task, config.variant, config.camera_size)
+        env = _ENVS[key] = Env(task, config.variant, config.camera_size, rate_hz=config.rate_hz)
     env.reset(seed, split="train")
     operator = task.make_operator(env, seed_streams.rng("train", seed, seed_streams.OPERATOR))
     streams = run_episode(env, operator)
@@ -116,7 +134,8 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
         "duration_s": env.time_s,
         "env_args": {
             "rates": {"follower": FOLLOWER_RATE_HZ, "leader": LEADER_RATE_HZ,
-                      "camera": CAMERA_RATE_HZ, "control": 1.0 / env.dt_s},
+                      "camera": CAMERA_RATE_HZ, "command": env.rate_hz,
+                      "control": 1.0 / env.dt_s},
             "cameras": list(streams.cameras), "camera_size": config.camera_size,
             "robot": "panda (example-robot-data URDF)",
         },

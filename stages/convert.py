@@ -2,13 +2,15 @@
 
 For each raw episode (``episodes/episode_*.h5``, format in docs/ARCHITECTURE.md):
 
-- the policy clock ``t_k = t_start + k / rate_hz`` starts at the latest first-sample time of all
-  streams and ends at the earliest last-sample time of the follower and leader streams;
-- joint signals (follower q, dq, tau, tau_ext, gripper_qpos, eef_pos; leader q) are linearly
-  interpolated at ``t_k``; the gripper command and camera frames take the last sample at or
-  before ``t_k`` (zero-order hold, never a future sample);
-- ``actions = [leader q (7), leader gripper command (1)]``; frames are area-resized to
-  ``image_size``; timestamps are ``t_k`` (seconds since episode start);
+- the policy clock is the episode's command stream: ``t_k = k / rate_hz``, the instants the
+  leader's joints were sent to the follower (the action contract, :mod:`stages.command`), up to
+  the follower stream's last sample;
+- ``actions[k]`` = the command a_k sent at t_k (leader joints (7), finger command (1)), exactly
+  as the follower executed it, so replaying them reproduces the demonstration;
+- joint signals (follower q, dq, tau, tau_ext, gripper_qpos, eef_pos, the privileged object
+  pose) are read at ``t_k`` (sampled there; linear interpolation between samples otherwise);
+  camera frames take the last frame at or before ``t_k`` (never a future frame); frames are
+  area-resized to ``image_size``; timestamps are ``t_k`` (seconds since episode start);
 - failed episodes are dropped unless ``successful_only=False``; demos are split into train and
   valid by a seeded permutation.
 
@@ -29,11 +31,11 @@ import numpy as np
 
 from stages.data import schema, sync
 from stages.data.images import resize_images
+from stages.data.raw import RAW_SCHEMA
 from stages.data.validate import validate_dataset
 from stages.errors import BadInput
 from stages.progress import ProgressFn, no_progress
 
-RAW_SCHEMA = "craft-raw/1"
 CAMERA_OBS_KEYS = {  # raw camera name -> dataset obs key
     "agentview": "agentview_image",
     "robot0_eye_in_hand": "robot0_eye_in_hand_image",
@@ -45,14 +47,15 @@ FOLLOWER_OBS_KEYS = {  # raw /follower dataset -> dataset obs key (all interpola
     "tau_ext": "robot0_tau_ext",
     "gripper_qpos": "robot0_gripper_qpos",
     "eef_pos": "robot0_eef_pos",
+    "object_pose": "privileged_object_pose",
 }
 SYNC_METHOD = {
-    "clock": "t_k = t_start + k/rate_hz, t_start = latest first sample of all streams, "
-    "t_end = earliest last sample of the follower and leader streams",
-    "joint signals": "linear interpolation (follower q, dq, tau, tau_ext, gripper_qpos, "
-    "eef_pos; leader q)",
-    "gripper command, images": "last sample at or before t_k (zero-order hold)",
-    "images": "area-averaged resize to image_size",
+    "clock": "t_k = k/rate_hz: the command stream's instants, up to the follower's last sample",
+    "actions": "a_k = the command sent to the follower at t_k (leader joints, finger command); "
+    "reached at t_{k+1} along the cubic Hermite reference (stages.command)",
+    "joint signals": "read at t_k (linear interpolation between samples; follower q, dq, tau, "
+    "tau_ext, gripper_qpos, eef_pos, privileged_object_pose)",
+    "images": "last frame at or before t_k (zero-order hold), area-averaged resize to image_size",
 }
 
 
@@ -60,19 +63,20 @@ SYNC_METHOD = {
 class ConvertConfig:
     """Configuration of ``convert``.
 
-    rate_hz: policy rate [Hz]. image_size: side of the square dataset images [px].
+    rate_hz: policy rate [Hz]; None = the demos' command rate, which is the only rate the
+    action contract allows (another one is refused, naming the demos' rate). image_size: side of the square dataset images [px].
     successful_only: drop episodes whose operator failed. valid_fraction: share of the kept demos
     in the valid mask, in [0, 1). seed: seed of the train/valid permutation.
     """
 
-    rate_hz: float = 20.0
+    rate_hz: float | None = None
     image_size: int = 96
     successful_only: bool = True
     valid_fraction: float = 0.1
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if (
+        if self.rate_hz is not None and (
             isinstance(self.rate_hz, bool)
             or not isinstance(self.rate_hz, (int, float))
             or not math.isfinite(self.rate_hz)
@@ -98,7 +102,8 @@ class ConvertConfig:
         if not _is_int(self.seed) or self.seed < 0:
             raise BadInput(f"convert.seed must be a non-negative integer, got {self.seed!r}")
         # one canonical form, so that `--rate 20` and `rate_hz = 20.0` give one cache key
-        object.__setattr__(self, "rate_hz", float(self.rate_hz))
+        if self.rate_hz is not None:
+            object.__setattr__(self, "rate_hz", float(self.rate_hz))
         object.__setattr__(self, "valid_fraction", float(self.valid_fraction))
         object.__setattr__(self, "image_size", int(self.image_size))
         object.__setattr__(self, "seed", int(self.seed))
@@ -145,6 +150,7 @@ def run(
             "nothing to convert (set successful_only = false to keep failed demos)"
         )
     valid_idx = _valid_indices(len(kept), config.valid_fraction, config.seed)
+    rate_hz = _command_rate(episodes, config.rate_hz)
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -156,8 +162,10 @@ def run(
     env_args = {
         "task": str(first.attrs["task"]),
         "variant": str(first.attrs["variant"]),
-        "rate_hz": float(config.rate_hz),
+        "rate_hz": rate_hz,
         "image_size": int(config.image_size),
+        "action_contract": "a_k: the command sent at t_k = k/rate_hz, reached at t_{k+1} "
+                           "(stages.command)",
         "camera_size": first.env_args.get("camera_size"),
         "cameras": list(CAMERA_OBS_KEYS),
         "camera_obs_keys": dict(CAMERA_OBS_KEYS),
@@ -172,7 +180,7 @@ def run(
     with schema.DatasetWriter(dataset_path) as writer:
         writer.set_env_args(env_args)
         for i, ep in enumerate(kept):
-            obs, actions, times = _sync_episode(ep.path, config)
+            obs, actions, times = _sync_episode(ep.path, rate_hz, config.image_size)
             attrs = {
                 "task": str(ep.attrs["task"]),
                 "instruction": str(ep.attrs["instruction"]),
@@ -196,7 +204,7 @@ def run(
         "train": len(info.train_demos),
         "valid": len(info.valid_demos),
         "samples": samples,
-        "rate_hz": float(config.rate_hz),
+        "rate_hz": rate_hz,
         "image_size": int(config.image_size),
         "sync": SYNC_METHOD,
     }
@@ -235,6 +243,22 @@ def _check_consistent(episodes: list[_Episode]) -> None:
             raise BadInput(f"raw episodes mix {key}s {values}; convert one {key} at a time")
 
 
+def _command_rate(episodes: list[_Episode], asked: float | None) -> float:
+    """The demos' command rate [Hz] (= the policy rate); BadInput if the episodes disagree or
+    ``asked`` is another rate."""
+    rates = sorted({float((e.env_args.get("rates") or {}).get("command", 0.0)) for e in episodes})
+    if len(rates) > 1 or not rates[0] > 0:
+        raise BadInput(f"raw episodes have command rates {rates} Hz; need one positive rate")
+    rate = rates[0]
+    if asked is not None and abs(asked - rate) > 1e-9:
+        raise BadInput(
+            f"convert.rate_hz = {asked:g} Hz, but the demos were commanded at {rate:g} Hz: an "
+            f"action is the command sent once a period, so the policy runs at the command rate "
+            f"(convert at {rate:g} Hz, or collect again with rate_hz = {asked:g})"
+        )
+    return rate
+
+
 def _valid_indices(n: int, valid_fraction: float, seed: int) -> set[int]:
     """Indices of the valid demos: a seeded permutation; at least one train demo, and at least
     one valid demo when there are two or more and ``valid_fraction > 0``."""
@@ -246,12 +270,12 @@ def _valid_indices(n: int, valid_fraction: float, seed: int) -> set[int]:
 
 
 def _sync_episode(
-    path: Path, config: ConvertConfig
+    path: Path, rate_hz: float, image_size: int
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """Read one raw episode and resample it on the policy clock: (obs, actions [T, 8], t [T])."""
     try:
         with h5py.File(path, "r") as f:
-            return _sync_open_episode(f, config)
+            return _sync_open_episode(f, rate_hz, image_size)
     except OSError as e:
         raise BadInput(f"{path}: unreadable, truncated or corrupt ({_one_line(e)})") from None
     except (KeyError, ValueError) as e:
@@ -259,7 +283,7 @@ def _sync_episode(
 
 
 def _sync_open_episode(
-    f: h5py.File, config: ConvertConfig
+    f: h5py.File, rate_hz: float, image_size: int
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     def get(key: str) -> np.ndarray:
         if key not in f:
@@ -267,34 +291,32 @@ def _sync_open_episode(
         return f[key][()]
 
     t_follower = get("follower/t")
-    t_leader = get("leader/t")
+    t_command = get("command/t")
     t_cameras = {name: get(f"camera/{name}/t") for name in CAMERA_OBS_KEYS}
-    t_start, t_end = sync.common_window([t_follower, t_leader], list(t_cameras.values()))
-    times = sync.policy_times(t_start, t_end, config.rate_hz)
+    t_start, t_end = sync.common_window([t_follower], [t_command, *t_cameras.values()])
+    times = t_command[(t_command >= t_start - 1e-9) & (t_command <= t_end + 1e-9)]
     if len(times) < 2:
         raise ValueError(f"streams overlap only on [{t_start:.3f}, {t_end:.3f}] s")
+    expected = times[0] + np.arange(len(times)) / rate_hz
+    if np.abs(times - expected).max() > 1e-6:
+        raise ValueError(f"the command stream is not a {rate_hz:g} Hz clock")
 
     obs: dict[str, np.ndarray] = {}
     for raw_key, obs_key in FOLLOWER_OBS_KEYS.items():
         x = get(f"follower/{raw_key}")
         _check_width(f"follower/{raw_key}", x, schema.OBS_LOWDIM_KEYS[obs_key])
         obs[obs_key] = sync.interp_signal(t_follower, x, times).astype(np.float32)
-    q_leader = get("leader/q")
-    _check_width("leader/q", q_leader, schema.ACTION_DIM - 1)
-    gripper = get("leader/gripper").reshape(len(t_leader), -1)[:, :1]  # (M, 1)
-    actions = np.concatenate(
-        [
-            sync.interp_signal(t_leader, q_leader, times),
-            gripper[sync.last_before(t_leader, times)],
-        ],
-        axis=1,
-    ).astype(np.float32)
+    q_command = get("command/q")
+    _check_width("command/q", q_command, schema.ACTION_DIM - 1)
+    idx = sync.last_before(t_command, times)
+    gripper = get("command/gripper").reshape(len(t_command), -1)[:, :1]  # (M, 1)
+    actions = np.concatenate([q_command[idx], gripper[idx]], axis=1).astype(np.float32)
     for name, obs_key in CAMERA_OBS_KEYS.items():
         if f"camera/{name}/rgb" not in f:
             raise ValueError(f"missing key '/camera/{name}/rgb'")
-        idx = sync.last_before(t_cameras[name], times)
-        frames = _read_frames(f[f"camera/{name}/rgb"], len(t_cameras[name]), idx)
-        obs[obs_key] = resize_images(frames, config.image_size)
+        frame_idx = sync.last_before(t_cameras[name], times)
+        frames = _read_frames(f[f"camera/{name}/rgb"], len(t_cameras[name]), frame_idx)
+        obs[obs_key] = resize_images(frames, image_size)
     return obs, actions, times
 
 

@@ -1,7 +1,11 @@
 """The environment that collect and evaluate share: a task's world, the follower, the cameras.
 
-Observations use the HDF5 key names of :mod:`stages.data.schema` (DESIGN.md), so what the
-policy sees in evaluation is computed exactly as what it was trained on.
+The follower is driven through the action contract of :mod:`stages.command`: commands
+``a_k`` at the policy ticks ``t_k = k / rate_hz``, each reached one period later along the
+:class:`~stages.command.CommandInterpolator` reference. Teleoperation (``stages.teleop``) sends
+the leader's joints through :meth:`Env.send` and :meth:`Env.tick`; a policy sends its actions
+through :meth:`Env.step`. Observations use the HDF5 key names of :mod:`stages.data.schema`, so
+what the policy sees in evaluation is computed exactly as what it was trained on.
 """
 
 from __future__ import annotations
@@ -9,18 +13,24 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from stages import seeds, world
+from stages import command, seeds, world
 from stages.kinematics import Kinematics, quat_z
 from stages.robot import NQ_ARM
 from stages.sim import Follower
 from stages.tasks.base import Task
 
+CAMERA_RATE_HZ = 30.0  # [Hz] both cameras, frames on their own clock from t = 0
+
 
 class Env:
-    """One task world at 1 kHz. ``reset(seed)`` then ``step(action, duration_s)``."""
+    """One task world at 1 kHz. ``reset(seed)`` then ``step(action)`` once a policy tick.
+
+    rate_hz: the command (= policy) rate of the action contract; camera_size: rendered pixels;
+    render: False for rollouts that never look (oracles), which then carry no images.
+    """
 
     def __init__(self, task: Task, variant: str = "nominal", camera_size: int = 128,
-                 render: bool = True):
+                 render: bool = True, rate_hz: float = command.POLICY_RATE_HZ):
         self.task, self.variant, self.camera_size = task, variant, camera_size
         self.model = world.build_model(task.payload, lambda spec: task.add_objects(spec, variant),
                                        lambda spec: task.add_tool(spec, variant))
@@ -28,11 +38,15 @@ class Env:
         self.kinematics = Kinematics(self.follower.pin_model)
         self.renderer = world.Renderer(self.model, camera_size) if render else None
         self.dt_s = float(self.model.opt.timestep)
+        self.rate_hz = float(rate_hz)
+        self.period_ticks = command.ticks_per_period(self.rate_hz, self.dt_s)
+        self.reference = command.CommandInterpolator(self.period_ticks, self.dt_s)
         self.state: dict = {}
-        self.time_s = 0.0
+        self.ticks = 0  # physics steps since the reset
         self.peak_force_n = 0.0
-        self._q_des = np.zeros(NQ_ARM)
-        self._finger_des = 0.0
+        self.command = np.zeros(NQ_ARM + 1)  # the last command sent: q_d (7), finger (1)
+        self._frames: dict[str, np.ndarray] = {}
+        self._frame_tick = -1
 
     @property
     def instruction(self) -> str:
@@ -42,19 +56,26 @@ class Env:
     def data(self):
         return self.follower.data
 
+    @property
+    def time_s(self) -> float:
+        """[s] since the reset (ticks × dt, no accumulated rounding)."""
+        return self.ticks * self.dt_s
+
     def reset(self, seed: int, split: str = "eval") -> dict[str, np.ndarray]:
         """Randomise the scene from ``seed`` of ``split`` ("train" for demonstrations, "eval"
         for rollouts: disjoint streams, see :mod:`stages.seeds`) and place the arm at rest.
-        Returns the observation."""
-        import mujoco
-
+        Returns the observation o_0."""
         mujoco.mj_resetData(self.model, self.data)
         self.state = {}
         q0, finger = self.task.reset(self, seeds.rng(split, seed))
         self.follower.reset(q0, finger)
-        self._q_des, self._finger_des = q0.copy(), finger
-        self.time_s = 0.0
+        self.reference.reset(q0)
+        self.command = np.r_[q0, finger].astype(np.float64)
+        self.ticks = 0
         self.peak_force_n = 0.0
+        self._frames, self._frame_tick = {}, -1
+        if self.renderer is not None:
+            self.render_frame()
         return self.observe()
 
     def place_mocap(self, body: str, W_p: np.ndarray, yaw: float = 0.0, *,
@@ -70,26 +91,59 @@ class Env:
             mujoco.mju_mat2Quat(quat, np.ascontiguousarray(W_R, dtype=float).reshape(-1))
             self.data.mocap_quat[mocap] = quat
 
-    def tick(self, q_des: np.ndarray, qd_des: np.ndarray, qdd_des: np.ndarray,
-             finger_m: float) -> None:
-        """One 1 kHz step of the follower toward the joint targets (7,)."""
-        self.follower.step(q_des, qd_des, qdd_des, finger_m)
-        self.time_s += self.dt_s
+    # the action contract -----------------------------------------------------------------
+    def send(self, action: np.ndarray) -> None:
+        """Send the command a_k (8,) at the policy tick t_k = now: joint targets [rad] reached
+        at t_{k+1}, the finger opening [m] from now on. ValueError off a policy tick."""
+        if self.ticks % self.period_ticks:
+            raise ValueError(f"commands go on policy ticks (every {self.period_ticks} steps); "
+                             f"now is step {self.ticks}")
+        action = np.asarray(action, dtype=np.float64)
+        self.reference.command(action[:NQ_ARM])
+        self.command = action[: NQ_ARM + 1].copy()
+
+    def tick(self) -> None:
+        """One physics step of the follower along the reference."""
+        q_r, qd_r, qdd_r = self.reference.next()
+        self.follower.step(q_r, qd_r, qdd_r, float(self.command[NQ_ARM]))
+        self.ticks += 1
         self.task.on_tick(self)
 
-    def step(self, action: np.ndarray, duration_s: float) -> dict[str, np.ndarray]:
-        """Move the joint target linearly from the last one to ``action[:7]`` over ``duration_s``.
-
-        action: (8,) joint targets [rad] and finger opening [m], as in the dataset's actions.
-        """
-        n = max(1, round(duration_s / self.dt_s))
-        start, goal = self._q_des, np.asarray(action[:NQ_ARM], dtype=float)
-        qd_des = (goal - start) / (n * self.dt_s)
-        zero = np.zeros(NQ_ARM)
-        for i in range(1, n + 1):
-            self.tick(start + (goal - start) * (i / n), qd_des, zero, float(action[NQ_ARM]))
-        self._q_des, self._finger_des = goal, float(action[NQ_ARM])
+    def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
+        """Send ``action`` (8,) and run one policy period; the observation at t_{k+1}."""
+        self.send(action)
+        end = self.ticks + self.period_ticks
+        frame_at = (command.last_camera_tick(end, CAMERA_RATE_HZ, self.dt_s)
+                    if self.renderer is not None else -1)
+        for _ in range(self.period_ticks):
+            self.tick()
+            if self.ticks == frame_at:
+                self.render_frame()
         return self.observe()
+
+    def move(self, action: np.ndarray, duration_s: float) -> dict[str, np.ndarray]:
+        """Go to ``action`` (8,) along a minimum-jerk ramp of commands over ``duration_s``, then
+        one more period at it (for scripted checks and tests); the last observation."""
+        start, goal = self.command.copy(), np.asarray(action, dtype=np.float64)
+        n = max(1, round(duration_s * self.rate_hz))
+        obs = None
+        for i in range(1, n + 2):
+            s = min(1.0, i / n)
+            s = s * s * s * (10 - 15 * s + 6 * s * s)
+            obs = self.step(np.r_[start[:NQ_ARM] + s * (goal[:NQ_ARM] - start[:NQ_ARM]),
+                                  goal[NQ_ARM]])
+        return obs
+
+    # observations --------------------------------------------------------------------------
+    def camera_due(self) -> bool:
+        """Whether a camera frame falls on the current step (cameras at ``CAMERA_RATE_HZ``)."""
+        return command.last_camera_tick(self.ticks, CAMERA_RATE_HZ, self.dt_s) == self.ticks
+
+    def render_frame(self) -> dict[str, np.ndarray]:
+        """Render both cameras now; they are the observation's images until the next frame."""
+        self._frames = self.renderer.render(self.data) if self.renderer is not None else {}
+        self._frame_tick = self.ticks
+        return self._frames
 
     def lowdim(self) -> dict[str, np.ndarray]:
         """The low-dimensional observations (float32), named as in the HDF5 file."""
@@ -102,16 +156,22 @@ class Env:
             "robot0_tau_ext": f.tau_ext.astype(np.float32),
             "robot0_gripper_qpos": q[NQ_ARM:].astype(np.float32),
             "robot0_eef_pos": f.tcp_pos.astype(np.float32),
+            "privileged_object_pose": self.object_pose_tcp(),
         }
 
-    def render(self) -> dict[str, np.ndarray]:
-        """Camera frames ``{camera name: uint8 (S, S, 3)}``; empty when rendering is off."""
-        return self.renderer.render(self.data) if self.renderer is not None else {}
+    def object_pose_tcp(self) -> np.ndarray:
+        """The task object's pose in the tcp frame, float32 (9,): position [m] (3) and the
+        first two columns of the rotation (6). Privileged: no sensor of the real rig gives it."""
+        W_p, W_R = self.task.object_pose(self)
+        R = self.follower.tcp_rot
+        p = R.T @ (np.asarray(W_p) - self.follower.tcp_pos)
+        rot = R.T @ np.asarray(W_R)
+        return np.r_[p, rot[:, 0], rot[:, 1]].astype(np.float32)
 
     def observe(self) -> dict[str, np.ndarray]:
-        """Low-dim observations plus both camera images (keys ``<camera>_image``)."""
+        """Low-dim observations plus each camera's latest frame (keys ``<camera>_image``)."""
         obs = self.lowdim()
-        for name, frame in self.render().items():
+        for name, frame in self._frames.items():
             obs[f"{name}_image"] = frame
         return obs
 

@@ -1,10 +1,13 @@
 """``craft eval``: closed-loop rollouts of a trained policy in the simulation it was trained for.
 
 Scenes come from the evaluation seed stream (:mod:`stages.seeds`), disjoint from every
-demonstration's. The policy sees what convert gave it in training: the same cameras at the
-same raw size, resized by the same function, and the same low-dim keys. Each trial runs until
-the task's own success check holds or the task's time is up. Trials are independent and
-seeded, so worker processes give the same outcomes as a serial run.
+demonstration's; ``split = "train"`` replays the demonstrations' own scenes instead, so
+"cannot fit" and "cannot generalise" can be told apart. The policy sees what convert gave it
+in training: the same cameras on the same clock at the same raw size, resized by the same
+function, and the same low-dim keys; its chunks are executed by :func:`stages.rollout.rollout`
+under the action contract of :mod:`stages.command`. Each trial runs until the task's own
+success check holds or the task's time is up. Trials are independent and seeded, so worker
+processes give the same outcomes as a serial run.
 """
 
 from __future__ import annotations
@@ -21,17 +24,20 @@ from stages.errors import BadInput
 from stages.progress import ProgressFn, no_progress
 
 RESULTS_FILE = "results.json"
+SPLITS = ("eval", "train")  # seed streams of stages.seeds
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     """task: "" = the checkpoint's task; variant: scene variant; trials: 0 = the paper's count
-    for the variant; seed: first evaluation seed (seeds ``seed + i`` of the eval stream);
+    for the variant; seed: first scene seed (seeds ``seed + i`` of the ``split`` stream);
+    split: "eval" (held-out scenes) or "train" (the demonstrations' scenes: the collection
+    seed stream);
     action_steps: actions of each predicted chunk executed before predicting again;
     videos: trials (the first ones) recorded as mp4; max_duration_s: 0 = the task's limit;
     temporal_ensemble: 0 = off (execute ``action_steps`` of each chunk), else ACT's weight decay
     m: predict every step and execute the mean of every chunk's prediction for that step,
-    weighted ``exp(-m·i)`` with i = 0 the oldest prediction (:func:`ensemble_action`)."""
+    weighted ``exp(-m·i)`` with i = 0 the oldest prediction (:func:`stages.rollout.ensemble_action`)."""
 
     task: str = ""
     variant: str = "nominal"
@@ -41,6 +47,7 @@ class EvalConfig:
     videos: int = 2
     max_duration_s: float = 0.0
     temporal_ensemble: float = 0.0
+    split: str = "eval"
 
     def __post_init__(self) -> None:
         if self.trials < 0:
@@ -49,6 +56,8 @@ class EvalConfig:
             raise BadInput(f"eval: action_steps must be >= 1, got {self.action_steps}")
         if self.videos < 0:
             raise BadInput(f"eval: videos must be >= 0, got {self.videos}")
+        if self.split not in SPLITS:
+            raise BadInput(f"eval: split must be one of {', '.join(SPLITS)}, got {self.split!r}")
         if not self.temporal_ensemble >= 0:
             raise BadInput(f"eval: temporal_ensemble must be >= 0 (0 = off), "
                            f"got {self.temporal_ensemble}")
@@ -117,10 +126,11 @@ def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dic
         "trials": len(records), "successes": successes,
         "success_rate": successes / max(len(records), 1),
         "wilson95": list(wilson_interval(successes, len(records))),
-        "seeds": [r["seed"] for r in records], "seed_stream": "eval",
+        "seeds": [r["seed"] for r in records], "seed_stream": config.split,
         "trial_records": records,
         "checkpoint": {"path": str(checkpoint), "train_variant": ckpt_config["meta"]["variant"],
                        "policy": train.get("policy", "flow"), "steps": train.get("steps"),
+                       "seed": train.get("seed"),
                        "metrics_path": str(metrics_path) if metrics_path.exists() else None},
         "wall_s": round(wall_s, 3),
     }
@@ -140,6 +150,7 @@ def _trial(job: tuple) -> dict[str, Any]:
     from stages.data.images import resize_images
     from stages.env import Env
     from stages.policy import load_policy
+    from stages.rollout import rollout
     from stages.tasks import get_task
 
     config_dict, checkpoint, task_name, seed, video, out_dir = job
@@ -147,62 +158,32 @@ def _trial(job: tuple) -> dict[str, Any]:
     key = (checkpoint, task_name, config.variant)
     if key not in _CACHE:
         policy = load_policy(Path(checkpoint))
-        env = Env(get_task(task_name), config.variant, int(policy.meta["camera_size"]))
+        env = Env(get_task(task_name), config.variant, int(policy.meta["camera_size"]),
+                  rate_hz=float(policy.meta["rate_hz"]))
         _CACHE.clear()
         _CACHE[key] = (policy, env)
     policy, env = _CACHE[key]
-    size, dt = int(policy.meta["image_size"]), 1.0 / float(policy.meta["rate_hz"])
-    obs = env.reset(seed, split="eval")
-    policy.reset(seed)
-    trace: dict[str, list] = {"t": [], "tau": [], "tau_ext": [], "q": []}
-    frames: list[np.ndarray] = []
-    time_to_success = None
-    chunks: list[tuple[int, np.ndarray]] = []  # (policy step it was predicted at, chunk)
-    step = 0  # policy steps executed
-    limit_s = config.max_duration_s or env.task.max_duration_s
-    while env.time_s < limit_s and time_to_success is None:
+    size = int(policy.meta["image_size"])
+
+    def plan(k: int, obs: dict, last_command: np.ndarray) -> np.ndarray:
         model_obs = dict(obs)
         for name in ("agentview_image", "robot0_eye_in_hand_image"):
             model_obs[name] = resize_images(obs[name][None], size)[0]
-        chunk = policy.predict(model_obs)
-        if config.temporal_ensemble > 0:
-            chunks.append((step, chunk))
-            chunks = [(s0, c) for s0, c in chunks if step - s0 < len(c)]
-            todo = [ensemble_action([c[step - s0] for s0, c in chunks], config.temporal_ensemble)]
-        else:
-            todo = chunk[: config.action_steps]
-        for action in todo:
-            step += 1
-            obs = env.step(action, dt)
-            trace["t"].append(env.time_s)
-            trace["tau"].append(obs["robot0_joint_torque"])
-            trace["tau_ext"].append(obs["robot0_tau_ext"])
-            trace["q"].append(obs["robot0_joint_pos"])
-            if video:
-                frames.append(np.concatenate([obs["agentview_image"],
-                                              obs["robot0_eye_in_hand_image"]], axis=1))
-            if env.success():
-                time_to_success = env.time_s
-                break
-    np.savez(Path(out_dir) / "traces" / f"trial_{seed:06d}.npz",
-             **{k: np.asarray(v, dtype=np.float32) for k, v in trace.items()})
-    if video and frames:
-        _write_video(Path(out_dir) / "videos" / f"trial_{seed:06d}.mp4", frames, 1.0 / dt)
-    return {"seed": seed, "success": time_to_success is not None,
-            "time_s": round(env.time_s, 3),
-            "time_to_success_s": None if time_to_success is None else round(time_to_success, 3),
+        return policy.predict(model_obs, last_command=last_command)
+
+    policy.reset(seed)
+    result = rollout(env, plan, seed, config.split, action_steps=config.action_steps,
+                     temporal_ensemble=config.temporal_ensemble,
+                     limit_s=config.max_duration_s, video=video)
+    np.savez(Path(out_dir) / "traces" / f"trial_{seed:06d}.npz", **result.trace)
+    if video and result.frames:
+        _write_video(Path(out_dir) / "videos" / f"trial_{seed:06d}.mp4", result.frames,
+                     env.rate_hz)
+    return {"seed": seed, "success": result.success,
+            "time_s": round(result.time_s, 3),
+            "time_to_success_s": (None if result.time_to_success_s is None
+                                  else round(result.time_to_success_s, 3)),
             **{k: round(float(v), 5) for k, v in env.metrics().items() if k != "time_s"}}
-
-
-def ensemble_action(predictions: list[np.ndarray] | np.ndarray, m: float) -> np.ndarray:
-    """ACT's temporal ensemble: the predictions of one step's action by the overlapping chunks,
-    oldest first, averaged with weights ``w_i = exp(-m·i)`` normalised to sum 1 (m > 0 favours
-    the older predictions, as ACT; m = 0 is the plain mean)."""
-    preds = np.asarray(predictions, dtype=np.float64)
-    if preds.ndim != 2 or len(preds) == 0:
-        raise ValueError(f"need predictions of shape (n >= 1, A), got {preds.shape}")
-    weights = np.exp(-m * np.arange(len(preds)))
-    return (weights[:, None] * preds).sum(0) / weights.sum()
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:

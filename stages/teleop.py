@@ -25,7 +25,6 @@ OPERATOR_STIFFNESS = np.array([400.0, 400.0, 400.0, 400.0, 150.0, 100.0, 40.0]) 
 OPERATOR_RATE_HZ = 100.0
 FOLLOWER_RATE_HZ = 500.0
 LEADER_RATE_HZ = 250.0
-CAMERA_RATE_HZ = 30.0
 
 
 class Leader:
@@ -64,10 +63,14 @@ class Leader:
 
 @dataclass
 class Streams:
-    """Multi-rate recordings of one episode: ``{stream: {field: list of samples}}``."""
+    """Multi-rate recordings of one episode: ``{stream: {field: list of samples}}``.
+
+    follower (500 Hz), leader (250 Hz), command (the policy rate: the actions a_k), cameras
+    (30 Hz)."""
 
     follower: dict[str, list] = field(default_factory=dict)
     leader: dict[str, list] = field(default_factory=dict)
+    command: dict[str, list] = field(default_factory=dict)
     cameras: dict[str, dict[str, list]] = field(default_factory=dict)
     phases: list[tuple[float, str]] = field(default_factory=list)
 
@@ -77,9 +80,11 @@ class Streams:
             stream.setdefault(key, []).append(np.array(value, copy=True))
 
     def arrays(self) -> dict[str, dict[str, np.ndarray]]:
-        """The streams as arrays, ``{"follower": {...}, "leader": {...}, "camera/<name>": ...}``."""
-        out = {"follower": {k: np.stack(v) for k, v in self.follower.items()},
-               "leader": {k: np.stack(v) for k, v in self.leader.items()}}
+        """The streams as arrays, ``{"follower": {...}, "leader": {...}, "command": {...},
+        "camera/<name>": ...}``."""
+        out = {name: {k: np.stack(v) for k, v in stream.items()}
+               for name, stream in (("follower", self.follower), ("leader", self.leader),
+                                    ("command", self.command))}
         for name, stream in self.cameras.items():
             out[f"camera/{name}"] = {k: np.stack(v) for k, v in stream.items()}
         return out
@@ -90,7 +95,14 @@ def _every(rate_hz: float, dt_s: float) -> int:
 
 
 def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
-    """Teleoperate one episode of ``env`` (already reset) until the operator is done or time is up."""
+    """Teleoperate one episode of ``env`` (already reset) until the operator is done or time is up.
+
+    Every stream is sampled at the instant it is stamped with: at step i (time i·dt) the
+    follower's state, the camera frame and the leader are read *before* the step is taken,
+    and on policy ticks the leader's joints and the operator's finger command are sent to the
+    follower as the command a_k (the action contract, :mod:`stages.command`), recorded in the
+    ``command`` stream.
+    """
     dt = env.dt_s
     leader = Leader(dt)
     leader.reset(env.follower.q[:NQ_ARM], env.follower.q[NQ_ARM])
@@ -102,10 +114,19 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
     op_every = _every(OPERATOR_RATE_HZ, dt)
     fol_every, lead_every = _every(FOLLOWER_RATE_HZ, dt), _every(LEADER_RATE_HZ, dt)
     n_ticks = round(env.task.max_duration_s / dt)
-    next_frame_s = 0.0
     phase = ""
     for tick in range(n_ticks):
-        t = tick * dt
+        t = env.time_s
+        if record and tick % fol_every == 0:
+            obs = env.lowdim()
+            Streams._add(streams.follower, t=t, q=obs["robot0_joint_pos"],
+                         dq=obs["robot0_joint_vel"], tau=obs["robot0_joint_torque"],
+                         tau_ext=obs["robot0_tau_ext"], gripper_qpos=obs["robot0_gripper_qpos"],
+                         eef_pos=obs["robot0_eef_pos"],
+                         object_pose=obs["privileged_object_pose"])
+        if record and env.renderer is not None and env.camera_due():
+            for name, frame in env.render_frame().items():
+                Streams._add(streams.cameras.setdefault(name, {}), t=t, rgb=frame)
         if tick % op_every == 0:
             W_p, _ = leader_kin.tcp(leader.q)
             # what the hand feels, scaled back to the follower's contact force [N]
@@ -120,22 +141,19 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
             if command.phase != phase:
                 phase = command.phase
                 streams.phases.append((t, phase))
-        damping = critical_damping(OPERATOR_STIFFNESS, leader.inertia_diag(), 1.0)
-        tau_hand = OPERATOR_STIFFNESS * (q_intent[:NQ_ARM] - leader.q[:NQ_ARM]) - damping * leader.qd[:NQ_ARM]
-        tau_fb = env.task.feedback_gain * env.follower.tau_ext
-        leader.step(tau_hand, tau_fb)
+        if tick % env.period_ticks == 0:  # a policy tick: the leader's joints are the command
+            # float32, as the dataset stores it: a replay sends bit-identical commands
+            action = np.r_[leader.q[:NQ_ARM], finger].astype(np.float32)
+            env.send(action)
+            if record:
+                Streams._add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger)
         if record and tick % lead_every == 0:
             Streams._add(streams.leader, t=t, q=leader.q[:NQ_ARM], gripper=finger,
                          tau_feedback=tau_fb)
-        env.tick(leader.q[:NQ_ARM], leader.qd[:NQ_ARM], leader.qdd[:NQ_ARM], finger)
-        if record and tick % fol_every == 0:
-            obs = env.lowdim()
-            Streams._add(streams.follower, t=env.time_s, q=obs["robot0_joint_pos"],
-                         dq=obs["robot0_joint_vel"], tau=obs["robot0_joint_torque"],
-                         tau_ext=obs["robot0_tau_ext"], gripper_qpos=obs["robot0_gripper_qpos"],
-                         eef_pos=obs["robot0_eef_pos"])
-        if record and env.renderer is not None and env.time_s >= next_frame_s - 1e-9:
-            for name, frame in env.render().items():
-                Streams._add(streams.cameras.setdefault(name, {}), t=env.time_s, rgb=frame)
-            next_frame_s += 1.0 / CAMERA_RATE_HZ
+        damping = critical_damping(OPERATOR_STIFFNESS, leader.inertia_diag(), 1.0)
+        tau_hand = (OPERATOR_STIFFNESS * (q_intent[:NQ_ARM] - leader.q[:NQ_ARM])
+                    - damping * leader.qd[:NQ_ARM])
+        tau_fb = env.task.feedback_gain * env.follower.tau_ext
+        leader.step(tau_hand, tau_fb)
+        env.tick()
     return streams

@@ -32,8 +32,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from stages.command import ACTION_MODES
 from stages.errors import BadInput
-from stages.policy.variants import ACTION_MODES, check_policy, get_variant
+from stages.policy.variants import check_policy, get_variant
 from stages.progress import ProgressFn, no_progress
 from stages.schedules import (
     BETA_SCHEDULES,

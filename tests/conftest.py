@@ -14,7 +14,7 @@ def hold(env, duration_s: float, finger_m: float | None = None) -> dict[str, np.
     """Command the arm to stay where it is (the fingers at ``finger_m``, default: where they are)
     for ``duration_s``; the last observation."""
     q = env.follower.q
-    return env.step(np.r_[q[:7], q[7] if finger_m is None else finger_m], duration_s)
+    return env.move(np.r_[q[:7], q[7] if finger_m is None else finger_m], duration_s)
 
 
 def idle_episode(env, seed: int, finger_m: float | None = None, duration_s: float = 1.0) -> None:

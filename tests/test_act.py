@@ -167,10 +167,10 @@ def test_trained_act_checkpoint_round_trips(tmp_path: Path) -> None:
     with h5py.File(data) as f:
         obs = {k: v[0] for k, v in f["data/demo_0/obs"].items()}
     policy.reset(0)
-    chunk = policy.predict(obs)
+    chunk = policy.predict(obs, last_command=obs["robot0_joint_pos"])
     policy.reset(1)  # z = 0: the seed does not matter
     assert chunk.shape == (H, 8) and np.isfinite(chunk).all()
-    np.testing.assert_array_equal(policy.predict(obs), chunk)
+    np.testing.assert_array_equal(policy.predict(obs, last_command=obs["robot0_joint_pos"]), chunk)
 
     # a checkpoint from before the CVAE (no act_* fields, no CVAE weights) still loads
     plain = dataclasses.replace(config, act_kl_weight=0.0)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages import evaluate
+from stages import evaluate, rollout
 from stages.backends import check_backend, map_jobs
 from stages.errors import BadInput
 from tests.policy_data import make_dataset
@@ -61,6 +61,23 @@ def test_serial_parallel_and_dask_give_identical_trials(checkpoint, tmp_path):
         assert all(np.array_equal(a[k], b[k]) for k in ("t", "tau", "tau_ext", "q"))
 
 
+def test_split_train_rolls_out_on_the_demonstrations_scenes(checkpoint, tmp_path, monkeypatch):
+    from stages.env import Env
+
+    resets = []
+    original = Env.reset
+    monkeypatch.setattr(Env, "reset", lambda self, seed, split="eval": (
+        resets.append((seed, split)), original(self, seed, split))[1])
+    config = evaluate.EvalConfig(trials=2, seed=0, videos=0, max_duration_s=0.2, split="train")
+    out = tmp_path / "train_split"
+    records = _eval(checkpoint, out, config)
+    results = json.loads((out / "results.json").read_text())
+    assert results["seed_stream"] == "train" and [r["seed"] for r in records] == [0, 1]
+    assert resets == [(0, "train"), (1, "train")]  # the collection stream's scenes 0 and 1
+    with pytest.raises(BadInput, match="split must be one of eval, train"):
+        evaluate.EvalConfig(split="valid")
+
+
 def test_temporal_ensemble_runs_closed_loop(checkpoint, tmp_path):
     config = evaluate.EvalConfig(trials=1, seed=1000, videos=0, max_duration_s=0.5,
                                  temporal_ensemble=0.1)
@@ -73,12 +90,12 @@ def test_ensemble_action_is_the_exponentially_weighted_mean():
     m = 0.5
     w = np.exp(-m * np.arange(3))
     expected = (w[:, None] * preds).sum(0) / w.sum()
-    np.testing.assert_allclose(evaluate.ensemble_action(preds, m), expected)
-    np.testing.assert_allclose(evaluate.ensemble_action(preds, 0.0), preds.mean(0))
-    np.testing.assert_allclose(evaluate.ensemble_action(preds[:1], 3.0), preds[0])
-    assert evaluate.ensemble_action(preds, 50.0)[0] == pytest.approx(1.0)  # oldest dominates
+    np.testing.assert_allclose(rollout.ensemble_action(preds, m), expected)
+    np.testing.assert_allclose(rollout.ensemble_action(preds, 0.0), preds.mean(0))
+    np.testing.assert_allclose(rollout.ensemble_action(preds[:1], 3.0), preds[0])
+    assert rollout.ensemble_action(preds, 50.0)[0] == pytest.approx(1.0)  # oldest dominates
     with pytest.raises(ValueError):
-        evaluate.ensemble_action(np.zeros((0, 2)), m)
+        rollout.ensemble_action(np.zeros((0, 2)), m)
     with pytest.raises(BadInput):
         evaluate.EvalConfig(temporal_ensemble=-1.0)
 

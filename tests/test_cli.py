@@ -34,11 +34,12 @@ class CollectConfig:
     variant: str = "nominal"
     operator: str = "scripted"
     camera_size: int = 128
+    rate_hz: float = 20.0
 
 
 @dataclass(frozen=True)
 class ConvertConfig:
-    rate_hz: float = 20.0
+    rate_hz: float | None = None
     image_size: int = 96
     seed: int = 0
 
@@ -62,6 +63,7 @@ class EvalConfig:
     variant: str = "nominal"
     trials: int = 20
     seed: int = 1000
+    split: str = "eval"
 
 
 @dataclass(frozen=True)
@@ -261,7 +263,13 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
     assert bad.exit_code == 2 and "needs --backend dask" in bad.output
     assert craft("collect", "peg", "--backend", "ray").exit_code == 2
     manifest = json.loads((results / "manifest.json").read_text())
-    assert manifest["config"] == {"task": "peg", "variant": "nominal", "trials": 4, "seed": 1000}
+    assert manifest["config"] == {"task": "peg", "variant": "nominal", "trials": 4, "seed": 1000,
+                                  "split": "eval"}
+    on_train = craft("eval", ckpt.name[:8], "--split", "train", "--json")  # the demos' scenes
+    assert on_train.exit_code == 0, on_train.output
+    train_manifest = json.loads((Path(json.loads(on_train.stdout)["artifact"])
+                                 / "manifest.json").read_text())
+    assert train_manifest["config"]["split"] == "train" and train_manifest["config"]["seed"] == 0
 
     reported = craft("report", str(results), "--out", "exported")
     assert reported.exit_code == 0 and Path(last_line(reported.stdout)).parent.name == "report"

@@ -4,7 +4,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from fake_raw import CAMERA_HZ, CAMERA_T0_S, follower_q, leader_q, write_raw_episode
+from fake_raw import CAMERA_HZ, CAMERA_T0_S, command_q, follower_q, write_raw_episode
 
 from stages import convert
 from stages.data.validate import validate_dataset
@@ -41,13 +41,15 @@ def test_convert_tiny_episodes(raw_dir: Path, tmp_path: Path) -> None:
         assert seeds == [0, 1, 3]
         g = f["data/demo_0"]
         t = g["timestamps"][()]
-        assert t[0] == pytest.approx(CAMERA_T0_S)  # clock starts at the latest first sample
+        # the clock: the command instants once every stream has started (the cameras at 10 ms)
+        assert t[0] == pytest.approx(0.05) and t[-1] <= 1.0
         np.testing.assert_allclose(np.diff(t), 0.05)
         np.testing.assert_allclose(g["obs/robot0_joint_pos"][()], follower_q(t), atol=1e-6)
         actions = g["actions"][()]
         assert actions.shape == (len(t), 8)
-        np.testing.assert_allclose(actions[:, :7], leader_q(t), atol=1e-6)
-        np.testing.assert_array_equal(actions[:, 7], (t >= 0.5 + 1e-9).astype(np.float32))
+        # a_k is the command sent at t_k, exactly: not an interpolation of the leader
+        np.testing.assert_array_equal(actions[:, :7], command_q(t).astype(np.float32))
+        np.testing.assert_array_equal(actions[:, 7], (t >= 0.5 - 1e-9).astype(np.float32))
         img = g["obs/agentview_image"][()]
         assert img.shape == (len(t), 16, 16, 3)
         frame = np.floor((t - CAMERA_T0_S) * CAMERA_HZ + 1e-9)  # index of the frame at or before t
@@ -97,8 +99,8 @@ def test_truncated_episode_is_named(raw_dir: Path, tmp_path: Path) -> None:
 
 def test_missing_stream_is_named(raw_dir: Path, tmp_path: Path) -> None:
     with h5py.File(raw_dir / "episodes" / "episode_3.h5", "r+") as f:
-        del f["leader/q"]
-    with pytest.raises(BadInput, match=r"episode_3.h5: missing key '/leader/q'"):
+        del f["command/q"]
+    with pytest.raises(BadInput, match=r"episode_3.h5: missing key '/command/q'"):
         convert.run(convert.ConvertConfig(image_size=16), {"raw": raw_dir}, tmp_path / "out")
     assert list((tmp_path / "out").iterdir()) == []  # the temp dataset was removed
 
@@ -118,6 +120,22 @@ def test_missing_stream_is_named(raw_dir: Path, tmp_path: Path) -> None:
 def test_config_names_the_field(field: str, value: object) -> None:
     with pytest.raises(BadInput, match=f"convert.{field}"):
         convert.ConvertConfig(**{field: value})
+
+
+def test_another_rate_than_the_command_rate_is_refused(raw_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(BadInput, match="commanded at 20 Hz"):
+        convert.run(convert.ConvertConfig(rate_hz=10.0, image_size=16), {"raw": raw_dir},
+                    tmp_path / "out")
+    info = validate_dataset(convert.run(convert.ConvertConfig(image_size=16), {"raw": raw_dir},
+                                        tmp_path / "ok"))
+    assert info.env_args["rate_hz"] == 20.0  # the default: the demos' command rate
+
+
+def test_an_old_raw_schema_is_named(raw_dir: Path, tmp_path: Path) -> None:
+    with h5py.File(raw_dir / "episodes" / "episode_0.h5", "r+") as f:
+        f.attrs["schema"] = "craft-raw/1"
+    with pytest.raises(BadInput, match="craft-raw/1.*expected 'craft-raw/2'"):
+        convert.run(convert.ConvertConfig(image_size=16), {"raw": raw_dir}, tmp_path / "out")
 
 
 def test_config_is_canonical() -> None:

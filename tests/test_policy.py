@@ -211,7 +211,12 @@ def test_optimizer_state_round_trips(tmp_path: Path) -> None:
 def test_variants_table() -> None:
     assert get_variant("craft").vib and get_variant("craft").proprio == "robot0_joint_torque"
     assert not get_variant("base").vib and get_variant("base").proprio == "robot0_joint_pos"
-    assert all(v.proprio in schema.OBS_LOWDIM_KEYS for v in VARIANTS.values())
+    assert all(schema.proprio_dim(v.proprio) > 0 for v in VARIANTS.values())  # known keys only
+    privileged = get_variant("privileged")
+    assert schema.proprio_keys(privileged.proprio) == ("robot0_joint_pos", "privileged_object_pose")
+    assert schema.proprio_dim(privileged.proprio) == 7 + 9 and not privileged.vib
+    with pytest.raises(BadInput, match="unknown obs keys"):
+        schema.proprio_keys("robot0_joint_pos+object")
     with pytest.raises(UnknownName, match="craft"):
         get_variant("nope")
     with pytest.raises(UnknownName, match="flow"):

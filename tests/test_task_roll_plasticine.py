@@ -74,10 +74,10 @@ def test_palm_press_is_felt_in_tau_ext(env):
     for gap_m in (0.030, 0.024, 0.0185):  # the blob's top is at ~20.5 mm
         target = np.r_[centre[:2], gap_m + rp.PALM_BOTTOM_M]
         q = env.kinematics.solve(q, target, R, iters=100)
-        env.step(np.r_[q[:7], 0.0], 0.3)
+        env.move(np.r_[q[:7], 0.0], 0.3)
         if free_tau is None:
             free_tau = env.follower.tau_ext.copy()
-    env.step(np.r_[q[:7], 0.0], 0.1)
+    env.move(np.r_[q[:7], 0.0], 0.1)
     palm_force = geom_contact_force(env.model, env.data, env.model.geom("robot/palm").id)
     truth = contact_joint_torque(env.model, env.data, env.follower.dof_idx[:7])
     tau_ext = env.follower.tau_ext

@@ -43,9 +43,9 @@ def _press(env, offset_socket_xy):
     q0 = env.follower.q.copy()
     above = env.kinematics.solve(q0, np.r_[xy, top + TIP_M + 0.005], R, iters=200)[:7]
     pressed = env.kinematics.solve(q0, np.r_[xy, top + TIP_M - 0.003], R, iters=200)[:7]
-    env.step(np.r_[above, FINGER_M], 1.5)
-    env.step(np.r_[pressed, FINGER_M], 0.5)
-    env.step(np.r_[pressed, FINGER_M], 0.5)
+    env.move(np.r_[above, FINGER_M], 1.5)
+    env.move(np.r_[pressed, FINGER_M], 0.5)
+    env.move(np.r_[pressed, FINGER_M], 0.5)
     return felt(env)[:3]
 
 

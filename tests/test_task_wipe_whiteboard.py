@@ -64,8 +64,8 @@ def test_felt_normal_force_matches_contact_ground_truth():
     def settle(height_m: float) -> tuple[float, float]:
         q = env.kinematics.solve(q0, board + [0.0, 0.0, PAD_FACE_M + height_m], GRIPPER_DOWN,
                                  iters=200)[:7]
-        env.step(np.r_[q, env.follower.q[7]], 1.5)
-        env.step(np.r_[q, env.follower.q[7]], 0.5)
+        env.move(np.r_[q, env.follower.q[7]], 1.5)
+        env.move(np.r_[q, env.follower.q[7]], 0.5)
         return float(felt(env)[2]), TASK.pad_normal_force(env)
 
     free_felt, free_truth = settle(0.01)

@@ -17,7 +17,7 @@ def test_build_reset_step_no_nan(name, variant):
     obs = env.reset(0)
     action = np.r_[obs["robot0_joint_pos"], obs["robot0_gripper_qpos"][0]]
     for _ in range(5):
-        obs = env.step(action, 0.05)
+        obs = env.step(action)
     for key, value in obs.items():
         assert np.all(np.isfinite(value)), key
     for array in ("qpos", "qvel", "flexvert_xpos"):  # the MuJoCo state, deformables included
@@ -59,10 +59,10 @@ def test_jam_is_plain_in_tau_ext():
                                  GRIPPER_DOWN, iters=200)[:7]
     pressed = env.kinematics.solve(q0, np.r_[on_wall[:2], FIXTURE_HEIGHT_M + TIP_M - 0.004],
                                    GRIPPER_DOWN, iters=200)[:7]
-    env.step(np.r_[above, 0.0095], 1.5)
+    env.move(np.r_[above, 0.0095], 1.5)
     free = np.abs(env.follower.tau_ext).max()
-    env.step(np.r_[pressed, 0.0095], 1.0)
-    env.step(np.r_[pressed, 0.0095], 0.5)
+    env.move(np.r_[pressed, 0.0095], 1.0)
+    env.move(np.r_[pressed, 0.0095], 0.5)
     assert free < 0.5
     from stages.contact import geom_contact_force
 

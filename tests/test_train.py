@@ -82,10 +82,10 @@ def test_training_lowers_the_task_loss(
     assert policy.meta["image_size"] == 32 and policy.meta["rate_hz"] == 10
     policy.reset(0)
     obs = _first_obs(dataset)
-    chunk = policy.predict(obs)
+    chunk = policy.predict(obs, last_command=obs["robot0_joint_pos"])
     assert chunk.shape == (config.chunk, 8) and np.isfinite(chunk).all()
     policy.reset(0)
-    np.testing.assert_array_equal(policy.predict(obs), chunk)
+    np.testing.assert_array_equal(policy.predict(obs, last_command=obs["robot0_joint_pos"]), chunk)
 
 
 def _first_obs(dataset: Path) -> dict[str, np.ndarray]:
@@ -144,10 +144,10 @@ def test_force_path_survives_a_closed_bottleneck(dataset: Path, tmp_path: Path) 
     policy = load_policy(out)
     obs = _first_obs(dataset)
     policy.reset(0)
-    a = policy.predict(obs)
+    a = policy.predict(obs, last_command=obs["robot0_joint_pos"])
     obs["robot0_joint_torque"] = obs["robot0_joint_torque"] + 5.0
     policy.reset(0)
-    b = policy.predict(obs)
+    b = policy.predict(obs, last_command=obs["robot0_joint_pos"])
     assert np.abs(a - b).max() > 1e-3
 
 

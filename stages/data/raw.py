@@ -1,8 +1,10 @@
 """The raw episode file that collect writes and convert reads (docs/ARCHITECTURE.md).
 
 One HDF5 file per episode, each stream at its own rate with its own timestamps:
-``/follower`` (500 Hz), ``/leader`` (250 Hz), ``/camera/<name>`` (30 Hz). Written to a temp
-name and renamed, so a file that exists is whole.
+``/follower`` (500 Hz), ``/leader`` (250 Hz), ``/command`` (the policy rate: the commands a_k
+the follower executed, :mod:`stages.command`), ``/camera/<name>`` (30 Hz). Every sample is
+stamped with the instant it was read at, before that physics step ran. Written to a temp name
+and renamed, so a file that exists is whole.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-RAW_SCHEMA = "craft-raw/1"
+RAW_SCHEMA = "craft-raw/2"  # 2: the command stream; samples read before each step
 
 
 def episode_path(episodes_dir: Path, seed: int) -> Path:
@@ -22,7 +24,8 @@ def episode_path(episodes_dir: Path, seed: int) -> Path:
 
 
 def write_episode(path: Path, streams: dict[str, dict[str, np.ndarray]], attrs: dict[str, Any]) -> None:
-    """Write ``streams`` (``{"follower": {...}, "leader": {...}, "camera/<name>": {...}}``).
+    """Write ``streams`` (``{"follower": {...}, "leader": {...}, "command": {...},
+    "camera/<name>": {...}}``).
 
     Images (``rgb``) are stored one frame per chunk, gzip-compressed; everything is
     fletcher32-checksummed. ``attrs`` go on the root; dicts are stored as JSON.

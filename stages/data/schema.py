@@ -4,7 +4,8 @@ Layout (fixed by DESIGN.md; ``SCHEMA_VERSION`` bumps on any change)::
 
     /data                    attrs: total, env_args (JSON), schema_version
     /data/demo_<i>           attrs: num_samples, task, instruction, seed, success, operator
-      actions                float32 [T, 8]   q_d (7) [rad] + gripper command (1)
+      actions                float32 [T, 8]   a_k: the command sent at t_k, reached at t_{k+1}:
+                                              q_d (7) [rad] + gripper command (1) (stages.command)
       obs/<image key>        uint8   [T, H, W, 3]   one frame per chunk, gzip
       obs/<lowdim key>       float32 [T, D]   D from ``OBS_LOWDIM_KEYS``
       timestamps             float64 [T]      [s] since episode start, strictly increasing
@@ -32,7 +33,7 @@ import numpy as np
 
 from stages.errors import BadInput
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: actions a_k are the commands sent at t_k (stages.command); object pose
 
 # --- key names --------------------------------------------------------------------------------
 DATA = "data"
@@ -55,8 +56,27 @@ OBS_LOWDIM_KEYS = {
     "robot0_tau_ext": 7,  # [N·m] estimated torque the environment exerts on the joints
     "robot0_gripper_qpos": 2,  # [m] finger joint positions
     "robot0_eef_pos": 3,  # [m] end-effector position in the world frame
+    # the task object's pose in the tcp frame: position [m] (3) + first two rotation columns (6);
+    # privileged (simulation state, no sensor gives it): for the `privileged` upper-bound variant
+    "privileged_object_pose": 9,
 }
 ACTION_DIM = 8
+PROPRIO_JOIN = "+"  # a proprioception spec names one obs key or several joined: "a+b"
+
+
+def proprio_keys(spec: str) -> tuple[str, ...]:
+    """The obs keys of a proprioception spec ("robot0_joint_pos+privileged_object_pose")."""
+    keys = tuple(spec.split(PROPRIO_JOIN))
+    unknown = [k for k in keys if k not in OBS_LOWDIM_KEYS]
+    if unknown:
+        raise BadInput(f"proprioception {spec!r}: unknown obs keys {unknown}; "
+                       f"known {', '.join(OBS_LOWDIM_KEYS)}")
+    return keys
+
+
+def proprio_dim(spec: str) -> int:
+    """Width of the proprioception vector: the keys' widths, concatenated in order."""
+    return sum(OBS_LOWDIM_KEYS[k] for k in proprio_keys(spec))
 
 # attrs every demo group carries (besides num_samples, which the writer sets)
 DEMO_ATTRS = ("task", "instruction", "seed", "success", "operator")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from stages.data import schema
@@ -61,7 +62,7 @@ def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
     cfg = ModelConfig(
         cameras=schema.OBS_IMAGE_KEYS,
         proprio_key=variant.proprio,
-        proprio_dim=schema.OBS_LOWDIM_KEYS[variant.proprio],
+        proprio_dim=schema.proprio_dim(variant.proprio),
         vib=variant.vib,
         action_dim=schema.ACTION_DIM,
         horizon=config.chunk,
@@ -75,9 +76,18 @@ def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
         act_latent_dim=config.act_latent_dim,
     )
     net = PolicyNet(cfg)
-    a, p = stats[schema.ACTIONS], stats[f"{schema.OBS}/{variant.proprio}"]
+    a, p = stats[schema.ACTIONS], proprio_stats(stats, variant.proprio)
     net.set_normalization(a["mean"], a["std"], p["mean"], p["std"])
     return net
+
+
+def proprio_stats(stats: dict, spec: str) -> dict:
+    """Mean and std of the proprioception ``spec`` (one key or several joined by "+"): the
+    per-key statistics of ``stats`` (``schema.read_stats`` layout) concatenated in order."""
+    if f"{schema.OBS}/{spec}" in stats:
+        return stats[f"{schema.OBS}/{spec}"]
+    parts = [stats[f"{schema.OBS}/{k}"] for k in schema.proprio_keys(spec)]
+    return {name: np.concatenate([np.asarray(p[name]) for p in parts]) for name in ("mean", "std")}
 
 
 def policy_meta(config, info, instruction: str) -> dict:

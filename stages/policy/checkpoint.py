@@ -24,14 +24,15 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from stages.command import to_absolute
+from stages.data import schema
 from stages.errors import BadInput
-from stages.policy.dataset import JOINT_POS_KEY
 from stages.policy.model import ModelConfig, PolicyNet
 
 if TYPE_CHECKING:
     from stages.policy.trainer import Setup
 
-FORMAT = "craft-policy/1"
+FORMAT = "craft-policy/2"  # 2: actions under the command contract of stages.command
 MODEL_FILE, CONFIG_FILE, OPTIM_FILE = "model.safetensors", "config.json", "optimizer.safetensors"
 LANG_KEY = "language.embeddings"
 EMA_FILE = "ema.safetensors"  # periodic checkpoints: the EMA weights (model.safetensors: raw)
@@ -84,8 +85,11 @@ def load_model(ckpt_dir: Path) -> tuple[PolicyNet, torch.Tensor, dict]:
     except (OSError, ValueError) as e:  # missing file, bad JSON, truncated safetensors
         raise BadInput(f"not a policy checkpoint: {ckpt_dir} ({e})") from e
     if config.get("format") != FORMAT:
+        old = config.get("format") == "craft-policy/1"
         raise BadInput(
             f"{ckpt_dir / CONFIG_FILE}: format {config.get('format')!r}, expected {FORMAT!r}"
+            + ("; it was trained on actions of the old contract (one step late), train again"
+               if old else "")
         )
     embeddings = tensors.pop(LANG_KEY)
     net = PolicyNet(ModelConfig.from_json(config["model"]))
@@ -199,20 +203,29 @@ class Policy:
             self._embeddings[text] = torch.from_numpy(embed_instructions([text])[0])
         return self._embeddings[text]
 
-    def predict(self, obs: dict[str, np.ndarray], instruction: str | None = None) -> np.ndarray:
-        """One observation -> action chunk float32 (H, 8) in dataset units (q_d [rad], gripper).
+    @property
+    def action_mode(self) -> str:
+        return self.meta.get("action_mode", "absolute")
+
+    def predict(self, obs: dict[str, np.ndarray], instruction: str | None = None,
+                last_command: np.ndarray | None = None) -> np.ndarray:
+        """One observation -> the commands a_k..a_{k+H-1}, float32 (H, 8), absolute, in dataset
+        units (q_d [rad], gripper [m]); execute them under the action contract (:mod:`stages.command`).
 
         obs: HDF5 obs keys -> arrays of one time step: images uint8 (S, S, 3) with
-        S = meta["image_size"], the proprioception key float (P,), and for a policy trained on
-        relative actions (meta "action_mode") the measured joint positions, which the chunk's
-        joint targets are added to (the network itself need not see them).
+        S = meta["image_size"] and the proprioception key float (P,). last_command: the last
+        command sent to the follower (7 or 8,), which a policy trained on relative actions
+        (``action_mode``) adds its chunk to (``Env.command`` in the simulation).
         """
         cfg, size, dev = self.net.cfg, self.meta.get("image_size"), self.net.device
-        relative = self.meta.get("action_mode", "absolute") == "relative"
-        needed = (*cfg.cameras, cfg.proprio_key, *((JOINT_POS_KEY,) if relative else ()))
+        keys = schema.proprio_keys(cfg.proprio_key)
+        needed = (*cfg.cameras, *keys)
         missing = [k for k in needed if k not in obs]
         if missing:
             raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")
+        if self.action_mode == "relative" and last_command is None:
+            raise BadInput("this policy predicts relative actions: pass last_command, the last "
+                           "command sent to the follower")
         images = {}
         for key in cfg.cameras:
             img = np.asarray(obs[key])
@@ -221,14 +234,12 @@ class Policy:
                     f"{key}: expected uint8 ({size}, {size}, 3), got {img.dtype} {img.shape}"
                 )
             images[key] = torch.from_numpy(np.ascontiguousarray(img))[None].to(dev)  # (1,S,S,3)
-        proprio = torch.as_tensor(np.asarray(obs[cfg.proprio_key], np.float32))[None]  # (1, P)
+        proprio = torch.as_tensor(
+            np.concatenate([np.asarray(obs[k], np.float32).reshape(-1) for k in keys]))[None]
         lang = self._language(instruction)[None]  # (1, 384)
         chunk = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
         chunk = chunk[0].cpu().numpy().astype(np.float32)  # (H, 8)
-        if relative:
-            q = np.asarray(obs[JOINT_POS_KEY], np.float32)  # (7,) [rad]
-            chunk[:, : len(q)] += q[None]
-        return chunk
+        return to_absolute(chunk, self.action_mode, last_command)
 
 
 def load_policy(checkpoint_dir: Path) -> Policy:

@@ -3,11 +3,15 @@
 The whole split is read once into flat arrays (every demo back to back; images stay uint8), so
 drawing a batch is a few fancy-indexing operations: no workers, no per-sample Python.
 
-Action modes: ``absolute`` chunks are the dataset's joint targets q_d [rad] as they are;
-``relative`` chunks hold q_d(t+k) − q(t), the targets relative to the joint positions measured
-at the observation (the gripper stays absolute). A policy whose input carries no joint
-positions (CRAFT's torque token) cannot know where the arm is except by eye, so absolute
-targets make it regress the arm's pose from images; relative ones ask only where to move.
+The chunk of sample k is (a_k, ..., a_{k+H-1}), the commands sent at t_k and after (the action
+contract, :mod:`stages.command`). Action modes: ``absolute`` chunks are the commands' joint
+targets q_d [rad] as they are; ``relative`` chunks hold a_{k+i} − a_{k-1}, the targets relative
+to the last command sent before the observation (a_{-1} = the joints at the reset; the gripper
+stays absolute), which the executor adds back to the last command it actually sent. A policy
+whose input carries no joint positions (CRAFT's torque token) cannot know where the arm is
+except by eye, so absolute targets make it regress the arm's pose from images; relative ones
+ask only where to move from the current command — which contact does not move, unlike the
+measured joints.
 """
 
 from __future__ import annotations
@@ -22,9 +26,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from stages.command import ACTION_MODES
 from stages.data import schema
 from stages.errors import BadInput
-from stages.policy.variants import ACTION_MODES
 
 
 @dataclass(frozen=True)
@@ -37,7 +41,8 @@ class Demos:
     demo_end: np.ndarray  # int64 (N,): exclusive end index of the sample's demo
     instruction: np.ndarray  # int64 (N,): index into ``instructions``
     instructions: tuple[str, ...]  # distinct instruction texts, sorted
-    joint_pos: np.ndarray  # float32 (N, 7): measured q, the reference of relative actions
+    joint_pos: np.ndarray  # float32 (N, 7): measured q at the observation
+    anchor: np.ndarray  # float32 (N, 7): a_{k-1}, the last command before sample k (relative mode)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -64,6 +69,7 @@ def concat_demos(parts: list[Demos]) -> Demos:
         proprio=np.concatenate([p.proprio for p in parts]),
         actions=np.concatenate([p.actions for p in parts]),
         joint_pos=np.concatenate([p.joint_pos for p in parts]),
+        anchor=np.concatenate([p.anchor for p in parts]),
         demo_end=np.concatenate([p.demo_end + o for p, o in zip(parts, offsets)]),
         instruction=np.concatenate([
             np.array([vocab.index(p.instructions[i]) for i in p.instruction], np.int64)
@@ -73,7 +79,7 @@ def concat_demos(parts: list[Demos]) -> Demos:
     )
 
 
-JOINT_POS_KEY = "robot0_joint_pos"  # the measured q relative actions are taken against
+JOINT_POS_KEY = "robot0_joint_pos"  # the measured q (a_{-1} of every demo)
 
 
 def chunk_actions(demos: Demos, idx: np.ndarray, horizon: int, mode: str = "absolute"
@@ -90,10 +96,17 @@ def chunk_actions(demos: Demos, idx: np.ndarray, horizon: int, mode: str = "abso
     mask = steps < end
     actions = demos.actions[np.minimum(steps, end - 1)]  # (B, H, 8)
     if mode == "relative":
-        nq = demos.joint_pos.shape[1]
+        nq = demos.anchor.shape[1]
         actions = actions.copy()
-        actions[..., :nq] -= demos.joint_pos[idx][:, None, :]
+        actions[..., :nq] -= demos.anchor[idx][:, None, :]
     return actions, mask
+
+
+def previous_commands(actions: np.ndarray, joint_pos: np.ndarray) -> np.ndarray:
+    """a_{k-1} (T, 7) for one demo's commands ``actions`` (T, 8): the joint positions at the
+    reset for k = 0 (where the follower's reference starts), the previous command after."""
+    nq = joint_pos.shape[1]
+    return np.concatenate([joint_pos[:1], actions[:-1, :nq]]).astype(np.float32)
 
 
 def demo_stats(demos: Demos, horizon: int = 1, mode: str = "absolute"
@@ -137,9 +150,11 @@ def load_demos(
         images = {
             k: np.empty((n_total, *first[k].shape[1:]), np.uint8) for k in schema.OBS_IMAGE_KEYS
         }
-        proprio = np.empty((n_total, schema.OBS_LOWDIM_KEYS[proprio_key]), np.float32)
+        keys = schema.proprio_keys(proprio_key)
+        proprio = np.empty((n_total, schema.proprio_dim(proprio_key)), np.float32)
         actions = np.empty((n_total, schema.ACTION_DIM), np.float32)
         joint_pos = np.empty((n_total, schema.OBS_LOWDIM_KEYS[JOINT_POS_KEY]), np.float32)
+        anchor = np.empty_like(joint_pos)
         demo_end = np.empty(n_total, np.int64)
         instruction = np.empty(n_total, np.int64)
         start = 0
@@ -147,13 +162,14 @@ def load_demos(
             end = start + n
             for k in schema.OBS_IMAGE_KEYS:
                 g[schema.OBS][k].read_direct(images[k], dest_sel=np.s_[start:end])
-            proprio[start:end] = g[schema.OBS][proprio_key][()]
+            proprio[start:end] = np.concatenate([g[schema.OBS][k][()] for k in keys], axis=1)
             actions[start:end] = g[schema.ACTIONS][()]
             joint_pos[start:end] = g[schema.OBS][JOINT_POS_KEY][()]
+            anchor[start:end] = previous_commands(actions[start:end], joint_pos[start:end])
             demo_end[start:end] = end
             instruction[start:end] = vocab.index(text) if text in vocab else 0
             start = end
-    return Demos(images, proprio, actions, demo_end, instruction, vocab, joint_pos)
+    return Demos(images, proprio, actions, demo_end, instruction, vocab, joint_pos, anchor)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:

@@ -100,14 +100,15 @@ def open_loop_scores(net: PolicyNet, demos: Demos, language: torch.Tensor, chunk
                      action_mode: str, seed: int = 0, windows: int = 64) -> dict:
     """The policy's joint targets against the demonstrator's, open loop, on ``windows`` fixed
     windows of ``demos``. Error of a window: the mean over the first ``OPEN_LOOP_STEPS`` chunk
-    steps of the largest joint error [rad]; ``hold_error_rad`` scores holding the measured q,
-    the baseline a policy must beat to be moving the arm the right way."""
+    steps of the largest joint error [rad]; ``hold_error_rad`` scores holding the last command
+    a_{k-1} (sending it again), the baseline a policy must beat to be moving the arm the right
+    way."""
     n = min(windows, len(demos))
     index = torch.from_numpy(np.linspace(0, len(demos) - 1, n).round().astype(np.int64))
     batch = window_batch(demos, index, chunk, language)  # absolute targets
     k = min(OPEN_LOOP_STEPS, chunk)
     truth, mask = batch["actions"][:, :k, :7].numpy(), batch["mask"][:, :k].numpy()
-    q = demos.joint_pos[index.numpy()][:, None, :]  # (n, 1, 7)
+    q = demos.anchor[index.numpy()][:, None, :]  # (n, 1, 7) a_{k-1}
     was_training = net.training
     net.eval()
     dev = net.device

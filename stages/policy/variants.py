@@ -21,19 +21,26 @@ class Variant:
 
     name: str
     vib: bool  # bottleneck (with the λ(t) KL curriculum) on the fused vision-language features
-    proprio: str  # HDF5 obs key fed as the proprioception token
+    proprio: str  # HDF5 obs key fed as the proprioception token (several joined by "+")
     blur: bool = False  # FACTR's curriculum: training images blurred, σ decaying to 0
 
 
 VARIANTS: dict[str, Variant] = {
     v.name: v
     for v in (
+        # the paper's CRAFT: joint torque replaces the joint positions as proprioception
         Variant("craft", vib=True, proprio="robot0_joint_torque"),
+        # CRAFT that also knows where the arm is: for absolute action targets, which a
+        # torque-only policy would have to regress from the images
+        Variant("craft-q", vib=True, proprio="robot0_joint_torque+robot0_joint_pos"),
         Variant("base", vib=False, proprio="robot0_joint_pos"),
         Variant("vib", vib=True, proprio="robot0_joint_pos"),  # ablation: + VIB
         Variant("force", vib=False, proprio="robot0_joint_torque"),  # ablation: + force only
         # FACTR baseline: torque as a token, no VIB, vision blurred by a decaying curriculum
         Variant("factr", vib=False, proprio="robot0_joint_torque", blur=True),
+        # upper bound: base + the object's true pose in the tool frame (simulation state, no
+        # sensor gives it): how much of a failure is perception
+        Variant("privileged", vib=False, proprio="robot0_joint_pos+privileged_object_pose"),
     )
 }
 
@@ -48,9 +55,6 @@ def get_variant(name: str) -> Variant:
         raise UnknownName("variant", name, VARIANTS)
     return VARIANTS[name]
 
-
-# how an action chunk's joint targets are expressed (stages.policy.dataset.chunk_actions)
-ACTION_MODES = ("absolute", "relative")
 
 
 def check_policy(name: str) -> str:

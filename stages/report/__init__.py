@@ -4,7 +4,8 @@ Inputs are eval artifact directories, each with a ``results.json`` (written by `
 Outputs in ``out_dir``: ``report.md``, ``report.html`` (self-contained, figures embedded),
 ``success.png`` (success rate per train variant with Wilson 95% intervals), ``training.png``
 (loss, task loss, KL and λ over training steps per variant, from each checkpoint's
-``metrics.jsonl``) and ``summary.json``.
+``metrics.jsonl``), ``summary.json`` and ``cells.json`` (one record per eval result, for programs
+that check the numbers: task, eval_variant, policy, train_variant, seed, successes, trials).
 
 The stage is split by concept: :mod:`.loading` (results.json, metrics/reliance logs),
 :mod:`.tables` (the paper's Tables I–III and numbers, pooling over training seeds),
@@ -60,6 +61,18 @@ class ReportConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.title, str) or not self.title.strip() or "\n" in self.title:
             raise BadInput(f"report.title must be a non-empty one-line string, got {self.title!r}")
+
+
+CELLS_FILE = "cells.json"
+
+
+def cells(results) -> list[dict[str, Any]]:
+    """One record per eval result: ``{task, eval_variant, policy, train_variant, seed,
+    successes, trials}`` (seed: the checkpoint's training seed; eval_variant "<v> (train
+    scenes)" for a rollout on the demonstrations' scenes)."""
+    return [{"task": r.task, "eval_variant": r.variant, "policy": r.policy,
+             "train_variant": r.train_variant, "seed": r.train_seed,
+             "successes": r.successes, "trials": r.trials} for r in results]
 
 
 def run(
@@ -128,5 +141,6 @@ def run(
         ],
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out_dir / CELLS_FILE).write_text(json.dumps(cells(results), indent=1) + "\n")
     progress(3, 3, "report")
     return md_path

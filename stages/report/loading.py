@@ -28,7 +28,7 @@ TRAINING_CURVES = (  # metrics.jsonl key -> plot title
 class _Result:
     source: Path
     task: str
-    variant: str  # the eval variant
+    variant: str  # the eval variant; "<variant> (train scenes)" for ``craft eval --split train``
     policy: str
     train_variant: str
     trials: int
@@ -69,6 +69,8 @@ def _load_result(source: Path) -> _Result:
         return value
 
     task, variant = need("task", str), need("variant", str)
+    if data.get("seed_stream", "eval") != "eval":  # the demos' own scenes: never a paper cell
+        variant = f"{variant} ({data['seed_stream']} scenes)"
     policy, train_variant = need("policy", str), need("train_variant", str)
     trials, successes = need("trials", int), need("successes", int)
     if trials < 0 or not 0 <= successes <= trials:

@@ -60,6 +60,7 @@ class Task(ABC):
     max_duration_s: float = 15.0
     torque_reveals: str = ""
     feedback_gain: float = 1.0  # [-] share of the follower's tau_ext replayed on the leader
+    timestep_s: float = 0.001  # [s] the physics step (tasks that change it set it in add_objects)
 
     @abstractmethod
     def add_objects(self, spec, variant: str) -> None:
@@ -80,6 +81,11 @@ class Task(ABC):
     @abstractmethod
     def metrics(self, env: Env) -> dict[str, float]:
         """Task quantities for the trial record (depths, forces, ...)."""
+
+    @abstractmethod
+    def object_pose(self, env: Env) -> tuple[np.ndarray, np.ndarray]:
+        """(W_p [m] (3,), W_R (3, 3)) of the object the task acts on, from the simulation
+        state: the privileged observation (an upper bound on what perception could give)."""
 
     @abstractmethod
     def make_operator(self, env: Env, rng: np.random.Generator) -> Operator:

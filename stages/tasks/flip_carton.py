@@ -165,6 +165,10 @@ class FlipCarton(Task):
         return {"tilt_deg": self._tilt_deg(env), "centre_u_m": self._centre_u(env),
                 "carton_speed_mps": float(np.linalg.norm(vel[3:]))}
 
+    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        body = env.model.body("carton").id
+        return env.data.xpos[body].copy(), env.data.xmat[body].reshape(3, 3).copy()
+
     def on_tick(self, env) -> None:
         if round(env.time_s / env.dt_s) % 10 == 0:
             force = robot_contact_force(env)

@@ -160,6 +160,7 @@ class RollPlasticine(Task):
     trials: dict[str, int] = field(default_factory=lambda: {"nominal": 12, "ood-object": 20})
     payload: Payload | None = PALM
     max_duration_s: float = 38.0
+    timestep_s: float = TIMESTEP_S
     feedback_gain: float = 0.25  # a stiff hand: the commanded palm height is what the palm does
     torque_reveals: str = ("whether the palm rolls the log (a few newtons, the flow threshold) "
                            "or crushes it (force rising past the cap): a millimetre of palm "
@@ -217,6 +218,10 @@ class RollPlasticine(Task):
                     and m["ovality"] <= MAX_OVALITY and m["volume_ratio"] >= MIN_VOLUME_RATIO
                     and m["inverted_tets"] == 0 and m["min_tet_quality"] >= MIN_TET_QUALITY
                     and env.peak_force_n <= MAX_PALM_FORCE_N)
+
+    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        """The clay's centroid, turned by the log's starting yaw."""
+        return env.data.flexvert_xpos.mean(axis=0), rot_z(env.state["blob_yaw"])
 
     def on_tick(self, env) -> None:
         if round(env.time_s / env.dt_s) % 5 == 0:

@@ -88,6 +88,10 @@ class ShaftInHole(Task):
         # depth below the fixture's top, and how far off the hole's axis the tip is
         return {"depth_m": float(FIXTURE_HEIGHT_M - z), "off_axis_m": float(np.hypot(x, y))}
 
+    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        body = env.model.body("fixture").id
+        return env.data.xpos[body].copy(), env.data.xmat[body].reshape(3, 3).copy()
+
     def on_tick(self, env) -> None:
         if round(env.time_s / env.dt_s) % 10 == 0:
             force = geom_contact_force(env.model, env.data, env.model.geom("robot/shaft").id)

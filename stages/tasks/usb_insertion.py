@@ -134,6 +134,10 @@ class UsbInsertion(Task):
         # depth below the socket's top, and how far off the slot's centre line the tip is
         return {"depth_m": float(env.state["socket_top"] - z), "off_axis_m": float(np.hypot(x, y))}
 
+    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        body = env.model.body("socket").id
+        return env.data.xpos[body].copy(), env.data.xmat[body].reshape(3, 3).copy()
+
     def on_tick(self, env) -> None:
         if round(env.time_s / env.dt_s) % 10 == 0:
             model, data = env.model, env.data

@@ -173,6 +173,11 @@ class WipeWhiteboard(Task):
                 total += wrench[0]  # along the contact normal
         return total
 
+    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        """The centre of the marked area on the board's top face, in the board's orientation."""
+        R, p = env.state["board_rot"], env.state["board_pos"]
+        return p + R @ np.r_[env.state["area_xy"], 0.0], np.asarray(R).copy()
+
     def on_tick(self, env) -> None:
         tick = round(env.time_s / env.dt_s)
         if tick % CLEAR_EVERY:
