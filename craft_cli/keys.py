@@ -2,8 +2,14 @@
 
 The key of a stage run is the sha256 of :func:`key_material`: the stage name, its schema
 version, ``asdict(config)``, the *keys* of its input artifacts, the package version and a digest
-of the package source. An input's digest is its upstream key, so every key of a pipeline can be
-computed before anything runs (``--dry-run``).
+of the source the stage runs (:func:`source_digest`). An input's digest is its upstream key, so
+every key of a pipeline can be computed before anything runs (``--dry-run``).
+
+The source a stage runs is its module and, transitively, every ``stages`` module it imports
+(read from the import statements anywhere in each file, function-local ones included); a
+subpackage it touches counts whole (``stages.tasks`` discovers its task modules at run time),
+and the packages' ``__init__`` files count. Editing the report leaves the keys of collect,
+convert and train alone; editing the policy changes train's and eval's, not collect's.
 """
 
 from __future__ import annotations
@@ -18,7 +24,18 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import ast
+
 SOURCE_PACKAGES = ("craft_cli", "stages")
+ROOT_PACKAGE = "stages"
+STAGE_MODULES = {  # stage name -> the module its run() lives in
+    "collect": "stages.collect",
+    "convert": "stages.convert",
+    "train": "stages.train",
+    "pretrain": "stages.pretrain",
+    "eval": "stages.evaluate",
+    "report": "stages.report",
+}
 InputKeys = Mapping[str, "str | Sequence[str]"]
 
 
@@ -29,19 +46,91 @@ def package_version() -> str:
     return __version__
 
 
-@functools.lru_cache(maxsize=1)
-def source_digest() -> str:
-    """sha256 over every ``.py`` file of ``craft_cli/`` and ``stages/`` (path + bytes), once per process."""
+@functools.lru_cache(maxsize=None)
+def source_digest(stage: str | None = None) -> str:
+    """sha256 over the source files ``stage`` runs (:func:`stage_sources`; path + bytes), or
+    over every ``.py`` file of ``craft_cli/`` and ``stages/`` for a stage this table does not
+    know (``None`` too). Once per process and stage."""
+    return digest_files(stage_sources(stage) if stage in STAGE_MODULES else _all_sources())
+
+
+def digest_files(files: Sequence[tuple[str, Path]]) -> str:
+    """sha256 over (name, bytes) of ``files``, in order."""
     h = hashlib.sha256()
-    for package in SOURCE_PACKAGES:
-        spec = importlib.util.find_spec(package)
-        roots = list(spec.submodule_search_locations or []) if spec else []
-        for root in map(Path, roots):
-            for path in sorted(root.rglob("*.py")):
-                h.update(f"{package}/{path.relative_to(root).as_posix()}\0".encode())
-                h.update(path.read_bytes())
-                h.update(b"\0")
+    for name, path in files:
+        h.update(f"{name}\0".encode())
+        h.update(path.read_bytes())
+        h.update(b"\0")
     return h.hexdigest()
+
+
+def _package_root(package: str) -> Path | None:
+    spec = importlib.util.find_spec(package)
+    roots = list(spec.submodule_search_locations or []) if spec else []
+    return Path(roots[0]) if roots else None
+
+
+def _all_sources() -> list[tuple[str, Path]]:
+    out = []
+    for package in SOURCE_PACKAGES:
+        root = _package_root(package)
+        if root is not None:
+            out += [(f"{package}/{p.relative_to(root).as_posix()}", p)
+                    for p in sorted(root.rglob("*.py"))]
+    return out
+
+
+def stage_sources(stage: str, root: Path | None = None) -> list[tuple[str, Path]]:
+    """(``stages/<relative path>``, path) of every file ``stage``'s module imports, transitively,
+    sorted; see the module docstring for the rule. root: the ``stages`` package directory
+    (default: the imported one)."""
+    root = Path(root) if root is not None else _package_root(ROOT_PACKAGE)
+    if root is None:
+        return []
+
+    def path_of(module: str) -> Path | None:
+        rel = Path(*module.split(".")[1:])
+        for candidate in (root / rel / "__init__.py", (root / rel).with_suffix(".py")):
+            if candidate.is_file():
+                return candidate
+        return None
+
+    seen: dict[str, Path] = {}
+    todo = [STAGE_MODULES[stage]]
+    while todo:
+        module = todo.pop()
+        path = path_of(module)
+        if path is None or module in seen:
+            continue
+        seen[module] = path
+        parts = module.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]  # the parent packages
+        if path.name == "__init__.py" and len(parts) > 1:  # a subpackage counts whole
+            pkg = path.parent
+            todo += [".".join([*parts, *p.relative_to(pkg).with_suffix("").parts])
+                     for p in pkg.rglob("*.py") if p.name != "__init__.py"]
+            todo += [".".join([*parts, *p.parent.relative_to(pkg).parts])
+                     for p in pkg.rglob("__init__.py") if p.parent != pkg]
+        todo += _imports(path, module)
+    return sorted((f"{ROOT_PACKAGE}/{p.relative_to(root).as_posix()}", p)
+                  for p in seen.values())
+
+
+def _imports(path: Path, module: str) -> list[str]:
+    """The ``stages`` modules named by the import statements of ``path`` (any depth)."""
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*up, *([base] if base else [])])
+            out.append(base)
+            out += [f"{base}.{a.name}" for a in node.names]  # `from pkg import module`
+    return [m for m in out if m == ROOT_PACKAGE or m.startswith(ROOT_PACKAGE + ".")]
 
 
 def json_default(obj: Any) -> Any:
@@ -83,7 +172,7 @@ def key_material(stage: str, config: Any, input_keys: InputKeys,
         "config": config_dict(config),
         "inputs": inputs,
         "package_version": package_version(),
-        "source_digest": source_digest(),
+        "source_digest": source_digest(stage),
     }
 
 

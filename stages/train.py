@@ -67,8 +67,8 @@ class TrainConfig:
     grad_clip: float = 1.0  # max global gradient norm
     seed: int = 0
     chunk: int = 16  # H, actions predicted per observation
-    # relative: the chunk's joint targets are predicted relative to the measured joint
-    # positions at the observation (stages.policy.dataset); absolute: as the dataset holds them
+    # relative: the chunk's joint targets are predicted relative to the last command sent
+    # before the observation (stages.command, stages.policy.dataset); absolute: as recorded
     action_mode: str = "relative"
     lambda_init: float = 0.1  # λ(0), the initial KL weight (VIB variants only)
     t_decay: float | None = None  # T_decay [steps]; None: steps / 5

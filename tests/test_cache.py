@@ -74,8 +74,42 @@ def test_key_changes_with_config_inputs_schema_and_code(cache: Cache, monkeypatc
     assert compute_key("fake", Cfg(), {}, schema_version=2) != base
     import craft_cli.keys
 
-    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda: "edited")
+    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda stage=None: "edited")
     assert compute_key("fake", Cfg(), {}) != base
+
+
+def test_a_stage_key_covers_only_the_code_that_stage_runs(tmp_path) -> None:
+    import shutil
+
+    import stages
+    from craft_cli.keys import STAGE_MODULES, digest_files, stage_sources
+
+    root = tmp_path / "stages"
+    shutil.copytree(Path(stages.__file__).parent, root,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+
+    def digests() -> dict[str, str]:
+        return {st: digest_files(stage_sources(st, root)) for st in STAGE_MODULES}
+
+    before = digests()
+    with open(root / "report" / "text.py", "a") as f:
+        f.write("\n# an edit of the report\n")
+    after_report = digests()
+    assert after_report["report"] != before["report"]
+    assert all(after_report[st] == before[st] for st in ("collect", "convert", "train", "eval"))
+    with open(root / "policy" / "heads.py", "a") as f:
+        f.write("\n# an edit of the policy\n")
+    after_policy = digests()
+    assert after_policy["train"] != after_report["train"]
+    assert after_policy["eval"] != after_report["eval"]  # eval runs the policy
+    assert after_policy["collect"] == before["collect"]
+    assert after_policy["convert"] == before["convert"]
+    with open(root / "tasks" / "usb_insertion.py", "a") as f:  # found by discovery, not import
+        f.write("\n# an edit of a task\n")
+    assert digests()["collect"] != after_policy["collect"]
+    names = [name for name, _ in stage_sources("convert", root)]
+    assert "stages/convert.py" in names and "stages/data/schema.py" in names
+    assert not any(n.startswith(("stages/policy", "stages/report")) for n in names)
 
 
 def test_key_is_canonical() -> None:
@@ -304,7 +338,7 @@ def test_explain_names_the_reason_for_a_miss(cache: Cache, monkeypatch) -> None:
     assert reason("down", Cfg(), {"raw": "f" * 64}) == "input changed"
     import craft_cli.keys
 
-    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda: "edited")
+    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda stage=None: "edited")
     assert reason("up", Cfg(), {}) == "code changed"
 
 

@@ -260,22 +260,26 @@ def test_checkpoints_table_reads_the_train_summary(tmp_path: Path) -> None:
     assert "| shaft_in_hole | flow/base | 20 | — | — | — | — | — | — |" in text
 
 
-def test_a_train_split_result_is_labelled_and_kept_out_of_the_paper_tables(tmp_path: Path) -> None:
+def _base_and_craft(tmp_path: Path, **craft_changes) -> list[Path]:
+    """Two nominal results (flow/base 2/10, flow/craft 5/10), the second's results.json
+    updated with ``craft_changes``."""
     arts = [write_results(tmp_path, name, tv, k) for name, tv, k in
             (("base", "base", 2), ("craft", "craft", 5))]
     data = json.loads((arts[1] / "results.json").read_text())
-    (arts[1] / "results.json").write_text(json.dumps({**data, "seed_stream": "train"}))
+    (arts[1] / "results.json").write_text(json.dumps({**data, **craft_changes}))
+    return arts
+
+
+def test_a_train_split_result_is_labelled_and_kept_out_of_the_paper_tables(tmp_path: Path) -> None:
+    arts = _base_and_craft(tmp_path, seed_stream="train")
     text = report.run(report.ReportConfig(), {"results": arts}, tmp_path / "out").read_text()
     assert "nominal (train scenes)" in text
     assert "missing: flow: no task evaluated on nominal with both base and craft" in text
 
 
 def test_cells_json_has_one_record_per_result(tmp_path: Path) -> None:
-    arts = [write_results(tmp_path, name, tv, k) for name, tv, k in
-            (("base", "base", 2), ("craft", "craft", 5))]
-    data = json.loads((arts[1] / "results.json").read_text())
-    data["checkpoint"]["seed"] = 3
-    (arts[1] / "results.json").write_text(json.dumps(data))
+    checkpoint = {"train_variant": "craft", "policy": "flow", "steps": 20, "seed": 3}
+    arts = _base_and_craft(tmp_path, checkpoint=checkpoint)
     out = tmp_path / "out"
     report.run(report.ReportConfig(), {"results": arts}, out)
     cells = json.loads((out / "cells.json").read_text())

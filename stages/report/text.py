@@ -121,8 +121,8 @@ def _md_table(header: tuple[str, ...] | list[str], rows: list[list[str]] | list[
 
 _CHECKPOINT_HEADER = ("task", "checkpoint", "steps", *(c for _, c in CHECKPOINT_COLUMNS))
 _CHECKPOINT_NOTE = ("Open loop on the validation demos: the largest joint error of the first 8 "
-                    "predicted targets, against the demonstrator's; holding the measured joint "
-                    "positions is the baseline to beat. Reliance: how much the actions move when "
+                    "predicted targets, against the demonstrator's; holding the last command "
+                    "(sending it again) is the baseline to beat. Reliance: how much the actions move when "
                     "that input is swapped for another window's.")
 
 
