@@ -14,6 +14,7 @@ convert and train alone; editing the policy changes train's and eval's, not coll
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import enum
 import functools
@@ -23,8 +24,6 @@ import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
-
-import ast
 
 SOURCE_PACKAGES = ("craft_cli", "stages")
 ROOT_PACKAGE = "stages"
@@ -46,7 +45,7 @@ def package_version() -> str:
     return __version__
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def source_digest(stage: str | None = None) -> str:
     """sha256 over the source files ``stage`` runs (:func:`stage_sources`; path + bytes), or
     over every ``.py`` file of ``craft_cli/`` and ``stages/`` for a stage this table does not
