@@ -28,6 +28,20 @@ def test_streams_have_their_own_rates(collected):
             assert abs(1.0 / np.median(np.diff(t)) - rate) < 0.05 * rate, group
         assert f["camera/robot0_eye_in_hand/rgb"].shape[1:] == (32, 32, 3)
         assert f["follower/tau_ext"].shape[1] == 7
+        # every stream starts at the reset and is stamped on whole physics steps
+        for group in ("follower", "leader", "command", "camera/agentview"):
+            t = f[group]["t"][:]
+            assert t[0] == 0.0 and np.allclose(t * 1000, np.round(t * 1000)), group
+        # the commands: 20 Hz, the leader's joints at those very instants, float32 as sent
+        t_c, t_l = f["command/t"][:], f["leader/t"][:]
+        np.testing.assert_allclose(t_c, np.arange(len(t_c)) / 20.0, atol=1e-9)
+        both = t_c[::2]  # every 100 ms: on the leader's 4 ms grid too
+        at = np.searchsorted(t_l, both)
+        np.testing.assert_array_equal(t_l[at], both)
+        np.testing.assert_array_equal(f["command/q"][::2], f["leader/q"][:][at].astype(np.float32))
+        assert json.loads(f.attrs["env_args"])["rates"]["command"] == 20.0
+        pose = f["follower/object_pose"][:]
+        assert pose.shape[1] == 9 and np.allclose(np.linalg.norm(pose[:, 3:6], axis=1), 1.0)
     summary = json.loads((collected / "summary.json").read_text())
     assert summary["episodes"] == 2 and summary["success_rate"] == 1.0
 
@@ -50,3 +64,5 @@ def test_bad_config_names_the_field():
         collect.CollectConfig(task="nope")
     with pytest.raises(BadInput, match="episodes"):
         collect.CollectConfig(episodes=0)
+    with pytest.raises(BadInput, match="rate_hz = 30.*whole number"):
+        collect.CollectConfig(rate_hz=30.0)  # 33.3 ms is not a whole number of 1 ms steps
