@@ -1,12 +1,17 @@
-"""Training throughput per backbone, and the share of the step spent assembling the batch
-(windows, random shift, FACTR blur) versus computing (noise draws, host→device copy, forward,
-backward, AdamW), both measured in the same run by the train stage's own per-step timers.
+"""Training throughput per backbone on images (the encoders learn) and on a frozen encoder's
+cached features (``encoder = "frozen"``, ``stages.features``), as a ratio measured in the same
+run, with the share of each step spent assembling the batch (windows, random shift, FACTR blur)
+versus computing (noise draws, host→device copy, forward, backward, AdamW), from the train
+stage's own per-step timers.
 
     python benchmarks/train_throughput.py [--steps 30] [--batch-size 32] [--image-size 96]
-        [--dataset PATH/dataset.hdf5] [--device auto] [--threads N] [--variant craft]
+        [--dataset PATH/dataset.hdf5] [--device auto] [--threads N] [--variant craft] [--json]
 
 Without --dataset it writes a synthetic one (the tests' generator) of --demos demos at
---image-size px. The first steps of each run are dropped as warm-up.
+--image-size px. The frozen runs start from a base pretrained for a few steps on that dataset
+(its weights do not change the cost). The first steps of each run are dropped as warm-up.
+``--json``: ``{"backbones": {policy: {"image_samples_per_s": x, "feature_samples_per_s": y,
+"ratio": y / x}}, ...}``.
 """
 
 from __future__ import annotations
@@ -15,7 +20,6 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +39,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--variant", default="craft")
     parser.add_argument("--policies", default="flow,diffusion,act")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
 
     from stages.policy.trainer import resolve_device
@@ -55,32 +60,70 @@ def main() -> None:
         n_text = len(load_demos(info.path, info.train_demos, "robot0_joint_pos").instructions)
         embeddings = np.random.default_rng(0).normal(size=(n_text, 384)).astype(np.float32)
         device = resolve_device(args.device)
+        base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args)
         rows = []
         for policy in args.policies.split(","):
-            config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
-                                 batch_size=args.batch_size, chunk=args.chunk, checkpoints=1,
-                                 reliance_windows=2)
-            out = Path(tmp) / policy
-            t0 = time.perf_counter()
-            run(config, {"dataset": dataset}, out, threads=args.threads, device=str(device),
-                embeddings=embeddings)
-            total_s = time.perf_counter() - t0
-            records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-            timed = records[args.warmup:]
-            data_s = sum(r["data_s"] for r in timed)
-            compute_s = sum(r["compute_s"] for r in timed)
-            summary = json.loads((out / "summary.json").read_text())
-            rows.append((policy, summary["params"], len(timed) * args.batch_size
-                         / (data_s + compute_s), data_s / (data_s + compute_s),
-                         1e3 * (data_s + compute_s) / len(timed), total_s))
+            row = {"policy": policy}
+            for encoder in ("train", "frozen"):
+                config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
+                                     batch_size=args.batch_size, chunk=args.chunk,
+                                     checkpoints=1, reliance_windows=2, encoder=encoder)
+                inputs = {"dataset": dataset}
+                if encoder == "frozen":
+                    inputs.update(base=base[policy], features=features[policy])
+                out = Path(tmp) / f"{policy}-{encoder}"
+                run(config, inputs, out, threads=args.threads, device=str(device),
+                    embeddings=embeddings)
+                records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+                timed = records[args.warmup:]
+                data_s = sum(r["data_s"] for r in timed)
+                compute_s = sum(r["compute_s"] for r in timed)
+                summary = json.loads((out / "summary.json").read_text())
+                row[encoder] = {"params": summary["params"],
+                                "samples_per_s": len(timed) * args.batch_size / (data_s + compute_s),
+                                "data_share": data_s / (data_s + compute_s),
+                                "ms_per_step": 1e3 * (data_s + compute_s) / len(timed)}
+            rows.append(row)
 
+    if args.json:
+        print(json.dumps({
+            "device": str(device), "variant": args.variant, "batch_size": args.batch_size,
+            "image_size": info.image_size, "timed_steps": len(timed),
+            "backbones": {r["policy"]: {
+                "image_samples_per_s": round(r["train"]["samples_per_s"], 2),
+                "feature_samples_per_s": round(r["frozen"]["samples_per_s"], 2),
+                "ratio": round(r["frozen"]["samples_per_s"] / r["train"]["samples_per_s"], 2),
+                "image_data_share": round(r["train"]["data_share"], 3),
+                "feature_data_share": round(r["frozen"]["data_share"], 3)} for r in rows}}))
+        return
     print(f"device {device}, variant {args.variant}, batch {args.batch_size}, chunk "
-          f"{args.chunk}, {info.image_size} px images, {len(timed)} timed steps per backbone")
-    print(f"{'backbone':<10} {'params':>9} {'samples/s':>10} {'data %':>7} {'compute %':>9} "
-          f"{'ms/step':>8} {'run s':>6}")
-    for policy, params, sps, share, ms, total_s in rows:
-        print(f"{policy:<10} {params:>9,} {sps:>10.1f} {100 * share:>7.1f} "
-              f"{100 * (1 - share):>9.1f} {ms:>8.1f} {total_s:>6.1f}")
+          f"{args.chunk}, {info.image_size} px images, {len(timed)} timed steps per run")
+    print(f"{'backbone':<10} {'encoder':<8} {'params':>9} {'samples/s':>10} {'data %':>7} "
+          f"{'ms/step':>8} {'ratio':>6}")
+    for r in rows:
+        for encoder in ("train", "frozen"):
+            x = r[encoder]
+            ratio = x["samples_per_s"] / r["train"]["samples_per_s"]
+            print(f"{r['policy']:<10} {encoder:<8} {x['params']:>9,} {x['samples_per_s']:>10.1f} "
+                  f"{100 * x['data_share']:>7.1f} {x['ms_per_step']:>8.1f} {ratio:>6.1f}")
+
+
+def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args) -> tuple[dict, dict]:
+    """Per backbone: a briefly pretrained base and its cached features of ``dataset``."""
+    from stages import features
+    from stages.pretrain import PretrainConfig
+    from stages.pretrain import run as pretrain
+
+    bases, feats = {}, {}
+    for policy in args.policies.split(","):
+        config = PretrainConfig(policy=policy, steps=2, batch_size=4, chunk=args.chunk,
+                                warmup_steps=1, checkpoints=1, reliance_windows=2)
+        bases[policy] = pretrain(config, {"datasets": [dataset]}, tmp / f"base-{policy}",
+                                 threads=args.threads, embeddings=embeddings)
+        feats[policy] = features.run(features.FeaturesConfig(), {"dataset": dataset,
+                                     "base": bases[policy]}, tmp / f"features-{policy}",
+                                     threads=args.threads)
+    return bases, feats
 
 
 if __name__ == "__main__":

@@ -128,6 +128,10 @@ def train(
     from_scratch: Annotated[bool, typer.Option(
         "--from-scratch", help="Start from a random initialisation (the default without "
                                "--base; refuses --base).")] = False,
+    encoder: Annotated[str, typer.Option(
+        help="train: the image encoders learn with the rest, on images | frozen: the base's "
+             "encoders stay as pretrained; their features of DATASET are computed once and "
+             "cached (the features stage), and training reads them (needs --base).")] = "train",
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Fine-tune a VLA-style policy on DATASET (the VIB curriculum of CRAFT for variant craft).
@@ -144,11 +148,17 @@ def train(
     inputs: dict[str, Any] = {"dataset": path}
     if base is not None:
         inputs["base"] = _artifact(_cache(opts), base, "pretrain", "--base")
+    if encoder == "frozen":
+        if base is None:
+            raise BadInput("--encoder frozen fine-tunes a pretrained encoder: give --base")
+        inputs["features"] = _run_stage(opts, "features", {}, {"dataset": path,
+                                                               "base": inputs["base"]},
+                                        "features").path
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":  # the stage's own default
         runtime["device"] = device
     outcome = _run_stage(opts, "train", {"policy": policy, "variant": variant, "steps": steps,
-                                         "seed": seed}, inputs,
+                                         "seed": seed, "encoder": encoder}, inputs,
                          f"train {policy}/{variant}", **runtime)
     _emit(opts, outcome)
 

@@ -1,7 +1,8 @@
 """``craft run``: a recipe expanded into stage runs, each through the cache.
 
 The chain is collect (per task) -> convert (per task) -> [pretrain (per policy, over every
-task's dataset), when the recipe has a [pretrain] table] -> train (per task x policy x variant x
+task's dataset), when the recipe has a [pretrain] table] -> [features (per task x policy: the
+base's cached image features, when [train.options] encoder = "frozen")] -> train (per task x policy x variant x
 seed, from the pretrained base unless [train] from_scratch) -> eval (per checkpoint x eval
 variant, on the checkpoint's own task) -> report (all eval
 results). Keys are computed for the whole plan before anything runs: an input's digest is its
@@ -29,6 +30,7 @@ STAGES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "collect": ("stages.collect", "CollectConfig", ()),
     "convert": ("stages.convert", "ConvertConfig", ("raw",)),
     "pretrain": ("stages.pretrain", "PretrainConfig", ("datasets",)),
+    "features": ("stages.features", "FeaturesConfig", ("dataset", "base")),
     "train": ("stages.train", "TrainConfig", ("dataset",)),
     "eval": ("stages.evaluate", "EvalConfig", ("checkpoint",)),
     "report": ("stages.report", "ReportConfig", ("results",)),
@@ -172,7 +174,12 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
     check_names(recipe, tasks)
     loader = loader or load_stage
     c, v, t, e, p = recipe.collect, recipe.convert, recipe.train, recipe.eval, recipe.pretrain
-    impls = {name: loader(name) for name in STAGES if name != "pretrain" or p.enabled}
+    frozen = t.options.get("encoder") == "frozen"  # fine-tuning reads cached features
+    if frozen and (not p.enabled or t.from_scratch):
+        raise BadInput(f"recipe {recipe.source}: [train.options] encoder = 'frozen' fine-tunes "
+                       "a pretrained encoder: it needs a [pretrain] table (and no from_scratch)")
+    needed = {"pretrain": p.enabled, "features": frozen}
+    impls = {name: loader(name) for name in STAGES if needed.get(name, True)}
     src = recipe.source
     steps: list[Step] = []
     skipped: list[str] = []
@@ -212,6 +219,12 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
     for task in c.tasks:
         convert = converts[task]
         for policy in t.policies:
+            features = None
+            if frozen:  # one feature cache per (base, dataset), shared by variants and seeds
+                features = Step(f"features {task} {policy}", "features",
+                                make_config(impls["features"], {}, None, f"recipe {src}"),
+                                inputs={"dataset": convert.id, "base": bases[policy]})
+                steps.append(features)
             for variant in t.variants:
                 if not t.trains(policy, variant):
                     continue
@@ -223,6 +236,8 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         inputs={"dataset": convert.id})
                     if policy in bases and not t.from_scratch:
                         train.inputs["base"] = bases[policy]
+                    if features is not None:
+                        train.inputs["features"] = features.id
                     steps.append(train)
                     for ev in e.variants:
                         if not task_has_variant(tasks, task, ev) or not e.evaluates(ev, policy):

@@ -46,6 +46,7 @@ from stages.schedules import (
 )
 
 LR_SCHEDULES = ("cosine", "constant")
+ENCODERS = ("train", "frozen")
 
 DATASET_FILE = "dataset.hdf5"
 CKPT_DIR = "checkpoints"
@@ -85,6 +86,10 @@ class TrainConfig:
     act_kl_weight: float = 10.0  # ACT's CVAE: weight of KL(q(z|chunk) ‖ N(0, I)); 0: no CVAE
     act_latent_dim: int = 32  # ACT's CVAE: width of the latent z
     reliance_windows: int = 64  # windows the modality-reliance diagnostic averages over
+    # train: the image encoders learn with the rest (end to end, on images); frozen: the base's
+    # encoders stay as pretrained and training reads their cached features (stages.features:
+    # inputs "base" and "features"), many times faster on a CPU
+    encoder: str = "train"
 
     def __post_init__(self) -> None:
         check_policy(self.policy)
@@ -94,6 +99,7 @@ class TrainConfig:
             ("blur_schedule", BLUR_SCHEDULES),
             ("beta_schedule", BETA_SCHEDULES),
             ("action_mode", ACTION_MODES),
+            ("encoder", ENCODERS),
         ):
             if getattr(self, name) not in allowed:
                 raise BadInput(f"train.{name}: expected one of {', '.join(allowed)}, "
@@ -130,6 +136,9 @@ class TrainConfig:
             if not ok or not 0 <= value <= 1 or (top_open and value == 1):
                 bound = "in [0, 1)" if top_open else "in [0, 1]"
                 raise BadInput(f"train.{name}: expected a number {bound}, got {value!r}")
+        if self.encoder == "frozen" and get_variant(self.variant).blur:
+            raise BadInput(f"train.encoder: {self.variant} blurs the images its encoder learns "
+                           "from; it needs encoder = 'train'")
         if self.t_decay is not None and (
             not isinstance(self.t_decay, (int, float))
             or isinstance(self.t_decay, bool)
@@ -205,6 +214,13 @@ def run(
     infos = [validate_dataset(p) for p in dataset_paths(inputs)]
     info = infos[0] if len(infos) == 1 else infos
     base = inputs.get("base")
+    features = inputs.get("features")
+    if config.encoder == "frozen" and (base is None or features is None or len(infos) > 1):
+        raise BadInput("train.encoder = 'frozen' fine-tunes one dataset from a base's encoder: "
+                       "it needs inputs 'base' (a pretrain artifact) and 'features' (its "
+                       "features of the dataset, stages.features)")
+    if features is not None and config.encoder != "frozen":
+        raise BadInput("input 'features' is for train.encoder = 'frozen'")
     from stages.policy import trainer  # torch: imported only when training
 
     dev = trainer.resolve_device(device)
@@ -217,7 +233,7 @@ def run(
             torch.cuda.set_device(dev)
         try:
             return _train(config, info, Path(out_dir), progress or no_progress, resume, dev, d,
-                          embeddings, base)
+                          embeddings, base, features)
         finally:
             if d.owns_group:
                 import torch.distributed as dist
@@ -226,7 +242,7 @@ def run(
 
 
 def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resume: bool,
-           device, d, embeddings, base=None) -> Path:
+           device, d, embeddings, base=None, features=None) -> Path:
     import torch
 
     from stages.policy import monitor, trainer
@@ -236,7 +252,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     variant = get_variant(config.variant)
     out_dir.mkdir(parents=True, exist_ok=True)
     # data in memory, network (on device, DDP-wrapped under torchrun), optimizer, generator
-    s = trainer.setup(config, variant, info, device, d, embeddings, base)
+    s = trainer.setup(config, variant, info, device, d, embeddings, base, features)
     start, wall_before = 0, 0.0
     if resume:
         start, wall_before = restore_latest(out_dir / CKPT_DIR, s)

@@ -51,6 +51,7 @@ class TrainConfig:
     steps: int = 100
     seed: int = 0
     batch_size: int = 32
+    encoder: str = "train"
 
     def __post_init__(self) -> None:
         if self.variant not in ("craft", "base"):

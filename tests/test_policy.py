@@ -14,7 +14,7 @@ from stages.policy import VARIANTS, get_variant, load_policy
 from stages.policy.checkpoint import load_optimizer, save_model, save_optimizer
 from stages.policy.flow import euler_sample, flow_matching_loss
 from stages.policy.heads import ACTHead, DiffusionHead, FlowHead
-from stages.policy.model import FlowPolicyNet, ModelConfig
+from stages.policy.model import ModelConfig, PolicyNet
 from stages.policy.variants import POLICIES, check_policy
 
 SIZE, H, B = 32, 4, 3
@@ -23,7 +23,7 @@ SIZE, H, B = 32, 4, 3
 def _net(
     vib: bool = True, proprio: str = "robot0_joint_torque", seed: int = 0, head: str = "flow",
     **kw,
-) -> FlowPolicyNet:
+) -> PolicyNet:
     torch.manual_seed(seed)
     cfg = ModelConfig(
         head=head,
@@ -40,7 +40,7 @@ def _net(
         bottleneck_dim=16,
         **kw,
     )
-    net = FlowPolicyNet(cfg)
+    net = PolicyNet(cfg)
     net.set_normalization(np.linspace(-1, 1, 8), np.full(8, 0.5), np.zeros(7), np.full(7, 3.0))
     return net
 

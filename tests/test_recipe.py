@@ -158,6 +158,33 @@ steps = 3
         parse(MINIMAL + "[train]\nfrom_scratch = 1\n")
 
 
+def test_a_frozen_encoder_plans_one_feature_cache_per_task_and_backbone() -> None:
+    from craft_cli.pipeline import load_stage, plan_recipe
+
+    text = """
+[collect]
+tasks = ["shaft_in_hole", "usb_insertion"]
+[pretrain]
+steps = 5
+[train]
+variants = ["base", "craft"]
+seeds = [0, 1]
+steps = 3
+[train.options]
+encoder = "frozen"
+"""
+    plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
+    features = [s for s in plan.steps if s.stage == "features"]
+    assert [s.id for s in features] == ["features shaft_in_hole flow", "features usb_insertion flow"]
+    assert features[0].inputs == {"dataset": "convert shaft_in_hole", "base": "pretrain flow"}
+    trains = [s for s in plan.steps if s.stage == "train"]
+    assert len(trains) == 8 and all(s.config.encoder == "frozen" for s in trains)
+    assert {s.inputs["features"] for s in trains} == {f.id for f in features}
+    with pytest.raises(BadInput, match=r"encoder = 'frozen'.*\[pretrain\] table"):
+        plan_recipe(parse(text.replace("[pretrain]\nsteps = 5\n", "")), loader=load_stage,
+                    tasks=None)
+
+
 def test_per_variant_overrides_of_the_grid() -> None:
     recipe = parse(MINIMAL + """
 [train]

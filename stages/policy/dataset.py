@@ -35,7 +35,9 @@ from stages.errors import BadInput
 class Demos:
     """N samples of one split, demos concatenated in mask order."""
 
-    images: dict[str, np.ndarray]  # camera key -> uint8 (N, S, S, 3)
+    # camera key -> uint8 (N, S, S, 3), or with a frozen encoder its cached features
+    # float32 (N, 1 + copies, D) (stages.features: copy 0 unshifted)
+    images: dict[str, np.ndarray]
     proprio: np.ndarray  # float32 (N, P), the variant's proprioception key
     actions: np.ndarray  # float32 (N, 8)
     demo_end: np.ndarray  # int64 (N,): exclusive end index of the sample's demo
@@ -134,12 +136,15 @@ def load_demos(
     names: tuple[str, ...],
     proprio_key: str,
     instructions: tuple[str, ...] | None = None,
+    features: Path | None = None,
 ) -> Demos:
     """Read the demos ``names`` (e.g. ``DatasetInfo.train_demos``) of a validated dataset.
 
     instructions: the vocabulary to index into (e.g. the train split's, for the valid split);
     None builds it from these demos. Instructions outside a given vocabulary map to index 0.
+    features: a ``stages.features`` file; its cached encoder features stand for the images.
     """
+    feature_file = h5py.File(features, "r") if features is not None else None
     with h5py.File(path, "r") as f:
         groups = [f[f"{schema.DATA}/{n}"] for n in names]
         lengths = [int(g.attrs["num_samples"]) for g in groups]
@@ -147,9 +152,12 @@ def load_demos(
         vocab = tuple(sorted(set(texts))) if instructions is None else instructions
         n_total = sum(lengths)
         first = groups[0][schema.OBS]
-        images = {
-            k: np.empty((n_total, *first[k].shape[1:]), np.uint8) for k in schema.OBS_IMAGE_KEYS
-        }
+        if feature_file is None:
+            images = {k: np.empty((n_total, *first[k].shape[1:]), np.uint8)
+                      for k in schema.OBS_IMAGE_KEYS}
+        else:
+            cached = feature_file[names[0]]
+            images = {k: np.empty((n_total, *cached[k].shape[1:]), np.float32) for k in cached}
         keys = schema.proprio_keys(proprio_key)
         proprio = np.empty((n_total, schema.proprio_dim(proprio_key)), np.float32)
         actions = np.empty((n_total, schema.ACTION_DIM), np.float32)
@@ -160,8 +168,12 @@ def load_demos(
         start = 0
         for g, n, text in zip(groups, lengths, texts):
             end = start + n
-            for k in schema.OBS_IMAGE_KEYS:
-                g[schema.OBS][k].read_direct(images[k], dest_sel=np.s_[start:end])
+            source = g[schema.OBS] if feature_file is None else feature_file[g.name.rsplit("/")[-1]]
+            for k in images:
+                if source[k].shape[0] != n:
+                    raise BadInput(f"{features}: {k} of {g.name} has {source[k].shape[0]} "
+                                   f"frames, the dataset {n}")
+                source[k].read_direct(images[k], dest_sel=np.s_[start:end])
             proprio[start:end] = np.concatenate([g[schema.OBS][k][()] for k in keys], axis=1)
             actions[start:end] = g[schema.ACTIONS][()]
             joint_pos[start:end] = g[schema.OBS][JOINT_POS_KEY][()]
@@ -169,6 +181,8 @@ def load_demos(
             demo_end[start:end] = end
             instruction[start:end] = vocab.index(text) if text in vocab else 0
             start = end
+    if feature_file is not None:
+        feature_file.close()
     return Demos(images, proprio, actions, demo_end, instruction, vocab, joint_pos, anchor)
 
 
@@ -225,6 +239,11 @@ def window_batch(
     actions, mask = chunk_actions(demos, idx, horizon, action_mode)
     images = {}
     for k, arr in demos.images.items():
+        if arr.ndim == 3:  # cached features (N, 1 + copies, D): a random copy, or copy 0
+            copy = (torch.randint(arr.shape[1], (len(idx),), generator=generator).numpy()
+                    if generator is not None else np.zeros(len(idx), np.int64))
+            images[k] = torch.from_numpy(arr[idx, copy])  # (B, D)
+            continue
         img = torch.from_numpy(arr[idx])  # (B, S, S, 3)
         images[k] = random_shift(img, image_shift, generator) if generator is not None else img
     return {

@@ -110,17 +110,30 @@ class PolicyNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> context tokens (B, 2, d) and per-sample KL (B,).
 
-        images: camera key -> uint8 (B, H, W, 3); language: (B, 384) sentence embeddings;
+        images: camera key -> uint8 (B, H, W, 3), or that camera's encoder features (B, D)
+        computed beforehand by :meth:`image_features` (a frozen encoder's cache: the same
+        numbers, without the CNN); language: (B, 384) sentence embeddings;
         proprio: (B, P) in dataset units (N·m for torque, rad for joint positions);
         eps: the VIB's ε (B, F_c) if drawn beforehand (else from ``generator``).
         """
-        feats = [self.image_encoders[k](images_to_float(images[k])) for k in self.cfg.cameras]
+        feats = [images[k] if images[k].dim() == 2 else self.camera_feature(k, images[k])
+                 for k in self.cfg.cameras]
         feats.append(self.lang_proj(language))  # (B, lang_proj_dim)
         f = self.fuse(torch.cat(feats, dim=-1))  # (B, F)
         f_c, kl = self.bottleneck(f, generator, eps)  # (B, F_c), (B,)
         p = (proprio - self.proprio_mean) / self.proprio_std  # (B, P)
         context = torch.stack([self.vl_token(f_c), self.proprio_token(p)], dim=1)  # (B, 2, d)
         return context, kl
+
+    def camera_feature(self, camera: str, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, H, W, 3) images of ``camera`` -> its encoder's features (B, D)."""
+        return self.image_encoders[camera](images_to_float(images))
+
+    @torch.no_grad()
+    def image_features(self, images: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Every camera's encoder features (B, D): what :meth:`encode` computes from images,
+        for caching when the encoder is frozen (``stages.features``)."""
+        return {k: self.camera_feature(k, images[k]) for k in self.cfg.cameras}
 
     def draw_noise(self, b: int, generator: torch.Generator | None = None) -> dict:
         """Every random draw of one loss evaluation for a batch of ``b``, on the CPU, batch
@@ -177,5 +190,3 @@ class PolicyNet(nn.Module):
         a = self.expert.sample(context, generator)  # (B, H, A) normalised
         return a * self.action_std + self.action_mean
 
-
-FlowPolicyNet = PolicyNet  # the name before the heads were split out

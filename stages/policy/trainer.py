@@ -138,6 +138,7 @@ def setup(
     d: Dist | None = None,
     embeddings: np.ndarray | None = None,
     base: Path | None = None,
+    features: Path | None = None,
 ) -> Setup:
     """Read the dataset(s), embed the instructions once, build the network for ``config``.
 
@@ -146,19 +147,25 @@ def setup(
     embeddings: the train split's instruction embeddings (N, 384), in sorted-text order, if
     already computed (skips loading the language model, ~10 s per process).
     base: a pretrain checkpoint to start from (:func:`init_from_base`); None: from scratch.
+    features: with ``config.encoder == "frozen"``, the base's cached features of the dataset
+    (a ``stages.features`` artifact), read instead of the images; the encoders stay frozen.
     """
+    from stages.features import encoder_digest, features_file
     from stages.policy.dataset import concat_demos, demo_stats
 
     device = device or torch.device("cpu")
     d = d or Dist()
     infos = list(info) if isinstance(info, (list, tuple)) else [info]
     info = infos[0]
-    train = concat_demos([load_demos(i.path, i.train_demos, variant.proprio) for i in infos])
+    cached = features_file(features) if features is not None else None
+    train = concat_demos([load_demos(i.path, i.train_demos, variant.proprio, features=cached)
+                          for i in infos])
     valids = [i for i in infos if i.valid_demos]
     valid = None
     if valids:
         valid = concat_demos([
-            load_demos(i.path, i.valid_demos, variant.proprio, train.instructions) for i in valids
+            load_demos(i.path, i.valid_demos, variant.proprio, train.instructions, cached)
+            for i in valids
         ])
     if embeddings is None:
         from stages.policy.language import embed_instructions  # sentence_transformers: ~10 s
@@ -182,6 +189,15 @@ def setup(
     base_key = None
     if base is not None:
         base_key = init_from_base(net, Path(base), config.action_mode)
+    if cached is not None:  # frozen: the base's encoders, exactly those the cache is of
+        import h5py
+
+        with h5py.File(cached, "r") as f:
+            digest = str(f.attrs["encoder_digest"])
+        if digest != encoder_digest(net):
+            raise BadInput(f"{cached}: features of another encoder than the base's; compute "
+                           "them from this base (stages.features)")
+        net.image_encoders.requires_grad_(False)
     net = net.to(device)
     model: torch.nn.Module = net
     if d.world > 1:
@@ -189,7 +205,8 @@ def setup(
 
         ids = [device.index] if device.type == "cuda" else None
         model = DistributedDataParallel(net, device_ids=ids)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad],
+                                  lr=config.lr, weight_decay=config.weight_decay)
     ema = None
     if config.ema > 0:
         ema = {k: v.detach().clone() for k, v in net.state_dict().items()}
