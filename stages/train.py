@@ -72,7 +72,16 @@ class TrainConfig:
     # before the observation (stages.command, stages.policy.dataset); absolute: as recorded
     action_mode: str = "relative"
     lambda_init: float = 0.1  # λ(0), the initial KL weight (VIB variants only)
-    t_decay: float | None = None  # T_decay [steps]; None: steps / 5
+    # > 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = lambda_calibrate ·
+    # L_task there (the KL term matters from step 0 whatever the bottleneck's width); the
+    # value used is written to calibration.json and the summary
+    lambda_calibrate: float = 0.0
+    t_decay: float | None = None  # T_decay [steps]; None: t_decay_fraction · steps
+    t_decay_fraction: float = 0.2
+    # σ of the fresh VIB's posterior, input-independent (log σ² weights 0): small = the
+    # bottleneck starts open, F_c ≈ μ carries the (pretrained) feature; 0: torch's default
+    # initialisation (σ ≈ 1, F_c noise from step 0)
+    vib_init_sigma: float = 0.1
     bottleneck_dim: int = 64  # width of F_c
     image_shift: int = 4  # random-shift augmentation [px]; 0 turns it off
     checkpoints: int = 10  # periodic checkpoints over the run (every steps/checkpoints)
@@ -123,7 +132,8 @@ class TrainConfig:
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise BadInput(f"train.{name}: expected an integer >= {low}, got {value!r}")
         floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True,
-                  "blur_sigma": True, "act_kl_weight": True}
+                  "blur_sigma": True, "act_kl_weight": True, "lambda_calibrate": True,
+                  "t_decay_fraction": False, "vib_init_sigma": True}
         for name, zero_ok in floats.items():
             value = getattr(self, name)
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -149,7 +159,9 @@ class TrainConfig:
 
     @property
     def t_decay_steps(self) -> float:
-        return float(self.t_decay) if self.t_decay is not None else self.steps / 5
+        if self.t_decay is not None:
+            return float(self.t_decay)
+        return self.t_decay_fraction * self.steps
 
     @property
     def checkpoint_every(self) -> int:
@@ -256,6 +268,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     start, wall_before = 0, 0.0
     if resume:
         start, wall_before = restore_latest(out_dir / CKPT_DIR, s)
+    lambda_init = _lambda_init(s, config, variant, out_dir, start, write=d.main)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     t0 = time.perf_counter() - wall_before
     s.net.train()
@@ -265,7 +278,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     ) if d.main else None
     try:
         for step in range(start, config.steps):
-            lam = vib_weight(step, config.lambda_init, config.t_decay_steps) if variant.vib else 0.0
+            lam = vib_weight(step, lambda_init, config.t_decay_steps) if variant.vib else 0.0
             lr, sigma = config.lr_at(step), config.blur_at(step)
             t_data = time.perf_counter()
             index = torch.randint(len(s.train), (config.batch_size,), generator=s.generator)
@@ -301,10 +314,46 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
         save_model(out_dir, s.net, s.language, s.ckpt_config, state=s.ema)
         summary = monitor.summarize(out_dir / "metrics.jsonl", config, s.net, len(s.train),
                                     out_dir / "reliance.jsonl", monitor.open_loop(s, config))
+        if variant.vib:
+            summary["lambda_init"] = lambda_init
         write_json_atomic(out_dir / "summary.json", summary)
         shutil.rmtree(out_dir / CKPT_DIR, ignore_errors=True)
     trainer.barrier(d)
     return out_dir
+
+
+CALIBRATION_FILE = "calibration.json"
+
+
+def _lambda_init(s, config: TrainConfig, variant, out_dir: Path, start: int,
+                 write: bool = True) -> float:
+    """λ(0): ``config.lambda_init``, or with ``lambda_calibrate`` > 0 the value that makes
+    λ(0)·KL = lambda_calibrate · L_task on a fixed first batch of the initial network
+    (its own generator: the run's draws are not disturbed). Kept in calibration.json, which a
+    resumed run reads back (its network is no longer the initial one)."""
+    import json
+
+    import torch
+
+    from stages.policy.checkpoint import write_json_atomic
+    from stages.policy.dataset import window_batch
+    from stages.policy.trainer import to_device
+
+    if not variant.vib or config.lambda_calibrate <= 0:
+        return config.lambda_init
+    path = out_dir / CALIBRATION_FILE
+    if start > 0 and path.is_file():
+        return float(json.loads(path.read_text())["lambda_init"])
+    generator = torch.Generator().manual_seed(config.seed + 4)
+    index = torch.randint(len(s.train), (config.batch_size,), generator=generator)
+    batch = window_batch(s.train, index, config.chunk, s.language, 0, None, config.action_mode)
+    with torch.no_grad():
+        task, kl = s.net.loss(to_device(batch, s.device), generator)
+    value = config.lambda_calibrate * float(task) / max(float(kl), 1e-8)
+    if write:  # every rank computes the same value; rank 0 keeps it
+        write_json_atomic(path, {"lambda_init": value, "task_loss": float(task),
+                                 "kl": float(kl), "lambda_calibrate": config.lambda_calibrate})
+    return value
 
 
 def _checkpoint(s, config: TrainConfig, logs, record: dict, root: Path, done: int) -> None:

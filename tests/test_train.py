@@ -119,7 +119,8 @@ def test_resume_after_a_kill_reaches_the_same_weights(
 ) -> None:
     # checkpoints at 4, 8, 12; factr: the blur σ(t) must continue where it stopped too
     config = dataclasses.replace(TINY, steps=12, checkpoints=3, policy=backbone, variant="factr"
-                                 if backbone == "act" else "craft")
+                                 if backbone == "act" else "craft",
+                                 lambda_calibrate=1.0 if backbone == "flow" else 0.0)
     whole = run(config, {"dataset": dataset}, tmp_path / "whole", threads=1)
 
     def kill_at_10(done: int, total: int, text: str) -> None:
@@ -135,9 +136,32 @@ def test_resume_after_a_kill_reaches_the_same_weights(
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_the_bottleneck_starts_open_and_lambda_calibrates_to_the_task_loss(
+    dataset: Path, tmp_path: Path
+) -> None:
+    from stages.data.schema import read_stats
+    from stages.policy.build import build_net
+
+    net = build_net(TINY, VARIANTS["craft"], read_stats(dataset / "dataset.hdf5"))
+    f = torch.randn(5, net.cfg.fused_dim)
+    logvar = net.bottleneck.logvar(f)
+    torch.testing.assert_close(logvar, torch.full_like(logvar, 2 * np.log(0.1)))  # σ = 0.1
+    config = dataclasses.replace(TINY, steps=6, lambda_calibrate=0.5)
+    out = run(config, {"dataset": dataset}, tmp_path / "cal", threads=1)
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["lambda_init"] == pytest.approx(0.5 * cal["task_loss"] / cal["kl"], rel=1e-9)
+    assert cal["kl"] > 10  # open: F_c ≈ μ is far from the prior, so λ(0) is small
+    records = _metrics(out)
+    assert records[0]["lambda"] == cal["lambda_init"]
+    assert json.loads((out / "summary.json").read_text())["lambda_init"] == cal["lambda_init"]
+    base = run(dataclasses.replace(config, variant="base"), {"dataset": dataset},
+               tmp_path / "base", threads=1)
+    assert not (base / "calibration.json").exists() and _metrics(base)[0]["lambda"] == 0
+
+
 def test_force_path_survives_a_closed_bottleneck(dataset: Path, tmp_path: Path) -> None:
     """λ huge for the whole run: F_c is squeezed to the prior, yet torque still drives actions."""
-    config = dataclasses.replace(TINY, steps=80, lambda_init=1e4, t_decay=1e9)
+    config = dataclasses.replace(TINY, steps=80, lambda_init=1e4, t_decay=1e9, vib_init_sigma=0.0)
     out = run(config, {"dataset": dataset}, tmp_path / "out", threads=1)
     records = _metrics(out)
     assert np.mean([r["kl"] for r in records[-10:]]) < 0.05

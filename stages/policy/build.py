@@ -76,6 +76,8 @@ def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
         act_latent_dim=config.act_latent_dim,
     )
     net = PolicyNet(cfg)
+    if variant.vib and config.vib_init_sigma > 0:
+        net.bottleneck.open(config.vib_init_sigma)
     a, p = stats[schema.ACTIONS], proprio_stats(stats, variant.proprio)
     net.set_normalization(a["mean"], a["std"], p["mean"], p["std"])
     return net

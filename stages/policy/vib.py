@@ -9,6 +9,8 @@ linear layers predict μ and log σ² of the posterior p(F_c | F) = N(μ, σ²);
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -32,6 +34,13 @@ class VIB(nn.Module):
         super().__init__()
         self.mu = nn.Linear(in_dim, out_dim)
         self.logvar = nn.Linear(in_dim, out_dim)
+
+    @torch.no_grad()
+    def open(self, sigma: float) -> None:
+        """Start with the posterior's σ = ``sigma`` for every input (log σ² weights 0, bias
+        2 ln σ): with a small σ the bottleneck passes F_c ≈ μ, the feature, from step 0."""
+        self.logvar.weight.zero_()
+        self.logvar.bias.fill_(2.0 * math.log(sigma))
 
     def forward(
         self,
