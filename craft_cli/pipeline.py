@@ -190,18 +190,21 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                 skipped.append(f"eval {task} @ {ev}: task {task} has no {ev!r} variant "
                                "(its checkpoints are evaluated on its other variants)")
     converts: dict[str, Step] = {}
-    for task in c.tasks:
-        collect_values = {"task": task, "episodes": c.episodes, "seed": c.seed,
-                          "variant": c.variant, "operator": c.operator,
-                          "camera_size": c.camera_size}
+
+    def collect_values_for(task: str) -> dict[str, Any]:
+        values = {"task": task, "episodes": c.episodes, "seed": c.seed, "variant": c.variant,
+                  "operator": c.operator, "camera_size": c.camera_size}
         if "rate_hz" in config_fields(impls["collect"].config_cls):
-            collect_values["rate_hz"] = v.rate  # the policy rate is the demos' command rate
+            values["rate_hz"] = v.rate  # the policy rate is the demos' command rate
+        return values
+
+    convert_values = {"rate_hz": v.rate, "image_size": v.image_size}
+    if "seed" in config_fields(impls["convert"].config_cls):
+        convert_values["seed"] = recipe.seed
+    for task in c.tasks:
         collect = Step(f"collect {task}", "collect", make_config(
-            impls["collect"], collect_values, c.options, f"recipe {src}: [collect]"),
+            impls["collect"], collect_values_for(task), c.options, f"recipe {src}: [collect]"),
             runtime={"workers": c.workers, **_backend_runtime(c)})
-        convert_values = {"rate_hz": v.rate, "image_size": v.image_size}
-        if "seed" in config_fields(impls["convert"].config_cls):
-            convert_values["seed"] = recipe.seed
         convert = Step(f"convert {task}", "convert", make_config(
             impls["convert"], convert_values, v.options, f"recipe {src}: [convert]"),
             inputs={"raw": collect.id})
@@ -209,11 +212,29 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         converts[task] = convert
     bases: dict[str, str] = {}  # policy -> its pretrain step
     if p.enabled:
+        corpus = [converts[task].id for task in c.tasks]
+        if p.episodes:
+            corpus = []
+            for task in p.tasks or c.tasks:
+                known = tuple(getattr(tasks[task], "variants", ())) if tasks and task in tasks \
+                    else (c.variant,)
+                for variant in known or (c.variant,):
+                    values = {**collect_values_for(task), "variant": variant,
+                              "episodes": p.episodes, "seed": p.corpus_seed}
+                    name = f"{task} {variant} (corpus)"
+                    col = Step(f"collect {name}", "collect", make_config(
+                        impls["collect"], values, c.options, f"recipe {src}: [pretrain]"),
+                        runtime={"workers": c.workers, **_backend_runtime(c)})
+                    con = Step(f"convert {name}", "convert", make_config(
+                        impls["convert"], convert_values, v.options, f"recipe {src}: [convert]"),
+                        inputs={"raw": col.id})
+                    steps += [col, con]
+                    corpus.append(con.id)
         for policy in t.policies:
             pretrain = Step(f"pretrain {policy}", "pretrain", make_config(
                 impls["pretrain"], {"policy": policy, "steps": p.steps, "seed": p.seed},
                 p.options, f"recipe {src}: [pretrain]"),
-                inputs={"datasets": [converts[task].id for task in c.tasks]})
+                inputs={"datasets": corpus})
             steps.append(pretrain)
             bases[policy] = pretrain.id
     for task in c.tasks:

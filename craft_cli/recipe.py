@@ -9,7 +9,9 @@ example)::
                backend, scheduler   # runtime only (local | dask; a dask scheduler address)
     [convert]  rate, image_size  # rate: the policy rate = the demos' command rate (collect)
     [pretrain] steps, seed       # present: a base model over every task's dataset (per
-                                 # policy); training fine-tunes from it unless from_scratch
+                                 # policy); training fine-tunes from it unless from_scratch;
+               episodes, corpus_seed, tasks   # a corpus of its own: episodes per task and
+                                 # variant from seed corpus_seed (disjoint from [collect]'s)
     [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch,
                seeds_per_variant = {craft = [0, 1, 2]},   # per-variant overrides of the grid
                policies_per_variant = {vib = ["flow"]}
@@ -74,6 +76,12 @@ class PretrainSpec:
     steps: int | None = None  # None: the PretrainConfig default
     seed: int = 0
     options: Mapping[str, Any] = field(default_factory=dict)
+    # a pretraining corpus of its own: ``episodes`` demos per task and per variant of the task,
+    # collection seeds from ``corpus_seed`` (disjoint from [collect]'s); 0: pretrain on the
+    # fine-tuning datasets themselves
+    episodes: int = 0
+    corpus_seed: int = 100_000
+    tasks: tuple[str, ...] = ()  # () = [collect] tasks
 
 
 @dataclass(frozen=True)
@@ -141,7 +149,9 @@ _SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
     "": {"name": ("str", None), "seed": ("int", 0), "collect": ("table", None),
          "convert": ("table", None), "train": ("table", None), "eval": ("table", None),
          "report": ("table", None), "pretrain": ("table", None)},
-    "pretrain": {"steps": ("int", 1), "seed": ("int", 0), "options": ("table", None)},
+    "pretrain": {"steps": ("int", 1), "seed": ("int", 0), "options": ("table", None),
+                 "episodes": ("int", 0), "corpus_seed": ("int", 0), "task": ("str", None),
+                 "tasks": ("strs", None)},
     "collect": {"task": ("str", None), "tasks": ("strs", None), "episodes": ("int", 1),
                 "seed": ("int", 0), "variant": ("str", None), "operator": ("str", None),
                 "camera_size": ("int", 8), "workers": ("int", 1), "options": ("table", None),
@@ -200,7 +210,17 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
 
     p = tables["pretrain"]
     pretrain = PretrainSpec(enabled="pretrain" in data, steps=p.get("steps"),
-                            seed=p.get("seed", seed), options=p.options())
+                            seed=p.get("seed", seed), options=p.options(),
+                            episodes=p.get("episodes", 0),
+                            corpus_seed=p.get("corpus_seed", 100_000),
+                            tasks=p.one_or_many("task", "tasks", ()))
+    if pretrain.episodes:
+        fine_tuning = range(collect.seed, collect.seed + collect.episodes)
+        corpus = range(pretrain.corpus_seed, pretrain.corpus_seed + pretrain.episodes)
+        if corpus.start < fine_tuning.stop and fine_tuning.start < corpus.stop:
+            raise p.error(f"{p.where('corpus_seed')}: the corpus's seeds {corpus.start}–"
+                          f"{corpus.stop - 1} overlap the fine-tuning demos' {fine_tuning.start}–"
+                          f"{fine_tuning.stop - 1}; the base must not have seen them")
 
     e = tables["eval"]
     eval_variants = e.one_or_many("variant", "variants", (DEFAULT_VARIANT,))
@@ -263,10 +283,11 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
             ) from None
     if tasks is None:
         return
-    for name in recipe.collect.tasks:
-        if name not in tasks:
-            raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [collect]; "
-                           f"known: {', '.join(sorted(tasks))}")
+    for table, names in (("collect", recipe.collect.tasks), ("pretrain", recipe.pretrain.tasks)):
+        for name in names:
+            if name not in tasks:
+                raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [{table}]; "
+                               f"known: {', '.join(sorted(tasks))}")
     names = recipe.collect.tasks
     for variant in recipe.eval.variants:  # an eval variant must exist for at least one task;
         # the pipeline evaluates each task on the variants it has and skips the others
@@ -278,10 +299,11 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
                  else "any of the tasks " + ", ".join(repr(n) for n in names))
         raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in [eval] for "
                        f"{which}; known: {', '.join(known)}")
-    for name in recipe.collect.tasks:
-        if name not in tasks:
-            raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [collect]; "
-                           f"known: {', '.join(sorted(tasks))}")
+    for table, names in (("collect", recipe.collect.tasks), ("pretrain", recipe.pretrain.tasks)):
+        for name in names:
+            if name not in tasks:
+                raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [{table}]; "
+                               f"known: {', '.join(sorted(tasks))}")
         known = tuple(getattr(tasks[name], "variants", ()) or ())
         if not known:
             continue

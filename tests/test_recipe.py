@@ -158,6 +158,32 @@ steps = 3
         parse(MINIMAL + "[train]\nfrom_scratch = 1\n")
 
 
+def test_a_pretraining_corpus_is_collected_apart_over_every_variant() -> None:
+    from craft_cli.pipeline import load_stage, plan_recipe
+
+    registry = {"usb_insertion": SimpleNamespace(variants=("nominal", "ood-task")),
+                "shaft_in_hole": SimpleNamespace(variants=("nominal",))}
+    text = """
+[collect]
+tasks = ["shaft_in_hole", "usb_insertion"]
+episodes = 10
+[pretrain]
+episodes = 30
+corpus_seed = 5000
+steps = 5
+"""
+    plan = plan_recipe(parse(text), loader=load_stage, tasks=registry)
+    corpus = [s for s in plan.steps if s.stage == "collect" and "corpus" in s.id]
+    assert [(s.config.task, s.config.variant) for s in corpus] == [
+        ("shaft_in_hole", "nominal"), ("usb_insertion", "nominal"), ("usb_insertion", "ood-task")]
+    assert all(s.config.episodes == 30 and s.config.seed == 5000 for s in corpus)
+    pretrain = next(s for s in plan.steps if s.stage == "pretrain")
+    assert pretrain.inputs["datasets"] == [f"convert {s.id[len('collect '):]}" for s in corpus]
+    fine = [s for s in plan.steps if s.stage == "collect" and "corpus" not in s.id]
+    assert all(s.config.seed == 0 and s.config.episodes == 10 for s in fine)
+    assert "overlap" in error(text.replace("corpus_seed = 5000", "corpus_seed = 5"))
+
+
 def test_a_frozen_encoder_plans_one_feature_cache_per_task_and_backbone() -> None:
     from craft_cli.pipeline import load_stage, plan_recipe
 

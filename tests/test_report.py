@@ -289,3 +289,22 @@ def test_cells_json_has_one_record_per_result(tmp_path: Path) -> None:
         {"task": "shaft_in_hole", "eval_variant": "nominal", "policy": "flow",
          "train_variant": "craft", "seed": 3, "successes": 5, "trials": 10},
     ]
+
+
+def test_the_curriculum_figure_shows_craft_beside_base(tmp_path: Path) -> None:
+    arts = _base_and_craft(tmp_path)
+    for name in ("base", "craft"):
+        (tmp_path / f"train-{name}" / "reliance.jsonl").write_text("\n".join(
+            json.dumps({"step": s, "proprio": 0.1, "images": 0.02 * s}) for s in (5, 10)))
+    out = tmp_path / "out"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    assert (out / "curriculum.png").read_bytes()[:4] == b"\x89PNG"
+    assert "curriculum.png" in (out / "report.md").read_text()
+    runs = report.loading._curriculum_runs([report.loading._load_result(a) for a in arts])
+    assert list(runs) == [("shaft_in_hole", "flow")]
+    (seed, series), = runs[("shaft_in_hole", "flow")]["craft"]
+    assert series["kl"][1][:2] == [0.0, 0.1] and series["reliance/images"][1] == [0.1, 0.2]
+    assert len(runs[("shaft_in_hole", "flow")]["base"]) == 1
+    only_base = tmp_path / "only"
+    report.run(report.ReportConfig(), {"results": arts[:1]}, only_base)
+    assert not (only_base / "curriculum.png").exists()  # no CRAFT run: no figure

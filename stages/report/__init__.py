@@ -2,7 +2,9 @@
 
 Inputs are eval artifact directories, each with a ``results.json`` (written by ``evaluate``).
 Outputs in ``out_dir``: ``report.md``, ``report.html`` (self-contained, figures embedded),
-``success.png`` (success rate per train variant with Wilson 95% intervals), ``training.png``
+``success.png`` (success rate per train variant with Wilson 95% intervals), ``curriculum.png``
+(KL, λ and image reliance over training of every CRAFT run beside base, per task and
+backbone), ``training.png``
 (loss, task loss, KL and λ over training steps per variant, from each checkpoint's
 ``metrics.jsonl``), ``summary.json`` and ``cells.json`` (one record per eval result, for programs
 that check the numbers: task, eval_variant, policy, train_variant, seed, successes, trials).
@@ -22,8 +24,20 @@ from typing import Any
 
 from stages.errors import BadInput
 from stages.progress import ProgressFn, no_progress
-from stages.report.figures import _plot_reliance, _plot_success, _plot_torque, _plot_training
-from stages.report.loading import RELIANCE_KEYS, TRAINING_CURVES, _load_curves, _load_result
+from stages.report.figures import (
+    _plot_curriculum,
+    _plot_reliance,
+    _plot_success,
+    _plot_torque,
+    _plot_training,
+)
+from stages.report.loading import (
+    RELIANCE_KEYS,
+    TRAINING_CURVES,
+    _curriculum_runs,
+    _load_curves,
+    _load_result,
+)
 from stages.report.tables import (
     ABLATION_ROWS,
     PAPER_NOTE,
@@ -107,6 +121,9 @@ def run(
     figures = [success_png, training_png]
     if _plot_reliance(curves, reliance_png):
         figures.append(reliance_png)
+    curriculum_png = out_dir / "curriculum.png"
+    if _plot_curriculum(_curriculum_runs(results), curriculum_png):
+        figures.append(curriculum_png)
     torque_png = out_dir / "torque.png"
     torque_note = _plot_torque(results, torque_png)
     if torque_note is None:
@@ -118,7 +135,7 @@ def run(
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
     md_path.write_text(_markdown(config.title, results, notes, reliance_png in figures, tables,
-                                 torque_png in figures))
+                                 torque_png in figures, curriculum_png in figures))
     html_path.write_text(_html(config.title, results, notes, figures, tables))
     summary = {
         # relative to the artifact directory: the work dir is renamed when it is published

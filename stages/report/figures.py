@@ -116,6 +116,37 @@ def _plot_reliance(
     return True
 
 
+def _plot_curriculum(runs: dict[tuple[str, str], dict[str, list[tuple]]], path: Path) -> bool:
+    """The VIB curriculum per (task, backbone): KL, λ and the image reliance over training of
+    every CRAFT run (solid) next to the matching base runs (dashed). False if there is none."""
+    if not runs:
+        return False
+    plt = _pyplot()
+    panels = (("kl", "KL [nats]"), ("lambda", "λ (VIB weight)"),
+              ("reliance/images", "image reliance"))
+    fig, axes = plt.subplots(len(runs), 3, figsize=(11.0, 2.6 * len(runs)), squeeze=False)
+    for row, ((task, policy), variants) in enumerate(sorted(runs.items())):
+        for col, (key, title) in enumerate(panels):
+            ax = axes[row, col]
+            for variant, style in (("craft", "-"), ("base", "--")):
+                for i, (seed, series) in enumerate(variants[variant]):
+                    steps, values = series.get(key, ([], []))
+                    if steps and (key == "reliance/images" or variant == "craft"):
+                        ax.plot(steps, values, style, color=f"C{i}", linewidth=1.2,
+                                marker="o" if key.startswith("reliance") else None,
+                                markersize=3, label=f"{variant} seed {seed}")
+            ax.set_title(f"{task}, {policy}: {title}", fontsize="small")
+            ax.grid(alpha=0.3)
+            if key == "kl":
+                ax.set_yscale("symlog", linthresh=1.0)
+        if axes[row, 2].get_legend_handles_labels()[0]:
+            axes[row, 2].legend(fontsize="x-small")
+    for ax in axes[-1]:
+        ax.set_xlabel("step")
+    _save(plt, fig, path)
+    return True
+
+
 # --- the torque-trace figure (the paper's Fig. 5) ----------------------------------------------
 def _trace_path(r: _Result, seed: Any) -> Path | None:
     if not isinstance(seed, int):

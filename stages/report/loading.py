@@ -125,24 +125,7 @@ def _load_curves(
         if not r.metrics_path.is_file():
             notes.append(f"training metrics of {r.label} not found at `{r.metrics_path}`")
             continue
-        series: dict[str, tuple[list[float], list[float]]] = {
-            k: ([], []) for k, _ in TRAINING_CURVES
-        }
-        bad = 0
-        for line in r.metrics_path.read_text().splitlines():
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                bad += 1  # e.g. a line cut by a crash mid-write
-                continue
-            if not isinstance(rec, dict) or not _is_number(rec.get("step")):
-                continue
-            for key, _ in TRAINING_CURVES:
-                if _is_number(rec.get(key)):
-                    series[key][0].append(float(rec["step"]))
-                    series[key][1].append(float(rec[key]))
+        series, bad = _read_metrics(r.metrics_path)
         if bad:
             notes.append(f"{bad} unreadable line(s) skipped in `{r.metrics_path}`")
         label = r.label if r.train_seed is None else f"{r.label} seed {r.train_seed}"
@@ -151,6 +134,48 @@ def _load_curves(
         series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
         curves[label] = series
     return curves, notes
+
+
+Series = dict[str, tuple[list[float], list[float]]]  # metric -> (steps, values)
+
+
+def _read_metrics(path: Path) -> tuple[Series, int]:
+    """The ``TRAINING_CURVES`` series of one metrics.jsonl, and how many lines were unreadable."""
+    series: Series = {k: ([], []) for k, _ in TRAINING_CURVES}
+    bad = 0
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            bad += 1  # e.g. a line cut by a crash mid-write
+            continue
+        if not isinstance(rec, dict) or not _is_number(rec.get("step")):
+            continue
+        for key, _ in TRAINING_CURVES:
+            if _is_number(rec.get(key)):
+                series[key][0].append(float(rec["step"]))
+                series[key][1].append(float(rec[key]))
+    return series, bad
+
+
+def _curriculum_runs(results: list[_Result]) -> dict[tuple[str, str], dict[str, list[tuple]]]:
+    """For every (task, policy) with a CRAFT checkpoint: {"craft": [(seed, series)], "base":
+    [...]}, each series holding KL, λ and the reliance curves of one training run."""
+    runs: dict[tuple[str, str], dict[str, list[tuple]]] = {}
+    seen: set[Path] = set()
+    for r in sorted(results, key=lambda r: (r.task, r.policy, str(r.train_seed))):
+        if r.train_variant not in ("craft", "base") or r.metrics_path is None:
+            continue
+        if r.metrics_path in seen or not r.metrics_path.is_file():
+            continue
+        seen.add(r.metrics_path)
+        series, _ = _read_metrics(r.metrics_path)
+        series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
+        runs.setdefault((r.task, r.policy), {"craft": [], "base": []})[r.train_variant].append(
+            (r.train_seed, series))
+    return {k: v for k, v in runs.items() if v["craft"]}
 
 
 CHECKPOINT_COLUMNS = (  # train summary.json key -> column of the checkpoints table

@@ -146,7 +146,8 @@ def _progress_md(results: list[_Result]) -> list[str]:
 
 
 def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bool = False,
-              tables: list[PaperTable] | None = None, torque: bool = False) -> str:
+              tables: list[PaperTable] | None = None, torque: bool = False,
+              curriculum: bool = False) -> str:
     paper: list[str] = []
     for t in tables or []:
         paper += [f"## {t.name}: {t.title}", "", t.caption, ""]
@@ -188,6 +189,9 @@ def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bo
         *(["How much the predicted actions change when the torque/proprioception input (solid)",
            "or the images (dashed) are swapped for another sample's, over training:", "",
            "![modality reliance](reliance.png)", ""] if reliance else []),
+        *(["The VIB curriculum of every CRAFT run (solid) beside the matching base runs "
+           "(dashed): KL and λ over training, and how much the actions depend on the images:",
+           "", "![the VIB curriculum](curriculum.png)", ""] if curriculum else []),
         *(f"- note: {n}" for n in notes),
         *([""] if notes else []),
         "## Paper context",
