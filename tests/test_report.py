@@ -302,7 +302,7 @@ def test_the_curriculum_figure_shows_craft_beside_base(tmp_path: Path) -> None:
     assert "curriculum.png" in (out / "report.md").read_text()
     runs = report.loading._curriculum_runs([report.loading._load_result(a) for a in arts])
     assert list(runs) == [("shaft_in_hole", "flow")]
-    (seed, series), = runs[("shaft_in_hole", "flow")]["craft"]
+    (_, series), = runs[("shaft_in_hole", "flow")]["craft"]
     assert series["kl"][1][:2] == [0.0, 0.1] and series["reliance/images"][1] == [0.1, 0.2]
     assert len(runs[("shaft_in_hole", "flow")]["base"]) == 1
     only_base = tmp_path / "only"

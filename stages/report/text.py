@@ -189,8 +189,8 @@ def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bo
         *(["How much the predicted actions change when the torque/proprioception input (solid)",
            "or the images (dashed) are swapped for another sample's, over training:", "",
            "![modality reliance](reliance.png)", ""] if reliance else []),
-        *(["The VIB curriculum of every CRAFT run (solid) beside the matching base runs "
-           "(dashed): KL and λ over training, and how much the actions depend on the images:",
+        *([("The VIB curriculum of every CRAFT run (solid) beside the matching base runs "
+            "(dashed): KL and λ over training, and how much the actions depend on the images:"),
            "", "![the VIB curriculum](curriculum.png)", ""] if curriculum else []),
         *(f"- note: {n}" for n in notes),
         *([""] if notes else []),
