@@ -6,6 +6,8 @@ positions (the ``base`` variant: no torque, no VIB), by the same loop as ``stage
 Fine-tuning starts from it when the train stage gets it as input ``base``
 (``stages.policy.build.init_from_base``): the trunk and the action head carry over; the
 torque token, the VIB's log σ² and the normalisation statistics are the fine-tuning's own.
+With ``aux_pose_weight`` > 0 the encoders also learn, through an auxiliary head that
+fine-tuning drops, where the task object is (the privileged pose in the tool frame).
 
     run(config, {"datasets": [convert artifact, ...]}, out_dir) -> out_dir
 The artifact has the train stage's layout (model.safetensors, config.json, metrics.jsonl,
@@ -30,12 +32,19 @@ class PretrainConfig(train.TrainConfig):
 
     variant: str = PRETRAIN_VARIANT
     steps: int = 4000
+    # > 0: an auxiliary head on the camera features learns the privileged object pose
+    # (``privileged_object_pose``, simulation state) with this weight on its normalised squared
+    # error — a stand-in for web-scale visual pretraining; it never enters fine-tuning
+    aux_pose_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.variant != PRETRAIN_VARIANT:
             raise BadInput(f"pretrain.variant: the base model sees no force; expected "
                            f"{PRETRAIN_VARIANT!r}, got {self.variant!r}")
         super().__post_init__()
+        w = self.aux_pose_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not w >= 0:
+            raise BadInput(f"pretrain.aux_pose_weight: expected a number >= 0, got {w!r}")
 
 
 def run(

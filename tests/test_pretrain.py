@@ -84,3 +84,24 @@ def test_init_from_base_copies_the_trunk_not_the_force_token(
 def test_pretrain_config_refuses_force() -> None:
     with pytest.raises(BadInput, match="pretrain.variant"):
         PretrainConfig(variant="craft")
+
+
+def test_the_auxiliary_pose_head_learns_in_pretraining_and_stays_out_of_fine_tuning(
+    datasets: list[Path], tmp_path: Path
+) -> None:
+    config = PretrainConfig(**{**TINY, "steps": 30}, aux_pose_weight=1.0)
+    base = pretrain(config, {"datasets": datasets}, tmp_path / "base", threads=1, embeddings=EMB)
+    records = [json.loads(x) for x in (base / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["aux_pose"] > 0 for r in records)
+    assert np.mean([r["aux_pose"] for r in records[-5:]]) < np.mean(
+        [r["aux_pose"] for r in records[:5]])  # it learns
+    net = load_policy(base).net
+    assert net.cfg.aux_dim == 9 and net.aux_head is not None
+    tuned = train(TrainConfig(variant="craft", **TINY), {"dataset": datasets[0], "base": base},
+                  tmp_path / "tuned", threads=1, embeddings=EMB)
+    tuned_net = load_policy(tuned).net
+    assert tuned_net.aux_head is None and tuned_net.cfg.aux_dim == 0
+    key = "image_encoders.agentview_image.out.weight"
+    assert not torch.equal(tuned_net.state_dict()[key], net.state_dict()[key])  # end to end
+    with pytest.raises(BadInput, match="aux_pose_weight"):
+        PretrainConfig(aux_pose_weight=-1.0)

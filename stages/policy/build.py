@@ -74,13 +74,27 @@ def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
         beta_schedule=config.beta_schedule,
         act_kl_weight=float(config.act_kl_weight),
         act_latent_dim=config.act_latent_dim,
+        aux_dim=schema.OBS_LOWDIM_KEYS[AUX_KEY] if aux_weight(config) > 0 else 0,
+        aux_weight=aux_weight(config),
     )
     net = PolicyNet(cfg)
     if variant.vib and config.vib_init_sigma > 0:
         net.bottleneck.open(config.vib_init_sigma)
     a, p = stats[schema.ACTIONS], proprio_stats(stats, variant.proprio)
-    net.set_normalization(a["mean"], a["std"], p["mean"], p["std"])
+    aux: dict = {}
+    if cfg.aux_dim:  # the targets' statistics, from the demos (setup) or the file's
+        aux = stats["aux"] if "aux" in stats else proprio_stats(stats, AUX_KEY)
+    net.set_normalization(a["mean"], a["std"], p["mean"], p["std"], aux.get("mean"),
+                          aux.get("std"))
     return net
+
+
+AUX_KEY = "privileged_object_pose"  # pretraining's auxiliary target (aux_pose_weight > 0)
+
+
+def aux_weight(config) -> float:
+    """The auxiliary pose loss's weight: a pretraining option (0 for fine-tuning)."""
+    return float(getattr(config, "aux_pose_weight", 0.0))
 
 
 def proprio_stats(stats: dict, spec: str) -> dict:

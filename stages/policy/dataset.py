@@ -45,6 +45,7 @@ class Demos:
     instructions: tuple[str, ...]  # distinct instruction texts, sorted
     joint_pos: np.ndarray  # float32 (N, 7): measured q at the observation
     anchor: np.ndarray  # float32 (N, 7): a_{k-1}, the last command before sample k (relative mode)
+    aux: np.ndarray | None = None  # float32 (N, D): auxiliary targets (pretraining), if any
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -72,6 +73,7 @@ def concat_demos(parts: list[Demos]) -> Demos:
         actions=np.concatenate([p.actions for p in parts]),
         joint_pos=np.concatenate([p.joint_pos for p in parts]),
         anchor=np.concatenate([p.anchor for p in parts]),
+        aux=None if any(p.aux is None for p in parts) else np.concatenate([p.aux for p in parts]),
         demo_end=np.concatenate([p.demo_end + o for p, o in zip(parts, offsets)]),
         instruction=np.concatenate([
             np.array([vocab.index(p.instructions[i]) for i in p.instruction], np.int64)
@@ -137,12 +139,15 @@ def load_demos(
     proprio_key: str,
     instructions: tuple[str, ...] | None = None,
     features: Path | None = None,
+    aux_key: str | None = None,
 ) -> Demos:
     """Read the demos ``names`` (e.g. ``DatasetInfo.train_demos``) of a validated dataset.
 
     instructions: the vocabulary to index into (e.g. the train split's, for the valid split);
     None builds it from these demos. Instructions outside a given vocabulary map to index 0.
     features: a ``stages.features`` file; its cached encoder features stand for the images.
+    aux_key: an obs key read as auxiliary targets (``Demos.aux``), e.g. the privileged object
+    pose for pretraining's auxiliary loss.
     """
     feature_file = h5py.File(features, "r") if features is not None else None
     with h5py.File(path, "r") as f:
@@ -163,6 +168,8 @@ def load_demos(
         actions = np.empty((n_total, schema.ACTION_DIM), np.float32)
         joint_pos = np.empty((n_total, schema.OBS_LOWDIM_KEYS[JOINT_POS_KEY]), np.float32)
         anchor = np.empty_like(joint_pos)
+        aux = (np.empty((n_total, schema.OBS_LOWDIM_KEYS[aux_key]), np.float32)
+               if aux_key is not None else None)
         demo_end = np.empty(n_total, np.int64)
         instruction = np.empty(n_total, np.int64)
         start = 0
@@ -178,12 +185,14 @@ def load_demos(
             actions[start:end] = g[schema.ACTIONS][()]
             joint_pos[start:end] = g[schema.OBS][JOINT_POS_KEY][()]
             anchor[start:end] = previous_commands(actions[start:end], joint_pos[start:end])
+            if aux is not None:
+                aux[start:end] = g[schema.OBS][aux_key][()]
             demo_end[start:end] = end
             instruction[start:end] = vocab.index(text) if text in vocab else 0
             start = end
     if feature_file is not None:
         feature_file.close()
-    return Demos(images, proprio, actions, demo_end, instruction, vocab, joint_pos, anchor)
+    return Demos(images, proprio, actions, demo_end, instruction, vocab, joint_pos, anchor, aux)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
@@ -246,7 +255,9 @@ def window_batch(
             continue
         img = torch.from_numpy(arr[idx])  # (B, S, S, 3)
         images[k] = random_shift(img, image_shift, generator) if generator is not None else img
+    extra = {"aux": torch.from_numpy(demos.aux[idx])} if demos.aux is not None else {}
     return {
+        **extra,
         "images": images,
         "language": language[torch.from_numpy(demos.instruction[idx])],  # (B, 384)
         "proprio": torch.from_numpy(demos.proprio[idx]),  # (B, P)

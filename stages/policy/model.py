@@ -49,6 +49,10 @@ class ModelConfig:
     beta_schedule: str = "cosine"  # DDPM β schedule: cosine | linear (diffusion)
     act_kl_weight: float = 10.0  # weight of the CVAE's KL (act); 0: no CVAE
     act_latent_dim: int = 32  # the CVAE's latent z (act)
+    # pretraining's auxiliary loss: a head on the camera features predicting aux_dim targets
+    # (the privileged object pose), weight aux_weight on its normalised squared error; 0: none
+    aux_dim: int = 0
+    aux_weight: float = 0.0
 
     @staticmethod
     def from_json(d: dict) -> ModelConfig:
@@ -79,7 +83,11 @@ class PolicyNet(nn.Module):
         self.vl_token = nn.Linear(cfg.bottleneck_dim, cfg.d_model)
         self.proprio_token = mlp(cfg.proprio_dim, cfg.d_model, cfg.d_model)
         self.expert = make_head(cfg)  # named "expert" for the flow head's checkpoint keys
-        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim)):
+        self.aux_head = (mlp(len(cfg.cameras) * cfg.image_feat_dim, cfg.d_model, cfg.aux_dim)
+                         if cfg.aux_dim else None)
+        self.last_aux: torch.Tensor | None = None  # per-sample auxiliary error, detached
+        buffers = [("action", cfg.action_dim), ("proprio", cfg.proprio_dim)]
+        for name, dim in buffers + ([("aux", cfg.aux_dim)] if cfg.aux_dim else []):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
 
@@ -87,14 +95,14 @@ class PolicyNet(nn.Module):
     def device(self) -> torch.device:
         return self.action_mean.device
 
-    def set_normalization(self, action_mean, action_std, proprio_mean, proprio_std) -> None:
+    def set_normalization(self, action_mean, action_std, proprio_mean, proprio_std,
+                          aux_mean=None, aux_std=None) -> None:
         """Per-dimension stats in dataset units; std is floored at 1e-3 (constant dims -> 0)."""
-        for name, value in (
-            ("action_mean", action_mean),
-            ("action_std", action_std),
-            ("proprio_mean", proprio_mean),
-            ("proprio_std", proprio_std),
-        ):
+        pairs = [("action_mean", action_mean), ("action_std", action_std),
+                 ("proprio_mean", proprio_mean), ("proprio_std", proprio_std)]
+        if aux_mean is not None:
+            pairs += [("aux_mean", aux_mean), ("aux_std", aux_std)]
+        for name, value in pairs:
             t = torch.as_tensor(value, dtype=torch.float32).reshape(-1)
             if name.endswith("std"):
                 t = t.clamp_min(1e-3)
@@ -116,9 +124,16 @@ class PolicyNet(nn.Module):
         proprio: (B, P) in dataset units (N·m for torque, rad for joint positions);
         eps: the VIB's ε (B, F_c) if drawn beforehand (else from ``generator``).
         """
-        feats = [images[k] if images[k].dim() == 2 else self.camera_feature(k, images[k])
-                 for k in self.cfg.cameras]
-        feats.append(self.lang_proj(language))  # (B, lang_proj_dim)
+        return self._context(self._camera_feats(images), language, proprio, generator, eps)
+
+    def _camera_feats(self, images: dict[str, torch.Tensor]) -> list[torch.Tensor]:
+        return [images[k] if images[k].dim() == 2 else self.camera_feature(k, images[k])
+                for k in self.cfg.cameras]
+
+    def _context(self, camera_feats: list[torch.Tensor], language: torch.Tensor,
+                 proprio: torch.Tensor, generator: torch.Generator | None,
+                 eps: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        feats = [*camera_feats, self.lang_proj(language)]  # + (B, lang_proj_dim)
         f = self.fuse(torch.cat(feats, dim=-1))  # (B, F)
         f_c, kl = self.bottleneck(f, generator, eps)  # (B, F_c), (B,)
         p = (proprio - self.proprio_mean) / self.proprio_std  # (B, P)
@@ -162,13 +177,20 @@ class PolicyNet(nn.Module):
             noise = self.draw_noise(b, generator)
         dev = self.device
         eps = noise["vib"].to(dev) if "vib" in noise else None
-        context, kl = self.encode(batch["images"], batch["language"], batch["proprio"], None, eps)
+        camera_feats = self._camera_feats(batch["images"])
+        context, kl = self._context(camera_feats, batch["language"], batch["proprio"], None, eps)
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
         head_draws = {k: v.to(dev) for k, v in noise["head"].items()}
         head_draws["mask"] = batch["mask"].to(dev)  # e.g. act's CVAE masks its action tokens
         err = self.expert.error(context, actions, head_draws)  # (B, H), + the head's own KL
         m = batch["mask"].to(err.dtype)
-        return (err * m).sum(dim=1), m.sum(dim=1), kl
+        err_sum, count = (err * m).sum(dim=1), m.sum(dim=1)
+        if self.aux_head is not None and "aux" in batch:  # added per valid step: the masked
+            target = (batch["aux"].to(dev) - self.aux_mean) / self.aux_std  # mean gains w·aux
+            aux = (self.aux_head(torch.cat(camera_feats, dim=-1)) - target).square().mean(-1)
+            self.last_aux = aux.detach()
+            err_sum = err_sum + self.cfg.aux_weight * aux * count
+        return err_sum, count, kl
 
     def loss(
         self, batch: dict, generator: torch.Generator | None = None

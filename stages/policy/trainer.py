@@ -18,7 +18,7 @@ import torch
 
 from stages.data import schema
 from stages.errors import BadInput
-from stages.policy.build import build_net, init_from_base, policy_meta
+from stages.policy.build import AUX_KEY, aux_weight, build_net, init_from_base, policy_meta
 from stages.policy.dataset import Demos, load_demos
 from stages.policy.model import PolicyNet
 from stages.policy.variants import Variant
@@ -158,13 +158,14 @@ def setup(
     infos = list(info) if isinstance(info, (list, tuple)) else [info]
     info = infos[0]
     cached = features_file(features) if features is not None else None
-    train = concat_demos([load_demos(i.path, i.train_demos, variant.proprio, features=cached)
-                          for i in infos])
+    aux = AUX_KEY if aux_weight(config) > 0 else None
+    train = concat_demos([load_demos(i.path, i.train_demos, variant.proprio, features=cached,
+                                     aux_key=aux) for i in infos])
     valids = [i for i in infos if i.valid_demos]
     valid = None
     if valids:
         valid = concat_demos([
-            load_demos(i.path, i.valid_demos, variant.proprio, train.instructions, cached)
+            load_demos(i.path, i.valid_demos, variant.proprio, train.instructions, cached, aux)
             for i in valids
         ])
     if embeddings is None:
@@ -180,6 +181,8 @@ def setup(
     else:
         both = demo_stats(train)
         stats = {schema.ACTIONS: both["actions"], f"{schema.OBS}/{variant.proprio}": both["proprio"]}
+    if train.aux is not None:
+        stats = {**stats, "aux": {"mean": train.aux.mean(0), "std": train.aux.std(0)}}
     if config.action_mode != "absolute":  # the file's statistics are of the absolute targets
         stats = {**stats,
                  schema.ACTIONS: demo_stats(train, config.chunk, config.action_mode)["actions"]}
@@ -278,6 +281,9 @@ def optimizer_step(
     if act_kl is not None:
         names.append("act_kl")
         scalars.append(float(act_kl.sum()) * (w / b))
+    if s.net.last_aux is not None:  # pretraining's auxiliary pose error, inside task_loss too
+        names.append("aux_pose")
+        scalars.append(float(s.net.last_aux.sum()) * (w / b))
     return dict(zip(names, all_mean(scalars, s.dist)))
 
 
