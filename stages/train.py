@@ -85,7 +85,7 @@ class TrainConfig:
     bottleneck_dim: int = 64  # width of F_c
     image_shift: int = 4  # random-shift augmentation [px]; 0 turns it off
     checkpoints: int = 10  # periodic checkpoints over the run (every steps/checkpoints)
-    ema: float = 0.0  # EMA decay of the weights (e.g. 0.999); 0 = off. On: the artifact's weights
+    ema: float = 0.999  # EMA decay of the weights; 0 = off. On: the artifact's weights
     blur_sigma: float = 5.0  # FACTR blur σ at the start [px at the dataset's image size] (factr)
     blur_schedule: str = "linear"  # σ → 0: constant | linear | cosine | exponential | step
     blur_hold: float = 0.0  # fraction of the run held at blur_sigma before the decay starts
