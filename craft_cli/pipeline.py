@@ -264,13 +264,19 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         if not task_has_variant(tasks, task, ev) or not e.evaluates(ev, policy):
                             continue
                         trials = e.trials or default_trials(tasks, task, ev)
-                        evaluate = Step(f"eval {run_name} @ {ev}", "eval", make_config(
-                            impls["eval"], {"task": task, "variant": ev, "trials": trials,
-                                            "seed": e.seed}, e.options, f"recipe {src}: [eval]"),
-                            inputs={"checkpoint": train.id},
-                            runtime={"workers": e.workers, **_backend_runtime(e)})
-                        steps.append(evaluate)
-                        results.append(evaluate.id)
+                        for split in e.splits:
+                            values = {"task": task, "variant": ev, "trials": trials,
+                                      "seed": e.seed}
+                            where = f" ({split} scenes)" if split != "eval" else ""
+                            if split != "eval":  # the demos' scenes: the collection seeds
+                                values.update(split=split, seed=c.seed)
+                            evaluate = Step(f"eval {run_name} @ {ev}{where}", "eval",
+                                            make_config(impls["eval"], values, e.options,
+                                                        f"recipe {src}: [eval]"),
+                                            inputs={"checkpoint": train.id},
+                                            runtime={"workers": e.workers, **_backend_runtime(e)})
+                            steps.append(evaluate)
+                            results.append(evaluate.id)
     report_values = {"title": recipe.report.title}
     steps.append(Step(f"report {recipe.name}", "report", make_config(
         impls["report"], report_values, recipe.report.options, f"recipe {src}: [report]"),

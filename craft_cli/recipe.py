@@ -16,6 +16,7 @@ example)::
                seeds_per_variant = {craft = [0, 1, 2]},   # per-variant overrides of the grid
                policies_per_variant = {vib = ["flow"]}
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
+               splits = ["eval", "train"]   # also roll out on the demos' own scenes
                policies_per_variant = {ood-task = ["flow"]}  # backbones evaluated on a variant
                # an eval variant runs on the tasks that have it (others are skipped)
     [report]   title
@@ -119,6 +120,9 @@ class EvalSpec:
     # eval variant -> the backbones evaluated on it (default: every trained policy), e.g. OOD
     # trials for the π0-style backbone only, as in the paper's Table II
     policies_per_variant: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    # seed streams rolled out: "eval" (held-out scenes, from ``seed``) and/or "train" (the
+    # demonstrations' own scenes, from the collection seed): "cannot fit" vs "cannot generalise"
+    splits: tuple[str, ...] = ("eval",)
 
     def evaluates(self, variant: str, policy: str) -> bool:
         return policy in self.policies_per_variant.get(variant, (policy,))
@@ -165,7 +169,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
     "eval": {"variant": ("str", None), "variants": ("strs", None), "trials": ("int", 1),
              "seed": ("int", 0), "workers": ("int", 1), "options": ("table", None),
              "backend": ("str", None), "scheduler": ("str", None),
-             "policies_per_variant": ("table_strs", None)},
+             "policies_per_variant": ("table_strs", None), "splits": ("strs", None)},
     "report": {"title": ("str", None), "options": ("table", None)},
 }
 
@@ -224,7 +228,12 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
 
     e = tables["eval"]
     eval_variants = e.one_or_many("variant", "variants", (DEFAULT_VARIANT,))
+    splits = e.get("splits", ["eval"])
+    bad = [x for x in splits if x not in ("eval", "train")] or (not splits and ["(none)"])
+    if bad:
+        raise e.error(f"{e.where('splits')}: {bad[0]!r} is not a split; known: eval, train")
     evaluate = EvalSpec(
+        splits=tuple(dict.fromkeys(splits)),
         variants=eval_variants,
         trials=e.get("trials"), seed=e.get("seed", DEFAULT_EVAL_SEED),
         workers=e.get("workers", DEFAULT_WORKERS), options=e.options(),

@@ -158,6 +158,18 @@ steps = 3
         parse(MINIMAL + "[train]\nfrom_scratch = 1\n")
 
 
+def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
+    from craft_cli.pipeline import load_stage, plan_recipe
+
+    text = MINIMAL + '[collect.options]\n[eval]\nsplits = ["eval", "train"]\ntrials = 3\n'
+    plan = plan_recipe(parse(text.replace('task = "peg"', 'task = "shaft_in_hole"\nseed = 7')),
+                       loader=load_stage, tasks=None)
+    evals = [s for s in plan.steps if s.stage == "eval"]
+    assert [(s.config.split, s.config.seed) for s in evals] == [("eval", 1000), ("train", 7)]
+    assert evals[1].id.endswith("(train scenes)")
+    assert "'valid' is not a split" in error(MINIMAL + '[eval]\nsplits = ["valid"]\n')
+
+
 def test_a_pretraining_corpus_is_collected_apart_over_every_variant() -> None:
     from craft_cli.pipeline import load_stage, plan_recipe
 
