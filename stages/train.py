@@ -83,6 +83,8 @@ class TrainConfig:
     # initialisation (σ ≈ 1, F_c noise from step 0)
     vib_init_sigma: float = 0.1
     bottleneck_dim: int = 64  # width of F_c
+    cnn_width: int = 32  # channels of the camera encoders' second stage (W/2, W, 2W, 2W)
+    image_feat_dim: int = 128  # features per camera after the spatial-softmax keypoints
     image_shift: int = 4  # random-shift augmentation [px]; 0 turns it off
     checkpoints: int = 10  # periodic checkpoints over the run (every steps/checkpoints)
     ema: float = 0.999  # EMA decay of the weights; 0 = off. On: the artifact's weights
@@ -120,6 +122,8 @@ class TrainConfig:
             "seed": 0,
             "chunk": 1,
             "bottleneck_dim": 1,
+            "cnn_width": 16,
+            "image_feat_dim": 1,
             "image_shift": 0,
             "checkpoints": 1,
             "diffusion_steps": 1,
@@ -146,6 +150,9 @@ class TrainConfig:
             if not ok or not 0 <= value <= 1 or (top_open and value == 1):
                 bound = "in [0, 1)" if top_open else "in [0, 1]"
                 raise BadInput(f"train.{name}: expected a number {bound}, got {value!r}")
+        if self.cnn_width % 16:
+            raise BadInput(f"train.cnn_width: expected a multiple of 16 (group norms of 8), "
+                           f"got {self.cnn_width}")
         if self.encoder == "frozen" and get_variant(self.variant).blur:
             raise BadInput(f"train.encoder: {self.variant} blurs the images its encoder learns "
                            "from; it needs encoder = 'train'")

@@ -29,7 +29,8 @@ def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = Non
     import hashlib
 
     base, _, base_config = ckpt.load_model(base_dir)
-    mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim")
+    mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim",
+                            "cnn_width", "image_feat_dim")
                 if getattr(base.cfg, f) != getattr(net.cfg, f)]
     if mismatch:
         raise BadInput(f"{base_dir}: pretrained with other {', '.join(mismatch)} "
@@ -67,6 +68,8 @@ def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
         action_dim=schema.ACTION_DIM,
         horizon=config.chunk,
         bottleneck_dim=config.bottleneck_dim,
+        cnn_width=config.cnn_width,
+        image_feat_dim=config.image_feat_dim,
         head=config.policy,
         flow_steps=config.sample_steps,
         ddim_steps=config.sample_steps,
