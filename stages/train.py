@@ -275,7 +275,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     start, wall_before = 0, 0.0
     if resume:
         start, wall_before = restore_latest(out_dir / CKPT_DIR, s)
-    lambda_init = _lambda_init(s, config, variant, out_dir, start, write=d.main)
+    lambda_init = trainer.lambda_init(s, config, variant, out_dir, start, write=d.main)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     t0 = time.perf_counter() - wall_before
     s.net.train()
@@ -327,40 +327,6 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
         shutil.rmtree(out_dir / CKPT_DIR, ignore_errors=True)
     trainer.barrier(d)
     return out_dir
-
-
-CALIBRATION_FILE = "calibration.json"
-
-
-def _lambda_init(s, config: TrainConfig, variant, out_dir: Path, start: int,
-                 write: bool = True) -> float:
-    """λ(0): ``config.lambda_init``, or with ``lambda_calibrate`` > 0 the value that makes
-    λ(0)·KL = lambda_calibrate · L_task on a fixed first batch of the initial network
-    (its own generator: the run's draws are not disturbed). Kept in calibration.json, which a
-    resumed run reads back (its network is no longer the initial one)."""
-    import json
-
-    import torch
-
-    from stages.policy.checkpoint import write_json_atomic
-    from stages.policy.dataset import window_batch
-    from stages.policy.trainer import to_device
-
-    if not variant.vib or config.lambda_calibrate <= 0:
-        return config.lambda_init
-    path = out_dir / CALIBRATION_FILE
-    if start > 0 and path.is_file():
-        return float(json.loads(path.read_text())["lambda_init"])
-    generator = torch.Generator().manual_seed(config.seed + 4)
-    index = torch.randint(len(s.train), (config.batch_size,), generator=generator)
-    batch = window_batch(s.train, index, config.chunk, s.language, 0, None, config.action_mode)
-    with torch.no_grad():
-        task, kl = s.net.loss(to_device(batch, s.device), generator)
-    value = config.lambda_calibrate * float(task) / max(float(kl), 1e-8)
-    if write:  # every rank computes the same value; rank 0 keeps it
-        write_json_atomic(path, {"lambda_init": value, "task_loss": float(task),
-                                 "kl": float(kl), "lambda_calibrate": config.lambda_calibrate})
-    return value
 
 
 def _checkpoint(s, config: TrainConfig, logs, record: dict, root: Path, done: int) -> None:
