@@ -3,7 +3,8 @@
 Layout of a cache directory::
 
     <cache>/CACHEDIR.TAG                   marks the directory as a craft cache (gc refuses without it)
-    <cache>/<stage>/<key[:16]>/            one artifact: the stage's files + manifest.json (written last)
+    <cache>/<stage>/<key[:16]>/            one artifact: the stage's files + manifest.json (written
+                                           last, in the work dir, which is then renamed here)
     <cache>/.work/<stage>-<key>/           the work dir a stage writes into; kept after a crash (resume)
     <cache>/.locks/<key>.lock              fcntl.flock: one run of a key at a time
     <cache>/.corrupt/                      entries that failed `verify`, kept for inspection until gc
@@ -12,6 +13,8 @@ The key of a stage run is the sha256 of the canonical JSON of :func:`key_materia
 name, its schema version, ``asdict(config)``, the *keys* of its input artifacts (read from their
 manifests), the package version and a digest of the package source. Because an input's digest is
 its upstream key, every key of a pipeline can be computed before anything runs (``--dry-run``).
+Nothing outside the root is deleted or hashed (symlinks are not followed out of it), and an
+input is checked against its manifest before a stage reads it (:mod:`craft_cli.cache_checks`).
 
 A stage function has the signature ``run(config, inputs, out_dir, progress=None, **runtime)``;
 the cache takes it as an argument, so this module imports no stage.
@@ -29,6 +32,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from craft_cli.cache_checks import check_writable, failure_message, refuse_changed_input
 from craft_cli.cache_files import (  # noqa: F401  (re-exported: the cache's public API)
     _CHUNK,
     _TAG_TEXT,
@@ -45,9 +49,13 @@ from craft_cli.cache_files import (  # noqa: F401  (re-exported: the cache's pub
     dir_size,
     file_lock,
     hash_tree,
+    inside,
+    is_temp,
     read_manifest,
     read_summary,
+    safe_member,
     sha256_file,
+    temp_debris,
 )
 from craft_cli.cache_maintenance import CacheMaintenance, Problem, _verify_files  # noqa: F401
 from craft_cli.keys import (  # noqa: F401  (re-exported: the cache's public API)
@@ -162,12 +170,14 @@ class Cache(CacheMaintenance):
             return None
         return path
 
-    def explain(self, stage: str, key: str, material: Mapping[str, Any]) -> str:
+    def explain(self, stage: str, key: str, material: Mapping[str, Any],
+                work_note: Callable[[Path], str] | None = None) -> str:
         """Why ``key`` is a miss, judged against the stage's existing artifacts.
 
         One of "no artifact", "config changed: a, b", "input changed", "code changed",
-        "incomplete artifact" (a directory without a valid manifest), possibly followed by
-        "(partial work to resume)" when a work dir of this key exists.
+        "incomplete artifact" (a directory without a valid manifest), followed, when a work dir
+        of this key exists, by ``work_note(work_dir)`` in parentheses (what a run will do with
+        that partial work; default "partial work kept").
         """
         path = self.artifact_dir(stage, key)
         reason = "no artifact"
@@ -192,21 +202,28 @@ class Cache(CacheMaintenance):
                     best = candidate
             if best is not None:
                 reason = best[1]
-        if self.work_dir(stage, key).is_dir():
-            reason += " (partial work to resume)"
+        work = self.work_dir(stage, key)
+        if work.is_dir():
+            reason += f" ({work_note(work) if work_note is not None else 'partial work kept'})"
         return reason
 
     # -- run -----------------------------------------------------------------------------------
     def run(self, stage: str, fn: StageFn, config: Any, inputs: InputPaths | None = None, *,
             progress: Callable[[int, int, str], None] | None = None,
-            schema_version: int | str = 1, **runtime: Any) -> Outcome:
+            schema_version: int | str = 1, verify_inputs: bool = False,
+            **runtime: Any) -> Outcome:
         """Run ``fn(config, inputs, out_dir, progress=..., **runtime)`` through the cache.
 
-        A hit returns at once. On a miss the stage runs in the work dir under the key's lock;
-        after it returns its files are hashed, the work dir is moved into place and the manifest
-        written last. Runtime keywords (``resume``, ``workers``) are not part of the key.
-        A :class:`CraftError` from the stage passes through; any other exception becomes
-        :class:`StageFailed`. Either way nothing is published and the work dir stays.
+        A hit returns at once. On a miss, under the key's lock: the cache directory must be
+        writable and every input must still match its manifest (sizes, no added file, the
+        sha256 of files touched since; of every file with ``verify_inputs``), else BadInput
+        before any work. The stage runs in the work dir; after it returns, temp files of killed
+        writers are removed, its files hashed, the manifest written *into the work dir* and the
+        work dir renamed into place: an artifact appears whole or not at all. Runtime keywords
+        (``resume``, ``workers``) are not part of the key. A :class:`CraftError` from the stage
+        passes through; any other exception, and a failed publication (a full disk), becomes
+        :class:`StageFailed` naming what was kept. Either way nothing is published and the work
+        dir stays, to resume from.
         """
         inputs = dict(inputs or {})
         input_keys = self.input_keys(inputs)
@@ -216,6 +233,7 @@ class Cache(CacheMaintenance):
         if found is not None:
             return Outcome(found, key, True, stage)
 
+        check_writable(self.root)
         self.ensure_root()
         short = f"{stage}/{key[:KEY_PREFIX_LEN]}"
         with file_lock(self.lock_path(key),
@@ -223,6 +241,7 @@ class Cache(CacheMaintenance):
             found = self.lookup(stage, key)
             if found is not None:
                 return Outcome(found, key, True, stage)
+            self.check_inputs(inputs, verify=verify_inputs)
             work = self.work_dir(stage, key)
             work.mkdir(parents=True, exist_ok=True)
             start, t0 = _now(), time.perf_counter()
@@ -233,28 +252,42 @@ class Cache(CacheMaintenance):
             except CraftError:
                 raise
             except Exception as exc:
-                raise StageFailed(f"stage {stage} failed: {type(exc).__name__}: {exc} "
-                                  f"(partial work kept in {work})") from exc
+                raise StageFailed(failure_message(stage, exc, work)) from exc
             wall_s = time.perf_counter() - t0
-            end = _now()
-            files = hash_tree(work)
-            manifest = {
-                "format": MANIFEST_FORMAT,
-                "key": key,
-                "stage": stage,
-                "schema_version": schema_version,
-                "config": material["config"],
-                "inputs": self._manifest_inputs(inputs, input_keys),
-                "package_version": material["package_version"],
-                "source_digest": material["source_digest"],
-                "files": files,
-                "total_bytes": sum(f["size"] for f in files.values()),
-                "timings": {"start": start, "end": end, "wall_s": round(wall_s, 6)},
-                "created": end,
-            }
-            final = self._publish(stage, key, work)
-            self._write_manifest(final, manifest)
+            try:
+                for debris in temp_debris(work):  # a writer killed mid-file left it
+                    _remove(debris)
+                files = hash_tree(work)
+                end = _now()
+                self._write_manifest(work, {
+                    "format": MANIFEST_FORMAT,
+                    "key": key,
+                    "stage": stage,
+                    "schema_version": schema_version,
+                    "config": material["config"],
+                    "inputs": self._manifest_inputs(inputs, input_keys),
+                    "package_version": material["package_version"],
+                    "source_digest": material["source_digest"],
+                    "files": files,
+                    "total_bytes": sum(f["size"] for f in files.values()),
+                    "timings": {"start": start, "end": end, "wall_s": round(wall_s, 6)},
+                    "created": end,
+                })
+                final = self._publish(stage, key, work)
+            except (OSError, ValueError) as exc:
+                raise StageFailed(failure_message(stage, exc, work, "could not be published"))\
+                    from exc
         return Outcome(final, key, False, stage)
+
+    def check_inputs(self, inputs: InputPaths, verify: bool = False) -> None:
+        """BadInput if an input artifact no longer matches its manifest (:mod:`cache_checks`)."""
+        for name, value in inputs.items():
+            paths = [value] if isinstance(value, (str, os.PathLike)) else list(value)
+            for path in paths:
+                manifest = read_manifest(Path(path))
+                if manifest is None:
+                    raise BadInput(f"input {name}: {path} is not a craft artifact (no {MANIFEST})")
+                refuse_changed_input(name, Path(path), manifest, verify)
 
     def _manifest_inputs(self, inputs: InputPaths, keys: Mapping[str, Any]) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -276,10 +309,12 @@ class Cache(CacheMaintenance):
         os.replace(work, final)
         return final
 
-    def _write_manifest(self, artifact: Path, manifest: Mapping[str, Any]) -> None:
-        _write_json_atomic(artifact / MANIFEST, manifest)
+    def _write_manifest(self, directory: Path, manifest: Mapping[str, Any]) -> None:
+        _write_json_atomic(directory / MANIFEST, manifest)
 
     def _discard(self, path: Path) -> None:
+        if path.is_symlink() or not inside(path, self.root):
+            raise StageFailed(f"{path} leads out of the cache {self.root}; not removing it")
         trash = self.root / ".trash" / f"{path.name}-{uuid.uuid4().hex[:8]}"
         trash.parent.mkdir(parents=True, exist_ok=True)
         os.replace(path, trash)
@@ -323,6 +358,13 @@ class Cache(CacheMaintenance):
         if len(hits) > 1:
             raise BadInput(f"key prefix {prefix!r} is ambiguous: {', '.join(map(str, hits))}")
         return hits[0] if hits else None
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def _manifest_input_keys(manifest: Mapping[str, Any]) -> dict[str, Any]:

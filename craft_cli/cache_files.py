@@ -12,6 +12,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import uuid
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -45,27 +46,89 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+# the temp names of every writer in craft (``.x.h5.tmp-<pid>``, ``dataset.hdf5.tmp-<pid>``,
+# ``metrics.jsonl.tmp``, ``.manifest.json.<hex>.tmp``, ``.tmp-step_<n>/``): debris of a writer
+# that was killed, never part of an artifact
+_TEMP_NAME = re.compile(r"^\.tmp-|\.tmp(-[0-9A-Za-z]+)?$")
+
+
+def is_temp(name: str) -> bool:
+    """Whether a file or directory name is a writer's temporary name."""
+    return _TEMP_NAME.search(name) is not None
+
+
 def _walk_files(root: Path) -> list[Path]:
-    """Every regular file under ``root`` except the manifest, sorted by relative path."""
-    files = [p for p in root.rglob("*") if p.is_file() and p.relative_to(root).as_posix() != MANIFEST]
+    """Every file under ``root`` except the manifest, sorted by relative path; symlinks are
+    listed (as files) but never followed into directories."""
+    files = [p for p in root.rglob("*") if (p.is_symlink() or p.is_file())
+             and p.relative_to(root).as_posix() != MANIFEST]
     return sorted(files, key=lambda p: p.relative_to(root).as_posix())
 
 
+def temp_debris(root: Path) -> list[Path]:
+    """The temp files and directories under ``root`` (outermost only), sorted."""
+    found: list[Path] = []
+    for p in sorted(root.rglob("*")):
+        if is_temp(p.name) and not any(q in p.parents for q in found):
+            found.append(p)
+    return found
+
+
 def hash_tree(root: Path) -> dict[str, dict[str, Any]]:
-    """``{relative posix path: {"sha256": hex, "size": bytes}}`` for every file under ``root``."""
-    return {p.relative_to(root).as_posix(): {"sha256": sha256_file(p), "size": p.stat().st_size}
-            for p in _walk_files(root)}
+    """``{relative posix path: {"sha256": hex, "size": bytes, "mtime_ns": int}}`` for every
+    regular file under ``root``. A symlink in ``root`` is refused (``ValueError``): an artifact
+    holds its own bytes."""
+    out = {}
+    for p in _walk_files(root):
+        rel = p.relative_to(root).as_posix()
+        if p.is_symlink():
+            raise ValueError(f"{rel} is a symlink; an artifact holds only regular files")
+        st = p.stat()
+        out[rel] = {"sha256": sha256_file(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# containment: nothing outside the cache is deleted or hashed
+
+
+def inside(path: Path, root: Path) -> bool:
+    """Whether ``path``, with every symlink resolved, lies in (or is) ``root`` resolved."""
+    try:
+        resolved = Path(os.path.realpath(path))
+        base = Path(os.path.realpath(root))
+    except (OSError, ValueError):
+        return False
+    return resolved == base or base in resolved.parents
+
+
+def safe_member(artifact: Path, rel: Any) -> Path | None:
+    """``artifact / rel`` for a manifest entry that is a relative, normalised posix path inside
+    the artifact (no ``..``, no ``.``, not absolute, no symlink out of it); None otherwise."""
+    if not isinstance(rel, str) or not rel or rel.startswith("/") or "\\" in rel or "\0" in rel:
+        return None
+    parts = rel.split("/")
+    if any(part in ("", ".", "..") for part in parts):
+        return None
+    target = artifact.joinpath(*parts)
+    if not inside(target, artifact) or target.is_symlink():
+        return None
+    return target
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to a temp file beside ``path``, fsync, then ``os.replace``."""
+    """Write ``obj`` as JSON to a temp file beside ``path``, fsync, then ``os.replace``; a
+    failed write (a full disk) leaves no temp file and ``path`` as it was."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=2, sort_keys=True, default=json_default)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(obj, f, indent=2, sort_keys=True, default=json_default)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def read_manifest(artifact: Path) -> dict[str, Any] | None:
@@ -96,8 +159,11 @@ def _cheap_check(artifact: Path, manifest: Mapping[str, Any]) -> str | None:
     if not isinstance(files, dict):
         return "manifest lists no files"
     for rel, meta in files.items():
+        target = safe_member(artifact, rel)
+        if target is None:
+            return f"{rel}: manifest entry outside the artifact"
         try:
-            size = (artifact / rel).stat().st_size
+            size = target.stat().st_size
         except OSError:
             return f"{rel}: missing"
         if isinstance(meta, dict) and size != meta.get("size"):

@@ -22,10 +22,14 @@ from craft_cli.cache_files import (
     _try_lock,
     _walk_files,
     dir_size,
+    inside,
+    is_temp,
     read_manifest,
+    safe_member,
     sha256_file,
+    temp_debris,
 )
-from stages.errors import BadInput
+from stages.errors import BadInput, StageFailed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +52,8 @@ class CacheMaintenance:
 
     root: Path
 
+    log: Callable[[str], None]
+
     if TYPE_CHECKING:
         def stage_dirs(self) -> list[Path]: ...
         def lock_path(self, key: str) -> Path: ...
@@ -59,11 +65,22 @@ class CacheMaintenance:
 
         Each corrupt entry is moved to ``<cache>/.corrupt/`` (``quarantine``), so it is never
         used as a hit and the next run rebuilds it. A stage directory without a valid manifest
-        is not an artifact and is left to ``gc``.
+        is not an artifact and is left to ``gc``. Nothing outside the cache root is hashed: an
+        entry that leads out of it (a symlink) is a problem, left where it is. BadInput when
+        the root is not a craft cache (missing, a file, no CACHEDIR.TAG).
         """
+        self._require_cache("verify")
         problems: list[Problem] = []
-        candidates = [(stage_dir, p) for stage_dir in self.stage_dirs()
-                      for p in sorted(stage_dir.iterdir()) if (p / MANIFEST).exists()]
+        candidates: list[tuple[Path, Path]] = []
+        for stage_dir in self.stage_dirs():
+            if not inside(stage_dir, self.root) or stage_dir.is_symlink():
+                problems.append(Problem(stage_dir.name, "", stage_dir, _outside(stage_dir)))
+                continue
+            for p in sorted(stage_dir.iterdir()):
+                if p.is_symlink() or not inside(p, self.root):
+                    problems.append(Problem(stage_dir.name, "", p, _outside(p)))
+                elif (p / MANIFEST).exists():
+                    candidates.append((stage_dir, p))
         for i, (stage_dir, path) in enumerate(candidates):
             if progress is not None:
                 progress(i, len(candidates), f"verify {stage_dir.name}/{path.name}")
@@ -78,8 +95,17 @@ class CacheMaintenance:
         if progress is not None:
             progress(len(candidates), len(candidates), "verify")
         if quarantine:
-            problems = [dataclasses.replace(p, moved_to=self._quarantine(p.path)) for p in problems]
+            problems = [dataclasses.replace(p, moved_to=self._quarantine(p.path))
+                        if not p.message.startswith(_OUTSIDE) else p for p in problems]
         return len(candidates), problems
+
+    def _require_cache(self, what: str) -> None:
+        if not self.root.exists():
+            raise BadInput(f"{what}: no cache at {self.root} (pass --cache-dir or set CRAFT_CACHE_DIR)")
+        if not self.root.is_dir():
+            raise BadInput(f"{what}: {self.root} is a file, not a cache directory")
+        if not self.is_cache():
+            raise BadInput(f"{self.root} is not a craft cache (no {CACHEDIR_TAG}); refusing to {what}")
 
     def _quarantine(self, path: Path) -> Path:
         dest = self.root / ".corrupt" / f"{path.parent.name}-{path.name}-{uuid.uuid4().hex[:6]}"
@@ -91,18 +117,18 @@ class CacheMaintenance:
         """Remove work dirs, quarantined and stale entries: everything that is not a valid artifact.
 
         Returns ``(path, bytes, why)`` for each thing removed (or that would be, with
-        ``dry_run``). Work dirs of a key whose lock is held by a running stage are kept.
-        Refuses to touch a directory that has no CACHEDIR.TAG.
+        ``dry_run``). Work dirs of a key whose lock is held by a running stage are kept, and so
+        is anything that leads out of the cache root (a symlinked ``.work``, ``.corrupt`` or
+        stage directory: its target is never entered; ``self.log`` names it). Refuses a
+        directory that is not a craft cache (BadInput); StageFailed naming the first failure
+        when something could not be removed (a read-only cache), after removing the rest.
         """
-        if not self.root.exists():
-            return []
-        if not self.is_cache():
-            raise BadInput(f"{self.root} is not a craft cache (no {CACHEDIR_TAG}); refusing to gc")
+        self._require_cache("gc")
         doomed: list[tuple[Path, int, str]] = []
         held: list[int] = []
+        failed: list[tuple[Path, str]] = []
         try:
-            work_root = self.root / ".work"
-            for work in sorted(work_root.iterdir()) if work_root.is_dir() else []:
+            for work in self._members(self.root / ".work"):
                 key = work.name.rpartition("-")[2]
                 fd = _try_lock(self.lock_path(key)) if self.lock_path(key).exists() else -1
                 if fd is None:
@@ -111,46 +137,100 @@ class CacheMaintenance:
                     held.append(fd)
                 doomed.append((work, dir_size(work), "work dir"))
             for name, why in ((".corrupt", "failed verify"), (".trash", "trash")):
-                for path in sorted((self.root / name).iterdir()) if (self.root / name).is_dir() else []:
-                    doomed.append((path, dir_size(path), why))
+                doomed += [(p, dir_size(p), why) for p in self._members(self.root / name)]
+            doomed += [(p, _size(p), "temp file") for p in self._members(self.root)
+                       if p.is_file() and is_temp(p.name)]
             for stage_dir in self.stage_dirs():
-                for path in sorted(stage_dir.iterdir()):
+                for path in self._members(stage_dir):
                     manifest = read_manifest(path) if path.is_dir() else None
                     if manifest is None:
-                        doomed.append((path, dir_size(path) if path.is_dir() else path.stat().st_size,
-                                       "not an artifact (no manifest)"))
+                        doomed.append((path, _size(path), "not an artifact (no manifest)"))
                     elif (problem := _cheap_check(path, manifest)) is not None:
                         doomed.append((path, dir_size(path), f"incomplete artifact ({problem})"))
                     else:
-                        for tmp in path.glob(f".{MANIFEST}.*.tmp"):
-                            doomed.append((tmp, tmp.stat().st_size, "temp file"))
+                        doomed += [(t, _size(t), "temp file") for t in temp_debris(path)]
             if not dry_run:
                 for path, _, _ in doomed:
-                    if path.is_dir() and not path.is_symlink():
-                        shutil.rmtree(path, ignore_errors=True)
-                    else:
-                        path.unlink(missing_ok=True)
+                    error = _remove(path)
+                    if error is not None:
+                        failed.append((path, error))
         finally:
             for fd in held:
                 os.close(fd)
         if not dry_run:
             self._gc_locks()
+        if failed:
+            removed = [d for d in doomed if d[0] not in {p for p, _ in failed}]
+            path, error = failed[0]
+            raise StageFailed(
+                f"gc could not remove {len(failed)} of {len(doomed)} item(s): {path}: {error}; "
+                f"removed {len(removed)} ({sum(size for _, size, _ in removed)} bytes), "
+                "the rest is kept")
         return doomed
+
+    def _members(self, directory: Path) -> list[Path]:
+        """The entries of a cache directory that lie inside the cache root; each one that leads
+        out of it (or the directory itself, if it does) is logged and left alone."""
+        if not directory.is_dir():
+            return []
+        if directory != self.root and (directory.is_symlink() or not inside(directory, self.root)):
+            self.log(f"kept {directory}: {_outside(directory)}")
+            return []
+        out = []
+        for p in sorted(directory.iterdir()):
+            if p.is_symlink() or not inside(p, self.root):
+                self.log(f"kept {p}: {_outside(p)}")
+            else:
+                out.append(p)
+        return out
 
     def _gc_locks(self) -> None:
         """Unlink lock files that nobody holds and whose key has no work dir."""
-        lock_root = self.root / ".locks"
         working = {p.name.rpartition("-")[2] for p in (self.root / ".work").glob("*")}
-        for lock in lock_root.glob("*.lock") if lock_root.is_dir() else []:
-            if lock.stem in working:
+        for lock in self._members(self.root / ".locks"):
+            if lock.suffix != ".lock" or lock.stem in working:
                 continue
             fd = _try_lock(lock)
             if fd is None:
                 continue
             try:
                 lock.unlink(missing_ok=True)
+            except OSError:
+                pass  # a read-only cache: gc() has said so already
             finally:
                 os.close(fd)
+
+
+_OUTSIDE = "leads out of the cache"
+
+
+def _outside(path: Path) -> str:
+    return f"{_OUTSIDE} (to {os.path.realpath(path)}); not touched"
+
+
+def _size(path: Path) -> int:
+    try:
+        return dir_size(path) if path.is_dir() else path.stat().st_size
+    except OSError:
+        return 0
+
+
+def _remove(path: Path) -> str | None:
+    """Remove a file or a directory tree (never following a symlink); the first error, or None."""
+    errors: list[str] = []
+
+    def record(_fn, where, exc_info) -> None:
+        exc = exc_info[1]
+        errors.append(f"{getattr(exc, 'strerror', None) or exc} ({where})")
+
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, onerror=record)
+        else:
+            path.unlink(missing_ok=True)
+    except OSError as exc:
+        errors.append(exc.strerror or str(exc))
+    return errors[0] if errors else None
 
 
 def _verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
@@ -158,7 +238,9 @@ def _verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
     if not isinstance(files, dict):
         return "manifest lists no files"
     for rel, meta in sorted(files.items()):
-        target = path / rel
+        target = safe_member(path, rel)
+        if target is None or not isinstance(meta, dict):
+            return f"{rel}: manifest entry outside the artifact; not hashed"
         if not target.is_file():
             return f"{rel}: missing"
         digest = sha256_file(target)

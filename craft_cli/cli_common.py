@@ -115,8 +115,11 @@ def _verbose(ctx: Any, kwargs: dict[str, Any]) -> bool:
 
 
 def _cache(opts: Options) -> Cache:
+    """The cache of ``--cache-dir``; BadInput (before any work) when that path is a file."""
     from craft_cli.cache import Cache
 
+    if opts.cache_root.exists() and not opts.cache_root.is_dir():
+        raise BadInput(f"--cache-dir {opts.cache_root}: is a file, not a directory")
     return Cache(opts.cache_root)
 
 

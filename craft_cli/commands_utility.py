@@ -63,7 +63,7 @@ def cache_verify(
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Re-hash every file of every artifact. A corrupt entry is named, moved to .corrupt/ (never
-    used again; the next run rebuilds it) and the command exits 1."""
+    used again; the next run rebuilds it) and the command exits 1; no cache there: exit 2."""
     opts = _options(ctx, cache_dir, json_, verbose)
     cache = _cache(opts)
     checked, problems = cache.verify()
@@ -90,11 +90,14 @@ def cache_gc(
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Remove what is not a valid artifact: work dirs of crashed runs (their resumable partial
-    work, too), entries that failed verify, directories without a manifest."""
+    work, too), entries that failed verify, directories without a manifest, temp files.
+    Nothing a symlink leads to outside the cache is touched; what could not be removed (a
+    read-only cache) is named and the command exits 1."""
     from craft_cli.console import human_size
 
     opts = _options(ctx, cache_dir, json_, verbose)
     cache = _cache(opts)
+    cache.log = lambda message: print(message, file=sys.stderr)  # what gc leaves alone
     doomed = cache.gc(dry_run=dry_run)
     total = sum(size for _, size, _ in doomed)
     if opts.json:

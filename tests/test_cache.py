@@ -151,17 +151,17 @@ def test_manifest_is_written_last(cache: Cache, monkeypatch) -> None:
         seen.append(list((cache.root / "fake").glob("*")) if (cache.root / "fake").exists() else [])
         return FakeStage()(config, inputs, out_dir)
 
-    def crash(self, artifact, manifest):
-        raise OSError("disk full")
+    def crash(self, directory, manifest):
+        raise OSError(28, "No space left on device", str(directory / MANIFEST))
 
     monkeypatch.setattr(Cache, "_write_manifest", crash)
-    with pytest.raises(OSError):
+    with pytest.raises(StageFailed, match="disk full writing .*manifest.json"):
         cache.run("fake", stage, Cfg(), {})
     assert seen == [[]]  # nothing was published while the stage ran
     key = compute_key("fake", Cfg(), {})
-    assert cache.artifact_dir("fake", key).is_dir()  # published files, but no manifest ...
-    assert cache.lookup("fake", key) is None  # ... so not an artifact
-    assert cache.entries() == []
+    assert not cache.artifact_dir("fake", key).exists()  # a failed publication publishes nothing
+    assert cache.lookup("fake", key) is None and cache.entries() == []
+    assert (cache.work_dir("fake", key) / "sub" / "x.bin").is_file()  # ... and keeps the work
 
     monkeypatch.undo()
     again = cache.run("fake", stage, Cfg(), {})
