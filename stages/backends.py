@@ -11,28 +11,84 @@ backend:
   Dask is an optional extra: ``pip install 'craft[dask]'``.
 
 Every job carries its own seed, so the outcomes do not depend on the backend. The backend and
-the scheduler are runtime choices, never part of a cache key.
+the scheduler are runtime choices, never part of a cache key. Local worker processes die with
+the process that started them (:func:`_die_with_parent`): a killed stage leaves no worker
+writing into its work directory after the cache's lock is gone.
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import multiprocessing
+import os
+import signal
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
+from urllib.parse import urlsplit
 
 from stages.errors import BadInput
 
 BACKENDS = ("local", "dask")
+SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+_WATCH_S = 0.2  # [s] how often a worker looks for its parent where prctl is not available
 
 
 def check_backend(backend: str, scheduler: str | None) -> None:
-    """BadInput for an unknown backend, or a scheduler without the dask backend."""
+    """BadInput for an unknown backend, a scheduler without the dask backend, or a scheduler
+    address that is not ``SCHEME://HOST:PORT``."""
     if backend not in BACKENDS:
         raise BadInput(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
     if scheduler and backend != "dask":
         raise BadInput("--scheduler needs --backend dask")
+    if scheduler:
+        check_scheduler(scheduler)
+
+
+def check_scheduler(address: str) -> None:
+    """BadInput unless ``address`` is a Dask scheduler address, e.g. ``tcp://host:8786``."""
+    what = f"scheduler address {address!r}"
+    if not isinstance(address, str) or "://" not in address:
+        raise BadInput(f"{what}: expected SCHEME://HOST:PORT, e.g. tcp://127.0.0.1:8786")
+    parts = urlsplit(address)
+    if parts.scheme not in SCHEDULER_SCHEMES:
+        raise BadInput(f"{what}: unknown scheme {parts.scheme!r}; known: "
+                       f"{', '.join(SCHEDULER_SCHEMES)}")
+    if parts.scheme == "inproc":
+        return
+    try:
+        port = parts.port
+    except ValueError:
+        port = -1
+    if not parts.hostname or port is None or not 0 < port < 65536 or parts.path not in ("", "/") \
+            or parts.query or parts.fragment:
+        raise BadInput(f"{what}: expected {parts.scheme}://HOST:PORT with a port in 1-65535")
+
+
+def _die_with_parent(parent: int, init: Callable[[], None] | None) -> None:
+    """Worker initializer: the kernel kills this process when its parent dies (Linux
+    ``PR_SET_PDEATHSIG``), a watcher thread too wherever that is not available; then ``init``."""
+    armed = False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+    if not armed:
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(_WATCH_S)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+    if init is not None:
+        init()
 
 
 def _with_init(init: Callable[[], None] | None, fn: Callable[[Any], Any], job: Any) -> Any:
@@ -59,7 +115,8 @@ def map_jobs(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int = 1,
         # deadlock in forked children
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context,
-                                 initializer=initializer) as pool:
+                                 initializer=_die_with_parent,
+                                 initargs=(os.getpid(), initializer)) as pool:
             yield from pool.map(fn, jobs)
     else:
         for job in jobs:

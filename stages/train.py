@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stages.command import ACTION_MODES
-from stages.errors import BadInput
+from stages.errors import BadInput, StageFailed
 from stages.policy.variants import check_policy, get_variant
 from stages.progress import ProgressFn, no_progress
 from stages.schedules import (
@@ -291,6 +291,9 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
             t_compute = time.perf_counter()
             ema_decay = trainer.ema_decay(step, config.ema)
             losses = trainer.optimizer_step(s, batch, lam, lr, config.grad_clip, ema_decay)
+            if not all(math.isfinite(v) for v in losses.values()):  # never publish a NaN model
+                raise StageFailed(f"train: the loss became non-finite at step {step} (loss "
+                                  f"{losses['loss']}); nothing is published")
             sync()
             t_end = time.perf_counter()
             record = {"step": step, **losses, "lambda": lam, "lr": lr, "blur_sigma": sigma,

@@ -31,6 +31,7 @@ from typing import Any, final
 import h5py
 import numpy as np
 
+from stages.data.files import memory_name, write_bytes_atomic
 from stages.errors import BadInput
 
 SCHEMA_VERSION = 2  # 2: actions a_k are the commands sent at t_k (stages.command); object pose
@@ -134,9 +135,9 @@ class _RunningStats:
 class DatasetWriter:
     """Streams demos into a dataset file; publishes it atomically on a clean exit.
 
-    Writes ``<path>.tmp-<pid>`` and ``os.replace``s it onto ``path`` when the ``with`` block
-    ends without an exception (or on :meth:`close`); on an exception the temp file is deleted.
-    Only the normalisation statistics are kept in memory, so demos can be added one at a time.
+    Builds the file in memory (compressed, as it will be on disk) and writes it atomically
+    (:func:`stages.data.files.write_bytes_atomic`) when the ``with`` block ends without an
+    exception (or on :meth:`close`); on an exception nothing is written.
 
     Example::
 
@@ -147,8 +148,9 @@ class DatasetWriter:
 
     def __init__(self, path: str | os.PathLike[str]):
         self.path = Path(path)
-        self.tmp_path = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
-        self._file: h5py.File | None = h5py.File(self.tmp_path, "w")
+        # built in memory, written by write_bytes_atomic at close (a full disk: one OSError)
+        self._file: h5py.File | None = h5py.File(memory_name(self.path), "w", driver="core",
+                                                 backing_store=False)
         self._data = self._file.create_group(DATA)
         self._env_args: dict[str, Any] = {}
         self._names: dict[str, list[str]] = {TRAIN: [], VALID: []}
@@ -288,22 +290,22 @@ class DatasetWriter:
                 sg = stats.create_group(key)
                 for stat, value in rs.result().items():
                     _write(sg, stat, value)
+            f.flush()
+            image = f.id.get_file_image()
         except BaseException:
             self.abort()
             raise
-        f.close()
-        self._file = None
-        os.replace(self.tmp_path, self.path)
+        self.abort()  # frees the in-memory file
+        write_bytes_atomic(self.path, image)
         return self.path
 
     def abort(self) -> None:
-        """Close and delete the temp file; the target path is left untouched."""
+        """Drop the in-memory file; the target path is left untouched."""
         if self._file is not None:
             try:
                 self._file.close()
             finally:
                 self._file = None
-        self.tmp_path.unlink(missing_ok=True)
 
     def _require_open(self) -> h5py.File:
         if self._file is None:

@@ -61,8 +61,8 @@ def _demo_sort_key(name: str) -> tuple[int, str]:
 def validate_dataset(path: str | os.PathLike[str], *, check_data: bool = False) -> DatasetInfo:
     """Check a dataset file against the contract; raise :class:`BadInput` (one line) if not.
 
-    Checks structure, dtypes and shapes of every demo, the timestamps, ``num_samples`` and
-    ``total``, the schema version, the masks (train non-empty) and the statistics. A truncated
+    Checks structure, dtypes and shapes of every demo, that actions, low-dim observations and
+    statistics are finite, the timestamps, ``num_samples`` and ``total``, the schema version, the masks (train non-empty) and the statistics. A truncated
     file fails at open. With ``check_data`` every dataset is also read in full, which verifies
     its fletcher32 checksums (slower: decompresses every image).
     """
@@ -147,6 +147,7 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
                 raise fail(f"missing key '/{skey}'")
             if f[skey].shape != (dim,):
                 raise fail(f"/{skey} shape {f[skey].shape}, expected {(dim,)}")
+            _finite(f[skey], STATS, f"{key}/{s}", fail)
 
     assert image_hw is not None
     if image_hw[0] != image_hw[1]:
@@ -171,6 +172,18 @@ def _read_dataset(_name: str, obj: h5py.HLObject) -> None:
             obj[i : i + step]
 
 
+def _finite(ds: h5py.Dataset, name: str, key: str, fail: Any) -> None:
+    """BadInput naming the demo, the key and the first sample unless every value is finite
+    (a NaN action trains a NaN model)."""
+    values = np.asarray(ds[()])
+    bad = ~np.isfinite(values)
+    if bad.any():
+        first = np.argwhere(bad)[0]
+        kind = "NaN" if np.isnan(values[tuple(first)]) else "Inf"
+        raise fail(f"{name}: '{key}' holds {int(bad.sum())} non-finite value(s) "
+                   f"({kind} first at sample {int(first[0])})")
+
+
 def _validate_demo(g: h5py.Group, name: str, fail: Any) -> tuple[int, tuple[int, int]]:
     """Check one demo group; return (num_samples, image (H, W))."""
     for a in ("num_samples", *DEMO_ATTRS):
@@ -193,7 +206,7 @@ def _validate_demo(g: h5py.Group, name: str, fail: Any) -> tuple[int, tuple[int,
 
     if n < 1:
         raise fail(f"{name}: num_samples = {n}")
-    dataset(ACTIONS, np.float32, (n, ACTION_DIM))
+    _finite(dataset(ACTIONS, np.float32, (n, ACTION_DIM)), name, ACTIONS, fail)
     t = dataset(TIMESTAMPS, np.float64, (n,))[()]
     if not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
         bad = int(np.argmax(~(np.diff(t) > 0))) + 1 if n > 1 else 0
@@ -201,7 +214,7 @@ def _validate_demo(g: h5py.Group, name: str, fail: Any) -> tuple[int, tuple[int,
     dataset(REWARDS, np.float32, (n,))
     dataset(DONES, np.uint8, (n,))
     for k, d in OBS_LOWDIM_KEYS.items():
-        dataset(f"{OBS}/{k}", np.float32, (n, d))
+        _finite(dataset(f"{OBS}/{k}", np.float32, (n, d)), name, f"{OBS}/{k}", fail)
     hw: tuple[int, int] | None = None
     for k in OBS_IMAGE_KEYS:
         ds = dataset(f"{OBS}/{k}", np.uint8, None)

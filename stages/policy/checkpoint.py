@@ -8,7 +8,8 @@ A checkpoint directory holds
 Training additionally writes ``optimizer.safetensors`` (Adam moments, param groups and the
 sampling generator's state in the metadata) and, with EMA on, ``ema.safetensors`` into its
 periodic checkpoints (:func:`save_checkpoint`; :func:`restore_latest` resumes from them).
-Every file is written to a temporary name and ``os.replace``d.
+Every file is written to a temporary name and ``os.replace``d. Weights with a NaN or an Inf are
+never saved (StageFailed) nor loaded (BadInput).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from safetensors.torch import load_file, save_file
 
 from stages.command import to_absolute
 from stages.data import schema
-from stages.errors import BadInput
+from stages.errors import BadInput, StageFailed
 from stages.policy.model import ModelConfig, PolicyNet
 
 if TYPE_CHECKING:
@@ -71,9 +72,19 @@ def save_model(
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.cpu() for k, v in (state or net.state_dict()).items()}
     tensors[LANG_KEY] = embeddings.cpu()
+    bad = non_finite(tensors)
+    if bad:
+        raise StageFailed(f"refusing to save a policy with non-finite weights: {len(bad)} of "
+                          f"{len(tensors)} tensors ({', '.join(bad[:3])}); training diverged")
     save_tensors_atomic(ckpt_dir / MODEL_FILE, tensors)
     model_cfg = {**dataclasses.asdict(net.cfg), "cameras": list(net.cfg.cameras)}
     write_json_atomic(ckpt_dir / CONFIG_FILE, {**config, "format": FORMAT, "model": model_cfg})
+
+
+def non_finite(tensors: dict[str, torch.Tensor]) -> list[str]:
+    """The names of the floating-point tensors that hold a NaN or an Inf, sorted."""
+    return sorted(k for k, v in tensors.items()
+                  if v.is_floating_point() and not bool(torch.isfinite(v).all()))
 
 
 def load_model(ckpt_dir: Path) -> tuple[PolicyNet, torch.Tensor, dict]:
@@ -91,6 +102,10 @@ def load_model(ckpt_dir: Path) -> tuple[PolicyNet, torch.Tensor, dict]:
             + ("; it was trained on actions of the old contract (one step late), train again"
                if old else "")
         )
+    bad = non_finite(tensors)
+    if bad:
+        raise BadInput(f"{ckpt_dir / MODEL_FILE}: {len(bad)} of {len(tensors)} tensors hold "
+                       f"NaN or Inf ({', '.join(bad[:3])}); not a usable policy")
     embeddings = tensors.pop(LANG_KEY)
     net = PolicyNet(ModelConfig.from_json(config["model"]))
     net.load_state_dict(tensors)
