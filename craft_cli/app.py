@@ -79,20 +79,53 @@ cache_app.command("gc")(cache_gc)
 app.command()(tasks)
 
 
-def main() -> None:
-    """Console-script entry point (``craft``)."""
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point (``craft``).
+
+    A usage error (an unknown option, a value of the wrong type) is one ``error: ...`` line on
+    stderr and exit 2, like every other bad input; with ``-v`` the command's help comes first.
+    """
     # Offscreen rendering on headless machines (DESIGN.md); set before anything imports mujoco.
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the language model ships in a package
     # torch's OpenMP threads spin while waiting; on a shared 2-core machine that costs 5-50x
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    args = sys.argv[1:] if argv is None else list(argv)
+    command = typer.main.get_command(app)
     try:
-        app()
+        code = command.main(args=args, prog_name="craft", standalone_mode=False)
+    except typer.Abort:
+        sys.exit(1)
+    except typer.TyperException as exc:  # typer's (vendored click's) usage errors
+        ctx = getattr(exc, "ctx", None)
+        code = int(getattr(exc, "exit_code", 2))
+        if type(exc).__name__ == "NoArgsIsHelpError":  # `craft`, `craft cache`: the help
+            _help(ctx)
+            sys.exit(code)
+        from craft_cli.console import error_line
+
+        if _verbose(args):
+            _help(ctx)
+        where = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        error_line(" ".join(f"{exc.format_message()}{where}".split()))
+        sys.exit(code)
     except CraftError as exc:  # raised outside a command (should not happen): same contract
         from craft_cli.console import error_line
 
         error_line(str(exc))
         sys.exit(exc.exit_code)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def _help(ctx) -> None:
+    text = ctx.get_help() if ctx is not None else ""  # rich help prints itself, returns ""
+    if text:
+        typer.echo(text)
+
+
+def _verbose(args: list[str]) -> bool:
+    head = args[: args.index("--")] if "--" in args else args
+    return "-v" in head or "--verbose" in head
 
 
 if __name__ == "__main__":

@@ -35,6 +35,9 @@ CacheDirOpt = Annotated[Path | None, typer.Option(
     help="Stage cache directory (default: .craft/ in the working dir).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one machine-readable JSON object.")]
 VerboseOpt = Annotated[bool, typer.Option("-v", "--verbose", help="More output; tracebacks on errors.")]
+VerifyInputsOpt = Annotated[bool, typer.Option(
+    "--verify-inputs", help="Re-hash every file of the input artifacts before a stage reads "
+    "them (sizes, added files and files touched since they were cached are always checked).")]
 
 
 @dataclass
@@ -147,8 +150,9 @@ def _artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
 
 
 def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
-               label: str, **runtime: Any) -> Outcome:
-    """Build the config of ``stage`` from ``values`` and run it through the cache."""
+               label: str, verify_inputs: bool = False, **runtime: Any) -> Outcome:
+    """Build the config of ``stage`` from ``values`` and run it through the cache
+    (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.Cache.run`)."""
     from craft_cli.console import StageConsole
     from craft_cli.pipeline import load_stage, make_config
 
@@ -158,7 +162,8 @@ def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[s
     with StageConsole() as ui:
         cache.log = ui.note
         outcome = cache.run(stage, impl.run, config, inputs, progress=ui.progress(label),
-                            schema_version=impl.schema_version, **runtime)
+                            schema_version=impl.schema_version, verify_inputs=verify_inputs,
+                            **runtime)
         ui.finished(label, outcome)
     return outcome
 

@@ -22,6 +22,7 @@ from craft_cli.cli_common import (
     Options,
     SchedulerOpt,
     VerboseOpt,
+    VerifyInputsOpt,
     _artifact,
     _backend_runtime,
     _cache,
@@ -86,6 +87,7 @@ def convert(
         min=0.1, show_default=False,
         help="Policy rate [Hz]: must be the demos' command rate (the default).")] = None,
     image_size: Annotated[int, typer.Option(min=8, help="Image size in the dataset [px].")] = 96,
+    verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Synchronise RAW's multi-rate streams to the policy rate and write dataset.hdf5.
@@ -97,7 +99,7 @@ def convert(
     opts = _options(ctx, cache_dir, json_, verbose)
     path = _artifact(_cache(opts), raw, "collect", "RAW")
     outcome = _run_stage(opts, "convert", {"rate_hz": rate, "image_size": image_size},
-                         {"raw": path}, "convert")
+                         {"raw": path}, "convert", verify_inputs)
     _emit(opts, outcome)
 
 
@@ -132,6 +134,7 @@ def train(
         help="train: the image encoders learn with the rest, on images | frozen: the base's "
              "encoders stay as pretrained; their features of DATASET are computed once and "
              "cached (the features stage), and training reads them (needs --base).")] = "train",
+    verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Fine-tune a VLA-style policy on DATASET (the VIB curriculum of CRAFT for variant craft).
@@ -153,13 +156,13 @@ def train(
             raise BadInput("--encoder frozen fine-tunes a pretrained encoder: give --base")
         inputs["features"] = _run_stage(opts, "features", {}, {"dataset": path,
                                                                "base": inputs["base"]},
-                                        "features").path
+                                        "features", verify_inputs).path
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":  # the stage's own default
         runtime["device"] = device
     outcome = _run_stage(opts, "train", {"policy": policy, "variant": variant, "steps": steps,
                                          "seed": seed, "encoder": encoder}, inputs,
-                         f"train {policy}/{variant}", **runtime)
+                         f"train {policy}/{variant}", verify_inputs, **runtime)
     _emit(opts, outcome)
 
 
@@ -176,6 +179,7 @@ def pretrain(
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
+    verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Pretrain the base model on every DATASET with vision, language and joint positions only
@@ -188,7 +192,7 @@ def pretrain(
     if device != "auto":
         runtime["device"] = device
     outcome = _run_stage(opts, "pretrain", {"policy": policy, "steps": steps, "seed": seed},
-                         {"datasets": paths}, f"pretrain {policy}", **runtime)
+                         {"datasets": paths}, f"pretrain {policy}", verify_inputs, **runtime)
     _emit(opts, outcome)
 
 
@@ -211,6 +215,7 @@ def evaluate(
              "seed stream), to tell 'cannot fit' from 'cannot generalise'.")] = "eval",
     workers: Annotated[int, typer.Option(min=1, help="Parallel rollout processes (not in the key).")] = 1,
     backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
+    verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Roll out CKPT closed-loop in simulation; success from the task's own check.
@@ -232,7 +237,7 @@ def evaluate(
         seed = 0 if split == "train" else DEFAULT_EVAL_SEED
     outcome = _run_stage(opts, "eval", {"task": task, "variant": variant, "trials": trials,
                                         "seed": seed, "split": split}, {"checkpoint": path},
-                         f"eval {task} @ {variant}", workers=workers,
+                         f"eval {task} @ {variant}", verify_inputs, workers=workers,
                          **_backend_runtime(backend, scheduler))
     _emit(opts, outcome)
 
@@ -264,6 +269,7 @@ def report(
                                                  help="Eval artifacts (directories or key prefixes).")],
     out: Annotated[Path | None, typer.Option(
         show_default=False, help="Also copy the report's files into this directory.")] = None,
+    verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Write a Markdown report and PNG plots: success per variant with Wilson intervals,
@@ -271,7 +277,7 @@ def report(
     opts = _options(ctx, cache_dir, json_, verbose)
     cache = _cache(opts)
     paths = [_artifact(cache, r, "eval", "RESULTS") for r in results]
-    outcome = _run_stage(opts, "report", {}, {"results": paths}, "report")
+    outcome = _run_stage(opts, "report", {}, {"results": paths}, "report", verify_inputs)
     extra = {}
     if out is not None:
         _export(outcome.path, out)
@@ -302,6 +308,7 @@ def run(
         "--dry-run", help="Show each stage's key and hit/miss (with the reason); run nothing.")] = False,
     out: Annotated[Path | None, typer.Option(
         show_default=False, help="Also copy the report's files into this directory.")] = None,
+    verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Run the whole chain of a recipe, every stage through the cache.
@@ -324,7 +331,7 @@ def run(
 
     with StageConsole() as ui:
         cache.log = ui.note
-        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui))
+        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui), verify_inputs=verify_inputs)
     final = outcomes[-1]
     steps = [{"id": s.id, "stage": s.stage, "key": o.key, "hit": o.hit, "artifact": str(o.path)}
              for s, o in zip(plan.steps, outcomes)]

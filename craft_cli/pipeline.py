@@ -14,6 +14,7 @@ Stage modules are imported lazily through :func:`load_stage`; tests pass their o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from craft_cli import cache as cache_mod
+from craft_cli import resume as resume_mod
 from craft_cli.cache import Cache, Outcome
 from craft_cli.recipe import Recipe, check_names
 from stages.errors import BadInput, StageFailed
@@ -294,7 +296,11 @@ def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -
 
 
 def _backend_runtime(spec: Any) -> dict[str, Any]:
-    """Runtime backend arguments of a collect/eval spec; none for the default (local)."""
+    """Runtime backend arguments of a collect/eval spec; none for the default (local).
+    BadInput (at plan time, before any work) for a malformed scheduler address."""
+    from stages.backends import check_backend
+
+    check_backend(spec.backend, spec.scheduler)
     out: dict[str, Any] = {}
     if spec.backend != "local":
         out["backend"] = spec.backend
@@ -323,8 +329,9 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
         if path is not None:
             out.append(StepStatus(step, True, path, ""))
         else:
+            note = functools.partial(resume_mod.work_note, step.stage)
             out.append(StepStatus(step, False, cache.artifact_dir(step.stage, step.key),
-                                  cache.explain(step.stage, step.key, step.material)))
+                                  cache.explain(step.stage, step.key, step.material, note)))
     return out
 
 
@@ -338,8 +345,12 @@ class Reporter:
         pass
 
 
-def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None) -> list[Outcome]:
-    """Run every step of the plan through the cache, in order; the last outcome is the report."""
+def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
+            verify_inputs: bool = False) -> list[Outcome]:
+    """Run every step of the plan through the cache, in order; the last outcome is the report.
+
+    A train or pretrain step whose work dir exists (a killed run) resumes from its last
+    checkpoint (:mod:`craft_cli.resume`); ``verify_inputs`` re-hashes every input first."""
     reporter = reporter or Reporter()
     paths: dict[str, Path] = {}
     outcomes = []
@@ -347,9 +358,11 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None) -> list[
         inputs = {name: (paths[ref] if isinstance(ref, str) else [paths[r] for r in ref])
                   for name, ref in step.inputs.items()}
         impl = plan.impls[step.stage]
+        runtime = resume_mod.runtime_for(step.stage, cache.work_dir(step.stage, step.key),
+                                         step.runtime)
         outcome = cache.run(step.stage, impl.run, step.config, inputs,
                             progress=reporter.progress(step), schema_version=impl.schema_version,
-                            **step.runtime)
+                            verify_inputs=verify_inputs, **runtime)
         if outcome.key != step.key:  # the plan's keys and the cache's must be one function
             raise StageFailed(f"{step.id}: planned key {step.key[:16]} != cache key {outcome.key[:16]}")
         paths[step.id] = outcome.path

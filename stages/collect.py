@@ -18,6 +18,7 @@ from stages.errors import BadInput
 from stages.progress import ProgressFn, no_progress
 
 OPERATORS = ("scripted",)
+MAX_EPISODES = 10_000  # per collect artifact (an episode is seconds to a minute of work)
 PREVIEW_FILE = "preview.png"
 
 
@@ -40,8 +41,13 @@ class CollectConfig:
         from stages.tasks import check_variant, get_task
 
         check_variant(get_task(self.task), self.variant)
-        if self.episodes < 1:
-            raise BadInput(f"collect: episodes must be >= 1, got {self.episodes}")
+        from stages.seeds import check_seed
+
+        if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) \
+                or not 1 <= self.episodes <= MAX_EPISODES:
+            raise BadInput(f"collect: episodes must be an integer in [1, {MAX_EPISODES}], "
+                           f"got {self.episodes!r}")
+        check_seed("collect: seed", self.seed, self.episodes)
         if self.operator not in OPERATORS:
             raise BadInput(f"collect: unknown operator {self.operator!r}; known: {', '.join(OPERATORS)}")
         if not 16 <= self.camera_size <= 256:

@@ -25,6 +25,7 @@ from stages.progress import ProgressFn, no_progress
 
 RESULTS_FILE = "results.json"
 SPLITS = ("eval", "train")  # seed streams of stages.seeds
+MAX_TRIALS = 10_000
 
 
 @dataclass(frozen=True)
@@ -50,8 +51,13 @@ class EvalConfig:
     split: str = "eval"
 
     def __post_init__(self) -> None:
-        if self.trials < 0:
-            raise BadInput(f"eval: trials must be >= 0 (0 = the protocol's count), got {self.trials}")
+        from stages.seeds import check_seed
+
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) \
+                or not 0 <= self.trials <= MAX_TRIALS:
+            raise BadInput(f"eval: trials must be an integer in [0, {MAX_TRIALS}] (0 = the "
+                           f"protocol's count), got {self.trials!r}")
+        check_seed("eval: seed", self.seed, max(self.trials, 1))
         if self.action_steps < 1:
             raise BadInput(f"eval: action_steps must be >= 1, got {self.action_steps}")
         if self.videos < 0:
@@ -117,7 +123,6 @@ def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dic
     from stages.metrics import wilson_interval
 
     successes = sum(r["success"] for r in records)
-    metrics_path = checkpoint / "metrics.jsonl"
     train = ckpt_config.get("train", {})
     return {
         "task": task_name, "variant": config.variant,
@@ -128,12 +133,26 @@ def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dic
         "wilson95": list(wilson_interval(successes, len(records))),
         "seeds": [r["seed"] for r in records], "seed_stream": config.split,
         "trial_records": records,
-        "checkpoint": {"path": str(checkpoint), "train_variant": ckpt_config["meta"]["variant"],
+        "checkpoint": {**checkpoint_ref(checkpoint),
+                       "train_variant": ckpt_config["meta"]["variant"],
                        "policy": train.get("policy", "flow"), "steps": train.get("steps"),
-                       "seed": train.get("seed"),
-                       "metrics_path": str(metrics_path) if metrics_path.exists() else None},
+                       "seed": train.get("seed")},
         "wall_s": round(wall_s, 3),
     }
+
+
+def checkpoint_ref(checkpoint: Path) -> dict[str, Any]:
+    """How results.json names its checkpoint: by cache key and the artifact's place in the cache
+    (``train/<key[:16]>``, relative to the cache root), so a copied or moved cache still finds
+    it; only a checkpoint outside any cache (no manifest.json) is named by its path. ``metrics``:
+    the training log, relative to the checkpoint."""
+    metrics = "metrics.jsonl" if (checkpoint / "metrics.jsonl").is_file() else None
+    try:
+        key = json.loads((checkpoint / "manifest.json").read_text())["key"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {"path": str(checkpoint.absolute()), "metrics": metrics}
+    return {"key": str(key), "artifact": f"{checkpoint.parent.name}/{checkpoint.name}",
+            "metrics": metrics}
 
 
 def _one_thread() -> None:

@@ -46,6 +46,7 @@ from stages.schedules import (
 )
 
 LR_SCHEDULES = ("cosine", "constant")
+MAX_STEPS = 10_000_000
 ENCODERS = ("train", "frozen")
 
 DATASET_FILE = "dataset.hdf5"
@@ -131,6 +132,11 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise BadInput(f"train.{name}: expected an integer >= {low}, got {value!r}")
+        if self.steps > MAX_STEPS:
+            raise BadInput(f"train.steps: expected at most {MAX_STEPS}, got {self.steps}")
+        from stages.seeds import check_seed
+
+        check_seed("train.seed", self.seed)
         floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True,
                   "blur_sigma": True, "act_kl_weight": True, "lambda_calibrate": True,
                   "t_decay_fraction": False, "vib_init_sigma": True}

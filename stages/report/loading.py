@@ -1,6 +1,7 @@
 """Loading of ``report``'s inputs: eval ``results.json`` files and the training logs they name.
 
-:func:`_load_result` reads one eval artifact's ``results.json`` into a :class:`_Result`;
+:func:`_load_result` reads one eval artifact's ``results.json`` into a :class:`_Result` (its
+checkpoint found by cache key in the cache the results lie in, :func:`_metrics_file`);
 :func:`_load_curves` reads each checkpoint's ``metrics.jsonl`` (and the ``reliance.jsonl`` beside
 it) into training curves. Malformed inputs raise ``BadInput`` naming the file.
 """
@@ -93,7 +94,6 @@ def _load_result(source: Path) -> _Result:
     ckpt = data.get("checkpoint") or {}
     if not isinstance(ckpt, dict):
         raise BadInput(f"{path}: 'checkpoint' must be an object")
-    metrics_path = ckpt.get("metrics_path")
     return _Result(
         source=path,
         task=task,
@@ -105,10 +105,40 @@ def _load_result(source: Path) -> _Result:
         wilson95=(float(wilson[0]), float(wilson[1])),
         seeds=tuple(seeds),
         records=tuple(records),
-        metrics_path=Path(metrics_path) if isinstance(metrics_path, str) else None,
+        metrics_path=_metrics_file(path, ckpt),
         steps=ckpt.get("steps") if isinstance(ckpt.get("steps"), int) else None,
         train_seed=ckpt.get("seed") if isinstance(ckpt.get("seed"), int) else None,
     )
+
+
+def _metrics_file(results: Path, ckpt: dict[str, Any]) -> Path | None:
+    """The training log of the checkpoint a results.json names.
+
+    By key (``{"key", "artifact": "train/<key16>", "metrics"}``): in the cache the eval artifact
+    lies in (``<cache>/eval/<key16>/results.json``), so a copied cache reads its own copy; a
+    directory there of another key is not used. Older results name ``metrics_path`` absolutely:
+    the same place in this cache first (``<cache>/train/<key16>/metrics.jsonl``), then the path.
+    A checkpoint outside any cache: ``path`` + ``metrics``.
+    """
+    metrics = ckpt.get("metrics")
+    root = results.absolute().parent.parent.parent
+    if isinstance(ckpt.get("artifact"), str) and isinstance(metrics, str):
+        artifact = root / ckpt["artifact"]
+        try:
+            key = json.loads((artifact / "manifest.json").read_text()).get("key")
+        except (OSError, ValueError, AttributeError):
+            key = None
+        if key is not None and key != ckpt.get("key"):
+            artifact = root / f"{ckpt['artifact']} (key {str(ckpt.get('key'))[:16]})"
+        return artifact / metrics
+    if isinstance(ckpt.get("path"), str) and isinstance(metrics, str):
+        return Path(ckpt["path"]) / metrics
+    legacy = ckpt.get("metrics_path")
+    if not isinstance(legacy, str):
+        return None
+    old = Path(legacy)
+    moved = root.joinpath(*old.parts[-3:]) if len(old.parts) >= 3 else old
+    return moved if moved.is_file() else old
 
 
 def _load_curves(
