@@ -127,6 +127,8 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:  # name the file (a failed write or flush names none)
+        raise OSError(e.errno, e.strerror or str(e), str(e.filename or path)) from e
     finally:
         tmp.unlink(missing_ok=True)
 

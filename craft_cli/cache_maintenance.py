@@ -138,8 +138,8 @@ class CacheMaintenance:
                 doomed.append((work, dir_size(work), "work dir"))
             for name, why in ((".corrupt", "failed verify"), (".trash", "trash")):
                 doomed += [(p, dir_size(p), why) for p in self._members(self.root / name)]
-            doomed += [(p, _size(p), "temp file") for p in self._members(self.root)
-                       if p.is_file() and is_temp(p.name)]
+            doomed += [(p, _size(p), "temp file") for p in sorted(self.root.iterdir())
+                       if is_temp(p.name) and p.is_file() and not p.is_symlink()]
             for stage_dir in self.stage_dirs():
                 for path in self._members(stage_dir):
                     manifest = read_manifest(path) if path.is_dir() else None
@@ -151,7 +151,9 @@ class CacheMaintenance:
                         doomed += [(t, _size(t), "temp file") for t in temp_debris(path)]
             if not dry_run:
                 for path, _, _ in doomed:
-                    error = _remove(path)
+                    # an entry its directory will not let go of is not emptied either
+                    error = _remove(path) if os.access(path.parent, os.W_OK) else \
+                        f"read-only: {path.parent} is not writable"
                     if error is not None:
                         failed.append((path, error))
         finally:

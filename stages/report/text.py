@@ -108,9 +108,17 @@ def _details(results: list[_Result]) -> list[str]:
         lines.append(
             f"- {r.task} / {r.variant} / {r.label}{steps}: seeds {_seed_text(r.seeds)}"
             + (f"; {extra}" if extra else "")
-            + f" (`{r.source}`)"
+            + f" (`{_where(r.source)}`)"
         )
     return lines
+
+
+def _where(source: Path) -> str:
+    """A results.json by its place in the cache (``eval/<key16>/results.json``), so a copied
+    cache reports the same; a file outside a cache by its path."""
+    if len(source.parts) >= 3 and source.parent.parent.name == "eval":
+        return "/".join(source.parts[-3:])
+    return str(source)
 
 
 def _md_table(header: tuple[str, ...] | list[str], rows: list[list[str]] | list[tuple[str, ...]]

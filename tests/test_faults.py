@@ -1,0 +1,412 @@
+"""Fault injection (issue 11): the cache, the workers and bad data under faults.
+
+One section per finding of the issue; each case injects the fault for real where that is cheap
+(symlinks, NaN data, RLIMIT_FSIZE for a full disk, SIGKILL, a read-only directory) and fake
+stages where the physics is not the point. What must hold: no file outside the cache touched,
+no non-finite model published, no finished work lost, no wrong artifact under a valid key, no
+worker alive after its parent, and the exit codes the README promises.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import faults_support as fs
+import numpy as np
+import pytest
+
+from craft_cli.cache import MANIFEST, Cache, read_manifest, sha256_file
+from stages.errors import BadInput, StageFailed
+
+
+@pytest.fixture
+def cache(tmp_path: Path) -> Cache:
+    return Cache(tmp_path / "cache")
+
+
+# 1. gc and verify never touch anything outside the cache ----------------------------------------
+
+
+def test_gc_never_follows_a_symlink_out_of_the_cache(cache: Cache, tmp_path: Path) -> None:
+    good = cache.run("collect", fs.files_stage, fs.Cfg(), {})
+    outside = tmp_path / "bigdisk"
+    for name in ("work", "corrupt", "collect"):
+        (outside / name / "precious").mkdir(parents=True)
+        (outside / name / "precious" / "data.bin").write_bytes(b"keep me")
+    shutil.rmtree(cache.root / ".work", ignore_errors=True)
+    (cache.root / ".work").symlink_to(outside / "work")
+    (cache.root / ".corrupt").symlink_to(outside / "corrupt")
+    (cache.root / "raw").symlink_to(outside / "collect")  # a stage directory on another disk
+    (cache.root / "collect" / "linked").symlink_to(outside / "collect" / "precious")
+    kept: list[str] = []
+    cache.log = kept.append
+    cache.gc()
+    for name in ("work", "corrupt", "collect"):
+        assert (outside / name / "precious" / "data.bin").read_bytes() == b"keep me"
+    assert (cache.root / "collect" / "linked").is_symlink() and len(kept) == 4
+    assert cache.lookup("collect", good.key) == good.path
+
+
+def test_verify_refuses_manifest_entries_outside_the_artifact(cache: Cache, tmp_path: Path) -> None:
+    out = cache.run("collect", fs.files_stage, fs.Cfg(), {})
+    secret = tmp_path / "x"
+    secret.write_text("outside")
+    manifest = read_manifest(out.path)
+    rel = os.path.relpath(secret, out.path)  # ../../../x
+    manifest["files"][rel] = {"sha256": sha256_file(secret), "size": secret.stat().st_size}
+    (out.path / MANIFEST).write_text(json.dumps(manifest))
+    checked, problems = cache.verify(quarantine=False)
+    assert checked == 1 and [p.message for p in problems] == [
+        f"{rel}: manifest entry outside the artifact; not hashed"]
+    assert cache.lookup("collect", out.key) is None  # never a hit either
+
+
+# 2. NaN or Inf never becomes a model --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("key", ["actions", "obs/robot0_joint_torque"])
+def test_non_finite_data_is_refused_naming_file_demo_and_key(capsys, cache, key) -> None:
+    data = cache.run("convert", fs.convert_stage(f"data/demo_0/{key}"), fs.Cfg(), {})
+    code, _, err = fs.cli(capsys, "--cache-dir", str(cache.root), "train", str(data.path),
+                       "--steps", "2")
+    line = fs.one_error_line(err)
+    assert code == 2 and "dataset.hdf5" in line and "demo_0" in line and f"'{key}'" in line
+    assert ("Inf" if "torque" in key else "NaN") in line
+    assert not (cache.root / "train").exists()
+
+
+TINY = {"steps": 3, "batch_size": 2, "chunk": 2, "warmup_steps": 0, "checkpoints": 1,
+        "ema": 0.0, "reliance_windows": 2}
+NO_LANGUAGE = np.zeros((1, 384), np.float32)  # skips the language model
+
+
+def test_a_diverging_training_publishes_nothing(cache: Cache) -> None:
+    from stages import train
+
+    data = cache.run("convert", fs.convert_stage(None), fs.Cfg(), {})
+    config = train.TrainConfig(**TINY, lr=1e30)
+    with pytest.raises(StageFailed, match="non-finite"):
+        cache.run("train", train.run, config, {"dataset": data.path}, threads=1,
+                  embeddings=NO_LANGUAGE)
+    assert cache.entries("train") == [] and not (cache.root / "train").exists()
+
+
+def test_non_finite_weights_are_never_saved_nor_loaded(cache: Cache, tmp_path: Path) -> None:
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    from stages import train
+    from stages.policy import load_policy
+    from stages.policy.checkpoint import MODEL_FILE, load_model, save_model
+
+    data = cache.run("convert", fs.convert_stage(None), fs.Cfg(), {})
+    ckpt = train.run(train.TrainConfig(**TINY), {"dataset": data.path}, tmp_path / "ckpt",
+                     threads=1, embeddings=NO_LANGUAGE)
+    load_policy(ckpt)  # finite: loads
+    net, embeddings, config = load_model(ckpt)
+    with torch.no_grad():
+        next(net.parameters()).fill_(float("nan"))
+    with pytest.raises(StageFailed, match="non-finite weights"):
+        save_model(tmp_path / "nan", net, embeddings, config)
+    tensors = load_file(str(ckpt / MODEL_FILE))
+    name = next(k for k, v in tensors.items() if v.is_floating_point())
+    tensors[name] = torch.full_like(tensors[name], float("inf"))
+    save_file(tensors, str(ckpt / MODEL_FILE))
+    with pytest.raises(BadInput, match="NaN or Inf"):
+        load_policy(ckpt)
+
+
+# 3. a failed publication loses no finished work ---------------------------------------------------
+
+
+def test_a_full_disk_at_the_manifest_keeps_the_work_to_resume(tmp_path: Path) -> None:
+    root = tmp_path / "cache"
+    script = ("import resource, sys\n"
+              "from craft_cli.cache import Cache\n"
+              "from faults_support import Cfg, files_stage\n"
+              "resource.setrlimit(resource.RLIMIT_FSIZE, (8000, 8000))\n"
+              f"Cache({str(root)!r}).run('collect', files_stage, Cfg(n=300), {{}})\n")
+    out = fs.python(script)
+    assert out.returncode == 1 and "StageFailed" in out.stderr and "manifest.json" in out.stderr
+    assert "file too large" in out.stderr and "301 file(s)" in out.stderr  # + summary.json
+    cache = Cache(root)
+    assert not (root / "collect").exists()  # nothing published, whole or not at all
+    again = cache.run("collect", fs.files_stage, fs.Cfg(n=300), {})
+    assert again.summary["resumed"] == 300  # the finished episodes were kept
+    assert len(read_manifest(again.path)["files"]) == 301 and cache.verify() == (1, [])
+
+
+# 4. an input edited in place is refused, not consumed under its old key -------------------------
+
+
+def test_an_edited_input_is_refused(cache: Cache) -> None:
+    up = cache.run("collect", fs.files_stage, fs.Cfg(), {})
+    episode = up.path / "episodes" / "episode_000001.txt"
+    calls: list[int] = []
+
+    def down(config, inputs, out_dir, progress=None):
+        calls.append(1)
+        (out_dir / "out.txt").write_text("made")
+
+    original = episode.read_bytes()
+    episode.write_bytes(original.upper())  # same size: only the hash can tell
+    with pytest.raises(BadInput, match="episode_000001.txt: content changed"):
+        cache.run("convert", down, fs.Cfg(), {"raw": up.path})
+    episode.write_bytes(original + b"more")
+    sizes = f"{len(original) + 4} bytes, the manifest says {len(original)}"
+    with pytest.raises(BadInput, match=f"episode_000001.txt: {sizes}"):
+        cache.run("convert", down, fs.Cfg(), {"raw": up.path})
+    episode.write_bytes(original)  # restored (a new mtime, same bytes): accepted
+    (up.path / "episodes" / "episode_000009.txt").write_text("added")
+    with pytest.raises(BadInput, match="episode_000009.txt: not in the manifest"):
+        cache.run("convert", down, fs.Cfg(), {"raw": up.path})
+    (up.path / "episodes" / "episode_000009.txt").unlink()
+    assert calls == [] and not cache.run("convert", down, fs.Cfg(), {"raw": up.path}).hit
+    assert calls == [1]
+
+
+def test_verify_inputs_rehashes_what_the_mtime_cannot_show(cache: Cache, capsys) -> None:
+    up = cache.run("collect", fs.files_stage, fs.Cfg(), {})
+    episode = up.path / "episodes" / "episode_000000.txt"
+    stat = episode.stat()
+    episode.write_bytes(episode.read_bytes().upper())
+    os.utime(episode, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # the edit hides its mtime
+    with pytest.raises(BadInput, match="episode_000000.txt: content changed"):
+        cache.run("convert", lambda *a, **k: None, fs.Cfg(), {"raw": up.path}, verify_inputs=True)
+    code, _, err = fs.cli(capsys, "--cache-dir", str(cache.root), "convert", str(up.path),
+                       "--verify-inputs")
+    assert code == 2 and "content changed" in fs.one_error_line(err)
+
+
+# 5. no worker outlives its parent -----------------------------------------------------------------
+
+
+def test_map_jobs_workers_die_with_their_parent(tmp_path: Path) -> None:
+    parent = subprocess.Popen([sys.executable, str(fs.TESTS / "faults_support.py"), str(tmp_path)],
+                              env=fs.env())
+    fs.wait_for(lambda: len(list(tmp_path.glob("beat-*"))) == 2, 60, "two workers")
+    workers = [int(p.name.split("-")[1]) for p in tmp_path.glob("worker-*")]
+    fs.kill_and_check_workers(parent, workers, tmp_path)  # and no beat after the parent's death
+
+
+def test_collect_workers_die_when_the_main_process_is_killed(tmp_path: Path) -> None:
+    root = tmp_path / "cache"
+    parent = fs.craft_proc("--cache-dir", str(root), "collect", "shaft_in_hole", "--episodes", "2",
+                        "--workers", "2", "--camera-size", "32")
+    workers: list[int] = []
+
+    def two_workers() -> bool:
+        workers[:] = [c for c in fs.children(parent.pid) if "spawn_main" in fs.cmdline(c)]
+        return len(workers) == 2
+
+    fs.wait_for(two_workers, 60, "two collect workers")
+    time.sleep(1.0)  # let them start their episodes
+    fs.kill_and_check_workers(parent, workers, root / ".work")
+    assert not list(root.glob(".work/*/episodes/episode_*.h5"))  # killed mid-episode
+
+
+# 6. a full disk is one line, not a crash ----------------------------------------------------------
+
+
+def test_collect_on_a_full_disk_exits_1_with_one_line(tmp_path: Path) -> None:
+    root = tmp_path / "cache"
+    proc = fs.craft_proc("--cache-dir", str(root), "collect", "shaft_in_hole", "--episodes", "1",
+                      "--camera-size", "32", limit_bytes=300_000)
+    _, err = proc.communicate(timeout=300)
+    line = fs.one_error_line(err)
+    assert proc.returncode == 1, err  # not 139
+    assert "disk limit" in line and "episode_000000.h5" in line and "kept" in line
+    assert not [p for p in root.rglob("*") if ".tmp" in p.name]
+
+
+def test_convert_on_a_full_disk_raises_one_clean_error(tmp_path: Path) -> None:
+    script = ("import resource, sys\n"
+              "from pathlib import Path\n"
+              "from fake_raw import write_raw_episode\n"
+              "from stages import convert\n"
+              f"raw, out = Path({str(tmp_path)!r}) / 'raw', Path({str(tmp_path)!r}) / 'out'\n"
+              "write_raw_episode(raw / 'episodes', 0)\n"
+              "resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))\n"
+              "try:\n"
+              "    convert.run(convert.ConvertConfig(image_size=16), {'raw': raw}, out)\n"
+              "except OSError as e:\n"
+              "    print('clean', e.errno, e.filename)\n")
+    out = fs.python(script)
+    assert out.returncode == 0 and out.stdout.startswith("clean 27 "), out.stderr[-2000:]
+    assert "dataset.hdf5" in out.stdout and not list((tmp_path / "out").glob("*.tmp*"))
+
+
+# 7. craft run resumes a killed training ---------------------------------------------------------
+
+RECIPE = """
+name = "faults"
+[collect]
+task = "shaft_in_hole"
+episodes = 1
+[train]
+variants = ["craft"]
+steps = 5
+[eval]
+trials = 1
+"""
+
+
+def test_craft_run_resumes_killed_trainings_and_the_plan_says_so(tmp_path: Path) -> None:
+    from faults_support import fake_loader
+
+    from craft_cli import pipeline
+    from craft_cli.recipe import load_recipe
+
+    (tmp_path / "r.toml").write_text(RECIPE)
+    calls: list = []
+    plan = pipeline.plan_recipe(load_recipe(tmp_path / "r.toml"), fake_loader(calls), None)
+    cache = Cache(tmp_path / "cache")
+    steps = {s.stage: s for s in plan.steps}
+    (cache.work_dir("train", steps["train"].key) / "checkpoints" / "step_0000003").mkdir(
+        parents=True)  # what a training killed after its checkpoint at step 3 leaves
+    (cache.work_dir("eval", steps["eval"].key) / "traces").mkdir(parents=True)
+    reasons = {s.step.stage: s.reason for s in pipeline.status(plan, cache)}
+    assert reasons["train"] == "no artifact (resumes from its checkpoint at step 3)"
+    assert reasons["eval"] == "no artifact (partial work: starts over)"
+    assert reasons["collect"] == "no artifact"
+    pipeline.execute(plan, cache)
+    runtime = dict(calls)
+    assert runtime["train"] == {"resume": True}
+    assert "resume" not in runtime["eval"] and "resume" not in runtime["collect"]
+
+
+# 8. temp files never enter an artifact ----------------------------------------------------------
+
+
+def test_temp_files_of_killed_writers_are_not_published(cache: Cache) -> None:
+    debris = ["episodes/.episode_000001.h5.tmp-4242", "dataset.hdf5.tmp-17",
+              "metrics.jsonl.tmp", "checkpoints/.tmp-step_0000002/model.safetensors"]
+
+    def stage(config, inputs, out_dir: Path, progress=None) -> Path:
+        fs.files_stage(config, inputs, out_dir)
+        for rel in debris:  # what writers killed mid-file leave behind
+            (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+            (out_dir / rel).write_bytes(b"half")
+        return out_dir
+
+    out = cache.run("collect", stage, fs.Cfg(), {})
+    files = read_manifest(out.path)["files"]
+    assert not [p for p in out.path.rglob("*") if ".tmp" in p.name]
+    assert not [f for f in files if ".tmp" in f] and "episodes/episode_000001.txt" in files
+    assert cache.verify() == (1, [])
+    (out.path / "episodes" / ".episode_000007.h5.tmp-1").write_bytes(b"late")
+    assert [why for _, _, why in cache.gc()] == ["temp file"]
+
+
+# 9. exit codes and messages ---------------------------------------------------------------------
+
+BIG = str(10**9)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["collect", "shaft_in_hole", "--seed", str(2**64)], "seeds must be <= 4294967295"),
+    (["collect", "shaft_in_hole", "--episodes", BIG], "episodes must be an integer in [1, 10000]"),
+    (["collect", "shaft_in_hole", "--backend", "dask", "--scheduler", "tcp//host"],
+     "scheduler address 'tcp//host'"),
+    (["collect", "shaft_in_hole", "--episodes", "abc"], "Invalid value for '--episodes'"),
+    (["cache", "verify"], "no cache at"),
+    (["run", "trials.toml"], "trials must be an integer in [0, 10000]"),
+    (["run", "steps.toml"], "train.steps: expected at most 10000000"),
+    (["run", "port.toml"], "with a port in 1-65535"),
+])
+def test_bad_input_exits_2_with_one_line_before_any_work(capsys, tmp_path, monkeypatch,
+                                                          args, says) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "trials.toml").write_text(RECIPE.replace("trials = 1", f"trials = {BIG}"))
+    (tmp_path / "steps.toml").write_text(RECIPE.replace("steps = 5", f"steps = {BIG}"))
+    (tmp_path / "port.toml").write_text(RECIPE.replace(
+        "trials = 1", 'trials = 1\nbackend = "dask"\nscheduler = "tcp://host:99999"'))
+    code, _, err = fs.cli(capsys, "--cache-dir", str(tmp_path / "cache"), *args)
+    assert code == 2 and says in fs.one_error_line(err)
+    assert not (tmp_path / "cache").exists()  # nothing was done
+
+
+def test_usage_errors_are_one_line_and_verbose_adds_the_help(capsys, tmp_path) -> None:
+    code, out, err = fs.cli(capsys, "collect", "shaft_in_hole", "--epsiodes", "2")
+    assert code == 2 and "No such option: --epsiodes" in fs.one_error_line(err) and out == ""
+    code, out, err = fs.cli(capsys, "collect", "shaft_in_hole", "--epsiodes", "2", "-v")
+    assert code == 2 and "--episodes" in out and "No such option" in fs.one_error_line(err)
+    cache_file = tmp_path / "file"
+    cache_file.write_text("mine")
+    code, _, err = fs.cli(capsys, "--cache-dir", str(cache_file), "collect", "shaft_in_hole")
+    assert code == 2 and "is a file" in fs.one_error_line(err) and cache_file.read_text() == "mine"
+
+
+def test_a_read_only_cache_is_refused_up_front_and_gc_says_what_it_kept(tmp_path: Path) -> None:
+    prefix = fs.unprivileged()
+    root = tmp_path / "cache"
+    Cache(root).ensure_root()
+    (root / ".work" / "collect-abc" / "episodes").mkdir(parents=True)
+    (root / ".work" / "collect-abc" / "episodes" / "episode_000000.h5").write_text("done")
+    for path in (root / ".work", root):
+        path.chmod(0o555)
+    try:
+        def craft(*args: str) -> subprocess.CompletedProcess:
+            argv = ", ".join(repr(a) for a in ("--cache-dir", str(root), *args))
+            return fs.python(f"from craft_cli.app import main; main([{argv}])", *prefix)
+
+        run = craft("collect", "shaft_in_hole", "--episodes", "1")
+        assert run.returncode == 2 and "not writable" in fs.one_error_line(run.stderr)
+        gc = craft("cache", "gc")
+        line = fs.one_error_line(gc.stderr)
+        assert gc.returncode == 1 and "could not remove 1 of 1" in line and "collect-abc" in line
+        assert (root / ".work" / "collect-abc" / "episodes" / "episode_000000.h5").is_file()
+    finally:
+        for path in (root, root / ".work"):
+            path.chmod(0o755)
+
+
+# 10. a copied cache reports the same ------------------------------------------------------------
+
+
+def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
+    from stages import evaluate, report
+    from stages.report.loading import _load_curves, _load_result
+
+    cache = Cache(tmp_path / "a")
+
+    def train_stage(config, inputs, out_dir: Path, progress=None) -> None:
+        (out_dir / "metrics.jsonl").write_text("".join(
+            json.dumps({"step": s, "loss": 1 / (s + 1), "task_loss": 0.5 / (s + 1), "kl": 0.1,
+                        "lambda": 0.01}) + "\n" for s in range(5)))
+
+    def eval_stage(config, inputs, out_dir: Path, progress=None) -> None:
+        ckpt = {"meta": {"variant": "craft"}, "train": {"policy": "flow", "steps": 5, "seed": 0}}
+        results = evaluate._results(evaluate.EvalConfig(task="shaft_in_hole", trials=1),
+                                    "shaft_in_hole", ckpt, inputs["checkpoint"],
+                                    [{"seed": 1000, "success": True}], 1.0)
+        (out_dir / "results.json").write_text(json.dumps(results))
+
+    trained = cache.run("train", train_stage, fs.Cfg(), {})
+    evaluated = cache.run("eval", eval_stage, fs.Cfg(), {"checkpoint": trained.path})
+    ref = json.loads((evaluated.path / "results.json").read_text())["checkpoint"]
+    assert ref["key"] == trained.key and ref["artifact"] == f"train/{trained.path.name}"
+    assert str(tmp_path) not in json.dumps(ref)  # no absolute path
+    before = report.run(report.ReportConfig(), {"results": [evaluated.path]}, tmp_path / "r1")
+
+    shutil.copytree(cache.root, tmp_path / "b")
+    shutil.rmtree(cache.root)  # moved, not just copied
+    copied = tmp_path / "b" / "eval" / evaluated.path.name
+    result = _load_result(copied)
+    assert result.metrics_path == tmp_path / "b" / "train" / trained.path.name / "metrics.jsonl"
+    curves, notes = _load_curves([result])
+    assert notes == [] and curves["flow/craft seed 0"]["loss"][0] == [0, 1, 2, 3, 4]
+    after = report.run(report.ReportConfig(), {"results": [copied]}, tmp_path / "r2")
+    assert after.read_text() == before.read_text()
+
+    legacy = json.loads((copied / "results.json").read_text())  # an older results.json
+    legacy["checkpoint"] = {"metrics_path": str(tmp_path / "a" / ref["artifact"] / "metrics.jsonl")}
+    (tmp_path / "b" / "eval" / "legacy").mkdir()
+    (tmp_path / "b" / "eval" / "legacy" / "results.json").write_text(json.dumps(legacy))
+    assert _load_result(tmp_path / "b" / "eval" / "legacy").metrics_path == result.metrics_path
