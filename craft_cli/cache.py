@@ -244,6 +244,9 @@ class Cache(CacheMaintenance):
             self.check_inputs(inputs, verify=verify_inputs)
             work = self.work_dir(stage, key)
             work.mkdir(parents=True, exist_ok=True)
+            if not inside(work, self.root):  # it is hashed and renamed into the cache
+                raise BadInput(f"work dir {work} leads out of the cache {self.root} (a symlinked "
+                               ".work?); make .work a directory of the cache")
             start, t0 = _now(), time.perf_counter()
             call_inputs = {name: (Path(v) if isinstance(v, (str, os.PathLike))
                                   else [Path(p) for p in v]) for name, v in inputs.items()}

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
@@ -114,8 +115,13 @@ def refuse_changed_input(name: str, artifact: Path, manifest: Mapping[str, Any],
 # failures
 
 
-def is_disk_error(exc: BaseException) -> bool:
-    return isinstance(exc, OSError) and exc.errno in DISK_ERRNOS
+def disk_errno(exc: BaseException) -> int | None:
+    """The errno of a full disk or read-only file system behind ``exc`` (an OSError, or a
+    library's error that quotes it as "os error N", as safetensors does), else None."""
+    if isinstance(exc, OSError):
+        return exc.errno if exc.errno in DISK_ERRNOS else None
+    found = re.search(r"os error (\d+)", str(exc))
+    return int(found.group(1)) if found and int(found.group(1)) in DISK_ERRNOS else None
 
 
 def kept_files(work: Path) -> int:
@@ -130,10 +136,10 @@ def failure_message(stage: str, exc: BaseException, work: Path, what: str = "fai
     """One line: what failed (for a full disk or a read-only cache: where), and what was kept."""
     kept = kept_files(work)
     keep = f"partial work kept in {work}: {kept} file(s)" if kept else f"work dir {work} kept"
-    if is_disk_error(exc):
-        assert isinstance(exc, OSError)
-        where = exc.filename or work
-        text = f"stage {stage} {what}: {_DISK_TEXT[exc.errno]} writing {where}"
+    code = disk_errno(exc)
+    if code is not None:
+        where = getattr(exc, "filename", None) or work
+        text = f"stage {stage} {what}: {_DISK_TEXT[code]} writing {where}"
     else:
         text = f"stage {stage} {what}: {type(exc).__name__}: {exc}"
     return " ".join(f"{text} ({keep})".split())
