@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stages.command import ACTION_MODES
-from stages.errors import BadInput
+from stages.errors import BadInput, StageFailed
 from stages.policy.variants import check_policy, get_variant
 from stages.progress import ProgressFn, no_progress
 from stages.schedules import (
@@ -46,6 +46,7 @@ from stages.schedules import (
 )
 
 LR_SCHEDULES = ("cosine", "constant")
+MAX_STEPS = 10_000_000
 ENCODERS = ("train", "frozen")
 
 DATASET_FILE = "dataset.hdf5"
@@ -135,6 +136,11 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise BadInput(f"train.{name}: expected an integer >= {low}, got {value!r}")
+        if self.steps > MAX_STEPS:
+            raise BadInput(f"train.steps: expected at most {MAX_STEPS}, got {self.steps}")
+        from stages.seeds import check_seed
+
+        check_seed("train.seed", self.seed)
         floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True,
                   "blur_sigma": True, "act_kl_weight": True, "lambda_calibrate": True,
                   "t_decay_fraction": False, "vib_init_sigma": True}
@@ -298,6 +304,9 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
             t_compute = time.perf_counter()
             ema_decay = trainer.ema_decay(step, config.ema)
             losses = trainer.optimizer_step(s, batch, lam, lr, config.grad_clip, ema_decay)
+            if not all(math.isfinite(v) for v in losses.values()):  # never publish a NaN model
+                raise StageFailed(f"train: the loss became non-finite at step {step} (loss "
+                                  f"{losses['loss']}); nothing is published")
             sync()
             t_end = time.perf_counter()
             record = {"step": step, **losses, "lambda": lam, "lr": lr, "blur_sigma": sigma,
