@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from stages.data.files import memory_name, write_bytes_atomic
 from stages.errors import BadInput
 from stages.progress import ProgressFn, no_progress
 
@@ -86,11 +86,12 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
         raise BadInput(f"{inputs['base']}: the base encodes cameras {missing} the dataset lacks")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    final, tmp = out_dir / FEATURES_FILE, out_dir / f".{FEATURES_FILE}.tmp-{os.getpid()}"
+    final = out_dir / FEATURES_FILE
     generator = torch.Generator().manual_seed(config.seed)
     progress(0, len(info.demos), "features")
+    # built in memory and written with plain I/O (stages.data.files): a full disk is one error
     with TorchSettings(threads), torch.no_grad(), h5py.File(info.path, "r") as src, \
-            h5py.File(tmp, "w") as dst:
+            h5py.File(memory_name(final), "w", driver="core", backing_store=False) as dst:
         dst.attrs.update(encoder_digest=encoder_digest(net), image_size=info.image_size,
                          copies=config.copies, dataset=info.path.name,
                          base=json.dumps(base_config.get("train", {}), sort_keys=True))
@@ -107,7 +108,9 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
                     out.append(torch.stack(feats, dim=1))  # (b, 1 + copies, D)
                 group.create_dataset(camera, data=torch.cat(out).numpy())
             progress(i + 1, len(info.demos), f"features {demo}")
-    os.replace(tmp, final)
+        dst.flush()
+        image = dst.id.get_file_image()
+    write_bytes_atomic(final, image)
     summary = {"features": FEATURES_FILE, "demos": len(info.demos), "copies": config.copies,
                "cameras": list(net.cfg.cameras), "dim": net.cfg.image_feat_dim}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
