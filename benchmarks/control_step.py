@@ -1,12 +1,20 @@
 """Cost of one controlled 1 kHz step (impedance controller + observer + mj_step) against a
-bare ``mj_step`` of the same world, measured in the same run.
+bare ``mj_step`` of the same world, measured in the same run, with its breakdown.
 
-    python benchmarks/control_step.py [--steps 5000]
+    python benchmarks/control_step.py [--steps 5000] [--repeats 5] [--json]
+
+The arm tracks a sine on every joint (so the state changes each step, as in use). Each part is
+timed alone over the same states; "bookkeeping" is what the whole step costs beyond its parts
+(reading the state, checking that the terms are current, writing the controls, the Python
+between the calls). Times are the thread's CPU
+time (``time.thread_time``), not wall time, so other processes on a busy machine do not count;
+the parts are interleaved and the best repeat of each kept.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -16,42 +24,86 @@ def main() -> None:
     import mujoco
 
     from stages import robot, world
+    from stages.control import impedance_kernel
+    from stages.observer import observer_kernel
     from stages.sim import Follower
     from stages.tasks import get_task
 
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=5000)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
 
     task = get_task("shaft_in_hole")
     model = world.build_model(task.payload, lambda spec: task.add_objects(spec, "nominal"))
     follower = Follower(model, task.payload)
-    q_des = robot.HOME_Q.copy()
-    zero = np.zeros(7)
+    dt = model.opt.timestep
+    t = np.arange(args.steps) * dt
+    w = 2 * np.pi * 0.5  # [rad/s]
+    amp = 0.1  # [rad]
+    q_des = robot.HOME_Q + amp * np.sin(w * t)[:, None]
+    qd_des = amp * w * np.cos(w * t)[:, None] * np.ones(7)
+    qdd_des = -amp * w * w * np.sin(w * t)[:, None] * np.ones(7)
+
+    # the states a controlled run visits, for timing the parts alone
+    follower.reset(robot.HOME_Q, 0.01)
+    states = []
+    for k in range(args.steps):
+        follower.step(q_des[k], qd_des[k], qdd_des[k], 0.01)
+        states.append((follower.q.copy(), follower.qd.copy(), follower.data.qfrc_actuator[:9].copy()))
+    terms, controller, observer = follower.terms, follower.controller, follower.observer
 
     def bare() -> None:
         for _ in range(args.steps):
             mujoco.mj_step(model, follower.data)
 
     def controlled() -> None:
-        for _ in range(args.steps):
-            follower.step(q_des, zero, zero, 0.01)
+        for k in range(args.steps):
+            follower.step(q_des[k], qd_des[k], qdd_des[k], 0.01)
 
-    results = {}
-    for name, fn in (("bare mj_step", bare), ("controlled step", controlled)):
-        best = np.inf
-        for _ in range(args.repeats):
+    def dynamics() -> None:
+        for q, qd, _ in states:
+            terms.compute(q, qd)
+
+    def control_law() -> None:  # the compiled law alone, on current terms
+        q, qd, _ = states[-1]
+        terms.at(q, qd)
+        m, c, g, gains, out = terms.mass, terms.coriolis, terms.gravity, controller.gains, np.zeros(7)
+        for k in range(args.steps):
+            impedance_kernel(m, c, g, q, qd, q_des[k], qd_des[k], qdd_des[k], gains, out)
+
+    def observer_law() -> None:
+        q, qd, tau = states[-1]
+        terms.at(q, qd)
+        m, c, g, o = terms.mass, terms.coriolis, terms.gravity, observer
+        p0, integral, r = np.zeros(9), np.zeros(9), np.zeros(9)
+        for _ in range(args.steps):
+            observer_kernel(m, c, g, qd, tau, o.viscous, o.gain, o.dt_s, False, p0, integral, r)
+
+    parts = {"bare mj_step": bare, "controlled step": controlled,
+             "  rigid-body terms (pinocchio)": dynamics, "  controller law": control_law,
+             "  observer law": observer_law}
+    best = dict.fromkeys(parts, np.inf)
+    for _ in range(args.repeats):
+        for name, fn in parts.items():
             follower.reset(robot.HOME_Q, 0.01)
-            start = time.perf_counter()
+            start = time.thread_time()
             fn()
-            best = min(best, (time.perf_counter() - start) / args.steps)
-        results[name] = best
-    base = results["bare mj_step"]
-    print(f"{'':18}{'us/step':>10}{'ratio':>8}")
-    for name, cost in results.items():
-        print(f"{name:18}{cost * 1e6:10.1f}{cost / base:8.2f}")
-    print(f"real-time factor of the controlled loop: {1e-3 / results['controlled step']:.1f}x")
+            best[name] = min(best[name], (time.thread_time() - start) / args.steps)
+    base, whole = best["bare mj_step"], best["controlled step"]
+    best["  bookkeeping"] = whole - sum(best[n] for n in parts if n.startswith("  ")) - base
+    if args.json:
+        print(json.dumps({"us_per_step": {n.strip(): round(c * 1e6, 2) for n, c in best.items()},
+                          "ratio": round(whole / base, 3)}))
+        return
+    print(f"{'':32}{'us/step':>10}{'x mj_step':>10}")
+    order = ["bare mj_step", "controlled step", "  rigid-body terms (pinocchio)",
+             "  controller law", "  observer law", "  bookkeeping"]
+    for name in order:
+        print(f"{name:32}{best[name] * 1e6:10.1f}{best[name] / base:10.2f}")
+    print(f"ratio controlled / bare: {whole / base:.2f}; "
+          f"real-time factor of the controlled loop: {1e-3 / whole:.1f}x")
 
 
 if __name__ == "__main__":

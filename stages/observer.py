@@ -13,40 +13,62 @@ quantities and the torque actually applied; contact data of the simulator are ne
 
 from __future__ import annotations
 
+import numba
 import numpy as np
+
+from stages.control import as_array
+from stages.dynamics import RigidBodyTerms
+
+
+@numba.njit(cache=True)
+def observer_kernel(mass, coriolis, gravity, qd, tau, viscous, gain, dt_s, first,
+                     p0, integral, residual):  # pragma: no cover - compiled
+    """One explicit-Euler step of the residual, in place; ``mass`` read from its upper triangle."""
+    nv = qd.shape[0]
+    for i in range(nv):
+        momentum = 0.0
+        beta = -gravity[i] - viscous[i] * qd[i]
+        for j in range(nv):
+            momentum += (mass[i, j] if i <= j else mass[j, i]) * qd[j]
+            beta += coriolis[j, i] * qd[j]
+        if first:
+            p0[i] = momentum
+        integral[i] += (tau[i] + beta + residual[i]) * dt_s
+        # residual[i] is read above for joint i only, so updating it in this loop is exact
+        residual[i] = gain * (momentum - p0[i] - integral[i])
 
 
 class MomentumObserver:
     """Discrete momentum observer over all 9 joints; ``tau_ext[:7]`` is the arm's estimate."""
 
     def __init__(self, model, gain: float = 100.0, dt_s: float = 0.001):
-        import pinocchio as pin
-
-        self._pin = pin
-        self.model, self.data = model, model.createData()
-        self.gain = gain  # [1/s] K_O, the observer bandwidth
-        self.dt_s = dt_s  # [s]
-        self.viscous = np.asarray(model.damping).copy()  # [N m s/rad]
-        self.tau_ext = np.zeros(model.nv)  # [N m] the residual r
-        self._integral = np.zeros(model.nv)
-        self._p0: np.ndarray | None = None
+        self.model = model
+        self.terms = RigidBodyTerms(model)
+        self.gain = float(gain)  # [1/s] K_O, the observer bandwidth
+        self.dt_s = float(dt_s)  # [s]
+        self.viscous = np.asarray(model.damping, dtype=float).copy()  # [N m s/rad]
+        self.tau_ext = np.zeros(model.nv)  # [N m] the residual r, updated in place
+        self.integral = np.zeros(model.nv)
+        self.p0 = np.zeros(model.nv)
+        self.started = False
 
     def reset(self) -> None:
         self.tau_ext[:] = 0.0
-        self._integral[:] = 0.0
-        self._p0 = None
+        self.integral[:] = 0.0
+        self.started = False
 
-    def update(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """Advance one step with the state ``q, qd`` (9,) and the applied torque ``tau`` (9,)."""
-        pin, model, data = self._pin, self.model, self.data
-        mass = pin.crba(model, data, q)
-        mass = np.triu(mass) + np.triu(mass, 1).T
-        momentum = mass @ qd
-        coriolis = pin.computeCoriolisMatrix(model, data, q, qd)
-        gravity = pin.computeGeneralizedGravity(model, data, q)
-        if self._p0 is None:
-            self._p0 = momentum
-        beta = coriolis.T @ qd - gravity - self.viscous * qd
-        self._integral += (tau + beta + self.tau_ext) * self.dt_s
-        self.tau_ext = self.gain * (momentum - self._p0 - self._integral)
+    def update(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray,
+               terms: RigidBodyTerms | None = None) -> np.ndarray:
+        """Advance one step with the state ``q, qd`` (9,) and the applied torque ``tau`` (9,).
+
+        ``terms``: the rigid-body terms already at ``q, qd`` when the caller has them;
+        otherwise the observer computes its own. Returns :attr:`tau_ext` (updated in place).
+        """
+        if terms is None:
+            terms = self.terms.at(q, qd)
+        observer_kernel(terms.mass, terms.coriolis, terms.gravity,
+                         as_array(qd), as_array(tau),
+                         self.viscous, self.gain, self.dt_s, not self.started,
+                         self.p0, self.integral, self.tau_ext)
+        self.started = True
         return self.tau_ext
