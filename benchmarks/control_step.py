@@ -1,14 +1,14 @@
 """Cost of one controlled 1 kHz step (impedance controller + observer + mj_step) against a
 bare ``mj_step`` of the same world, measured in the same run, with its breakdown.
 
-    python benchmarks/control_step.py [--steps 5000] [--repeats 5] [--json]
+    python benchmarks/control_step.py [--chunk 100] [--repeats 300] [--json]
 
 The arm tracks a sine on every joint (so the state changes each step, as in use). Each part is
 timed alone over the same states; "bookkeeping" is what the whole step costs beyond its parts
 (reading the state, checking that the terms are current, writing the controls, the Python
 between the calls). Times are the thread's CPU
 time (``time.thread_time``), not wall time, so other processes on a busy machine do not count;
-the parts are interleaved and the best repeat of each kept.
+the parts are timed in short chunks, interleaved, many times, and the best chunk of each kept.
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ def main() -> None:
     from stages.tasks import get_task
 
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=2000, help="length of the trajectory")
+    parser.add_argument("--chunk", type=int, default=100, help="steps timed at once")
+    parser.add_argument("--repeats", type=int, default=300, help="chunks timed per part")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
 
@@ -54,43 +55,52 @@ def main() -> None:
         states.append((follower.q.copy(), follower.qd.copy(), follower.data.qfrc_actuator[:9].copy()))
     terms, controller, observer = follower.terms, follower.controller, follower.observer
 
-    def bare() -> None:
-        for _ in range(args.steps):
-            mujoco.mj_step(model, follower.data)
+    # Timed in short chunks, many times, interleaved: the best chunk of each measures the step
+    # itself, whatever else the machine did meanwhile. The bare chunk starts from a copy of the
+    # controlled run's state and controls, so both step the same world in the same state.
+    bare_data = mujoco.MjData(model)
+    m, n = terms.mass, terms.nonlinear
+    gains, tau_out = controller.gains, np.zeros(7)
+    obs_state, mass_prev = observer.state.copy(), observer.mass_prev.copy()
+    chunk = args.chunk
 
-    def controlled() -> None:
-        for k in range(args.steps):
+    def bare(k0: int) -> None:
+        for _ in range(chunk):
+            mujoco.mj_step(model, bare_data)
+
+    def controlled(k0: int) -> None:
+        for k in range(k0, k0 + chunk):
             follower.step(q_des[k], qd_des[k], qdd_des[k], 0.01)
 
-    def dynamics() -> None:
-        for q, qd, _ in states:
+    def dynamics(k0: int) -> None:
+        for q, qd, _ in states[k0: k0 + chunk]:
             terms.compute(q, qd)
 
-    def control_law() -> None:  # the compiled law alone, on current terms
-        q, qd, _ = states[-1]
-        terms.at(q, qd)
-        m, c, g, gains, out = terms.mass, terms.coriolis, terms.gravity, controller.gains, np.zeros(7)
-        for k in range(args.steps):
-            impedance_kernel(m, c, g, q, qd, q_des[k], qd_des[k], qdd_des[k], gains, out)
+    def control_law(k0: int) -> None:  # the compiled law alone
+        q, qd, _ = states[k0]
+        for k in range(k0, k0 + chunk):
+            impedance_kernel(m, n, q, q_des[k], qd_des[k], qdd_des[k], qd, gains, tau_out)
 
-    def observer_law() -> None:
-        q, qd, tau = states[-1]
-        terms.at(q, qd)
-        m, c, g, o = terms.mass, terms.coriolis, terms.gravity, observer
-        p0, integral, r = np.zeros(9), np.zeros(9), np.zeros(9)
-        for _ in range(args.steps):
-            observer_kernel(m, c, g, qd, tau, o.viscous, o.gain, o.dt_s, False, p0, integral, r)
+    def observer_law(k0: int) -> None:
+        q, qd, tau = states[k0]
+        for _ in range(chunk):
+            observer_kernel(m, n, qd, tau, obs_state, mass_prev, observer.gain, observer.dt_s,
+                            False)
 
     parts = {"bare mj_step": bare, "controlled step": controlled,
              "  rigid-body terms (pinocchio)": dynamics, "  controller law": control_law,
              "  observer law": observer_law}
     best = dict.fromkeys(parts, np.inf)
-    for _ in range(args.repeats):
-        for name, fn in parts.items():
+    follower.reset(robot.HOME_Q, 0.01)
+    for r in range(args.repeats):
+        k0 = (r * chunk) % (args.steps - chunk)
+        if k0 == 0:
             follower.reset(robot.HOME_Q, 0.01)
+        mujoco.mj_copyData(bare_data, model, follower.data)
+        for name, fn in parts.items():
             start = time.thread_time()
-            fn()
-            best[name] = min(best[name], (time.thread_time() - start) / args.steps)
+            fn(k0)
+            best[name] = min(best[name], (time.thread_time() - start) / chunk)
     base, whole = best["bare mj_step"], best["controlled step"]
     best["  bookkeeping"] = whole - sum(best[n] for n in parts if n.startswith("  ")) - base
     if args.json:

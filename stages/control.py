@@ -3,8 +3,8 @@
     tau = M(q) qdd_des + C(q, qd) qd + g(q) + K (q_des - q) + D (qd_des - qd)
 
 The first three terms are the recursive Newton-Euler inverse dynamics ``rnea(q, qd, qdd_des)``;
-here they are assembled from the state's ``M``, ``C`` and ``g`` (:mod:`stages.dynamics`), which
-the observer needs anyway. Damping is critical per joint: ``D_i = 2 zeta sqrt(K_i M_ii(q))``.
+here they are assembled as ``M qdd_des + n`` from the state's ``M`` and ``n = C qd + g``
+(:mod:`stages.dynamics`), which the observer needs anyway. Damping is critical per joint: ``D_i = 2 zeta sqrt(K_i M_ii(q))``.
 Gains measured to track a 0.3 rad, 0.5 Hz sine within 0.15 mrad (the README's physics table).
 """
 
@@ -40,19 +40,17 @@ def critical_damping(stiffness: np.ndarray, inertia_diag: np.ndarray, zeta: floa
 
 
 @numba.njit(cache=True)
-def impedance_kernel(mass, coriolis, gravity, q, qd, q_des, qd_des, qdd_des,
-                      gains, tau_out):  # pragma: no cover - compiled
+def impedance_kernel(mass, nonlinear, q, q_des, qd_des, qdd_des, qd,
+                     gains, tau_out):  # pragma: no cover - compiled
     """The law for the first ``len(q_des)`` joints into ``tau_out``.
 
     ``gains`` (3, n): the stiffness K, the damping factor ``2 zeta sqrt(K)`` (so that
     ``D = factor sqrt(M_ii)``) and the torque limit. ``mass`` is read from its upper triangle;
     the joints past the arm get no acceleration.
     """
-    n, nv = q_des.shape[0], q.shape[0]
+    n = q_des.shape[0]
     for i in range(n):
-        acc = gravity[i]
-        for j in range(nv):
-            acc += coriolis[i, j] * qd[j]
+        acc = nonlinear[i]
         for j in range(n):
             acc += (mass[i, j] if i <= j else mass[j, i]) * qdd_des[j]
         damping = gains[1, i] * np.sqrt(mass[i, i])
@@ -94,8 +92,8 @@ class ImpedanceController:
         if terms is None:
             terms = self.terms.at(q, qd)
         out = self._tau if out is None else out
-        impedance_kernel(terms.mass, terms.coriolis, terms.gravity, q, qd,
-                          as_array(q_des), as_array(qd_des), as_array(qdd_des), self.gains, out)
+        impedance_kernel(terms.mass, terms.nonlinear, q, as_array(q_des), as_array(qd_des),
+                         as_array(qdd_des), qd, self.gains, out)
         return out
 
 

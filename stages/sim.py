@@ -54,6 +54,7 @@ class Follower:
         self._ctrl = self.data.ctrl[motor_span]
         self.tau = self._applied[: robot.NQ_ARM]  # [N m] torque applied in the last step
         self.gripper_idx = model.actuator(f"{world.ROBOT_PREFIX}gripper").id
+        self._finger_cmd = float(self.data.ctrl[self.gripper_idx])  # what ctrl holds
         self.tcp_site = model.site(f"{world.ROBOT_PREFIX}tcp").id
         self.tau_ext = self.observer.tau_ext[: robot.NQ_ARM]  # [N m] the estimate after the last step (a view)
 
@@ -82,7 +83,7 @@ class Follower:
         """Place the arm at ``q_arm`` (7,) at rest with both fingers at ``finger_m``."""
         self.data.qpos[self.qpos_idx] = np.r_[q_arm, finger_m, finger_m]
         self.data.qvel[self.dof_idx] = 0.0
-        self.data.ctrl[self.gripper_idx] = finger_m
+        self.data.ctrl[self.gripper_idx] = self._finger_cmd = finger_m
         self._ctrl[:] = 0.0  # no torque applied yet: self.tau reads 0 until the first step
         self._mj.mj_forward(self.model, self.data)
         self._read()
@@ -101,19 +102,18 @@ class Follower:
             self._read()
         q_des, qd_des, qdd_des = as_array(q_des), as_array(qd_des), as_array(qdd_des)
         # the terms are those the observer computed after the last step unless the state moved
-        if not _control_if_current(q, qd, terms.q_at, terms.qd_at, terms.mass, terms.coriolis,
-                                   terms.gravity, q_des, qd_des, qdd_des,
-                                   self.controller.gains, self._ctrl):
+        if not _control_if_current(q, qd, terms.state, terms.mass, terms.nonlinear,
+                                   q_des, qd_des, qdd_des, self.controller.gains, self._ctrl):
             self.controller(q, qd, q_des, qd_des, qdd_des, terms.at(q, qd), out=self._ctrl)
-        self.data.ctrl[self.gripper_idx] = finger_des_m
+        if finger_des_m != self._finger_cmd:
+            self.data.ctrl[self.gripper_idx] = self._finger_cmd = finger_des_m
         self._mj.mj_step(self.model, self.data)
         if self._gather:
             self._read()
         terms.compute(q, qd)
         # self._applied (self.tau): the torque the motors applied, after ctrlrange clamping
-        _observe_and_record(q, qd, terms.q_at, terms.qd_at, terms.mass, terms.coriolis,
-                            terms.gravity, self._applied, obs.viscous, obs.gain, obs.dt_s,
-                            not obs.started, obs.p0, obs.integral, obs.tau_ext)
+        _observe_and_record(q, qd, terms.state, terms.mass, terms.nonlinear, self._applied,
+                            obs.state, obs.mass_prev, obs.gain, obs.dt_s, not obs.started)
         obs.started = True
 
     def _read(self) -> None:
@@ -132,23 +132,22 @@ def _span(index: np.ndarray) -> slice | None:
 
 
 @numba.njit(cache=True)
-def _control_if_current(q, qd, q_at, qd_at, mass, coriolis, gravity, q_des, qd_des, qdd_des,
+def _control_if_current(q, qd, terms_at, mass, nonlinear, q_des, qd_des, qdd_des,
                         gains, tau_out):  # pragma: no cover - compiled
-    """The impedance torque into ``tau_out`` if the terms are at ``q, qd``; else False."""
+    """The impedance torque into ``tau_out`` if the terms are of ``q, qd``; else False."""
     for i in range(q.shape[0]):
-        if q[i] != q_at[i] or qd[i] != qd_at[i]:
+        if q[i] != terms_at[0, i] or qd[i] != terms_at[1, i]:
             return False
-    impedance_kernel(mass, coriolis, gravity, q, qd, q_des, qd_des, qdd_des, gains, tau_out)
+    impedance_kernel(mass, nonlinear, q, q_des, qd_des, qdd_des, qd, gains, tau_out)
     return True
 
 
 @numba.njit(cache=True)
-def _observe_and_record(q, qd, q_at, qd_at, mass, coriolis, gravity, tau, viscous, gain, dt_s,
-                        first, p0, integral, residual):  # pragma: no cover - compiled
+def _observe_and_record(q, qd, terms_at, mass, nonlinear, tau, observer_state, mass_prev, gain,
+                        dt_s, first):  # pragma: no cover - compiled
     """Record the state the terms are of, then one observer step."""
-    store_if_changed(q, qd, q_at, qd_at)
-    observer_kernel(mass, coriolis, gravity, qd, tau, viscous, gain, dt_s, first,
-                    p0, integral, residual)
+    store_if_changed(q, qd, terms_at)
+    observer_kernel(mass, nonlinear, qd, tau, observer_state, mass_prev, gain, dt_s, first)
 
 
 @numba.njit(cache=True)

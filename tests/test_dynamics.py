@@ -1,9 +1,10 @@
-"""The compiled step against the textbook laws it implements, step by step.
+"""The compiled step against the laws it implements, step by step.
 
 The follower's 1 kHz step shares one Pinocchio pass between controller and observer and runs
 their arithmetic in compiled kernels; here the same trajectory is recomputed with plain
-Pinocchio calls (``rnea``, ``crba``, ``computeCoriolisMatrix``, ``computeGeneralizedGravity``)
-and numpy, and both must agree to rounding.
+Pinocchio calls and numpy: the controller from ``rnea`` and ``crba`` (to rounding), the
+observer in its own formulation (``C^T qd - g = M' qd - n``, to rounding) and in the textbook
+one with Pinocchio's Coriolis matrix (to a few hundredths of a newton-metre).
 """
 
 import numpy as np
@@ -21,8 +22,9 @@ def _reference_run(follower: Follower, steps: int):
     model, data = follower.pin_model, follower.pin_model.createData()
     limits = robot.effort_limits()
     viscous, gain, dt = np.asarray(model.damping), follower.observer.gain, follower.observer.dt_s
-    r, integral, p0 = np.zeros(9), np.zeros(9), None
-    worst_tau = worst_ext = 0.0
+    r, integral, p0, mass_prev = np.zeros(9), np.zeros(9), None, None
+    r_c, integral_c = np.zeros(9), np.zeros(9)  # the textbook observer, C^T qd from C
+    worst_tau = worst_ext = worst_textbook = 0.0
     for k in range(steps):
         t = k * dt
         q_des = robot.HOME_Q + 0.2 * np.sin(3.0 * t)
@@ -40,12 +42,19 @@ def _reference_run(follower: Follower, steps: int):
         mass = pin.crba(model, data, q)
         mass = np.triu(mass) + np.triu(mass, 1).T
         momentum = mass @ qd
-        beta = (pin.computeCoriolisMatrix(model, data, q, qd).T @ qd
-                - pin.computeGeneralizedGravity(model, data, q) - viscous * qd)
+        mass_prev = mass if mass_prev is None else mass_prev
+        beta = (mass - mass_prev) @ qd / dt - pin.nonLinearEffects(model, data, q, qd) - viscous * qd
+        mass_prev = mass
         p0 = momentum if p0 is None else p0
         integral += (tau + beta + r) * dt
         r = gain * (momentum - p0 - integral)
         worst_ext = max(worst_ext, np.abs(follower.tau_ext - r[:7]).max())
+        beta_c = (pin.computeCoriolisMatrix(model, data, q, qd).T @ qd
+                  - pin.computeGeneralizedGravity(model, data, q) - viscous * qd)
+        integral_c += (tau + beta_c + r_c) * dt
+        r_c = gain * (momentum - p0 - integral_c)
+        worst_textbook = max(worst_textbook, np.abs(follower.tau_ext - r_c[:7]).max())
+    assert worst_textbook < 0.02, worst_textbook
     return worst_tau, worst_ext
 
 
@@ -96,6 +105,12 @@ def test_rigid_body_terms_agree_with_pinocchio():
     terms.at(q, qd)
     data = model.createData()
     np.testing.assert_allclose(np.triu(terms.mass), np.triu(pin.crba(model, data, q)))
-    np.testing.assert_allclose(terms.gravity, pin.computeGeneralizedGravity(model, data, q))
-    np.testing.assert_allclose(terms.coriolis @ qd + terms.gravity,
-                               pin.nonLinearEffects(model, data, q, qd), atol=1e-10)
+    # n = C qd + g, from the Coriolis matrix and gravity
+    np.testing.assert_allclose(terms.nonlinear,
+                               pin.computeCoriolisMatrix(model, data, q, qd) @ qd
+                               + pin.computeGeneralizedGravity(model, data, q), atol=1e-10)
+    before = terms.mass
+    terms.at(q, qd)  # the same state: nothing recomputed
+    assert terms.mass is before
+    terms.at(q + 0.01, qd)
+    assert terms.mass is not before
