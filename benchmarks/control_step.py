@@ -82,7 +82,7 @@ def main() -> None:
             impedance_kernel(m, n, q, q_des[k], qd_des[k], qdd_des[k], qd, gains, tau_out)
 
     def observer_law(k0: int) -> None:
-        q, qd, tau = states[k0]
+        _, qd, tau = states[k0]
         for _ in range(chunk):
             observer_kernel(m, n, qd, tau, obs_state, mass_prev, observer.gain, observer.dt_s,
                             False)
