@@ -15,8 +15,8 @@ import numpy as np
 def main() -> None:
     import mujoco
 
-    from stages import robot, world
-    from stages.sim import Follower
+    from stages.sim import robot, scene
+    from stages.sim.follower import Follower
     from stages.tasks import get_task
 
     parser = argparse.ArgumentParser(description=__doc__)
@@ -25,7 +25,7 @@ def main() -> None:
     args = parser.parse_args()
 
     task = get_task("shaft_in_hole")
-    model = world.build_model(task.payload, lambda spec: task.add_objects(spec, "nominal"))
+    model = scene.build_model(task.payload, lambda spec: task.add_objects(spec, "nominal"))
     follower = Follower(model, task.payload)
     q_des = robot.HOME_Q.copy()
     zero = np.zeros(7)

@@ -3,7 +3,7 @@
     python benchmarks/oracles.py [--task T ...] [--episodes 20] [--seed 100] [--workers 2] [--json]
 
 For every task: collect ``--episodes`` scripted demos (train seeds ``seed .. seed+N-1``, 32 px
-cameras), convert them, then run every oracle of :mod:`stages.oracles` on every demo's scene in
+cameras), convert them, then run every oracle of :mod:`stages.evaluate.oracles` on every demo's scene in
 every action mode, through the executor ``craft eval`` uses. Prints a table, or with ``--json``
 one object ``{"tasks": {T: {MODE: {"replay": rate, "chunk": rate, "chunk_ensemble": rate,
 "state": rate, "torque_rms_nm": [7], "failed": {oracle: [seeds]}}}}, "seeds": [...], ...}``;
@@ -29,8 +29,8 @@ def _job(job: tuple) -> tuple[bool, list[float], int]:
     """One oracle rollout (in a worker): (success, per-joint squared torque error sum, ticks)."""
     import numpy as np
 
-    from stages import oracles
-    from stages.env import Env
+    from stages.evaluate import oracles
+    from stages.sim.env import Env
     from stages.tasks import get_task
 
     task, dataset, index, oracle, mode = job
@@ -49,9 +49,10 @@ def _job(job: tuple) -> tuple[bool, list[float], int]:
 def run_task(task: str, episodes: int, seed: int, workers: int, tmp: Path) -> dict:
     import numpy as np
 
-    from stages import collect, convert, oracles
-    from stages.backends import map_jobs
-    from stages.command import ACTION_MODES
+    from stages import collect, convert
+    from stages.common.backends import map_jobs
+    from stages.evaluate import oracles
+    from stages.policy.variants import ACTION_MODES
 
     raw = tmp / task / "raw"
     collect.run(collect.CollectConfig(task=task, episodes=episodes, seed=seed, camera_size=32),
@@ -113,8 +114,8 @@ def main() -> None:
 
 
 def _print_task(task: str, rec: dict) -> None:
-    from stages.command import ACTION_MODES
-    from stages.oracles import ORACLES
+    from stages.evaluate.oracles import ORACLES
+    from stages.policy.variants import ACTION_MODES
 
     for mode in ACTION_MODES:
         rates = "  ".join(f"{o} {rec[mode][o]:4.0%}" for o in ORACLES)

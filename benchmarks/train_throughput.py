@@ -53,7 +53,7 @@ def main() -> None:
 
             dataset = make_dataset(Path(tmp) / "dataset.hdf5", demos=args.demos, steps=100,
                                    size=args.image_size)
-        from stages.data.schema import validate_dataset
+        from stages.data.validate import validate_dataset
         from stages.policy.dataset import load_demos
 
         info = validate_dataset(dataset)

@@ -22,7 +22,7 @@ import typer
 from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt
 from craft_cli.commands_stages import collect, convert, evaluate, pretrain, report, run, train
 from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, tasks
-from stages.errors import CraftError
+from stages.common.errors import CraftError
 
 app = typer.Typer(
     name="craft",

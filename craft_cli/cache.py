@@ -68,7 +68,7 @@ from craft_cli.keys import (  # noqa: F401  (re-exported: the cache's public API
     package_version,
     source_digest,
 )
-from stages.errors import BadInput, CraftError, StageFailed
+from stages.common.errors import BadInput, CraftError, StageFailed
 
 StageFn = Callable[..., Any]
 InputPaths = Mapping[str, "Path | Sequence[Path]"]

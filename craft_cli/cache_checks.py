@@ -29,7 +29,7 @@ from craft_cli.cache_files import (
     safe_member,
     sha256_file,
 )
-from stages.errors import BadInput, StageFailed
+from stages.common.errors import BadInput, StageFailed
 
 # errors of a full disk or a read-only file system, wherever they come from
 DISK_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS}

@@ -29,7 +29,7 @@ from craft_cli.cache_files import (
     sha256_file,
     temp_debris,
 )
-from stages.errors import BadInput, StageFailed
+from stages.common.errors import BadInput, StageFailed
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,7 +3,7 @@
 :func:`_guard` turns a CraftError into one ``error: ...`` line and its exit code (0 ok, 1 stage
 failure, 2 bad input); :func:`_run_stage` builds a stage's config and runs it through the cache;
 :func:`_emit` prints the summary (or JSON) and the artifact path as the last line. Only typer and
-``stages.errors`` are imported here; everything heavy is imported inside the functions.
+``stages.common.errors`` are imported here; everything heavy is imported inside the functions.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 
-from stages.errors import BadInput, CraftError
+from stages.common.errors import BadInput, CraftError
 
 if TYPE_CHECKING:
     from craft_cli.cache import Cache, Outcome
@@ -187,7 +187,7 @@ def _emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) 
 def _task(name: str) -> Any:
     """The registry's task ``name`` (UnknownName lists those that exist)."""
     from craft_cli.pipeline import load_tasks
-    from stages.errors import UnknownName
+    from stages.common.errors import UnknownName
 
     registry = load_tasks()
     if registry is None:
@@ -213,7 +213,7 @@ SchedulerOpt = Annotated[str | None, typer.Option(
 
 def _backend_runtime(backend: str, scheduler: str | None) -> dict[str, Any]:
     """Runtime keyword arguments for the backend (none for the default: local processes)."""
-    from stages.backends import check_backend
+    from stages.common.backends import check_backend
 
     check_backend(backend, scheduler)
     out: dict[str, Any] = {}

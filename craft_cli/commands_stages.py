@@ -33,7 +33,7 @@ from craft_cli.cli_common import (
     _run_stage,
     _task,
 )
-from stages.errors import BadInput
+from stages.common.errors import BadInput
 
 if TYPE_CHECKING:
     from craft_cli.cache import Cache

@@ -12,7 +12,7 @@ from typing import Annotated, Any
 import typer
 
 from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, _cache, _guard, _options
-from stages.errors import CraftError
+from stages.common.errors import CraftError
 
 # --------------------------------------------------------------------------------------------
 # craft cache ...

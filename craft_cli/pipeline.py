@@ -25,7 +25,7 @@ from craft_cli import cache as cache_mod
 from craft_cli import resume as resume_mod
 from craft_cli.cache import Cache, Outcome
 from craft_cli.recipe import Recipe, check_names
-from stages.errors import BadInput, StageFailed
+from stages.common.errors import BadInput, StageFailed
 
 # stage name -> (module, config class, input names); "results" is a list input.
 STAGES: dict[str, tuple[str, str, tuple[str, ...]]] = {
@@ -298,7 +298,7 @@ def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -
 def _backend_runtime(spec: Any) -> dict[str, Any]:
     """Runtime backend arguments of a collect/eval spec; none for the default (local).
     BadInput (at plan time, before any work) for a malformed scheduler address."""
-    from stages.backends import check_backend
+    from stages.common.backends import check_backend
 
     check_backend(spec.backend, spec.scheduler)
     out: dict[str, Any] = {}

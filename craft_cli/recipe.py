@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from craft_cli.recipe_table import Table
-from stages.errors import BadInput
+from stages.common.errors import BadInput
 
 # CLI defaults, shared with app.py so a recipe and a command line mean the same thing.
 DEFAULT_EPISODES = 50
@@ -60,7 +60,7 @@ class CollectSpec:
     camera_size: int = DEFAULT_CAMERA_SIZE
     workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
     options: Mapping[str, Any] = field(default_factory=dict)
-    backend: str = "local"  # runtime only: local | dask (stages.backends)
+    backend: str = "local"  # runtime only: local | dask (stages.common.backends)
     scheduler: str | None = None  # runtime only: dask scheduler address
 
 
@@ -115,7 +115,7 @@ class EvalSpec:
     seed: int = DEFAULT_EVAL_SEED
     workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
     options: Mapping[str, Any] = field(default_factory=dict)
-    backend: str = "local"  # runtime only: local | dask (stages.backends)
+    backend: str = "local"  # runtime only: local | dask (stages.common.backends)
     scheduler: str | None = None  # runtime only: dask scheduler address
     # eval variant -> the backbones evaluated on it (default: every trained policy), e.g. OOD
     # trials for the π0-style backbone only, as in the paper's Table II
@@ -281,7 +281,7 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
     registry could not be imported). Policy and training-variant names are checked by the
     stage configs when the pipeline builds them, before anything runs.
     """
-    from stages.backends import check_backend
+    from stages.common.backends import check_backend
 
     for table, spec in (("collect", recipe.collect), ("eval", recipe.eval)):
         try:

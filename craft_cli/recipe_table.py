@@ -11,7 +11,7 @@ import difflib
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from stages.errors import BadInput
+from stages.common.errors import BadInput
 
 # --------------------------------------------------------------------------------------------
 # value types: (description for messages, check)

@@ -13,9 +13,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from stages.common.errors import BadInput
+from stages.common.progress import ProgressFn, no_progress
 from stages.data import raw
-from stages.errors import BadInput
-from stages.progress import ProgressFn, no_progress
 
 OPERATORS = ("scripted",)
 MAX_EPISODES = 10_000  # per collect artifact (an episode is seconds to a minute of work)
@@ -27,7 +27,7 @@ class CollectConfig:
     """task: registry name; episodes: how many; seed: first episode seed (seeds ``seed + i``);
     variant: scene variant; operator: who drives the leader; camera_size: rendered pixels;
     rate_hz: the command rate, the leader's joints sent to the follower every 1/rate_hz s
-    (the action contract, :mod:`stages.command`): the policy rate of the dataset."""
+    (the action contract, :mod:`stages.sim.command`): the policy rate of the dataset."""
 
     task: str = "shaft_in_hole"
     episodes: int = 50
@@ -41,7 +41,7 @@ class CollectConfig:
         from stages.tasks import check_variant, get_task
 
         check_variant(get_task(self.task), self.variant)
-        from stages.seeds import check_seed
+        from stages.common.seeds import check_seed
 
         if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) \
                 or not 1 <= self.episodes <= MAX_EPISODES:
@@ -58,13 +58,12 @@ class CollectConfig:
 
 def _check_rate(rate_hz, task) -> None:
     """BadInput unless ``rate_hz`` is a number whose period is whole physics steps of ``task``."""
-    from stages.command import ticks_per_period
-    from stages.world import TIMESTEP_S
+    from stages.sim.clocks import ticks_per_period
 
     if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)) or not 0 < rate_hz <= 100:
         raise BadInput(f"collect: rate_hz must be a number in (0, 100] Hz, got {rate_hz!r}")
     try:
-        ticks_per_period(float(rate_hz), task.timestep_s or TIMESTEP_S)
+        ticks_per_period(float(rate_hz), task.timestep_s)
     except ValueError as e:
         raise BadInput(f"collect: rate_hz = {rate_hz}: {e}") from None
 
@@ -74,9 +73,9 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
         scheduler: str | None = None) -> Path:
     """Collect ``config.episodes`` episodes into ``out_dir/episodes``; write ``summary.json``.
 
-    ``workers``/``backend``/``scheduler`` choose where episodes run (:mod:`stages.backends`).
+    ``workers``/``backend``/``scheduler`` choose where episodes run (:mod:`stages.common.backends`).
     On dask the workers must see ``out_dir`` (a shared file system)."""
-    from stages.backends import check_backend, map_jobs
+    from stages.common.backends import check_backend, map_jobs
 
     check_backend(backend, scheduler)
     progress = progress or no_progress
@@ -119,10 +118,11 @@ _ENVS: dict[tuple, Any] = {}
 
 def _collect_one(job: tuple[dict, Path, int]) -> None:
     """Teleoperate the episode of ``seed`` and write its raw file (runs in a worker, too)."""
-    from stages import seeds as seed_streams
-    from stages.env import CAMERA_RATE_HZ, Env
+    from stages.common import seeds as seed_streams
+    from stages.sim.clocks import CAMERA_RATE_HZ, FOLLOWER_RATE_HZ, LEADER_RATE_HZ
+    from stages.sim.env import Env
+    from stages.sim.teleop import run_episode
     from stages.tasks import get_task
-    from stages.teleop import FOLLOWER_RATE_HZ, LEADER_RATE_HZ, run_episode
 
     config_dict, episodes_dir, seed = job
     config = CollectConfig(**config_dict)

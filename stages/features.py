@@ -23,9 +23,9 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from stages.common.errors import BadInput
+from stages.common.progress import ProgressFn, no_progress
 from stages.data.files import memory_name, write_bytes_atomic
-from stages.errors import BadInput
-from stages.progress import ProgressFn, no_progress
 
 FEATURES_FILE = "features.h5"
 WRIST_KEY = "robot0_eye_in_hand_image"

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stages import train
-from stages.errors import BadInput
-from stages.progress import ProgressFn
+from stages.common.errors import BadInput
+from stages.common.progress import ProgressFn
 
 PRETRAIN_VARIANT = "base"  # vision + language + joint positions
 

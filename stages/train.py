@@ -32,11 +32,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from stages.command import ACTION_MODES
-from stages.errors import BadInput, StageFailed
-from stages.policy.variants import check_policy, get_variant
-from stages.progress import ProgressFn, no_progress
-from stages.schedules import (
+from stages.common.errors import BadInput, StageFailed
+from stages.common.progress import ProgressFn, no_progress
+from stages.common.schedules import (
     BETA_SCHEDULES,
     BLUR_SCHEDULES,
     blur_sigma,
@@ -44,6 +42,7 @@ from stages.schedules import (
     warmup_cosine_lr,
     warmup_lr,
 )
+from stages.policy.variants import ACTION_MODES, check_policy, get_variant
 
 LR_SCHEDULES = ("cosine", "constant")
 MAX_STEPS = 10_000_000
@@ -70,7 +69,7 @@ class TrainConfig:
     seed: int = 0
     chunk: int = 16  # H, actions predicted per observation
     # relative: the chunk's joint targets are predicted relative to the last command sent
-    # before the observation (stages.command, stages.policy.dataset); absolute: as recorded
+    # before the observation (stages.sim.command, stages.policy.dataset); absolute: as recorded
     action_mode: str = "relative"
     lambda_init: float = 0.1  # λ(0), the initial KL weight (VIB variants only)
     # > 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = lambda_calibrate ·
@@ -138,7 +137,7 @@ class TrainConfig:
                 raise BadInput(f"train.{name}: expected an integer >= {low}, got {value!r}")
         if self.steps > MAX_STEPS:
             raise BadInput(f"train.steps: expected at most {MAX_STEPS}, got {self.steps}")
-        from stages.seeds import check_seed
+        from stages.common.seeds import check_seed
 
         check_seed("train.seed", self.seed)
         floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True,

@@ -26,8 +26,8 @@ def idle_episode(env, seed: int, finger_m: float | None = None, duration_s: floa
 def scripted_episode(env, seed: int, wrap=None):
     """Run the task's scripted operator for train scene ``seed`` (``wrap(operator)`` instead, if
     given) on the env as it is: ``(the operator that ran, its phases in order)``."""
-    from stages import seeds
-    from stages.teleop import run_episode
+    from stages.common import seeds
+    from stages.sim.teleop import run_episode
 
     operator = env.task.make_operator(env, seeds.rng("train", seed, seeds.OPERATOR))
     operator = wrap(operator) if wrap is not None else operator
@@ -37,6 +37,6 @@ def scripted_episode(env, seed: int, wrap=None):
 
 def felt(env) -> np.ndarray:
     """The wrench at the tcp (6,) that the observer's tau_ext explains: what the operator feels."""
-    from stages.kinematics import felt_force
+    from stages.sim.kinematics import felt_force
 
     return felt_force(env.kinematics.jacobian(env.follower.q), env.follower.tau_ext)

@@ -1,4 +1,4 @@
-"""A tiny synthetic dataset for the policy and train tests (written with schema.DatasetWriter)."""
+"""A tiny synthetic dataset for the policy and train tests (written with DatasetWriter)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.data import schema
+from stages.data.writer import DatasetWriter
 
 INSTRUCTION = "insert the shaft into the hole"
 
@@ -21,7 +22,7 @@ def make_dataset(
     """
     rng = np.random.default_rng(seed)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with schema.DatasetWriter(path) as w:
+    with DatasetWriter(path) as w:
         w.set_env_args(
             {"task": "shaft_in_hole", "rate_hz": 10, "image_size": size, "camera_size": size}
         )

@@ -4,9 +4,8 @@ observation (a_{k-1}; the joints at the reset for k = 0), and the executor adds 
 import numpy as np
 import pytest
 
-from stages.command import to_absolute
-from stages.errors import BadInput
-from stages.policy.dataset import Demos, chunk_actions, demo_stats, previous_commands
+from stages.common.errors import BadInput
+from stages.policy.dataset import Demos, chunk_actions, demo_stats, previous_commands, to_absolute
 
 
 def _demos() -> Demos:

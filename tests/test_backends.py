@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages import evaluate, rollout
-from stages.backends import check_backend, map_jobs
-from stages.errors import BadInput
+from stages import evaluate
+from stages.common.backends import check_backend, map_jobs
+from stages.common.errors import BadInput
+from stages.sim import rollout
 from tests.policy_data import make_dataset
 
 TRIALS = 3
@@ -62,7 +63,7 @@ def test_serial_parallel_and_dask_give_identical_trials(checkpoint, tmp_path):
 
 
 def test_split_train_rolls_out_on_the_demonstrations_scenes(checkpoint, tmp_path, monkeypatch):
-    from stages.env import Env
+    from stages.sim.env import Env
 
     resets = []
     original = Env.reset

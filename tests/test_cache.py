@@ -12,7 +12,7 @@ import pytest
 
 from craft_cli import cache as cache_mod
 from craft_cli.cache import MANIFEST, Cache, compute_key, file_lock, read_manifest
-from stages.errors import BadInput, StageFailed
+from stages.common.errors import BadInput, StageFailed
 
 
 @dataclass(frozen=True)

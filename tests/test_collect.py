@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from stages import collect
+from stages.common.errors import BadInput, UnknownName
 from stages.data import raw
-from stages.errors import BadInput, UnknownName
 
 
 @pytest.fixture(scope="module")

@@ -3,12 +3,8 @@
 import numpy as np
 import pytest
 
-from stages.command import (
-    CommandInterpolator,
-    camera_tick,
-    last_camera_tick,
-    ticks_per_period,
-)
+from stages.sim.clocks import camera_tick, last_camera_tick, ticks_per_period
+from stages.sim.command import CommandInterpolator
 
 N, DT = 50, 0.001  # 20 Hz commands on 1 ms steps
 T = N * DT

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from stages import robot, scenarios, world
-from stages.control import STIFFNESS, critical_damping, impedance_torque
-from stages.sim import Follower
+from stages.sim import checks, robot, scene
+from stages.sim.control import STIFFNESS, critical_damping, impedance_torque
+from stages.sim.follower import Follower
 
 
 def test_impedance_law_identities():
@@ -21,12 +21,12 @@ def test_impedance_law_identities():
 
 def test_tracks_a_sine_within_half_a_milliradian():
     """0.3 rad, 0.5 Hz on every joint for 2 s; the command of time t is compared with q at t + dt."""
-    err = scenarios.sine_tracking(2.0)
+    err = checks.sine_tracking(2.0)
     assert np.isfinite(err) and err < 5e-4, err
 
 
 def test_torques_are_clipped_at_the_urdf_limits():
-    follower = Follower(world.build_model(None), None)
+    follower = Follower(scene.build_model(None), None)
     follower.reset(robot.HOME_Q, 0.02)
     follower.step(robot.HOME_Q + 1.0, np.zeros(7), np.zeros(7), 0.02)  # a huge error
     limits = robot.effort_limits()

@@ -7,8 +7,8 @@ import pytest
 from fake_raw import CAMERA_HZ, CAMERA_T0_S, command_q, follower_q, write_raw_episode
 
 from stages import convert
+from stages.common.errors import BadInput
 from stages.data.validate import validate_dataset
-from stages.errors import BadInput
 
 
 @pytest.fixture

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from craft_cli.cache import MANIFEST, Cache, read_manifest, sha256_file
-from stages.errors import BadInput, StageFailed
+from stages.common.errors import BadInput, StageFailed
 
 
 @pytest.fixture

@@ -1,6 +1,6 @@
 import pytest
 
-from stages.metrics import wilson_interval
+from stages.common.metrics import wilson_interval
 
 
 @pytest.mark.parametrize(

@@ -2,16 +2,16 @@
 
 import numpy as np
 
-from stages import robot, world
-from stages.scenarios import press_on_the_table
-from stages.sim import Follower
+from stages.sim import robot, scene
+from stages.sim.checks import press_on_the_table
+from stages.sim.follower import Follower
 
 
 def test_at_rest_tau_plus_tau_ext_is_gravity():
     """Hold a pose in free space: tau_ext ~ 0 and tau = g(q)."""
     import pinocchio as pin
 
-    follower = Follower(world.build_model(None), None)
+    follower = Follower(scene.build_model(None), None)
     follower.reset(robot.HOME_Q, 0.02)
     for _ in range(500):
         follower.step(robot.HOME_Q, np.zeros(7), np.zeros(7), 0.02)

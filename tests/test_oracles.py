@@ -7,9 +7,10 @@ the recorded joint torque. The suite runs one fresh demo per rigid task (two for
 import numpy as np
 import pytest
 
-from stages import collect, convert, oracles
-from stages.command import ACTION_MODES
-from stages.env import Env
+from stages import collect, convert
+from stages.evaluate import oracles
+from stages.policy.variants import ACTION_MODES
+from stages.sim.env import Env
 from stages.tasks import get_task
 
 SEEDS = {"usb_insertion": 1, "shaft_in_hole": 2, "flip_carton": 1, "wipe_whiteboard": 1}

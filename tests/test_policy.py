@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from stages.common.errors import BadInput, UnknownName
 from stages.data import schema
-from stages.errors import BadInput, UnknownName
 from stages.policy import VARIANTS, get_variant, load_policy
 from stages.policy.checkpoint import load_optimizer, save_model, save_optimizer
 from stages.policy.flow import euler_sample, flow_matching_loss

@@ -11,7 +11,7 @@ import pytest
 import torch
 from policy_data import make_dataset
 
-from stages.errors import BadInput
+from stages.common.errors import BadInput
 from stages.policy import load_policy
 from stages.pretrain import PretrainConfig
 from stages.pretrain import run as pretrain

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import pytest
 
 from craft_cli.recipe import Recipe, check_names, load_recipe, parse_recipe
-from stages.errors import BadInput
+from stages.common.errors import BadInput
 
 QUICKSTART = Path(__file__).resolve().parents[1] / "recipes" / "quickstart.toml"
 

@@ -4,8 +4,8 @@ from pathlib import Path
 import pytest
 
 from stages import report
-from stages.errors import BadInput
-from stages.metrics import wilson_interval
+from stages.common.errors import BadInput
+from stages.common.metrics import wilson_interval
 
 
 def write_results(

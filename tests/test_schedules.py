@@ -7,7 +7,7 @@ from itertools import pairwise
 
 import pytest
 
-from stages.schedules import (
+from stages.common.schedules import (
     BLUR_SCHEDULES,
     blur_sigma,
     diffusion_alpha_bars,

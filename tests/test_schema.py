@@ -4,9 +4,10 @@ import h5py
 import numpy as np
 import pytest
 
+from stages.common.errors import BadInput
 from stages.data import schema
 from stages.data.validate import validate_dataset
-from stages.errors import BadInput
+from stages.data.writer import DatasetWriter
 
 ATTRS = {
     "task": "shaft_in_hole",
@@ -28,7 +29,7 @@ def make_demo(rng: np.random.Generator, n: int, size: int = 16):
 def write_dataset(path: Path, lengths=(5, 7, 3), valid=(2,)) -> dict:
     rng = np.random.default_rng(0)
     demos = {}
-    with schema.DatasetWriter(path) as w:
+    with DatasetWriter(path) as w:
         w.set_env_args({"task": "shaft_in_hole", "rate_hz": 20.0})
         for i, n in enumerate(lengths):
             obs, actions, t = make_demo(rng, n)
@@ -79,7 +80,7 @@ def test_round_trip(tmp_path: Path) -> None:
 
 def test_exception_leaves_no_file(tmp_path: Path) -> None:
     path = tmp_path / "dataset.hdf5"
-    with pytest.raises(RuntimeError), schema.DatasetWriter(path) as w:
+    with pytest.raises(RuntimeError), DatasetWriter(path) as w:
         obs, actions, t = make_demo(np.random.default_rng(0), 3)
         w.add_demo("demo_0", obs, actions, t, ATTRS)
         raise RuntimeError("boom")
@@ -90,31 +91,22 @@ def test_writer_rejects_bad_demo(tmp_path: Path) -> None:
     obs, actions, t = make_demo(np.random.default_rng(0), 3)
     with (
         pytest.raises(ValueError, match="increasing"),
-        schema.DatasetWriter(tmp_path / "d.h5") as w,
+        DatasetWriter(tmp_path / "d.h5") as w,
     ):
         w.add_demo("demo_0", obs, actions, t[::-1].copy(), ATTRS)
     with (
         pytest.raises(ValueError, match="robot0_tau_ext"),
-        schema.DatasetWriter(tmp_path / "d.h5") as w,
+        DatasetWriter(tmp_path / "d.h5") as w,
     ):
         w.add_demo(
             "demo_0", {k: v for k, v in obs.items() if k != "robot0_tau_ext"}, actions, t, ATTRS
         )
     with (
         pytest.raises(ValueError, match="train demo"),
-        schema.DatasetWriter(tmp_path / "d.h5") as w,
+        DatasetWriter(tmp_path / "d.h5") as w,
     ):
         w.add_demo("demo_0", obs, actions, t, ATTRS, split="valid")
     assert list(tmp_path.iterdir()) == []
-
-
-def test_schema_re_exports_the_validator() -> None:
-    from stages.data import validate
-
-    assert schema.validate_dataset is validate_dataset
-    assert schema.DatasetInfo is validate.DatasetInfo
-    with pytest.raises(AttributeError):
-        schema.no_such_name  # noqa: B018
 
 
 def test_missing_file(tmp_path: Path) -> None:

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from conftest import felt, idle_episode, scripted_episode
 
-from stages.env import Env
+from stages.sim.contact import contact_force_between
+from stages.sim.env import Env
 from stages.tasks import get_task
-from stages.tasks.flip_carton import CRUSH_N, CartonOperator, robot_contact_force
+from stages.tasks.flip_carton import CRUSH_N, CartonOperator
 
 TASK = get_task("flip_carton")
 SEED = 0
@@ -22,7 +23,9 @@ class _Recorder:
 
     def act(self, view):
         command = self.operator.act(view)
-        self.rows.append((command.phase, felt(self.env)[:3], robot_contact_force(self.env)))
+        env, state = self.env, self.env.state
+        truth = contact_force_between(env.model, env.data, state.geom, state.robot_geoms)
+        self.rows.append((command.phase, felt(env)[:3], truth))
         return command
 
 

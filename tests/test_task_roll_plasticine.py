@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from conftest import idle_episode, scripted_episode
 
-from stages import seeds
-from stages.contact import geom_contact_force
-from stages.env import Env
-from stages.kinematics import GRIPPER_DOWN, rot_z
+from stages.common import seeds
+from stages.sim.contact import geom_contact_force
+from stages.sim.env import Env
+from stages.sim.kinematics import GRIPPER_DOWN, rot_z
 from stages.tasks import get_task
 from stages.tasks import roll_plasticine as rp
 
@@ -40,7 +40,7 @@ def test_reset_places_the_blob_from_the_seed(env):
     env.reset(1, split="train")
     assert np.allclose(env.data.flexvert_xpos.mean(0), a, atol=1e-6)
     assert np.linalg.norm(a[:2] - b[:2]) > 1e-3
-    assert np.allclose(a[:2], env.state["blob_pos"][:2], atol=1e-4)
+    assert np.allclose(a[:2], env.state.pos[:2], atol=1e-4)
 
 
 def test_shape_metric_tells_a_log_from_a_blob():
@@ -64,10 +64,10 @@ def test_idle_arm_fails(env):
 def test_palm_press_is_felt_in_tau_ext(env):
     """Press the palm on the blob: the observer's tau_ext matches the contact ground truth and
     is clearly larger than in free air."""
-    from stages.contact import contact_joint_torque
+    from stages.sim.contact import contact_joint_torque
 
     env.reset(0, split="train")
-    centre, yaw = env.state["blob_pos"], env.state["blob_yaw"]
+    centre, yaw = env.state.pos, env.state.yaw
     R = rot_z(yaw) @ GRIPPER_DOWN
     q = np.r_[env.follower.q[:7], 0.0, 0.0]
     free_tau = None

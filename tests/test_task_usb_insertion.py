@@ -6,20 +6,20 @@ import numpy as np
 import pytest
 from conftest import felt, idle_episode, scripted_episode
 
-from stages.contact import geom_contact_force
-from stages.env import Env
-from stages.kinematics import GRIPPER_DOWN, rot_z
+from stages.sim.contact import geom_contact_force
+from stages.sim.env import Env
+from stages.sim.kinematics import GRIPPER_DOWN, rot_z
 from stages.tasks import get_task
-from stages.tasks.usb_insertion import FINGER_M, SOCKET_TOP_M, TIP_M
 
 TASK = get_task("usb_insertion")
+FINGER_M, TIP_M = TASK.finger_m, TASK.tip_m
 
 
 @pytest.mark.parametrize("variant", TASK.variants)
 def test_socket_height_is_the_variants(variant):
     env = Env(TASK, variant, render=False)
     env.reset(0)
-    assert env.state["socket_top"] == SOCKET_TOP_M[variant]
+    assert env.state.top == TASK.top_m[variant]
 
 
 def test_success_true_when_seated_false_when_idle():
@@ -37,7 +37,7 @@ def test_success_true_when_seated_false_when_idle():
 
 def _press(env, offset_socket_xy):
     """Command the tip 3 mm below the face at an offset from the slot centre (socket frame)."""
-    top, pos, yaw = env.state["socket_top"], env.state["socket_pos"], env.state["socket_yaw"]
+    top, pos, yaw = env.state.top, env.state.pos, env.state.yaw
     xy = pos[:2] + (rot_z(yaw) @ np.r_[offset_socket_xy, 0.0])[:2]
     R = rot_z(yaw) @ GRIPPER_DOWN
     q0 = env.follower.q.copy()

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from conftest import felt, idle_episode, scripted_episode
 
-from stages import seeds
-from stages.env import Env
+from stages.common import seeds
+from stages.sim.env import Env
+from stages.sim.teleop import run_episode
 from stages.tasks import get_task
 from stages.tasks.wipe_whiteboard import CLEAR_N, PAD_FACE_M, SUCCESS_COVERAGE, WipeOperator
-from stages.teleop import run_episode
 
 TASK = get_task("wipe_whiteboard")
 
@@ -54,11 +54,11 @@ def test_light_touch_fails():
 def test_felt_normal_force_matches_contact_ground_truth():
     """Press the pad on the board: tau_ext mapped to the tcp matches the solver's normal force,
     and it is ~0 in free air."""
-    from stages.kinematics import GRIPPER_DOWN
+    from stages.sim.kinematics import GRIPPER_DOWN
 
     env = Env(TASK, render=False)
     env.reset(2)
-    board = env.state["board_pos"]
+    board = env.state.pos
     q0 = env.follower.q.copy()
 
     def settle(height_m: float) -> tuple[float, float]:
@@ -66,7 +66,7 @@ def test_felt_normal_force_matches_contact_ground_truth():
                                  iters=200)[:7]
         env.move(np.r_[q, env.follower.q[7]], 1.5)
         env.move(np.r_[q, env.follower.q[7]], 0.5)
-        return float(felt(env)[2]), TASK.pad_normal_force(env)
+        return float(felt(env)[2]), TASK.contact_force(env)
 
     free_felt, free_truth = settle(0.01)
     pressed_felt, pressed_truth = settle(-0.008)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from conftest import felt, idle_episode, scripted_episode
 
-from stages.env import Env
-from stages.errors import UnknownName
+from stages.common.errors import UnknownName
+from stages.sim.env import Env
 from stages.tasks import TASKS, get_task
 
 CASES = [(name, variant) for name, task in TASKS.items() for variant in task.variants]
@@ -47,12 +47,13 @@ def test_shaft_success_true_on_scripted_insertion_false_when_idle():
 
 def test_jam_is_plain_in_tau_ext():
     """Pressing the shaft on the fixture's top face (off the hole) shows in tau_ext."""
-    from stages.kinematics import GRIPPER_DOWN
     from stages.tasks.shaft_in_hole import FIXTURE_HALF_M, FIXTURE_HEIGHT_M, TIP_M
+
+    from stages.sim.kinematics import GRIPPER_DOWN
 
     env = Env(get_task("shaft_in_hole"), render=False)
     env.reset(0)
-    hole = env.state["hole_pos"]
+    hole = env.state.pos
     on_wall = hole + np.array([0.0, (FIXTURE_HALF_M + 0.0105) / 2, 0.0])
     q0 = env.follower.q.copy()
     above = env.kinematics.solve(q0, np.r_[on_wall[:2], FIXTURE_HEIGHT_M + TIP_M + 0.01],
@@ -64,7 +65,7 @@ def test_jam_is_plain_in_tau_ext():
     env.move(np.r_[pressed, 0.0095], 1.0)
     env.move(np.r_[pressed, 0.0095], 0.5)
     assert free < 0.5
-    from stages.contact import geom_contact_force
+    from stages.sim.contact import geom_contact_force
 
     force = felt(env)[:3]
     truth = np.linalg.norm(geom_contact_force(env.model, env.data, env.model.geom("robot/shaft").id))

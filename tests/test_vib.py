@@ -9,8 +9,8 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
+from stages.common.schedules import vib_weight, warmup_lr
 from stages.policy.vib import VIB, NoBottleneck, gaussian_kl
-from stages.schedules import vib_weight, warmup_lr
 
 
 def _mu_logvar(seed: int = 0, b: int = 5, d: int = 7) -> tuple[torch.Tensor, torch.Tensor]:

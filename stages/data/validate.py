@@ -2,7 +2,7 @@
 
 :func:`validate_dataset` checks a dataset file against the layout ``schema`` documents and
 names what is wrong in one line (:class:`BadInput`); convert calls it after writing, train
-before reading. ``stages.data.schema.validate_dataset`` / ``DatasetInfo`` are these.
+before reading.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from stages.common.errors import BadInput
 from stages.data.schema import (
     ACTION_DIM,
     ACTIONS,
@@ -36,7 +37,6 @@ from stages.data.schema import (
     VALID,
     stat_dims,
 )
-from stages.errors import BadInput
 
 
 @dataclass(frozen=True)

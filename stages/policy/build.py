@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stages.common.errors import BadInput
 from stages.data import schema
-from stages.errors import BadInput
 from stages.policy import checkpoint as ckpt
 from stages.policy.model import ModelConfig, PolicyNet
 from stages.policy.variants import Variant

@@ -25,15 +25,15 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from stages.command import to_absolute
+from stages.common.errors import BadInput, StageFailed
 from stages.data import schema
-from stages.errors import BadInput, StageFailed
+from stages.policy.dataset import to_absolute
 from stages.policy.model import ModelConfig, PolicyNet
 
 if TYPE_CHECKING:
     from stages.policy.trainer import Setup
 
-FORMAT = "craft-policy/2"  # 2: actions under the command contract of stages.command
+FORMAT = "craft-policy/2"  # 2: actions under the command contract of stages.sim.command
 MODEL_FILE, CONFIG_FILE, OPTIM_FILE = "model.safetensors", "config.json", "optimizer.safetensors"
 LANG_KEY = "language.embeddings"
 EMA_FILE = "ema.safetensors"  # periodic checkpoints: the EMA weights (model.safetensors: raw)
@@ -225,7 +225,7 @@ class Policy:
     def predict(self, obs: dict[str, np.ndarray], instruction: str | None = None,
                 last_command: np.ndarray | None = None) -> np.ndarray:
         """One observation -> the commands a_k..a_{k+H-1}, float32 (H, 8), absolute, in dataset
-        units (q_d [rad], gripper [m]); execute them under the action contract (:mod:`stages.command`).
+        units (q_d [rad], gripper [m]); execute them under the action contract (:mod:`stages.sim.command`).
 
         obs: HDF5 obs keys -> arrays of one time step: images uint8 (S, S, 3) with
         S = meta["image_size"] and the proprioception key float (P,). last_command: the last

@@ -4,7 +4,7 @@ The whole split is read once into flat arrays (every demo back to back; images s
 drawing a batch is a few fancy-indexing operations: no workers, no per-sample Python.
 
 The chunk of sample k is (a_k, ..., a_{k+H-1}), the commands sent at t_k and after (the action
-contract, :mod:`stages.command`). Action modes: ``absolute`` chunks are the commands' joint
+contract, :mod:`stages.sim.command`). Action modes: ``absolute`` chunks are the commands' joint
 targets q_d [rad] as they are; ``relative`` chunks hold a_{k+i} − a_{k-1}, the targets relative
 to the last command sent before the observation (a_{-1} = the joints at the reset; the gripper
 stays absolute), which the executor adds back to the last command it actually sent. A policy
@@ -26,9 +26,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from stages.command import ACTION_MODES
+from stages.common.errors import BadInput
 from stages.data import schema
-from stages.errors import BadInput
+from stages.policy.variants import ACTION_MODES
 
 
 @dataclass(frozen=True)
@@ -111,6 +111,20 @@ def previous_commands(actions: np.ndarray, joint_pos: np.ndarray) -> np.ndarray:
     reset for k = 0 (where the follower's reference starts), the previous command after."""
     nq = joint_pos.shape[1]
     return np.concatenate([joint_pos[:1], actions[:-1, :nq]]).astype(np.float32)
+
+
+def to_absolute(chunk: np.ndarray, mode: str, last_command: np.ndarray | None) -> np.ndarray:
+    """A predicted chunk (H, 8) in ``mode`` as absolute commands: relative joint entries plus
+    the last command sent (7,), the inverse of :func:`chunk_actions`. A new float32 array."""
+    out = np.array(chunk, dtype=np.float32, copy=True)
+    if mode == "relative":
+        if last_command is None:
+            raise ValueError("a relative chunk needs the last command sent")
+        anchor = np.asarray(last_command, dtype=np.float32)[: out.shape[1] - 1]
+        out[:, : len(anchor)] += anchor[None]
+    elif mode != "absolute":
+        raise ValueError(f"action mode {mode!r}: known {', '.join(ACTION_MODES)}")
+    return out
 
 
 def demo_stats(demos: Demos, horizon: int = 1, mode: str = "absolute"

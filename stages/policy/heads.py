@@ -24,6 +24,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from stages.common.schedules import diffusion_alpha_bars
 from stages.policy.encoders import mlp
 from stages.policy.flow import (
     ActionExpert,
@@ -32,7 +33,6 @@ from stages.policy.flow import (
     flow_matching_error,
     time_embedding,
 )
-from stages.schedules import diffusion_alpha_bars
 
 
 def _encoder_layer(d_model: int, heads: int) -> nn.TransformerEncoderLayer:
@@ -244,6 +244,6 @@ def make_head(cfg) -> nn.Module:
         return DiffusionHead(*args, cfg.diffusion_steps, cfg.ddim_steps, cfg.beta_schedule)
     if cfg.head == "act":
         return ACTHead(*args, kl_weight=cfg.act_kl_weight, latent_dim=cfg.act_latent_dim)
-    from stages.errors import UnknownName
+    from stages.common.errors import UnknownName
 
     raise UnknownName("policy", cfg.head, ("flow", "diffusion", "act"))

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stages.common.errors import BadInput
 from stages.data import schema
-from stages.errors import BadInput
 from stages.policy.build import AUX_KEY, aux_weight, build_net, init_from_base, policy_meta
 from stages.policy.dataset import Demos, load_demos
 from stages.policy.model import PolicyNet

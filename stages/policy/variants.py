@@ -1,4 +1,5 @@
-"""The experimental grid as data: backbones (``POLICIES``) and variants (``VARIANTS``).
+"""The experimental grid as data: backbones (``POLICIES``), variants (``VARIANTS``) and the
+action modes a chunk can be predicted in (``ACTION_MODES``, :mod:`stages.policy.dataset`).
 
 Torch-free, so the CLI can list the names without importing torch.
 """
@@ -7,7 +8,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from stages.errors import UnknownName
+from stages.common.errors import UnknownName
+
+# absolute: a chunk's joint targets as recorded; relative: minus the last command sent before
+# the observation (stages.policy.dataset.chunk_actions, to_absolute)
+ACTION_MODES = ("absolute", "relative")
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from stages.errors import BadInput
-from stages.progress import ProgressFn, no_progress
+from stages.common.errors import BadInput
+from stages.common.progress import ProgressFn, no_progress
 from stages.report.figures import (
     _plot_curriculum,
     _plot_reliance,

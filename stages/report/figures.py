@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from stages.metrics import wilson_interval
+from stages.common.metrics import wilson_interval
 from stages.report.loading import TRAINING_CURVES, _Result
 from stages.report.tables import _pooled
 

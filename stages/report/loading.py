@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from stages.errors import BadInput
-from stages.metrics import wilson_interval
+from stages.common.errors import BadInput
+from stages.common.metrics import wilson_interval
 
 TRAINING_CURVES = (  # metrics.jsonl key -> plot title
     ("loss", "loss"),

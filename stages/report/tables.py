@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from stages.metrics import wilson_interval
+from stages.common.metrics import wilson_interval
 from stages.report.loading import _Result
 
 # The paper context that closes the report (the real-robot setup and its numbers).

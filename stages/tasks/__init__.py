@@ -1,34 +1,21 @@
-"""The task registry: ``get_task(name)``; ``TASKS`` maps every name to its task.
+"""The task registry: ``TASKS`` maps every task's name to it, in the paper's order.
 
-Each module in this package that defines ``TASK`` (a :class:`Task`) is registered; modules
-whose names start with ``_`` are skipped (work in progress). Order: the paper's, then by name.
+A task is a :class:`~stages.tasks.base.Task` (the template: scene, seeded reset, peak-force
+tracking, success check, metrics) with a scripted operator built on
+:mod:`stages.tasks.operator`; a new task is a module here and one entry below.
 """
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
+from stages.common.errors import UnknownName
+from stages.tasks.base import Task
+from stages.tasks.flip_carton import TASK as FLIP_CARTON
+from stages.tasks.insertion import SHAFT_TASK, USB_TASK
+from stages.tasks.roll_plasticine import TASK as ROLL_PLASTICINE
+from stages.tasks.wipe_whiteboard import TASK as WIPE_WHITEBOARD
 
-from stages.errors import UnknownName
-from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
-
-PAPER_ORDER = ("usb_insertion", "shaft_in_hole", "flip_carton", "wipe_whiteboard",
-               "roll_plasticine")
-
-
-def _discover() -> dict[str, Task]:
-    found: dict[str, Task] = {}
-    for info in pkgutil.iter_modules(__path__):
-        if info.name.startswith("_") or info.name == "base":
-            continue
-        task = getattr(importlib.import_module(f"{__name__}.{info.name}"), "TASK", None)
-        if isinstance(task, Task):
-            found[task.name] = task
-    rank = {name: i for i, name in enumerate(PAPER_ORDER)}
-    return dict(sorted(found.items(), key=lambda kv: (rank.get(kv[0], len(rank)), kv[0])))
-
-
-TASKS: dict[str, Task] = _discover()
+TASKS: dict[str, Task] = {task.name: task for task in (
+    USB_TASK, SHAFT_TASK, FLIP_CARTON, WIPE_WHITEBOARD, ROLL_PLASTICINE)}
 
 
 def get_task(name: str) -> Task:
@@ -46,5 +33,4 @@ def check_variant(task: Task, variant: str) -> str:
     return variant
 
 
-__all__ = ["TASKS", "Operator", "OperatorCommand", "OperatorView", "Task", "check_variant",
-           "get_task"]
+__all__ = ["TASKS", "Task", "check_variant", "get_task"]

@@ -1,56 +1,39 @@
-"""What a task is: a scene, seeded randomisation, a success check, a scripted teleop operator."""
+"""The template every task fills in: a scene, a seeded reset, a success check, an operator.
+
+:meth:`Task.reset` does what every task does, in one order (the random draws of an episode
+depend on it): the task places its objects (:meth:`Task.place`, which returns the episode's
+typed state), the look is jittered (lights and the table's tint, then the task's own colours,
+:meth:`Task.tint`), and the arm starts at the IK solution of a seeded tcp pose
+(:meth:`Task.start_tcp`). :meth:`Task.on_tick` samples the contact force every
+``force_every`` physics ticks and keeps its peak (``env.peak_force_n``); a task says which force by
+``force_geoms`` or by overriding :meth:`Task.contact_force`. A task module holds only what
+differs: its geometry, its checks and its operator's phase logic (:mod:`stages.tasks.operator`).
+"""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stages.robot import Payload
-
-if TYPE_CHECKING:
-    from stages.env import Env
-
-
-@dataclass
-class OperatorView:
-    """What the scripted operator perceives at one tick.
-
-    leader_tcp_pos: W_p of the leader's tcp [m] (its own hand); felt_force: the force feedback
-    at the leader's handle [N], world frame, (3,); follower_tcp_pos: W_p of the follower's tcp
-    [m], what the person sees of the robot (operators add their own perception error);
-    time_s: since the episode start [s].
-    """
-
-    time_s: float
-    leader_tcp_pos: np.ndarray
-    felt_force: np.ndarray
-    follower_tcp_pos: np.ndarray
+from stages.sim import scene
+from stages.sim.clocks import TIMESTEP_S
+from stages.sim.contact import geom_contact_force
+from stages.sim.env import Env
+from stages.sim.kinematics import GRIPPER_DOWN
+from stages.sim.robot import HOME_Q, NQ_ARM, Payload
+from stages.sim.teleop import Operator
 
 
 @dataclass
-class OperatorCommand:
-    """The operator's intent: a tcp pose for the leader, a finger opening, and 'done'."""
-
-    W_p_tcp: np.ndarray
-    W_R_tcp: np.ndarray
-    finger_m: float
-    done: bool = False
-    phase: str = ""
-
-
-class Operator(ABC):
-    """A scripted person at the leader arm; reacts to what it sees and what it feels."""
-
-    @abstractmethod
-    def act(self, view: OperatorView) -> OperatorCommand: ...
+class EpisodeState:
+    """What a task remembers of one episode (``env.state``); each task adds its scene's draws."""
 
 
 @dataclass
 class Task(ABC):
-    """A contact-rich task. Subclasses set the class attributes and implement the methods."""
+    """A contact-rich task. Subclasses set the fields and implement the abstract methods."""
 
     name: str = ""
     instruction: str = ""
@@ -60,8 +43,16 @@ class Task(ABC):
     max_duration_s: float = 15.0
     torque_reveals: str = ""
     feedback_gain: float = 1.0  # [-] share of the follower's tau_ext replayed on the leader
-    timestep_s: float = 0.001  # [s] the physics step (tasks that change it set it in add_objects)
+    timestep_s: float = TIMESTEP_S  # [s] the physics step (a task that changes it sets it in add_objects)
+    object_body: str = ""  # the body whose pose is the privileged observation (object_pose)
+    finger_m: float = 0.0  # [m] finger opening per side at the start (holding the tool)
+    start_x_m: tuple[float, float] = (0.38, 0.46)  # [m] range of the start tcp's x
+    start_y_m: tuple[float, float] = (-0.05, 0.05)  # [m] range of the start tcp's y
+    start_z_m: float = 0.22  # [m] the start tcp's height
+    force_every: int = 10  # [ticks] how often on_tick samples the contact force
+    force_geoms: tuple[str, ...] = ()  # the geoms whose summed contact force is sampled
 
+    # the scene ----------------------------------------------------------------------------
     @abstractmethod
     def add_objects(self, spec, variant: str) -> None:
         """Add the task's bodies to the scene ``MjSpec``."""
@@ -69,10 +60,49 @@ class Task(ABC):
     def add_tool(self, robot_spec, variant: str) -> None:
         """Add non-rigid tool parts to the robot's ``panda_hand_tcp`` body (default: none)."""
 
+    # the reset ----------------------------------------------------------------------------
     @abstractmethod
+    def place(self, env: Env, rng: np.random.Generator) -> EpisodeState:
+        """Put the task's objects at seeded poses in ``env``; the episode's state."""
+
+    def tint(self, env: Env, state: EpisodeState, rng: np.random.Generator) -> None:
+        """Seeded colours of the task's own objects (:func:`stages.sim.scene.jitter_rgba`)."""
+
+    def start_tcp(self, env: Env, state: EpisodeState, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The arm's seeded start pose (W_p_tcp, W_R_tcp): in the ``start_*`` ranges, tool down."""
+        x, y = rng.uniform(*self.start_x_m), rng.uniform(*self.start_y_m)
+        return np.array([x, y, self.start_z_m]), GRIPPER_DOWN
+
     def reset(self, env: Env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        """Randomise the scene in ``env`` (poses, and the look: :mod:`stages.visuals`);
-        return the arm's start (q (7,), finger opening [m])."""
+        """Randomise the scene (``env.state`` is the new episode's); the arm's start (q (7,),
+        finger opening [m])."""
+        state = env.state = self.place(env, rng)
+        scene.jitter_lights(env.model, rng)
+        scene.jitter_material(env.model, "table", rng)
+        self.tint(env, state, rng)
+        W_p, W_R = self.start_tcp(env, state, rng)
+        finger = self.finger_m
+        q = env.kinematics.solve(np.r_[HOME_Q, finger, finger], W_p, W_R, iters=200)
+        return q[:NQ_ARM], finger
+
+    # the episode --------------------------------------------------------------------------
+    def contact_force(self, env: Env) -> float:
+        """The contact force on the robot that ``on_tick`` samples [N] (ground truth)."""
+        model, data = env.model, env.data
+        force = sum(geom_contact_force(model, data, model.geom(name).id)
+                    for name in self.force_geoms)
+        return float(np.linalg.norm(force))
+
+    def on_tick(self, env: Env) -> None:
+        """After every physics step: the peak contact force, every ``force_every`` ticks."""
+        if env.ticks % self.force_every == 0:
+            force = self.contact_force(env)
+            env.peak_force_n = max(env.peak_force_n, force)
+            self.on_force(env, force)
+
+    def on_force(self, env: Env, force: float) -> None:
+        """What the task does with each sampled force (default: nothing more)."""
 
     @abstractmethod
     def success(self, env: Env) -> bool:
@@ -80,16 +110,15 @@ class Task(ABC):
 
     @abstractmethod
     def metrics(self, env: Env) -> dict[str, float]:
-        """Task quantities for the trial record (depths, forces, ...)."""
+        """Task quantities for the trial record (depths, angles, coverage, ...); the env adds
+        the time and the peak force."""
 
-    @abstractmethod
     def object_pose(self, env: Env) -> tuple[np.ndarray, np.ndarray]:
         """(W_p [m] (3,), W_R (3, 3)) of the object the task acts on, from the simulation
         state: the privileged observation (an upper bound on what perception could give)."""
+        body = env.model.body(self.object_body).id
+        return env.data.xpos[body].copy(), env.data.xmat[body].reshape(3, 3).copy()
 
     @abstractmethod
     def make_operator(self, env: Env, rng: np.random.Generator) -> Operator:
         """A scripted teleop operator for the episode just reset."""
-
-    def on_tick(self, env: Env) -> None:
-        """Called after every 1 kHz step (e.g. to track peak forces)."""

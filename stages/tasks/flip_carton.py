@@ -22,12 +22,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
-from stages import visuals, world
-from stages.kinematics import GRIPPER_DOWN, rot_z
-from stages.robot import HOME_Q, Payload
-from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
+from stages.sim import scene
+from stages.sim.contact import contact_force_between
+from stages.sim.env import Env
+from stages.sim.kinematics import GRIPPER_DOWN, rot_z
+from stages.sim.teleop import OperatorCommand, OperatorView
+from stages.tasks.base import EpisodeState, Task
+from stages.tasks.operator import DT_S, ScriptedOperator, clipped_normal
 
 
 @dataclass(frozen=True)
@@ -62,20 +66,27 @@ def _box_inertia(carton: Carton) -> np.ndarray:
 
 
 @dataclass
+class CartonState(EpisodeState):
+    pos: np.ndarray  # [m] the carton's centre at the reset
+    yaw: float  # [rad] its long axis at the reset
+    half: np.ndarray  # [m] its half extents (u, v, z)
+    robot_geoms: frozenset[int]  # the robot's geoms (whose push on the carton is tracked)
+    geom: int  # the carton's geom
+
+
+@dataclass
 class FlipCarton(Task):
     name: str = "flip_carton"
     instruction: str = "flip the carton upright"
     variants: tuple[str, ...] = ("nominal", "ood-object")
     trials: dict[str, int] = field(default_factory=lambda: {"nominal": 20, "ood-object": 20})
-    payload: Payload | None = None
     max_duration_s: float = 16.0
     torque_reveals: str = ("whether the fingertip still bears on the carton: the push rises as "
                            "it lifts and vanishes at the tipping point, when it falls onto the "
                            "stop (pressing on crushes it); and how heavy the carton is")
+    object_body: str = "carton"
 
     def add_objects(self, spec, variant: str) -> None:
-        import mujoco
-
         carton = CARTONS[variant]
         hu, hv, hz = carton.half_m
         box = mujoco.mjtGeom.mjGEOM_BOX
@@ -86,7 +97,7 @@ class FlipCarton(Task):
         body.ipos, body.iquat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
         body.explicitinertial = True
         body.add_geom(name="carton", type=box, size=[hu, hv, hz], rgba=[*carton.rgb, 1.0],
-                      contype=world.WORLD_CONTYPE, conaffinity=world.WORLD_CONTYPE, priority=1,
+                      contype=scene.WORLD_CONTYPE, conaffinity=scene.WORLD_CONTYPE, priority=1,
                       friction=[0.5, 0.005, 0.0001], solref=[0.004, 1.0], density=0.0)
         stop = spec.worldbody.add_body(name="stop", mocap=True)
         sw, sh = STRIP_M
@@ -95,118 +106,89 @@ class FlipCarton(Task):
         for name, pos, size in (("strip", [hu + sw / 2, 0.0, sh / 2], [sw / 2, hv + 0.01, sh / 2]),
                                 ("backstop", [back_u, 0.0, bh / 2], [bw / 2, hv + 0.01, bh / 2])):
             stop.add_geom(name=name, type=box, pos=pos, size=size, rgba=[0.3, 0.3, 0.33, 1.0],
-                          contype=world.WORLD_CONTYPE, conaffinity=world.WORLD_CONTYPE,
+                          contype=scene.WORLD_CONTYPE, conaffinity=scene.WORLD_CONTYPE,
                           priority=2, friction=[0.6, 0.005, 0.0001], solref=[0.004, 1.0])
 
-    def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        import mujoco
-
-        carton = CARTONS[env.variant]
+    def place(self, env: Env, rng: np.random.Generator) -> CartonState:
+        model, carton = env.model, CARTONS[env.variant]
         centre = np.array([rng.uniform(0.42, 0.48), rng.uniform(-0.08, 0.08), carton.half_m[2]])
         yaw = rng.uniform(-0.2, 0.2)
         quat = np.zeros(4)
         mujoco.mju_euler2Quat(quat, np.array([0.0, 0.0, yaw]), "xyz")
-        joint = env.model.joint("carton")
+        joint = model.joint("carton")
         env.data.qpos[joint.qposadr[0]:joint.qposadr[0] + 7] = np.r_[centre, quat]
         env.data.qvel[joint.dofadr[0]:joint.dofadr[0] + 6] = 0.0
         env.place_mocap("stop", np.r_[centre[:2], 0.0], yaw)
         # what cannot be seen: the carton's mass and its friction, within a range
-        gid = env.model.geom("carton").id
+        gid = model.geom("carton").id
         scale = rng.uniform(0.85, 1.15)
-        body = env.model.body("carton").id
-        env.model.body_mass[body] = carton.mass_kg * scale
-        env.model.body_inertia[body] = _box_inertia(carton) * scale
-        env.model.geom_friction[gid, 0] = rng.uniform(0.35, 0.7)
-        robot = [g for g in range(env.model.ngeom)
-                 if env.model.body(env.model.geom_bodyid[g]).name.startswith(world.ROBOT_PREFIX)]
-        env.state.update(carton_pos=centre, carton_yaw=yaw, carton_half=np.array(carton.half_m),
-                         robot_geoms=frozenset(robot), carton_geom=gid)
-        visuals.jitter_lights(env.model, rng)
-        visuals.jitter_material(env.model, "table", rng)
-        visuals.jitter_rgba(env.model, [gid], rng, amount=0.06)
-        visuals.jitter_rgba(env.model, visuals.geoms_of_body(env.model, "stop"), rng)
-        start = np.array([rng.uniform(0.32, 0.38), centre[1] + rng.uniform(-0.04, 0.04), 0.25])
-        R = rot_z(yaw) @ GRIPPER_DOWN
-        q = env.kinematics.solve(np.r_[HOME_Q, 0.0, 0.0], start, R, iters=200)
-        return q[:7], 0.0
+        body = model.body("carton").id
+        model.body_mass[body] = carton.mass_kg * scale
+        model.body_inertia[body] = _box_inertia(carton) * scale
+        model.geom_friction[gid, 0] = rng.uniform(0.35, 0.7)
+        robot = [g for g in range(model.ngeom)
+                 if model.body(model.geom_bodyid[g]).name.startswith(scene.ROBOT_PREFIX)]
+        return CartonState(pos=centre, yaw=yaw, half=np.array(carton.half_m),
+                           robot_geoms=frozenset(robot), geom=gid)
+
+    def tint(self, env: Env, state: CartonState, rng: np.random.Generator) -> None:
+        scene.jitter_rgba(env.model, [state.geom], rng, amount=0.06)
+        scene.jitter_rgba(env.model, scene.geoms_of_body(env.model, "stop"), rng)
+
+    def start_tcp(self, env: Env, state: CartonState, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        start = np.array([rng.uniform(0.32, 0.38), state.pos[1] + rng.uniform(-0.04, 0.04), 0.25])
+        return start, rot_z(state.yaw) @ GRIPPER_DOWN
 
     # state ---------------------------------------------------------------------------------
-    def _carton(self, env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _carton(self, env: Env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(centre [m] (3,), W_R_carton (3, 3), velocity (6,): angular then linear)."""
-        body = env.model.body("carton").id
+        pos, R = self.object_pose(env)
         joint = env.model.joint("carton")
         vel = env.data.qvel[joint.dofadr[0]:joint.dofadr[0] + 6]
-        return (env.data.xpos[body].copy(), env.data.xmat[body].reshape(3, 3).copy(),
-                np.r_[vel[3:], vel[:3]])
+        return pos, R, np.r_[vel[3:], vel[:3]]
 
-    def _tilt_deg(self, env) -> float:
+    def _tilt_deg(self, env: Env) -> float:
         """Angle of the carton's long axis from vertical [deg]."""
         _, R, _ = self._carton(env)
         return float(np.degrees(np.arccos(min(1.0, abs(R[2, 0])))))
 
-    def _centre_u(self, env) -> float:
+    def _centre_u(self, env: Env) -> float:
         """The carton centre along its initial long axis, from the strip's near face [m]
         (-hu lying flat, about +hz standing at the stop)."""
         pos, _, _ = self._carton(env)
-        u = rot_z(env.state["carton_yaw"])[:, 0]
-        return float(u @ (pos - env.state["carton_pos"]) - env.state["carton_half"][0])
+        u = rot_z(env.state.yaw)[:, 0]
+        return float(u @ (pos - env.state.pos) - env.state.half[0])
 
-    def success(self, env) -> bool:
+    def contact_force(self, env: Env) -> float:
+        """The robot's push on the carton [N]."""
+        s = env.state
+        return float(np.linalg.norm(contact_force_between(env.model, env.data, s.geom,
+                                                          s.robot_geoms)))
+
+    def success(self, env: Env) -> bool:
         _, _, vel = self._carton(env)
-        hz = env.state["carton_half"][2]
+        hz = env.state.half[2]
         upright = self._tilt_deg(env) <= UPRIGHT_DEG
         at_rest = np.linalg.norm(vel[3:]) < REST_MPS and np.linalg.norm(vel[:3]) < REST_RADPS
         # standing between the strip and the backstop: not slid over the stop, not toppled
         at_stop = 0.0 <= self._centre_u(env) <= 2 * hz + BACKSTOP_GAP_M
         return bool(upright and at_rest and at_stop and env.peak_force_n < CRUSH_N)
 
-    def metrics(self, env) -> dict[str, float]:
+    def metrics(self, env: Env) -> dict[str, float]:
         _, _, vel = self._carton(env)
         return {"tilt_deg": self._tilt_deg(env), "centre_u_m": self._centre_u(env),
                 "carton_speed_mps": float(np.linalg.norm(vel[3:]))}
 
-    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
-        body = env.model.body("carton").id
-        return env.data.xpos[body].copy(), env.data.xmat[body].reshape(3, 3).copy()
-
-    def on_tick(self, env) -> None:
-        if round(env.time_s / env.dt_s) % 10 == 0:
-            force = robot_contact_force(env)
-            env.peak_force_n = max(env.peak_force_n, float(np.linalg.norm(force)))
-
-    def make_operator(self, env, rng: np.random.Generator) -> Operator:
-        half = env.state["carton_half"] * (1.0 + np.clip(rng.normal(0.0, 0.03, 3), -0.06, 0.06))
-        pos = env.state["carton_pos"] + np.r_[np.clip(rng.normal(0.0, 0.003, 2), -0.007, 0.007), 0]
-        yaw = env.state["carton_yaw"] + float(np.clip(rng.normal(0.0, 0.02), -0.05, 0.05))
+    def make_operator(self, env: Env, rng: np.random.Generator) -> CartonOperator:
+        s = env.state
+        half = s.half * (1.0 + clipped_normal(rng, 0.03, 0.06, 3))
+        pos = s.pos + np.r_[clipped_normal(rng, 0.003, 0.007, 2), 0]
+        yaw = s.yaw + float(clipped_normal(rng, 0.02, 0.05))
         return CartonOperator(pos, yaw, half, env.follower.tcp_pos, rng)
 
 
-def robot_contact_force(env) -> np.ndarray:
-    """Total contact force of the robot on the carton, world frame [N], (3,) (ground truth)."""
-    import mujoco
-
-    gid, robot = env.state["carton_geom"], env.state["robot_geoms"]
-    total, wrench = np.zeros(3), np.zeros(6)
-    data = env.data
-    for i in range(data.ncon):
-        contact = data.contact[i]
-        if gid == contact.geom1 and contact.geom2 in robot:
-            sign = -1.0
-        elif gid == contact.geom2 and contact.geom1 in robot:
-            sign = 1.0
-        else:
-            continue
-        mujoco.mj_contactForce(env.model, data, i, wrench)
-        total += sign * (contact.frame.reshape(3, 3).T @ wrench[:3])  # on geom2, from geom1
-    return total
-
-
-def _min_jerk(s: float) -> float:
-    s = min(max(s, 0.0), 1.0)
-    return s * s * s * (10 - 15 * s + 6 * s * s)
-
-
-class CartonOperator(Operator):
+class CartonOperator(ScriptedOperator):
     """Find the near end face by touch, pivot the carton on an arc under a light push, let go
     when the push vanishes (past the tipping point), back off when it grows too large.
 
@@ -232,17 +214,14 @@ class CartonOperator(Operator):
     GONE_S = 0.25  # [s] no push while pressing in near the tipping point: it fell away
 
     def __init__(self, pos, yaw, half, tcp_start, rng: np.random.Generator):
-        self.rng = rng
+        super().__init__(tcp_start, rng)
         self.pos, self.yaw, self.half = np.asarray(pos), float(yaw), np.asarray(half)
         self.R_world = rot_z(self.yaw)  # carton frame (u, v, z) -> world
         self.R_tool = self.R_world @ GRIPPER_DOWN
-        self.start = np.asarray(tcp_start, dtype=float)
         hu, _, hz = self.half
         self.pivot = np.array([hu + 0.001, STRIP_M[1]])  # (u, z) of the strip's top edge
         self.height = min(max(hz, 0.022), 0.035)  # [m] fingertip height on the near face
-        self.phase, self.t_phase = "approach", 0.0
         self.u = -hu - 0.03  # [m] fingertip along u (carton frame)
-        self.f = np.zeros(3)  # [N] felt force, low-passed, world frame
         self.phi, self.press, self.radius = 0.0, 0.0, 0.0
         self.t_low = 0.0  # [s] how long the push has been below LOST_N
 
@@ -252,14 +231,11 @@ class CartonOperator(Operator):
         tip[2] = z
         return tip - self.R_tool @ TIP_CORNER
 
-    def _goto(self, phase: str, t: float) -> None:
-        self.phase, self.t_phase = phase, t
-
     def _cmd(self, u: float, z: float, done: bool = False) -> OperatorCommand:
-        return OperatorCommand(self._tcp(u, z), self.R_tool, 0.0, done=done, phase=self.phase)
+        return self.command(self._tcp(u, z), self.R_tool, 0.0, done)
 
     def _release(self, t: float) -> None:
-        self._goto("release", t)
+        self.goto("release", t)
         self.release_from = self._arc()
 
     def _axis(self) -> np.ndarray:
@@ -275,36 +251,35 @@ class CartonOperator(Operator):
 
     def act(self, view: OperatorView) -> OperatorCommand:
         t = view.time_s
-        self.f = 0.8 * self.f + 0.2 * view.felt_force  # what a hand feels: ~50 ms lag
-        dt = 0.01
+        felt = self.feel(view)
+        dt = DT_S
         hu, _, hz = self.half
         if self.phase == "approach":
-            s = _min_jerk((t - self.t_phase) / 2.0)
+            s = self.share(t, 2.0)
             goal = self._tcp(self.u, 2 * hz + 0.02)
             if s >= 1.0:
-                self._goto("descend", t)
-            return OperatorCommand((1 - s) * self.start + s * goal, self.R_tool, 0.0,
-                                   phase=self.phase)
+                self.goto("descend", t)
+            return self.command(self.from_start(goal, s), self.R_tool, 0.0)
         if self.phase == "descend":
-            s = _min_jerk((t - self.t_phase) / 1.0)
+            s = self.share(t, 1.0)
             z = (1 - s) * (2 * hz + 0.02) + s * self.height
             if s >= 1.0:
-                self._goto("advance", t)
+                self.goto("advance", t)
             return self._cmd(self.u, z)
         if self.phase == "advance":  # forward along u until the near end face pushes back
             self.u += 0.03 * dt
-            push = -float(self.f @ self.R_world[:, 0])
+            push = -float(felt @ self.R_world[:, 0])
             if push > self.TOUCH_N:
                 self.radius = self.pivot[0] - self.u
                 self.press = 0.001
-                self._goto("pivot", t)
+                self.goto("pivot", t)
             elif self.u > -hu + 0.03:  # nothing there: look again from higher up
                 self.u = -hu - 0.03
-                self._goto("approach", t)
+                self.goto("approach", t)
                 self.start = view.leader_tcp_pos.copy()
             return self._cmd(self.u, self.height)
         if self.phase == "pivot":
-            push = -float(self.f @ self._axis())
+            push = -float(felt @ self._axis())
             balance = np.arctan2(hu, hz - self.pivot[1])  # centre of mass over the pivot
             self.t_low = self.t_low + dt if push < self.LOST_N else 0.0
             if self.phi < balance - np.radians(10.0):
@@ -332,8 +307,7 @@ class CartonOperator(Operator):
                 self._release(t)  # it fell away from the fingertip: past the balance point
             return self._cmd(*self._arc())
         if self.phase == "release":  # up, then back, away from the carton; watch it settle
-            up = _min_jerk((t - self.t_phase) / 0.5)
-            back = _min_jerk((t - self.t_phase - 0.4) / 1.0)
+            up, back = self.share(t, 0.5), self.share(t, 1.0, delay_s=0.4)
             u0, z0 = self.release_from
             return self._cmd(u0 - 0.05 * back, z0 + 0.02 * up, done=t - self.t_phase > 2.5)
         return self._cmd(self.u, self.height)

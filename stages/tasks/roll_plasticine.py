@@ -24,13 +24,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
-from stages import visuals, world
-from stages.contact import geom_contact_force
-from stages.kinematics import GRIPPER_DOWN, rot_z
-from stages.robot import HOME_Q, Payload
-from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
+from stages.sim import scene
+from stages.sim.clocks import OPERATOR_RATE_HZ
+from stages.sim.env import Env
+from stages.sim.flex import cylinder_mesh, tet_quality, tet_volumes
+from stages.sim.kinematics import GRIPPER_DOWN, rot_z
+from stages.sim.robot import Payload
+from stages.sim.teleop import OperatorCommand, OperatorView
+from stages.tasks.base import EpisodeState, Task
+from stages.tasks.operator import ScriptedOperator, clipped_normal, per_tick
 
 BLOB_RADIUS_M = 0.010  # [m] of the meshed cylinder
 BLOB_LENGTH_M = 0.030  # [m]
@@ -59,53 +64,7 @@ MAX_PALM_FORCE_N = 15.0
 LIFTED_M = 0.005  # [m] palm underside at least this far above the log's top
 
 
-def cylinder_mesh(radius: float = BLOB_RADIUS_M, length: float = BLOB_LENGTH_M,
-                  layers: int = 7) -> tuple[np.ndarray, np.ndarray]:
-    """A tetrahedral cylinder along y, centred at the origin.
-
-    Each section has 19 points (centre, 6 at radius/2, 12 at radius) and 24 triangles; each
-    layer of prisms splits into 3 tets by vertex index so neighbours share faces. Returns
-    vertices (N, 3) [m] and tets (M, 4) with positive volume (133 and 432 for 7 layers).
-    """
-    section = [(0.0, 0.0)]
-    for r, n in ((radius / 2, 6), (radius, 12)):
-        section += [(r * np.cos(2 * np.pi * k / n), r * np.sin(2 * np.pi * k / n)) for k in range(n)]
-    tris = [(0, 1 + k, 1 + (k + 1) % 6) for k in range(6)]
-    for k in range(6):
-        i0, i1 = 1 + k, 1 + (k + 1) % 6
-        o0, o1, o2 = 7 + 2 * k, 7 + (2 * k + 1) % 12, 7 + (2 * k + 2) % 12
-        tris += [(i0, o0, o1), (i0, o1, i1), (i1, o1, o2)]
-    n2 = len(section)
-    verts = np.array([(x, y, z) for y in np.linspace(-length / 2, length / 2, layers)
-                      for (x, z) in section])
-    tets = []
-    for layer in range(layers - 1):
-        lo, hi = layer * n2, (layer + 1) * n2
-        for tri in tris:
-            i, j, k = sorted(tri)
-            for tet in ((lo + i, lo + j, lo + k, hi + k), (lo + i, lo + j, hi + j, hi + k),
-                        (lo + i, hi + i, hi + j, hi + k)):
-                if tet_volumes(verts, np.array([tet]))[0] < 0:
-                    tet = (tet[0], tet[2], tet[1], tet[3])
-                tets.append(tet)
-    return verts, np.array(tets)
-
-
-def tet_volumes(x: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """Signed volumes [m^3] of tets (M, 4) over vertices x (N, 3)."""
-    p = x[tets]
-    return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6
-
-
-def tet_quality(x: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """``6 sqrt(2) V / l_rms^3``: 1 for a regular tet, 0 (or below) for a flat (inverted) one."""
-    p = x[tets]
-    edges = [p[:, a] - p[:, b] for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))]
-    l_rms = np.sqrt(sum((e ** 2).sum(1) for e in edges) / 6)
-    return 6 * np.sqrt(2) * tet_volumes(x, tets) / l_rms ** 3
-
-
-MESH_VERTS, MESH_TETS = cylinder_mesh()
+MESH_VERTS, MESH_TETS = cylinder_mesh(BLOB_RADIUS_M, BLOB_LENGTH_M)
 OUTER = np.array([i for i in range(len(MESH_VERTS)) if i % 19 >= 7])  # surface ring vertices
 
 
@@ -153,6 +112,12 @@ def _set_contact(geom) -> None:
 
 
 @dataclass
+class ClayState(EpisodeState):
+    pos: np.ndarray  # [m] where the blob was placed
+    yaw: float  # [rad] its axis's yaw at the reset
+
+
+@dataclass
 class RollPlasticine(Task):
     name: str = "roll_plasticine"
     instruction: str = "roll the plasticine into a long cylinder"
@@ -165,17 +130,18 @@ class RollPlasticine(Task):
     torque_reveals: str = ("whether the palm rolls the log (a few newtons, the flow threshold) "
                            "or crushes it (force rising past the cap): a millimetre of palm "
                            "height, invisible at 96x96, plain in tau_ext")
+    start_z_m: float = 0.09
+    force_every: int = 5
+    force_geoms: tuple[str, ...] = ("robot/palm",)
 
     def add_objects(self, spec, variant: str) -> None:
-        import mujoco
-
         spec.option.timestep = TIMESTEP_S
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_DISCRETE
         spec.option.solver = mujoco.mjtSolver.mjSOL_CG
         spec.option.iterations = 100
         table = spec.geom("table")
         _set_contact(table)
-        table.contype = table.conaffinity = world.WORLD_CONTYPE | CLAY_CONTYPE
+        table.contype = table.conaffinity = scene.WORLD_CONTYPE | CLAY_CONTYPE
         clay = mujoco.MjSpec.from_string(_flex_xml(COLOURS[variant]))
         spec.attach(clay, frame=spec.worldbody.add_frame(), prefix="clay/")
 
@@ -184,7 +150,7 @@ class RollPlasticine(Task):
         _set_contact(palm)
         palm.conaffinity |= CLAY_CONTYPE
 
-    def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    def place(self, env: Env, rng: np.random.Generator) -> ClayState:
         model = env.model
         pos = np.array([rng.uniform(0.46, 0.54), rng.uniform(-0.06, 0.06), BLOB_HOME[2]])
         yaw = float(rng.uniform(-0.3, 0.3))
@@ -193,48 +159,45 @@ class RollPlasticine(Task):
         for body, p in zip(bodies, target, strict=True):
             adr = model.jnt_qposadr[model.body_jntadr[body]]
             env.data.qpos[adr: adr + 3] = p - model.body_pos[body]
-        env.state.update(blob_pos=pos, blob_yaw=yaw)
-        visuals.jitter_lights(model, rng)
-        visuals.jitter_material(model, "table", rng)
+        return ClayState(pos=pos, yaw=yaw)
+
+    def tint(self, env: Env, state: ClayState, rng: np.random.Generator) -> None:
         base = np.array(COLOURS[env.variant])
-        model.flex_rgba[0, :3] = np.clip(base + rng.uniform(-0.08, 0.08, 3), 0.0, 1.0)
-        start = pos + np.array([rng.uniform(-0.04, 0.0), rng.uniform(-0.03, 0.03), 0.0])
-        start[2] = 0.09
-        q = env.kinematics.solve(np.r_[HOME_Q, 0.0, 0.0], start, rot_z(yaw) @ GRIPPER_DOWN, iters=200)
-        return q[:7], 0.0
+        env.model.flex_rgba[0, :3] = np.clip(base + rng.uniform(-0.08, 0.08, 3), 0.0, 1.0)
+
+    def start_tcp(self, env: Env, state: ClayState, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        start = state.pos + np.array([rng.uniform(-0.04, 0.0), rng.uniform(-0.03, 0.03), 0.0])
+        start[2] = self.start_z_m
+        return start, rot_z(state.yaw) @ GRIPPER_DOWN
 
     # success -------------------------------------------------------------------------------
-    def _palm_bottom_z(self, env) -> float:
+    def _palm_bottom_z(self, env: Env) -> float:
         return float(env.follower.tcp_pos[2] - PALM_BOTTOM_M)
 
-    def metrics(self, env) -> dict[str, float]:
+    def metrics(self, env: Env) -> dict[str, float]:
         shape = log_shape(env.data.flexvert_xpos.copy())
         shape["palm_clearance_m"] = self._palm_bottom_z(env) - shape["top_z_m"]
         return shape
 
-    def success(self, env) -> bool:
+    def success(self, env: Env) -> bool:
         m = self.metrics(env)
         return bool(m["palm_clearance_m"] > LIFTED_M and m["l_over_d"] >= MIN_LD
                     and m["ovality"] <= MAX_OVALITY and m["volume_ratio"] >= MIN_VOLUME_RATIO
                     and m["inverted_tets"] == 0 and m["min_tet_quality"] >= MIN_TET_QUALITY
                     and env.peak_force_n <= MAX_PALM_FORCE_N)
 
-    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+    def object_pose(self, env: Env) -> tuple[np.ndarray, np.ndarray]:
         """The clay's centroid, turned by the log's starting yaw."""
-        return env.data.flexvert_xpos.mean(axis=0), rot_z(env.state["blob_yaw"])
+        return env.data.flexvert_xpos.mean(axis=0), rot_z(env.state.yaw)
 
-    def on_tick(self, env) -> None:
-        if round(env.time_s / env.dt_s) % 5 == 0:
-            force = geom_contact_force(env.model, env.data, env.model.geom("robot/palm").id)
-            env.peak_force_n = max(env.peak_force_n, float(np.linalg.norm(force)))
-
-    def make_operator(self, env, rng: np.random.Generator) -> Operator:
+    def make_operator(self, env: Env, rng: np.random.Generator) -> RollOperator:
         data = env.data
-        return RollOperator(env.state["blob_pos"], env.state["blob_yaw"], env.follower.tcp_pos, rng,
+        return RollOperator(env.state.pos, env.state.yaw, env.follower.tcp_pos, rng,
                             look=lambda: data.flexvert_xpos.copy())
 
 
-class RollOperator(Operator):
+class RollOperator(ScriptedOperator):
     """Approach, lower onto the blob, roll with a closing gap under a felt-force cap, stop when
     the log looks long enough, lift.
 
@@ -259,16 +222,13 @@ class RollOperator(Operator):
     EASE_M_S = 0.004  # [m/s] how fast it eases off above the cap
 
     def __init__(self, blob_pos, blob_yaw, tcp_start, rng: np.random.Generator, look=None):
-        self.rng = rng
+        super().__init__(tcp_start, rng)
         self.look = look  # () -> flex vertices (N, 3): what the eye sees of the clay
-        self.centre = np.asarray(blob_pos, float) + np.r_[np.clip(rng.normal(0, 0.001, 2), -0.002, 0.002), 0]
-        self.yaw_err = float(np.clip(rng.normal(0, 0.02), -0.05, 0.05))
-        self.len_err_m = float(np.clip(rng.normal(0, 0.0005), -0.001, 0.001))
+        self.centre = np.asarray(blob_pos, float) + np.r_[clipped_normal(rng, 0.001, 0.002, 2), 0]
+        self.yaw_err = float(clipped_normal(rng, 0.02, 0.05))
+        self.len_err_m = float(clipped_normal(rng, 0.0005, 0.001))
         self.yaw = float(blob_yaw) + self.yaw_err
-        self.eye_bias_m = float(np.clip(rng.normal(0, 0.0002), -0.0005, 0.0005))  # palm height
-        self.start = np.asarray(tcp_start, float)
-        self.phase, self.t_phase = "approach", 0.0
-        self.fz = 0.0  # [N] felt upward force, low-passed
+        self.eye_bias_m = float(clipped_normal(rng, 0.0002, 0.0005))  # palm height
         self.z_tcp = 0.0  # [m] the hand's height
         self.eased = 0  # ticks spent easing off
         self.t_roll = 0.0
@@ -283,9 +243,6 @@ class RollOperator(Operator):
     @property
     def across(self) -> np.ndarray:  # the rolling direction, across the log's axis
         return rot_z(self.yaw)[:2, 0]
-
-    def _goto(self, phase: str, t: float) -> None:
-        self.phase, self.t_phase = phase, t
 
     def _hand(self, offset_m: float, z: float) -> np.ndarray:
         return np.r_[self.centre[:2] + offset_m * self.across, z]
@@ -303,57 +260,56 @@ class RollOperator(Operator):
 
     def act(self, view: OperatorView) -> OperatorCommand:
         t = view.time_s
-        self.fz = 0.8 * self.fz + 0.2 * float(view.felt_force[2])  # ~50 ms lag, like a hand
+        self.feel(view)
         gap_seen = view.follower_tcp_pos[2] - PALM_BOTTOM_M + self.eye_bias_m
         if self.phase == "approach":
-            s = min(1.0, (t - self.t_phase) / 1.5)
-            s = s * s * s * (10 - 15 * s + 6 * s * s)  # minimum jerk
+            s = self.share(t, 1.5)
             goal = self._hand(-self.STROKE_M, 0.030 + PALM_BOTTOM_M)
-            pos = (1 - s) * self.start + s * goal
             if s >= 1.0:
                 self.z_tcp = goal[2]
-                self._goto("descend", t)
-            return OperatorCommand(pos, self.R, 0.0, phase=self.phase)
+                self.goto("descend", t)
+            return self.command(self.from_start(goal, s), self.R, 0.0)
         if self.phase == "descend":  # lower beside the blob's top until the palm is at the start gap
-            self.z_tcp -= 0.01 / 100.0
+            self.z_tcp -= per_tick(0.01)
             if gap_seen <= self.START_GAP_M + 0.002:
-                self._goto("roll", t)
+                self.goto("roll", t)
                 self.t_roll = t
-            return OperatorCommand(self._hand(-self.STROKE_M, self.z_tcp), self.R, 0.0, phase=self.phase)
+            return self.command(self._hand(-self.STROKE_M, self.z_tcp), self.R, 0.0)
         if self.phase == "roll":
             tau = (t - self.t_roll) / self.STROKE_S  # strokes done
             if int(tau) > self.strokes_seen:  # a stroke's end: look at the log
                 self.strokes_seen = int(tau)
                 self._look_at_log()
                 if self.length_seen_m >= self.TARGET_LEN_M or self.strokes_seen >= self.MAX_STROKES:
-                    self._goto("finish", t)
+                    self.goto("finish", t)
             k = min(1.0, tau / self.STROKES)
             gap_goal = self.START_GAP_M + k * (self.END_GAP_M - self.START_GAP_M)
             if self.fz > self.CAP_N:  # crushing, not rolling: ease off at once
-                self.z_tcp += self.EASE_M_S / 100.0
+                self.z_tcp += per_tick(self.EASE_M_S)
                 self.eased += 1
             else:  # follow the gap schedule by eye, never faster than a slow press
                 step = self.GAP_GAIN * (gap_goal - gap_seen)
-                self.z_tcp += float(np.clip(step, -self.PRESS_M_S / 100.0, self.EASE_M_S / 100.0))
+                self.z_tcp += float(np.clip(step, -per_tick(self.PRESS_M_S), per_tick(self.EASE_M_S)))
             self.peak_fz = max(self.peak_fz, self.fz)
             offset = -self.STROKE_M * np.cos(np.pi * tau)  # one stroke: -A -> +A, the next back
-            return OperatorCommand(self._hand(offset, self.z_tcp), self.R, 0.0, phase=self.phase)
+            return self.command(self._hand(offset, self.z_tcp), self.R, 0.0)
         if self.phase == "finish":  # one stroke easing the palm up: round the log, no dwell
             tau = (t - self.t_roll) / self.STROKE_S
             if tau >= self.strokes_seen + 1:
                 self.strokes_seen += 1
-                self._goto("lift", t)
-            self.z_tcp += self.FINISH_RISE_M / (self.STROKE_S * 100.0)
+                self.goto("lift", t)
+            self.z_tcp += self.FINISH_RISE_M / (self.STROKE_S * OPERATOR_RATE_HZ)
             if self.fz > self.CAP_N:
-                self.z_tcp += self.EASE_M_S / 100.0
+                self.z_tcp += per_tick(self.EASE_M_S)
             offset = -self.STROKE_M * np.cos(np.pi * tau)
-            return OperatorCommand(self._hand(offset, self.z_tcp), self.R, 0.0, phase=self.phase)
+            return self.command(self._hand(offset, self.z_tcp), self.R, 0.0)
         if self.phase == "lift":
-            self.z_tcp += 0.03 / 100.0
+            self.z_tcp += per_tick(0.03)
             if t - self.t_phase > 1.0:
-                return OperatorCommand(view.leader_tcp_pos, self.R, 0.0, done=True, phase="done")
+                self.phase = "done"
+                return self.command(view.leader_tcp_pos, self.R, 0.0, done=True)
         end = -self.STROKE_M * np.cos(np.pi * self.strokes_seen)
-        return OperatorCommand(self._hand(end, self.z_tcp), self.R, 0.0, phase=self.phase)
+        return self.command(self._hand(end, self.z_tcp), self.R, 0.0)
 
 
 TASK = RollPlasticine()

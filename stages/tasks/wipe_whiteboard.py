@@ -19,12 +19,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
-from stages import visuals, world
-from stages.kinematics import GRIPPER_DOWN, rot_z
-from stages.robot import HOME_Q, Payload
-from stages.tasks.base import Operator, OperatorCommand, OperatorView, Task
+from stages.sim import scene
+from stages.sim.contact import normal_force
+from stages.sim.env import Env
+from stages.sim.kinematics import GRIPPER_DOWN, rot_y, rot_z, slerp
+from stages.sim.robot import Payload
+from stages.sim.teleop import OperatorCommand, OperatorView
+from stages.tasks.base import EpisodeState, Task
+from stages.tasks.operator import DT_S, ScriptedOperator, clipped_normal
 
 BOARD_HALF_M = (0.15, 0.19, 0.008)  # [m] half extents of the board plate (x, y, thickness)
 AREA_HALF_M = (0.07, 0.09)  # [m] half extents of the marked area on the board (board frame)
@@ -60,15 +65,20 @@ def _cells() -> np.ndarray:
 CELLS = _cells()
 
 
-def rot_y(angle: float) -> np.ndarray:
-    """Rotation about world y by ``angle`` [rad]."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
 def board_rotation(yaw: float, tilt: float) -> np.ndarray:
     """W_R_board: yaw about z, then the far edge (+x) raised by ``tilt`` [rad] (faces the robot)."""
     return rot_z(yaw) @ rot_y(-tilt)
+
+
+@dataclass
+class BoardState(EpisodeState):
+    pos: np.ndarray  # [m] the centre of the board's top face
+    rot: np.ndarray  # W_R_board (3, 3)
+    yaw: float  # [rad]
+    tilt: float  # [rad] 0 on the table, 10-20 deg on the wedge (ood-task)
+    area_xy: np.ndarray  # [m] the marked area's centre on the board (board frame)
+    cleared: np.ndarray  # bool (len(CELLS),): the cells wiped so far
+    wipe_force_n: float = 0.0  # [N] the pad's normal force at the last sample
 
 
 @dataclass
@@ -82,16 +92,18 @@ class WipeWhiteboard(Task):
     torque_reveals: str = ("how hard the eraser presses: skimming the board (dirt stays) and "
                            "pressing 10 N (dirt wiped) look alike at 96x96, a few pixels of dirt "
                            "left behind, but differ by newtons in tau_ext")
+    finger_m: float = FINGER_M
+    start_x_m: tuple[float, float] = (0.38, 0.45)
+    start_z_m: float = 0.25
+    force_every: int = CLEAR_EVERY
 
     # scene ---------------------------------------------------------------------------------
     def add_objects(self, spec, variant: str) -> None:
-        import mujoco
-
         box = mujoco.mjtGeom.mjGEOM_BOX
         board = spec.worldbody.add_body(name="board", mocap=True)  # frame: centre of the top face
         board.add_geom(name="board_plate", type=box, pos=[0.0, 0.0, -BOARD_HALF_M[2]],
                        size=list(BOARD_HALF_M), rgba=[0.93, 0.94, 0.95, 1.0],
-                       contype=world.WORLD_CONTYPE, conaffinity=world.WORLD_CONTYPE,
+                       contype=scene.WORLD_CONTYPE, conaffinity=scene.WORLD_CONTYPE,
                        solref=[0.004, 1.0], friction=[0.3, 0.005, 0.0001])
         half = CELL_M / 2
         for i, (x, y) in enumerate(CELLS):
@@ -104,8 +116,6 @@ class WipeWhiteboard(Task):
                            rgba=[0.45, 0.3, 0.18, 1.0], contype=0, conaffinity=0)
 
     def add_tool(self, robot_spec, variant: str) -> None:
-        import mujoco
-
         tcp = robot_spec.body("panda_hand_tcp")
         pad = tcp.add_body(name="pad", pos=[0.0, 0.0, PAD_CENTRE_M])
         pad.mass = PAD_MASS_KG
@@ -122,7 +132,7 @@ class WipeWhiteboard(Task):
                      rgba=[0.85, 0.85, 0.8, 1.0], contype=2, conaffinity=1, group=1,
                      solref=[0.004, 1.0], friction=[0.3, 0.005, 0.0001], density=0.0)
 
-    def reset(self, env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    def place(self, env: Env, rng: np.random.Generator) -> BoardState:
         model = env.model
         tilt = rng.uniform(*TILT_RANGE_RAD) if env.variant == "ood-task" else 0.0
         yaw = rng.uniform(-0.2, 0.2)
@@ -137,20 +147,16 @@ class WipeWhiteboard(Task):
             env.place_mocap("wedge", far - [0.0, 0.0, 0.05], yaw)
         # the marked area: a little off the board's centre; every cell dirty again
         area_xy = rng.uniform(-0.02, 0.02, 2)
-        dirt = self._dirt_ids(model)
-        model.geom_pos[dirt, :2] = CELLS + area_xy
-        visuals.jitter_lights(model, rng)
-        visuals.jitter_material(model, "table", rng)
-        visuals.jitter_rgba(model, [model.geom("board_plate").id], rng, amount=0.04)
-        visuals.jitter_rgba(model, list(dirt), rng, amount=0.08)
-        visuals.jitter_rgba(model, [model.geom("robot/eraser_pad").id], rng, amount=0.1)
+        model.geom_pos[self._dirt_ids(model), :2] = CELLS + area_xy
+        return BoardState(pos=W_p_board, rot=R, yaw=yaw, tilt=tilt, area_xy=area_xy,
+                          cleared=np.zeros(len(CELLS), dtype=bool))
+
+    def tint(self, env: Env, state: BoardState, rng: np.random.Generator) -> None:
+        model, dirt = env.model, self._dirt_ids(env.model)
+        scene.jitter_rgba(model, [model.geom("board_plate").id], rng, amount=0.04)
+        scene.jitter_rgba(model, list(dirt), rng, amount=0.08)
+        scene.jitter_rgba(model, [model.geom("robot/eraser_pad").id], rng, amount=0.1)
         model.geom_rgba[dirt, 3] = 1.0
-        env.state.update(board_pos=W_p_board, board_rot=R, board_yaw=yaw, board_tilt=tilt,
-                         area_xy=area_xy, cleared=np.zeros(len(CELLS), dtype=bool),
-                         wipe_force_n=0.0)
-        start = np.array([rng.uniform(0.38, 0.45), rng.uniform(-0.05, 0.05), 0.25])
-        q = env.kinematics.solve(np.r_[HOME_Q, FINGER_M, FINGER_M], start, GRIPPER_DOWN, iters=200)
-        return q[:7], FINGER_M
 
     @staticmethod
     def _dirt_ids(model) -> np.ndarray:
@@ -158,67 +164,53 @@ class WipeWhiteboard(Task):
         return np.arange(start, start + len(CELLS))
 
     # wiping physics and success --------------------------------------------------------------
-    def pad_normal_force(self, env) -> float:
+    def contact_force(self, env: Env) -> float:
         """Normal force of the board on the pad [N] (MuJoCo contact ground truth)."""
-        import mujoco
+        model = env.model
+        return normal_force(model, env.data, model.geom("robot/eraser_pad").id,
+                            model.geom("board_plate").id)
 
-        model, data = env.model, env.data
-        pad, plate = model.geom("robot/eraser_pad").id, model.geom("board_plate").id
-        wrench = np.zeros(6)
-        total = 0.0
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            if {contact.geom1, contact.geom2} == {pad, plate}:
-                mujoco.mj_contactForce(model, data, i, wrench)
-                total += wrench[0]  # along the contact normal
-        return total
-
-    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+    def object_pose(self, env: Env) -> tuple[np.ndarray, np.ndarray]:
         """The centre of the marked area on the board's top face, in the board's orientation."""
-        R, p = env.state["board_rot"], env.state["board_pos"]
-        return p + R @ np.r_[env.state["area_xy"], 0.0], np.asarray(R).copy()
+        s = env.state
+        return s.pos + s.rot @ np.r_[s.area_xy, 0.0], np.asarray(s.rot).copy()
 
-    def on_tick(self, env) -> None:
-        tick = round(env.time_s / env.dt_s)
-        if tick % CLEAR_EVERY:
-            return
-        force = self.pad_normal_force(env)
-        env.peak_force_n = max(env.peak_force_n, force)
-        env.state["wipe_force_n"] = force
+    def on_force(self, env: Env, force: float) -> None:
+        """The wiping physics, at every force sample: the cells under a pressing pad clear."""
+        env.state.wipe_force_n = force
         if force < CLEAR_N:
             return
         model, data = env.model, env.data
         pad = model.geom("robot/eraser_pad").id
         W_R_pad = data.geom_xmat[pad].reshape(3, 3)
-        R, p = env.state["board_rot"], env.state["board_pos"]
-        cells = CELLS + env.state["area_xy"]
+        R, p = env.state.rot, env.state.pos
+        cells = CELLS + env.state.area_xy
         W_cells = p + np.c_[cells, np.zeros(len(cells))] @ R.T  # (N, 3) on the top face
         local = (W_cells - data.geom_xpos[pad]) @ W_R_pad  # cell centres in the pad frame
         inside = (np.abs(local[:, 0]) < PAD_HALF_M[0]) & (np.abs(local[:, 1]) < PAD_HALF_M[1])
         # the pad's face runs along local z = +half; the gap to the board along the pad normal
         gap = local[:, 2] - PAD_HALF_M[2]
-        wiped = inside & (gap < CLEAR_GAP_M) & ~env.state["cleared"]
+        wiped = inside & (gap < CLEAR_GAP_M) & ~env.state.cleared
         if wiped.any():
-            env.state["cleared"] |= wiped
+            env.state.cleared |= wiped
             model.geom_rgba[self._dirt_ids(model)[wiped], 3] = 0.0
 
-    def coverage(self, env) -> float:
-        return float(env.state["cleared"].mean())
+    def coverage(self, env: Env) -> float:
+        return float(env.state.cleared.mean())
 
-    def success(self, env) -> bool:
+    def success(self, env: Env) -> bool:
         return self.coverage(env) >= SUCCESS_COVERAGE
 
-    def metrics(self, env) -> dict[str, float]:
+    def metrics(self, env: Env) -> dict[str, float]:
         return {"coverage": self.coverage(env),
-                "board_tilt_deg": float(np.rad2deg(env.state["board_tilt"]))}
+                "board_tilt_deg": float(np.rad2deg(env.state.tilt))}
 
-    def make_operator(self, env, rng: np.random.Generator) -> Operator:
+    def make_operator(self, env: Env, rng: np.random.Generator) -> WipeOperator:
         s = env.state
-        return WipeOperator(s["board_pos"], s["board_yaw"], s["board_tilt"], s["area_xy"],
-                            env.follower.tcp_pos, rng)
+        return WipeOperator(s.pos, s.yaw, s.tilt, s.area_xy, env.follower.tcp_pos, rng)
 
 
-class WipeOperator(Operator):
+class WipeOperator(ScriptedOperator):
     """Approach, lower until the pad is felt on the board, then wipe a boustrophedon over the
     marked area while regulating the felt normal force by the commanded depth.
 
@@ -239,26 +231,22 @@ class WipeOperator(Operator):
 
     def __init__(self, board_pos, board_yaw, board_tilt, area_xy, tcp_start,
                  rng: np.random.Generator, target_n: float | None = None):
-        self.rng = rng
-        err = np.clip(rng.normal(0.0, [0.0015, 0.0015, 0.002]), -0.004, 0.004)
-        self.p_board = np.asarray(board_pos) + err
-        self.yaw = float(board_yaw) + float(np.clip(rng.normal(0.0, 0.01), -0.02, 0.02))
-        self.tilt = float(board_tilt) + float(np.clip(rng.normal(0.0, 0.01), -0.02, 0.02))
+        super().__init__(tcp_start, rng)
+        self.p_board = np.asarray(board_pos) + clipped_normal(rng, [0.0015, 0.0015, 0.002], 0.004)
+        self.yaw = float(board_yaw) + float(clipped_normal(rng, 0.01, 0.02))
+        self.tilt = float(board_tilt) + float(clipped_normal(rng, 0.01, 0.02))
         self.R_board = board_rotation(self.yaw, self.tilt)
         self.normal = self.R_board[:, 2]
         self.R_tool = self.R_board @ GRIPPER_DOWN  # the pad's face parallel to the board
-        self.area_xy = np.asarray(area_xy) + np.clip(rng.normal(0.0, 0.0015, 2), -0.004, 0.004)
+        self.area_xy = np.asarray(area_xy) + clipped_normal(rng, 0.0015, 0.004, 2)
         self.target_n = self.TARGET_N if target_n is None else target_n
-        self.start = np.asarray(tcp_start, dtype=float)
         self.path = self._path()
         self.s = 0.0  # [m] arc length travelled along the path
-        self.phase, self.t_phase = "approach", 0.0
         self.height = self.HOVER_M  # [m] the pad face's commanded height above the board estimate
-        self.f = np.zeros(3)  # [N] felt force, low-passed
         self.bias = np.zeros(3)  # [N] felt in free air (the pad's weight), tared
         self.fn = 0.0  # [N] felt normal force
         self.correction = np.zeros(2)  # [m] visual correction of the hand, board plane
-        self.eye_bias = np.clip(rng.normal(0.0, 0.001, 2), -0.002, 0.002)  # [m] seeing the pad
+        self.eye_bias = clipped_normal(rng, 0.001, 0.002, 2)  # [m] seeing the pad
 
     def _path(self) -> np.ndarray:
         """Boustrophedon waypoints of the pad centre in the board frame [m], shape (K, 2)."""
@@ -282,67 +270,44 @@ class WipeOperator(Operator):
         on_board = self.p_board + self.R_board @ np.r_[xy, 0.0]
         return on_board + self.normal * (height + PAD_FACE_M)
 
-    def _goto(self, phase: str, t: float) -> None:
-        self.phase, self.t_phase = phase, t
-
     def act(self, view: OperatorView) -> OperatorCommand:
-        t, dt = view.time_s, 1.0 / 100.0
-        self.f = 0.8 * self.f + 0.2 * np.asarray(view.felt_force)  # what a hand feels: ~50 ms lag
-        self.fn = float((self.f - self.bias) @ self.normal)
+        t, dt = view.time_s, DT_S
+        self.fn = float((self.feel(view) - self.bias) @ self.normal)
         first, _ = self._along(0.0)
         if self.phase == "approach":
-            u = min(1.0, (t - self.t_phase) / 2.0)
-            u = u * u * u * (10 - 15 * u + 6 * u * u)  # minimum jerk
-            pos = (1 - u) * self.start + u * self._tcp(first, self.HOVER_M)
-            R = self.R_tool if u >= 1.0 else _slerp(GRIPPER_DOWN, self.R_tool, u)
+            u = self.share(t, 2.0)
+            R = self.R_tool if u >= 1.0 else slerp(GRIPPER_DOWN, self.R_tool, u)
             if t - self.t_phase > 2.4:  # settled in free air: tare what the hand feels
-                self.bias = self.f.copy()
-                self._goto("lower", t)
-            return OperatorCommand(pos, R, FINGER_M, phase=self.phase)
+                self.bias = self.felt.copy()
+                self.goto("lower", t)
+            return self.command(self.from_start(self._tcp(first, self.HOVER_M), u), R, FINGER_M)
         xy = first
         if self.phase == "lower":
             self.height -= self.LOWER_SPEED * dt
             if self.fn > self.TOUCH_N:
-                self._goto("press", t)
+                self.goto("press", t)
         elif self.phase in ("press", "wipe"):
             self.height -= self.DEPTH_GAIN * (self.target_n - self.fn) * dt
             self.height = float(np.clip(self.height, -0.03, self.HOVER_M))
             if self.phase == "press" and (t - self.t_phase > 1.0 or
                                           abs(self.fn - self.target_n) < 2.0):
-                self._goto("wipe", t)
+                self.goto("wipe", t)
             if self.phase == "wipe":
                 self.s += self.WIPE_SPEED * dt
                 xy, finished = self._along(self.s)
                 if finished:
-                    self._goto("lift", t)
+                    self.goto("lift", t)
         if self.phase == "lift":
             xy, _ = self._along(self.s)
             self.height += 0.05 * dt
             if self.height > 0.02:
-                return OperatorCommand(view.leader_tcp_pos, self.R_tool, FINGER_M, done=True,
-                                       phase="done")
+                self.phase = "done"
+                return self.command(view.leader_tcp_pos, self.R_tool, FINGER_M, done=True)
         # watch the eraser and steer it onto the path: pressing and friction push it aside
         seen = self.R_board.T @ (view.follower_tcp_pos - self.p_board)
         self.correction += self.STEER_GAIN * (xy - (seen[:2] + self.eye_bias))
         self.correction = np.clip(self.correction, -0.04, 0.04)
-        return OperatorCommand(self._tcp(xy + self.correction, self.height), self.R_tool,
-                               FINGER_M, phase=self.phase)
-
-
-def _slerp(R0: np.ndarray, R1: np.ndarray, u: float) -> np.ndarray:
-    """Rotation a share ``u`` of the way from ``R0`` to ``R1`` (about their relative axis)."""
-    import mujoco
-
-    rel = R0.T @ R1
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, rel.reshape(-1))
-    vel = np.zeros(3)
-    mujoco.mju_quat2Vel(vel, quat, 1.0)
-    step = np.zeros(4)
-    mujoco.mju_axisAngle2Quat(step, vel / max(np.linalg.norm(vel), 1e-12), np.linalg.norm(vel) * u)
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, step)
-    return R0 @ mat.reshape(3, 3)
+        return self.command(self._tcp(xy + self.correction, self.height), self.R_tool, FINGER_M)
 
 
 TASK = WipeWhiteboard()

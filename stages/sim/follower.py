@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages import robot, world
-from stages.control import ImpedanceController
-from stages.observer import MomentumObserver
+from stages.sim import robot, scene
+from stages.sim.control import ImpedanceController
+from stages.sim.observer import MomentumObserver
 
 
 class Follower:
@@ -26,14 +26,14 @@ class Follower:
         self.pin_model = robot.pinocchio_model(payload)
         self.controller = ImpedanceController(self.pin_model)
         self.observer = MomentumObserver(self.pin_model, dt_s=model.opt.timestep)
-        names = [world.ROBOT_PREFIX + j for j in (*robot.ARM_JOINTS, *robot.FINGER_JOINTS)]
+        names = [scene.ROBOT_PREFIX + j for j in (*robot.ARM_JOINTS, *robot.FINGER_JOINTS)]
         joint_ids = [model.joint(n).id for n in names]
         self.qpos_idx = np.array([model.jnt_qposadr[j] for j in joint_ids])  # (9,)
         self.dof_idx = np.array([model.jnt_dofadr[j] for j in joint_ids])  # (9,)
-        self.motor_idx = np.array([model.actuator(f"{world.ROBOT_PREFIX}motor_{i}").id
+        self.motor_idx = np.array([model.actuator(f"{scene.ROBOT_PREFIX}motor_{i}").id
                                    for i in range(1, 8)])
-        self.gripper_idx = model.actuator(f"{world.ROBOT_PREFIX}gripper").id
-        self.tcp_site = model.site(f"{world.ROBOT_PREFIX}tcp").id
+        self.gripper_idx = model.actuator(f"{scene.ROBOT_PREFIX}gripper").id
+        self.tcp_site = model.site(f"{scene.ROBOT_PREFIX}tcp").id
         self.tau = np.zeros(robot.NQ_ARM)  # [N m] torque applied in the last step
         self.tau_ext = np.zeros(robot.NQ_ARM)  # [N m] observer estimate after the last step
 

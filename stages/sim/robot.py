@@ -82,7 +82,7 @@ def mujoco_spec(payload: Payload | None = None):
     """The MuJoCo spec of the robot alone: 7 torque motors, a gripper, a wrist camera.
 
     Robot geoms collide with the world only (``contype=2, conaffinity=1``); world geoms use
-    ``contype=conaffinity=3`` (see :mod:`stages.world`).
+    ``contype=conaffinity=3`` (see :mod:`stages.sim.scene`).
     """
     import mujoco
 

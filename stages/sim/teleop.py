@@ -12,28 +12,58 @@ Each stream is recorded at its own rate with its own timestamps (DESIGN.md, raw 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
+import pinocchio as pin
 
-from stages.control import critical_damping
-from stages.env import Env
-from stages.kinematics import Kinematics, felt_force
-from stages.robot import NQ_ARM, pinocchio_model
-from stages.tasks.base import Operator, OperatorView
+from stages.sim.clocks import FOLLOWER_RATE_HZ, LEADER_RATE_HZ, OPERATOR_RATE_HZ, every
+from stages.sim.control import critical_damping
+from stages.sim.env import Env
+from stages.sim.kinematics import Kinematics, felt_force
+from stages.sim.robot import NQ_ARM, pinocchio_model
 
 OPERATOR_STIFFNESS = np.array([400.0, 400.0, 400.0, 400.0, 150.0, 100.0, 40.0])  # [N m/rad]
-OPERATOR_RATE_HZ = 100.0
-FOLLOWER_RATE_HZ = 500.0
-LEADER_RATE_HZ = 250.0
+
+
+@dataclass
+class OperatorView:
+    """What the scripted operator perceives at one tick.
+
+    leader_tcp_pos: W_p of the leader's tcp [m] (its own hand); felt_force: the force feedback
+    at the leader's handle [N], world frame, (3,); follower_tcp_pos: W_p of the follower's tcp
+    [m], what the person sees of the robot (operators add their own perception error);
+    time_s: since the episode start [s].
+    """
+
+    time_s: float
+    leader_tcp_pos: np.ndarray
+    felt_force: np.ndarray
+    follower_tcp_pos: np.ndarray
+
+
+@dataclass
+class OperatorCommand:
+    """The operator's intent: a tcp pose for the leader, a finger opening, and 'done'."""
+
+    W_p_tcp: np.ndarray
+    W_R_tcp: np.ndarray
+    finger_m: float
+    done: bool = False
+    phase: str = ""
+
+
+class Operator(Protocol):
+    """A person at the leader arm (``stages.tasks.operator`` scripts one per task)."""
+
+    def act(self, view: OperatorView) -> OperatorCommand:
+        """The intent at this operator tick (``OPERATOR_RATE_HZ``)."""
 
 
 class Leader:
     """The leader arm: 9-dof Pinocchio model, semi-implicit Euler at ``dt_s``."""
 
     def __init__(self, dt_s: float):
-        import pinocchio as pin
-
-        self._pin = pin
         self.model = pinocchio_model(None)
         self.data = self.model.createData()
         self.dt_s = dt_s
@@ -48,7 +78,6 @@ class Leader:
 
     def step(self, tau_hand: np.ndarray, tau_feedback: np.ndarray) -> None:
         """Advance under the operator's torque and the feedback torque (7,), gravity cancelled."""
-        pin = self._pin
         tau = pin.computeGeneralizedGravity(self.model, self.data, self.q)
         tau[:NQ_ARM] += tau_hand + tau_feedback
         tau -= np.asarray(self.model.damping) * self.qd
@@ -58,7 +87,7 @@ class Leader:
         self.q += self.qd * self.dt_s
 
     def inertia_diag(self) -> np.ndarray:
-        return self._pin.crba(self.model, self.data, self.q).diagonal()[:NQ_ARM]
+        return pin.crba(self.model, self.data, self.q).diagonal()[:NQ_ARM]
 
 
 @dataclass
@@ -75,7 +104,8 @@ class Streams:
     phases: list[tuple[float, str]] = field(default_factory=list)
 
     @staticmethod
-    def _add(stream: dict[str, list], **samples) -> None:
+    def add(stream: dict[str, list], **samples) -> None:
+        """Append one sample of every field to ``stream`` (copies)."""
         for key, value in samples.items():
             stream.setdefault(key, []).append(np.array(value, copy=True))
 
@@ -90,17 +120,13 @@ class Streams:
         return out
 
 
-def _every(rate_hz: float, dt_s: float) -> int:
-    return max(1, round(1.0 / (rate_hz * dt_s)))
-
-
 def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
     """Teleoperate one episode of ``env`` (already reset) until the operator is done or time is up.
 
     Every stream is sampled at the instant it is stamped with: at step i (time i·dt) the
     follower's state, the camera frame and the leader are read *before* the step is taken,
     and on policy ticks the leader's joints and the operator's finger command are sent to the
-    follower as the command a_k (the action contract, :mod:`stages.command`), recorded in the
+    follower as the command a_k (the action contract, :mod:`stages.sim.command`), recorded in the
     ``command`` stream.
     """
     dt = env.dt_s
@@ -111,22 +137,22 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
     q_intent = leader.q.copy()
     finger = float(env.follower.q[NQ_ARM])
     tau_fb = np.zeros(NQ_ARM)
-    op_every = _every(OPERATOR_RATE_HZ, dt)
-    fol_every, lead_every = _every(FOLLOWER_RATE_HZ, dt), _every(LEADER_RATE_HZ, dt)
+    op_every = every(OPERATOR_RATE_HZ, dt)
+    fol_every, lead_every = every(FOLLOWER_RATE_HZ, dt), every(LEADER_RATE_HZ, dt)
     n_ticks = round(env.task.max_duration_s / dt)
     phase = ""
     for tick in range(n_ticks):
         t = env.time_s
         if record and tick % fol_every == 0:
             obs = env.lowdim()
-            Streams._add(streams.follower, t=t, q=obs["robot0_joint_pos"],
+            Streams.add(streams.follower, t=t, q=obs["robot0_joint_pos"],
                          dq=obs["robot0_joint_vel"], tau=obs["robot0_joint_torque"],
                          tau_ext=obs["robot0_tau_ext"], gripper_qpos=obs["robot0_gripper_qpos"],
                          eef_pos=obs["robot0_eef_pos"],
                          object_pose=obs["privileged_object_pose"])
         if record and env.renderer is not None and env.camera_due():
             for name, frame in env.render_frame().items():
-                Streams._add(streams.cameras.setdefault(name, {}), t=t, rgb=frame)
+                Streams.add(streams.cameras.setdefault(name, {}), t=t, rgb=frame)
         if tick % op_every == 0:
             W_p, _ = leader_kin.tcp(leader.q)
             # what the hand feels, scaled back to the follower's contact force [N]
@@ -146,9 +172,9 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
             action = np.r_[leader.q[:NQ_ARM], finger].astype(np.float32)
             env.send(action)
             if record:
-                Streams._add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger)
+                Streams.add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger)
         if record and tick % lead_every == 0:
-            Streams._add(streams.leader, t=t, q=leader.q[:NQ_ARM], gripper=finger,
+            Streams.add(streams.leader, t=t, q=leader.q[:NQ_ARM], gripper=finger,
                          tau_feedback=tau_fb)
         damping = critical_damping(OPERATOR_STIFFNESS, leader.inertia_diag(), 1.0)
         tau_hand = (OPERATOR_STIFFNESS * (q_intent[:NQ_ARM] - leader.q[:NQ_ARM])

@@ -2,7 +2,7 @@
 
 A learned policy's failure can come from the labels, the executor or the simulation rather than
 from learning. Each oracle here replaces the policy by something that knows the answer and runs
-through :func:`stages.rollout.rollout`, the loop ``craft eval`` uses, on the scene of the
+through :func:`stages.sim.rollout.rollout`, the loop ``craft eval`` uses, on the scene of the
 demonstration it imitates (the collection seed stream):
 
 - ``replay``: the demo's labels in the action mode, one chunk from the reset, open loop to the
@@ -27,10 +27,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from stages.command import to_absolute
 from stages.data import schema
-from stages.policy.dataset import Demos, chunk_actions, previous_commands
-from stages.rollout import Rollout, rollout
+from stages.policy.dataset import Demos, chunk_actions, previous_commands, to_absolute
+from stages.sim.rollout import Rollout, rollout
 
 ORACLES = ("replay", "chunk", "chunk_ensemble", "state")
 HORIZON = 16  # the policies' chunk (TrainConfig.chunk)

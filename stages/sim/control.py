@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.robot import NQ_ARM, effort_limits
+from stages.sim.robot import NQ_ARM, effort_limits
 
 STIFFNESS = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])  # [N m/rad]
 DAMPING_RATIO = 1.0  # [-] zeta

@@ -1,25 +1,59 @@
 """The environment that collect and evaluate share: a task's world, the follower, the cameras.
 
-The follower is driven through the action contract of :mod:`stages.command`: commands
+The follower is driven through the action contract of :mod:`stages.sim.command`: commands
 ``a_k`` at the policy ticks ``t_k = k / rate_hz``, each reached one period later along the
-:class:`~stages.command.CommandInterpolator` reference. Teleoperation (``stages.teleop``) sends
-the leader's joints through :meth:`Env.send` and :meth:`Env.tick`; a policy sends its actions
-through :meth:`Env.step`. Observations use the HDF5 key names of :mod:`stages.data.schema`, so
-what the policy sees in evaluation is computed exactly as what it was trained on.
+:class:`~stages.sim.command.CommandInterpolator` reference. Teleoperation
+(:mod:`stages.sim.teleop`) sends the leader's joints through :meth:`Env.send` and
+:meth:`Env.tick`; a policy sends its actions through :meth:`Env.step`. Observations use the
+HDF5 key names of :mod:`stages.data.schema`, so what the policy sees in evaluation is computed
+exactly as what it was trained on. What the env needs of a task is :class:`EnvTask`
+(``stages.tasks.base.Task`` implements it).
 """
 
 from __future__ import annotations
 
+from typing import Any, Protocol
+
 import mujoco
 import numpy as np
 
-from stages import command, seeds, world
-from stages.kinematics import Kinematics, quat_z
-from stages.robot import NQ_ARM
-from stages.sim import Follower
-from stages.tasks.base import Task
+from stages.common import seeds
+from stages.sim import command, scene
+from stages.sim.clocks import CAMERA_RATE_HZ, POLICY_RATE_HZ, last_camera_tick, ticks_per_period
+from stages.sim.follower import Follower
+from stages.sim.kinematics import Kinematics, quat_z
+from stages.sim.robot import NQ_ARM, Payload
 
-CAMERA_RATE_HZ = 30.0  # [Hz] both cameras, frames on their own clock from t = 0
+
+class EnvTask(Protocol):
+    """What :class:`Env` and the teleoperation loop need of a task."""
+
+    name: str
+    instruction: str
+    payload: Payload | None  # the rigid tool in the gripper, modelled in Pinocchio and MuJoCo
+    max_duration_s: float  # [s] an episode's time limit
+    feedback_gain: float  # [-] share of the follower's tau_ext replayed on the leader
+
+    def add_objects(self, spec: Any, variant: str) -> None:
+        """Add the task's bodies to the scene's ``MjSpec`` (and change its options)."""
+
+    def add_tool(self, robot_spec: Any, variant: str) -> None:
+        """Add non-rigid tool parts to the robot's ``panda_hand_tcp`` body."""
+
+    def reset(self, env: Env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """Randomise the scene and set ``env.state``; the arm's start (q (7,), finger [m])."""
+
+    def on_tick(self, env: Env) -> None:
+        """After every physics step."""
+
+    def success(self, env: Env) -> bool:
+        """The task's own check on the simulation state."""
+
+    def metrics(self, env: Env) -> dict[str, float]:
+        """Task quantities for the trial record."""
+
+    def object_pose(self, env: Env) -> tuple[np.ndarray, np.ndarray]:
+        """(W_p (3,), W_R (3, 3)) of the object the task acts on: privileged state."""
 
 
 class Env:
@@ -29,17 +63,17 @@ class Env:
     render: False for rollouts that never look (oracles), which then carry no images.
     """
 
-    def __init__(self, task: Task, variant: str = "nominal", camera_size: int = 128,
-                 render: bool = True, rate_hz: float = command.POLICY_RATE_HZ):
+    def __init__(self, task: EnvTask, variant: str = "nominal", camera_size: int = 128,
+                 render: bool = True, rate_hz: float = POLICY_RATE_HZ):
         self.task, self.variant, self.camera_size = task, variant, camera_size
-        self.model = world.build_model(task.payload, lambda spec: task.add_objects(spec, variant),
+        self.model = scene.build_model(task.payload, lambda spec: task.add_objects(spec, variant),
                                        lambda spec: task.add_tool(spec, variant))
         self.follower = Follower(self.model, task.payload)
         self.kinematics = Kinematics(self.follower.pin_model)
-        self.renderer = world.Renderer(self.model, camera_size) if render else None
+        self.renderer = scene.Renderer(self.model, camera_size) if render else None
         self.dt_s = float(self.model.opt.timestep)
         self.rate_hz = float(rate_hz)
-        self.period_ticks = command.ticks_per_period(self.rate_hz, self.dt_s)
+        self.period_ticks = ticks_per_period(self.rate_hz, self.dt_s)
         self.reference = command.CommandInterpolator(self.period_ticks, self.dt_s)
         self.state: dict = {}
         self.ticks = 0  # physics steps since the reset
@@ -63,7 +97,7 @@ class Env:
 
     def reset(self, seed: int, split: str = "eval") -> dict[str, np.ndarray]:
         """Randomise the scene from ``seed`` of ``split`` ("train" for demonstrations, "eval"
-        for rollouts: disjoint streams, see :mod:`stages.seeds`) and place the arm at rest.
+        for rollouts: disjoint streams, see :mod:`stages.common.seeds`) and place the arm at rest.
         Returns the observation o_0."""
         mujoco.mj_resetData(self.model, self.data)
         self.state = {}
@@ -113,7 +147,7 @@ class Env:
         """Send ``action`` (8,) and run one policy period; the observation at t_{k+1}."""
         self.send(action)
         end = self.ticks + self.period_ticks
-        frame_at = (command.last_camera_tick(end, CAMERA_RATE_HZ, self.dt_s)
+        frame_at = (last_camera_tick(end, CAMERA_RATE_HZ, self.dt_s)
                     if self.renderer is not None else -1)
         for _ in range(self.period_ticks):
             self.tick()
@@ -137,7 +171,7 @@ class Env:
     # observations --------------------------------------------------------------------------
     def camera_due(self) -> bool:
         """Whether a camera frame falls on the current step (cameras at ``CAMERA_RATE_HZ``)."""
-        return command.last_camera_tick(self.ticks, CAMERA_RATE_HZ, self.dt_s) == self.ticks
+        return last_camera_tick(self.ticks, CAMERA_RATE_HZ, self.dt_s) == self.ticks
 
     def render_frame(self) -> dict[str, np.ndarray]:
         """Render both cameras now; they are the observation's images until the next frame."""

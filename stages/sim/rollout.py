@@ -1,6 +1,6 @@
 """The executor: a closed-loop rollout of any chunk planner under the action contract.
 
-``craft eval`` (a trained policy) and :mod:`stages.oracles` (the demonstrations' own chunks,
+``craft eval`` (a trained policy) and :mod:`stages.evaluate.oracles` (the demonstrations' own chunks,
 a nearest-neighbour imitator) run the same loop, so an oracle that succeeds shows that labels,
 chunking and execution agree, and a policy that fails does so on its own account::
 

@@ -1,11 +1,11 @@
 """``craft eval``: closed-loop rollouts of a trained policy in the simulation it was trained for.
 
-Scenes come from the evaluation seed stream (:mod:`stages.seeds`), disjoint from every
+Scenes come from the evaluation seed stream (:mod:`stages.common.seeds`), disjoint from every
 demonstration's; ``split = "train"`` replays the demonstrations' own scenes instead, so
 "cannot fit" and "cannot generalise" can be told apart. The policy sees what convert gave it
 in training: the same cameras on the same clock at the same raw size, resized by the same
-function, and the same low-dim keys; its chunks are executed by :func:`stages.rollout.rollout`
-under the action contract of :mod:`stages.command`. Each trial runs until the task's own
+function, and the same low-dim keys; its chunks are executed by :func:`stages.sim.rollout.rollout`
+under the action contract of :mod:`stages.sim.command`. Each trial runs until the task's own
 success check holds or the task's time is up. Trials are independent and seeded, so worker
 processes give the same outcomes as a serial run.
 """
@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from stages.errors import BadInput
-from stages.progress import ProgressFn, no_progress
+from stages.common.errors import BadInput
+from stages.common.progress import ProgressFn, no_progress
 
 RESULTS_FILE = "results.json"
-SPLITS = ("eval", "train")  # seed streams of stages.seeds
+SPLITS = ("eval", "train")  # seed streams of stages.common.seeds
 MAX_TRIALS = 10_000
 
 
@@ -38,7 +38,7 @@ class EvalConfig:
     videos: trials (the first ones) recorded as mp4; max_duration_s: 0 = the task's limit;
     temporal_ensemble: 0 = off (execute ``action_steps`` of each chunk), else ACT's weight decay
     m: predict every step and execute the mean of every chunk's prediction for that step,
-    weighted ``exp(-m·i)`` with i = 0 the oldest prediction (:func:`stages.rollout.ensemble_action`)."""
+    weighted ``exp(-m·i)`` with i = 0 the oldest prediction (:func:`stages.sim.rollout.ensemble_action`)."""
 
     task: str = ""
     variant: str = "nominal"
@@ -51,7 +51,7 @@ class EvalConfig:
     split: str = "eval"
 
     def __post_init__(self) -> None:
-        from stages.seeds import check_seed
+        from stages.common.seeds import check_seed
 
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) \
                 or not 0 <= self.trials <= MAX_TRIALS:
@@ -86,9 +86,9 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
         scheduler: str | None = None) -> Path:
     """Roll out ``inputs["checkpoint"]``; write ``results.json``, traces and videos.
 
-    ``workers``/``backend``/``scheduler`` choose where trials run (:mod:`stages.backends`);
+    ``workers``/``backend``/``scheduler`` choose where trials run (:mod:`stages.common.backends`);
     the outcomes are the same whatever they are."""
-    from stages.backends import check_backend, map_jobs
+    from stages.common.backends import check_backend, map_jobs
 
     check_backend(backend, scheduler)
     progress = progress or no_progress
@@ -120,7 +120,7 @@ def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
 
 
 def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dict[str, Any]:
-    from stages.metrics import wilson_interval
+    from stages.common.metrics import wilson_interval
 
     successes = sum(r["success"] for r in records)
     train = ckpt_config.get("train", {})
@@ -167,9 +167,9 @@ _CACHE: dict[tuple, Any] = {}
 def _trial(job: tuple) -> dict[str, Any]:
     """One closed-loop rollout; returns its record (runs in a worker, too)."""
     from stages.data.images import resize_images
-    from stages.env import Env
     from stages.policy import load_policy
-    from stages.rollout import rollout
+    from stages.sim.env import Env
+    from stages.sim.rollout import rollout
     from stages.tasks import get_task
 
     config_dict, checkpoint, task_name, seed, video, out_dir = job

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.errors import BadInput
+from stages.common.errors import BadInput
 
 TRAIN, EVAL = 0, 1
 MAX_SEED = 2**32 - 1  # every seed of craft (collect, train, eval) is an unsigned 32-bit number

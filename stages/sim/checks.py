@@ -5,22 +5,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
+import pinocchio as pin
 
-from stages import robot, world
-from stages.contact import contact_joint_torque
-from stages.kinematics import GRIPPER_DOWN, Kinematics
-from stages.sim import Follower
+from stages.sim import robot, scene
+from stages.sim.contact import contact_joint_torque
+from stages.sim.follower import Follower
+from stages.sim.kinematics import GRIPPER_DOWN, Kinematics
 
 
 def model_agreement(payload: robot.Payload | None, poses: int,
                     seed: int = 0) -> tuple[np.ndarray, ...]:
     """MuJoCo vs Pinocchio (CRBA, gravity) at ``poses`` random q: ``M_mujoco, M_pinocchio``
     [poses, 9, 9] and ``g_mujoco`` (``qfrc_bias`` at rest), ``g_pinocchio`` [poses, 9]."""
-    import mujoco
-    import pinocchio as pin
-
-    model = world.build_model(payload)
+    model = scene.build_model(payload)
     follower = Follower(model, payload)
     pdata = follower.pin_model.createData()
     rng = np.random.default_rng(seed)
@@ -59,7 +58,7 @@ class TablePress:
 def press_on_the_table() -> TablePress:
     """The bare arm, gripper down, ramps its set point from 3 cm above the table to 1 cm into it
     over 1 s and holds it for 1.5 s."""
-    follower = Follower(world.build_model(None), None)
+    follower = Follower(scene.build_model(None), None)
     kin = Kinematics(follower.pin_model)
     q0 = np.r_[robot.HOME_Q, 0.02, 0.02]
     q_up = kin.solve(q0, np.array([0.5, 0.0, 0.03]), GRIPPER_DOWN, iters=200)[:7]
@@ -75,7 +74,7 @@ def press_on_the_table() -> TablePress:
 def sine_tracking(duration_s: float, amp_rad: float = 0.3, freq_hz: float = 0.5) -> float:
     """Track ``amp·sin(2πft)`` about the home pose on every joint, bare arm, under the impedance
     law; the command of time t is compared with q at t + dt. -> max |error| [rad]."""
-    follower = Follower(world.build_model(None), None)
+    follower = Follower(scene.build_model(None), None)
     w, dt = 2 * np.pi * freq_hz, follower.model.opt.timestep
     follower.reset(robot.HOME_Q, 0.02)
     follower.data.qvel[follower.dof_idx[:7]] = amp_rad * w  # start on the trajectory

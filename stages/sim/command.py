@@ -1,7 +1,8 @@
 """The action contract: what an action is, and how the follower executes it.
 
 One contract for teleoperation (``craft collect``), labels (``craft convert``), chunks
-(:mod:`stages.policy.dataset`) and execution (``craft eval``)::
+(:mod:`stages.policy.dataset`: ``chunk_actions`` cuts them, ``to_absolute`` re-anchors them)
+and execution (``craft eval``); the clocks are :mod:`stages.sim.clocks`::
 
     policy clock   t_k = k·T, T = 1 / rate_hz (20 Hz: 50 ms), k = 0, 1, ... from the reset
     observation    o_k = the state at t_k: joint signals at t_k exactly, each camera's latest
@@ -24,9 +25,6 @@ rate, so replaying a demonstration's actions reproduces its joint torque.
 from __future__ import annotations
 
 import numpy as np
-
-POLICY_RATE_HZ = 20.0  # [Hz] the default command (= policy) rate
-ACTION_MODES = ("absolute", "relative")
 
 
 def hermite_weights(n: int) -> np.ndarray:
@@ -100,40 +98,3 @@ class CommandInterpolator:
         i = self._i
         self._i += 1
         return self._segment[0, i], self._segment[1, i], self._segment[2, i]
-
-
-def ticks_per_period(rate_hz: float, dt_s: float) -> int:
-    """Physics ticks in one command period; ValueError unless 1/rate_hz is a whole number of
-    ticks (the contract needs commands on tick boundaries)."""
-    n = round(1.0 / (rate_hz * dt_s))
-    if n < 1 or abs(n * dt_s * rate_hz - 1.0) > 1e-6:
-        raise ValueError(f"a command period of 1/{rate_hz:g} s is not a whole number of "
-                         f"{dt_s * 1e3:g} ms physics steps")
-    return n
-
-
-def camera_tick(j: int, rate_hz: float, dt_s: float) -> int:
-    """The physics tick of camera frame j: the first tick at or after j / rate_hz."""
-    return int(np.ceil(j / (rate_hz * dt_s) - 1e-6))
-
-
-def last_camera_tick(tick: int, rate_hz: float, dt_s: float) -> int:
-    """The tick of the latest camera frame at or before ``tick``."""
-    j = int(np.floor((tick + 1e-6) * rate_hz * dt_s))
-    while camera_tick(j, rate_hz, dt_s) > tick:  # guard the float rounding of the product
-        j -= 1
-    return camera_tick(j, rate_hz, dt_s)
-
-
-def to_absolute(chunk: np.ndarray, mode: str, last_command: np.ndarray | None) -> np.ndarray:
-    """A chunk (H, 8) in ``mode`` as absolute commands: relative joint entries plus the last
-    command sent (7,). Returns a new float32 array."""
-    out = np.array(chunk, dtype=np.float32, copy=True)
-    if mode == "relative":
-        if last_command is None:
-            raise ValueError("a relative chunk needs the last command sent")
-        anchor = np.asarray(last_command, dtype=np.float32)[: out.shape[1] - 1]
-        out[:, : len(anchor)] += anchor[None]
-    elif mode != "absolute":
-        raise ValueError(f"action mode {mode!r}: known {', '.join(ACTION_MODES)}")
-    return out

@@ -1,20 +1,25 @@
-"""The MuJoCo world: table, lights, a third-person camera, the robot, a task's objects.
+"""The MuJoCo scene: table, lights, a third-person camera, the robot, a task's objects; the
+offscreen renderer; the seeded randomisation of what the cameras see.
 
 World geoms use ``contype = conaffinity = 3``: they touch the robot (``2, 1``) and each other,
 the robot never touches itself. Rendering uses ``offsamples=0 shadowsize=0`` (DESIGN.md: 60 ms a
-frame otherwise).
+frame otherwise). The look (lights, colours, the table's texture tint) is drawn around the
+model's *compiled* values (remembered on first use), so an episode's look depends only on its
+seed, never on the episodes before it.
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
 
+import mujoco
 import numpy as np
 
-from stages import robot
+from stages.sim import robot
+from stages.sim.clocks import TIMESTEP_S
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
-TIMESTEP_S = 0.001  # [s] the 1 kHz control and physics step
 WORLD_CONTYPE = 3
 ROBOT_PREFIX = "robot/"  # names of the robot's joints, bodies, actuators in the world
 
@@ -56,8 +61,6 @@ def build_model(
     parts to the ``panda_hand_tcp`` body (rigid ones belong in ``payload``, which Pinocchio
     models too). Returns the compiled ``mujoco.MjModel``.
     """
-    import mujoco
-
     scene = mujoco.MjSpec.from_string(SCENE_XML.format(dt=TIMESTEP_S))
     frame = scene.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
     robot_spec = robot.mujoco_spec(payload)
@@ -73,9 +76,6 @@ class Renderer:
     """Offscreen RGB renderer for the two cameras, at ``size`` x ``size`` pixels."""
 
     def __init__(self, model, size: int):
-        import mujoco
-
-        self._mj = mujoco
         self.size = size
         self._renderer = mujoco.Renderer(model, height=size, width=size)
         self._option = mujoco.MjvOption()
@@ -96,10 +96,57 @@ class Renderer:
 
 def camera_id(model, name: str) -> int:
     """Id of a world camera or of a robot camera (which carries the robot prefix)."""
-    import mujoco
-
     for full in (name, ROBOT_PREFIX + name):
         cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, full)
         if cam_id >= 0:
             return cam_id
     raise KeyError(f"no camera {name!r} in the model")
+
+
+# the look -----------------------------------------------------------------------------------
+# the compiled look of each live model; weak keys, so a freed model's entry goes with it
+_BASE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _base(model) -> dict[str, np.ndarray]:
+    if model not in _BASE:
+        _BASE[model] = {"light_diffuse": model.light_diffuse.copy(),
+                        "light_pos": model.light_pos.copy(),
+                        "geom_rgba": model.geom_rgba.copy(), "mat_rgba": model.mat_rgba.copy()}
+    return _BASE[model]
+
+
+def jitter_lights(model, rng: np.random.Generator, brightness: float = 0.25,
+                  shift_m: float = 0.3) -> None:
+    """Scale every light's diffuse by 1 ± ``brightness`` and move it by up to ``shift_m``."""
+    base = _base(model)
+    n = model.nlight
+    model.light_diffuse[:] = base["light_diffuse"] * rng.uniform(1 - brightness, 1 + brightness, (n, 1))
+    model.light_pos[:] = base["light_pos"] + rng.uniform(-shift_m, shift_m, (n, 3))
+
+
+TINT = 0.12  # [-] the default largest colour offset per channel (jitter_rgba)
+
+
+def jitter_rgba(model, geom_ids: list[int], rng: np.random.Generator, amount: float = TINT,
+                rgb: tuple[float, float, float] | None = None) -> None:
+    """Tint geoms: one random offset of up to ``amount`` per channel, or set ``rgb`` first."""
+    base = _base(model)
+    colour = np.asarray(rgb) if rgb is not None else None
+    offset = rng.uniform(-amount, amount, 3)
+    for gid in geom_ids:
+        start = colour if colour is not None else base["geom_rgba"][gid, :3]
+        model.geom_rgba[gid, :3] = np.clip(start + offset, 0.0, 1.0)
+
+
+def jitter_material(model, name: str, rng: np.random.Generator, amount: float = 0.15) -> None:
+    """Tint a material (e.g. the table's texture) by up to ``amount`` per channel."""
+    mid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
+    base = _base(model)["mat_rgba"][mid, :3]
+    model.mat_rgba[mid, :3] = np.clip(base + rng.uniform(-amount, amount, 3), 0.0, 2.0)
+
+
+def geoms_of_body(model, body_name: str) -> list[int]:
+    """Ids of the geoms of one body."""
+    bid = model.body(body_name).id
+    return [g for g in range(model.ngeom) if model.geom_bodyid[g] == bid]

@@ -1,0 +1,1 @@
+"""What every stage shares: errors, seeds, metrics, schedules, backends, progress."""
