@@ -196,7 +196,7 @@ def test_importing_the_app_imports_no_heavy_module() -> None:
     code = ("import sys, craft_cli.app\n"
             "heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco', 'pinocchio',"
             " 'numpy', 'h5py', 'matplotlib', 'sentence_transformers')"
-            " or (m.startswith('stages.') and m != 'stages.common.errors')]\n"
+            " or (m.startswith('stages.') and m not in ('stages.common', 'stages.common.errors'))]\n"
             "print(heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -43,7 +43,7 @@ def test_light_touch_fails():
     env = Env(TASK, render=False)
     env.reset(0, split="train")
     s = env.state
-    light = WipeOperator(s["board_pos"], s["board_yaw"], s["board_tilt"], s["area_xy"],
+    light = WipeOperator(s.pos, s.yaw, s.tilt, s.area_xy,
                          env.follower.tcp_pos, seeds.rng("train", 0, seeds.OPERATOR),
                          target_n=CLEAR_N - 2.0)
     run_episode(env, light, record=False)

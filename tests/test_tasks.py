@@ -47,9 +47,10 @@ def test_shaft_success_true_on_scripted_insertion_false_when_idle():
 
 def test_jam_is_plain_in_tau_ext():
     """Pressing the shaft on the fixture's top face (off the hole) shows in tau_ext."""
-    from stages.tasks.shaft_in_hole import FIXTURE_HALF_M, FIXTURE_HEIGHT_M, TIP_M
-
     from stages.sim.kinematics import GRIPPER_DOWN
+    from stages.tasks.insertion import FIXTURE_HALF_M, FIXTURE_HEIGHT_M, SHAFT_TASK
+
+    TIP_M = SHAFT_TASK.tip_m
 
     env = Env(get_task("shaft_in_hole"), render=False)
     env.reset(0)
