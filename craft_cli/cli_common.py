@@ -9,6 +9,7 @@ failure, 2 bad input); :func:`_run_stage` builds a stage's config and runs it th
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import sys
 from collections.abc import Callable
@@ -19,6 +20,7 @@ from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 import typer
 
 from stages.common.errors import BadInput, CraftError
+from stages.common.settings import SETTING, default, fields_of, spec_of
 
 if TYPE_CHECKING:
     from craft_cli.cache import Cache, Outcome
@@ -67,6 +69,50 @@ def _options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: b
 
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+def options_from(cls: type, *names: str, into: str) -> Callable[[F], F]:
+    """Give a Typer command one ``--option`` per field ``names`` of the settings dataclass
+    ``cls`` (every setting of it when none are named): the field's type, default and help, its
+    bounds in the help (the config checks them). The command gets the values as one dict
+    parameter ``into`` (field name -> value)."""
+    fields = fields_of(cls)
+    names = names or tuple(n for n, (f, _) in fields.items() if SETTING in f.metadata)
+    prefix = f"{into}__"
+
+    def decorate(fn: F) -> F:
+        signature = inspect.signature(fn, eval_str=True)
+        params = [p for p in signature.parameters.values() if p.name != into]
+        added = []
+        for name in names:
+            f, hint = fields[name]
+            spec = spec_of(f)
+            flag = "--" + (spec.name or name).replace("_", "-")
+            if hint is bool:
+                flag += f"/--no-{flag[2:]}"
+            words = [spec.help.rstrip(".") + (f" [{spec.unit}]" if spec.unit else "")]
+            if spec.bounds():
+                words.append(f"({spec.bounds()})")
+            if isinstance(spec.choices, tuple):
+                words.append(f"(one of: {', '.join(map(str, spec.choices))})")
+            option = typer.Option(flag, help=" ".join(words) + ".",
+                                  show_default=default(cls, name) is not None)
+            added.append(inspect.Parameter(prefix + name, inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                           default=default(cls, name),
+                                           annotation=Annotated[hint, option]))
+        at = next((i for i, p in enumerate(params) if p.default is not p.empty), len(params))
+        params = params[:at] + added + params[at:]
+
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            values = {k[len(prefix):]: kwargs.pop(k) for k in list(kwargs) if k.startswith(prefix)}
+            return fn(*args, **{into: values}, **kwargs)
+
+        wrapper.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
 
 
 def _guard(fn: F) -> F:
@@ -202,23 +248,3 @@ def _check_variant(task: Any, variant: str) -> None:
     if known and variant not in known:
         raise BadInput(f"unknown variant {variant!r} of task {getattr(task, 'name', '?')}; "
                        f"known: {', '.join(known)}")
-
-
-BackendOpt = Annotated[str, typer.Option(
-    help="Where jobs run: local (worker processes) or dask (a Dask cluster; optional extra).")]
-SchedulerOpt = Annotated[str | None, typer.Option(
-    show_default=False, help="Dask scheduler address (e.g. tcp://host:8786); with --backend "
-    "dask and none given, a local cluster of --workers processes on 127.0.0.1.")]
-
-
-def _backend_runtime(backend: str, scheduler: str | None) -> dict[str, Any]:
-    """Runtime keyword arguments for the backend (none for the default: local processes)."""
-    from stages.common.backends import check_backend
-
-    check_backend(backend, scheduler)
-    out: dict[str, Any] = {}
-    if backend != "local":
-        out["backend"] = backend
-    if scheduler:
-        out["scheduler"] = scheduler
-    return out

@@ -16,15 +16,12 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from craft_cli.cli_common import (
-    BackendOpt,
     CacheDirOpt,
     JsonOpt,
     Options,
-    SchedulerOpt,
     VerboseOpt,
     VerifyInputsOpt,
     _artifact,
-    _backend_runtime,
     _cache,
     _check_variant,
     _emit,
@@ -32,8 +29,15 @@ from craft_cli.cli_common import (
     _options,
     _run_stage,
     _task,
+    options_from,
 )
+from stages.collect import CollectConfig
+from stages.common.backends import Runtime
 from stages.common.errors import BadInput
+from stages.convert import ConvertConfig
+from stages.evaluate import EvalConfig
+from stages.pretrain import PretrainConfig
+from stages.train import TrainConfig
 
 if TYPE_CHECKING:
     from craft_cli.cache import Cache
@@ -44,20 +48,14 @@ if TYPE_CHECKING:
 
 
 @_guard
+@options_from(CollectConfig, "episodes", "seed", "variant", "operator", "camera_size", "rate_hz",
+              into="settings")
+@options_from(Runtime, into="runtime")
 def collect(
     ctx: typer.Context,
     task: Annotated[str, typer.Argument(metavar="TASK", show_default=False,
                                         help="Task name (see `craft tasks`).")],
-    episodes: Annotated[int, typer.Option(min=1, help="Demonstrations to record.")] = 50,
-    seed: Annotated[int, typer.Option(min=0, help="Collection seed (episode seeds derive from it).")] = 0,
-    variant: Annotated[str, typer.Option(help="Task variant: nominal or an OOD variant.")] = "nominal",
-    operator: Annotated[str, typer.Option(help="Who drives the leader arm.")] = "scripted",
-    camera_size: Annotated[int, typer.Option(min=8, help="Rendered camera size [px].")] = 128,
-    rate: Annotated[float, typer.Option(
-        min=0.1, help="Command rate [Hz]: the leader's joints are sent to the follower, and a "
-                      "policy trained on these demos acts, this often.")] = 20.0,
-    workers: Annotated[int, typer.Option(min=1, help="Parallel episode processes (not in the key).")] = 1,
-    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
+    settings: dict[str, Any], runtime: dict[str, Any],
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Record teleoperated demonstrations of TASK in simulation (leader-follower, force feedback).
@@ -68,25 +66,19 @@ def collect(
     Prints the operator's success rate, then the raw artifact's path.
     """
     opts = _options(ctx, cache_dir, json_, verbose)
-    spec = _task(task)
-    _check_variant(spec, variant)
-    outcome = _run_stage(opts, "collect", {
-        "task": task, "episodes": episodes, "seed": seed, "variant": variant,
-        "operator": operator, "camera_size": camera_size, "rate_hz": rate}, {}, f"collect {task}",
-        workers=workers,
-        **_backend_runtime(backend, scheduler))
+    _check_variant(_task(task), settings["variant"])
+    outcome = _run_stage(opts, "collect", {"task": task, **settings}, {}, f"collect {task}",
+                         **Runtime(**runtime).kwargs())
     _emit(opts, outcome)
 
 
 @_guard
+@options_from(ConvertConfig, "rate_hz", "image_size", into="settings")
 def convert(
     ctx: typer.Context,
     raw: Annotated[str, typer.Argument(metavar="RAW", show_default=False,
                                        help="A collect artifact (directory or key prefix).")],
-    rate: Annotated[float | None, typer.Option(
-        min=0.1, show_default=False,
-        help="Policy rate [Hz]: must be the demos' command rate (the default).")] = None,
-    image_size: Annotated[int, typer.Option(min=8, help="Image size in the dataset [px].")] = 96,
+    settings: dict[str, Any],
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -98,28 +90,17 @@ def convert(
     """
     opts = _options(ctx, cache_dir, json_, verbose)
     path = _artifact(_cache(opts), raw, "collect", "RAW")
-    outcome = _run_stage(opts, "convert", {"rate_hz": rate, "image_size": image_size},
-                         {"raw": path}, "convert", verify_inputs)
+    outcome = _run_stage(opts, "convert", settings, {"raw": path}, "convert", verify_inputs)
     _emit(opts, outcome)
 
 
 @_guard
+@options_from(TrainConfig, "policy", "variant", "steps", "seed", "encoder", into="settings")
 def train(
     ctx: typer.Context,
     dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
                                            help="A convert artifact (directory or key prefix).")],
-    policy: Annotated[str, typer.Option(
-        help="Backbone: flow (pi0-style flow matching, Euler sampling) | diffusion (RDT-style "
-             "diffusion transformer, DDPM/DDIM) | act (ACT-style chunking decoder, L1).")] = "flow",
-    variant: Annotated[str, typer.Option(
-        help="craft (VIB + torque: the paper's) | craft-q (VIB + torque + joint positions, "
-             "for absolute actions) | base (joint positions) | vib (VIB + positions) | "
-             "force (torque, no VIB) | factr (torque token, images blurred by a decaying "
-             "Gaussian curriculum) | privileged (base + the object's true pose: an upper "
-             "bound).")] = "craft",
-    steps: Annotated[int | None, typer.Option(
-        min=1, show_default=False, help="Optimizer steps (default: the TrainConfig default).")] = None,
-    seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
+    settings: dict[str, Any],
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(
@@ -130,10 +111,6 @@ def train(
     from_scratch: Annotated[bool, typer.Option(
         "--from-scratch", help="Start from a random initialisation (the default without "
                                "--base; refuses --base).")] = False,
-    encoder: Annotated[str, typer.Option(
-        help="train: the image encoders learn with the rest, on images | frozen: the base's "
-             "encoders stay as pretrained; their features of DATASET are computed once and "
-             "cached (the features stage), and training reads them (needs --base).")] = "train",
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -151,7 +128,7 @@ def train(
     inputs: dict[str, Any] = {"dataset": path}
     if base is not None:
         inputs["base"] = _artifact(_cache(opts), base, "pretrain", "--base")
-    if encoder == "frozen":
+    if settings["encoder"] == "frozen":
         if base is None:
             raise BadInput("--encoder frozen fine-tunes a pretrained encoder: give --base")
         inputs["features"] = _run_stage(opts, "features", {}, {"dataset": path,
@@ -160,22 +137,19 @@ def train(
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":  # the stage's own default
         runtime["device"] = device
-    outcome = _run_stage(opts, "train", {"policy": policy, "variant": variant, "steps": steps,
-                                         "seed": seed, "encoder": encoder}, inputs,
-                         f"train {policy}/{variant}", verify_inputs, **runtime)
+    outcome = _run_stage(opts, "train", settings, inputs,
+                         f"train {settings['policy']}/{settings['variant']}", verify_inputs,
+                         **runtime)
     _emit(opts, outcome)
 
 
 @_guard
+@options_from(PretrainConfig, "policy", "steps", "seed", into="settings")
 def pretrain(
     ctx: typer.Context,
     datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,
                                                   help="Convert artifacts, one per task.")],
-    policy: Annotated[str, typer.Option(help="Backbone: flow | diffusion | act.")] = "flow",
-    steps: Annotated[int | None, typer.Option(
-        min=1, show_default=False, help="Optimizer steps (default: the PretrainConfig default).")
-    ] = None,
-    seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
+    settings: dict[str, Any],
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
@@ -191,30 +165,19 @@ def pretrain(
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":
         runtime["device"] = device
-    outcome = _run_stage(opts, "pretrain", {"policy": policy, "steps": steps, "seed": seed},
-                         {"datasets": paths}, f"pretrain {policy}", verify_inputs, **runtime)
+    outcome = _run_stage(opts, "pretrain", settings, {"datasets": paths},
+                         f"pretrain {settings['policy']}", verify_inputs, **runtime)
     _emit(opts, outcome)
 
 
 @_guard
+@options_from(EvalConfig, "task", "variant", "trials", "seed", "split", into="settings")
+@options_from(Runtime, into="runtime")
 def evaluate(
     ctx: typer.Context,
     ckpt: Annotated[str, typer.Argument(metavar="CKPT", show_default=False,
                                         help="A train artifact (directory or key prefix).")],
-    task: Annotated[str | None, typer.Option(
-        show_default=False, help="Task to roll out (default: the task CKPT was trained on).")] = None,
-    variant: Annotated[str, typer.Option(help="nominal | ood-object | ood-task.")] = "nominal",
-    trials: Annotated[int | None, typer.Option(
-        min=1, show_default=False, help="Rollouts (default: the task's count for the variant).")] = None,
-    seed: Annotated[int | None, typer.Option(
-        min=0, show_default=False,
-        help="First trial seed of the split's stream (default: 1000 for eval, 0 for train: "
-             "the first demonstrations' scenes).")] = None,
-    split: Annotated[str, typer.Option(
-        help="eval: held-out scenes | train: the demonstrations' own scenes (the collection "
-             "seed stream), to tell 'cannot fit' from 'cannot generalise'.")] = "eval",
-    workers: Annotated[int, typer.Option(min=1, help="Parallel rollout processes (not in the key).")] = 1,
-    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
+    settings: dict[str, Any], runtime: dict[str, Any],
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -224,21 +187,18 @@ def evaluate(
     interval. Prints the success rate, then the results artifact's path.
     """
     from craft_cli.pipeline import default_trials
-    from craft_cli.recipe import DEFAULT_EVAL_SEED
 
     opts = _options(ctx, cache_dir, json_, verbose)
     cache = _cache(opts)
     path = _artifact(cache, ckpt, "train", "CKPT")
-    task = task or _trained_task(cache, path)
+    task = settings["task"] or _trained_task(cache, path)
     spec = _task(task)
+    variant = settings["variant"]
     _check_variant(spec, variant)
-    trials = trials or default_trials({task: spec}, task, variant)
-    if seed is None:
-        seed = 0 if split == "train" else DEFAULT_EVAL_SEED
-    outcome = _run_stage(opts, "eval", {"task": task, "variant": variant, "trials": trials,
-                                        "seed": seed, "split": split}, {"checkpoint": path},
-                         f"eval {task} @ {variant}", verify_inputs, workers=workers,
-                         **_backend_runtime(backend, scheduler))
+    settings = {**settings, "task": task,
+                "trials": settings["trials"] or default_trials({task: spec}, task, variant)}
+    outcome = _run_stage(opts, "eval", settings, {"checkpoint": path},
+                         f"eval {task} @ {variant}", verify_inputs, **Runtime(**runtime).kwargs())
     _emit(opts, outcome)
 
 

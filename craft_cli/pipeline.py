@@ -26,6 +26,7 @@ from craft_cli import resume as resume_mod
 from craft_cli.cache import Cache, Outcome
 from craft_cli.recipe import Recipe, check_names
 from stages.common.errors import BadInput, StageFailed
+from stages.common.settings import default
 
 # stage name -> (module, config class, input names); "results" is a list input.
 STAGES: dict[str, tuple[str, str, tuple[str, ...]]] = {
@@ -194,19 +195,18 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
     converts: dict[str, Step] = {}
 
     def collect_values_for(task: str) -> dict[str, Any]:
-        values = {"task": task, "episodes": c.episodes, "seed": c.seed, "variant": c.variant,
-                  "operator": c.operator, "camera_size": c.camera_size}
-        if "rate_hz" in config_fields(impls["collect"].config_cls):
-            values["rate_hz"] = v.rate  # the policy rate is the demos' command rate
+        values = {"task": task, **c.values}
+        if "rate_hz" in v.values and "rate_hz" in config_fields(impls["collect"].config_cls):
+            values["rate_hz"] = v.values["rate_hz"]  # the policy rate is the demos' command rate
         return values
 
-    convert_values = {"rate_hz": v.rate, "image_size": v.image_size}
-    if "seed" in config_fields(impls["convert"].config_cls):
-        convert_values["seed"] = recipe.seed
+    convert_values = dict(v.values)
+    if "seed" not in config_fields(impls["convert"].config_cls):
+        convert_values.pop("seed", None)
     for task in c.tasks:
         collect = Step(f"collect {task}", "collect", make_config(
             impls["collect"], collect_values_for(task), c.options, f"recipe {src}: [collect]"),
-            runtime={"workers": c.workers, **_backend_runtime(c)})
+            runtime=c.runtime.kwargs())
         convert = Step(f"convert {task}", "convert", make_config(
             impls["convert"], convert_values, v.options, f"recipe {src}: [convert]"),
             inputs={"raw": collect.id})
@@ -217,16 +217,17 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         corpus = [converts[task].id for task in c.tasks]
         if p.episodes:
             corpus = []
+            fallback = (c.values.get("variant", default(impls["collect"].config_cls, "variant")),)
             for task in p.tasks or c.tasks:
                 known = tuple(getattr(tasks[task], "variants", ())) if tasks and task in tasks \
-                    else (c.variant,)
-                for variant in known or (c.variant,):
+                    else fallback
+                for variant in known or fallback:
                     values = {**collect_values_for(task), "variant": variant,
                               "episodes": p.episodes, "seed": p.corpus_seed}
                     name = f"{task} {variant} (corpus)"
                     col = Step(f"collect {name}", "collect", make_config(
                         impls["collect"], values, c.options, f"recipe {src}: [pretrain]"),
-                        runtime={"workers": c.workers, **_backend_runtime(c)})
+                        runtime=c.runtime.kwargs())
                     con = Step(f"convert {name}", "convert", make_config(
                         impls["convert"], convert_values, v.options, f"recipe {src}: [convert]"),
                         inputs={"raw": col.id})
@@ -234,8 +235,8 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                     corpus.append(con.id)
         for policy in t.policies:
             pretrain = Step(f"pretrain {policy}", "pretrain", make_config(
-                impls["pretrain"], {"policy": policy, "steps": p.steps, "seed": p.seed},
-                p.options, f"recipe {src}: [pretrain]"),
+                impls["pretrain"], {"policy": policy, **p.values}, p.options,
+                f"recipe {src}: [pretrain]"),
                 inputs={"datasets": corpus})
             steps.append(pretrain)
             bases[policy] = pretrain.id
@@ -254,8 +255,8 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                 for seed in t.seeds_for(variant):
                     run_name = f"{task} {policy}/{variant} seed {seed}"
                     train = Step(f"train {run_name}", "train", make_config(
-                        impls["train"], {"policy": policy, "variant": variant, "steps": t.steps,
-                                         "seed": seed}, t.options, f"recipe {src}: [train]"),
+                        impls["train"], {"policy": policy, "variant": variant, "seed": seed,
+                                         **t.values}, t.options, f"recipe {src}: [train]"),
                         inputs={"dataset": convert.id})
                     if policy in bases and not t.from_scratch:
                         train.inputs["base"] = bases[policy]
@@ -265,23 +266,21 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                     for ev in e.variants:
                         if not task_has_variant(tasks, task, ev) or not e.evaluates(ev, policy):
                             continue
-                        trials = e.trials or default_trials(tasks, task, ev)
+                        trials = e.values.get("trials") or default_trials(tasks, task, ev)
                         for split in e.splits:
-                            values = {"task": task, "variant": ev, "trials": trials,
-                                      "seed": e.seed}
+                            values = {**e.values, "task": task, "variant": ev, "trials": trials}
                             where = f" ({split} scenes)" if split != "eval" else ""
                             if split != "eval":  # the demos' scenes: the collection seeds
-                                values.update(split=split, seed=c.seed)
+                                values.update(split=split, seed=c.values["seed"])
                             evaluate = Step(f"eval {run_name} @ {ev}{where}", "eval",
                                             make_config(impls["eval"], values, e.options,
                                                         f"recipe {src}: [eval]"),
                                             inputs={"checkpoint": train.id},
-                                            runtime={"workers": e.workers, **_backend_runtime(e)})
+                                            runtime=e.runtime.kwargs())
                             steps.append(evaluate)
                             results.append(evaluate.id)
-    report_values = {"title": recipe.report.title}
     steps.append(Step(f"report {recipe.name}", "report", make_config(
-        impls["report"], report_values, recipe.report.options, f"recipe {src}: [report]"),
+        impls["report"], recipe.report.values, recipe.report.options, f"recipe {src}: [report]"),
         inputs={"results": results}))
     _assign_keys(steps, impls)
     return Plan(recipe, steps, impls, skipped)
@@ -293,20 +292,6 @@ def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -
         return True
     known = tuple(getattr(tasks[task], "variants", ()) or ())
     return not known or variant in known
-
-
-def _backend_runtime(spec: Any) -> dict[str, Any]:
-    """Runtime backend arguments of a collect/eval spec; none for the default (local).
-    BadInput (at plan time, before any work) for a malformed scheduler address."""
-    from stages.common.backends import check_backend
-
-    check_backend(spec.backend, spec.scheduler)
-    out: dict[str, Any] = {}
-    if spec.backend != "local":
-        out["backend"] = spec.backend
-    if spec.scheduler:
-        out["scheduler"] = spec.scheduler
-    return out
 
 
 def _assign_keys(steps: Iterable[Step], impls: Mapping[str, StageImpl]) -> None:

@@ -1,10 +1,10 @@
-"""TOML recipes -> frozen dataclasses, validated; every error names the key and its table.
+"""TOML recipes -> validated tables; every error names the key, its table and what is allowed.
 
-A recipe describes one whole run of the chain (see ``recipes/quickstart.toml`` for a commented
+A recipe describes one whole run of the chain (``recipes/quickstart.toml`` is a commented
 example)::
 
     name = "quickstart"          # optional; defaults to the file's stem
-    seed = 0                     # default seed of collect and train
+    seed = 0                     # default seed of collect, convert, pretrain and train
     [collect]  task | tasks, episodes, seed, variant, operator, camera_size, workers,
                backend, scheduler   # runtime only (local | dask; a dask scheduler address)
     [convert]  rate, image_size  # rate: the policy rate = the demos' command rate (collect)
@@ -22,8 +22,11 @@ example)::
     [report]   title
     [<stage>.options]            # any further field of the stage's config dataclass, passed as is
 
-Every table but ``[collect]`` is optional. Singular and plural forms (``task``/``tasks``) are
-alternatives; setting both is an error. The expansion into stage runs lives in ``pipeline.py``.
+Every table but ``[collect]`` is optional; singular and plural forms (``task``/``tasks``) are
+alternatives. A key that sets a stage config's field (``episodes``) is that field: its type,
+default and bounds are the config's (:mod:`stages.common.settings`), so a recipe and a command
+line mean the same thing; the tables' own keys (``tasks``, ``from_scratch``, ...) are declared
+below the same way. The expansion into stage runs lives in :mod:`craft_cli.pipeline`.
 """
 
 from __future__ import annotations
@@ -34,72 +37,65 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from craft_cli.recipe_table import Table
+from craft_cli.recipe_table import Table, config_keys, keys_of
+from stages.collect import CollectConfig
+from stages.common.backends import Runtime, check_backend
 from stages.common.errors import BadInput
-
-# CLI defaults, shared with app.py so a recipe and a command line mean the same thing.
-DEFAULT_EPISODES = 50
-DEFAULT_VARIANT = "nominal"
-DEFAULT_OPERATOR = "scripted"
-DEFAULT_CAMERA_SIZE = 128  # [px]
-DEFAULT_RATE_HZ = 20.0  # [Hz]
-DEFAULT_IMAGE_SIZE = 96  # [px]
-DEFAULT_POLICY = "flow"
-DEFAULT_TRAIN_VARIANT = "craft"
-DEFAULT_EVAL_SEED = 1000  # held-out: disjoint from the collection seeds
-DEFAULT_WORKERS = 1
+from stages.common.settings import MAX_SEED, default, setting
+from stages.convert import ConvertConfig
+from stages.evaluate import SPLITS, EvalConfig
+from stages.pretrain import PretrainConfig
+from stages.report import ReportConfig
+from stages.train import TrainConfig
 
 
 @dataclass(frozen=True)
-class CollectSpec:
-    tasks: tuple[str, ...]
-    episodes: int = DEFAULT_EPISODES
-    seed: int = 0
-    variant: str = DEFAULT_VARIANT
-    operator: str = DEFAULT_OPERATOR
-    camera_size: int = DEFAULT_CAMERA_SIZE
-    workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
-    options: Mapping[str, Any] = field(default_factory=dict)
-    backend: str = "local"  # runtime only: local | dask (stages.common.backends)
-    scheduler: str | None = None  # runtime only: dask scheduler address
+class Top:
+    """The recipe's top-level keys (its tables aside)."""
+
+    name: str | None = setting(None, "The report's name; default: the file's stem.")
+    seed: int = setting(0, "Default seed of collect, convert, pretrain and train.", low=0,
+                        high=MAX_SEED)
 
 
 @dataclass(frozen=True)
-class ConvertSpec:
-    rate: float = DEFAULT_RATE_HZ
-    image_size: int = DEFAULT_IMAGE_SIZE
+class StageTable:
+    """A stage's table: the config fields its main keys set (``values``, checked by the fields'
+    settings) and ``[<stage>.options]``, further fields passed as they are."""
+
+    values: Mapping[str, Any] = field(default_factory=dict)
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
-class PretrainSpec:
+class CollectTable(StageTable):
+    tasks: tuple[str, ...] = setting((), "The tasks, each collected on its own (task = ... for "
+                                     "one).")
+    runtime: Runtime = field(default_factory=Runtime)
+
+
+@dataclass(frozen=True)
+class PretrainTable(StageTable):
     enabled: bool = False  # the recipe has a [pretrain] table
-    steps: int | None = None  # None: the PretrainConfig default
-    seed: int = 0
-    options: Mapping[str, Any] = field(default_factory=dict)
-    # a pretraining corpus of its own: ``episodes`` demos per task and per variant of the task,
-    # collection seeds from ``corpus_seed`` (disjoint from [collect]'s); 0: pretrain on the
-    # fine-tuning datasets themselves
-    episodes: int = 0
-    corpus_seed: int = 100_000
-    tasks: tuple[str, ...] = ()  # () = [collect] tasks
+    tasks: tuple[str, ...] = setting((), "The corpus's tasks; default: [collect]'s.")
+    episodes: int = setting(0, "A corpus of its own: demos per task and variant of the task; "
+                            "0: pretrain on the fine-tuning datasets.", low=0)
+    corpus_seed: int = setting(100_000, "The corpus's first collection seed (disjoint from "
+                               "[collect]'s).", low=0, high=MAX_SEED)
 
 
 @dataclass(frozen=True)
-class TrainSpec:
-    policies: tuple[str, ...] = (DEFAULT_POLICY,)
-    variants: tuple[str, ...] = (DEFAULT_TRAIN_VARIANT,)
-    steps: int | None = None  # None: the TrainConfig default
-    seeds: tuple[int, ...] = (0,)
-    options: Mapping[str, Any] = field(default_factory=dict)
-    from_scratch: bool = False  # with [pretrain]: do not start from the base model
-    # variant -> its training seeds, overriding ``seeds`` for that variant (e.g. 3 seeds for
-    # the headline comparison only)
-    seeds_per_variant: Mapping[str, tuple[int, ...]] = field(default_factory=dict)
-
-    # variant -> the backbones it is trained on (default: every policy), e.g. the ablation's
-    # +VIB row on the π0-style backbone only
-    policies_per_variant: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+class TrainTable(StageTable):
+    policies: tuple[str, ...] = setting((), "Backbones, each trained.")
+    variants: tuple[str, ...] = setting((), "Variants, each trained.")
+    seeds: tuple[int, ...] = setting((), "Training seeds; default: the recipe's seed.")
+    from_scratch: bool = setting(False, "With [pretrain]: do not start from the base model.")
+    seeds_per_variant: Mapping[str, tuple[int, ...]] = setting(
+        {}, "variant -> its training seeds, overriding seeds for that variant (e.g. 3 "
+        "seeds for the headline comparison only).", low=0, high=MAX_SEED)
+    policies_per_variant: Mapping[str, tuple[str, ...]] = setting(
+        {}, "variant -> the backbones it is trained on (default: every policy), e.g. the "
+        "ablation's +VIB row on the pi0-style backbone only.")
 
     def seeds_for(self, variant: str) -> tuple[int, ...]:
         return self.seeds_per_variant.get(variant, self.seeds)
@@ -109,29 +105,19 @@ class TrainSpec:
 
 
 @dataclass(frozen=True)
-class EvalSpec:
-    variants: tuple[str, ...] = (DEFAULT_VARIANT,)
-    trials: int | None = None  # None: the task's trial count for the variant
-    seed: int = DEFAULT_EVAL_SEED
-    workers: int = DEFAULT_WORKERS  # runtime only: not part of any cache key
-    options: Mapping[str, Any] = field(default_factory=dict)
-    backend: str = "local"  # runtime only: local | dask (stages.common.backends)
-    scheduler: str | None = None  # runtime only: dask scheduler address
-    # eval variant -> the backbones evaluated on it (default: every trained policy), e.g. OOD
-    # trials for the π0-style backbone only, as in the paper's Table II
-    policies_per_variant: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
-    # seed streams rolled out: "eval" (held-out scenes, from ``seed``) and/or "train" (the
-    # demonstrations' own scenes, from the collection seed): "cannot fit" vs "cannot generalise"
-    splits: tuple[str, ...] = ("eval",)
+class EvalTable(StageTable):
+    variants: tuple[str, ...] = setting((), "Scene variants, each evaluated on the tasks that "
+                                        "have it.")
+    splits: tuple[str, ...] = setting(
+        ("eval",), "Seed streams rolled out: eval (held-out scenes) and/or train (the "
+        "demonstrations' own scenes): 'cannot fit' vs 'cannot generalise'.", choices=SPLITS)
+    policies_per_variant: Mapping[str, tuple[str, ...]] = setting(
+        {}, "eval variant -> the backbones evaluated on it (default: every trained "
+        "policy), e.g. OOD trials for the pi0-style backbone only, as in the paper's Table II.")
+    runtime: Runtime = field(default_factory=Runtime)
 
     def evaluates(self, variant: str, policy: str) -> bool:
         return policy in self.policies_per_variant.get(variant, (policy,))
-
-
-@dataclass(frozen=True)
-class ReportSpec:
-    title: str | None = None
-    options: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -141,37 +127,43 @@ class Recipe:
     source: str
     name: str
     seed: int
-    collect: CollectSpec
-    convert: ConvertSpec = field(default_factory=ConvertSpec)
-    train: TrainSpec = field(default_factory=TrainSpec)
-    pretrain: PretrainSpec = field(default_factory=PretrainSpec)
-    eval: EvalSpec = field(default_factory=EvalSpec)
-    report: ReportSpec = field(default_factory=ReportSpec)
+    collect: CollectTable
+    convert: StageTable = field(default_factory=StageTable)
+    train: TrainTable = field(default_factory=TrainTable)
+    pretrain: PretrainTable = field(default_factory=PretrainTable)
+    eval: EvalTable = field(default_factory=EvalTable)
+    report: StageTable = field(default_factory=StageTable)
 
 
-_SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
-    "": {"name": ("str", None), "seed": ("int", 0), "collect": ("table", None),
-         "convert": ("table", None), "train": ("table", None), "eval": ("table", None),
-         "report": ("table", None), "pretrain": ("table", None)},
-    "pretrain": {"steps": ("int", 1), "seed": ("int", 0), "options": ("table", None),
-                 "episodes": ("int", 0), "corpus_seed": ("int", 0), "task": ("str", None),
-                 "tasks": ("strs", None)},
-    "collect": {"task": ("str", None), "tasks": ("strs", None), "episodes": ("int", 1),
-                "seed": ("int", 0), "variant": ("str", None), "operator": ("str", None),
-                "camera_size": ("int", 8), "workers": ("int", 1), "options": ("table", None),
-                "backend": ("str", None), "scheduler": ("str", None)},
-    "convert": {"rate": ("number", None), "image_size": ("int", 8), "options": ("table", None)},
-    "train": {"policy": ("str", None), "policies": ("strs", None), "variant": ("str", None),
-              "variants": ("strs", None), "steps": ("int", 1), "seed": ("int", 0),
-              "seeds": ("ints", None), "options": ("table", None), "from_scratch": ("bool", None),
-              "seeds_per_variant": ("table_ints", None),
-              "policies_per_variant": ("table_strs", None)},
-    "eval": {"variant": ("str", None), "variants": ("strs", None), "trials": ("int", 1),
-             "seed": ("int", 0), "workers": ("int", 1), "options": ("table", None),
-             "backend": ("str", None), "scheduler": ("str", None),
-             "policies_per_variant": ("table_strs", None), "splits": ("strs", None)},
-    "report": {"title": ("str", None), "options": ("table", None)},
+# table -> (its own keys, its stage config, the config fields set by main keys, plural -> field)
+TABLES: dict[str, tuple[type, type, tuple[str, ...], dict[str, str]]] = {
+    "collect": (CollectTable, CollectConfig,
+                ("episodes", "seed", "variant", "operator", "camera_size"), {"tasks": "task"}),
+    "convert": (StageTable, ConvertConfig, ("rate_hz", "image_size"), {}),
+    "pretrain": (PretrainTable, PretrainConfig, ("steps", "seed"), {"tasks": "task"}),
+    "train": (TrainTable, TrainConfig, ("steps",),
+              {"policies": "policy", "variants": "variant", "seeds": "seed"}),
+    "eval": (EvalTable, EvalConfig, ("trials", "seed"), {"variants": "variant"}),
+    "report": (StageTable, ReportConfig, ("title",), {}),
 }
+RUNTIME_TABLES = ("collect", "eval")  # their keys include Runtime's (workers, ...)
+
+
+def _table(source: str, name: str, data: Any) -> tuple[Table, dict[str, Any]]:
+    """The table ``name`` read: (the reader, its own keys and ``values``/``options``)."""
+    cls, config, main, plurals = TABLES[name]
+    allowed = [*keys_of(cls), *config_keys(config, main), "options"]
+    allowed += [p for p in plurals.values() if p not in allowed]
+    if name in RUNTIME_TABLES:
+        allowed += keys_of(Runtime)
+    table = Table(source, name, data, allowed)
+    own = table.read(cls, plurals, config)  # a plural's singular is the config's field
+    if name in RUNTIME_TABLES:
+        own["runtime"] = Runtime(**table.read(Runtime))
+    options = table.data.get("options", {})
+    if not isinstance(options, Mapping):
+        raise table.error(f"{table.where('options')} must be a table")
+    return table, {**own, "values": table.values(config, main), "options": dict(options)}
 
 
 def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recipe") -> Recipe:
@@ -180,74 +172,52 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"recipe {source}: not valid TOML: {exc}") from None
-    top = Table(source, "", data, _SCHEMA[""])
-    seed = top.get("seed", 0)
-    tables = {name: Table(source, name, top.get(name, {}), _SCHEMA[name]) for name in _SCHEMA if name}
-
-    c = tables["collect"]
+    top = Table(source, "", data, [*keys_of(Top), *TABLES])
+    head = Top(**top.read(Top))
     if "collect" not in data:
         raise top.error("missing table [collect] (it needs at least 'task')")
-    tasks = c.one_or_many("task", "tasks", None)
-    if tasks is None:
+    tables = {name: _table(source, name, data.get(name, {})) for name in TABLES}
+    seeded = {name: {"seed": head.seed, **kw["values"]} for name, (_, kw) in tables.items()
+              if name in ("collect", "convert", "pretrain")}
+
+    c, ckw = tables["collect"]
+    if not ckw.get("tasks"):
         raise c.error("missing key 'task' (or 'tasks') in [collect]")
-    collect = CollectSpec(
-        tasks=tasks, episodes=c.get("episodes", DEFAULT_EPISODES), seed=c.get("seed", seed),
-        variant=c.get("variant", DEFAULT_VARIANT), operator=c.get("operator", DEFAULT_OPERATOR),
-        camera_size=c.get("camera_size", DEFAULT_CAMERA_SIZE),
-        workers=c.get("workers", DEFAULT_WORKERS), options=c.options(),
-        backend=c.get("backend", "local"), scheduler=c.get("scheduler"))
+    collect = CollectTable(**{**ckw, "values": seeded["collect"]})
+    convert = StageTable(**{**tables["convert"][1], "values": seeded["convert"]})
 
-    v = tables["convert"]
-    convert = ConvertSpec(rate=float(v.get("rate", DEFAULT_RATE_HZ)),
-                          image_size=v.get("image_size", DEFAULT_IMAGE_SIZE), options=v.options())
-
-    t = tables["train"]
-    train_variants = t.one_or_many("variant", "variants", (DEFAULT_TRAIN_VARIANT,))
-    train = TrainSpec(
-        policies=t.one_or_many("policy", "policies", (DEFAULT_POLICY,)), variants=train_variants,
-        steps=t.get("steps"), seeds=t.one_or_many("seed", "seeds", (seed,)), options=t.options(),
-        from_scratch=t.get("from_scratch", False),
-        seeds_per_variant=t.per_variant("seeds_per_variant", train_variants, "[train] variants"),
-        policies_per_variant=t.per_variant("policies_per_variant", train_variants,
-                                           "[train] variants"))
+    t, tkw = tables["train"]
+    train = TrainTable(**{**tkw, "policies": tkw.get("policies") or (default(TrainConfig, "policy"),),
+                          "variants": tkw.get("variants") or (default(TrainConfig, "variant"),),
+                          "seeds": tkw.get("seeds") or (head.seed,)})
+    t.per_variant("seeds_per_variant", train.seeds_per_variant, train.variants,
+                  "[train] variants")
+    t.per_variant("policies_per_variant", train.policies_per_variant, train.variants,
+                  "[train] variants")
     _policies_known(t, train.policies_per_variant, train.policies)
 
-    p = tables["pretrain"]
-    pretrain = PretrainSpec(enabled="pretrain" in data, steps=p.get("steps"),
-                            seed=p.get("seed", seed), options=p.options(),
-                            episodes=p.get("episodes", 0),
-                            corpus_seed=p.get("corpus_seed", 100_000),
-                            tasks=p.one_or_many("task", "tasks", ()))
+    p, pkw = tables["pretrain"]
+    pretrain = PretrainTable(**{**pkw, "values": seeded["pretrain"], "enabled": "pretrain" in data})
     if pretrain.episodes:
-        fine_tuning = range(collect.seed, collect.seed + collect.episodes)
+        first = collect.values["seed"]
+        fine_tuning = range(first, first + collect.values.get(
+            "episodes", default(CollectConfig, "episodes")))
         corpus = range(pretrain.corpus_seed, pretrain.corpus_seed + pretrain.episodes)
         if corpus.start < fine_tuning.stop and fine_tuning.start < corpus.stop:
             raise p.error(f"{p.where('corpus_seed')}: the corpus's seeds {corpus.start}–"
                           f"{corpus.stop - 1} overlap the fine-tuning demos' {fine_tuning.start}–"
                           f"{fine_tuning.stop - 1}; the base must not have seen them")
 
-    e = tables["eval"]
-    eval_variants = e.one_or_many("variant", "variants", (DEFAULT_VARIANT,))
-    splits = e.get("splits", ["eval"])
-    bad = [x for x in splits if x not in ("eval", "train")] or (not splits and ["(none)"])
-    if bad:
-        raise e.error(f"{e.where('splits')}: {bad[0]!r} is not a split; known: eval, train")
-    evaluate = EvalSpec(
-        splits=tuple(dict.fromkeys(splits)),
-        variants=eval_variants,
-        trials=e.get("trials"), seed=e.get("seed", DEFAULT_EVAL_SEED),
-        workers=e.get("workers", DEFAULT_WORKERS), options=e.options(),
-        backend=e.get("backend", "local"), scheduler=e.get("scheduler"),
-        policies_per_variant=e.per_variant("policies_per_variant", eval_variants,
-                                           "[eval] variants"))
+    e, ekw = tables["eval"]
+    evaluate = EvalTable(**{**ekw, "variants": ekw.get("variants")
+                            or (default(EvalConfig, "variant"),)})
+    e.per_variant("policies_per_variant", evaluate.policies_per_variant, evaluate.variants,
+                  "[eval] variants")
     _policies_known(e, evaluate.policies_per_variant, train.policies)
 
-    r = tables["report"]
-    report = ReportSpec(title=r.get("title"), options=r.options())
-
-    return Recipe(source=source, name=top.get("name", default_name), seed=seed, collect=collect,
-                  convert=convert, train=train, pretrain=pretrain, eval=evaluate,
-                  report=report)
+    return Recipe(source=source, name=head.name or default_name, seed=head.seed,
+                  collect=collect, convert=convert, train=train, pretrain=pretrain,
+                  eval=evaluate, report=StageTable(**tables["report"][1]))
 
 
 def _policies_known(table: Table, per_variant: Mapping[str, tuple[str, ...]],
@@ -279,13 +249,11 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
 
     ``tasks`` is the registry (name -> task with ``.variants``); None skips the check (the
     registry could not be imported). Policy and training-variant names are checked by the
-    stage configs when the pipeline builds them, before anything runs.
+    stage configs' settings.
     """
-    from stages.common.backends import check_backend
-
-    for table, spec in (("collect", recipe.collect), ("eval", recipe.eval)):
+    for table, runtime in (("collect", recipe.collect.runtime), ("eval", recipe.eval.runtime)):
         try:
-            check_backend(spec.backend, spec.scheduler)
+            check_backend(runtime.backend, runtime.scheduler)
         except BadInput as exc:
             raise BadInput(f"recipe {recipe.source}: [{table}] {exc}".replace(
                 "--scheduler", "'scheduler'").replace("--backend dask", "backend = \"dask\"")
@@ -308,16 +276,9 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
                  else "any of the tasks " + ", ".join(repr(n) for n in names))
         raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in [eval] for "
                        f"{which}; known: {', '.join(known)}")
-    for table, names in (("collect", recipe.collect.tasks), ("pretrain", recipe.pretrain.tasks)):
-        for name in names:
-            if name not in tasks:
-                raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [{table}]; "
-                               f"known: {', '.join(sorted(tasks))}")
+    variant = recipe.collect.values.get("variant", default(CollectConfig, "variant"))
+    for name in (*names, *recipe.pretrain.tasks):
         known = tuple(getattr(tasks[name], "variants", ()) or ())
-        if not known:
-            continue
-        for table, variants in (("collect", (recipe.collect.variant,)),):
-            for variant in variants:
-                if variant not in known:
-                    raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in "
-                                   f"[{table}] for task {name!r}; known: {', '.join(known)}")
+        if known and variant not in known:
+            raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in "
+                           f"[collect] for task {name!r}; known: {', '.join(known)}")

@@ -1,96 +1,44 @@
-"""Validation of one TOML table against a schema: every error names the source, table and key.
+"""One TOML table of a recipe, read against settings: every error names the source, table and key.
 
-A schema maps each allowed key to ``(type, minimum or None)``; the types are the keys of
-``TYPES``. :mod:`craft_cli.recipe` holds the recipe's schema and builds its specs from
-validated tables.
+A table's keys are fields of settings dataclasses (:func:`stages.common.settings.setting`):
+the table's own keys (``tasks``, ``workers``, ...) and the main fields of its stage's config
+(``episodes``, ...), each checked by its field's type and bounds; what a key may hold is
+written once, on that field.
 """
 
 from __future__ import annotations
 
 import difflib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 from stages.common.errors import BadInput
-
-# --------------------------------------------------------------------------------------------
-# value types: (description for messages, check)
-
-
-# TOML's names for the Python types tomllib returns (bool before int: a bool is an int)
-_TOML_NAMES = ((bool, "boolean"), (int, "integer"), (float, "float"), (str, "string"),
-               (list, "array"), (dict, "table"))
-
-
-def _toml_type(value: Any) -> str:
-    return next((name for kind, name in _TOML_NAMES if isinstance(value, kind)),
-                type(value).__name__)
+from stages.common.settings import (
+    SETTING,
+    Invalid,
+    Setting,
+    check_value,
+    fields_of,
+    spec_of,
+    type_name,
+)
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
-    "int": ("an integer", _is_int),
-    "number": ("a number", lambda v: _is_int(v) or isinstance(v, float)),
-    "str": ("a string", lambda v: isinstance(v, str)),
-    "strs": ("an array of strings", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
-    "ints": ("an array of integers", lambda v: isinstance(v, list) and all(_is_int(x) for x in v)),
-    "table": ("a table", lambda v: isinstance(v, dict)),
-    "bool": ("true or false", lambda v: isinstance(v, bool)),
-    "table_ints": ("a table of integer arrays (variant = [seeds])",
-                   lambda v: isinstance(v, dict) and all(
-                       isinstance(x, list) and all(_is_int(i) for i in x) for x in v.values())),
-    "table_strs": ("a table of string arrays (eval variant = [policies])",
-                   lambda v: isinstance(v, dict) and all(
-                       isinstance(x, list) and all(isinstance(i, str) for i in x)
-                       for x in v.values())),
-}
-
-# table -> key -> (type, minimum or None); "" is the top level.
 class Table:
-    """One validated TOML table; every error names the recipe, the table and the key."""
+    """One table of a recipe (``name`` "" is the top level); its keys must be in ``allowed``."""
 
-    def __init__(self, source: str, name: str, data: Mapping[str, Any],
-                 schema: Mapping[str, tuple[str, float | None]]):
-        self.source, self.name, self.data = source, name, data
-        for key in data:
-            if key not in schema:
-                self._unknown(key, sorted(schema))
-        for key, value in data.items():
-            kind, minimum = schema[key]
-            label, ok = TYPES[kind]
-            if not ok(value):
-                got = _toml_type(value)
-                if isinstance(value, list) and got == "array":
-                    got = "an array of " + ", ".join(sorted({_toml_type(x) for x in value}) or ["nothing"])
-                else:
-                    got = f"{got} {value!r}" if not isinstance(value, dict) else got
-                raise self.error(f"{self.where(key)} must be {label}, got {got}")
-            if kind in ("table_ints", "table_strs"):
-                for sub, items in value.items():
-                    if not items:
-                        raise self.error(f"{self.where(key)}: '{sub}' must not be empty")
-                    dupes = sorted({str(x) for x in items if items.count(x) > 1})
-                    if dupes:
-                        raise self.error(f"{self.where(key)}: '{sub}' lists "
-                                         f"{', '.join(dupes)} more than once")
-                    if kind == "table_ints" and any(x < 0 for x in items):
-                        raise self.error(f"{self.where(key)}: '{sub}' must hold integers >= 0, "
-                                         f"got {items!r}")
-            if kind in ("strs", "ints"):
-                if not value:
-                    raise self.error(f"{self.where(key)} must not be empty")
-                dupes = sorted({str(x) for x in value if value.count(x) > 1})
-                if dupes:
-                    raise self.error(f"{self.where(key)} lists {', '.join(dupes)} more than once")
-            if kind == "ints" and any(x < 0 for x in value):
-                raise self.error(f"{self.where(key)} must hold integers >= 0, got {value!r}")
-            if kind == "number" and value <= 0:
-                raise self.error(f"{self.where(key)} must be > 0, got {value!r}")
-            if minimum is not None and value < minimum:
-                raise self.error(f"{self.where(key)} must be >= {minimum:g}, got {value!r}")
+    def __init__(self, source: str, name: str, data: Any, allowed: list[str]):
+        self.source, self.name = source, name
+        if not isinstance(data, Mapping):
+            raise self.error(f"'{name}' must be a table, got {type_name(data)}")
+        self.data = dict(data)
+        for key in self.data:
+            if key not in allowed:
+                close = difflib.get_close_matches(key, allowed, n=1)
+                hint = f" (did you mean '{close[0]}'?)" if close else ""
+                place = f"in [{name}]" if name else "at the top level"
+                raise self.error(f"unknown key '{key}' {place}{hint}; allowed: "
+                                 f"{', '.join(sorted(allowed))}")
 
     def where(self, key: str) -> str:
         return f"'{key}' in [{self.name}]" if self.name else f"'{key}'"
@@ -98,33 +46,60 @@ class Table:
     def error(self, message: str) -> BadInput:
         return BadInput(f"recipe {self.source}: {message}")
 
-    def _unknown(self, key: str, allowed: list[str]) -> None:
-        close = difflib.get_close_matches(key, allowed, n=1)
-        hint = f" (did you mean '{close[0]}'?)" if close else ""
-        place = f"in [{self.name}]" if self.name else "at the top level"
-        raise self.error(f"unknown key '{key}' {place}{hint}; allowed: {', '.join(allowed)}")
+    def checked(self, key: str, hint: Any, spec: Setting) -> Any:
+        """The value of ``key``, checked against ``hint`` and ``spec``."""
+        try:
+            return check_value(self.data[key], hint, spec)
+        except Invalid as exc:
+            sep = "" if str(exc).startswith(":") else " "
+            raise self.error(f"{self.where(key)}{sep}{exc}") from None
 
-    def get(self, key: str, default: Any = None) -> Any:
-        return self.data.get(key, default)
+    def read(self, cls: type, plurals: Mapping[str, str] | None = None,
+             main: type | None = None, **defaults: Any) -> dict[str, Any]:
+        """The keys of the settings dataclass ``cls`` that the table sets, checked; a key named
+        in ``plurals`` (``tasks`` -> ``task``) also takes its singular, a field of ``main``,
+        whose checks its items get (both set is an error). ``defaults`` fill the others."""
+        out = dict(defaults)
+        for name, (f, hint) in fields_of(cls).items():
+            if SETTING not in f.metadata:  # not a key (a table's values, options)
+                continue
+            singular = (plurals or {}).get(name)
+            if singular and singular in self.data:
+                if name in self.data:
+                    raise self.error(f"[{self.name}] sets both '{singular}' and '{name}'; use one")
+                sf, shint = fields_of(main)[singular]
+                out[name] = (self.checked(singular, shint, spec_of(sf)),)
+            elif name in self.data:
+                spec = spec_of(fields_of(main)[singular][0]) if singular else spec_of(f)
+                out[name] = self.checked(name, hint, spec)
+        return out
 
-    def one_or_many(self, singular: str, plural: str, default: tuple | None) -> tuple | None:
-        """The value of ``singular`` (as a 1-tuple) or ``plural``; both set is an error."""
-        if singular in self.data and plural in self.data:
-            raise self.error(f"[{self.name}] sets both '{singular}' and '{plural}'; use one")
-        if singular in self.data:
-            return (self.data[singular],)
-        if plural in self.data:
-            return tuple(self.data[plural])
-        return default
+    def values(self, config: type, keys: tuple[str, ...]) -> dict[str, Any]:
+        """The fields ``keys`` of the stage config ``config`` that the table sets, checked (a
+        field's key is its setting's ``name`` when it has one: ``rate`` for ``rate_hz``)."""
+        out = {}
+        for name in keys:
+            f, hint = fields_of(config)[name]
+            key = spec_of(f).name or name
+            if key in self.data:
+                out[name] = self.checked(key, hint, spec_of(f))
+        return out
 
-    def per_variant(self, key: str, variants: tuple[str, ...], what: str) -> dict[str, tuple]:
-        """A ``variant = [...]`` table whose keys must be among ``variants``."""
-        table = self.data.get(key, {})
+    def per_variant(self, key: str, table: Mapping[str, Any], variants: tuple[str, ...],
+                    what: str) -> None:
+        """BadInput unless every key of the ``variant = [...]`` ``table`` is in ``variants``."""
         for name in table:
             if name not in variants:
                 raise self.error(f"{self.where(key)} names '{name}', not in {what} "
                                  f"({', '.join(variants)})")
-        return {name: tuple(items) for name, items in table.items()}
 
-    def options(self) -> dict[str, Any]:
-        return dict(self.data.get("options", {}))
+
+def keys_of(cls: type, plurals: Mapping[str, str] | None = None) -> list[str]:
+    """The recipe keys of a settings dataclass: its fields and the singulars of its plurals."""
+    keys = [name for name, (f, _) in fields_of(cls).items() if SETTING in f.metadata]
+    return [*keys, *(plurals or {}).values()]
+
+
+def config_keys(config: type, keys: tuple[str, ...]) -> list[str]:
+    """The recipe keys of the fields ``keys`` of a stage config."""
+    return [spec_of(fields_of(config)[k][0]).name or k for k in keys]

@@ -13,59 +13,49 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from stages.common.backends import check_backend, map_jobs
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
-from stages.data import raw
+from stages.common.settings import MAX_SEED, check, check_seed, setting
+from stages.sim.clocks import (
+    CAMERA_RATE_HZ,
+    FOLLOWER_RATE_HZ,
+    LEADER_RATE_HZ,
+    POLICY_RATE_HZ,
+    ticks_per_period,
+)
 
 OPERATORS = ("scripted",)
-MAX_EPISODES = 10_000  # per collect artifact (an episode is seconds to a minute of work)
 PREVIEW_FILE = "preview.png"
 
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """task: registry name; episodes: how many; seed: first episode seed (seeds ``seed + i``);
-    variant: scene variant; operator: who drives the leader; camera_size: rendered pixels;
-    rate_hz: the command rate, the leader's joints sent to the follower every 1/rate_hz s
-    (the action contract, :mod:`stages.sim.command`): the policy rate of the dataset."""
+    """What determines the demonstrations (all of it is in the cache key)."""
 
-    task: str = "shaft_in_hole"
-    episodes: int = 50
-    seed: int = 0
-    variant: str = "nominal"
-    operator: str = "scripted"
-    camera_size: int = 128
-    rate_hz: float = 20.0
+    task: str = setting("shaft_in_hole", "Task name (see `craft tasks`).")
+    episodes: int = setting(50, "Demonstrations to record.", low=1, high=10_000)
+    seed: int = setting(0, "Collection seed: episode i has the scene seed seed + i.", low=0,
+                        high=MAX_SEED)
+    variant: str = setting("nominal", "Task variant: nominal or an OOD variant.")
+    operator: str = setting("scripted", "Who drives the leader arm.", choices=OPERATORS)
+    camera_size: int = setting(128, "Rendered camera size.", low=16, high=256, unit="px")
+    rate_hz: float = setting(
+        POLICY_RATE_HZ, "Command rate: the leader's joints are sent to the follower, and a policy "
+        "trained on these demos acts, this often (the action contract, stages.sim.command).",
+        above=0, high=100, unit="Hz", name="rate")
 
     def __post_init__(self) -> None:
-        from stages.tasks import check_variant, get_task
+        check(self, "collect")
+        from stages.tasks import check_variant, get_task  # the registry: mujoco
 
-        check_variant(get_task(self.task), self.variant)
-        from stages.common.seeds import check_seed
-
-        if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) \
-                or not 1 <= self.episodes <= MAX_EPISODES:
-            raise BadInput(f"collect: episodes must be an integer in [1, {MAX_EPISODES}], "
-                           f"got {self.episodes!r}")
-        check_seed("collect: seed", self.seed, self.episodes)
-        if self.operator not in OPERATORS:
-            raise BadInput(f"collect: unknown operator {self.operator!r}; known: {', '.join(OPERATORS)}")
-        if not 16 <= self.camera_size <= 256:
-            raise BadInput(f"collect: camera_size must be in [16, 256], got {self.camera_size}")
-        _check_rate(self.rate_hz, get_task(self.task))
-        object.__setattr__(self, "rate_hz", float(self.rate_hz))
-
-
-def _check_rate(rate_hz, task) -> None:
-    """BadInput unless ``rate_hz`` is a number whose period is whole physics steps of ``task``."""
-    from stages.sim.clocks import ticks_per_period
-
-    if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)) or not 0 < rate_hz <= 100:
-        raise BadInput(f"collect: rate_hz must be a number in (0, 100] Hz, got {rate_hz!r}")
-    try:
-        ticks_per_period(float(rate_hz), task.timestep_s)
-    except ValueError as e:
-        raise BadInput(f"collect: rate_hz = {rate_hz}: {e}") from None
+        task = get_task(self.task)
+        check_variant(task, self.variant)
+        check_seed("collect.seed", self.seed, self.episodes)
+        try:
+            ticks_per_period(self.rate_hz, task.timestep_s)
+        except ValueError as e:
+            raise BadInput(f"collect.rate_hz = {self.rate_hz:g}: {e}") from None
 
 
 def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
@@ -75,7 +65,7 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
 
     ``workers``/``backend``/``scheduler`` choose where episodes run (:mod:`stages.common.backends`).
     On dask the workers must see ``out_dir`` (a shared file system)."""
-    from stages.common.backends import check_backend, map_jobs
+    from stages.data import raw
 
     check_backend(backend, scheduler)
     progress = progress or no_progress
@@ -119,7 +109,7 @@ _ENVS: dict[tuple, Any] = {}
 def _collect_one(job: tuple[dict, Path, int]) -> None:
     """Teleoperate the episode of ``seed`` and write its raw file (runs in a worker, too)."""
     from stages.common import seeds as seed_streams
-    from stages.sim.clocks import CAMERA_RATE_HZ, FOLLOWER_RATE_HZ, LEADER_RATE_HZ
+    from stages.data import raw
     from stages.sim.env import Env
     from stages.sim.teleop import run_episode
     from stages.tasks import get_task

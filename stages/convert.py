@@ -25,13 +25,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
-from stages.data import raw, schema
-from stages.data.validate import validate_dataset
-from stages.data.writer import DatasetWriter
+from stages.common.settings import check, setting
 
 SYNC_METHOD = {
     "clock": "t_k = k/rate_hz: the command stream's instants, up to the follower's last sample",
@@ -45,56 +41,21 @@ SYNC_METHOD = {
 
 @dataclass(frozen=True)
 class ConvertConfig:
-    """Configuration of ``convert``.
+    """What determines the dataset (all of it is in the cache key)."""
 
-    rate_hz: policy rate [Hz]; None = the demos' command rate, which is the only rate the
-    action contract allows (another one is refused, naming the demos' rate). image_size: side of the square dataset images [px].
-    successful_only: drop episodes whose operator failed. valid_fraction: share of the kept demos
-    in the valid mask, in [0, 1). seed: seed of the train/valid permutation.
-    """
-
-    rate_hz: float | None = None
-    image_size: int = 96
-    successful_only: bool = True
-    valid_fraction: float = 0.1
-    seed: int = 0
+    rate_hz: float | None = setting(
+        None, "Policy rate: the demos' command rate (the default), the only rate the action "
+        "contract allows (another one is refused, naming the demos' rate).", above=0, high=500,
+        unit="Hz", name="rate")
+    image_size: int = setting(96, "Side of the square dataset images.", low=8, high=1024,
+                              unit="px")
+    successful_only: bool = setting(True, "Drop the episodes whose operator failed.")
+    valid_fraction: float = setting(0.1, "Share of the kept demos in the valid mask.", low=0,
+                                    below=1)
+    seed: int = setting(0, "Seed of the train/valid permutation.", low=0)
 
     def __post_init__(self) -> None:
-        if self.rate_hz is not None and (
-            isinstance(self.rate_hz, bool)
-            or not isinstance(self.rate_hz, (int, float))
-            or not math.isfinite(self.rate_hz)
-            or not 0 < self.rate_hz <= 500
-        ):
-            raise BadInput(f"convert.rate_hz must be a number in (0, 500] Hz, got {self.rate_hz!r}")
-        if not _is_int(self.image_size) or not 8 <= self.image_size <= 1024:
-            raise BadInput(
-                f"convert.image_size must be an integer in [8, 1024] px, got {self.image_size!r}"
-            )
-        if not isinstance(self.successful_only, bool):
-            raise BadInput(
-                f"convert.successful_only must be true or false, got {self.successful_only!r}"
-            )
-        if (
-            isinstance(self.valid_fraction, bool)
-            or not isinstance(self.valid_fraction, (int, float))
-            or not 0 <= self.valid_fraction < 1
-        ):
-            raise BadInput(
-                f"convert.valid_fraction must be a number in [0, 1), got {self.valid_fraction!r}"
-            )
-        if not _is_int(self.seed) or self.seed < 0:
-            raise BadInput(f"convert.seed must be a non-negative integer, got {self.seed!r}")
-        # one canonical form, so that `--rate 20` and `rate_hz = 20.0` give one cache key
-        if self.rate_hz is not None:
-            object.__setattr__(self, "rate_hz", float(self.rate_hz))
-        object.__setattr__(self, "valid_fraction", float(self.valid_fraction))
-        object.__setattr__(self, "image_size", int(self.image_size))
-        object.__setattr__(self, "seed", int(self.seed))
-
-
-def _is_int(x: object) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+        check(self, "convert")
 
 
 def run(
@@ -109,6 +70,10 @@ def run(
     the raw dir has no episodes, an episode file is truncated or malformed (naming it), or no
     episode is left after dropping the failed ones.
     """
+    from stages.data import raw, schema  # h5py, numpy: imported when the stage runs
+    from stages.data.validate import validate_dataset
+    from stages.data.writer import DatasetWriter
+
     progress = progress or no_progress
     if "raw" not in inputs:
         raise BadInput(f"convert needs an input 'raw', got {sorted(inputs)}")
@@ -199,6 +164,8 @@ def _valid_indices(n: int, valid_fraction: float, seed: int) -> set[int]:
     one valid demo when there are two or more and ``valid_fraction > 0``."""
     if n < 2 or valid_fraction <= 0:
         return set()
+    import numpy as np
+
     n_valid = min(n - 1, max(1, math.floor(valid_fraction * n + 0.5)))
     perm = np.random.default_rng(seed).permutation(n)
     return {int(i) for i in perm[:n_valid]}

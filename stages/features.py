@@ -18,16 +18,15 @@ meaningful), with replicated borders; training draws one of the 1 + copies per s
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
+from stages.common.settings import check, setting
 from stages.data.files import memory_name, write_bytes_atomic
 
-FEATURES_FILE = "features.h5"
 WRIST_KEY = "robot0_eye_in_hand_image"
 
 
@@ -36,28 +35,18 @@ class FeaturesConfig:
     """copies: shifted versions per frame besides the frame itself; scene_shift, wrist_shift:
     their largest shift [px at the dataset's image size]; seed: of the shifts."""
 
-    copies: int = 4
-    scene_shift: int = 4
-    wrist_shift: int = 1
-    seed: int = 0
+    copies: int = setting(4, "Shifted versions per frame besides the frame itself.", low=0)
+    scene_shift: int = setting(4, "Largest shift of the scene camera's frames.", low=0,
+                               unit="px")
+    wrist_shift: int = setting(1, "Largest shift of the wrist camera's frames.", low=0,
+                               unit="px")
+    seed: int = setting(0, "Seed of the shifts.", low=0)
 
     def __post_init__(self) -> None:
-        for name, low in (("copies", 0), ("scene_shift", 0), ("wrist_shift", 0), ("seed", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise BadInput(f"features.{name}: expected an integer >= {low}, got {value!r}")
+        check(self, "features")
 
     def shift(self, camera: str) -> int:
         return self.wrist_shift if camera == WRIST_KEY else self.scene_shift
-
-
-def encoder_digest(net) -> str:
-    """sha256 of the image encoders' weights: which frozen encoder a feature file is of."""
-    h = hashlib.sha256()
-    for name, tensor in sorted(net.image_encoders.state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
@@ -72,6 +61,7 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
     from stages.data.validate import validate_dataset
     from stages.policy.checkpoint import load_model
     from stages.policy.dataset import random_shift
+    from stages.policy.encoders import FEATURES_FILE, encoder_digest
     from stages.policy.trainer import TorchSettings
     from stages.train import dataset_path
 
@@ -115,9 +105,3 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
                "cameras": list(net.cfg.cameras), "dim": net.cfg.image_feat_dim}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return out_dir
-
-
-def features_file(path) -> Path:
-    """The feature file of a features artifact (a directory) or the file itself."""
-    p = Path(path)
-    return p / FEATURES_FILE if p.is_dir() else p

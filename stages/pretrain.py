@@ -11,17 +11,19 @@ fine-tuning drops, where the task object is (the privileged pose in the tool fra
 
     run(config, {"datasets": [convert artifact, ...]}, out_dir) -> out_dir
 The artifact has the train stage's layout (model.safetensors, config.json, metrics.jsonl,
-reliance.jsonl, summary.json) and loads with ``stages.policy.load_policy``.
+reliance.jsonl, summary.json) and loads with ``stages.policy.checkpoint.load_policy``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from stages import train
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn
+from stages.common.settings import override, setting
 
 PRETRAIN_VARIANT = "base"  # vision + language + joint positions
 
@@ -30,21 +32,20 @@ PRETRAIN_VARIANT = "base"  # vision + language + joint positions
 class PretrainConfig(train.TrainConfig):
     """TrainConfig with the variant fixed to ``base``; longer by default (all tasks' data)."""
 
-    variant: str = PRETRAIN_VARIANT
-    steps: int = 4000
-    # > 0: an auxiliary head on the camera features learns the privileged object pose
-    # (``privileged_object_pose``, simulation state) with this weight on its normalised squared
-    # error — a stand-in for web-scale visual pretraining; it never enters fine-tuning
-    aux_pose_weight: float = 0.0
+    STAGE: ClassVar[str] = "pretrain"
+    variant: str = override(train.TrainConfig, "variant", PRETRAIN_VARIANT)
+    steps: int = override(train.TrainConfig, "steps", 4000)
+    aux_pose_weight: float = setting(
+        0.0, "> 0: an auxiliary head on the camera features learns the privileged object pose "
+        "(privileged_object_pose, simulation state) with this weight on its normalised squared "
+        "error, a stand-in for web-scale visual pretraining; it never enters fine-tuning.",
+        low=0)
 
     def __post_init__(self) -> None:
         if self.variant != PRETRAIN_VARIANT:
             raise BadInput(f"pretrain.variant: the base model sees no force; expected "
                            f"{PRETRAIN_VARIANT!r}, got {self.variant!r}")
         super().__post_init__()
-        w = self.aux_pose_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not w >= 0:
-            raise BadInput(f"pretrain.aux_pose_weight: expected a number >= 0, got {w!r}")
 
 
 def run(

@@ -7,7 +7,7 @@ the network's action head with its own loss and sampler (``stages.policy.heads``
 changes the proprioception key, whether the bottleneck is a VIB and whether the images are
 blurred by FACTR's curriculum (``stages.policy.variants``). The artifact directory holds
 
-    model.safetensors, config.json   the policy (``stages.policy.load_policy(out_dir)``);
+    model.safetensors, config.json   the policy (``stages.policy.checkpoint.load_policy(out_dir)``);
                                      the EMA weights when ``ema`` > 0
     metrics.jsonl                    one JSON object per step: step, loss, task_loss, kl,
                                      lambda, lr, blur_sigma, data_s, compute_s, wall_s
@@ -31,6 +31,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from stages.common.errors import BadInput, StageFailed
 from stages.common.progress import ProgressFn, no_progress
@@ -42,10 +43,10 @@ from stages.common.schedules import (
     warmup_cosine_lr,
     warmup_lr,
 )
+from stages.common.settings import MAX_SEED, check, setting
 from stages.policy.variants import ACTION_MODES, check_policy, get_variant
 
 LR_SCHEDULES = ("cosine", "constant")
-MAX_STEPS = 10_000_000
 ENCODERS = ("train", "frozen")
 
 DATASET_FILE = "dataset.hdf5"
@@ -56,118 +57,85 @@ CKPT_DIR = "checkpoints"
 class TrainConfig:
     """Everything that determines the trained weights (all of it is in the cache key)."""
 
-    policy: str = "flow"  # backbone: see stages.policy.POLICIES
-    variant: str = "craft"  # see stages.policy.VARIANTS
-    steps: int = 2000  # optimizer steps
-    batch_size: int = 32
-    lr: float = 3e-4  # AdamW peak learning rate, after a linear warm-up
-    warmup_steps: int = 50
-    lr_schedule: str = "cosine"  # after the warm-up: cosine (decay to lr_min_ratio·lr) | constant
-    lr_min_ratio: float = 0.1  # the cosine decay's final lr / peak lr
-    weight_decay: float = 1e-4
-    grad_clip: float = 1.0  # max global gradient norm
-    seed: int = 0
-    chunk: int = 16  # H, actions predicted per observation
-    # relative: the chunk's joint targets are predicted relative to the last command sent
-    # before the observation (stages.sim.command, stages.policy.dataset); absolute: as recorded
-    action_mode: str = "relative"
-    lambda_init: float = 0.1  # λ(0), the initial KL weight (VIB variants only)
-    # > 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = lambda_calibrate ·
-    # L_task there (the KL term matters from step 0 whatever the bottleneck's width); the
-    # value used is written to calibration.json and the summary
-    lambda_calibrate: float = 0.0
-    t_decay: float | None = None  # T_decay [steps]; None: t_decay_fraction · steps
-    t_decay_fraction: float = 0.2
-    # σ of the fresh VIB's posterior, input-independent (log σ² weights 0): small = the
-    # bottleneck starts open, F_c ≈ μ carries the (pretrained) feature; 0: torch's default
-    # initialisation (σ ≈ 1, F_c noise from step 0)
-    vib_init_sigma: float = 0.1
-    bottleneck_dim: int = 64  # width of F_c
-    cnn_width: int = 32  # channels of the camera encoders' second stage (W/2, W, 2W, 2W)
-    image_feat_dim: int = 128  # features per camera after the spatial-softmax keypoints
-    image_shift: int = 4  # random-shift augmentation [px]; 0 turns it off
-    checkpoints: int = 10  # periodic checkpoints over the run (every steps/checkpoints)
-    ema: float = 0.999  # EMA decay of the weights; 0 = off. On: the artifact's weights
-    blur_sigma: float = 5.0  # FACTR blur σ at the start [px at the dataset's image size] (factr)
-    blur_schedule: str = "linear"  # σ → 0: constant | linear | cosine | exponential | step
-    blur_hold: float = 0.0  # fraction of the run held at blur_sigma before the decay starts
-    diffusion_steps: int = 100  # DDPM noise levels K (diffusion backbone)
-    beta_schedule: str = "cosine"  # DDPM β schedule: cosine | linear (diffusion backbone)
-    sample_steps: int = 10  # Euler (flow) / DDIM (diffusion) steps at inference
-    act_kl_weight: float = 10.0  # ACT's CVAE: weight of KL(q(z|chunk) ‖ N(0, I)); 0: no CVAE
-    act_latent_dim: int = 32  # ACT's CVAE: width of the latent z
-    reliance_windows: int = 64  # windows the modality-reliance diagnostic averages over
-    # train: the image encoders learn with the rest (end to end, on images); frozen: the base's
-    # encoders stay as pretrained and training reads their cached features (stages.features:
-    # inputs "base" and "features"), many times faster on a CPU
-    encoder: str = "train"
+    STAGE: ClassVar[str] = "train"  # what messages call it
+    policy: str = setting(
+        "flow", "Backbone: flow (pi0-style flow matching, Euler sampling) | diffusion (RDT-style "
+        "diffusion transformer, DDPM/DDIM) | act (ACT-style chunking decoder, L1).",
+        choices=check_policy)
+    variant: str = setting(
+        "craft", "craft (VIB + torque: the paper's) | craft-q (VIB + torque + joint positions, "
+        "for absolute actions) | base (joint positions) | vib (VIB + positions) | force "
+        "(torque, no VIB) | factr (torque token, images blurred by a decaying Gaussian "
+        "curriculum) | privileged (base + the object's true pose: an upper bound).",
+        choices=get_variant)
+    steps: int = setting(2000, "Optimizer steps.", low=1, high=10_000_000)
+    batch_size: int = setting(32, low=1)
+    lr: float = setting(3e-4, "AdamW peak learning rate, after a linear warm-up.", above=0)
+    warmup_steps: int = setting(50, low=0)
+    lr_schedule: str = setting("cosine", "After the warm-up: cosine (decay to lr_min_ratio * "
+                               "lr) | constant.", choices=LR_SCHEDULES)
+    lr_min_ratio: float = setting(0.1, "The cosine decay's final lr / peak lr.", low=0, high=1)
+    weight_decay: float = setting(1e-4, low=0)
+    grad_clip: float = setting(1.0, "Max global gradient norm.", above=0)
+    seed: int = setting(0, "Training seed.", low=0, high=MAX_SEED)
+    chunk: int = setting(16, "H, actions predicted per observation.", low=1)
+    action_mode: str = setting(
+        "relative", "relative: the chunk's joint targets relative to the last command sent "
+        "before the observation (stages.sim.command, stages.policy.dataset); absolute: as "
+        "recorded.", choices=ACTION_MODES)
+    lambda_init: float = setting(0.1, "λ(0), the initial KL weight (VIB variants only).", low=0)
+    lambda_calibrate: float = setting(
+        0.0, "> 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = "
+        "lambda_calibrate · L_task there (the KL term matters from step 0 whatever the "
+        "bottleneck's width); the value used goes to calibration.json and the summary.", low=0)
+    t_decay: float | None = setting(None, "T_decay [steps]; None: t_decay_fraction · steps.",
+                                    above=0)
+    t_decay_fraction: float = setting(0.2, above=0)
+    vib_init_sigma: float = setting(
+        0.1, "σ of the fresh VIB's posterior, input-independent (log σ² weights 0): small = the "
+        "bottleneck starts open, F_c ≈ μ carries the (pretrained) feature; 0: torch's default "
+        "initialisation (σ ≈ 1, F_c noise from step 0).", low=0)
+    bottleneck_dim: int = setting(64, "Width of F_c.", low=1)
+    cnn_width: int = setting(32, "Channels of the camera encoders' second stage (W/2, W, 2W, "
+                             "2W); a multiple of 16 (group norms of 8).", low=16)
+    image_feat_dim: int = setting(128, "Features per camera after the spatial-softmax "
+                                  "keypoints.", low=1)
+    image_shift: int = setting(4, "Random-shift augmentation; 0 turns it off.", low=0,
+                               unit="px")
+    checkpoints: int = setting(10, "Periodic checkpoints over the run (every "
+                               "steps/checkpoints).", low=1)
+    ema: float = setting(0.999, "EMA decay of the weights; 0 = off. On: the artifact's "
+                         "weights are the EMA.", low=0, below=1)
+    blur_sigma: float = setting(5.0, "FACTR blur σ at the start [px at the dataset's image "
+                                "size] (factr).", low=0)
+    blur_schedule: str = setting("linear", "σ → 0: constant | linear | cosine | exponential | "
+                                 "step.", choices=BLUR_SCHEDULES)
+    blur_hold: float = setting(0.0, "Share of the run held at blur_sigma before the decay "
+                               "starts.", low=0, high=1)
+    diffusion_steps: int = setting(100, "DDPM noise levels K (diffusion backbone).", low=1)
+    beta_schedule: str = setting("cosine", "DDPM β schedule (diffusion backbone).",
+                                 choices=BETA_SCHEDULES)
+    sample_steps: int = setting(10, "Euler (flow) / DDIM (diffusion) steps at inference.",
+                                low=1)
+    act_kl_weight: float = setting(10.0, "ACT's CVAE: weight of KL(q(z|chunk) ‖ N(0, I)); "
+                                   "0: no CVAE.", low=0)
+    act_latent_dim: int = setting(32, "ACT's CVAE: width of the latent z.", low=1)
+    reliance_windows: int = setting(64, "Windows the modality-reliance diagnostic averages "
+                                    "over.", low=2)
+    encoder: str = setting(
+        "train", "train: the image encoders learn with the rest, on images | frozen: the base's "
+        "encoders stay as pretrained; their features of the dataset are computed once and "
+        "cached (the features stage), and training reads them (needs a base).",
+        choices=ENCODERS)
 
     def __post_init__(self) -> None:
-        check_policy(self.policy)
-        get_variant(self.variant)
-        for name, allowed in (
-            ("lr_schedule", LR_SCHEDULES),
-            ("blur_schedule", BLUR_SCHEDULES),
-            ("beta_schedule", BETA_SCHEDULES),
-            ("action_mode", ACTION_MODES),
-            ("encoder", ENCODERS),
-        ):
-            if getattr(self, name) not in allowed:
-                raise BadInput(f"train.{name}: expected one of {', '.join(allowed)}, "
-                               f"got {getattr(self, name)!r}")
-        ints = {
-            "steps": 1,
-            "batch_size": 1,
-            "warmup_steps": 0,
-            "seed": 0,
-            "chunk": 1,
-            "bottleneck_dim": 1,
-            "cnn_width": 16,
-            "image_feat_dim": 1,
-            "image_shift": 0,
-            "checkpoints": 1,
-            "diffusion_steps": 1,
-            "sample_steps": 1,
-            "reliance_windows": 2,
-            "act_latent_dim": 1,
-        }
-        for name, low in ints.items():
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise BadInput(f"train.{name}: expected an integer >= {low}, got {value!r}")
-        if self.steps > MAX_STEPS:
-            raise BadInput(f"train.steps: expected at most {MAX_STEPS}, got {self.steps}")
-        from stages.common.seeds import check_seed
-
-        check_seed("train.seed", self.seed)
-        floats = {"lr": False, "weight_decay": True, "grad_clip": False, "lambda_init": True,
-                  "blur_sigma": True, "act_kl_weight": True, "lambda_calibrate": True,
-                  "t_decay_fraction": False, "vib_init_sigma": True}
-        for name, zero_ok in floats.items():
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            if not ok or not math.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
-                bound = ">= 0" if zero_ok else "> 0"
-                raise BadInput(f"train.{name}: expected a number {bound}, got {value!r}")
-        for name, top_open in (("lr_min_ratio", False), ("blur_hold", False), ("ema", True)):
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            if not ok or not 0 <= value <= 1 or (top_open and value == 1):
-                bound = "in [0, 1)" if top_open else "in [0, 1]"
-                raise BadInput(f"train.{name}: expected a number {bound}, got {value!r}")
+        check(self, self.STAGE)
         if self.cnn_width % 16:
             raise BadInput(f"train.cnn_width: expected a multiple of 16 (group norms of 8), "
                            f"got {self.cnn_width}")
         if self.encoder == "frozen" and get_variant(self.variant).blur:
             raise BadInput(f"train.encoder: {self.variant} blurs the images its encoder learns "
                            "from; it needs encoder = 'train'")
-        if self.t_decay is not None and (
-            not isinstance(self.t_decay, (int, float))
-            or isinstance(self.t_decay, bool)
-            or not math.isfinite(self.t_decay)
-            or self.t_decay <= 0
-        ):
-            raise BadInput(f"train.t_decay: expected a number of steps > 0, got {self.t_decay!r}")
 
     @property
     def t_decay_steps(self) -> float:
@@ -270,8 +238,9 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     import torch
 
     from stages.policy import monitor, trainer
-    from stages.policy.checkpoint import restore_latest, save_model, write_json_atomic
+    from stages.policy.checkpoint import save_model, write_json_atomic
     from stages.policy.dataset import gaussian_blur, window_batch
+    from stages.policy.train_state import restore_latest
 
     variant = get_variant(config.variant)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -341,7 +310,7 @@ def _checkpoint(s, config: TrainConfig, logs, record: dict, root: Path, done: in
     """At the checkpoint cadence: validation loss and modality reliance (with the weights the
     checkpoint stores: the EMA when on), both logs flushed, the checkpoint written."""
     from stages.policy import monitor, trainer
-    from stages.policy.checkpoint import save_checkpoint
+    from stages.policy.train_state import save_checkpoint
 
     if s.valid is not None:
         with trainer.swapped_in(s.net, s.ema):

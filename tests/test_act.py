@@ -11,8 +11,7 @@ import torch
 from policy_data import make_dataset
 
 from stages.data import schema
-from stages.policy import load_policy
-from stages.policy.checkpoint import CONFIG_FILE, load_model
+from stages.policy.checkpoint import CONFIG_FILE, load_model, load_policy
 from stages.policy.heads import ACTHead
 from stages.policy.model import ModelConfig, PolicyNet
 from stages.train import TrainConfig, run

@@ -63,8 +63,12 @@ class EvalConfig:
     task: str
     variant: str = "nominal"
     trials: int = 20
-    seed: int = 1000
+    seed: int | None = None  # as the real one: the split's first seed
     split: str = "eval"
+
+    def __post_init__(self) -> None:
+        if self.seed is None:
+            object.__setattr__(self, "seed", 0 if self.split == "train" else 1000)
 
 
 @dataclass(frozen=True)
@@ -193,10 +197,13 @@ def test_pretrain_then_train_from_its_base(calls: Calls) -> None:
 
 
 def test_importing_the_app_imports_no_heavy_module() -> None:
+    """The options come from the stage configs, so the app imports the stage modules: those
+    (and what their configs need) import nothing heavy until a stage runs."""
     code = ("import sys, craft_cli.app\n"
             "heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco', 'pinocchio',"
             " 'numpy', 'h5py', 'matplotlib', 'sentence_transformers')"
-            " or (m.startswith('stages.') and m not in ('stages.common', 'stages.common.errors'))]\n"
+            " or m.startswith(('stages.tasks', 'stages.data', 'stages.report.'))"
+            " or m.startswith('stages.policy.') and m != 'stages.policy.variants']\n"
             "print(heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -102,8 +102,7 @@ def test_non_finite_weights_are_never_saved_nor_loaded(cache: Cache, tmp_path: P
     from safetensors.torch import load_file, save_file
 
     from stages import train
-    from stages.policy import load_policy
-    from stages.policy.checkpoint import MODEL_FILE, load_model, save_model
+    from stages.policy.checkpoint import MODEL_FILE, load_model, load_policy, save_model
 
     data = cache.run("convert", fs.convert_stage(None), fs.Cfg(), {})
     ckpt = train.run(train.TrainConfig(**TINY), {"dataset": data.path}, tmp_path / "ckpt",
@@ -310,14 +309,14 @@ BIG = str(10**9)
 
 
 @pytest.mark.parametrize("args, says", [
-    (["collect", "shaft_in_hole", "--seed", str(2**64)], "seeds must be <= 4294967295"),
-    (["collect", "shaft_in_hole", "--episodes", BIG], "episodes must be an integer in [1, 10000]"),
+    (["collect", "shaft_in_hole", "--seed", str(2**64)], "seed must be in [0, 4294967295]"),
+    (["collect", "shaft_in_hole", "--episodes", BIG], "episodes must be in [1, 10000]"),
     (["collect", "shaft_in_hole", "--backend", "dask", "--scheduler", "tcp//host"],
      "scheduler address 'tcp//host'"),
     (["collect", "shaft_in_hole", "--episodes", "abc"], "Invalid value for '--episodes'"),
     (["cache", "verify"], "no cache at"),
-    (["run", "trials.toml"], "trials must be an integer in [0, 10000]"),
-    (["run", "steps.toml"], "train.steps: expected at most 10000000"),
+    (["run", "trials.toml"], "'trials' in [eval] must be in [0, 10000]"),
+    (["run", "steps.toml"], "'steps' in [train] must be in [1, 10000000]"),
     (["run", "port.toml"], "with a port in 1-65535"),
 ])
 def test_bad_input_exits_2_with_one_line_before_any_work(capsys, tmp_path, monkeypatch,

@@ -13,7 +13,8 @@ from policy_data import make_dataset
 
 from stages import features as features_stage
 from stages.common.errors import BadInput
-from stages.policy import load_policy
+from stages.policy.checkpoint import load_policy
+from stages.policy.encoders import encoder_digest
 from stages.pretrain import PretrainConfig
 from stages.pretrain import run as pretrain
 from stages.train import TrainConfig
@@ -38,7 +39,7 @@ def test_cached_features_are_the_encoders_own_and_the_copies_are_shifted(setup):
     dataset, base, cached = setup
     net = load_policy(base).net
     with h5py.File(cached / "features.h5") as f, h5py.File(dataset / "dataset.hdf5") as d:
-        assert f.attrs["encoder_digest"] == features_stage.encoder_digest(net)
+        assert f.attrs["encoder_digest"] == encoder_digest(net)
         for camera in net.cfg.cameras:
             got = f[f"demo_0/{camera}"][()]
             frames = torch.from_numpy(d[f"data/demo_0/obs/{camera}"][()])

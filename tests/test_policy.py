@@ -10,12 +10,12 @@ import torch
 
 from stages.common.errors import BadInput, UnknownName
 from stages.data import schema
-from stages.policy import VARIANTS, get_variant, load_policy
-from stages.policy.checkpoint import load_optimizer, save_model, save_optimizer
+from stages.policy.checkpoint import load_policy, save_model
 from stages.policy.flow import euler_sample, flow_matching_loss
 from stages.policy.heads import ACTHead, DiffusionHead, FlowHead
 from stages.policy.model import ModelConfig, PolicyNet
-from stages.policy.variants import POLICIES, check_policy
+from stages.policy.train_state import load_optimizer, save_optimizer
+from stages.policy.variants import POLICIES, VARIANTS, check_policy, get_variant
 
 SIZE, H, B = 32, 4, 3
 

@@ -12,7 +12,7 @@ import torch
 from policy_data import make_dataset
 
 from stages.common.errors import BadInput
-from stages.policy import load_policy
+from stages.policy.checkpoint import load_policy
 from stages.pretrain import PretrainConfig
 from stages.pretrain import run as pretrain
 from stages.train import TrainConfig

@@ -38,18 +38,31 @@ def test_quickstart_loads_and_has_a_plain_steps_line() -> None:
     assert recipe.train.variants == ("craft", "base") and recipe.train.policies == ("flow",)
     assert recipe.eval.variants == ("nominal",)
     assert re.search(r"^steps = \d+$", QUICKSTART.read_text(), re.MULTILINE)
-    assert recipe.train.steps == int(re.search(r"^steps = (\d+)$", QUICKSTART.read_text(),
-                                               re.MULTILINE).group(1))
+    assert recipe.train.values["steps"] == int(re.search(r"^steps = (\d+)$",
+                                                         QUICKSTART.read_text(),
+                                                         re.MULTILINE).group(1))
 
 
-def test_defaults() -> None:
-    recipe = parse("seed = 3\n" + MINIMAL)
+def test_defaults_are_the_stage_configs() -> None:
+    """A recipe holds what it sets; every other field is its config's default (one source)."""
+    from craft_cli.pipeline import load_stage, plan_recipe
+    from stages.collect import CollectConfig
+    from stages.convert import ConvertConfig
+    from stages.evaluate import EvalConfig
+    from stages.train import TrainConfig
+
+    recipe = parse("seed = 3\n" + MINIMAL.replace("peg", "shaft_in_hole"))
     assert recipe.name == "recipe" and recipe.seed == 3
-    assert recipe.collect.seed == 3 and recipe.collect.episodes == 50
-    assert recipe.collect.variant == "nominal" and recipe.collect.camera_size == 128
-    assert recipe.convert.rate == 20.0 and isinstance(recipe.convert.rate, float)
-    assert recipe.train.seeds == (3,) and recipe.train.steps is None
-    assert recipe.eval.seed == 1000 and recipe.eval.trials is None and recipe.eval.workers == 1
+    assert recipe.collect.values == {"seed": 3} and recipe.train.seeds == (3,)
+    assert recipe.train.policies == ("flow",) and recipe.train.variants == ("craft",)
+    assert recipe.eval.variants == ("nominal",) and recipe.eval.runtime.workers == 1
+    plan = plan_recipe(recipe, loader=load_stage, tasks=None)
+    config = {s.stage: s.config for s in plan.steps}
+    assert config["collect"] == CollectConfig(task="shaft_in_hole", seed=3)
+    assert config["convert"] == ConvertConfig(seed=3)
+    assert config["train"] == TrainConfig(seed=3)
+    assert config["eval"] == EvalConfig(task="shaft_in_hole")
+    assert config["eval"].seed == 1000  # held out from the collection seeds
     assert load_recipe(QUICKSTART).name == "quickstart"
 
 
@@ -86,18 +99,21 @@ def test_unknown_top_level_key_and_table() -> None:
 
 def test_wrong_type_names_the_key_the_expected_and_the_got_type() -> None:
     message = error(MINIMAL + '[train]\nsteps = "300"\n')
-    assert "'steps' in [train] must be an integer, got string '300'" in message
+    assert "'steps' in [train] must be an integer in [1, 10000000], got string '300'" in message
     assert "must be an array of strings, got an array of integer" in error(
         MINIMAL + "[train]\nvariants = [1, 2]\n")
-    assert "'episodes' in [collect] must be an integer, got float 2.5" in error(
+    assert "'episodes' in [collect] must be an integer in [1, 10000], got float 2.5" in error(
         MINIMAL + "episodes = 2.5\n")
-    assert "'seed' must be an integer, got boolean True" in error("seed = true\n" + MINIMAL)
+    assert "'seed' must be an integer in [0, 4294967295], got boolean True" in error("seed = true\n" + MINIMAL)
     assert "'collect' must be a table" in error('collect = "peg"\n')
 
 
 def test_values_out_of_range_are_named() -> None:
-    assert "'episodes' in [collect] must be >= 1, got 0" in error(MINIMAL + "episodes = 0\n")
-    assert "'rate' in [convert] must be > 0" in error(MINIMAL + "[convert]\nrate = 0\n")
+    assert "'episodes' in [collect] must be in [1, 10000], got 0" in error(MINIMAL + "episodes = 0\n")
+    assert "'rate' in [convert] must be in (0, 500] Hz, got 0" in error(
+        MINIMAL + "[convert]\nrate = 0\n")
+    assert "'seeds' in [train] must hold integers in [0, 4294967295], got [-1]" in error(
+        MINIMAL + "[train]\nseeds = [-1]\n")
     assert "'variants' in [train] must not be empty" in error(MINIMAL + "[train]\nvariants = []\n")
     assert "lists craft more than once" in error(MINIMAL + '[train]\nvariants = ["craft", "craft"]\n')
 
@@ -167,7 +183,8 @@ def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
     evals = [s for s in plan.steps if s.stage == "eval"]
     assert [(s.config.split, s.config.seed) for s in evals] == [("eval", 1000), ("train", 7)]
     assert evals[1].id.endswith("(train scenes)")
-    assert "'valid' is not a split" in error(MINIMAL + '[eval]\nsplits = ["valid"]\n')
+    assert "'splits' in [eval] must hold only eval, train, got ['valid']" in error(
+        MINIMAL + '[eval]\nsplits = ["valid"]\n')
 
 
 def test_a_pretraining_corpus_is_collected_apart_over_every_variant() -> None:

@@ -13,7 +13,7 @@ from policy_data import make_dataset
 from safetensors.torch import load_file
 
 from stages.common.errors import BadInput, UnknownName
-from stages.policy import load_policy
+from stages.policy.checkpoint import load_policy
 from stages.policy.dataset import load_demos, random_shift, window_batch
 from stages.policy.variants import POLICIES, VARIANTS
 from stages.train import TrainConfig, run

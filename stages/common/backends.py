@@ -27,15 +27,42 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
 
 from stages.common.errors import BadInput
+from stages.common.settings import check, setting
 
 BACKENDS = ("local", "dask")
 SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _WATCH_S = 0.2  # [s] how often a worker looks for its parent where prctl is not available
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """Where a stage's jobs run (collect's episodes, eval's trials): never in a cache key."""
+
+    workers: int = setting(1, "Parallel processes (not in the key).", low=1)
+    backend: str = setting("local", "Where jobs run: local (worker processes) or dask (a Dask "
+                           "cluster; optional extra).", choices=BACKENDS)
+    scheduler: str | None = setting(
+        None, "Dask scheduler address (e.g. tcp://host:8786); with backend dask and none "
+        "given, a local cluster of `workers` processes on 127.0.0.1.")
+
+    def __post_init__(self) -> None:
+        check(self, "runtime")
+        check_backend(self.backend, self.scheduler)
+
+    def kwargs(self) -> dict[str, Any]:
+        """The stage's runtime keywords: workers, and backend/scheduler unless the defaults."""
+        out: dict[str, Any] = {"workers": self.workers}
+        if self.backend != "local":
+            out["backend"] = self.backend
+        if self.scheduler:
+            out["scheduler"] = self.scheduler
+        return out
 
 
 def check_backend(backend: str, scheduler: str | None) -> None:

@@ -18,55 +18,46 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from stages.common.errors import BadInput
+from stages.common.backends import check_backend, map_jobs
 from stages.common.progress import ProgressFn, no_progress
+from stages.common.settings import MAX_SEED, check, check_seed, setting
 
 RESULTS_FILE = "results.json"
 SPLITS = ("eval", "train")  # seed streams of stages.common.seeds
-MAX_TRIALS = 10_000
+FIRST_SEED = {"eval": 1000, "train": 0}  # eval: held out from the collection seeds 0, 1, ...
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """task: "" = the checkpoint's task; variant: scene variant; trials: 0 = the paper's count
-    for the variant; seed: first scene seed (seeds ``seed + i`` of the ``split`` stream);
-    split: "eval" (held-out scenes) or "train" (the demonstrations' scenes: the collection
-    seed stream);
-    action_steps: actions of each predicted chunk executed before predicting again;
-    videos: trials (the first ones) recorded as mp4; max_duration_s: 0 = the task's limit;
-    temporal_ensemble: 0 = off (execute ``action_steps`` of each chunk), else ACT's weight decay
-    m: predict every step and execute the mean of every chunk's prediction for that step,
-    weighted ``exp(-m·i)`` with i = 0 the oldest prediction (:func:`stages.sim.rollout.ensemble_action`)."""
+    """What determines the rollouts' outcomes (all of it is in the cache key)."""
 
-    task: str = ""
-    variant: str = "nominal"
-    trials: int = 0
-    seed: int = 0
-    action_steps: int = 8
-    videos: int = 2
-    max_duration_s: float = 0.0
-    temporal_ensemble: float = 0.0
-    split: str = "eval"
+    task: str = setting("", "Task to roll out (default: the task the checkpoint was trained "
+                        "on).")
+    variant: str = setting("nominal", "Scene variant: nominal | ood-object | ood-task.")
+    trials: int = setting(0, "Rollouts; 0: the task's count for the variant.", low=0,
+                          high=10_000)
+    seed: int | None = setting(
+        None, "First scene seed (seeds seed + i of the split's stream); default: 1000 for eval "
+        "(held out from the collection seeds), 0 for train (the first demonstrations' scenes).",
+        low=0, high=MAX_SEED)
+    split: str = setting("eval", "eval: held-out scenes | train: the demonstrations' own scenes "
+                         "(the collection seed stream), to tell 'cannot fit' from 'cannot "
+                         "generalise'.", choices=SPLITS)
+    action_steps: int = setting(8, "Actions of each predicted chunk executed before predicting "
+                                "again.", low=1)
+    videos: int = setting(2, "Trials (the first ones) recorded as mp4.", low=0)
+    max_duration_s: float = setting(0.0, "A trial's time limit; 0: the task's.", low=0,
+                                    unit="s")
+    temporal_ensemble: float = setting(
+        0.0, "0: off (execute action_steps of each chunk); else ACT's weight decay m: predict "
+        "every step and execute the mean of every chunk's prediction for that step, weighted "
+        "exp(-m·i) with i = 0 the oldest (stages.sim.rollout.ensemble_action).", low=0)
 
     def __post_init__(self) -> None:
-        from stages.common.seeds import check_seed
-
-        if isinstance(self.trials, bool) or not isinstance(self.trials, int) \
-                or not 0 <= self.trials <= MAX_TRIALS:
-            raise BadInput(f"eval: trials must be an integer in [0, {MAX_TRIALS}] (0 = the "
-                           f"protocol's count), got {self.trials!r}")
-        check_seed("eval: seed", self.seed, max(self.trials, 1))
-        if self.action_steps < 1:
-            raise BadInput(f"eval: action_steps must be >= 1, got {self.action_steps}")
-        if self.videos < 0:
-            raise BadInput(f"eval: videos must be >= 0, got {self.videos}")
-        if self.split not in SPLITS:
-            raise BadInput(f"eval: split must be one of {', '.join(SPLITS)}, got {self.split!r}")
-        if not self.temporal_ensemble >= 0:
-            raise BadInput(f"eval: temporal_ensemble must be >= 0 (0 = off), "
-                           f"got {self.temporal_ensemble}")
+        check(self, "eval")
+        if self.seed is None:
+            object.__setattr__(self, "seed", FIRST_SEED[self.split])
+        check_seed("eval.seed", self.seed, max(self.trials, 1))
 
 
 def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, Any]]:
@@ -88,8 +79,6 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
 
     ``workers``/``backend``/``scheduler`` choose where trials run (:mod:`stages.common.backends`);
     the outcomes are the same whatever they are."""
-    from stages.common.backends import check_backend, map_jobs
-
     check_backend(backend, scheduler)
     progress = progress or no_progress
     checkpoint = Path(inputs["checkpoint"])
@@ -166,8 +155,10 @@ _CACHE: dict[tuple, Any] = {}
 
 def _trial(job: tuple) -> dict[str, Any]:
     """One closed-loop rollout; returns its record (runs in a worker, too)."""
+    import numpy as np
+
     from stages.data.images import resize_images
-    from stages.policy import load_policy
+    from stages.policy.checkpoint import load_policy
     from stages.sim.env import Env
     from stages.sim.rollout import rollout
     from stages.tasks import get_task
@@ -205,7 +196,7 @@ def _trial(job: tuple) -> dict[str, Any]:
             **{k: round(float(v), 5) for k, v in env.metrics().items() if k != "time_s"}}
 
 
-def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+def _write_video(path: Path, frames: list, fps: float) -> None:
     import imageio.v2 as imageio
 
     with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1,

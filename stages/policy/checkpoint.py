@@ -5,9 +5,7 @@ A checkpoint directory holds
                         ``language.embeddings`` (N, 384): one row per training instruction
     config.json         {"format", "model": ModelConfig, "train": TrainConfig, "variant",
                          "env_args", "instructions": [N texts], "meta": {...}}
-Training additionally writes ``optimizer.safetensors`` (Adam moments, param groups and the
-sampling generator's state in the metadata) and, with EMA on, ``ema.safetensors`` into its
-periodic checkpoints (:func:`save_checkpoint`; :func:`restore_latest` resumes from them).
+Training's periodic checkpoints add the optimizer's state (:mod:`stages.policy.train_state`).
 Every file is written to a temporary name and ``os.replace``d. Weights with a NaN or an Inf are
 never saved (StageFailed) nor loaded (BadInput).
 """
@@ -17,9 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -30,27 +26,24 @@ from stages.data import schema
 from stages.policy.dataset import to_absolute
 from stages.policy.model import ModelConfig, PolicyNet
 
-if TYPE_CHECKING:
-    from stages.policy.trainer import Setup
-
 FORMAT = "craft-policy/2"  # 2: actions under the command contract of stages.sim.command
-MODEL_FILE, CONFIG_FILE, OPTIM_FILE = "model.safetensors", "config.json", "optimizer.safetensors"
+MODEL_FILE, CONFIG_FILE = "model.safetensors", "config.json"
 LANG_KEY = "language.embeddings"
-EMA_FILE = "ema.safetensors"  # periodic checkpoints: the EMA weights (model.safetensors: raw)
 
 
-def _tmp(path: Path) -> Path:
+def tmp_name(path: Path) -> Path:
+    """A temporary name beside ``path`` for an atomic write (``os.replace`` onto it)."""
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    tmp = _tmp(path)
+    tmp = tmp_name(path)
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, path)
 
 
 def save_tensors_atomic(path: Path, tensors: dict, metadata: dict | None = None) -> None:
-    tmp = _tmp(path)
+    tmp = tmp_name(path)
     save_file(
         {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()},
         str(tmp),
@@ -110,85 +103,6 @@ def load_model(ckpt_dir: Path) -> tuple[PolicyNet, torch.Tensor, dict]:
     net = PolicyNet(ModelConfig.from_json(config["model"]))
     net.load_state_dict(tensors)
     return net.eval(), embeddings, config
-
-
-def save_optimizer(
-    path: Path, optimizer: torch.optim.Optimizer, generator: torch.Generator, extra: dict
-) -> None:
-    """Adam(W) state as flat tensors; param groups, generator state and ``extra`` as metadata."""
-    sd = optimizer.state_dict()
-    tensors = {
-        f"state.{i}.{name}": torch.as_tensor(v).cpu()
-        for i, st in sd["state"].items()
-        for name, v in st.items()
-    }
-    tensors["generator"] = generator.get_state()
-    meta = {"param_groups": json.dumps(sd["param_groups"]), "extra": json.dumps(extra)}
-    save_tensors_atomic(path, tensors, meta)
-
-
-def load_optimizer(
-    path: Path, optimizer: torch.optim.Optimizer, generator: torch.Generator
-) -> dict:
-    """Restore what :func:`save_optimizer` wrote; returns its ``extra``."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata()
-        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not iterable)
-    generator.set_state(tensors.pop("generator"))
-    state: dict[int, dict] = {}
-    for key, value in tensors.items():
-        _, i, name = key.split(".", 2)
-        state.setdefault(int(i), {})[name] = value
-    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
-    return json.loads(meta["extra"])
-
-
-# --- periodic training checkpoints: checkpoints/step_<n>/ (one kept), for --resume ---------------
-def _step_dir(root: Path, step: int) -> Path:
-    return root / f"step_{step:07d}"
-
-
-def save_checkpoint(root: Path, step: int, s: Setup, wall_s: float) -> Path:
-    """Write ``root/step_<n>/`` atomically (temp dir + rename), then drop older ones."""
-    root.mkdir(parents=True, exist_ok=True)
-    final, tmp = _step_dir(root, step), root / f".tmp-step_{step:07d}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_model(tmp, s.net, s.language, s.ckpt_config)
-    if s.ema is not None:
-        save_tensors_atomic(tmp / EMA_FILE, s.ema)
-    extra = {"step": step, "wall_s": wall_s}
-    save_optimizer(tmp / OPTIM_FILE, s.optimizer, s.generator, extra)
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    for old in root.glob("step_*"):
-        if old != final:
-            shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def restore_latest(root: Path, s: Setup) -> tuple[int, float]:
-    """Load the newest complete checkpoint under ``root`` -> (step, wall_s); (0, 0.0) if none.
-
-    BadInput if it was written by a different training config (a resume never mixes runs).
-    """
-    files = (MODEL_FILE, CONFIG_FILE, OPTIM_FILE)
-    if s.ema is not None:
-        files = (*files, EMA_FILE)
-    for d in sorted(root.glob("step_*"), reverse=True):
-        if not all((d / f).is_file() for f in files):
-            continue
-        saved, _, config = load_model(d)
-        if config["train"] != s.ckpt_config["train"] or saved.cfg != s.net.cfg:
-            raise BadInput(f"{d}: checkpoint of another training config; cannot resume from it")
-        s.net.load_state_dict(saved.state_dict())
-        if s.ema is not None:
-            for k, v in load_file(str(d / EMA_FILE)).items():
-                s.ema[k].copy_(v)
-        extra = load_optimizer(d / OPTIM_FILE, s.optimizer, s.generator)
-        return int(extra["step"]), float(extra["wall_s"])
-    return 0, 0.0
 
 
 class Policy:

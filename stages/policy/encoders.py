@@ -1,4 +1,5 @@
-"""Small building blocks: a CNN image encoder with spatial-softmax keypoints, and an MLP.
+"""Small building blocks: a CNN image encoder with spatial-softmax keypoints, and an MLP; the
+digest of a network's encoders and the file of their cached features (``stages.features``).
 
 GroupNorm instead of BatchNorm: the output does not depend on the batch, and training and
 inference behave the same (as in Diffusion Policy's ResNet surgery).
@@ -6,7 +7,9 @@ inference behave the same (as in Diffusion Policy's ResNet surgery).
 
 from __future__ import annotations
 
+import hashlib
 from itertools import pairwise
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -58,3 +61,22 @@ class ConvEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = self.net(images - 0.5)  # (B, 2W, H/16, W/16)
         return self.out(self.keypoints(x))  # (B, out_dim)
+
+
+# --- frozen encoders' cached features (the features stage writes them, training reads them) ---
+FEATURES_FILE = "features.h5"
+
+
+def features_file(path) -> Path:
+    """The feature file of a features artifact (a directory) or the file itself."""
+    p = Path(path)
+    return p / FEATURES_FILE if p.is_dir() else p
+
+
+def encoder_digest(net) -> str:
+    """sha256 of the image encoders' weights: which frozen encoder a feature file is of."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(net.image_encoders.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()

@@ -9,6 +9,7 @@ construction is in ``stages.policy.build``, the periodic checkpoints (save / res
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +20,9 @@ import torch
 from stages.common.errors import BadInput
 from stages.data import schema
 from stages.policy.build import AUX_KEY, aux_weight, build_net, init_from_base, policy_meta
-from stages.policy.dataset import Demos, load_demos
+from stages.policy.checkpoint import write_json_atomic
+from stages.policy.dataset import Demos, concat_demos, demo_stats, load_demos, window_batch
+from stages.policy.encoders import encoder_digest, features_file
 from stages.policy.model import PolicyNet
 from stages.policy.variants import Variant
 
@@ -150,9 +153,6 @@ def setup(
     features: with ``config.encoder == "frozen"``, the base's cached features of the dataset
     (a ``stages.features`` artifact), read instead of the images; the encoders stay frozen.
     """
-    from stages.features import encoder_digest, features_file
-    from stages.policy.dataset import concat_demos, demo_stats
-
     device = device or torch.device("cpu")
     d = d or Dist()
     infos = list(info) if isinstance(info, (list, tuple)) else [info]
@@ -329,11 +329,6 @@ def lambda_init(s: Setup, config, variant: Variant, out_dir: Path, start: int,
     λ(0)·KL = lambda_calibrate · L_task on a fixed first batch of the initial network
     (its own generator: the run's draws are not disturbed). Kept in calibration.json, which a
     resumed run reads back (its network is no longer the initial one)."""
-    import json
-
-    from stages.policy.checkpoint import write_json_atomic
-    from stages.policy.dataset import window_batch
-
     if not variant.vib or config.lambda_calibrate <= 0:
         return config.lambda_init
     path = out_dir / CALIBRATION_FILE

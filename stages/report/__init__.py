@@ -24,6 +24,7 @@ from typing import Any
 
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
+from stages.common.settings import check, setting
 from stages.report.figures import (
     _plot_curriculum,
     _plot_reliance,
@@ -70,10 +71,11 @@ __all__ = [
 class ReportConfig:
     """Configuration of ``report``. title: the report's heading."""
 
-    title: str = "craft report"
+    title: str = setting("craft report", "The report's heading.")
 
     def __post_init__(self) -> None:
-        if not isinstance(self.title, str) or not self.title.strip() or "\n" in self.title:
+        check(self, "report")
+        if not self.title.strip() or "\n" in self.title:
             raise BadInput(f"report.title must be a non-empty one-line string, got {self.title!r}")
 
 
