@@ -33,41 +33,24 @@ from pathlib import Path
 from typing import Any
 
 from craft_cli.cache_checks import check_writable, failure_message, refuse_changed_input
-from craft_cli.cache_files import (  # noqa: F401  (re-exported: the cache's public API)
-    _CHUNK,
-    _TAG_TEXT,
+from craft_cli.cache_files import (
     CACHEDIR_TAG,
     KEY_PREFIX_LEN,
     MANIFEST,
     MANIFEST_FORMAT,
-    SUMMARY,
-    _cheap_check,
-    _now,
-    _try_lock,
-    _walk_files,
-    _write_json_atomic,
-    dir_size,
+    TAG_TEXT,
+    cheap_check,
     file_lock,
     hash_tree,
     inside,
-    is_temp,
     read_manifest,
     read_summary,
-    safe_member,
-    sha256_file,
     temp_debris,
+    timestamp_now,
+    write_json_atomic,
 )
-from craft_cli.cache_maintenance import CacheMaintenance, Problem, _verify_files  # noqa: F401
-from craft_cli.keys import (  # noqa: F401  (re-exported: the cache's public API)
-    InputKeys,
-    canonical_json,
-    compute_key,
-    config_dict,
-    json_default,
-    key_material,
-    package_version,
-    source_digest,
-)
+from craft_cli.cache_maintenance import CacheMaintenance
+from craft_cli.keys import canonical_json, key_material
 from stages.common.errors import BadInput, CraftError, StageFailed
 
 StageFn = Callable[..., Any]
@@ -120,18 +103,12 @@ class Cache(CacheMaintenance):
     def work_dir(self, stage: str, key: str) -> Path:
         return self.root / ".work" / f"{stage}-{key}"
 
-    def lock_path(self, key: str) -> Path:
-        return self.root / ".locks" / f"{key}.lock"
-
     def ensure_root(self) -> None:
         """Create the cache directory and its CACHEDIR.TAG."""
         self.root.mkdir(parents=True, exist_ok=True)
         tag = self.root / CACHEDIR_TAG
         if not tag.exists():
-            tag.write_text(_TAG_TEXT)
-
-    def is_cache(self) -> bool:
-        return (self.root / CACHEDIR_TAG).is_file()
+            tag.write_text(TAG_TEXT)
 
     # -- keys ----------------------------------------------------------------------------------
     @staticmethod
@@ -166,7 +143,7 @@ class Cache(CacheMaintenance):
         manifest = read_manifest(path)
         if manifest is None or manifest.get("key") != key:
             return None
-        if _cheap_check(path, manifest) is not None:
+        if cheap_check(path, manifest) is not None:
             return None
         return path
 
@@ -247,7 +224,7 @@ class Cache(CacheMaintenance):
             if not inside(work, self.root):  # it is hashed and renamed into the cache
                 raise BadInput(f"work dir {work} leads out of the cache {self.root} (a symlinked "
                                ".work?); make .work a directory of the cache")
-            start, t0 = _now(), time.perf_counter()
+            start, t0 = timestamp_now(), time.perf_counter()
             call_inputs = {name: (Path(v) if isinstance(v, (str, os.PathLike))
                                   else [Path(p) for p in v]) for name, v in inputs.items()}
             try:
@@ -261,7 +238,7 @@ class Cache(CacheMaintenance):
                 for debris in temp_debris(work):  # a writer killed mid-file left it
                     _remove(debris)
                 files = hash_tree(work)
-                end = _now()
+                end = timestamp_now()
                 self._write_manifest(work, {
                     "format": MANIFEST_FORMAT,
                     "key": key,
@@ -306,14 +283,14 @@ class Cache(CacheMaintenance):
         final.parent.mkdir(parents=True, exist_ok=True)
         if final.exists():  # a stale directory without a valid manifest: move it out of the way
             other = read_manifest(final)
-            if other is not None and other.get("key") != key and _cheap_check(final, other) is None:
+            if other is not None and other.get("key") != key and cheap_check(final, other) is None:
                 raise StageFailed(f"key prefix collision at {final}: {other.get('key')} vs {key}")
             self._discard(final)
         os.replace(work, final)
         return final
 
     def _write_manifest(self, directory: Path, manifest: Mapping[str, Any]) -> None:
-        _write_json_atomic(directory / MANIFEST, manifest)
+        write_json_atomic(directory / MANIFEST, manifest)
 
     def _discard(self, path: Path) -> None:
         if path.is_symlink() or not inside(path, self.root):
@@ -324,11 +301,6 @@ class Cache(CacheMaintenance):
         shutil.rmtree(trash, ignore_errors=True)
 
     # -- listing (verify and gc: cache_maintenance.py) -----------------------------------------
-    def stage_dirs(self) -> list[Path]:
-        if not self.root.is_dir():
-            return []
-        return sorted(p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
-
     def entries(self, stage: str | None = None) -> list[Entry]:
         """Every directory with a manifest, oldest first (no hashing)."""
         out = []

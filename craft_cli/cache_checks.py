@@ -24,10 +24,10 @@ from typing import Any
 from craft_cli.cache_files import (
     KEY_PREFIX_LEN,
     MANIFEST,
-    _walk_files,
     is_temp,
     safe_member,
     sha256_file,
+    walk_files,
 )
 from stages.common.errors import BadInput, StageFailed
 
@@ -93,7 +93,7 @@ def input_problem(artifact: Path, manifest: Mapping[str, Any], verify: bool = Fa
             else st.st_mtime_ns > manifest_mtime
         if (verify or moved) and sha256_file(target) != meta.get("sha256"):
             return f"{rel}: content changed (sha256 differs from the manifest)"
-    extra = sorted({p.relative_to(artifact).as_posix() for p in _walk_files(artifact)} - set(files))
+    extra = sorted({p.relative_to(artifact).as_posix() for p in walk_files(artifact)} - set(files))
     if extra:
         more = f" (and {len(extra) - 1} more)" if len(extra) > 1 else ""
         return f"{extra[0]}: not in the manifest{more}"
@@ -127,7 +127,7 @@ def disk_errno(exc: BaseException) -> int | None:
 def kept_files(work: Path) -> int:
     """Finished files in a work dir (temp files of interrupted writers not counted)."""
     try:
-        return sum(1 for p in _walk_files(work) if not any(is_temp(q) for q in p.parts))
+        return sum(1 for p in walk_files(work) if not any(is_temp(q) for q in p.parts))
     except OSError:
         return 0
 

@@ -26,12 +26,12 @@ MANIFEST_FORMAT = "craft-manifest/1"
 SUMMARY = "summary.json"
 KEY_PREFIX_LEN = 16  # hex characters of the key in an artifact's directory name
 CACHEDIR_TAG = "CACHEDIR.TAG"
-_TAG_TEXT = (
+TAG_TEXT = (
     "Signature: 8a477f597d28d172789f06886806bc55\n"
     "# This file is a cache directory tag created by craft (the stage cache).\n"
     "# For information about cache directory tags, see https://bford.info/cachedir/\n"
 )
-_CHUNK = 1 << 20  # [bytes] read size when hashing
+CHUNK_BYTES = 1 << 20  # [bytes] read size when hashing
 
 
 # --------------------------------------------------------------------------------------------
@@ -41,7 +41,7 @@ _CHUNK = 1 << 20  # [bytes] read size when hashing
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
-        while chunk := f.read(_CHUNK):
+        while chunk := f.read(CHUNK_BYTES):
             h.update(chunk)
     return h.hexdigest()
 
@@ -57,7 +57,7 @@ def is_temp(name: str) -> bool:
     return _TEMP_NAME.search(name) is not None
 
 
-def _walk_files(root: Path) -> list[Path]:
+def walk_files(root: Path) -> list[Path]:
     """Every file under ``root`` except the manifest, sorted by relative path; symlinks are
     listed (as files) but never followed into directories."""
     files = [p for p in root.rglob("*") if (p.is_symlink() or p.is_file())
@@ -79,7 +79,7 @@ def hash_tree(root: Path) -> dict[str, dict[str, Any]]:
     regular file under ``root``. A symlink in ``root`` is refused (``ValueError``): an artifact
     holds its own bytes."""
     out = {}
-    for p in _walk_files(root):
+    for p in walk_files(root):
         rel = p.relative_to(root).as_posix()
         if p.is_symlink():
             raise ValueError(f"{rel} is a symlink; an artifact holds only regular files")
@@ -116,7 +116,7 @@ def safe_member(artifact: Path, rel: Any) -> Path | None:
     return target
 
 
-def _write_json_atomic(path: Path, obj: Any) -> None:
+def write_json_atomic(path: Path, obj: Any) -> None:
     """Write ``obj`` as JSON to a temp file beside ``path``, fsync, then ``os.replace``; a
     failed write (a full disk) leaves no temp file and ``path`` as it was."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
@@ -155,7 +155,7 @@ def read_summary(artifact: Path) -> dict[str, Any]:
     return summary if isinstance(summary, dict) else {"summary": summary}
 
 
-def _cheap_check(artifact: Path, manifest: Mapping[str, Any]) -> str | None:
+def cheap_check(artifact: Path, manifest: Mapping[str, Any]) -> str | None:
     """None when every listed file exists with its listed size, else what is wrong."""
     files = manifest.get("files")
     if not isinstance(files, dict):
@@ -184,7 +184,7 @@ def dir_size(path: Path) -> int:
     return total
 
 
-def _now() -> str:
+def timestamp_now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
 
 
@@ -230,7 +230,7 @@ def file_lock(path: Path, on_wait: Callable[[], None] | None = None) -> Iterator
         os.close(fd)  # closing the last descriptor releases the flock
 
 
-def _try_lock(path: Path) -> int | None:
+def try_lock(path: Path) -> int | None:
     """A non-blocking flock on an existing lock file: its fd, or None when busy / absent."""
     try:
         fd = os.open(path, os.O_RDWR)

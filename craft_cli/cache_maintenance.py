@@ -1,7 +1,5 @@
 """Maintenance of the stage cache: ``verify`` (re-hash, quarantine) and ``gc`` (remove what is
 not a valid artifact), mixed into :class:`craft_cli.cache.Cache`.
-
-:class:`Problem` is re-exported by :mod:`craft_cli.cache`; import it from there.
 """
 
 from __future__ import annotations
@@ -12,15 +10,13 @@ import shutil
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from craft_cli.cache_files import (
     CACHEDIR_TAG,
     KEY_PREFIX_LEN,
     MANIFEST,
-    _cheap_check,
-    _try_lock,
-    _walk_files,
+    cheap_check,
     dir_size,
     inside,
     is_temp,
@@ -28,6 +24,8 @@ from craft_cli.cache_files import (
     safe_member,
     sha256_file,
     temp_debris,
+    try_lock,
+    walk_files,
 )
 from stages.common.errors import BadInput, StageFailed
 
@@ -48,16 +46,23 @@ class Problem:
 
 
 class CacheMaintenance:
-    """``verify`` and ``gc`` of :class:`craft_cli.cache.Cache` (which provides the paths)."""
+    """The cache root's layout (stage dirs, locks, the tag), ``verify`` and ``gc``: the base of
+    :class:`craft_cli.cache.Cache`."""
 
     root: Path
 
     log: Callable[[str], None]
 
-    if TYPE_CHECKING:
-        def stage_dirs(self) -> list[Path]: ...
-        def lock_path(self, key: str) -> Path: ...
-        def is_cache(self) -> bool: ...
+    def stage_dirs(self) -> list[Path]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def lock_path(self, key: str) -> Path:
+        return self.root / ".locks" / f"{key}.lock"
+
+    def is_cache(self) -> bool:
+        return (self.root / CACHEDIR_TAG).is_file()
 
     def verify(self, quarantine: bool = True,
                progress: Callable[[int, int, str], None] | None = None) -> tuple[int, list[Problem]]:
@@ -88,7 +93,7 @@ class CacheMaintenance:
             if manifest is None:
                 problems.append(Problem(stage_dir.name, "", path, "unreadable manifest.json"))
                 continue
-            message = _verify_files(path, manifest)
+            message = verify_files(path, manifest)
             if message is not None:
                 problems.append(Problem(str(manifest.get("stage", stage_dir.name)),
                                         str(manifest["key"]), path, message))
@@ -130,7 +135,7 @@ class CacheMaintenance:
         try:
             for work in self._members(self.root / ".work"):
                 key = work.name.rpartition("-")[2]
-                fd = _try_lock(self.lock_path(key)) if self.lock_path(key).exists() else -1
+                fd = try_lock(self.lock_path(key)) if self.lock_path(key).exists() else -1
                 if fd is None:
                     continue  # a run of this key is in progress
                 if fd >= 0:
@@ -145,7 +150,7 @@ class CacheMaintenance:
                     manifest = read_manifest(path) if path.is_dir() else None
                     if manifest is None:
                         doomed.append((path, _size(path), "not an artifact (no manifest)"))
-                    elif (problem := _cheap_check(path, manifest)) is not None:
+                    elif (problem := cheap_check(path, manifest)) is not None:
                         doomed.append((path, dir_size(path), f"incomplete artifact ({problem})"))
                     else:
                         doomed += [(t, _size(t), "temp file") for t in temp_debris(path)]
@@ -192,7 +197,7 @@ class CacheMaintenance:
         for lock in self._members(self.root / ".locks"):
             if lock.suffix != ".lock" or lock.stem in working:
                 continue
-            fd = _try_lock(lock)
+            fd = try_lock(lock)
             if fd is None:
                 continue
             try:
@@ -235,7 +240,7 @@ def _remove(path: Path) -> str | None:
     return errors[0] if errors else None
 
 
-def _verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
+def verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
     files = manifest.get("files")
     if not isinstance(files, dict):
         return "manifest lists no files"
@@ -248,7 +253,7 @@ def _verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
         digest = sha256_file(target)
         if digest != meta.get("sha256"):
             return f"{rel}: sha256 {digest[:12]} != manifest {str(meta.get('sha256'))[:12]}"
-    extra = sorted({p.relative_to(path).as_posix() for p in _walk_files(path)} - set(files))
+    extra = sorted({p.relative_to(path).as_posix() for p in walk_files(path)} - set(files))
     if extra:
         return f"{extra[0]}: not in the manifest" + (f" (and {len(extra) - 1} more)" if len(extra) > 1 else "")
     return None

@@ -1,9 +1,10 @@
 """What the ``craft`` commands share: the common options, error handling and stage helpers.
 
-:func:`_guard` turns a CraftError into one ``error: ...`` line and its exit code (0 ok, 1 stage
-failure, 2 bad input); :func:`_run_stage` builds a stage's config and runs it through the cache;
-:func:`_emit` prints the summary (or JSON) and the artifact path as the last line. Only typer and
-``stages.common.errors`` are imported here; everything heavy is imported inside the functions.
+:func:`guard` turns a CraftError into one ``error: ...`` line and its exit code (0 ok, 1 stage
+failure, 2 bad input); :func:`run_stage` builds a stage's config and runs it through the cache;
+:func:`emit` prints the summary (or JSON) and the artifact path as the last line;
+:func:`options_from` makes a command's options from a stage config's settings. Nothing heavy
+is imported here (rich, the stages' machinery: inside the functions).
 """
 
 from __future__ import annotations
@@ -15,15 +16,13 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 
+from craft_cli.cache import Cache, Outcome
 from stages.common.errors import BadInput, CraftError
 from stages.common.settings import SETTING, default, fields_of, spec_of
-
-if TYPE_CHECKING:
-    from craft_cli.cache import Cache, Outcome
 
 DEFAULT_CACHE_DIR = ".craft"
 
@@ -53,7 +52,7 @@ class Options:
         return self.cache_dir if self.cache_dir is not None else Path(DEFAULT_CACHE_DIR)
 
 
-def _options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: bool) -> Options:
+def merge_options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: bool) -> Options:
     """Merge a command's common options with those given before the command (``craft -v run``)."""
     root = ctx.find_root()
     base = root.obj if isinstance(root.obj, Options) else Options()
@@ -115,7 +114,7 @@ def options_from(cls: type, *names: str, into: str) -> Callable[[F], F]:
     return decorate
 
 
-def _guard(fn: F) -> F:
+def guard(fn: F) -> F:
     """Turn a CraftError into one ``error: ...`` line on stderr and its exit code."""
 
     @functools.wraps(fn)
@@ -163,20 +162,18 @@ def _verbose(ctx: Any, kwargs: dict[str, Any]) -> bool:
 # helpers shared by the stage commands
 
 
-def _cache(opts: Options) -> Cache:
+def open_cache(opts: Options) -> Cache:
     """The cache of ``--cache-dir``; BadInput (before any work) when that path is a file."""
-    from craft_cli.cache import Cache
-
     if opts.cache_root.exists() and not opts.cache_root.is_dir():
         raise BadInput(f"--cache-dir {opts.cache_root}: is a file, not a directory")
     return Cache(opts.cache_root)
 
 
-def _artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
+def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
     """Resolve a positional artifact argument: a directory (or a file in one), a path relative
     to the cache, or a key prefix of a ``stage`` artifact. BadInput unless it is a ``stage``
     artifact."""
-    from craft_cli.cache import read_manifest
+    from craft_cli.cache_files import read_manifest
 
     candidates = [Path(ref), cache.root / ref]
     path = next((p for p in candidates if p.is_dir()), None)
@@ -195,7 +192,7 @@ def _artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
     return path.absolute()
 
 
-def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
+def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
                label: str, verify_inputs: bool = False, **runtime: Any) -> Outcome:
     """Build the config of ``stage`` from ``values`` and run it through the cache
     (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.Cache.run`)."""
@@ -204,7 +201,7 @@ def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[s
 
     impl = load_stage(stage)
     config = make_config(impl, values)
-    cache = _cache(opts)
+    cache = open_cache(opts)
     with StageConsole() as ui:
         cache.log = ui.note
         outcome = cache.run(stage, impl.run, config, inputs, progress=ui.progress(label),
@@ -214,7 +211,7 @@ def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[s
     return outcome
 
 
-def _emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) -> None:
+def emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) -> None:
     """The stage command's stdout: summary (or JSON), then the artifact path as the last line."""
     summary = outcome.summary
     if opts.json:
@@ -230,7 +227,7 @@ def _emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) 
     typer.echo(str(outcome.path))
 
 
-def _task(name: str) -> Any:
+def registry_task(name: str) -> Any:
     """The registry's task ``name`` (UnknownName lists those that exist)."""
     from craft_cli.pipeline import load_tasks
     from stages.common.errors import UnknownName
@@ -243,7 +240,7 @@ def _task(name: str) -> Any:
     return registry[name]
 
 
-def _check_variant(task: Any, variant: str) -> None:
+def check_task_variant(task: Any, variant: str) -> None:
     known = tuple(getattr(task, "variants", ()) or ())
     if known and variant not in known:
         raise BadInput(f"unknown variant {variant!r} of task {getattr(task, 'name', '?')}; "

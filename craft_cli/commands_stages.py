@@ -11,25 +11,26 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 import typer
 
+from craft_cli.cache import Cache
 from craft_cli.cli_common import (
     CacheDirOpt,
     JsonOpt,
     Options,
     VerboseOpt,
     VerifyInputsOpt,
-    _artifact,
-    _cache,
-    _check_variant,
-    _emit,
-    _guard,
-    _options,
-    _run_stage,
-    _task,
+    check_task_variant,
+    emit,
+    guard,
+    merge_options,
+    open_cache,
     options_from,
+    registry_task,
+    resolve_artifact,
+    run_stage,
 )
 from stages.collect import CollectConfig
 from stages.common.backends import Runtime
@@ -39,15 +40,11 @@ from stages.evaluate import EvalConfig
 from stages.pretrain import PretrainConfig
 from stages.train import TrainConfig
 
-if TYPE_CHECKING:
-    from craft_cli.cache import Cache
-
-
 # --------------------------------------------------------------------------------------------
 # stage commands
 
 
-@_guard
+@guard
 @options_from(CollectConfig, "episodes", "seed", "variant", "operator", "camera_size", "rate_hz",
               into="settings")
 @options_from(Runtime, into="runtime")
@@ -65,14 +62,14 @@ def collect(
     killed run resumes from its finished episodes.
     Prints the operator's success rate, then the raw artifact's path.
     """
-    opts = _options(ctx, cache_dir, json_, verbose)
-    _check_variant(_task(task), settings["variant"])
-    outcome = _run_stage(opts, "collect", {"task": task, **settings}, {}, f"collect {task}",
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    check_task_variant(registry_task(task), settings["variant"])
+    outcome = run_stage(opts, "collect", {"task": task, **settings}, {}, f"collect {task}",
                          **Runtime(**runtime).kwargs())
-    _emit(opts, outcome)
+    emit(opts, outcome)
 
 
-@_guard
+@guard
 @options_from(ConvertConfig, "rate_hz", "image_size", into="settings")
 def convert(
     ctx: typer.Context,
@@ -88,13 +85,13 @@ def convert(
     read at the ticks, images take the last frame at or before each tick and are resized; train/valid masks and normalisation statistics are added. The
     file follows the robomimic-style layout of DESIGN.md. Prints the dataset artifact's path.
     """
-    opts = _options(ctx, cache_dir, json_, verbose)
-    path = _artifact(_cache(opts), raw, "collect", "RAW")
-    outcome = _run_stage(opts, "convert", settings, {"raw": path}, "convert", verify_inputs)
-    _emit(opts, outcome)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    path = resolve_artifact(open_cache(opts), raw, "collect", "RAW")
+    outcome = run_stage(opts, "convert", settings, {"raw": path}, "convert", verify_inputs)
+    emit(opts, outcome)
 
 
-@_guard
+@guard
 @options_from(TrainConfig, "policy", "variant", "steps", "seed", "encoder", into="settings")
 def train(
     ctx: typer.Context,
@@ -121,29 +118,29 @@ def train(
     of the cache key. Other TrainConfig fields (ema, lr_schedule, blur_*) are set in a recipe's
     [train.options]. Prints the checkpoint's path.
     """
-    opts = _options(ctx, cache_dir, json_, verbose)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
     if base is not None and from_scratch:
         raise BadInput("--base and --from-scratch exclude each other")
-    path = _artifact(_cache(opts), dataset, "convert", "DATASET")
+    path = resolve_artifact(open_cache(opts), dataset, "convert", "DATASET")
     inputs: dict[str, Any] = {"dataset": path}
     if base is not None:
-        inputs["base"] = _artifact(_cache(opts), base, "pretrain", "--base")
+        inputs["base"] = resolve_artifact(open_cache(opts), base, "pretrain", "--base")
     if settings["encoder"] == "frozen":
         if base is None:
             raise BadInput("--encoder frozen fine-tunes a pretrained encoder: give --base")
-        inputs["features"] = _run_stage(opts, "features", {}, {"dataset": path,
+        inputs["features"] = run_stage(opts, "features", {}, {"dataset": path,
                                                                "base": inputs["base"]},
                                         "features", verify_inputs).path
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":  # the stage's own default
         runtime["device"] = device
-    outcome = _run_stage(opts, "train", settings, inputs,
+    outcome = run_stage(opts, "train", settings, inputs,
                          f"train {settings['policy']}/{settings['variant']}", verify_inputs,
                          **runtime)
-    _emit(opts, outcome)
+    emit(opts, outcome)
 
 
-@_guard
+@guard
 @options_from(PretrainConfig, "policy", "steps", "seed", into="settings")
 def pretrain(
     ctx: typer.Context,
@@ -159,18 +156,18 @@ def pretrain(
     """Pretrain the base model on every DATASET with vision, language and joint positions only
     (no force, no VIB), as the VLAs the paper fine-tunes. `craft train --base` starts from it.
     Prints the checkpoint's path."""
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
-    paths = [_artifact(cache, d, "convert", "DATASET") for d in datasets]
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    paths = [resolve_artifact(cache, d, "convert", "DATASET") for d in datasets]
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":
         runtime["device"] = device
-    outcome = _run_stage(opts, "pretrain", settings, {"datasets": paths},
+    outcome = run_stage(opts, "pretrain", settings, {"datasets": paths},
                          f"pretrain {settings['policy']}", verify_inputs, **runtime)
-    _emit(opts, outcome)
+    emit(opts, outcome)
 
 
-@_guard
+@guard
 @options_from(EvalConfig, "task", "variant", "trials", "seed", "split", into="settings")
 @options_from(Runtime, into="runtime")
 def evaluate(
@@ -188,23 +185,23 @@ def evaluate(
     """
     from craft_cli.pipeline import default_trials
 
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
-    path = _artifact(cache, ckpt, "train", "CKPT")
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    path = resolve_artifact(cache, ckpt, "train", "CKPT")
     task = settings["task"] or _trained_task(cache, path)
-    spec = _task(task)
+    spec = registry_task(task)
     variant = settings["variant"]
-    _check_variant(spec, variant)
+    check_task_variant(spec, variant)
     settings = {**settings, "task": task,
                 "trials": settings["trials"] or default_trials({task: spec}, task, variant)}
-    outcome = _run_stage(opts, "eval", settings, {"checkpoint": path},
+    outcome = run_stage(opts, "eval", settings, {"checkpoint": path},
                          f"eval {task} @ {variant}", verify_inputs, **Runtime(**runtime).kwargs())
-    _emit(opts, outcome)
+    emit(opts, outcome)
 
 
 def _trained_task(cache: Cache, artifact: Path) -> str:
     """The collect task upstream of a checkpoint, found by walking the manifests' inputs."""
-    from craft_cli.cache import read_manifest
+    from craft_cli.cache_files import read_manifest
 
     path: Path | None = artifact
     for _ in range(8):
@@ -222,7 +219,7 @@ def _trained_task(cache: Cache, artifact: Path) -> str:
     raise BadInput(f"cannot tell which task {artifact} was trained on; pass --task")
 
 
-@_guard
+@guard
 def report(
     ctx: typer.Context,
     results: Annotated[list[str], typer.Argument(metavar="RESULTS...", show_default=False,
@@ -234,16 +231,16 @@ def report(
 ) -> None:
     """Write a Markdown report and PNG plots: success per variant with Wilson intervals,
     training curves. Prints the report artifact's path."""
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
-    paths = [_artifact(cache, r, "eval", "RESULTS") for r in results]
-    outcome = _run_stage(opts, "report", {}, {"results": paths}, "report", verify_inputs)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    paths = [resolve_artifact(cache, r, "eval", "RESULTS") for r in results]
+    outcome = run_stage(opts, "report", {}, {"results": paths}, "report", verify_inputs)
     extra = {}
     if out is not None:
         _export(outcome.path, out)
         extra["exported"] = str(out.absolute())
         print(f"copied the report to {out}", file=sys.stderr)
-    _emit(opts, outcome, extra)
+    emit(opts, outcome, extra)
 
 
 def _export(artifact: Path, out: Path) -> None:
@@ -259,7 +256,7 @@ def _export(artifact: Path, out: Path) -> None:
 # craft run
 
 
-@_guard
+@guard
 def run(
     ctx: typer.Context,
     recipe: Annotated[Path, typer.Argument(metavar="RECIPE.toml", show_default=False,
@@ -280,10 +277,10 @@ def run(
     from craft_cli import pipeline
     from craft_cli.recipe import load_recipe
 
-    opts = _options(ctx, cache_dir, json_, verbose)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
     loaded = load_recipe(recipe)
     plan = pipeline.plan_recipe(loaded)
-    cache = _cache(opts)
+    cache = open_cache(opts)
     if dry_run:
         _print_dry_run(opts, plan, pipeline.status(plan, cache))
         return
@@ -302,7 +299,7 @@ def run(
         _export(final.path, out)
         extra["exported"] = str(out.absolute())
         print(f"copied the report to {out}", file=sys.stderr)
-    _emit(opts, final, extra or None)
+    emit(opts, final, extra or None)
 
 
 class _ConsoleReporter:
@@ -317,7 +314,7 @@ class _ConsoleReporter:
 
 
 def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
-    from craft_cli.cache import KEY_PREFIX_LEN
+    from craft_cli.cache_files import KEY_PREFIX_LEN
     from craft_cli.console import stdout_table
 
     final = statuses[-1]

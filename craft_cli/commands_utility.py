@@ -11,32 +11,32 @@ from typing import Annotated, Any
 
 import typer
 
-from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, _cache, _guard, _options
+from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, guard, merge_options, open_cache
 from stages.common.errors import CraftError
 
 # --------------------------------------------------------------------------------------------
 # craft cache ...
 
 
-@_guard
+@guard
 def cache_ls(
     ctx: typer.Context,
     stage: Annotated[str | None, typer.Option(show_default=False, help="Only this stage.")] = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """List the cache's artifacts: stage, key prefix, config, size, created."""
-    from craft_cli.cache import KEY_PREFIX_LEN
+    from craft_cli.cache_files import KEY_PREFIX_LEN
     from craft_cli.console import human_size, stdout_table
 
-    opts = _options(ctx, cache_dir, json_, verbose)
-    entries = _cache(opts).entries(stage)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    entries = open_cache(opts).entries(stage)
     if opts.json:
         typer.echo(json.dumps([{"stage": e.stage, "key": e.key, "path": str(e.path),
                                 "config": e.config, "size": e.size, "created": e.created,
                                 "wall_s": e.wall_s} for e in entries]))
         return
     if not entries:
-        print(f"no artifacts in {_cache(opts).root}", file=sys.stderr)
+        print(f"no artifacts in {open_cache(opts).root}", file=sys.stderr)
         return
     rows = [[e.stage, e.key[:KEY_PREFIX_LEN], _config_summary(e.config), human_size(e.size),
              _local_time(e.created)] for e in entries]
@@ -57,15 +57,15 @@ def _local_time(iso: str) -> str:
         return iso
 
 
-@_guard
+@guard
 def cache_verify(
     ctx: typer.Context,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Re-hash every file of every artifact. A corrupt entry is named, moved to .corrupt/ (never
     used again; the next run rebuilds it) and the command exits 1; no cache there: exit 2."""
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
     checked, problems = cache.verify()
     if opts.json:
         typer.echo(json.dumps({"checked": checked, "corrupt": [
@@ -83,7 +83,7 @@ def cache_verify(
         raise typer.Exit(1)
 
 
-@_guard
+@guard
 def cache_gc(
     ctx: typer.Context,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="List what would go; delete nothing.")] = False,
@@ -95,8 +95,8 @@ def cache_gc(
     read-only cache) is named and the command exits 1."""
     from craft_cli.console import human_size
 
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
     cache.log = lambda message: print(message, file=sys.stderr)  # what gc leaves alone
     doomed = cache.gc(dry_run=dry_run)
     total = sum(size for _, size, _ in doomed)
@@ -114,7 +114,7 @@ def cache_gc(
 # craft tasks
 
 
-@_guard
+@guard
 def tasks(
     ctx: typer.Context,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
@@ -123,7 +123,7 @@ def tasks(
     from craft_cli.console import stdout_table
     from craft_cli.pipeline import load_tasks
 
-    opts = _options(ctx, cache_dir, json_, verbose)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
     registry = load_tasks()
     if registry is None:
         raise CraftError("the task registry (stages.tasks.TASKS) is not available")

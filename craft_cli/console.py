@@ -8,12 +8,10 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Self
 
-from craft_cli.cache import KEY_PREFIX_LEN, Outcome
-
-if TYPE_CHECKING:
-    from typing import Self
+from craft_cli.cache import Outcome
+from craft_cli.cache_files import KEY_PREFIX_LEN
 
 ProgressFn = Callable[[int, int, str], None]
 

@@ -7,7 +7,7 @@ every key of a pipeline can be computed before anything runs (``--dry-run``).
 
 The source a stage runs is its module and, transitively, every ``stages`` module it imports
 (read from the import statements anywhere in each file, function-local ones included); a
-subpackage it touches counts whole (``stages.tasks`` discovers its task modules at run time),
+subpackage it touches counts whole (one of its modules may import another lazily),
 and the packages' ``__init__`` files count. Editing the report leaves the keys of collect,
 convert and train alone; editing the policy changes train's and eval's, not collect's.
 """

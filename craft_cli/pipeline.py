@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from craft_cli import cache as cache_mod
 from craft_cli import resume as resume_mod
 from craft_cli.cache import Cache, Outcome
+from craft_cli.keys import compute_key, key_material
 from craft_cli.recipe import Recipe, check_names
 from stages.common.errors import BadInput, StageFailed
 from stages.common.settings import default
@@ -299,9 +299,9 @@ def _assign_keys(steps: Iterable[Step], impls: Mapping[str, StageImpl]) -> None:
     for step in steps:
         input_keys = {name: (by_id[ref].key if isinstance(ref, str) else [by_id[r].key for r in ref])
                       for name, ref in step.inputs.items()}
-        step.material = cache_mod.key_material(step.stage, step.config, input_keys,
+        step.material = key_material(step.stage, step.config, input_keys,
                                                impls[step.stage].schema_version)
-        step.key = cache_mod.compute_key(step.stage, step.config, input_keys,
+        step.key = compute_key(step.stage, step.config, input_keys,
                                          impls[step.stage].schema_version)
         by_id[step.id] = step
 

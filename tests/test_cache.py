@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from craft_cli import cache as cache_mod
-from craft_cli.cache import MANIFEST, Cache, compute_key, file_lock, read_manifest
+from craft_cli.cache import Cache
+from craft_cli.cache_files import MANIFEST, file_lock, read_manifest
+from craft_cli.keys import compute_key, key_material
 from stages.common.errors import BadInput, StageFailed
 
 
@@ -104,7 +105,7 @@ def test_a_stage_key_covers_only_the_code_that_stage_runs(tmp_path) -> None:
     assert after_policy["eval"] != after_report["eval"]  # eval runs the policy
     assert after_policy["collect"] == before["collect"]
     assert after_policy["convert"] == before["convert"]
-    with open(root / "tasks" / "usb_insertion.py", "a") as f:  # found by discovery, not import
+    with open(root / "tasks" / "insertion.py", "a") as f:
         f.write("\n# an edit of a task\n")
     assert digests()["collect"] != after_policy["collect"]
     names = [name for name, _ in stage_sources("convert", root)]
@@ -330,8 +331,8 @@ def test_explain_names_the_reason_for_a_miss(cache: Cache, monkeypatch) -> None:
     cache.run("down", FakeStage(), Cfg(), {"raw": up.path})
 
     def reason(stage, config, inputs):
-        material = cache_mod.key_material(stage, config, inputs)
-        return cache.explain(stage, cache_mod.compute_key(stage, config, inputs), material)
+        material = key_material(stage, config, inputs)
+        return cache.explain(stage, compute_key(stage, config, inputs), material)
 
     assert reason("new", Cfg(), {}) == "no artifact"
     assert reason("up", Cfg(n=4), {}) == "config changed: n"

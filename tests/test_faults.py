@@ -21,7 +21,8 @@ import faults_support as fs
 import numpy as np
 import pytest
 
-from craft_cli.cache import MANIFEST, Cache, read_manifest, sha256_file
+from craft_cli.cache import Cache
+from craft_cli.cache_files import MANIFEST, read_manifest, sha256_file
 from stages.common.errors import BadInput, StageFailed
 
 
@@ -371,7 +372,7 @@ def test_a_read_only_cache_is_refused_up_front_and_gc_says_what_it_kept(tmp_path
 
 def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     from stages import evaluate, report
-    from stages.report.loading import _load_curves, _load_result
+    from stages.report.loading import load_curves, load_result
 
     cache = Cache(tmp_path / "a")
 
@@ -397,9 +398,9 @@ def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     shutil.copytree(cache.root, tmp_path / "b")
     shutil.rmtree(cache.root)  # moved, not just copied
     copied = tmp_path / "b" / "eval" / evaluated.path.name
-    result = _load_result(copied)
+    result = load_result(copied)
     assert result.metrics_path == tmp_path / "b" / "train" / trained.path.name / "metrics.jsonl"
-    curves, notes = _load_curves([result])
+    curves, notes = load_curves([result])
     assert notes == [] and curves["flow/craft seed 0"]["loss"][0] == [0, 1, 2, 3, 4]
     after = report.run(report.ReportConfig(), {"results": [copied]}, tmp_path / "r2")
     assert after.read_text() == before.read_text()
@@ -408,4 +409,4 @@ def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     legacy["checkpoint"] = {"metrics_path": str(tmp_path / "a" / ref["artifact"] / "metrics.jsonl")}
     (tmp_path / "b" / "eval" / "legacy").mkdir()
     (tmp_path / "b" / "eval" / "legacy" / "results.json").write_text(json.dumps(legacy))
-    assert _load_result(tmp_path / "b" / "eval" / "legacy").metrics_path == result.metrics_path
+    assert load_result(tmp_path / "b" / "eval" / "legacy").metrics_path == result.metrics_path

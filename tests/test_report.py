@@ -300,7 +300,7 @@ def test_the_curriculum_figure_shows_craft_beside_base(tmp_path: Path) -> None:
     report.run(report.ReportConfig(), {"results": arts}, out)
     assert (out / "curriculum.png").read_bytes()[:4] == b"\x89PNG"
     assert "curriculum.png" in (out / "report.md").read_text()
-    runs = report.loading._curriculum_runs([report.loading._load_result(a) for a in arts])
+    runs = report.loading.curriculum_runs([report.loading.load_result(a) for a in arts])
     assert list(runs) == [("shaft_in_hole", "flow")]
     (_, series), = runs[("shaft_in_hole", "flow")]["craft"]
     assert series["kl"][1][:2] == [0.0, 0.1] and series["reliance/images"][1] == [0.1, 0.2]

@@ -26,18 +26,18 @@ from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
 from stages.report.figures import (
-    _plot_curriculum,
-    _plot_reliance,
-    _plot_success,
-    _plot_torque,
-    _plot_training,
+    plot_curriculum,
+    plot_reliance,
+    plot_success,
+    plot_torque,
+    plot_training,
 )
 from stages.report.loading import (
     RELIANCE_KEYS,
     TRAINING_CURVES,
-    _curriculum_runs,
-    _load_curves,
-    _load_result,
+    curriculum_runs,
+    load_curves,
+    load_result,
 )
 from stages.report.tables import (
     ABLATION_ROWS,
@@ -49,7 +49,7 @@ from stages.report.tables import (
     PaperTable,
     paper_tables,
 )
-from stages.report.text import _html, _markdown
+from stages.report.text import html_report, markdown_report
 
 __all__ = [
     "ABLATION_ROWS",
@@ -108,26 +108,26 @@ def run(
         sources = [sources]
     if not sources:
         raise BadInput("report needs at least one eval results artifact (inputs['results'])")
-    results = [_load_result(Path(p)) for p in sources]
+    results = [load_result(Path(p)) for p in sources]
     results.sort(key=lambda r: (r.task, r.variant, r.policy, r.train_variant, str(r.source)))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     progress(0, 3, "report: results")
 
-    curves, notes = _load_curves(results)
+    curves, notes = load_curves(results)
     progress(1, 3, "report: figures")
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
-    _plot_success(results, success_png)
-    _plot_training(curves, training_png)
+    plot_success(results, success_png)
+    plot_training(curves, training_png)
     reliance_png = out_dir / "reliance.png"
     figures = [success_png, training_png]
-    if _plot_reliance(curves, reliance_png):
+    if plot_reliance(curves, reliance_png):
         figures.append(reliance_png)
     curriculum_png = out_dir / "curriculum.png"
-    if _plot_curriculum(_curriculum_runs(results), curriculum_png):
+    if plot_curriculum(curriculum_runs(results), curriculum_png):
         figures.append(curriculum_png)
     torque_png = out_dir / "torque.png"
-    torque_note = _plot_torque(results, torque_png)
+    torque_note = plot_torque(results, torque_png)
     if torque_note is None:
         figures.append(torque_png)
     else:
@@ -136,9 +136,9 @@ def run(
     progress(2, 3, "report: markdown")
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
-    md_path.write_text(_markdown(config.title, results, notes, reliance_png in figures, tables,
+    md_path.write_text(markdown_report(config.title, results, notes, reliance_png in figures, tables,
                                  torque_png in figures, curriculum_png in figures))
-    html_path.write_text(_html(config.title, results, notes, figures, tables))
+    html_path.write_text(html_report(config.title, results, notes, figures, tables))
     summary = {
         # relative to the artifact directory: the work dir is renamed when it is published
         "report": md_path.name,

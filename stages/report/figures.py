@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from stages.common.metrics import wilson_interval
-from stages.report.loading import TRAINING_CURVES, _Result
-from stages.report.tables import _pooled
+from stages.report.loading import TRAINING_CURVES, Result
+from stages.report.tables import pooled_counts
 
 
 def _pyplot() -> Any:
@@ -31,13 +31,13 @@ def _save(plt: Any, fig: Any, path: Path) -> None:
 
 
 # --- success, training and reliance figures ---------------------------------------------------
-def _plot_success(results: list[_Result], path: Path) -> None:
+def plot_success(results: list[Result], path: Path) -> None:
     """Bars of the success rate per (policy/train variant), grouped by (task, eval variant).
 
     Results sharing a bar (several training seeds) are pooled: their trials are summed and
     the Wilson interval is that of the pooled counts."""
     plt = _pyplot()
-    pooled = _pooled(results)
+    pooled = pooled_counts(results)
     groups = sorted({(task, variant) for task, variant, _ in pooled})
     labels = sorted({label for _, _, label in pooled})
     width = 0.8 / len(labels)
@@ -65,7 +65,7 @@ def _plot_success(results: list[_Result], path: Path) -> None:
     _save(plt, fig, path)
 
 
-def _plot_training(
+def plot_training(
     curves: dict[str, dict[str, tuple[list[float], list[float]]]], path: Path
 ) -> None:
     """2x2 panels of the training metrics over steps, one line per checkpoint."""
@@ -89,7 +89,7 @@ def _plot_training(
     _save(plt, fig, path)
 
 
-def _plot_reliance(
+def plot_reliance(
     curves: dict[str, dict[str, tuple[list[float], list[float]]]], path: Path
 ) -> bool:
     """How much the actions move when torque/proprio vs images are swapped, over training.
@@ -116,7 +116,7 @@ def _plot_reliance(
     return True
 
 
-def _plot_curriculum(runs: dict[tuple[str, str], dict[str, list[tuple]]], path: Path) -> bool:
+def plot_curriculum(runs: dict[tuple[str, str], dict[str, list[tuple]]], path: Path) -> bool:
     """The VIB curriculum per (task, backbone): KL, λ and the image reliance over training of
     every CRAFT run (solid) next to the matching base runs (dashed). False if there is none."""
     if not runs:
@@ -148,14 +148,14 @@ def _plot_curriculum(runs: dict[tuple[str, str], dict[str, list[tuple]]], path: 
 
 
 # --- the torque-trace figure (the paper's Fig. 5) ----------------------------------------------
-def _trace_path(r: _Result, seed: Any) -> Path | None:
+def _trace_path(r: Result, seed: Any) -> Path | None:
     if not isinstance(seed, int):
         return None
     path = r.source.parent / "traces" / f"trial_{seed:06d}.npz"
     return path if path.is_file() else None
 
 
-def _pick_traces(results: list[_Result]) -> tuple[tuple[_Result, dict, Path], ...] | None:
+def _pick_traces(results: list[Result]) -> tuple[tuple[Result, dict, Path], ...] | None:
     """(result, record, trace) of a success and a failure: from one result where one has both
     (CRAFT first), else from two results of one task."""
     order = sorted(results, key=lambda r: (r.train_variant != "craft", r.variant != "nominal"))
@@ -176,7 +176,7 @@ def _pick_traces(results: list[_Result]) -> tuple[tuple[_Result, dict, Path], ..
     return None
 
 
-def _plot_torque(results: list[_Result], path: Path) -> str | None:
+def plot_torque(results: list[Result], path: Path) -> str | None:
     """Torque traces of a success and a failure; None when drawn, else why not."""
     import numpy as np
 

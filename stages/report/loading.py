@@ -1,8 +1,8 @@
 """Loading of ``report``'s inputs: eval ``results.json`` files and the training logs they name.
 
-:func:`_load_result` reads one eval artifact's ``results.json`` into a :class:`_Result` (its
+:func:`load_result` reads one eval artifact's ``results.json`` into a :class:`Result` (its
 checkpoint found by cache key in the cache the results lie in, :func:`_metrics_file`);
-:func:`_load_curves` reads each checkpoint's ``metrics.jsonl`` (and the ``reliance.jsonl`` beside
+:func:`load_curves` reads each checkpoint's ``metrics.jsonl`` (and the ``reliance.jsonl`` beside
 it) into training curves. Malformed inputs raise ``BadInput`` naming the file.
 """
 
@@ -26,7 +26,7 @@ TRAINING_CURVES = (  # metrics.jsonl key -> plot title
 
 
 @dataclass(frozen=True)
-class _Result:
+class Result:
     source: Path
     task: str
     variant: str  # the eval variant; "<variant> (train scenes)" for ``craft eval --split train``
@@ -50,7 +50,7 @@ class _Result:
         return f"{self.policy}/{self.train_variant}"
 
 
-def _load_result(source: Path) -> _Result:
+def load_result(source: Path) -> Result:
     path = source if source.name == "results.json" else source / "results.json"
     if not path.is_file():
         raise BadInput(f"{path}: no such results file (expected an eval artifact directory)")
@@ -94,7 +94,7 @@ def _load_result(source: Path) -> _Result:
     ckpt = data.get("checkpoint") or {}
     if not isinstance(ckpt, dict):
         raise BadInput(f"{path}: 'checkpoint' must be an object")
-    return _Result(
+    return Result(
         source=path,
         task=task,
         variant=variant,
@@ -141,8 +141,8 @@ def _metrics_file(results: Path, ckpt: dict[str, Any]) -> Path | None:
     return moved if moved.is_file() else old
 
 
-def _load_curves(
-    results: list[_Result],
+def load_curves(
+    results: list[Result],
 ) -> tuple[dict[str, dict[str, tuple[list[float], list[float]]]], list[str]]:
     """Training curves per checkpoint label: {label: {metric: (steps, values)}}, and notes."""
     curves: dict[str, dict[str, tuple[list[float], list[float]]]] = {}
@@ -181,16 +181,16 @@ def _read_metrics(path: Path) -> tuple[Series, int]:
         except ValueError:
             bad += 1  # e.g. a line cut by a crash mid-write
             continue
-        if not isinstance(rec, dict) or not _is_number(rec.get("step")):
+        if not isinstance(rec, dict) or not is_number(rec.get("step")):
             continue
         for key, _ in TRAINING_CURVES:
-            if _is_number(rec.get(key)):
+            if is_number(rec.get(key)):
                 series[key][0].append(float(rec["step"]))
                 series[key][1].append(float(rec[key]))
     return series, bad
 
 
-def _curriculum_runs(results: list[_Result]) -> dict[tuple[str, str], dict[str, list[tuple]]]:
+def curriculum_runs(results: list[Result]) -> dict[tuple[str, str], dict[str, list[tuple]]]:
     """For every (task, policy) with a CRAFT checkpoint: {"craft": [(seed, series)], "base":
     [...]}, each series holding KL, λ and the reliance curves of one training run."""
     runs: dict[tuple[str, str], dict[str, list[tuple]]] = {}
@@ -218,7 +218,7 @@ CHECKPOINT_COLUMNS = (  # train summary.json key -> column of the checkpoints ta
 )
 
 
-def _load_checkpoints(results: list[_Result]) -> list[tuple[str, ...]]:
+def load_checkpoints(results: list[Result]) -> list[tuple[str, ...]]:
     """One row per distinct checkpoint: task, policy/variant (seed), steps and the
     ``CHECKPOINT_COLUMNS`` of the ``summary.json`` beside its metrics.jsonl ("—" if absent)."""
     rows, seen = [], set()
@@ -233,7 +233,7 @@ def _load_checkpoints(results: list[_Result]) -> list[tuple[str, ...]]:
         summary = summary if isinstance(summary, dict) else {}
         label = r.label if r.train_seed is None else f"{r.label} seed {r.train_seed}"
         rows.append((r.task, label, "—" if r.steps is None else str(r.steps),
-                     *(f"{summary[k]:.4g}" if _is_number(summary.get(k)) else "—"
+                     *(f"{summary[k]:.4g}" if is_number(summary.get(k)) else "—"
                        for k, _ in CHECKPOINT_COLUMNS)))
     return rows
 
@@ -252,14 +252,14 @@ def _load_reliance(path: Path) -> dict[str, tuple[list[float], list[float]]]:
             rec = json.loads(line)
         except ValueError:
             continue
-        if isinstance(rec, dict) and _is_number(rec.get("step")):
+        if isinstance(rec, dict) and is_number(rec.get("step")):
             for key in RELIANCE_KEYS:
-                if _is_number(rec.get(key)):
+                if is_number(rec.get(key)):
                     series[f"reliance/{key}"][0].append(float(rec["step"]))
                     series[f"reliance/{key}"][1].append(float(rec[key]))
     return series
 
 
-def _is_number(x: object) -> bool:
+def is_number(x: object) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 

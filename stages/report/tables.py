@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from stages.common.metrics import wilson_interval
-from stages.report.loading import _Result
+from stages.report.loading import Result
 
 # The paper context that closes the report (the real-robot setup and its numbers).
 PAPER_NOTE = """\
@@ -68,7 +68,7 @@ class _Cell:
                 f"[{100 * lo:.1f}%, {100 * hi:.1f}%]{seeds})")
 
 
-def _cells(results: list[_Result]) -> dict[tuple[str, str, str, str], _Cell]:
+def _cells(results: list[Result]) -> dict[tuple[str, str, str, str], _Cell]:
     """Pooled over training seeds: (task, eval variant, policy, train variant) -> cell."""
     cells: dict[tuple[str, str, str, str], _Cell] = {}
     for r in results:
@@ -100,7 +100,7 @@ def _average_over_tasks(cells, variant: str, policy: str, train_variants: tuple[
     return both, {v: [cells[(t, variant, policy, v)] for t in both] for v in train_variants}
 
 
-def paper_tables(results: list[_Result]) -> list[PaperTable]:
+def paper_tables(results: list[Result]) -> list[PaperTable]:
     """Tables I–III of the paper, from ``results`` only; missing cells are named."""
     cells = _cells(results)
     return [_table_i(cells), _table_ii(cells), _table_iii(cells)]
@@ -173,7 +173,7 @@ def _table_iii(cells) -> PaperTable:
 
 
 # --- pooling for the per-task bars ----------------------------------------------------------
-def _pooled(results: list[_Result]) -> dict[tuple[str, str, str], tuple[int, int]]:
+def pooled_counts(results: list[Result]) -> dict[tuple[str, str, str], tuple[int, int]]:
     """(successes, trials) per (task, eval variant, policy/train variant), summed over the
     results that share them (e.g. several training seeds)."""
     pooled: dict[tuple[str, str, str], tuple[int, int]] = {}

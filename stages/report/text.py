@@ -7,7 +7,7 @@ import html
 from pathlib import Path
 from typing import Any
 
-from stages.report.loading import CHECKPOINT_COLUMNS, _is_number, _load_checkpoints, _Result
+from stages.report.loading import CHECKPOINT_COLUMNS, Result, is_number, load_checkpoints
 from stages.report.tables import PAPER_NOTE, PaperTable
 
 _HEADER = (
@@ -21,7 +21,7 @@ _HEADER = (
 )
 
 
-def _rows(results: list[_Result]) -> list[tuple[str, ...]]:
+def _rows(results: list[Result]) -> list[tuple[str, ...]]:
     return [
         (
             r.task,
@@ -36,11 +36,11 @@ def _rows(results: list[_Result]) -> list[tuple[str, ...]]:
     ]
 
 
-def _trial_stats(r: _Result) -> str:
+def _trial_stats(r: Result) -> str:
     """Mean time and peak force over the trials, where the records carry them."""
     parts = []
     for key, unit in (("time_s", "s"), ("peak_force_n", "N")):
-        values = [float(t[key]) for t in r.records if _is_number(t.get(key))]
+        values = [float(t[key]) for t in r.records if is_number(t.get(key))]
         if values:
             parts.append(f"mean {key} {sum(values) / len(values):.2f} {unit}")
     return ", ".join(parts)
@@ -49,25 +49,25 @@ def _trial_stats(r: _Result) -> str:
 _NOT_METRICS = ("seed", "success", "time_s")  # trial-record fields that are not task metrics
 
 
-def _progress(results: list[_Result]) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
+def _progress(results: list[Result]) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
     """Per task: (task, header, rows) with the mean ± std over the trials of every numeric
     metric the trial records carry (depth, coverage, tilt, peak force, time to success...),
     one row per result. They show how far the failing trials got, which a rate cannot."""
-    tasks: dict[str, list[_Result]] = {}
+    tasks: dict[str, list[Result]] = {}
     for r in results:
         tasks.setdefault(r.task, []).append(r)
     out = []
     for task, rs in tasks.items():
         keys = [k for k in dict.fromkeys(k for r in rs for t in r.records for k in t)
                 if k not in _NOT_METRICS
-                and any(_is_number(t.get(k)) for r in rs for t in r.records)]
+                and any(is_number(t.get(k)) for r in rs for t in r.records)]
         if not keys:
             continue
         rows = []
         for r in rs:
             cells = []
             for k in keys:
-                values = [float(t[k]) for t in r.records if _is_number(t.get(k))]
+                values = [float(t[k]) for t in r.records if is_number(t.get(k))]
                 if not values:
                     cells.append("—")
                     continue
@@ -98,7 +98,7 @@ def _seed_text(seeds: tuple[Any, ...]) -> str:
     return ", ".join(spans)
 
 
-def _details(results: list[_Result]) -> list[str]:
+def _details(results: list[Result]) -> list[str]:
     lines = []
     for r in results:
         extra = _trial_stats(r)
@@ -134,14 +134,14 @@ _CHECKPOINT_NOTE = ("Open loop on the validation demos: the largest joint error 
                     "that input is swapped for another window's.")
 
 
-def _checkpoints_md(results: list[_Result]) -> list[str]:
-    rows = _load_checkpoints(results)
+def _checkpoints_md(results: list[Result]) -> list[str]:
+    rows = load_checkpoints(results)
     if not rows:
         return []
     return ["## Checkpoints", "", _CHECKPOINT_NOTE, "", *_md_table(_CHECKPOINT_HEADER, rows), ""]
 
 
-def _progress_md(results: list[_Result]) -> list[str]:
+def _progress_md(results: list[Result]) -> list[str]:
     tables = _progress(results)
     if not tables:
         return []
@@ -153,7 +153,7 @@ def _progress_md(results: list[_Result]) -> list[str]:
     return lines
 
 
-def _markdown(title: str, results: list[_Result], notes: list[str], reliance: bool = False,
+def markdown_report(title: str, results: list[Result], notes: list[str], reliance: bool = False,
               tables: list[PaperTable] | None = None, torque: bool = False,
               curriculum: bool = False) -> str:
     paper: list[str] = []
@@ -218,7 +218,7 @@ def _html_table(header: tuple[str, ...] | list[str], rows) -> str:
                       for row in rows) + "</table>")
 
 
-def _html(title: str, results: list[_Result], notes: list[str], figures: list[Path],
+def html_report(title: str, results: list[Result], notes: list[str], figures: list[Path],
           tables: list[PaperTable] | None = None) -> str:
     esc = html.escape
     paper = ""
@@ -238,7 +238,7 @@ def _html(title: str, results: list[_Result], notes: list[str], figures: list[Pa
                     for task, header, rows in _progress(results))
     if extra:
         extra = "<h2>Task progress (mean ± std over the trials)</h2>" + extra
-    ckpt_rows = _load_checkpoints(results)
+    ckpt_rows = load_checkpoints(results)
     if ckpt_rows:
         extra += (f"<h2>Checkpoints</h2><p>{esc(_CHECKPOINT_NOTE)}</p>"
                   + _html_table(_CHECKPOINT_HEADER, ckpt_rows))

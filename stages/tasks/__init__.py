@@ -31,6 +31,3 @@ def check_variant(task: Task, variant: str) -> str:
     if variant not in task.variants:
         raise UnknownName(f"variant of {task.name}", variant, task.variants)
     return variant
-
-
-__all__ = ["TASKS", "Task", "check_variant", "get_task"]

@@ -1,13 +1,10 @@
 """The template every task fills in: a scene, a seeded reset, a success check, an operator.
 
-:meth:`Task.reset` does what every task does, in one order (the random draws of an episode
-depend on it): the task places its objects (:meth:`Task.place`, which returns the episode's
-typed state), the look is jittered (lights and the table's tint, then the task's own colours,
-:meth:`Task.tint`), and the arm starts at the IK solution of a seeded tcp pose
-(:meth:`Task.start_tcp`). :meth:`Task.on_tick` samples the contact force every
-``force_every`` physics ticks and keeps its peak (``env.peak_force_n``); a task says which force by
-``force_geoms`` or by overriding :meth:`Task.contact_force`. A task module holds only what
-differs: its geometry, its checks and its operator's phase logic (:mod:`stages.tasks.operator`).
+:meth:`Task.reset` does what every task does, in one order (an episode's random draws depend on
+it): place the objects (:meth:`Task.place`, returning the episode's typed state), jitter the
+look (lights, the table, :meth:`Task.tint`), start the arm at the IK solution of a seeded tcp
+pose (:meth:`Task.start_tcp`). :meth:`Task.on_tick` samples the contact force of
+``force_geoms`` (or :meth:`Task.contact_force`) every ``force_every`` ticks and keeps its peak.
 """
 
 from __future__ import annotations
@@ -28,7 +25,11 @@ from stages.sim.teleop import Operator
 
 @dataclass
 class EpisodeState:
-    """What a task remembers of one episode (``env.state``); each task adds its scene's draws."""
+    """What a task remembers of one episode (``env.state``): its object's seeded pose, and
+    what else a task adds."""
+
+    pos: np.ndarray  # [m] where the object (its frame) was placed
+    yaw: float  # [rad] about world z
 
 
 @dataclass
@@ -43,7 +44,7 @@ class Task(ABC):
     max_duration_s: float = 15.0
     torque_reveals: str = ""
     feedback_gain: float = 1.0  # [-] share of the follower's tau_ext replayed on the leader
-    timestep_s: float = TIMESTEP_S  # [s] the physics step (a task that changes it sets it in add_objects)
+    timestep_s: float = TIMESTEP_S  # [s] the physics step (one that differs: set in add_objects)
     object_body: str = ""  # the body whose pose is the privileged observation (object_pose)
     finger_m: float = 0.0  # [m] finger opening per side at the start (holding the tool)
     start_x_m: tuple[float, float] = (0.38, 0.46)  # [m] range of the start tcp's x
@@ -52,7 +53,6 @@ class Task(ABC):
     force_every: int = 10  # [ticks] how often on_tick samples the contact force
     force_geoms: tuple[str, ...] = ()  # the geoms whose summed contact force is sampled
 
-    # the scene ----------------------------------------------------------------------------
     @abstractmethod
     def add_objects(self, spec, variant: str) -> None:
         """Add the task's bodies to the scene ``MjSpec``."""
@@ -60,13 +60,12 @@ class Task(ABC):
     def add_tool(self, robot_spec, variant: str) -> None:
         """Add non-rigid tool parts to the robot's ``panda_hand_tcp`` body (default: none)."""
 
-    # the reset ----------------------------------------------------------------------------
     @abstractmethod
     def place(self, env: Env, rng: np.random.Generator) -> EpisodeState:
         """Put the task's objects at seeded poses in ``env``; the episode's state."""
 
     def tint(self, env: Env, state: EpisodeState, rng: np.random.Generator) -> None:
-        """Seeded colours of the task's own objects (:func:`stages.sim.scene.jitter_rgba`)."""
+        """Seeded colours of the task's own objects (default: none)."""
 
     def start_tcp(self, env: Env, state: EpisodeState, rng: np.random.Generator
                   ) -> tuple[np.ndarray, np.ndarray]:
@@ -75,8 +74,7 @@ class Task(ABC):
         return np.array([x, y, self.start_z_m]), GRIPPER_DOWN
 
     def reset(self, env: Env, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        """Randomise the scene (``env.state`` is the new episode's); the arm's start (q (7,),
-        finger opening [m])."""
+        """Randomise the scene, set ``env.state``; the arm's start (q (7,), finger [m])."""
         state = env.state = self.place(env, rng)
         scene.jitter_lights(env.model, rng)
         scene.jitter_material(env.model, "table", rng)
@@ -86,7 +84,6 @@ class Task(ABC):
         q = env.kinematics.solve(np.r_[HOME_Q, finger, finger], W_p, W_R, iters=200)
         return q[:NQ_ARM], finger
 
-    # the episode --------------------------------------------------------------------------
     def contact_force(self, env: Env) -> float:
         """The contact force on the robot that ``on_tick`` samples [N] (ground truth)."""
         model, data = env.model, env.data
@@ -102,7 +99,7 @@ class Task(ABC):
             self.on_force(env, force)
 
     def on_force(self, env: Env, force: float) -> None:
-        """What the task does with each sampled force (default: nothing more)."""
+        """What the task does with each sampled force (default: nothing)."""
 
     @abstractmethod
     def success(self, env: Env) -> bool:
@@ -110,12 +107,11 @@ class Task(ABC):
 
     @abstractmethod
     def metrics(self, env: Env) -> dict[str, float]:
-        """Task quantities for the trial record (depths, angles, coverage, ...); the env adds
-        the time and the peak force."""
+        """Task quantities for the trial record (the env adds the time and the peak force)."""
 
     def object_pose(self, env: Env) -> tuple[np.ndarray, np.ndarray]:
         """(W_p [m] (3,), W_R (3, 3)) of the object the task acts on, from the simulation
-        state: the privileged observation (an upper bound on what perception could give)."""
+        state: the privileged observation (an upper bound on perception)."""
         body = env.model.body(self.object_body).id
         return env.data.xpos[body].copy(), env.data.xmat[body].reshape(3, 3).copy()
 

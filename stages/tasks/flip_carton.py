@@ -1,26 +1,19 @@
 """Flip carton: a carton lying flat is pivoted upright over a low stop by the closed fingertips.
 
-The carton (a free box, nominal 14 x 10 x 6 cm, 0.15 kg) lies on its large face with its long
-axis ``u`` pointing away from the robot. A 5 mm strip at its leading (far) end keeps that end
-from sliding; a low backstop a few millimetres beyond the standing footprint catches it
-(DESIGN.md: pushing a carton up a tall wall fails, pivoting it over a low stop works). The
-fingertip pushes the near end face along the carton's long axis while sweeping an arc about
-the strip's edge; past the tipping point (the centre of mass over the pivot, ~70 deg) the
-carton falls onto the backstop by itself.
-
-Success (the paper's "flipped over completely without dropping or damaging it"): the carton's
-long axis within 15 deg of vertical and at rest, its foot still at the stop (not slid over it,
-not toppled), and the peak contact force of the robot on the carton (MuJoCo ground truth)
-below 25 N. What the torque reveals: whether the fingertip still bears on the carton -- the
-push rises while lifting, and vanishes when the carton passes its tipping point and falls
-onto the stop; a few millimetres in a 96x96 image, a clear step in tau_ext. Pushing on after
-that presses the carton into the backstop (crushing it); the heavier OOD carton needs a
-harder push, which the image does not show either.
+The carton (a free box, nominal 14 x 10 x 6 cm, 0.15 kg) lies on its large face, long axis
+``u`` away from the robot; a 5 mm strip keeps its far end from sliding and a low backstop just
+beyond the standing footprint catches it (DESIGN.md: pushing it up a tall wall fails, pivoting
+it over a low stop works). The fingertip pushes the near end along ``u`` on an arc about the
+strip's edge; past the tipping point (~70 deg) the carton falls onto the backstop by itself.
+Success (the paper's "flipped over completely without dropping or damaging it"): upright within
+15 deg, at rest, its foot at the stop, and the robot's peak push on it (MuJoCo ground truth)
+below 25 N. Pushing on past the tipping point crushes it; the heavier OOD carton needs a
+harder push, which the image does not show.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -52,11 +45,9 @@ BACKSTOP_GAP_M = 0.004  # [m] from the standing footprint to the backstop
 BACKSTOP_M = (0.01, 0.05)  # [m] (thickness along u, height)
 UPRIGHT_DEG = 15.0  # [deg] the long axis within this of vertical = upright
 CRUSH_N = 25.0  # [N] peak robot-on-carton contact force that dents a cardboard carton
-REST_MPS = 0.02  # [m/s] carton speed below which it is at rest
-REST_RADPS = 0.3  # [rad/s] carton turn rate below which it is at rest
-TIP_FRONT_M = 0.0088  # [m] fingertip pads' front face, along the tcp x axis
-TIP_BELOW_M = 0.0095  # [m] fingertip pads' lowest point below the tcp
-TIP_CORNER = np.array([TIP_FRONT_M, 0.0, TIP_BELOW_M])  # tcp -> the pads' front-bottom edge
+REST_MPS, REST_RADPS = 0.02, 0.3  # [m/s], [rad/s] below these the carton is at rest
+# tcp -> the fingertip pads' front-bottom edge: front face along the tcp x axis, lowest point
+TIP_CORNER = np.array([0.0088, 0.0, 0.0095])  # [m]
 
 
 def _box_inertia(carton: Carton) -> np.ndarray:
@@ -66,26 +57,13 @@ def _box_inertia(carton: Carton) -> np.ndarray:
 
 
 @dataclass
-class CartonState(EpisodeState):
-    pos: np.ndarray  # [m] the carton's centre at the reset
-    yaw: float  # [rad] its long axis at the reset
+class CartonState(EpisodeState):  # pos: the carton's centre; yaw: its long axis
     half: np.ndarray  # [m] its half extents (u, v, z)
     robot_geoms: frozenset[int]  # the robot's geoms (whose push on the carton is tracked)
     geom: int  # the carton's geom
 
 
-@dataclass
 class FlipCarton(Task):
-    name: str = "flip_carton"
-    instruction: str = "flip the carton upright"
-    variants: tuple[str, ...] = ("nominal", "ood-object")
-    trials: dict[str, int] = field(default_factory=lambda: {"nominal": 20, "ood-object": 20})
-    max_duration_s: float = 16.0
-    torque_reveals: str = ("whether the fingertip still bears on the carton: the push rises as "
-                           "it lifts and vanishes at the tipping point, when it falls onto the "
-                           "stop (pressing on crushes it); and how heavy the carton is")
-    object_body: str = "carton"
-
     def add_objects(self, spec, variant: str) -> None:
         carton = CARTONS[variant]
         hu, hv, hz = carton.half_m
@@ -140,45 +118,35 @@ class FlipCarton(Task):
         start = np.array([rng.uniform(0.32, 0.38), state.pos[1] + rng.uniform(-0.04, 0.04), 0.25])
         return start, rot_z(state.yaw) @ GRIPPER_DOWN
 
-    # state ---------------------------------------------------------------------------------
-    def _carton(self, env: Env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(centre [m] (3,), W_R_carton (3, 3), velocity (6,): angular then linear)."""
-        pos, R = self.object_pose(env)
-        joint = env.model.joint("carton")
-        vel = env.data.qvel[joint.dofadr[0]:joint.dofadr[0] + 6]
-        return pos, R, np.r_[vel[3:], vel[:3]]
-
-    def _tilt_deg(self, env: Env) -> float:
-        """Angle of the carton's long axis from vertical [deg]."""
-        _, R, _ = self._carton(env)
-        return float(np.degrees(np.arccos(min(1.0, abs(R[2, 0])))))
-
-    def _centre_u(self, env: Env) -> float:
-        """The carton centre along its initial long axis, from the strip's near face [m]
-        (-hu lying flat, about +hz standing at the stop)."""
-        pos, _, _ = self._carton(env)
-        u = rot_z(env.state.yaw)[:, 0]
-        return float(u @ (pos - env.state.pos) - env.state.half[0])
-
+    # checks --------------------------------------------------------------------------------
     def contact_force(self, env: Env) -> float:
         """The robot's push on the carton [N]."""
         s = env.state
         return float(np.linalg.norm(contact_force_between(env.model, env.data, s.geom,
                                                           s.robot_geoms)))
 
+    def _motion(self, env: Env) -> tuple[float, float, np.ndarray]:
+        """(the long axis's angle from vertical [deg], the centre along the initial long axis
+        from the strip's near face [m] (-hu lying flat, about +hz standing at the stop), the
+        free joint's velocity (6,): linear, then angular)."""
+        pos, R = self.object_pose(env)
+        joint = env.model.joint("carton")
+        u = rot_z(env.state.yaw)[:, 0]
+        return (float(np.degrees(np.arccos(min(1.0, abs(R[2, 0]))))),
+                float(u @ (pos - env.state.pos) - env.state.half[0]),
+                env.data.qvel[joint.dofadr[0]:joint.dofadr[0] + 6])
+
     def success(self, env: Env) -> bool:
-        _, _, vel = self._carton(env)
-        hz = env.state.half[2]
-        upright = self._tilt_deg(env) <= UPRIGHT_DEG
-        at_rest = np.linalg.norm(vel[3:]) < REST_MPS and np.linalg.norm(vel[:3]) < REST_RADPS
+        tilt, centre_u, vel = self._motion(env)
+        at_rest = np.linalg.norm(vel[:3]) < REST_MPS and np.linalg.norm(vel[3:]) < REST_RADPS
         # standing between the strip and the backstop: not slid over the stop, not toppled
-        at_stop = 0.0 <= self._centre_u(env) <= 2 * hz + BACKSTOP_GAP_M
-        return bool(upright and at_rest and at_stop and env.peak_force_n < CRUSH_N)
+        at_stop = 0.0 <= centre_u <= 2 * env.state.half[2] + BACKSTOP_GAP_M
+        return bool(tilt <= UPRIGHT_DEG and at_rest and at_stop and env.peak_force_n < CRUSH_N)
 
     def metrics(self, env: Env) -> dict[str, float]:
-        _, _, vel = self._carton(env)
-        return {"tilt_deg": self._tilt_deg(env), "centre_u_m": self._centre_u(env),
-                "carton_speed_mps": float(np.linalg.norm(vel[3:]))}
+        tilt, centre_u, vel = self._motion(env)
+        return {"tilt_deg": tilt, "centre_u_m": centre_u,
+                "carton_speed_mps": float(np.linalg.norm(vel[:3]))}
 
     def make_operator(self, env: Env, rng: np.random.Generator) -> CartonOperator:
         s = env.state
@@ -191,11 +159,8 @@ class FlipCarton(Task):
 class CartonOperator(ScriptedOperator):
     """Find the near end face by touch, pivot the carton on an arc under a light push, let go
     when the push vanishes (past the tipping point), back off when it grows too large.
-
-    Perception: the carton's pose and size with a few millimetres of error. Feel: the force fed
-    back to the leader, low-passed. Works in the carton's vertical plane: ``u`` along its long
-    axis toward the stop, ``z`` up; the fingertip point is the pads' front-bottom edge.
-    """
+    Perception: the carton's pose and size, a few mm off. Works in the carton's vertical plane:
+    ``u`` along its long axis toward the stop, ``z`` up; the fingertip is the pads' front edge."""
 
     TOUCH_N = 1.0  # [N] push felt along u that means "touching the near end face"
     PUSH_N = 3.0  # [N] the least push kept along the carton's axis while lifting
@@ -203,8 +168,7 @@ class CartonOperator(ScriptedOperator):
     PUSH_TOP_N = 1.0  # [N] near the tipping point, ease off down to this push
     PUSH_MAX_N = 15.0  # [N] above it, hold the arc (and ease off)
     LOST_N = 0.3  # [N] the push has vanished
-    OMEGA = 0.4  # [rad/s] arc rate
-    OMEGA_TOP = 0.12  # [rad/s] arc rate near the tipping point
+    OMEGA, OMEGA_TOP = 0.4, 0.12  # [rad/s] arc rate; near the tipping point
     PRESS_GAIN = 0.004  # [m/s/N] press-in rate per newton of missing push
     PRESS_RATE = 0.015  # [m/s] largest press-in / ease-off rate along the carton's axis
     EASE_RATE = 0.004  # [m/s] ease-off rate near the tipping point
@@ -313,4 +277,10 @@ class CartonOperator(ScriptedOperator):
         return self._cmd(self.u, self.height)
 
 
-TASK = FlipCarton()
+TASK = FlipCarton(
+    name="flip_carton", instruction="flip the carton upright", object_body="carton",
+    variants=("nominal", "ood-object"), trials={"nominal": 20, "ood-object": 20},
+    max_duration_s=16.0,
+    torque_reveals="whether the fingertip still bears on the carton: the push rises as it lifts "
+                   "and vanishes at the tipping point, when it falls onto the stop (pressing on "
+                   "crushes it); and how heavy the carton is")

@@ -1,19 +1,12 @@
-"""Insertions: a peg held in the gripper goes into a hole of (sub-)millimetre clearance.
+"""Insertions, one family: a peg held in the gripper into a hole of (sub-)millimetre clearance.
 
-One family, two members: ``shaft_in_hole`` (a 20 mm square shaft, a 21 mm square hole 40 mm
-deep between four walls) and ``usb_insertion`` (a USB-A plug: a 12 x 4.5 mm metal shell, the
-rigid payload, in front of a 16 x 8 mm plastic housing, a massless collision geom added by
-:meth:`UsbInsertion.add_tool`; a receptacle block with a 12.6 x 5.1 mm slot, 14 mm deep, 0.3 mm
-clearance a side; its ``ood-task`` variant raises it on a 45 mm pedestal in new colours). The
-hole is on a seeded pose on the table. Success, by forward kinematics of the follower: the
-peg's tip inside the hole and ``success_depth_m`` below its face (usb: 11 of 12 mm, the
-housing seated). What the torque reveals: resting on the face a fraction of a millimetre off
-the hole, sliding over it, dropping in, seating and jamming are the same picture at 96x96 but
-differ by newtons in tau_ext: the face's push, its loss, the sharp rise at seating.
-
-The operator approaches, lowers until it feels the face, searches a spiral under light
-pressure until the face gives way, then pushes in (each member's own insert, back-off and
-finish phases; its thresholds are its parameter set).
+``shaft_in_hole``: a 20 mm square shaft into a 21 mm square hole 40 mm deep between four walls.
+``usb_insertion``: a USB-A plug (a 12 x 4.5 mm metal shell, the payload, before a 16 x 8 mm
+housing that :meth:`UsbInsertion.add_tool` adds) into a 12.6 x 5.1 mm slot 14 mm deep, 0.3 mm a
+side; ``ood-task`` raises the socket on a 45 mm pedestal in new colours. Success, by the
+follower's forward kinematics: the tip inside the hole, ``success_depth_m`` below its face.
+The operator approaches, lowers until it feels the face, spirals under light pressure until
+the face gives way, then pushes in (each member's own phases).
 """
 
 from __future__ import annotations
@@ -40,12 +33,10 @@ FIXTURE_HALF_M, FIXTURE_HEIGHT_M = 0.04, 0.04  # [m] outer half width, height
 SHAFT = Payload("shaft", (SHAFT_HALF_M, SHAFT_HALF_M, SHAFT_LENGTH_M / 2), SHAFT_OFFSET_M, 0.05)
 
 # usb_insertion: the shell in front of the housing; a slot in a block on a pedestal (ood-task)
-SHELL_HALF_M = (0.006, 0.00225)  # [m] half width of the metal shell (x: wide face, y: narrow)
-SHELL_LENGTH_M = 0.012  # [m] inserted length
+SHELL_HALF_M, SHELL_LENGTH_M = (0.006, 0.00225), 0.012  # [m] the metal shell: half width, length
 HOUSING_HALF_M = (0.008, 0.004, 0.012)  # [m] plastic housing, centred on the tcp
 SHELL_OFFSET_M = HOUSING_HALF_M[2] + SHELL_LENGTH_M / 2  # [m] shell centre along the tcp z axis
-SLOT_HALF_M = (0.0063, 0.00255)  # [m] half size of the slot: 0.3 mm clearance a side
-SLOT_DEPTH_M = 0.014  # [m]
+SLOT_HALF_M, SLOT_DEPTH_M = (0.0063, 0.00255), 0.014  # [m] the slot: 0.3 mm clearance a side
 CONTACT_SOLREF = [0.002, 1.0]  # stiff contacts: penetration well under the 0.3 mm clearance
 METAL_FRICTION = [0.15, 0.005, 0.0001]
 PLUG = Payload("usb_plug", (*SHELL_HALF_M, SHELL_LENGTH_M / 2), SHELL_OFFSET_M, 0.012,
@@ -53,9 +44,7 @@ PLUG = Payload("usb_plug", (*SHELL_HALF_M, SHELL_LENGTH_M / 2), SHELL_OFFSET_M, 
 
 
 @dataclass
-class HoleState(EpisodeState):
-    pos: np.ndarray  # [m] the hole's frame on the table
-    yaw: float  # [rad]
+class HoleState(EpisodeState):  # pos, yaw: the hole's frame on the table
     top: float  # [m] height of the hole's face
 
 
@@ -76,6 +65,7 @@ class Insertion(Task):
     solref: list[float] = field(default_factory=lambda: [0.004, 1.0])
     friction: list[float] = field(default_factory=lambda: [0.1, 0.005, 0.0001])
     tint_amount: float = scene.TINT
+    operator: type[InsertionOperator] | None = None  # the member's scripted operator
 
     def add_objects(self, spec, variant: str) -> None:
         top, (a, b), (A, B) = self.top_m[variant], self.hole_half_m, self.block_half_m
@@ -121,58 +111,12 @@ class Insertion(Task):
         # depth below the face, and how far off the hole's axis the tip is
         return {"depth_m": float(env.state.top - z), "off_axis_m": float(np.hypot(x, y))}
 
-
-@dataclass
-class ShaftInHole(Insertion):
-    name: str = "shaft_in_hole"
-    instruction: str = "insert the shaft into the hole"
-    payload: Payload | None = SHAFT
-    max_duration_s: float = 14.0
-    torque_reveals: str = ("contact with the rim, sliding on the top face, dropping into the hole "
-                           "and jamming: millimetres in the image, newtons in tau_ext")
-    object_body: str = "fixture"
-    finger_m: float = 0.0095
-    force_geoms: tuple[str, ...] = ("robot/shaft",)
-    tip_m: float = SHAFT_OFFSET_M + SHAFT_LENGTH_M / 2
-    hole_half_m: tuple[float, float] = (HOLE_HALF_M, HOLE_HALF_M)
-    block_half_m: tuple[float, float] = (FIXTURE_HALF_M, FIXTURE_HALF_M)
-    depth_m: float = FIXTURE_HEIGHT_M  # through to the table
-    top_m: dict[str, float] = field(default_factory=lambda: {"nominal": FIXTURE_HEIGHT_M})
-    success_depth_m: float = 0.025
-    yaw_range: float = 0.25
-    rgba: dict[str, list[float]] = field(default_factory=lambda: {"nominal": [0.2, 0.35, 0.6, 1.0]})
-
-    def make_operator(self, env: Env, rng: np.random.Generator) -> ShaftOperator:
-        return ShaftOperator(self, env.state, env.follower.tcp_pos, rng)
+    def make_operator(self, env: Env, rng: np.random.Generator) -> InsertionOperator:
+        return self.operator(self, env.state, env.follower.tcp_pos, rng)
 
 
-@dataclass
 class UsbInsertion(Insertion):
-    name: str = "usb_insertion"
-    instruction: str = "insert the usb plug into the socket"
-    variants: tuple[str, ...] = ("nominal", "ood-task")
-    trials: dict[str, int] = field(default_factory=lambda: {"nominal": 20, "ood-task": 10})
-    payload: Payload | None = PLUG
-    max_duration_s: float = 16.0
-    torque_reveals: str = ("the plug resting on the socket face a fraction of a millimetre off "
-                           "the slot, dropping in, and the housing seating on the face look the "
-                           "same at 96x96; tau_ext shows the face's push, its loss and the "
-                           "sharp rise at seating")
-    object_body: str = "socket"
-    finger_m: float = 0.0042  # [m] per side, on the housing
-    force_geoms: tuple[str, ...] = ("robot/usb_plug", "robot/usb_housing")
-    tip_m: float = SHELL_OFFSET_M + SHELL_LENGTH_M / 2
-    hole_half_m: tuple[float, float] = SLOT_HALF_M
-    block_half_m: tuple[float, float] = (0.02, 0.014)
-    depth_m: float = SLOT_DEPTH_M
-    top_m: dict[str, float] = field(default_factory=lambda: {"nominal": 0.03, "ood-task": 0.075})
-    success_depth_m: float = 0.011  # seated within 1 mm
-    yaw_range: float = 0.3
-    rgba: dict[str, list[float]] = field(default_factory=lambda: {
-        "nominal": [0.15, 0.15, 0.17, 1.0], "ood-task": [0.85, 0.85, 0.8, 1.0]})
-    solref: list[float] = field(default_factory=lambda: CONTACT_SOLREF)
-    friction: list[float] = field(default_factory=lambda: METAL_FRICTION)
-    tint_amount: float = 0.08
+    """The usb member's extras: the slot's dark mouth, the OOD mount plate, the housing."""
 
     def add_objects(self, spec, variant: str) -> None:
         super().add_objects(spec, variant)
@@ -198,46 +142,38 @@ class UsbInsertion(Insertion):
             contype=2, conaffinity=1, group=1, density=0.0, solref=CONTACT_SOLREF,
             friction=[0.3, 0.005, 0.0001])
 
-    def make_operator(self, env: Env, rng: np.random.Generator) -> UsbOperator:
-        return UsbOperator(self, env.state, env.follower.tcp_pos, rng)
-
 
 class InsertionOperator(ScriptedOperator):
     """Approach, lower until the face is felt, spiral search under light pressure until the
     face gives way, then the member's own phases (:meth:`finish`).
 
-    Perception: the hole's pose with a seeded error (``LOOK``), the peg's position with a
-    seeded bias (``EYE``). Feel: the force fed back to the leader, low-passed.
+    Perception: the hole's pose with a seeded error, the peg's position with a seeded bias.
+    Feel: the force fed back to the leader, low-passed. Each member sets, as class attributes:
+    LOOK, EYE (sigma, clip [m] of the seen hole position and of the seen peg's bias);
+    APPROACH_M (the approach ends with the tip this far above the face), SLOW_M, SLOW_MPS
+    (closer than SLOW_M, descend at SLOW_MPS); TOUCH_N (an upward feel: resting on the face);
+    PRESS_M (search pushing this far below the touched face); DROP_M (the tip this far below
+    it: dropped in); SEARCH_SPEED [m/s], SPIRAL_PITCH_M, MIN_RADIUS_M (the spiral), past
+    SEARCH_RADIUS_M look again and descend from AGAIN_M above the face; STEER_GAIN (share of
+    the seen error corrected each tick); LOST_N (an upward feel below it while searching: the
+    face gave way), STOP_AT_DROP (stop steering there), FORGET_ON_LOOK (drop the correction).
     """
 
-    LOOK: tuple[float, float]  # [m] sigma, clip of the hole's seen position
-    EYE: tuple[float, float]  # [m] sigma, clip of the seen peg position's bias
-    APPROACH_M: float  # [m] the approach ends with the tip this far above the face
-    SLOW_M: float  # [m] below this height over the face, descend at SLOW_MPS
-    SLOW_MPS: float
-    TOUCH_N: float  # [N] upward feel that means "resting on the face"
-    PRESS_M: float  # [m] how far below the touched face the hand pushes while searching
-    DROP_M: float  # [m] the tip below the touched face by this much: it dropped in
-    SEARCH_SPEED: float  # [m/s] along the spiral
-    SPIRAL_PITCH_M: float  # [m] radial step per turn
-    MIN_RADIUS_M: float
-    SEARCH_RADIUS_M: float  # [m] look again past this
-    STEER_GAIN: float  # [-] share of the seen error corrected each tick
-    AGAIN_M: float  # [m] after looking again, descend from this far above the face
-    FINGER_M: float
+    LOST_N, STOP_AT_DROP, FORGET_ON_LOOK = -np.inf, False, False
 
     def __init__(self, task: Insertion, state: HoleState, tcp_start, rng: np.random.Generator):
         super().__init__(tcp_start, rng)
-        self.tip_m = task.tip_m
+        self.task, self.tip_m = task, task.tip_m
         self.hole_pos, self.hole_yaw, self.top = np.asarray(state.pos), float(state.yaw), state.top
         self.look()
         self.R_goal = rot_z(self.yaw_est) @ GRIPPER_DOWN
-        self.z_target, self.jams = 0.0, 0
+        self.z_target = 0.0
         self.spiral = Spiral(self.SPIRAL_PITCH_M, self.SEARCH_SPEED, self.MIN_RADIUS_M)
         self.surface_z = self.top  # [m] where the tip last touched the face
         self.correction = np.zeros(2)  # [m] visual correction of the hand's xy
         self.eye_bias = clipped_normal(rng, self.EYE[0], self.EYE[1], 2)  # [m] of the peg
         self.xy = self.est[:2].copy()
+        self.tries = 0  # jams at one spot
 
     def look(self) -> None:
         """Estimate the hole's pose by eye."""
@@ -247,7 +183,7 @@ class InsertionOperator(ScriptedOperator):
     def command(self, W_p=None, W_R=None, finger_m=None, done: bool = False) -> OperatorCommand:
         """By default the leader's tcp above the tip's target (the peg points down)."""
         W_p = np.r_[self.xy, self.z_target + self.tip_m] if W_p is None else W_p
-        return super().command(W_p, self.R_goal if W_R is None else W_R, self.FINGER_M, done)
+        return super().command(W_p, self.R_goal if W_R is None else W_R, self.task.finger_m, done)
 
     def act(self, view: OperatorView) -> OperatorCommand:
         t = view.time_s
@@ -283,26 +219,18 @@ class InsertionOperator(ScriptedOperator):
         seen = view.follower_tcp_pos[:2] + self.eye_bias
         self.correction += self.STEER_GAIN * (path - seen)
         self.xy = path + self.correction
-        if tip_z < self.surface_z - self.DROP_M or self.face_lost():
-            self.dropped(view)
+        if tip_z < self.surface_z - self.DROP_M or self.fz < self.LOST_N:
+            if self.STOP_AT_DROP:
+                self.xy = view.leader_tcp_pos[:2].copy()  # stop there and push in
             self.goto("insert", t)  # the face's push gave way: the peg is over the hole
         elif self.spiral.radius > self.SEARCH_RADIUS_M:
             self.look()
             self.spiral.theta = 0.0
             self.z_target = self.top + self.AGAIN_M
-            self.looked_again()
+            if self.FORGET_ON_LOOK:
+                self.correction[:] = 0.0
             self.xy = self.est[:2].copy()
             self.goto("descend", t)
-
-    def face_lost(self) -> bool:
-        """Whether the feel says the face no longer holds the peg (default: only the drop)."""
-        return False
-
-    def dropped(self, view: OperatorView) -> None:
-        """On the drop into the hole (default: keep steering)."""
-
-    def looked_again(self) -> None:
-        """After a new look (default: keep the visual correction)."""
 
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
         """The member's phases after the search; a command ends the act early."""
@@ -316,15 +244,14 @@ class ShaftOperator(InsertionOperator):
     APPROACH_M, SLOW_M, SLOW_MPS = 0.012, 0.004, 0.008
     TOUCH_N, PRESS_M, DROP_M = 3.0, 0.004, 0.0025
     SEARCH_SPEED, SPIRAL_PITCH_M, MIN_RADIUS_M, SEARCH_RADIUS_M = 0.008, 0.0007, 0.0005, 0.0035
-    STEER_GAIN, AGAIN_M, FINGER_M = 0.05, 0.004, 0.0095
+    STEER_GAIN, AGAIN_M = 0.05, 0.004
     JAM_N = 14.0  # [N] upward feel while inserting that means "jammed"
 
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
-        bottom = self.top - ShaftInHole.success_depth_m
+        bottom = self.top - self.task.success_depth_m
         if self.phase == "insert":
             self.z_target = max(self.z_target - per_tick(0.025), bottom - 0.006)
             if self.fz > self.JAM_N and tip_z > bottom:
-                self.jams += 1
                 self.z_target = tip_z + 0.004
                 self.goto("backoff" if tip_z < self.top - 0.008 else "descend", t)
             elif tip_z <= bottom - 0.003:
@@ -347,35 +274,21 @@ class UsbOperator(InsertionOperator):
     APPROACH_M, SLOW_M, SLOW_MPS = 0.010, 0.003, 0.006
     TOUCH_N, PRESS_M, DROP_M = 2.5, 0.003, 0.002
     SEARCH_SPEED, SPIRAL_PITCH_M, MIN_RADIUS_M, SEARCH_RADIUS_M = 0.006, 0.0004, 0.0004, 0.0024
-    STEER_GAIN, AGAIN_M, FINGER_M = 0.01, 0.003, UsbInsertion.finger_m
+    STEER_GAIN, AGAIN_M = 0.01, 0.003
+    LOST_N, STOP_AT_DROP, FORGET_ON_LOOK = 0.5, True, True
     SEAT_N = 3.0  # [N] upward feel, tip deep enough: the housing sits on the face
     JAM_N = 8.0  # [N] upward feel with the tip shallow: jammed
-    LOST_N = 0.5  # [N] upward feel while searching below which the face no longer holds it
     RETRIES = 2  # jams at one spot before the search goes on
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.tries = 0
-
-    def face_lost(self) -> bool:
-        return self.fz < self.LOST_N
-
-    def dropped(self, view: OperatorView) -> None:
-        self.xy = view.leader_tcp_pos[:2].copy()  # stop there and push in
-
-    def looked_again(self) -> None:
-        self.correction[:] = 0.0
-
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
-        top, deep = self.top, self.top - UsbInsertion.success_depth_m
+        top, deep = self.top, self.top - self.task.success_depth_m
         if self.phase == "insert":
             speed = 0.015 if tip_z > top - SHELL_LENGTH_M + 0.003 else 0.004  # slow to seat
             self.z_target = max(self.z_target - per_tick(speed), top - SLOT_DEPTH_M - 0.002)
             if self.fz > self.SEAT_N and tip_z <= deep - 0.0003:
                 self.goto("seated", t)  # the housing pushes back from the face: home
             elif self.fz > self.JAM_N and tip_z > deep:
-                self.jams += 1  # pushing hard and still shallow: jammed, back off and retry
-                self.tries += 1
+                self.tries += 1  # pushing hard and still shallow: jammed, back off and retry
                 self.z_target = tip_z + 0.002
                 self.goto("backoff", t)
         elif self.phase == "backoff":
@@ -394,4 +307,26 @@ class UsbOperator(InsertionOperator):
         return None
 
 
-SHAFT_TASK, USB_TASK = ShaftInHole(), UsbInsertion()
+SHAFT_TASK = Insertion(
+    name="shaft_in_hole", instruction="insert the shaft into the hole", payload=SHAFT,
+    max_duration_s=14.0, object_body="fixture", finger_m=0.0095, force_geoms=("robot/shaft",),
+    torque_reveals="contact with the rim, sliding on the top face, dropping into the hole and "
+                   "jamming: millimetres in the image, newtons in tau_ext",
+    tip_m=SHAFT_OFFSET_M + SHAFT_LENGTH_M / 2, hole_half_m=(HOLE_HALF_M, HOLE_HALF_M),
+    block_half_m=(FIXTURE_HALF_M, FIXTURE_HALF_M), depth_m=FIXTURE_HEIGHT_M,  # through
+    top_m={"nominal": FIXTURE_HEIGHT_M}, success_depth_m=0.025, yaw_range=0.25,
+    rgba={"nominal": [0.2, 0.35, 0.6, 1.0]}, operator=ShaftOperator)
+USB_TASK = UsbInsertion(
+    name="usb_insertion", instruction="insert the usb plug into the socket", payload=PLUG,
+    variants=("nominal", "ood-task"), trials={"nominal": 20, "ood-task": 10},
+    max_duration_s=16.0, object_body="socket", finger_m=0.0042,  # per side, on the housing
+    force_geoms=("robot/usb_plug", "robot/usb_housing"),
+    torque_reveals="the plug resting on the socket face a fraction of a millimetre off the "
+                   "slot, dropping in, and the housing seating on the face look the same at "
+                   "96x96; tau_ext shows the face's push, its loss and the sharp rise at seating",
+    tip_m=SHELL_OFFSET_M + SHELL_LENGTH_M / 2, hole_half_m=SLOT_HALF_M, block_half_m=(0.02, 0.014),
+    depth_m=SLOT_DEPTH_M, top_m={"nominal": 0.03, "ood-task": 0.075},
+    success_depth_m=0.011,  # seated within 1 mm
+    yaw_range=0.3, solref=CONTACT_SOLREF, friction=METAL_FRICTION, tint_amount=0.08,
+    rgba={"nominal": [0.15, 0.15, 0.17, 1.0], "ood-task": [0.85, 0.85, 0.8, 1.0]},
+    operator=UsbOperator)

@@ -1,11 +1,10 @@
 """The scripted operator's skeleton: phases, the felt-force filter, moves, the spiral search.
 
-A scripted operator is a person at the leader arm (:class:`stages.sim.teleop.Operator`): at
-every operator tick (``OPERATOR_RATE_HZ``) it feels the force fed back to the leader through a
-hand's ~50 ms low-pass (:meth:`ScriptedOperator.feel`), decides by feel and by eye which phase
-it is in, and says where the leader's tcp should go. Moves are minimum-jerk shares of a
-phase's duration (:meth:`ScriptedOperator.share`); rates [unit/s] become steps per operator
-tick by :func:`per_tick` (or, in operators that integrate, times ``DT_S``).
+A scripted operator is a person at the leader arm (:class:`stages.sim.teleop.Operator`): each
+operator tick it feels the force fed back through a hand's ~50 ms low-pass (:meth:`feel`),
+decides by feel and by eye which phase it is in, and says where the leader's tcp goes. Moves
+are minimum-jerk shares of a phase's duration (:meth:`share`); rates become steps per tick by
+:func:`per_tick` (or times ``DT_S``).
 """
 
 from __future__ import annotations
@@ -30,10 +29,8 @@ def clipped_normal(rng: np.random.Generator, sigma, clip: float, size=None):
 
 
 class ScriptedOperator:
-    """What every scripted operator has: a start, a phase and its start time, a felt force.
-
-    tcp_start: the follower's tcp at the reset [m] (3,), where the first move starts.
-    """
+    """What every scripted operator has: a phase and its start time, a felt force, and the
+    start ``tcp_start`` (the follower's tcp at the reset [m] (3,), where the first move starts)."""
 
     def __init__(self, tcp_start: np.ndarray, rng: np.random.Generator):
         self.rng = rng
@@ -56,8 +53,7 @@ class ScriptedOperator:
         self.phase, self.t_phase = phase, t
 
     def share(self, t: float, duration_s: float, delay_s: float = 0.0) -> float:
-        """The minimum-jerk share in [0, 1] of a move of ``duration_s`` that starts
-        ``delay_s`` after the phase did."""
+        """The minimum-jerk share of a move of ``duration_s`` from ``delay_s`` into the phase."""
         return min_jerk((t - self.t_phase - delay_s) / duration_s)
 
     def from_start(self, goal: np.ndarray, s: float) -> np.ndarray:
@@ -71,11 +67,8 @@ class ScriptedOperator:
 
 
 class Spiral:
-    """An Archimedean spiral about a centre, walked at a constant path speed.
-
-    pitch_m: radial step per turn [m]; speed_mps: along the path [m/s]; min_radius_m: the
-    radius the angular rate is computed at near the centre.
-    """
+    """An Archimedean spiral about a centre, walked at ``speed_mps`` along the path; radial step
+    ``pitch_m`` a turn, the angular rate computed at ``min_radius_m`` or more."""
 
     def __init__(self, pitch_m: float, speed_mps: float, min_radius_m: float):
         self.pitch_m, self.speed_mps, self.min_radius_m = pitch_m, speed_mps, min_radius_m

@@ -1,28 +1,18 @@
 """Rolling plasticine: a plastic blob rolled into a long cylinder under a flat palm.
 
 The blob is a flex body (tetrahedra, viscoplastic: ``<elasticity yield=...>``), a Ø20x30 mm
-cylinder (L/D 1.53) lying on the table at a seeded pose (x, y, yaw); the robot holds a flat palm
-(a rigid payload). The operator's hand is stiff (``feedback_gain`` 0.25: the palm goes where it
-is told, yet the full force is felt): it lowers the palm onto the blob, rolls it back and forth
-across the log's current axis while closing the palm-to-table gap stroke by stroke (by eye),
-eases off whenever the felt force passes a cap (crushing, not rolling), stops pressing once the
-log looks long enough, rolls one last stroke while rising (no dwell that would flatten it) and
-lifts.
-
-Success (stated here; computed after the lift from the flex vertices): the palm clear of the log
-and the log long, round and whole: L/D (length over the volume-equivalent diameter) >= 2.7,
-ovality (cross-section, sqrt of the second-moment ratio) <= 1.2, volume ratio >= 0.97, no
-inverted tetrahedra, worst tet quality >= 0.1, peak palm contact force <= 15 N. Over-pressing
-(a gap ~1 mm too small, or rolling on past the target) thins the log until its elements invert
-and it loses volume, and pressing without rolling flattens it (ovality): both fail.
-What the torque reveals: whether the palm rolls the log (a few newtons, the flow threshold) or
-crushes it (force rising past the cap): a millimetre of palm height, invisible at 96x96, is the
-difference between a log and a pancake.
+cylinder (L/D 1.53) at a seeded pose; the robot holds a flat palm (a rigid payload). The
+operator's hand is stiff (``feedback_gain`` 0.25: the palm goes where it is told, the full force
+is felt): it lowers the palm onto the blob, rolls it back and forth across the log's axis while
+closing the palm-to-table gap stroke by stroke (by eye), eases off whenever the felt force
+passes a cap, stops once the log looks long enough, rolls one last stroke rising, and lifts.
+Success (after the lift, from the flex vertices): the palm clear of the log, L/D >= 2.7,
+ovality <= 1.2, volume ratio >= 0.97, no inverted tetrahedra, worst tet quality >= 0.1, peak
+palm force <= 15 N; over-pressing thins the log until elements invert, pressing without rolling
+flattens it.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -30,15 +20,14 @@ import numpy as np
 from stages.sim import scene
 from stages.sim.clocks import OPERATOR_RATE_HZ
 from stages.sim.env import Env
-from stages.sim.flex import cylinder_mesh, tet_quality, tet_volumes
+from stages.sim.flex import cylinder_mesh, cylinder_shape, flexcomp_xml
 from stages.sim.kinematics import GRIPPER_DOWN, rot_z
 from stages.sim.robot import Payload
 from stages.sim.teleop import OperatorCommand, OperatorView
 from stages.tasks.base import EpisodeState, Task
 from stages.tasks.operator import ScriptedOperator, clipped_normal, per_tick
 
-BLOB_RADIUS_M = 0.010  # [m] of the meshed cylinder
-BLOB_LENGTH_M = 0.030  # [m]
+BLOB_RADIUS_M, BLOB_LENGTH_M = 0.010, 0.030  # [m] of the meshed cylinder
 VERTEX_RADIUS_M = 0.0005  # [m] collision radius of the flex vertices
 BLOB_MASS_KG = 0.014
 BLOB_HOME = np.array([0.5, 0.0, BLOB_RADIUS_M + VERTEX_RADIUS_M])  # [m] compiled pose (axis along y)
@@ -51,59 +40,19 @@ PALM_BOTTOM_M = PALM.offset_m + PALM_HALF_M[2]  # [m] palm's underside along the
 CLAY_CONTYPE = 4  # the clay touches only the table and the palm (not the arm's meshes: 3x cheaper)
 COLOURS = {"nominal": (0.85, 0.42, 0.25), "ood-object": (0.25, 0.45, 0.9)}  # clay rgb
 
-# success thresholds (module docstring). DESIGN.md "Plasticine" used L/D 3.0 / ovality 1.15 for
-# plates driven open-loop without an arm; rolled by the arm here, the operator stops at a seen
-# length of 44 mm and ends at L/D 2.79-3.04, ovality 1.02-1.17, quality 0.34-0.41, palm peaks
-# 11.4-14.3 N (craft collect, 20 seeds, 20/20); further rolling inverts elements within a
-# stroke or two, so the target L/D cannot be pushed much higher
-MIN_LD = 2.7
-MAX_OVALITY = 1.2
-MIN_VOLUME_RATIO = 0.97
-MIN_TET_QUALITY = 0.1
+# success: the operator stops at a seen length of 44 mm and ends at L/D 2.79-3.04, ovality
+# 1.02-1.17, quality 0.34-0.41, palm peaks 11.4-14.3 N (20 seeds, 20/20); rolling on inverts
+# elements within a stroke or two (DESIGN.md "Plasticine": 3.0 / 1.15 for plates without an arm)
+MIN_LD, MAX_OVALITY, MIN_VOLUME_RATIO, MIN_TET_QUALITY = 2.7, 1.2, 0.97, 0.1
 MAX_PALM_FORCE_N = 15.0
 LIFTED_M = 0.005  # [m] palm underside at least this far above the log's top
-
-
 MESH_VERTS, MESH_TETS = cylinder_mesh(BLOB_RADIUS_M, BLOB_LENGTH_M)
-OUTER = np.array([i for i in range(len(MESH_VERTS)) if i % 19 >= 7])  # surface ring vertices
+ELASTICITY = 'young="3e6" poisson="0.3" damping="0.03" yield="0.00333"'
 
 
 def log_shape(x: np.ndarray) -> dict[str, float]:
-    """Shape of the deformed blob from its vertices x (N, 3) [m].
-
-    The axis is the principal direction; length along it; diameter from the volume
-    (D = sqrt(4 V / (pi L))); ovality sqrt(l1 / l2) of the cross-section's second moments
-    (surface vertices of the middle 60 %); volume ratio against the undeformed mesh.
-    """
-    volume = float(tet_volumes(x, MESH_TETS).sum())
-    centre = x.mean(0)
-    axis = np.linalg.svd(x - centre, full_matrices=False)[2][0]
-    along = (x - centre) @ axis
-    length = float(np.ptp(along))
-    diameter = float(np.sqrt(4 * volume / (np.pi * length))) if volume > 0 else 0.0
-    ring = OUTER[np.abs(along[OUTER]) < 0.3 * length]
-    radial = (x[ring] - centre) - np.outer(along[ring], axis)
-    moments = np.linalg.eigvalsh(np.cov(radial.T))[1:]  # the cross-section's two
-    quality = tet_quality(x, MESH_TETS)
-    return {"length_m": length, "diameter_m": diameter,
-            "l_over_d": length / diameter if diameter > 0 else 0.0,
-            "ovality": float(np.sqrt(moments[1] / max(moments[0], 1e-12))),
-            "volume_ratio": volume / float(tet_volumes(MESH_VERTS, MESH_TETS).sum()),
-            "min_tet_quality": float(quality.min()), "inverted_tets": float((quality <= 0).sum()),
-            "top_z_m": float(x[:, 2].max())}
-
-
-def _flex_xml(rgb: tuple[float, float, float]) -> str:
-    contact = " ".join(f'{k}="{" ".join(map(str, np.atleast_1d(v)))}"' for k, v in CONTACT.items())
-    points = " ".join(f"{c:.6f}" for c in (MESH_VERTS + BLOB_HOME).ravel())
-    elements = " ".join(map(str, MESH_TETS.ravel()))
-    return f"""<mujoco><worldbody>
-  <flexcomp name="clay" type="direct" dim="3" radius="{VERTEX_RADIUS_M}" mass="{BLOB_MASS_KG}"
-            rgba="{rgb[0]} {rgb[1]} {rgb[2]} 1" point="{points}" element="{elements}">
-    <contact {contact} selfcollide="none" contype="{CLAY_CONTYPE}" conaffinity="{CLAY_CONTYPE}"/>
-    <edge equality="false"/>
-    <elasticity young="3e6" poisson="0.3" damping="0.03" yield="0.00333"/>
-  </flexcomp></worldbody></mujoco>"""
+    """Shape of the deformed blob from its vertices x (N, 3) [m]."""
+    return cylinder_shape(x, MESH_VERTS, MESH_TETS)
 
 
 def _set_contact(geom) -> None:
@@ -111,29 +60,7 @@ def _set_contact(geom) -> None:
     geom.friction, geom.solref, geom.solimp = CONTACT["friction"], CONTACT["solref"], CONTACT["solimp"]
 
 
-@dataclass
-class ClayState(EpisodeState):
-    pos: np.ndarray  # [m] where the blob was placed
-    yaw: float  # [rad] its axis's yaw at the reset
-
-
-@dataclass
 class RollPlasticine(Task):
-    name: str = "roll_plasticine"
-    instruction: str = "roll the plasticine into a long cylinder"
-    variants: tuple[str, ...] = ("nominal", "ood-object")
-    trials: dict[str, int] = field(default_factory=lambda: {"nominal": 12, "ood-object": 20})
-    payload: Payload | None = PALM
-    max_duration_s: float = 38.0
-    timestep_s: float = TIMESTEP_S
-    feedback_gain: float = 0.25  # a stiff hand: the commanded palm height is what the palm does
-    torque_reveals: str = ("whether the palm rolls the log (a few newtons, the flow threshold) "
-                           "or crushes it (force rising past the cap): a millimetre of palm "
-                           "height, invisible at 96x96, plain in tau_ext")
-    start_z_m: float = 0.09
-    force_every: int = 5
-    force_geoms: tuple[str, ...] = ("robot/palm",)
-
     def add_objects(self, spec, variant: str) -> None:
         spec.option.timestep = TIMESTEP_S
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_DISCRETE
@@ -142,7 +69,9 @@ class RollPlasticine(Task):
         table = spec.geom("table")
         _set_contact(table)
         table.contype = table.conaffinity = scene.WORLD_CONTYPE | CLAY_CONTYPE
-        clay = mujoco.MjSpec.from_string(_flex_xml(COLOURS[variant]))
+        clay = mujoco.MjSpec.from_string(flexcomp_xml(
+            "clay", MESH_VERTS + BLOB_HOME, MESH_TETS, COLOURS[variant], VERTEX_RADIUS_M,
+            BLOB_MASS_KG, CONTACT, CLAY_CONTYPE, ELASTICITY))
         spec.attach(clay, frame=spec.worldbody.add_frame(), prefix="clay/")
 
     def add_tool(self, robot_spec, variant: str) -> None:
@@ -150,7 +79,7 @@ class RollPlasticine(Task):
         _set_contact(palm)
         palm.conaffinity |= CLAY_CONTYPE
 
-    def place(self, env: Env, rng: np.random.Generator) -> ClayState:
+    def place(self, env: Env, rng: np.random.Generator) -> EpisodeState:
         model = env.model
         pos = np.array([rng.uniform(0.46, 0.54), rng.uniform(-0.06, 0.06), BLOB_HOME[2]])
         yaw = float(rng.uniform(-0.3, 0.3))
@@ -159,25 +88,23 @@ class RollPlasticine(Task):
         for body, p in zip(bodies, target, strict=True):
             adr = model.jnt_qposadr[model.body_jntadr[body]]
             env.data.qpos[adr: adr + 3] = p - model.body_pos[body]
-        return ClayState(pos=pos, yaw=yaw)
+        return EpisodeState(pos=pos, yaw=yaw)
 
-    def tint(self, env: Env, state: ClayState, rng: np.random.Generator) -> None:
+    def tint(self, env: Env, state: EpisodeState, rng: np.random.Generator) -> None:
         base = np.array(COLOURS[env.variant])
         env.model.flex_rgba[0, :3] = np.clip(base + rng.uniform(-0.08, 0.08, 3), 0.0, 1.0)
 
-    def start_tcp(self, env: Env, state: ClayState, rng: np.random.Generator
+    def start_tcp(self, env: Env, state: EpisodeState, rng: np.random.Generator
                   ) -> tuple[np.ndarray, np.ndarray]:
         start = state.pos + np.array([rng.uniform(-0.04, 0.0), rng.uniform(-0.03, 0.03), 0.0])
         start[2] = self.start_z_m
         return start, rot_z(state.yaw) @ GRIPPER_DOWN
 
     # success -------------------------------------------------------------------------------
-    def _palm_bottom_z(self, env: Env) -> float:
-        return float(env.follower.tcp_pos[2] - PALM_BOTTOM_M)
-
     def metrics(self, env: Env) -> dict[str, float]:
         shape = log_shape(env.data.flexvert_xpos.copy())
-        shape["palm_clearance_m"] = self._palm_bottom_z(env) - shape["top_z_m"]
+        palm_bottom_z = float(env.follower.tcp_pos[2] - PALM_BOTTOM_M)
+        shape["palm_clearance_m"] = palm_bottom_z - shape["top_z_m"]
         return shape
 
     def success(self, env: Env) -> bool:
@@ -199,27 +126,20 @@ class RollPlasticine(Task):
 
 class RollOperator(ScriptedOperator):
     """Approach, lower onto the blob, roll with a closing gap under a felt-force cap, stop when
-    the log looks long enough, lift.
-
-    Perception: the blob's pose, the log's axis and length by eye (a few hundredths of a radian,
-    half a millimetre) and the palm's height (sub-millimetre), all with seeded errors. Feel: the
-    upward force on the palm; the hand is stiff (``feedback_gain``), so the palm's height is the
-    control input and the felt force the flow / safety signal: above CAP_N the log is being
-    crushed, not rolled, and the hand eases off.
-    """
+    the log looks long enough, lift. Perception: the blob's pose, the log's axis and length and
+    the palm's height by eye, with seeded errors. Feel: the upward force on the palm; the hand is
+    stiff, so the palm's height is the control and the felt force the flow / safety signal
+    (above CAP_N the log is being crushed, not rolled: ease off)."""
 
     CAP_N = 7.0  # [N] ease off above this (contact peaks run ~1.7x the felt, low-passed force)
     STROKE_M = 0.025  # [m] half amplitude of a stroke
     STROKE_S = 2.0  # [s] one stroke (one way)
-    START_GAP_M = 0.0205  # [m] palm-to-table gap at the first stroke
-    END_GAP_M = 0.0160  # [m] at the last
-    STROKES = 13
-    MAX_STROKES = 15  # give up (finish and lift) after this many: fits max_duration_s
+    START_GAP_M, END_GAP_M = 0.0205, 0.0160  # [m] palm-to-table gap at the first, last stroke
+    STROKES, MAX_STROKES = 13, 15  # the gap schedule's; give up (finish, lift) after MAX_STROKES
     TARGET_LEN_M = 0.044  # [m] the log seen this long at a stroke's end: stop (L/D ~ 2.65)
     FINISH_RISE_M = 0.0015  # [m] the palm rises this much over the finishing stroke
     GAP_GAIN = 0.05  # [-] per tick, visual correction of the hand's height
-    PRESS_M_S = 0.002  # [m/s] the fastest the hand presses down
-    EASE_M_S = 0.004  # [m/s] how fast it eases off above the cap
+    PRESS_M_S, EASE_M_S = 0.002, 0.004  # [m/s] the fastest press down; the ease-off above the cap
 
     def __init__(self, blob_pos, blob_yaw, tcp_start, rng: np.random.Generator, look=None):
         super().__init__(tcp_start, rng)
@@ -312,4 +232,12 @@ class RollOperator(ScriptedOperator):
         return self.command(self._hand(end, self.z_tcp), self.R, 0.0)
 
 
-TASK = RollPlasticine()
+TASK = RollPlasticine(
+    name="roll_plasticine", instruction="roll the plasticine into a long cylinder",
+    variants=("nominal", "ood-object"), trials={"nominal": 12, "ood-object": 20}, payload=PALM,
+    max_duration_s=38.0, timestep_s=TIMESTEP_S, start_z_m=0.09, force_every=5,
+    force_geoms=("robot/palm",),
+    feedback_gain=0.25,  # a stiff hand: the commanded palm height is what the palm does
+    torque_reveals="whether the palm rolls the log (a few newtons, the flow threshold) or "
+                   "crushes it (force rising past the cap): a millimetre of palm height, "
+                   "invisible at 96x96, plain in tau_ext")

@@ -1,23 +1,17 @@
 """Wipe a whiteboard: a compliant eraser pad, a marked area of dirt on a board.
 
 The board is a thin white box on a mocap body, flat on the table (nominal) or tilted 10-20 deg
-on a wedge (``ood-task``). Its marked area is a grid of non-colliding dark cells (boxes:
-cylinders render ten times slower). The eraser is a rigid holder in the gripper (a
-:class:`Payload`, in Pinocchio and MuJoCo) and a felt pad below it on a slide joint along the tcp
-z axis (3000 N/m, 30 N s/m; a rigid pad gives 20 +- 18 N, DESIGN.md), added in ``add_tool``; its
-small mass shows up in tau_ext, as a real tool's would.
-
-Wiping physics (:meth:`WipeWhiteboard.on_tick`): a cell is wiped when the pad presses on the
-board with a normal force above ``CLEAR_N`` (MuJoCo contact ground truth) and the pad's face is
-within ``CLEAR_GAP_M`` of the board at the cell. Success (the paper's criterion): at least 90% of
-the marked area wiped. What the torque reveals: a pad that skims the board (a few newtons) and
-one that presses (10 N) look the same at 96x96, and the dirt left behind is a few pixels; the
-normal force is plain in tau_ext.
+on a wedge (``ood-task``); its marked area is a grid of non-colliding dark cells (boxes:
+cylinders render ten times slower). The eraser is a rigid holder in the gripper (a payload) and
+a felt pad below it on a slide joint along the tcp z axis (3000 N/m, 30 N s/m; a rigid pad gives
+20 +- 18 N, DESIGN.md), added in ``add_tool``. A cell is wiped when the pad presses on the board
+above ``CLEAR_N`` (MuJoCo contact ground truth) with its face within ``CLEAR_GAP_M`` of the cell
+(:meth:`WipeWhiteboard.on_force`); success: 90% of the area wiped.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -34,15 +28,12 @@ from stages.tasks.operator import DT_S, ScriptedOperator, clipped_normal
 BOARD_HALF_M = (0.15, 0.19, 0.008)  # [m] half extents of the board plate (x, y, thickness)
 AREA_HALF_M = (0.07, 0.09)  # [m] half extents of the marked area on the board (board frame)
 CELL_M = 0.02  # [m] side of one dirt cell (each box costs render time: ~20 us a camera)
-HOLDER_HALF_M = (0.012, 0.02, 0.018)  # [m] the eraser's rigid handle, tcp frame (slim:
-# the wrist camera looks past it)
+HOLDER_HALF_M = (0.012, 0.02, 0.018)  # [m] the eraser's handle, tcp frame (slim: the wrist camera)
 PAD_HALF_M = (0.04, 0.025, 0.007)  # [m] the felt pad, tcp frame
 PAD_CENTRE_M = HOLDER_HALF_M[2] + 0.002 + PAD_HALF_M[2]  # [m] along the tcp z axis, at rest
 PAD_FACE_M = PAD_CENTRE_M + PAD_HALF_M[2]  # [m] the pad's face along the tcp z axis, at rest
-PAD_STIFFNESS = 3000.0  # [N/m] of the pad's slide joint
-PAD_DAMPING = 30.0  # [N s/m]
-PAD_TILT_STIFFNESS = 1.5  # [N m/rad] the felt conforms to the board: two soft hinges
-PAD_TILT_DAMPING = 0.02  # [N m s/rad]
+PAD_STIFFNESS, PAD_DAMPING = 3000.0, 30.0  # [N/m], [N s/m] of the pad's slide joint
+PAD_TILT_STIFFNESS, PAD_TILT_DAMPING = 1.5, 0.02  # [N m/rad], [N m s/rad]: two soft hinges
 PAD_MASS_KG = 0.03
 CLEAR_N = 6.0  # [N] pad normal force that wipes the dirt under it
 CLEAR_GAP_M = 0.001  # [m] the pad's face must be this close to the board at a cell
@@ -71,32 +62,14 @@ def board_rotation(yaw: float, tilt: float) -> np.ndarray:
 
 
 @dataclass
-class BoardState(EpisodeState):
-    pos: np.ndarray  # [m] the centre of the board's top face
+class BoardState(EpisodeState):  # pos: the centre of the board's top face
     rot: np.ndarray  # W_R_board (3, 3)
-    yaw: float  # [rad]
     tilt: float  # [rad] 0 on the table, 10-20 deg on the wedge (ood-task)
     area_xy: np.ndarray  # [m] the marked area's centre on the board (board frame)
     cleared: np.ndarray  # bool (len(CELLS),): the cells wiped so far
-    wipe_force_n: float = 0.0  # [N] the pad's normal force at the last sample
 
 
-@dataclass
 class WipeWhiteboard(Task):
-    name: str = "wipe_whiteboard"
-    instruction: str = "wipe the marked area of the whiteboard clean"
-    variants: tuple[str, ...] = ("nominal", "ood-task")
-    trials: dict[str, int] = field(default_factory=lambda: {"nominal": 12, "ood-task": 10})
-    payload: Payload | None = HOLDER
-    max_duration_s: float = 24.0
-    torque_reveals: str = ("how hard the eraser presses: skimming the board (dirt stays) and "
-                           "pressing 10 N (dirt wiped) look alike at 96x96, a few pixels of dirt "
-                           "left behind, but differ by newtons in tau_ext")
-    finger_m: float = FINGER_M
-    start_x_m: tuple[float, float] = (0.38, 0.45)
-    start_z_m: float = 0.25
-    force_every: int = CLEAR_EVERY
-
     # scene ---------------------------------------------------------------------------------
     def add_objects(self, spec, variant: str) -> None:
         box = mujoco.mjtGeom.mjGEOM_BOX
@@ -177,7 +150,6 @@ class WipeWhiteboard(Task):
 
     def on_force(self, env: Env, force: float) -> None:
         """The wiping physics, at every force sample: the cells under a pressing pad clear."""
-        env.state.wipe_force_n = force
         if force < CLEAR_N:
             return
         model, data = env.model, env.data
@@ -195,14 +167,11 @@ class WipeWhiteboard(Task):
             env.state.cleared |= wiped
             model.geom_rgba[self._dirt_ids(model)[wiped], 3] = 0.0
 
-    def coverage(self, env: Env) -> float:
-        return float(env.state.cleared.mean())
-
     def success(self, env: Env) -> bool:
-        return self.coverage(env) >= SUCCESS_COVERAGE
+        return self.metrics(env)["coverage"] >= SUCCESS_COVERAGE
 
     def metrics(self, env: Env) -> dict[str, float]:
-        return {"coverage": self.coverage(env),
+        return {"coverage": float(env.state.cleared.mean()),
                 "board_tilt_deg": float(np.rad2deg(env.state.tilt))}
 
     def make_operator(self, env: Env, rng: np.random.Generator) -> WipeOperator:
@@ -212,19 +181,15 @@ class WipeWhiteboard(Task):
 
 class WipeOperator(ScriptedOperator):
     """Approach, lower until the pad is felt on the board, then wipe a boustrophedon over the
-    marked area while regulating the felt normal force by the commanded depth.
-
-    Perception: the board pose with millimetre and sub-degree error (its height is uncertain by a
-    few mm, which at the pad's 3 kN/m is the whole force range). Feel: the force fed back to the
-    leader, low-passed, tared in free air, projected on the estimated board normal.
-    """
+    marked area, the felt normal force regulated by the commanded depth. Perception: the board
+    pose with mm and sub-degree errors (a few mm of height is the whole force range at 3 kN/m).
+    Feel: the force fed back, low-passed, tared in free air, along the estimated board normal."""
 
     TOUCH_N = 2.0  # [N] felt normal force that means "the pad is on the board"
     TARGET_N = 11.0  # [N] pressure to keep while wiping (band ~8-15 N)
     DEPTH_GAIN = 0.0025  # [m/(N s)] integral gain of depth on the force error
     HOVER_M = 0.03  # [m] above the board before lowering
-    LOWER_SPEED = 0.015  # [m/s]
-    WIPE_SPEED = 0.06  # [m/s] along the path
+    LOWER_SPEED, WIPE_SPEED = 0.015, 0.06  # [m/s] lowering; along the path
     STEER_GAIN = 0.05  # [-] share of the seen in-plane error corrected each 10 ms
     LANE_X_M = (-0.045, 0.0, 0.045)  # [m] lanes across the marked area (board x)
     SWEEP_Y_M = AREA_HALF_M[1] - PAD_HALF_M[1] + 0.012  # [m] the pad centre runs to +- this
@@ -310,4 +275,11 @@ class WipeOperator(ScriptedOperator):
         return self.command(self._tcp(xy + self.correction, self.height), self.R_tool, FINGER_M)
 
 
-TASK = WipeWhiteboard()
+TASK = WipeWhiteboard(
+    name="wipe_whiteboard", instruction="wipe the marked area of the whiteboard clean",
+    variants=("nominal", "ood-task"), trials={"nominal": 12, "ood-task": 10}, payload=HOLDER,
+    max_duration_s=24.0, finger_m=FINGER_M, start_x_m=(0.38, 0.45), start_z_m=0.25,
+    force_every=CLEAR_EVERY,
+    torque_reveals="how hard the eraser presses: skimming the board (dirt stays) and pressing "
+                   "10 N (dirt wiped) look alike at 96x96, a few pixels of dirt left behind, but "
+                   "differ by newtons in tau_ext")
