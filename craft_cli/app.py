@@ -19,6 +19,7 @@ from typing import Annotated
 
 import typer
 
+from craft_cli import __version__
 from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt
 from craft_cli.commands_stages import collect, convert, evaluate, pretrain, report, run, train
 from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, tasks
@@ -42,8 +43,6 @@ app.add_typer(cache_app, name="cache")
 
 def _version(value: bool) -> None:
     if value:
-        from craft_cli import __version__
-
         typer.echo(f"craft {__version__}")
         raise typer.Exit()
 

@@ -12,7 +12,9 @@ from __future__ import annotations
 import functools
 import inspect
 import json
+import logging
 import sys
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +22,10 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from craft_cli import pipeline
 from craft_cli.cache import Cache, Outcome
-from stages.common.errors import BadInput, CraftError
+from craft_cli.cache_files import read_manifest
+from stages.common.errors import BadInput, CraftError, UnknownName
 from stages.common.settings import SETTING, default, fields_of, spec_of
 
 DEFAULT_CACHE_DIR = ".craft"
@@ -60,7 +64,6 @@ def merge_options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbo
                      json_ or base.json, verbose or base.verbose)
     root.obj = merged
     if merged.verbose:
-        import logging
 
         logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                             format="%(levelname)s %(name)s: %(message)s")
@@ -126,7 +129,6 @@ def guard(fn: F) -> F:
             return fn(*args, **kwargs)
         except CraftError as exc:
             if _verbose(ctx, kwargs):
-                import traceback
 
                 traceback.print_exc(file=sys.stderr)
             error_line(str(exc))
@@ -140,7 +142,6 @@ def guard(fn: F) -> F:
             if type(exc).__module__.startswith(("click", "typer")):
                 raise
             if _verbose(ctx, kwargs):
-                import traceback
 
                 traceback.print_exc(file=sys.stderr)
                 error_line(f"internal error: {type(exc).__name__}: {exc}")
@@ -173,7 +174,6 @@ def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
     """Resolve a positional artifact argument: a directory (or a file in one), a path relative
     to the cache, or a key prefix of a ``stage`` artifact. BadInput unless it is a ``stage``
     artifact."""
-    from craft_cli.cache_files import read_manifest
 
     candidates = [Path(ref), cache.root / ref]
     path = next((p for p in candidates if p.is_dir()), None)
@@ -197,10 +197,9 @@ def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[st
     """Build the config of ``stage`` from ``values`` and run it through the cache
     (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.Cache.run`)."""
     from craft_cli.console import StageConsole
-    from craft_cli.pipeline import load_stage, make_config
 
-    impl = load_stage(stage)
-    config = make_config(impl, values)
+    impl = pipeline.load_stage(stage)
+    config = pipeline.make_config(impl, values)
     cache = open_cache(opts)
     with StageConsole() as ui:
         cache.log = ui.note
@@ -229,12 +228,8 @@ def emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) -
 
 def registry_task(name: str) -> Any:
     """The registry's task ``name`` (UnknownName lists those that exist)."""
-    from craft_cli.pipeline import load_tasks
-    from stages.common.errors import UnknownName
 
-    registry = load_tasks()
-    if registry is None:
-        raise CraftError("the task registry (stages.tasks.TASKS) is not available")
+    registry = pipeline.load_tasks()
     if name not in registry:
         raise UnknownName("task", name, registry)
     return registry[name]

@@ -9,13 +9,16 @@ are imported inside them only.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
+from craft_cli import pipeline
 from craft_cli.cache import Cache
+from craft_cli.cache_files import KEY_PREFIX_LEN, read_manifest
 from craft_cli.cli_common import (
     CacheDirOpt,
     JsonOpt,
@@ -32,6 +35,7 @@ from craft_cli.cli_common import (
     resolve_artifact,
     run_stage,
 )
+from craft_cli.recipe import load_recipe
 from stages.collect import CollectConfig
 from stages.common.backends import Runtime
 from stages.common.errors import BadInput
@@ -183,7 +187,6 @@ def evaluate(
     Writes a record per trial and results.json with the success rate and its Wilson 95%
     interval. Prints the success rate, then the results artifact's path.
     """
-    from craft_cli.pipeline import default_trials
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
     cache = open_cache(opts)
@@ -193,7 +196,7 @@ def evaluate(
     variant = settings["variant"]
     check_task_variant(spec, variant)
     settings = {**settings, "task": task,
-                "trials": settings["trials"] or default_trials({task: spec}, task, variant)}
+                "trials": settings["trials"] or pipeline.default_trials({task: spec}, task, variant)}
     outcome = run_stage(opts, "eval", settings, {"checkpoint": path},
                          f"eval {task} @ {variant}", verify_inputs, **Runtime(**runtime).kwargs())
     emit(opts, outcome)
@@ -201,7 +204,6 @@ def evaluate(
 
 def _trained_task(cache: Cache, artifact: Path) -> str:
     """The collect task upstream of a checkpoint, found by walking the manifests' inputs."""
-    from craft_cli.cache_files import read_manifest
 
     path: Path | None = artifact
     for _ in range(8):
@@ -244,7 +246,6 @@ def report(
 
 
 def _export(artifact: Path, out: Path) -> None:
-    import shutil
 
     try:
         shutil.copytree(artifact, out, dirs_exist_ok=True)
@@ -274,8 +275,6 @@ def run(
     eval variant) -> report. A second run of the same recipe is all cache hits; changing one
     field re-runs exactly the stages downstream of it. Prints the report's path last.
     """
-    from craft_cli import pipeline
-    from craft_cli.recipe import load_recipe
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
     loaded = load_recipe(recipe)
@@ -314,7 +313,6 @@ class _ConsoleReporter:
 
 
 def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
-    from craft_cli.cache_files import KEY_PREFIX_LEN
     from craft_cli.console import stdout_table
 
     final = statuses[-1]

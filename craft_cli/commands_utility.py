@@ -5,14 +5,16 @@ Registered on the Typer app (and its ``cache`` group) in :mod:`craft_cli.app`.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import sys
 from typing import Annotated, Any
 
 import typer
 
+from craft_cli import pipeline
+from craft_cli.cache_files import KEY_PREFIX_LEN
 from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, guard, merge_options, open_cache
-from stages.common.errors import CraftError
 
 # --------------------------------------------------------------------------------------------
 # craft cache ...
@@ -25,7 +27,6 @@ def cache_ls(
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """List the cache's artifacts: stage, key prefix, config, size, created."""
-    from craft_cli.cache_files import KEY_PREFIX_LEN
     from craft_cli.console import human_size, stdout_table
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
@@ -49,7 +50,6 @@ def _config_summary(config: dict[str, Any], width: int = 70) -> str:
 
 
 def _local_time(iso: str) -> str:
-    import datetime as dt
 
     try:
         return dt.datetime.fromisoformat(iso).astimezone().strftime("%Y-%m-%d %H:%M")
@@ -121,12 +121,9 @@ def tasks(
 ) -> None:
     """List the task registry: each task's variants, trial counts and instruction."""
     from craft_cli.console import stdout_table
-    from craft_cli.pipeline import load_tasks
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
-    registry = load_tasks()
-    if registry is None:
-        raise CraftError("the task registry (stages.tasks.TASKS) is not available")
+    registry = pipeline.load_tasks()
     items = [registry[name] for name in sorted(registry)]
     if opts.json:
         typer.echo(json.dumps({"tasks": [

@@ -58,27 +58,16 @@ def load_stage(name: str) -> StageImpl:
     if name not in STAGES:
         raise BadInput(f"unknown stage {name!r}; known: {', '.join(STAGES)}")
     module_name, config_name, _ = STAGES[name]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name and (exc.name == module_name or module_name.startswith(exc.name + ".")):
-            raise StageFailed(f"stage {name} is not available: no module {module_name}") from exc
-        raise
-    try:
-        return StageImpl(name, getattr(module, config_name), module.run,
-                         getattr(module, "SCHEMA_VERSION", 1))
-    except AttributeError as exc:
-        raise StageFailed(f"stage {name}: {module_name} lacks {exc.name or exc}") from exc
+    module = importlib.import_module(module_name)
+    return StageImpl(name, getattr(module, config_name), module.run,
+                     getattr(module, "SCHEMA_VERSION", 1))
 
 
-def load_tasks() -> Mapping[str, Any] | None:
-    """The task registry ``stages.tasks.TASKS`` (name -> task), or None while it does not exist."""
-    try:
-        module = importlib.import_module("stages.tasks")
-    except ModuleNotFoundError:
-        return None
-    tasks = getattr(module, "TASKS", None)
-    return tasks if isinstance(tasks, Mapping) and tasks else None
+def load_tasks() -> Mapping[str, Any]:
+    """The task registry ``stages.tasks.TASKS`` (imported here: the tasks import MuJoCo)."""
+    from stages.tasks import TASKS
+
+    return TASKS
 
 
 def config_fields(cls: type) -> tuple[str, ...]:

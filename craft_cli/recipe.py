@@ -247,8 +247,7 @@ def load_recipe(path: Path | str) -> Recipe:
 def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
     """Check task names and the task variants the recipe asks for against the task registry.
 
-    ``tasks`` is the registry (name -> task with ``.variants``); None skips the check (the
-    registry could not be imported). Policy and training-variant names are checked by the
+    ``tasks`` is the registry (name -> task with ``.variants``); None skips the check. Policy and training-variant names are checked by the
     stage configs' settings.
     """
     for table, runtime in (("collect", recipe.collect.runtime), ("eval", recipe.eval.runtime)):

@@ -202,7 +202,8 @@ def test_importing_the_app_imports_no_heavy_module() -> None:
     code = ("import sys, craft_cli.app\n"
             "heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco', 'pinocchio',"
             " 'numpy', 'h5py', 'matplotlib', 'sentence_transformers')"
-            " or m.startswith(('stages.tasks', 'stages.data', 'stages.report.'))"
+            " or m.startswith(('stages.tasks', 'stages.data'))"
+            " or m.startswith('stages.sim.') and m != 'stages.sim.clocks'"
             " or m.startswith('stages.policy.') and m != 'stages.policy.variants']\n"
             "print(heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

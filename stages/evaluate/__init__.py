@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from stages.common.backends import check_backend, map_jobs
+from stages.common.metrics import wilson_interval
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import MAX_SEED, check, check_seed, setting
 
@@ -109,8 +110,6 @@ def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
 
 
 def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dict[str, Any]:
-    from stages.common.metrics import wilson_interval
-
     successes = sum(r["success"] for r in records)
     train = ckpt_config.get("train", {})
     return {

@@ -11,8 +11,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stages.policy.dataset import Demos, window_batch
+from stages.data.validate import validate_dataset
+from stages.policy.checkpoint import load_model
+from stages.policy.dataset import Demos, load_demos, window_batch
 from stages.policy.model import PolicyNet
+from stages.policy.reliance import modality_reliance
 from stages.policy.trainer import Setup, swapped_in, to_device
 
 VALID_WINDOWS = 256  # fixed validation windows scored at each checkpoint
@@ -73,7 +76,6 @@ def valid_loss(s: Setup, config) -> float:
 def reliance(s: Setup, config) -> dict:
     """The modality-reliance diagnostic (``stages.policy.reliance``) on the validation windows
     (the train split's if there is none), with the weights the checkpoint stores."""
-    from stages.policy.reliance import modality_reliance
 
     demos = s.valid if s.valid is not None else s.train
     with swapped_in(s.net, s.ema) as net:
@@ -130,9 +132,6 @@ def open_loop_scores(net: PolicyNet, demos: Demos, language: torch.Tensor, chunk
 def rescore(checkpoint: Path, dataset: Path, windows: int = 64) -> dict:
     """:func:`open_loop_scores` of a saved policy on a dataset's validation demos (the train
     split's if it has none), e.g. for checkpoints trained before the summary carried them."""
-    from stages.data.validate import validate_dataset
-    from stages.policy.checkpoint import load_model
-    from stages.policy.dataset import load_demos
 
     net, embeddings, config = load_model(checkpoint)
     path = Path(dataset)
