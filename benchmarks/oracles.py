@@ -50,7 +50,7 @@ def run_task(task: str, episodes: int, seed: int, workers: int, tmp: Path) -> di
     import numpy as np
 
     from stages import collect, convert
-    from stages.common.backends import map_jobs
+    from stages.common.backends import Runtime, map_jobs
     from stages.evaluate import oracles
     from stages.policy.variants import ACTION_MODES
 
@@ -62,7 +62,7 @@ def run_task(task: str, episodes: int, seed: int, workers: int, tmp: Path) -> di
     _, demos = oracles.read_demos(dataset)
     jobs = [(task, str(dataset), i, oracle, mode) for mode in ACTION_MODES
             for oracle in oracles.ORACLES for i in range(len(demos))]
-    results = list(map_jobs(_job, jobs, workers))
+    results = list(map_jobs(_job, jobs, Runtime(workers=workers)))
     out: dict = {}
     for mode in ACTION_MODES:
         rec: dict = {"failed": {}}

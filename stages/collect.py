@@ -13,12 +13,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from stages.common.backends import check_backend, map_jobs
+from stages.common.backends import Runtime, map_jobs
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import MAX_SEED, check, check_seed, setting
 from stages.sim.clocks import (
     CAMERA_RATE_HZ,
+    CAMERA_SIZE_PX,
     FOLLOWER_RATE_HZ,
     LEADER_RATE_HZ,
     POLICY_RATE_HZ,
@@ -39,7 +40,8 @@ class CollectConfig:
                         high=MAX_SEED)
     variant: str = setting("nominal", "Task variant: nominal or an OOD variant.")
     operator: str = setting("scripted", "Who drives the leader arm.", choices=OPERATORS)
-    camera_size: int = setting(128, "Rendered camera size.", low=16, high=256, unit="px")
+    camera_size: int = setting(CAMERA_SIZE_PX, "Rendered camera size.", low=16, high=256,
+                               unit="px")
     rate_hz: float = setting(
         POLICY_RATE_HZ, "Command rate: the leader's joints are sent to the follower, and a policy "
         "trained on these demos acts, this often (the action contract, stages.sim.command).",
@@ -59,15 +61,14 @@ class CollectConfig:
 
 
 def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
-        progress: ProgressFn | None = None, workers: int = 1, backend: str = "local",
-        scheduler: str | None = None) -> Path:
+        progress: ProgressFn | None = None, **runtime: Any) -> Path:
     """Collect ``config.episodes`` episodes into ``out_dir/episodes``; write ``summary.json``.
 
-    ``workers``/``backend``/``scheduler`` choose where episodes run (:mod:`stages.common.backends`).
+    ``runtime`` (:class:`~stages.common.backends.Runtime`'s fields) says where episodes run.
     On dask the workers must see ``out_dir`` (a shared file system)."""
     from stages.data import raw
 
-    check_backend(backend, scheduler)
+    where = Runtime(**runtime)
     progress = progress or no_progress
     episodes_dir = out_dir / "episodes"
     episodes_dir.mkdir(parents=True, exist_ok=True)
@@ -77,7 +78,7 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
     done = len(seeds) - len(todo)
     progress(done, len(seeds), f"collect {config.task}: {done} resumed")
     jobs = [(asdict(config), episodes_dir, s) for s in todo]
-    for _ in map_jobs(_collect_one, jobs, workers, backend, scheduler):
+    for _ in map_jobs(_collect_one, jobs, where):
         done += 1
         progress(done, len(seeds), f"collect {config.task}")
     records = [raw.read_attrs(raw.episode_path(episodes_dir, s)) for s in seeds]

@@ -205,6 +205,6 @@ def wait_for(predicate, timeout_s: float, what: str) -> None:
 if __name__ == "__main__":  # `python faults_support.py DIR`: map_jobs of two lingering jobs
     import faults_support  # the jobs travel by reference to this module, not to __main__
 
-    from stages.common.backends import map_jobs
+    from stages.common.backends import Runtime, map_jobs
 
-    list(map_jobs(faults_support.linger, [(sys.argv[1], 0), (sys.argv[1], 1)], workers=2))
+    list(map_jobs(faults_support.linger, [(sys.argv[1], 0), (sys.argv[1], 1)], Runtime(workers=2)))

@@ -124,18 +124,19 @@ def _with_init(init: Callable[[], None] | None, fn: Callable[[Any], Any], job: A
     return fn(job)
 
 
-def map_jobs(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int = 1,
-             backend: str = "local", scheduler: str | None = None,
+def map_jobs(fn: Callable[[Any], Any], jobs: Iterable[Any], runtime: Runtime | None = None,
              initializer: Callable[[], None] | None = None) -> Iterator[Any]:
-    """``fn(job)`` for each job, yielded in order as they finish in order.
+    """``fn(job)`` for each job, yielded in order as they finish in order, where ``runtime``
+    says (local processes by default).
 
     ``fn`` and ``initializer`` must be importable module-level functions (they travel to worker
     processes by reference); ``initializer`` runs once per local worker process, and before each
     job on dask (it must be cheap and idempotent).
     """
-    check_backend(backend, scheduler)
+    runtime = runtime or Runtime()
+    workers, scheduler = runtime.workers, runtime.scheduler
     jobs = list(jobs)
-    if backend == "dask":
+    if runtime.backend == "dask":
         yield from _dask_map(fn, jobs, workers, scheduler, initializer)
     elif workers > 1 and len(jobs) > 1:
         # spawn, not fork: a process that has already run torch (threads, OpenMP) can

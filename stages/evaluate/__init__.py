@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from stages.common.backends import check_backend, map_jobs
+from stages.common.backends import Runtime, map_jobs
 from stages.common.metrics import wilson_interval
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import MAX_SEED, check, check_seed, setting
@@ -38,8 +38,9 @@ class EvalConfig:
     trials: int = setting(0, "Rollouts; 0: the task's count for the variant.", low=0,
                           high=10_000)
     seed: int | None = setting(
-        None, "First scene seed (seeds seed + i of the split's stream); default: 1000 for eval "
-        "(held out from the collection seeds), 0 for train (the first demonstrations' scenes).",
+        None, "First scene seed (seeds seed + i of the split's stream); default: "
+        f"{FIRST_SEED['eval']} for eval (held out from the collection seeds), "
+        f"{FIRST_SEED['train']} for train (the first demonstrations' scenes).",
         low=0, high=MAX_SEED)
     split: str = setting("eval", "eval: held-out scenes | train: the demonstrations' own scenes "
                          "(the collection seed stream), to tell 'cannot fit' from 'cannot "
@@ -74,13 +75,12 @@ def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, A
 
 
 def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
-        progress: ProgressFn | None = None, workers: int = 1, backend: str = "local",
-        scheduler: str | None = None) -> Path:
+        progress: ProgressFn | None = None, **runtime: Any) -> Path:
     """Roll out ``inputs["checkpoint"]``; write ``results.json``, traces and videos.
 
-    ``workers``/``backend``/``scheduler`` choose where trials run (:mod:`stages.common.backends`);
-    the outcomes are the same whatever they are."""
-    check_backend(backend, scheduler)
+    ``runtime`` (:class:`~stages.common.backends.Runtime`'s fields) says where trials run; the
+    outcomes are the same wherever they do."""
+    where = Runtime(**runtime)
     progress = progress or no_progress
     checkpoint = Path(inputs["checkpoint"])
     task_name, trials, ckpt_config = resolve(config, checkpoint)
@@ -92,8 +92,8 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
     start = time.perf_counter()
     records: list[dict[str, Any]] = []
     progress(0, trials, f"eval {task_name}/{config.variant}")
-    for record in map_jobs(_trial, jobs, workers, backend, scheduler, initializer=_one_thread
-                           if workers > 1 or backend != "local" else None):
+    alone = where.workers <= 1 and where.backend == "local"
+    for record in map_jobs(_trial, jobs, where, initializer=None if alone else _one_thread):
         records.append(record)
         progress(len(records), trials, _progress_text(task_name, config, records))
     results = _results(config, task_name, ckpt_config, checkpoint, records,

@@ -1,7 +1,8 @@
-"""The rig's clocks: every rate of the simulated hardware, and the ticks they fall on.
+"""The rig's clocks: every rate of the simulated hardware, and the ticks they fall on; and the
+cameras' default size.
 
-Pure Python (no numpy), so that a stage's config can name its default rate without importing
-the simulation. Physics and control run at ``1 / TIMESTEP_S`` (a task may set another step);
+Pure Python (no numpy), so that a stage's config can name its defaults without importing the
+simulation. Physics and control run at ``1 / TIMESTEP_S`` (a task may set another step);
 every other stream is sampled on the physics ticks nearest its own clock.
 """
 
@@ -12,6 +13,7 @@ import math
 TIMESTEP_S = 0.001  # [s] the 1 kHz control and physics step
 POLICY_RATE_HZ = 20.0  # [Hz] the default command (= policy) rate of the action contract
 CAMERA_RATE_HZ = 30.0  # [Hz] both cameras, frames on their own clock from t = 0
+CAMERA_SIZE_PX = 128  # [px] the rendered side of both cameras, by default
 FOLLOWER_RATE_HZ = 500.0  # [Hz] the follower's joint state and torque in a raw episode
 LEADER_RATE_HZ = 250.0  # [Hz] the leader's joints and the feedback torque in a raw episode
 OPERATOR_RATE_HZ = 100.0  # [Hz] how often the scripted operator looks, feels and acts

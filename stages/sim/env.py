@@ -19,7 +19,13 @@ import numpy as np
 
 from stages.common import seeds
 from stages.sim import command, scene
-from stages.sim.clocks import CAMERA_RATE_HZ, POLICY_RATE_HZ, last_camera_tick, ticks_per_period
+from stages.sim.clocks import (
+    CAMERA_RATE_HZ,
+    CAMERA_SIZE_PX,
+    POLICY_RATE_HZ,
+    last_camera_tick,
+    ticks_per_period,
+)
 from stages.sim.follower import Follower
 from stages.sim.kinematics import Kinematics, quat_z
 from stages.sim.robot import NQ_ARM, Payload
@@ -63,7 +69,7 @@ class Env:
     render: False for rollouts that never look (oracles), which then carry no images.
     """
 
-    def __init__(self, task: EnvTask, variant: str = "nominal", camera_size: int = 128,
+    def __init__(self, task: EnvTask, variant: str = "nominal", camera_size: int = CAMERA_SIZE_PX,
                  render: bool = True, rate_hz: float = POLICY_RATE_HZ):
         self.task, self.variant, self.camera_size = task, variant, camera_size
         self.model = scene.build_model(task.payload, lambda spec: task.add_objects(spec, variant),

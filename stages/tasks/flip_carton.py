@@ -7,8 +7,7 @@ it over a low stop works). The fingertip pushes the near end along ``u`` on an a
 strip's edge; past the tipping point (~70 deg) the carton falls onto the backstop by itself.
 Success (the paper's "flipped over completely without dropping or damaging it"): upright within
 15 deg, at rest, its foot at the stop, and the robot's peak push on it (MuJoCo ground truth)
-below 25 N. Pushing on past the tipping point crushes it; the heavier OOD carton needs a
-harder push, which the image does not show.
+below 25 N. Pushing on past the tipping point crushes it; the heavier OOD carton needs more.
 """
 
 from __future__ import annotations

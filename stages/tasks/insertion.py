@@ -56,8 +56,8 @@ class Insertion(Task):
 
     tip_m: float = 0.0  # [m] the peg's tip along the tcp z axis
     hole_half_m: tuple[float, float] = (0.0, 0.0)  # [m] in the hole's frame (x, y)
-    block_half_m: tuple[float, float] = (0.0, 0.0)  # [m]
-    depth_m: float = 0.0  # [m]
+    block_half_m: tuple[float, float] = (0.0, 0.0)
+    depth_m: float = 0.0
     top_m: dict[str, float] = field(default_factory=dict)  # [m] per variant
     success_depth_m: float = 0.0  # [m] tip below the face
     yaw_range: float = 0.0  # [rad] the hole's yaw is drawn in +- this
@@ -106,9 +106,8 @@ class Insertion(Task):
         inside = abs(x) < self.hole_half_m[0] and abs(y) < self.hole_half_m[1]
         return bool(inside and z <= env.state.top - self.success_depth_m)
 
-    def metrics(self, env: Env) -> dict[str, float]:
+    def metrics(self, env: Env) -> dict[str, float]:  # the depth below the face, off the axis
         x, y, z = self.tip_in_hole(env)
-        # depth below the face, and how far off the hole's axis the tip is
         return {"depth_m": float(env.state.top - z), "off_axis_m": float(np.hypot(x, y))}
 
     def make_operator(self, env: Env, rng: np.random.Generator) -> InsertionOperator:
@@ -116,11 +115,11 @@ class Insertion(Task):
 
 
 class UsbInsertion(Insertion):
-    """The usb member's extras: the slot's dark mouth, the OOD mount plate, the housing."""
+    """The usb member's extras: the slot's dark mouth (visual only), the OOD scene's coloured
+    mount plate, the plug's housing."""
 
     def add_objects(self, spec, variant: str) -> None:
         super().add_objects(spec, variant)
-        # the slot's dark mouth (visual only), and in the OOD scene a coloured mount plate
         body = spec.body("socket")
         body.add_geom(name="socket_mouth", type=BOX, size=[*SLOT_HALF_M, 0.0005],
                       pos=[0.0, 0.0, self.top_m[variant] - SLOT_DEPTH_M + 0.0005],
@@ -133,21 +132,19 @@ class UsbInsertion(Insertion):
     def add_tool(self, robot_spec, variant: str) -> None:
         shell = robot_spec.geom(PLUG.name)
         shell.solref, shell.friction = CONTACT_SOLREF, METAL_FRICTION
-        # the housing: massless here (the payload body's inertia is explicit), so Pinocchio's
-        # payload and MuJoCo's agree
+        # the housing: massless (the payload's inertia is explicit: Pinocchio and MuJoCo agree)
         robot_spec.body(PLUG.name).add_geom(
             name="usb_housing", type=BOX, pos=[0.0, 0.0, -SHELL_OFFSET_M],
-            size=list(HOUSING_HALF_M),
-            rgba=[0.1, 0.1, 0.12, 1.0] if variant == "nominal" else [0.2, 0.3, 0.75, 1.0],
+            size=list(HOUSING_HALF_M), rgba=[0.1, 0.1, 0.12, 1.0] if variant == "nominal" else
+            [0.2, 0.3, 0.75, 1.0],
             contype=2, conaffinity=1, group=1, density=0.0, solref=CONTACT_SOLREF,
             friction=[0.3, 0.005, 0.0001])
 
 
 class InsertionOperator(ScriptedOperator):
     """Approach, lower until the face is felt, spiral search under light pressure until the
-    face gives way, then the member's own phases (:meth:`finish`).
-
-    Perception: the hole's pose with a seeded error, the peg's position with a seeded bias.
+    face gives way, then the member's own phases (:meth:`finish`). Perception: the hole's pose
+    with a seeded error, the peg's position with a seeded bias.
     Feel: the force fed back to the leader, low-passed. Each member sets, as class attributes:
     LOOK, EYE (sigma, clip [m] of the seen hole position and of the seen peg's bias);
     APPROACH_M (the approach ends with the tip this far above the face), SLOW_M, SLOW_MPS
@@ -156,10 +153,11 @@ class InsertionOperator(ScriptedOperator):
     it: dropped in); SEARCH_SPEED [m/s], SPIRAL_PITCH_M, MIN_RADIUS_M (the spiral), past
     SEARCH_RADIUS_M look again and descend from AGAIN_M above the face; STEER_GAIN (share of
     the seen error corrected each tick); LOST_N (an upward feel below it while searching: the
-    face gave way), STOP_AT_DROP (stop steering there), FORGET_ON_LOOK (drop the correction).
+    face gave way), STOP_AT_DROP (stop steering there), FORGET_ON_LOOK (drop the correction),
+    LABEL_APPROACH_END (the approach's last command is labelled "approach", not "descend").
     """
 
-    LOST_N, STOP_AT_DROP, FORGET_ON_LOOK = -np.inf, False, False
+    LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = -np.inf, False, False, False
 
     def __init__(self, task: Insertion, state: HoleState, tcp_start, rng: np.random.Generator):
         super().__init__(tcp_start, rng)
@@ -193,10 +191,12 @@ class InsertionOperator(ScriptedOperator):
         if self.phase == "approach":
             s = self.share(t, 2.0)
             goal = np.r_[self.est[:2], top + self.APPROACH_M + self.tip_m]
+            command = self.command(self.from_start(goal, s), rot_z(s * self.yaw_est) @ GRIPPER_DOWN)
             if s >= 1.0:
                 self.goto("descend", t)
                 self.z_target = top + self.APPROACH_M
-            return self.command(self.from_start(goal, s), rot_z(s * self.yaw_est) @ GRIPPER_DOWN)
+                command.phase = "approach" if self.LABEL_APPROACH_END else self.phase
+            return command
         if self.phase == "descend":
             self.z_target -= per_tick(0.02 if self.z_target > top + self.SLOW_M else self.SLOW_MPS)
             if tip_z < self.surface_z - self.DROP_M:
@@ -275,7 +275,7 @@ class UsbOperator(InsertionOperator):
     TOUCH_N, PRESS_M, DROP_M = 2.5, 0.003, 0.002
     SEARCH_SPEED, SPIRAL_PITCH_M, MIN_RADIUS_M, SEARCH_RADIUS_M = 0.006, 0.0004, 0.0004, 0.0024
     STEER_GAIN, AGAIN_M = 0.01, 0.003
-    LOST_N, STOP_AT_DROP, FORGET_ON_LOOK = 0.5, True, True
+    LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = 0.5, True, True, True
     SEAT_N = 3.0  # [N] upward feel, tip deep enough: the housing sits on the face
     JAM_N = 8.0  # [N] upward feel with the tip shallow: jammed
     RETRIES = 2  # jams at one spot before the search goes on
