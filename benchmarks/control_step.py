@@ -23,10 +23,10 @@ import numpy as np
 def main() -> None:
     import mujoco
 
-    from stages import robot, world
-    from stages.control import impedance_kernel
-    from stages.observer import observer_kernel
-    from stages.sim import Follower
+    from stages.sim import robot, scene
+    from stages.sim.control import impedance_kernel
+    from stages.sim.observer import observer_kernel
+    from stages.sim.follower import Follower
     from stages.tasks import get_task
 
     parser = argparse.ArgumentParser(description=__doc__)
@@ -37,7 +37,7 @@ def main() -> None:
     args = parser.parse_args()
 
     task = get_task("shaft_in_hole")
-    model = world.build_model(task.payload, lambda spec: task.add_objects(spec, "nominal"))
+    model = scene.build_model(task.payload, lambda spec: task.add_objects(spec, "nominal"))
     follower = Follower(model, task.payload)
     dt = model.opt.timestep
     t = np.arange(args.steps) * dt

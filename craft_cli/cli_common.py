@@ -1,27 +1,32 @@
 """What the ``craft`` commands share: the common options, error handling and stage helpers.
 
-:func:`_guard` turns a CraftError into one ``error: ...`` line and its exit code (0 ok, 1 stage
-failure, 2 bad input); :func:`_run_stage` builds a stage's config and runs it through the cache;
-:func:`_emit` prints the summary (or JSON) and the artifact path as the last line. Only typer and
-``stages.errors`` are imported here; everything heavy is imported inside the functions.
+:func:`guard` turns a CraftError into one ``error: ...`` line and its exit code (0 ok, 1 stage
+failure, 2 bad input); :func:`run_stage` builds a stage's config and runs it through the cache;
+:func:`emit` prints the summary (or JSON) and the artifact path as the last line;
+:func:`options_from` makes a command's options from a stage config's settings. Nothing heavy
+is imported here (rich, the stages' machinery: inside the functions).
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 import json
+import logging
 import sys
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 
-from stages.errors import BadInput, CraftError
-
-if TYPE_CHECKING:
-    from craft_cli.cache import Cache, Outcome
+from craft_cli import pipeline
+from craft_cli.cache import Cache, Outcome
+from craft_cli.cache_files import read_manifest
+from stages.common.errors import BadInput, CraftError, UnknownName
+from stages.common.settings import SETTING, default, fields_of, spec_of
 
 DEFAULT_CACHE_DIR = ".craft"
 
@@ -51,7 +56,7 @@ class Options:
         return self.cache_dir if self.cache_dir is not None else Path(DEFAULT_CACHE_DIR)
 
 
-def _options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: bool) -> Options:
+def merge_options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: bool) -> Options:
     """Merge a command's common options with those given before the command (``craft -v run``)."""
     root = ctx.find_root()
     base = root.obj if isinstance(root.obj, Options) else Options()
@@ -59,7 +64,6 @@ def _options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: b
                      json_ or base.json, verbose or base.verbose)
     root.obj = merged
     if merged.verbose:
-        import logging
 
         logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                             format="%(levelname)s %(name)s: %(message)s")
@@ -69,7 +73,51 @@ def _options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbose: b
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-def _guard(fn: F) -> F:
+def options_from(cls: type, *names: str, into: str) -> Callable[[F], F]:
+    """Give a Typer command one ``--option`` per field ``names`` of the settings dataclass
+    ``cls`` (every setting of it when none are named): the field's type, default and help, its
+    bounds in the help (the config checks them). The command gets the values as one dict
+    parameter ``into`` (field name -> value)."""
+    fields = fields_of(cls)
+    names = names or tuple(n for n, (f, _) in fields.items() if SETTING in f.metadata)
+    prefix = f"{into}__"
+
+    def decorate(fn: F) -> F:
+        signature = inspect.signature(fn, eval_str=True)
+        params = [p for p in signature.parameters.values() if p.name != into]
+        added = []
+        for name in names:
+            f, hint = fields[name]
+            spec = spec_of(f)
+            flag = "--" + (spec.name or name).replace("_", "-")
+            if hint is bool:
+                flag += f"/--no-{flag[2:]}"
+            words = [spec.help.rstrip(".") + (f" [{spec.unit}]" if spec.unit else "")]
+            if spec.bounds():
+                words.append(f"({spec.bounds()})")
+            if isinstance(spec.choices, tuple):
+                words.append(f"(one of: {', '.join(map(str, spec.choices))})")
+            option = typer.Option(flag, help=" ".join(words) + ".",
+                                  show_default=default(cls, name) is not None)
+            added.append(inspect.Parameter(prefix + name, inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                           default=default(cls, name),
+                                           annotation=Annotated[hint, option]))
+        at = next((i for i, p in enumerate(params) if p.default is not p.empty), len(params))
+        params = params[:at] + added + params[at:]
+
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            values = {k[len(prefix):]: kwargs.pop(k) for k in list(kwargs) if k.startswith(prefix)}
+            return fn(*args, **{into: values}, **kwargs)
+
+        wrapper.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
+
+
+def guard(fn: F) -> F:
     """Turn a CraftError into one ``error: ...`` line on stderr and its exit code."""
 
     @functools.wraps(fn)
@@ -81,7 +129,6 @@ def _guard(fn: F) -> F:
             return fn(*args, **kwargs)
         except CraftError as exc:
             if _verbose(ctx, kwargs):
-                import traceback
 
                 traceback.print_exc(file=sys.stderr)
             error_line(str(exc))
@@ -95,7 +142,6 @@ def _guard(fn: F) -> F:
             if type(exc).__module__.startswith(("click", "typer")):
                 raise
             if _verbose(ctx, kwargs):
-                import traceback
 
                 traceback.print_exc(file=sys.stderr)
                 error_line(f"internal error: {type(exc).__name__}: {exc}")
@@ -117,20 +163,17 @@ def _verbose(ctx: Any, kwargs: dict[str, Any]) -> bool:
 # helpers shared by the stage commands
 
 
-def _cache(opts: Options) -> Cache:
+def open_cache(opts: Options) -> Cache:
     """The cache of ``--cache-dir``; BadInput (before any work) when that path is a file."""
-    from craft_cli.cache import Cache
-
     if opts.cache_root.exists() and not opts.cache_root.is_dir():
         raise BadInput(f"--cache-dir {opts.cache_root}: is a file, not a directory")
     return Cache(opts.cache_root)
 
 
-def _artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
+def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
     """Resolve a positional artifact argument: a directory (or a file in one), a path relative
     to the cache, or a key prefix of a ``stage`` artifact. BadInput unless it is a ``stage``
     artifact."""
-    from craft_cli.cache import read_manifest
 
     candidates = [Path(ref), cache.root / ref]
     path = next((p for p in candidates if p.is_dir()), None)
@@ -149,16 +192,15 @@ def _artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
     return path.absolute()
 
 
-def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
+def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
                label: str, verify_inputs: bool = False, **runtime: Any) -> Outcome:
     """Build the config of ``stage`` from ``values`` and run it through the cache
     (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.Cache.run`)."""
     from craft_cli.console import StageConsole
-    from craft_cli.pipeline import load_stage, make_config
 
-    impl = load_stage(stage)
-    config = make_config(impl, values)
-    cache = _cache(opts)
+    impl = pipeline.load_stage(stage)
+    config = pipeline.make_config(impl, values)
+    cache = open_cache(opts)
     with StageConsole() as ui:
         cache.log = ui.note
         outcome = cache.run(stage, impl.run, config, inputs, progress=ui.progress(label),
@@ -168,7 +210,7 @@ def _run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[s
     return outcome
 
 
-def _emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) -> None:
+def emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) -> None:
     """The stage command's stdout: summary (or JSON), then the artifact path as the last line."""
     summary = outcome.summary
     if opts.json:
@@ -184,41 +226,17 @@ def _emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) 
     typer.echo(str(outcome.path))
 
 
-def _task(name: str) -> Any:
+def registry_task(name: str) -> Any:
     """The registry's task ``name`` (UnknownName lists those that exist)."""
-    from craft_cli.pipeline import load_tasks
-    from stages.errors import UnknownName
 
-    registry = load_tasks()
-    if registry is None:
-        raise CraftError("the task registry (stages.tasks.TASKS) is not available")
+    registry = pipeline.load_tasks()
     if name not in registry:
         raise UnknownName("task", name, registry)
     return registry[name]
 
 
-def _check_variant(task: Any, variant: str) -> None:
+def check_task_variant(task: Any, variant: str) -> None:
     known = tuple(getattr(task, "variants", ()) or ())
     if known and variant not in known:
         raise BadInput(f"unknown variant {variant!r} of task {getattr(task, 'name', '?')}; "
                        f"known: {', '.join(known)}")
-
-
-BackendOpt = Annotated[str, typer.Option(
-    help="Where jobs run: local (worker processes) or dask (a Dask cluster; optional extra).")]
-SchedulerOpt = Annotated[str | None, typer.Option(
-    show_default=False, help="Dask scheduler address (e.g. tcp://host:8786); with --backend "
-    "dask and none given, a local cluster of --workers processes on 127.0.0.1.")]
-
-
-def _backend_runtime(backend: str, scheduler: str | None) -> dict[str, Any]:
-    """Runtime keyword arguments for the backend (none for the default: local processes)."""
-    from stages.backends import check_backend
-
-    check_backend(backend, scheduler)
-    out: dict[str, Any] = {}
-    if backend != "local":
-        out["backend"] = backend
-    if scheduler:
-        out["scheduler"] = scheduler
-    return out

@@ -9,55 +9,54 @@ are imported inside them only.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 import typer
 
+from craft_cli import pipeline
+from craft_cli.cache import Cache
+from craft_cli.cache_files import KEY_PREFIX_LEN, read_manifest
 from craft_cli.cli_common import (
-    BackendOpt,
     CacheDirOpt,
     JsonOpt,
     Options,
-    SchedulerOpt,
     VerboseOpt,
     VerifyInputsOpt,
-    _artifact,
-    _backend_runtime,
-    _cache,
-    _check_variant,
-    _emit,
-    _guard,
-    _options,
-    _run_stage,
-    _task,
+    check_task_variant,
+    emit,
+    guard,
+    merge_options,
+    open_cache,
+    options_from,
+    registry_task,
+    resolve_artifact,
+    run_stage,
 )
-from stages.errors import BadInput
-
-if TYPE_CHECKING:
-    from craft_cli.cache import Cache
-
+from craft_cli.recipe import load_recipe
+from stages.collect import CollectConfig
+from stages.common.backends import Runtime
+from stages.common.errors import BadInput
+from stages.convert import ConvertConfig
+from stages.evaluate import EvalConfig
+from stages.pretrain import PretrainConfig
+from stages.train import TrainConfig
 
 # --------------------------------------------------------------------------------------------
 # stage commands
 
 
-@_guard
+@guard
+@options_from(CollectConfig, "episodes", "seed", "variant", "operator", "camera_size", "rate_hz",
+              into="settings")
+@options_from(Runtime, into="runtime")
 def collect(
     ctx: typer.Context,
     task: Annotated[str, typer.Argument(metavar="TASK", show_default=False,
                                         help="Task name (see `craft tasks`).")],
-    episodes: Annotated[int, typer.Option(min=1, help="Demonstrations to record.")] = 50,
-    seed: Annotated[int, typer.Option(min=0, help="Collection seed (episode seeds derive from it).")] = 0,
-    variant: Annotated[str, typer.Option(help="Task variant: nominal or an OOD variant.")] = "nominal",
-    operator: Annotated[str, typer.Option(help="Who drives the leader arm.")] = "scripted",
-    camera_size: Annotated[int, typer.Option(min=8, help="Rendered camera size [px].")] = 128,
-    rate: Annotated[float, typer.Option(
-        min=0.1, help="Command rate [Hz]: the leader's joints are sent to the follower, and a "
-                      "policy trained on these demos acts, this often.")] = 20.0,
-    workers: Annotated[int, typer.Option(min=1, help="Parallel episode processes (not in the key).")] = 1,
-    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
+    settings: dict[str, Any], runtime: dict[str, Any],
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Record teleoperated demonstrations of TASK in simulation (leader-follower, force feedback).
@@ -67,26 +66,20 @@ def collect(
     killed run resumes from its finished episodes.
     Prints the operator's success rate, then the raw artifact's path.
     """
-    opts = _options(ctx, cache_dir, json_, verbose)
-    spec = _task(task)
-    _check_variant(spec, variant)
-    outcome = _run_stage(opts, "collect", {
-        "task": task, "episodes": episodes, "seed": seed, "variant": variant,
-        "operator": operator, "camera_size": camera_size, "rate_hz": rate}, {}, f"collect {task}",
-        workers=workers,
-        **_backend_runtime(backend, scheduler))
-    _emit(opts, outcome)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    check_task_variant(registry_task(task), settings["variant"])
+    outcome = run_stage(opts, "collect", {"task": task, **settings}, {}, f"collect {task}",
+                         **Runtime(**runtime).kwargs())
+    emit(opts, outcome)
 
 
-@_guard
+@guard
+@options_from(ConvertConfig, "rate_hz", "image_size", into="settings")
 def convert(
     ctx: typer.Context,
     raw: Annotated[str, typer.Argument(metavar="RAW", show_default=False,
                                        help="A collect artifact (directory or key prefix).")],
-    rate: Annotated[float | None, typer.Option(
-        min=0.1, show_default=False,
-        help="Policy rate [Hz]: must be the demos' command rate (the default).")] = None,
-    image_size: Annotated[int, typer.Option(min=8, help="Image size in the dataset [px].")] = 96,
+    settings: dict[str, Any],
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -96,30 +89,19 @@ def convert(
     read at the ticks, images take the last frame at or before each tick and are resized; train/valid masks and normalisation statistics are added. The
     file follows the robomimic-style layout of DESIGN.md. Prints the dataset artifact's path.
     """
-    opts = _options(ctx, cache_dir, json_, verbose)
-    path = _artifact(_cache(opts), raw, "collect", "RAW")
-    outcome = _run_stage(opts, "convert", {"rate_hz": rate, "image_size": image_size},
-                         {"raw": path}, "convert", verify_inputs)
-    _emit(opts, outcome)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    path = resolve_artifact(open_cache(opts), raw, "collect", "RAW")
+    outcome = run_stage(opts, "convert", settings, {"raw": path}, "convert", verify_inputs)
+    emit(opts, outcome)
 
 
-@_guard
+@guard
+@options_from(TrainConfig, "policy", "variant", "steps", "seed", "encoder", into="settings")
 def train(
     ctx: typer.Context,
     dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
                                            help="A convert artifact (directory or key prefix).")],
-    policy: Annotated[str, typer.Option(
-        help="Backbone: flow (pi0-style flow matching, Euler sampling) | diffusion (RDT-style "
-             "diffusion transformer, DDPM/DDIM) | act (ACT-style chunking decoder, L1).")] = "flow",
-    variant: Annotated[str, typer.Option(
-        help="craft (VIB + torque: the paper's) | craft-q (VIB + torque + joint positions, "
-             "for absolute actions) | base (joint positions) | vib (VIB + positions) | "
-             "force (torque, no VIB) | factr (torque token, images blurred by a decaying "
-             "Gaussian curriculum) | privileged (base + the object's true pose: an upper "
-             "bound).")] = "craft",
-    steps: Annotated[int | None, typer.Option(
-        min=1, show_default=False, help="Optimizer steps (default: the TrainConfig default).")] = None,
-    seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
+    settings: dict[str, Any],
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(
@@ -130,10 +112,6 @@ def train(
     from_scratch: Annotated[bool, typer.Option(
         "--from-scratch", help="Start from a random initialisation (the default without "
                                "--base; refuses --base).")] = False,
-    encoder: Annotated[str, typer.Option(
-        help="train: the image encoders learn with the rest, on images | frozen: the base's "
-             "encoders stay as pretrained; their features of DATASET are computed once and "
-             "cached (the features stage), and training reads them (needs --base).")] = "train",
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -144,38 +122,35 @@ def train(
     of the cache key. Other TrainConfig fields (ema, lr_schedule, blur_*) are set in a recipe's
     [train.options]. Prints the checkpoint's path.
     """
-    opts = _options(ctx, cache_dir, json_, verbose)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
     if base is not None and from_scratch:
         raise BadInput("--base and --from-scratch exclude each other")
-    path = _artifact(_cache(opts), dataset, "convert", "DATASET")
+    path = resolve_artifact(open_cache(opts), dataset, "convert", "DATASET")
     inputs: dict[str, Any] = {"dataset": path}
     if base is not None:
-        inputs["base"] = _artifact(_cache(opts), base, "pretrain", "--base")
-    if encoder == "frozen":
+        inputs["base"] = resolve_artifact(open_cache(opts), base, "pretrain", "--base")
+    if settings["encoder"] == "frozen":
         if base is None:
             raise BadInput("--encoder frozen fine-tunes a pretrained encoder: give --base")
-        inputs["features"] = _run_stage(opts, "features", {}, {"dataset": path,
+        inputs["features"] = run_stage(opts, "features", {}, {"dataset": path,
                                                                "base": inputs["base"]},
                                         "features", verify_inputs).path
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":  # the stage's own default
         runtime["device"] = device
-    outcome = _run_stage(opts, "train", {"policy": policy, "variant": variant, "steps": steps,
-                                         "seed": seed, "encoder": encoder}, inputs,
-                         f"train {policy}/{variant}", verify_inputs, **runtime)
-    _emit(opts, outcome)
+    outcome = run_stage(opts, "train", settings, inputs,
+                         f"train {settings['policy']}/{settings['variant']}", verify_inputs,
+                         **runtime)
+    emit(opts, outcome)
 
 
-@_guard
+@guard
+@options_from(PretrainConfig, "policy", "steps", "seed", into="settings")
 def pretrain(
     ctx: typer.Context,
     datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,
                                                   help="Convert artifacts, one per task.")],
-    policy: Annotated[str, typer.Option(help="Backbone: flow | diffusion | act.")] = "flow",
-    steps: Annotated[int | None, typer.Option(
-        min=1, show_default=False, help="Optimizer steps (default: the PretrainConfig default).")
-    ] = None,
-    seed: Annotated[int, typer.Option(min=0, help="Training seed.")] = 0,
+    settings: dict[str, Any],
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
@@ -185,36 +160,25 @@ def pretrain(
     """Pretrain the base model on every DATASET with vision, language and joint positions only
     (no force, no VIB), as the VLAs the paper fine-tunes. `craft train --base` starts from it.
     Prints the checkpoint's path."""
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
-    paths = [_artifact(cache, d, "convert", "DATASET") for d in datasets]
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    paths = [resolve_artifact(cache, d, "convert", "DATASET") for d in datasets]
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":
         runtime["device"] = device
-    outcome = _run_stage(opts, "pretrain", {"policy": policy, "steps": steps, "seed": seed},
-                         {"datasets": paths}, f"pretrain {policy}", verify_inputs, **runtime)
-    _emit(opts, outcome)
+    outcome = run_stage(opts, "pretrain", settings, {"datasets": paths},
+                         f"pretrain {settings['policy']}", verify_inputs, **runtime)
+    emit(opts, outcome)
 
 
-@_guard
+@guard
+@options_from(EvalConfig, "task", "variant", "trials", "seed", "split", into="settings")
+@options_from(Runtime, into="runtime")
 def evaluate(
     ctx: typer.Context,
     ckpt: Annotated[str, typer.Argument(metavar="CKPT", show_default=False,
                                         help="A train artifact (directory or key prefix).")],
-    task: Annotated[str | None, typer.Option(
-        show_default=False, help="Task to roll out (default: the task CKPT was trained on).")] = None,
-    variant: Annotated[str, typer.Option(help="nominal | ood-object | ood-task.")] = "nominal",
-    trials: Annotated[int | None, typer.Option(
-        min=1, show_default=False, help="Rollouts (default: the task's count for the variant).")] = None,
-    seed: Annotated[int | None, typer.Option(
-        min=0, show_default=False,
-        help="First trial seed of the split's stream (default: 1000 for eval, 0 for train: "
-             "the first demonstrations' scenes).")] = None,
-    split: Annotated[str, typer.Option(
-        help="eval: held-out scenes | train: the demonstrations' own scenes (the collection "
-             "seed stream), to tell 'cannot fit' from 'cannot generalise'.")] = "eval",
-    workers: Annotated[int, typer.Option(min=1, help="Parallel rollout processes (not in the key).")] = 1,
-    backend: BackendOpt = "local", scheduler: SchedulerOpt = None,
+    settings: dict[str, Any], runtime: dict[str, Any],
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -223,28 +187,23 @@ def evaluate(
     Writes a record per trial and results.json with the success rate and its Wilson 95%
     interval. Prints the success rate, then the results artifact's path.
     """
-    from craft_cli.pipeline import default_trials
-    from craft_cli.recipe import DEFAULT_EVAL_SEED
 
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
-    path = _artifact(cache, ckpt, "train", "CKPT")
-    task = task or _trained_task(cache, path)
-    spec = _task(task)
-    _check_variant(spec, variant)
-    trials = trials or default_trials({task: spec}, task, variant)
-    if seed is None:
-        seed = 0 if split == "train" else DEFAULT_EVAL_SEED
-    outcome = _run_stage(opts, "eval", {"task": task, "variant": variant, "trials": trials,
-                                        "seed": seed, "split": split}, {"checkpoint": path},
-                         f"eval {task} @ {variant}", verify_inputs, workers=workers,
-                         **_backend_runtime(backend, scheduler))
-    _emit(opts, outcome)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    path = resolve_artifact(cache, ckpt, "train", "CKPT")
+    task = settings["task"] or _trained_task(cache, path)
+    spec = registry_task(task)
+    variant = settings["variant"]
+    check_task_variant(spec, variant)
+    settings = {**settings, "task": task,
+                "trials": settings["trials"] or pipeline.default_trials({task: spec}, task, variant)}
+    outcome = run_stage(opts, "eval", settings, {"checkpoint": path},
+                         f"eval {task} @ {variant}", verify_inputs, **Runtime(**runtime).kwargs())
+    emit(opts, outcome)
 
 
 def _trained_task(cache: Cache, artifact: Path) -> str:
     """The collect task upstream of a checkpoint, found by walking the manifests' inputs."""
-    from craft_cli.cache import read_manifest
 
     path: Path | None = artifact
     for _ in range(8):
@@ -262,7 +221,7 @@ def _trained_task(cache: Cache, artifact: Path) -> str:
     raise BadInput(f"cannot tell which task {artifact} was trained on; pass --task")
 
 
-@_guard
+@guard
 def report(
     ctx: typer.Context,
     results: Annotated[list[str], typer.Argument(metavar="RESULTS...", show_default=False,
@@ -274,20 +233,19 @@ def report(
 ) -> None:
     """Write a Markdown report and PNG plots: success per variant with Wilson intervals,
     training curves. Prints the report artifact's path."""
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
-    paths = [_artifact(cache, r, "eval", "RESULTS") for r in results]
-    outcome = _run_stage(opts, "report", {}, {"results": paths}, "report", verify_inputs)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    paths = [resolve_artifact(cache, r, "eval", "RESULTS") for r in results]
+    outcome = run_stage(opts, "report", {}, {"results": paths}, "report", verify_inputs)
     extra = {}
     if out is not None:
         _export(outcome.path, out)
         extra["exported"] = str(out.absolute())
         print(f"copied the report to {out}", file=sys.stderr)
-    _emit(opts, outcome, extra)
+    emit(opts, outcome, extra)
 
 
 def _export(artifact: Path, out: Path) -> None:
-    import shutil
 
     try:
         shutil.copytree(artifact, out, dirs_exist_ok=True)
@@ -299,7 +257,7 @@ def _export(artifact: Path, out: Path) -> None:
 # craft run
 
 
-@_guard
+@guard
 def run(
     ctx: typer.Context,
     recipe: Annotated[Path, typer.Argument(metavar="RECIPE.toml", show_default=False,
@@ -317,13 +275,11 @@ def run(
     eval variant) -> report. A second run of the same recipe is all cache hits; changing one
     field re-runs exactly the stages downstream of it. Prints the report's path last.
     """
-    from craft_cli import pipeline
-    from craft_cli.recipe import load_recipe
 
-    opts = _options(ctx, cache_dir, json_, verbose)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
     loaded = load_recipe(recipe)
     plan = pipeline.plan_recipe(loaded)
-    cache = _cache(opts)
+    cache = open_cache(opts)
     if dry_run:
         _print_dry_run(opts, plan, pipeline.status(plan, cache))
         return
@@ -342,7 +298,7 @@ def run(
         _export(final.path, out)
         extra["exported"] = str(out.absolute())
         print(f"copied the report to {out}", file=sys.stderr)
-    _emit(opts, final, extra or None)
+    emit(opts, final, extra or None)
 
 
 class _ConsoleReporter:
@@ -357,7 +313,6 @@ class _ConsoleReporter:
 
 
 def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
-    from craft_cli.cache import KEY_PREFIX_LEN
     from craft_cli.console import stdout_table
 
     final = statuses[-1]

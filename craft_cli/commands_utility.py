@@ -5,38 +5,39 @@ Registered on the Typer app (and its ``cache`` group) in :mod:`craft_cli.app`.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import sys
 from typing import Annotated, Any
 
 import typer
 
-from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, _cache, _guard, _options
-from stages.errors import CraftError
+from craft_cli import pipeline
+from craft_cli.cache_files import KEY_PREFIX_LEN
+from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, guard, merge_options, open_cache
 
 # --------------------------------------------------------------------------------------------
 # craft cache ...
 
 
-@_guard
+@guard
 def cache_ls(
     ctx: typer.Context,
     stage: Annotated[str | None, typer.Option(show_default=False, help="Only this stage.")] = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """List the cache's artifacts: stage, key prefix, config, size, created."""
-    from craft_cli.cache import KEY_PREFIX_LEN
     from craft_cli.console import human_size, stdout_table
 
-    opts = _options(ctx, cache_dir, json_, verbose)
-    entries = _cache(opts).entries(stage)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    entries = open_cache(opts).entries(stage)
     if opts.json:
         typer.echo(json.dumps([{"stage": e.stage, "key": e.key, "path": str(e.path),
                                 "config": e.config, "size": e.size, "created": e.created,
                                 "wall_s": e.wall_s} for e in entries]))
         return
     if not entries:
-        print(f"no artifacts in {_cache(opts).root}", file=sys.stderr)
+        print(f"no artifacts in {open_cache(opts).root}", file=sys.stderr)
         return
     rows = [[e.stage, e.key[:KEY_PREFIX_LEN], _config_summary(e.config), human_size(e.size),
              _local_time(e.created)] for e in entries]
@@ -49,7 +50,6 @@ def _config_summary(config: dict[str, Any], width: int = 70) -> str:
 
 
 def _local_time(iso: str) -> str:
-    import datetime as dt
 
     try:
         return dt.datetime.fromisoformat(iso).astimezone().strftime("%Y-%m-%d %H:%M")
@@ -57,15 +57,15 @@ def _local_time(iso: str) -> str:
         return iso
 
 
-@_guard
+@guard
 def cache_verify(
     ctx: typer.Context,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Re-hash every file of every artifact. A corrupt entry is named, moved to .corrupt/ (never
     used again; the next run rebuilds it) and the command exits 1; no cache there: exit 2."""
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
     checked, problems = cache.verify()
     if opts.json:
         typer.echo(json.dumps({"checked": checked, "corrupt": [
@@ -83,7 +83,7 @@ def cache_verify(
         raise typer.Exit(1)
 
 
-@_guard
+@guard
 def cache_gc(
     ctx: typer.Context,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="List what would go; delete nothing.")] = False,
@@ -95,8 +95,8 @@ def cache_gc(
     read-only cache) is named and the command exits 1."""
     from craft_cli.console import human_size
 
-    opts = _options(ctx, cache_dir, json_, verbose)
-    cache = _cache(opts)
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
     cache.log = lambda message: print(message, file=sys.stderr)  # what gc leaves alone
     doomed = cache.gc(dry_run=dry_run)
     total = sum(size for _, size, _ in doomed)
@@ -114,19 +114,16 @@ def cache_gc(
 # craft tasks
 
 
-@_guard
+@guard
 def tasks(
     ctx: typer.Context,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """List the task registry: each task's variants, trial counts and instruction."""
     from craft_cli.console import stdout_table
-    from craft_cli.pipeline import load_tasks
 
-    opts = _options(ctx, cache_dir, json_, verbose)
-    registry = load_tasks()
-    if registry is None:
-        raise CraftError("the task registry (stages.tasks.TASKS) is not available")
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    registry = pipeline.load_tasks()
     items = [registry[name] for name in sorted(registry)]
     if opts.json:
         typer.echo(json.dumps({"tasks": [

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from craft_cli import pipeline
 from craft_cli.app import app
 from craft_cli.pipeline import StageImpl
-from stages.errors import BadInput
+from stages.common.errors import BadInput
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["collect", "convert", "train", "eval", "report", "run", "cache", "tasks"]
@@ -63,8 +63,12 @@ class EvalConfig:
     task: str
     variant: str = "nominal"
     trials: int = 20
-    seed: int = 1000
+    seed: int | None = None  # as the real one: the split's first seed
     split: str = "eval"
+
+    def __post_init__(self) -> None:
+        if self.seed is None:
+            object.__setattr__(self, "seed", 0 if self.split == "train" else 1000)
 
 
 @dataclass(frozen=True)
@@ -193,10 +197,14 @@ def test_pretrain_then_train_from_its_base(calls: Calls) -> None:
 
 
 def test_importing_the_app_imports_no_heavy_module() -> None:
+    """The options come from the stage configs, so the app imports the stage modules: those
+    (and what their configs need) import nothing heavy until a stage runs."""
     code = ("import sys, craft_cli.app\n"
             "heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco', 'pinocchio',"
             " 'numpy', 'h5py', 'matplotlib', 'sentence_transformers')"
-            " or (m.startswith('stages.') and m != 'stages.errors')]\n"
+            " or m.startswith(('stages.tasks', 'stages.data'))"
+            " or m.startswith('stages.sim.') and m != 'stages.sim.clocks'"
+            " or m.startswith('stages.policy.') and m != 'stages.policy.variants']\n"
             "print(heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

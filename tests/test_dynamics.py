@@ -10,10 +10,10 @@ one with Pinocchio's Coriolis matrix (to a few hundredths of a newton-metre).
 import numpy as np
 import pinocchio as pin
 
-from stages import robot, world
-from stages.control import STIFFNESS, critical_damping, impedance_torque
-from stages.dynamics import RigidBodyTerms
-from stages.sim import Follower
+from stages.sim import robot, scene
+from stages.sim.control import STIFFNESS, critical_damping, impedance_torque
+from stages.sim.dynamics import RigidBodyTerms
+from stages.sim.follower import Follower
 from stages.tasks import get_task
 
 
@@ -59,7 +59,7 @@ def _reference_run(follower: Follower, steps: int):
 
 
 def test_step_equals_the_textbook_controller_and_observer():
-    follower = Follower(world.build_model(None), None)
+    follower = Follower(scene.build_model(None), None)
     follower.reset(robot.HOME_Q, 0.02)
     worst_tau, worst_ext = _reference_run(follower, 300)
     assert worst_tau < 1e-9, worst_tau
@@ -69,7 +69,7 @@ def test_step_equals_the_textbook_controller_and_observer():
 def test_step_with_a_tool_between_arm_and_fingers():
     """wipe_whiteboard's pad joints sit between the arm's and the fingers' in qpos: the state
     is gathered, not viewed, and the laws are unchanged."""
-    from stages.env import Env
+    from stages.sim.env import Env
 
     env = Env(get_task("wipe_whiteboard"), "nominal", render=False)
     env.reset(0, split="train")
@@ -81,7 +81,7 @@ def test_step_with_a_tool_between_arm_and_fingers():
 
 def test_terms_recompute_when_the_state_is_set_by_hand():
     """Joints written directly into MjData between steps are seen: no stale M, C, g."""
-    follower = Follower(world.build_model(None), None)
+    follower = Follower(scene.build_model(None), None)
     follower.reset(robot.HOME_Q, 0.02)
     for _ in range(5):
         follower.step(robot.HOME_Q, np.zeros(7), np.zeros(7), 0.02)

@@ -21,8 +21,9 @@ import faults_support as fs
 import numpy as np
 import pytest
 
-from craft_cli.cache import MANIFEST, Cache, read_manifest, sha256_file
-from stages.errors import BadInput, StageFailed
+from craft_cli.cache import Cache
+from craft_cli.cache_files import MANIFEST, read_manifest, sha256_file
+from stages.common.errors import BadInput, StageFailed
 
 
 @pytest.fixture
@@ -102,8 +103,7 @@ def test_non_finite_weights_are_never_saved_nor_loaded(cache: Cache, tmp_path: P
     from safetensors.torch import load_file, save_file
 
     from stages import train
-    from stages.policy import load_policy
-    from stages.policy.checkpoint import MODEL_FILE, load_model, save_model
+    from stages.policy.checkpoint import MODEL_FILE, load_model, load_policy, save_model
 
     data = cache.run("convert", fs.convert_stage(None), fs.Cfg(), {})
     ckpt = train.run(train.TrainConfig(**TINY), {"dataset": data.path}, tmp_path / "ckpt",
@@ -310,14 +310,14 @@ BIG = str(10**9)
 
 
 @pytest.mark.parametrize("args, says", [
-    (["collect", "shaft_in_hole", "--seed", str(2**64)], "seeds must be <= 4294967295"),
-    (["collect", "shaft_in_hole", "--episodes", BIG], "episodes must be an integer in [1, 10000]"),
+    (["collect", "shaft_in_hole", "--seed", str(2**64)], "seed must be in [0, 4294967295]"),
+    (["collect", "shaft_in_hole", "--episodes", BIG], "episodes must be in [1, 10000]"),
     (["collect", "shaft_in_hole", "--backend", "dask", "--scheduler", "tcp//host"],
      "scheduler address 'tcp//host'"),
     (["collect", "shaft_in_hole", "--episodes", "abc"], "Invalid value for '--episodes'"),
     (["cache", "verify"], "no cache at"),
-    (["run", "trials.toml"], "trials must be an integer in [0, 10000]"),
-    (["run", "steps.toml"], "train.steps: expected at most 10000000"),
+    (["run", "trials.toml"], "'trials' in [eval] must be in [0, 10000]"),
+    (["run", "steps.toml"], "'steps' in [train] must be in [1, 10000000]"),
     (["run", "port.toml"], "with a port in 1-65535"),
 ])
 def test_bad_input_exits_2_with_one_line_before_any_work(capsys, tmp_path, monkeypatch,
@@ -372,7 +372,7 @@ def test_a_read_only_cache_is_refused_up_front_and_gc_says_what_it_kept(tmp_path
 
 def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     from stages import evaluate, report
-    from stages.report.loading import _load_curves, _load_result
+    from stages.report.loading import load_curves, load_result
 
     cache = Cache(tmp_path / "a")
 
@@ -398,9 +398,9 @@ def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     shutil.copytree(cache.root, tmp_path / "b")
     shutil.rmtree(cache.root)  # moved, not just copied
     copied = tmp_path / "b" / "eval" / evaluated.path.name
-    result = _load_result(copied)
+    result = load_result(copied)
     assert result.metrics_path == tmp_path / "b" / "train" / trained.path.name / "metrics.jsonl"
-    curves, notes = _load_curves([result])
+    curves, notes = load_curves([result])
     assert notes == [] and curves["flow/craft seed 0"]["loss"][0] == [0, 1, 2, 3, 4]
     after = report.run(report.ReportConfig(), {"results": [copied]}, tmp_path / "r2")
     assert after.read_text() == before.read_text()
@@ -409,4 +409,4 @@ def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     legacy["checkpoint"] = {"metrics_path": str(tmp_path / "a" / ref["artifact"] / "metrics.jsonl")}
     (tmp_path / "b" / "eval" / "legacy").mkdir()
     (tmp_path / "b" / "eval" / "legacy" / "results.json").write_text(json.dumps(legacy))
-    assert _load_result(tmp_path / "b" / "eval" / "legacy").metrics_path == result.metrics_path
+    assert load_result(tmp_path / "b" / "eval" / "legacy").metrics_path == result.metrics_path

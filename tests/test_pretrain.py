@@ -11,8 +11,8 @@ import pytest
 import torch
 from policy_data import make_dataset
 
-from stages.errors import BadInput
-from stages.policy import load_policy
+from stages.common.errors import BadInput
+from stages.policy.checkpoint import load_policy
 from stages.pretrain import PretrainConfig
 from stages.pretrain import run as pretrain
 from stages.train import TrainConfig

@@ -4,7 +4,7 @@
 
 The first three terms are the recursive Newton-Euler inverse dynamics ``rnea(q, qd, qdd_des)``;
 here they are assembled as ``M qdd_des + n`` from the state's ``M`` and ``n = C qd + g``
-(:mod:`stages.dynamics`), which the observer needs anyway. Damping is critical per joint: ``D_i = 2 zeta sqrt(K_i M_ii(q))``.
+(:mod:`stages.sim.dynamics`), which the observer needs anyway. Damping is critical per joint: ``D_i = 2 zeta sqrt(K_i M_ii(q))``.
 Gains measured to track a 0.3 rad, 0.5 Hz sine within 0.15 mrad (the README's physics table).
 """
 
@@ -13,8 +13,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from stages.dynamics import RigidBodyTerms
-from stages.robot import NQ_ARM, effort_limits
+from stages.sim.dynamics import RigidBodyTerms
+from stages.sim.robot import NQ_ARM, effort_limits
 
 STIFFNESS = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])  # [N m/rad]
 DAMPING_RATIO = 1.0  # [-] zeta

@@ -4,7 +4,7 @@
 read the joint state, compute the impedance torque, apply it, ``mj_step``, update the
 external-torque observer with the torque the motors actually applied. The rigid-body terms of
 the state a step reaches serve both the observer after it and the controller before the next
-(:class:`stages.dynamics.RigidBodyTerms`). The arm's state is read through views of ``MjData``
+(:class:`stages.sim.dynamics.RigidBodyTerms`). The arm's state is read through views of ``MjData``
 where its entries are contiguous, else gathered into preallocated arrays by a compiled kernel.
 """
 
@@ -13,10 +13,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from stages import robot, world
-from stages.control import ImpedanceController, as_array, impedance_kernel
-from stages.dynamics import RigidBodyTerms, store_if_changed
-from stages.observer import MomentumObserver, observer_kernel
+from stages.sim import robot, scene
+from stages.sim.control import ImpedanceController, as_array, impedance_kernel
+from stages.sim.dynamics import RigidBodyTerms, store_if_changed
+from stages.sim.observer import MomentumObserver, observer_kernel
 
 
 class Follower:
@@ -32,11 +32,11 @@ class Follower:
         self.controller = ImpedanceController(self.pin_model)
         self.observer = MomentumObserver(self.pin_model, dt_s=model.opt.timestep)
         self.terms = RigidBodyTerms(self.pin_model)  # shared by controller and observer
-        names = [world.ROBOT_PREFIX + j for j in (*robot.ARM_JOINTS, *robot.FINGER_JOINTS)]
+        names = [scene.ROBOT_PREFIX + j for j in (*robot.ARM_JOINTS, *robot.FINGER_JOINTS)]
         joint_ids = [model.joint(n).id for n in names]
         self.qpos_idx = np.array([model.jnt_qposadr[j] for j in joint_ids])  # (9,)
         self.dof_idx = np.array([model.jnt_dofadr[j] for j in joint_ids])  # (9,)
-        self.motor_idx = np.array([model.actuator(f"{world.ROBOT_PREFIX}motor_{i}").id
+        self.motor_idx = np.array([model.actuator(f"{scene.ROBOT_PREFIX}motor_{i}").id
                                    for i in range(1, 8)])
         # the arm's state as views of MjData (never reallocated) when the robot's entries are
         # contiguous; else (a tool's joints between the arm's and the fingers') gathered copies
@@ -53,9 +53,9 @@ class Follower:
                              "first, contiguous actuators")
         self._ctrl = self.data.ctrl[motor_span]
         self.tau = self._applied[: robot.NQ_ARM]  # [N m] torque applied in the last step
-        self.gripper_idx = model.actuator(f"{world.ROBOT_PREFIX}gripper").id
+        self.gripper_idx = model.actuator(f"{scene.ROBOT_PREFIX}gripper").id
         self._finger_cmd = float(self.data.ctrl[self.gripper_idx])  # what ctrl holds
-        self.tcp_site = model.site(f"{world.ROBOT_PREFIX}tcp").id
+        self.tcp_site = model.site(f"{scene.ROBOT_PREFIX}tcp").id
         self.tau_ext = self.observer.tau_ext[: robot.NQ_ARM]  # [N m] the estimate after the last step (a view)
 
     # state ---------------------------------------------------------------------------------

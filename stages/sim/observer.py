@@ -22,8 +22,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from stages.control import as_array
-from stages.dynamics import RigidBodyTerms
+from stages.sim.control import as_array
+from stages.sim.dynamics import RigidBodyTerms
 
 
 @numba.njit(cache=True)

@@ -1,11 +1,11 @@
 """``craft eval``: closed-loop rollouts of a trained policy in the simulation it was trained for.
 
-Scenes come from the evaluation seed stream (:mod:`stages.seeds`), disjoint from every
+Scenes come from the evaluation seed stream (:mod:`stages.common.seeds`), disjoint from every
 demonstration's; ``split = "train"`` replays the demonstrations' own scenes instead, so
 "cannot fit" and "cannot generalise" can be told apart. The policy sees what convert gave it
 in training: the same cameras on the same clock at the same raw size, resized by the same
-function, and the same low-dim keys; its chunks are executed by :func:`stages.rollout.rollout`
-under the action contract of :mod:`stages.command`. Each trial runs until the task's own
+function, and the same low-dim keys; its chunks are executed by :func:`stages.sim.rollout.rollout`
+under the action contract of :mod:`stages.sim.command`. Each trial runs until the task's own
 success check holds or the task's time is up. Trials are independent and seeded, so worker
 processes give the same outcomes as a serial run.
 """
@@ -18,55 +18,48 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from stages.errors import BadInput
-from stages.progress import ProgressFn, no_progress
+from stages.common.backends import Runtime, map_jobs
+from stages.common.metrics import wilson_interval
+from stages.common.progress import ProgressFn, no_progress
+from stages.common.settings import MAX_SEED, check, check_seed, setting
 
 RESULTS_FILE = "results.json"
-SPLITS = ("eval", "train")  # seed streams of stages.seeds
-MAX_TRIALS = 10_000
+SPLITS = ("eval", "train")  # seed streams of stages.common.seeds
+FIRST_SEED = {"eval": 1000, "train": 0}  # eval: held out from the collection seeds 0, 1, ...
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """task: "" = the checkpoint's task; variant: scene variant; trials: 0 = the paper's count
-    for the variant; seed: first scene seed (seeds ``seed + i`` of the ``split`` stream);
-    split: "eval" (held-out scenes) or "train" (the demonstrations' scenes: the collection
-    seed stream);
-    action_steps: actions of each predicted chunk executed before predicting again;
-    videos: trials (the first ones) recorded as mp4; max_duration_s: 0 = the task's limit;
-    temporal_ensemble: 0 = off (execute ``action_steps`` of each chunk), else ACT's weight decay
-    m: predict every step and execute the mean of every chunk's prediction for that step,
-    weighted ``exp(-m·i)`` with i = 0 the oldest prediction (:func:`stages.rollout.ensemble_action`)."""
+    """What determines the rollouts' outcomes (all of it is in the cache key)."""
 
-    task: str = ""
-    variant: str = "nominal"
-    trials: int = 0
-    seed: int = 0
-    action_steps: int = 8
-    videos: int = 2
-    max_duration_s: float = 0.0
-    temporal_ensemble: float = 0.0
-    split: str = "eval"
+    task: str = setting("", "Task to roll out (default: the task the checkpoint was trained "
+                        "on).")
+    variant: str = setting("nominal", "Scene variant: nominal | ood-object | ood-task.")
+    trials: int = setting(0, "Rollouts; 0: the task's count for the variant.", low=0,
+                          high=10_000)
+    seed: int | None = setting(
+        None, "First scene seed (seeds seed + i of the split's stream); default: "
+        f"{FIRST_SEED['eval']} for eval (held out from the collection seeds), "
+        f"{FIRST_SEED['train']} for train (the first demonstrations' scenes).",
+        low=0, high=MAX_SEED)
+    split: str = setting("eval", "eval: held-out scenes | train: the demonstrations' own scenes "
+                         "(the collection seed stream), to tell 'cannot fit' from 'cannot "
+                         "generalise'.", choices=SPLITS)
+    action_steps: int = setting(8, "Actions of each predicted chunk executed before predicting "
+                                "again.", low=1)
+    videos: int = setting(2, "Trials (the first ones) recorded as mp4.", low=0)
+    max_duration_s: float = setting(0.0, "A trial's time limit; 0: the task's.", low=0,
+                                    unit="s")
+    temporal_ensemble: float = setting(
+        0.0, "0: off (execute action_steps of each chunk); else ACT's weight decay m: predict "
+        "every step and execute the mean of every chunk's prediction for that step, weighted "
+        "exp(-m·i) with i = 0 the oldest (stages.sim.rollout.ensemble_action).", low=0)
 
     def __post_init__(self) -> None:
-        from stages.seeds import check_seed
-
-        if isinstance(self.trials, bool) or not isinstance(self.trials, int) \
-                or not 0 <= self.trials <= MAX_TRIALS:
-            raise BadInput(f"eval: trials must be an integer in [0, {MAX_TRIALS}] (0 = the "
-                           f"protocol's count), got {self.trials!r}")
-        check_seed("eval: seed", self.seed, max(self.trials, 1))
-        if self.action_steps < 1:
-            raise BadInput(f"eval: action_steps must be >= 1, got {self.action_steps}")
-        if self.videos < 0:
-            raise BadInput(f"eval: videos must be >= 0, got {self.videos}")
-        if self.split not in SPLITS:
-            raise BadInput(f"eval: split must be one of {', '.join(SPLITS)}, got {self.split!r}")
-        if not self.temporal_ensemble >= 0:
-            raise BadInput(f"eval: temporal_ensemble must be >= 0 (0 = off), "
-                           f"got {self.temporal_ensemble}")
+        check(self, "eval")
+        if self.seed is None:
+            object.__setattr__(self, "seed", FIRST_SEED[self.split])
+        check_seed("eval.seed", self.seed, max(self.trials, 1))
 
 
 def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, Any]]:
@@ -82,15 +75,12 @@ def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, A
 
 
 def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
-        progress: ProgressFn | None = None, workers: int = 1, backend: str = "local",
-        scheduler: str | None = None) -> Path:
+        progress: ProgressFn | None = None, **runtime: Any) -> Path:
     """Roll out ``inputs["checkpoint"]``; write ``results.json``, traces and videos.
 
-    ``workers``/``backend``/``scheduler`` choose where trials run (:mod:`stages.backends`);
-    the outcomes are the same whatever they are."""
-    from stages.backends import check_backend, map_jobs
-
-    check_backend(backend, scheduler)
+    ``runtime`` (:class:`~stages.common.backends.Runtime`'s fields) says where trials run; the
+    outcomes are the same wherever they do."""
+    where = Runtime(**runtime)
     progress = progress or no_progress
     checkpoint = Path(inputs["checkpoint"])
     task_name, trials, ckpt_config = resolve(config, checkpoint)
@@ -102,8 +92,8 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
     start = time.perf_counter()
     records: list[dict[str, Any]] = []
     progress(0, trials, f"eval {task_name}/{config.variant}")
-    for record in map_jobs(_trial, jobs, workers, backend, scheduler, initializer=_one_thread
-                           if workers > 1 or backend != "local" else None):
+    alone = where.workers <= 1 and where.backend == "local"
+    for record in map_jobs(_trial, jobs, where, initializer=None if alone else _one_thread):
         records.append(record)
         progress(len(records), trials, _progress_text(task_name, config, records))
     results = _results(config, task_name, ckpt_config, checkpoint, records,
@@ -120,8 +110,6 @@ def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
 
 
 def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dict[str, Any]:
-    from stages.metrics import wilson_interval
-
     successes = sum(r["success"] for r in records)
     train = ckpt_config.get("train", {})
     return {
@@ -166,10 +154,12 @@ _CACHE: dict[tuple, Any] = {}
 
 def _trial(job: tuple) -> dict[str, Any]:
     """One closed-loop rollout; returns its record (runs in a worker, too)."""
+    import numpy as np
+
     from stages.data.images import resize_images
-    from stages.env import Env
-    from stages.policy import load_policy
-    from stages.rollout import rollout
+    from stages.policy.checkpoint import load_policy
+    from stages.sim.env import Env
+    from stages.sim.rollout import rollout
     from stages.tasks import get_task
 
     config_dict, checkpoint, task_name, seed, video, out_dir = job
@@ -205,7 +195,7 @@ def _trial(job: tuple) -> dict[str, Any]:
             **{k: round(float(v), 5) for k, v in env.metrics().items() if k != "time_s"}}
 
 
-def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+def _write_video(path: Path, frames: list, fps: float) -> None:
     import imageio.v2 as imageio
 
     with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1,
