@@ -25,8 +25,8 @@ def main() -> None:
 
     from stages.sim import robot, scene
     from stages.sim.control import impedance_kernel
-    from stages.sim.observer import observer_kernel
     from stages.sim.follower import Follower
+    from stages.sim.observer import observer_kernel
     from stages.tasks import get_task
 
     parser = argparse.ArgumentParser(description=__doc__)
