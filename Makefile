@@ -26,7 +26,8 @@ demo: setup
 test: setup
 	$(PY) -m pytest -n auto --maxprocesses 4
 
-# the measurement behind docs/results.md (~1.5 h on 2 cores); the report's files go to docs/results/
+# the measurement behind docs/results.md (several hours on 2 cores; a killed run resumes: every
+# finished stage is cached); the report's files go to docs/results/
 results: setup
 	$(VENV)/bin/craft run recipes/paper_cpu.toml --out docs/results
 
