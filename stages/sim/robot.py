@@ -24,7 +24,6 @@ TCP_FRAME = "panda_hand_tcp"
 NQ_ARM = 7
 ARMATURE = 0.1  # [kg m^2] rotor inertia added to each arm joint, in both models (stabilises joint 7)
 HOME_Q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])  # [rad] gripper down, in front of the base
-FINGER_OPEN_M = 0.03  # [m] per finger; 0.04 is the joint limit
 
 
 @cache
