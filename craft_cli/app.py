@@ -1,4 +1,4 @@
-"""The ``craft`` command line (DESIGN.md, "CLI contract").
+"""The ``craft`` command line (the README's command table is its contract).
 
 Each stage command builds its stage's config, runs it through the cache and prints the artifact
 path as the last line of stdout (``--json``: the stage's summary.json plus ``"artifact"``).
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> None:
     A usage error (an unknown option, a value of the wrong type) is one ``error: ...`` line on
     stderr and exit 2, like every other bad input; with ``-v`` the command's help comes first.
     """
-    # Offscreen rendering on headless machines (DESIGN.md); set before anything imports mujoco.
+    # Offscreen rendering on headless machines (EGL); set before anything imports mujoco.
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the language model ships in a package
     # torch's OpenMP threads spin while waiting; on a shared 2-core machine that costs 5-50x

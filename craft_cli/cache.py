@@ -1,4 +1,4 @@
-"""The content-addressed stage cache (DESIGN.md, "Stage cache contract").
+"""The content-addressed stage cache (its contract: docs/ARCHITECTURE.md).
 
 Layout of a cache directory::
 

@@ -87,7 +87,7 @@ def convert(
 
     The actions are the commands the follower executed at each policy tick; joint signals are
     read at the ticks, images take the last frame at or before each tick and are resized; train/valid masks and normalisation statistics are added. The
-    file follows the robomimic-style layout of DESIGN.md. Prints the dataset artifact's path.
+    file follows the robomimic-style layout of stages/data/schema.py. Prints the dataset artifact's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
     path = resolve_artifact(open_cache(opts), raw, "collect", "RAW")

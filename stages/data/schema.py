@@ -1,6 +1,6 @@
 """The HDF5 dataset contract (robomimic-style): every key name, the writer, the stats reader.
 
-Layout (fixed by DESIGN.md; ``SCHEMA_VERSION`` bumps on any change)::
+Layout (this docstring is its definition; ``SCHEMA_VERSION`` bumps on any change)::
 
     /data                    attrs: total, env_args (JSON), schema_version
     /data/demo_<i>           attrs: num_samples, task, instruction, seed, success, operator

@@ -25,7 +25,7 @@ directly comparable (50 teleoperated demos per task; 20 trials for USB, shaft-to
   +VIB & force (CRAFT) 56.7%."""
 
 
-# The paper's real-robot numbers (DESIGN.md), in percent.
+# The paper's real-robot numbers (its Tables I–III), in percent.
 PAPER_TABLE_I = {"flow": ("π0", 25.32, 60.68), "diffusion": ("RDT", 22.66, 48.32)}
 PAPER_TABLE_II = {  # (task, eval variant) -> (without, with) as (successes, trials)
     ("usb_insertion", "ood-task"): ((1, 10), (4, 10)),

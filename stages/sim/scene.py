@@ -2,8 +2,8 @@
 offscreen renderer; the seeded randomisation of what the cameras see.
 
 World geoms use ``contype = conaffinity = 3``: they touch the robot (``2, 1``) and each other,
-the robot never touches itself. Rendering uses ``offsamples=0 shadowsize=0`` (DESIGN.md: 60 ms a
-frame otherwise). The look (lights, colours, the table's texture tint) is drawn around the
+the robot never touches itself. Rendering uses ``offsamples=0 shadowsize=0`` (else about 60 ms a
+frame). The look (lights, colours, the table's texture tint) is drawn around the
 model's *compiled* values (remembered on first use), so an episode's look depends only on its
 seed, never on the episodes before it.
 """

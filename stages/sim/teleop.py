@@ -6,7 +6,7 @@ configuration its intent maps to (IK of a tcp pose). The follower tracks the lea
 under impedance control; the follower's external torque is replayed on the leader's joints
 (force feedback), so the operator feels contact and reacts.
 
-Each stream is recorded at its own rate with its own timestamps (DESIGN.md, raw episode file).
+Each stream is recorded at its own rate with its own timestamps (the raw episode file, docs/ARCHITECTURE.md).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The carton (a free box, nominal 14 x 10 x 6 cm, 0.15 kg) lies on its large face, long axis
 ``u`` away from the robot; a 5 mm strip keeps its far end from sliding and a low backstop just
-beyond the standing footprint catches it (DESIGN.md: pushing it up a tall wall fails, pivoting
+beyond the standing footprint catches it (pushing it up a tall wall fails, pivoting
 it over a low stop works). The fingertip pushes the near end along ``u`` on an arc about the
 strip's edge; past the tipping point (~70 deg) the carton falls onto the backstop by itself.
 Success (the paper's "flipped over completely without dropping or damaging it"): upright within

@@ -42,7 +42,7 @@ COLOURS = {"nominal": (0.85, 0.42, 0.25), "ood-object": (0.25, 0.45, 0.9)}  # cl
 
 # success: the operator stops at a seen length of 44 mm and ends at L/D 2.79-3.04, ovality
 # 1.02-1.17, quality 0.34-0.41, palm peaks 11.4-14.3 N (20 seeds, 20/20); rolling on inverts
-# elements within a stroke or two (DESIGN.md "Plasticine": 3.0 / 1.15 for plates without an arm)
+# elements within a stroke or two (3.0 / 1.15 were tried first, for plates driven without an arm)
 MIN_LD, MAX_OVALITY, MIN_VOLUME_RATIO, MIN_TET_QUALITY = 2.7, 1.2, 0.97, 0.1
 MAX_PALM_FORCE_N = 15.0
 LIFTED_M = 0.005  # [m] palm underside at least this far above the log's top

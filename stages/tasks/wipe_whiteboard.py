@@ -3,7 +3,7 @@
 The board is a thin box, flat (nominal) or tilted 10-20 deg on a wedge (``ood-task``); its
 marked area a grid of non-colliding dark boxes (cylinders render 10x slower). The eraser is a rigid holder in the gripper (a payload) and
 a felt pad below it on a slide joint along the tcp z axis (3000 N/m, 30 N s/m; a rigid pad gives
-20 +- 18 N, DESIGN.md), added in ``add_tool``. A cell is wiped when the pad presses on the board
+20 +- 18 N), added in ``add_tool``. A cell is wiped when the pad presses on the board
 above ``CLEAR_N`` (MuJoCo contact ground truth) with its face within ``CLEAR_GAP_M`` of the cell
 (:meth:`WipeWhiteboard.on_force`); success: 90% of the area wiped.
 """
