@@ -224,7 +224,8 @@ class Cache(CacheMaintenance):
             if not inside(work, self.root):  # it is hashed and renamed into the cache
                 raise BadInput(f"work dir {work} leads out of the cache {self.root} (a symlinked "
                                ".work?); make .work a directory of the cache")
-            live = list(getattr(fn, "live_logs", ()))
+            live = getattr(fn, "live_logs", ())
+            live = list(live(runtime) if callable(live) else live)
             if live:  # a log a person can watch while the stage runs (flushed per record)
                 self.log(f"  logging {short}: {', '.join(str(work / n) for n in live)}")
             start, t0 = timestamp_now(), time.perf_counter()

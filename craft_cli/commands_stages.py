@@ -107,6 +107,10 @@ def train(
     device: Annotated[str, typer.Option(
         help="auto (CUDA when present, else CPU) | cpu | cuda | cuda:N. Not in the cache key.")
     ] = "auto",
+    logger: Annotated[str, typer.Option(
+        help="jsonl (metrics.jsonl and reliance.jsonl, always written) | tensorboard (also "
+             "TensorBoard events in the artifact's tensorboard/; the tensorboard extra). Not in "
+             "the cache key.")] = "jsonl",
     base: Annotated[str | None, typer.Option(
         show_default=False, help="A pretrain artifact (craft pretrain) to fine-tune from.")] = None,
     from_scratch: Annotated[bool, typer.Option(
@@ -118,13 +122,17 @@ def train(
     """Fine-tune a VLA-style policy on DATASET (the VIB curriculum of CRAFT for variant craft).
 
     Per-step metrics (loss, task loss, KL, lambda) and the modality-reliance diagnostic go to
-    files in the artifact; checkpoints load without pickle. --resume and --device are not part
-    of the cache key. Other TrainConfig fields (ema, lr_schedule, blur_*) are set in a recipe's
+    files in the artifact (their paths are printed when training starts; --logger tensorboard
+    mirrors them as TensorBoard events); checkpoints load without pickle. --resume, --device and
+    --logger are not part of the cache key. Other TrainConfig fields (ema, lr_schedule, blur_*) are set in a recipe's
     [train.options]. Prints the checkpoint's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
     if base is not None and from_scratch:
         raise BadInput("--base and --from-scratch exclude each other")
+    from stages.train import check_logger
+
+    check_logger(logger)  # before any stage runs
     path = resolve_artifact(open_cache(opts), dataset, "convert", "DATASET")
     inputs: dict[str, Any] = {"dataset": path}
     if base is not None:
@@ -138,6 +146,8 @@ def train(
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":  # the stage's own default
         runtime["device"] = device
+    if logger != "jsonl":
+        runtime["logger"] = logger
     outcome = run_stage(opts, "train", settings, inputs,
                          f"train {settings['policy']}/{settings['variant']}", verify_inputs,
                          **runtime)

@@ -190,6 +190,7 @@ def run(
     threads: int | None = None,
     device: str = "auto",
     embeddings=None,
+    logger: str = "jsonl",
 ) -> Path:
     """Train ``config`` on ``inputs["dataset"]`` into ``out_dir``; returns ``out_dir``.
 
@@ -197,12 +198,15 @@ def run(
     ``out_dir``; ``threads`` sets torch's intra-op threads (default: one per core; on a CPU
     shared with other busy processes, 1 can be many times faster); ``device``: auto (CUDA when
     present, else the CPU), cpu, cuda or cuda:N; ``embeddings``: the train split's instruction
-    embeddings (N, 384) in sorted-text order, if already computed (skips the language model).
+    embeddings (N, 384) in sorted-text order, if already computed (skips the language model);
+    ``logger``: jsonl (the logs every run writes) or tensorboard (those, mirrored as TensorBoard
+    events in ``out_dir/tensorboard``; needs the ``tensorboard`` extra).
     inputs: "dataset" (a convert artifact) or "datasets" (a list of them, for pretraining);
     optionally "base", a pretrain artifact the network starts from (else from scratch).
     """
     from stages.data.validate import validate_dataset
 
+    check_logger(logger)
     infos = [validate_dataset(p) for p in dataset_paths(inputs)]
     info = infos[0] if len(infos) == 1 else infos
     base = inputs.get("base")
@@ -225,7 +229,7 @@ def run(
             torch.cuda.set_device(dev)
         try:
             return _train(config, info, Path(out_dir), progress or no_progress, resume, dev, d,
-                          embeddings, base, features)
+                          embeddings, base, features, logger)
         finally:
             if d.owns_group:
                 import torch.distributed as dist
@@ -235,11 +239,29 @@ def run(
 
 # the logs a person can watch while training runs (flushed per record); the cache names them
 # in the work dir when the stage starts
-run.live_logs = ("metrics.jsonl", "reliance.jsonl")  # type: ignore[attr-defined]
+def _live_logs(runtime: dict) -> tuple[str, ...]:
+    tensorboard = ("tensorboard",) if runtime.get("logger") == "tensorboard" else ()
+    return ("metrics.jsonl", "reliance.jsonl", *tensorboard)
+
+
+run.live_logs = _live_logs  # type: ignore[attr-defined]
+LOGGERS = ("jsonl", "tensorboard")
+
+
+def check_logger(logger: str) -> None:
+    """BadInput unless ``logger`` is one of ``LOGGERS`` and its package is installed."""
+    if logger not in LOGGERS:
+        raise BadInput(f"train: unknown logger {logger!r}; known: {', '.join(LOGGERS)}")
+    if logger == "tensorboard":
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is None:
+            raise BadInput("train: --logger tensorboard needs the tensorboard package: "
+                           "pip install 'craft[tensorboard]'")
 
 
 def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resume: bool,
-           device, d, embeddings, base=None, features=None) -> Path:
+           device, d, embeddings, base=None, features=None, logger: str = "jsonl") -> Path:
     import torch
 
     from stages.policy import monitor, trainer
@@ -258,9 +280,13 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     t0 = time.perf_counter() - wall_before
     s.net.train()
+    board = (monitor.TensorBoardLog(out_dir / monitor.TENSORBOARD_DIR, purge_step=start)
+             if logger == "tensorboard" and d.main else None)
     logs = (  # rank 0 writes every file
-        monitor.MetricsLog(out_dir / "metrics.jsonl", keep_below=start),
-        monitor.MetricsLog(out_dir / "reliance.jsonl", keep_below=start + 1 if start else 0),
+        monitor.MetricsLog(out_dir / "metrics.jsonl", keep_below=start,
+                           mirror=board.scalars() if board else None),
+        monitor.MetricsLog(out_dir / "reliance.jsonl", keep_below=start + 1 if start else 0,
+                           mirror=board.scalars("reliance/") if board else None),
     ) if d.main else None
     try:
         for step in range(start, config.steps):
@@ -296,7 +322,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
             text = f"loss {losses['loss']:.3f} kl {losses['kl']:.3f} λ {lam:.2e}"
             progress(done, config.steps, text + (f" σ {sigma:.1f}px" if variant.blur else ""))
     finally:
-        for log in logs or ():
+        for log in (*(logs or ()), *((board,) if board else ())):
             log.close()
 
     if d.main:

@@ -8,6 +8,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
+
 from craft_cli.cache import Cache
 from craft_cli.console import StageConsole
 from stages import train
@@ -40,7 +42,48 @@ def test_the_cache_names_a_stages_live_log_and_each_record_is_on_disk_at_once(tm
 
 
 def test_training_declares_its_live_logs():
-    assert set(train.run.live_logs) == {"metrics.jsonl", "reliance.jsonl"}
+    assert set(train.run.live_logs({})) == {"metrics.jsonl", "reliance.jsonl"}
+    assert "tensorboard" in train.run.live_logs({"logger": "tensorboard"})
+
+
+def test_tensorboard_logger_writes_the_jsonl_scalars_as_events(tmp_path):
+    """--logger tensorboard: every numeric metric of metrics.jsonl (and the reliance log, under
+    reliance/) is a TensorBoard scalar at the same step with the same value."""
+    pytest.importorskip("tensorboard")
+    import numpy as np
+    from policy_data import make_dataset
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    data = make_dataset(tmp_path / "dataset.hdf5", demos=1, steps=12, size=16)
+    config = train.TrainConfig(steps=4, batch_size=2, chunk=2, warmup_steps=0, checkpoints=2,
+                               ema=0.0, reliance_windows=2)
+    out = train.run(config, {"dataset": data}, tmp_path / "ckpt", threads=1, logger="tensorboard",
+                    embeddings=np.zeros((1, 384), np.float32))
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(records) == 4
+    for key in ("loss", "task_loss", "kl", "lr"):
+        got = [(e.step, e.value) for e in events.Scalars(key)]
+        assert got == [(r["step"], pytest.approx(r[key], rel=1e-6)) for r in records], key
+    reliance = [json.loads(line) for line in (out / "reliance.jsonl").read_text().splitlines()]
+    numeric = [k for k, v in reliance[-1].items() if k != "step" and isinstance(v, float)]
+    assert numeric and all(f"reliance/{k}" in tags for k in numeric)
+
+
+def test_an_unknown_or_missing_logger_is_refused_before_training(tmp_path, monkeypatch):
+    import importlib.util
+
+    from stages.common.errors import BadInput
+
+    with pytest.raises(BadInput, match="unknown logger 'wandb'; known: jsonl, tensorboard"):
+        train.check_logger("wandb")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    with pytest.raises(BadInput, match=r"pip install 'craft\[tensorboard\]'"):
+        train.check_logger("tensorboard")
 
 
 def test_progress_on_a_non_terminal_stderr_is_plain_lines(capsys):

@@ -1,6 +1,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from stages import report
@@ -308,3 +309,31 @@ def test_the_curriculum_figure_shows_craft_beside_base(tmp_path: Path) -> None:
     only_base = tmp_path / "only"
     report.run(report.ReportConfig(), {"results": arts[:1]}, only_base)
     assert not (only_base / "curriculum.png").exists()  # no CRAFT run: no figure
+
+
+def test_training_figure_groups_runs_per_task_and_variant_over_seeds(tmp_path: Path) -> None:
+    """One panel per task; a policy/variant's training seeds are pooled into one mean line (and
+    band), each checkpoint read once however many evals it has."""
+    from dataclasses import replace
+
+    from stages.report.figures import _smooth, plot_training
+    from stages.report.loading import load_result, training_runs
+
+    base = load_result(write_results(tmp_path, "a", "craft", 3))
+    other_seed = load_result(write_results(tmp_path, "b", "craft", 4))
+    results = [
+        replace(base, train_seed=0),
+        replace(base, train_seed=0, variant="ood-task"),  # the same checkpoint, another eval
+        replace(other_seed, train_seed=1),
+        replace(load_result(write_results(tmp_path, "c", "base", 1)), task="usb_insertion"),
+    ]
+    runs = training_runs(results)
+    assert sorted(runs) == ["shaft_in_hole", "usb_insertion"]
+    assert len(runs["shaft_in_hole"]["flow/craft"]) == 2  # two seeds, the repeated eval once
+    assert list(runs["usb_insertion"]) == ["flow/base"]
+    assert runs["shaft_in_hole"]["flow/craft"][0]["task_loss"][0] == [float(s) for s in range(20)]
+    plot_training(runs, tmp_path / "training.png")
+    assert (tmp_path / "training.png").read_bytes()[:4] == b"\x89PNG"
+    ramp = np.arange(10.0)
+    assert np.allclose(_smooth(ramp, 1), ramp) and np.allclose(_smooth(np.ones(9), 3), 1.0)
+    assert np.allclose(_smooth(ramp, 3)[1:-1], ramp[1:-1])  # a centred mean keeps a line

@@ -1,5 +1,6 @@
 """What the training loop measures and records: ``metrics.jsonl`` / ``reliance.jsonl``
-(:class:`MetricsLog`), the validation loss and the modality reliance at each checkpoint, and
+(:class:`MetricsLog`, mirrored to TensorBoard by :class:`TensorBoardLog` when asked), the
+validation loss and the modality reliance at each checkpoint, and
 ``summary.json`` (:func:`summarize`)."""
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ class MetricsLog:
     """``metrics.jsonl``: keeps the records with step < keep_below (0 = start afresh), appends;
     each record is on disk (flushed) as soon as it is logged, so the file can be watched."""
 
-    def __init__(self, path: Path, keep_below: int = 0):
+    def __init__(self, path: Path, keep_below: int = 0, mirror=None):
+        self._mirror = mirror  # called with each record (TensorBoardLog.scalars), or None
         kept: list[str] = []
         if keep_below > 0 and path.exists():
             for line in path.read_text().splitlines():
@@ -49,9 +51,40 @@ class MetricsLog:
         self._file.write(json.dumps(record) + "\n")
         if flush:
             self._file.flush()
+        if self._mirror is not None:
+            self._mirror(record, flush)
 
     def close(self) -> None:
         self._file.close()
+
+
+TENSORBOARD_DIR = "tensorboard"  # in the train artifact, with --logger tensorboard
+
+
+class TensorBoardLog:
+    """The same scalars as the jsonl logs, as TensorBoard events under ``log_dir`` (one tag per
+    numeric key at the record's ``step``; ``prefix`` for the reliance log). ``purge_step``: a
+    resumed run drops the events at or after the step it restarts from, as the jsonl logs do."""
+
+    def __init__(self, log_dir: Path, purge_step: int = 0):
+        from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
+
+        self._writer = SummaryWriter(str(log_dir), purge_step=purge_step or None)
+
+    def scalars(self, prefix: str = ""):
+        """A :class:`MetricsLog` mirror writing each record's numbers under ``prefix``."""
+        def write(record: dict, flush: bool) -> None:
+            step = int(record["step"])
+            for key, value in record.items():
+                if key != "step" and isinstance(value, (int, float)) and not isinstance(
+                        value, bool):
+                    self._writer.add_scalar(prefix + key, value, step)
+            if flush:
+                self._writer.flush()
+        return write
+
+    def close(self) -> None:
+        self._writer.close()
 
 
 @torch.no_grad()

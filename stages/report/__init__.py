@@ -38,6 +38,7 @@ from stages.report.loading import (
     curriculum_runs,
     load_curves,
     load_result,
+    training_runs,
 )
 from stages.report.tables import (
     ABLATION_ROWS,
@@ -118,7 +119,7 @@ def run(
     progress(1, 3, "report: figures")
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
     plot_success(results, success_png)
-    plot_training(curves, training_png)
+    plot_training(training_runs(results), training_png)
     reliance_png = out_dir / "reliance.png"
     figures = [success_png, training_png]
     if plot_reliance(curves, reliance_png):

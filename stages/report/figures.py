@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from stages.common.metrics import wilson_interval
-from stages.report.loading import TRAINING_CURVES, Result
+from stages.report.loading import Result
 from stages.report.tables import pooled_counts
 
 
@@ -65,27 +65,68 @@ def plot_success(results: list[Result], path: Path) -> None:
     _save(plt, fig, path)
 
 
-def plot_training(
-    curves: dict[str, dict[str, tuple[list[float], list[float]]]], path: Path
-) -> None:
-    """2x2 panels of the training metrics over steps, one line per checkpoint."""
+TRAINING_METRIC = "task_loss"  # the loss every variant shares (without the KL term)
+
+
+def _smooth(values: Any, window: int) -> Any:
+    """A centred moving average (the window shrinks at the ends); ``window`` 1 is the identity."""
+    import numpy as np
+
+    if window <= 1 or len(values) < 3:
+        return np.asarray(values, dtype=float)
+    kernel = np.ones(window)
+    padded = np.convolve(values, kernel, mode="same")
+    counts = np.convolve(np.ones(len(values)), kernel, mode="same")
+    return padded / counts
+
+
+def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
+    """The task loss over training, one panel per task: per policy/train variant the mean over
+    its training seeds (a moving average of ~2% of the run) and, with several seeds, the band
+    from their minimum to their maximum."""
+    import numpy as np
+
     plt = _pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(9.0, 6.0), sharex=True)
-    for ax, (key, title) in zip(axes.flat, TRAINING_CURVES):
-        drawn = False
-        for label, series in curves.items():
-            steps, values = series[key]
-            if steps:
-                ax.plot(steps, values, label=label, linewidth=1.2)
-                drawn = True
-        if not drawn:
+    tasks = sorted(runs)
+    cols = 2 if len(tasks) > 1 else 1
+    rows = max(1, -(-len(tasks) // cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.4 * rows), squeeze=False)
+    for ax in axes.flat[len(tasks):]:
+        ax.set_visible(False)
+    if not tasks:
+        axes[0, 0].set_visible(True)
+        axes[0, 0].text(0.5, 0.5, "no training metrics", ha="center", va="center",
+                        transform=axes[0, 0].transAxes)
+    for ax, task in zip(axes.flat, tasks):
+        drawn = 0
+        for i, (label, seeds) in enumerate(sorted(runs[task].items())):
+            curves = [s[TRAINING_METRIC] for s in seeds if s[TRAINING_METRIC][0]]
+            if not curves:
+                continue
+            n = min(len(c[0]) for c in curves)
+            steps = np.asarray(curves[0][0][:n])
+            window = max(1, n // 50)
+            values = np.stack([_smooth(np.asarray(c[1][:n]), window) for c in curves])
+            colour = f"C{i % 10}"
+            seeds_text = f" ({len(curves)} seeds)" if len(curves) > 1 else ""
+            ax.plot(steps, values.mean(axis=0), color=colour, linewidth=1.4,
+                    label=label + seeds_text)
+            if len(curves) > 1:
+                ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=colour,
+                                alpha=0.2, linewidth=0)
+            drawn += 1
+        if drawn:
+            ax.set_yscale("log")
+            ax.legend(fontsize="x-small", title="policy/train variant",
+                      title_fontsize="x-small")
+        else:
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
-    for ax in axes[1]:
+        ax.set_title(task, fontsize="medium")
         ax.set_xlabel("step")
-    if any(any(s[0] for s in series.values()) for series in curves.values()):
-        axes[0, 0].legend(fontsize="small")
+        ax.set_ylabel("task loss (moving average)")
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle("training: task loss per task (mean over seeds; band: min–max over seeds)",
+                 fontsize="medium")
     _save(plt, fig, path)
 
 

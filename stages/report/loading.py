@@ -190,6 +190,20 @@ def _read_metrics(path: Path) -> tuple[Series, int]:
     return series, bad
 
 
+def training_runs(results: list[Result]) -> dict[str, dict[str, list[Series]]]:
+    """The training curves grouped for the report's training figure: {task: {"policy/train
+    variant": [one series per training run (seed)]}}, each checkpoint counted once."""
+    runs: dict[str, dict[str, list[Series]]] = {}
+    seen: set[Path] = set()
+    for r in sorted(results, key=lambda r: (r.task, r.label, str(r.train_seed))):
+        if r.metrics_path is None or r.metrics_path in seen or not r.metrics_path.is_file():
+            continue
+        seen.add(r.metrics_path)
+        series, _ = _read_metrics(r.metrics_path)
+        runs.setdefault(r.task, {}).setdefault(r.label, []).append(series)
+    return runs
+
+
 def curriculum_runs(results: list[Result]) -> dict[tuple[str, str], dict[str, list[tuple]]]:
     """For every (task, policy) with a CRAFT checkpoint: {"craft": [(seed, series)], "base":
     [...]}, each series holding KL, λ and the reliance curves of one training run."""
