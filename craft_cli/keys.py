@@ -32,6 +32,7 @@ STAGE_MODULES = {  # stage name -> the module its run() lives in
     "convert": "stages.convert",
     "train": "stages.train",
     "pretrain": "stages.pretrain",
+    "features": "stages.features",
     "eval": "stages.evaluate",
     "report": "stages.report",
 }

@@ -97,7 +97,8 @@ def test_a_stage_key_covers_only_the_code_that_stage_runs(tmp_path) -> None:
         f.write("\n# an edit of the report\n")
     after_report = digests()
     assert after_report["report"] != before["report"]
-    assert all(after_report[st] == before[st] for st in ("collect", "convert", "train", "eval"))
+    assert all(after_report[st] == before[st]
+               for st in ("collect", "convert", "train", "eval", "features"))
     with open(root / "policy" / "heads.py", "a") as f:
         f.write("\n# an edit of the policy\n")
     after_policy = digests()
