@@ -25,9 +25,9 @@ from stages.data.schema import (
     DEMO_ATTRS,
     DONES,
     MASK,
+    MISSING_STREAMS,
     OBS,
-    OBS_IMAGE_KEYS,
-    OBS_LOWDIM_KEYS,
+    READ_VERSIONS,
     REWARDS,
     SCHEMA_VERSION,
     STAT_NAMES,
@@ -35,8 +35,11 @@ from stages.data.schema import (
     TIMESTAMPS,
     TRAIN,
     VALID,
+    check_missing,
+    lowdim_keys,
     stat_dims,
 )
+from stages.data.schema import cameras as camera_keys
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,12 @@ class DatasetInfo:
     valid_demos: tuple[str, ...]
     image_size: int  # H = W of every image key [px]
     demos: tuple[str, ...] = ()  # every demo group, in index order
+    missing_streams: tuple[str, ...] = ()  # the optional streams it lacks (schema order)
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """The image keys the dataset holds."""
+        return camera_keys(self.missing_streams)
 
 
 def _demo_sort_key(name: str) -> tuple[int, str]:
@@ -62,7 +71,9 @@ def validate_dataset(path: str | os.PathLike[str], *, check_data: bool = False) 
     """Check a dataset file against the contract; raise :class:`BadInput` (one line) if not.
 
     Checks structure, dtypes and shapes of every demo, that actions, low-dim observations and
-    statistics are finite, the timestamps, ``num_samples`` and ``total``, the schema version, the masks (train non-empty) and the statistics. A truncated
+    statistics are finite, the timestamps, ``num_samples`` and ``total``, the schema version,
+    the named missing streams (absent from every demo and the statistics, every other key
+    present), the masks (train non-empty) and the statistics. A truncated
     file fails at open. With ``check_data`` every dataset is also read in full, which verifies
     its fletcher32 checksums (slower: decompresses every image).
     """
@@ -95,12 +106,21 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
     if DATA not in f:
         raise fail(f"missing group '/{DATA}'")
     data = f[DATA]
-    for a in DATA_ATTRS:
-        if a not in data.attrs:
-            raise fail(f"missing attr '{a}' of /{DATA}")
+    if "schema_version" not in data.attrs:
+        raise fail(f"missing attr 'schema_version' of /{DATA}")
     version = int(data.attrs["schema_version"])
-    if version != SCHEMA_VERSION:
-        raise fail(f"schema version {version}, this craft reads version {SCHEMA_VERSION}")
+    if version not in READ_VERSIONS:
+        raise fail(f"schema version {version}, this craft reads versions "
+                   f"{', '.join(map(str, READ_VERSIONS))} (writes {SCHEMA_VERSION})")
+    for a in DATA_ATTRS:
+        if a not in data.attrs and not (a == MISSING_STREAMS and version < 3):
+            raise fail(f"missing attr '{a}' of /{DATA}")
+    missing: tuple[str, ...] = ()
+    if version >= 3:
+        try:
+            missing = check_missing(json.loads(data.attrs[MISSING_STREAMS]))
+        except (TypeError, ValueError) as e:
+            raise fail(f"/{DATA} attr {MISSING_STREAMS}: {_one_line(e)}") from None
     try:
         env_args = json.loads(data.attrs["env_args"])
     except (TypeError, ValueError) as e:
@@ -116,7 +136,7 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
     for name in demos:
         if not isinstance(data[name], h5py.Group):
             raise fail(f"/{DATA}/{name} is not a group")
-        n, hw = _validate_demo(data[name], name, fail)
+        n, hw = _validate_demo(data[name], name, fail, missing)
         if check_data:
             data[name].visititems(_read_dataset)
         if image_hw is None:
@@ -140,7 +160,11 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
     if not masks[TRAIN]:
         raise fail(f"/{MASK}/{TRAIN} is empty (training needs at least one demo)")
 
-    for key, dim in stat_dims().items():
+    for k in missing:
+        if f"{STATS}/{OBS}/{k}" in f:
+            raise fail(f"/{STATS}/{OBS}/{k}: statistics of a stream that /{DATA} attr "
+                       f"{MISSING_STREAMS} names as missing")
+    for key, dim in stat_dims(missing).items():
         for s in STAT_NAMES:
             skey = f"{STATS}/{key}/{s}"
             if skey not in f:
@@ -161,6 +185,7 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
         valid_demos=masks[VALID],
         image_size=image_hw[0],
         demos=demos,
+        missing_streams=missing,
     )
 
 
@@ -184,8 +209,10 @@ def _finite(ds: h5py.Dataset, name: str, key: str, fail: Any) -> None:
                    f"({kind} first at sample {int(first[0])})")
 
 
-def _validate_demo(g: h5py.Group, name: str, fail: Any) -> tuple[int, tuple[int, int]]:
-    """Check one demo group; return (num_samples, image (H, W))."""
+def _validate_demo(g: h5py.Group, name: str, fail: Any,
+                   missing: tuple[str, ...] = ()) -> tuple[int, tuple[int, int]]:
+    """Check one demo group (lacking exactly the ``missing`` streams); return (num_samples,
+    image (H, W))."""
     for a in ("num_samples", *DEMO_ATTRS):
         if a not in g.attrs:
             raise fail(f"{name}: missing attr '{a}'")
@@ -213,10 +240,14 @@ def _validate_demo(g: h5py.Group, name: str, fail: Any) -> tuple[int, tuple[int,
         raise fail(f"{name}: timestamps not strictly increasing (at index {bad})")
     dataset(REWARDS, np.float32, (n,))
     dataset(DONES, np.uint8, (n,))
-    for k, d in OBS_LOWDIM_KEYS.items():
+    for k in missing:
+        if f"{OBS}/{k}" in g:
+            raise fail(f"{name}: holds '{OBS}/{k}', which /{DATA} attr {MISSING_STREAMS} names "
+                       "as missing")
+    for k, d in lowdim_keys(missing).items():
         _finite(dataset(f"{OBS}/{k}", np.float32, (n, d)), name, f"{OBS}/{k}", fail)
     hw: tuple[int, int] | None = None
-    for k in OBS_IMAGE_KEYS:
+    for k in camera_keys(missing):
         ds = dataset(f"{OBS}/{k}", np.uint8, None)
         if ds.ndim != 4 or ds.shape[3] != 3:
             raise fail(f"{name}: '{OBS}/{k}' has shape {ds.shape}, expected ({n}, H, W, 3)")

@@ -20,15 +20,17 @@ from stages.data.schema import (
     DEMO_ATTRS,
     DONES,
     MASK,
+    MISSING_STREAMS,
     OBS,
-    OBS_IMAGE_KEYS,
-    OBS_LOWDIM_KEYS,
     REWARDS,
     SCHEMA_VERSION,
     STATS,
     TIMESTAMPS,
     TRAIN,
     VALID,
+    cameras,
+    check_missing,
+    lowdim_keys,
     stat_dims,
 )
 
@@ -83,10 +85,16 @@ class DatasetWriter:
         with DatasetWriter(out / "dataset.hdf5") as w:
             w.set_env_args({"task": "shaft_in_hole", ...})
             w.add_demo("demo_0", obs, actions, timestamps, attrs)
+
+    ``missing_streams``: the optional streams (``schema.OPTIONAL_STREAMS``) the demos lack, an
+    imported dataset's; every demo then holds every other obs key and none of these.
     """
 
-    def __init__(self, path: str | os.PathLike[str]):
+    def __init__(self, path: str | os.PathLike[str], missing_streams: tuple[str, ...] = ()):
         self.path = Path(path)
+        self.missing_streams = check_missing(tuple(missing_streams))
+        self._lowdim = lowdim_keys(self.missing_streams)
+        self._cameras = cameras(self.missing_streams)
         # built in memory, written by write_bytes_atomic at close (a full disk: one OSError)
         self._file: h5py.File | None = h5py.File(memory_name(self.path), "w", driver="core",
                                                  backing_store=False)
@@ -94,7 +102,8 @@ class DatasetWriter:
         self._env_args: dict[str, Any] = {}
         self._names: dict[str, list[str]] = {TRAIN: [], VALID: []}
         self._total = 0
-        self._stats = {key: _RunningStats(d) for key, d in stat_dims().items()}
+        self._stats = {key: _RunningStats(d)
+                       for key, d in stat_dims(self.missing_streams).items()}
 
     # context manager ---------------------------------------------------------------------------
     def __enter__(self) -> DatasetWriter:
@@ -132,7 +141,7 @@ class DatasetWriter:
         """Write one demo group ``/data/<name>``.
 
         obs: every key of ``OBS_IMAGE_KEYS`` (uint8 [T, H, W, 3]) and ``OBS_LOWDIM_KEYS``
-            ([T, D], stored float32); other keys are rejected.
+            ([T, D], stored float32) but the missing streams; other keys are rejected.
         actions: [T, 8] (stored float32). timestamps: [T] seconds, strictly increasing.
         attrs: ``task, instruction, seed, success, operator`` (``num_samples`` is set here).
         split: ``"train"`` or ``"valid"``; only train demos enter the statistics.
@@ -155,17 +164,17 @@ class DatasetWriter:
             raise ValueError(f"{name}: timestamps are not strictly increasing")
         if actions.shape != (n, ACTION_DIM):
             raise ValueError(f"{name}: actions shape {actions.shape}, expected {(n, ACTION_DIM)}")
-        expected = set(OBS_IMAGE_KEYS) | set(OBS_LOWDIM_KEYS)
+        expected = set(self._cameras) | set(self._lowdim)
         if set(obs) != expected:
             raise ValueError(
                 f"{name}: obs keys missing {sorted(expected - set(obs))}, "
                 f"unknown {sorted(set(obs) - expected)}"
             )
-        lowdim = {k: np.asarray(obs[k], np.float32) for k in OBS_LOWDIM_KEYS}
-        for k, d in OBS_LOWDIM_KEYS.items():
+        lowdim = {k: np.asarray(obs[k], np.float32) for k in self._lowdim}
+        for k, d in self._lowdim.items():
             if lowdim[k].shape != (n, d):
                 raise ValueError(f"{name}: obs/{k} shape {lowdim[k].shape}, expected {(n, d)}")
-        for k in OBS_IMAGE_KEYS:
+        for k in self._cameras:
             img = obs[k]
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != n or img.shape[3] != 3:
                 raise ValueError(
@@ -184,7 +193,7 @@ class DatasetWriter:
         _write(g, REWARDS, np.asarray(rewards, np.float32))
         _write(g, DONES, np.asarray(dones, np.uint8))
         og = g.create_group(OBS)
-        for k in OBS_IMAGE_KEYS:
+        for k in self._cameras:
             img = obs[k]
             og.create_dataset(
                 k,
@@ -218,6 +227,7 @@ class DatasetWriter:
             self._data.attrs["total"] = self._total
             self._data.attrs["env_args"] = json.dumps(self._env_args, sort_keys=True)
             self._data.attrs["schema_version"] = SCHEMA_VERSION
+            self._data.attrs[MISSING_STREAMS] = json.dumps(list(self.missing_streams))
             mask = f.create_group(MASK)
             for split, names in self._names.items():
                 arr = np.array([s.encode() for s in names], dtype=f"S{_max_len(names)}")
