@@ -11,7 +11,9 @@ Layout of a cache directory::
 
 The key of a stage run is the sha256 of the canonical JSON of :func:`key_material`: the stage
 name, its schema version, ``asdict(config)``, the *keys* of its input artifacts (read from their
-manifests), the package version and a digest of the package source. Because an input's digest is
+manifests; a plain file given as an input, a user's dataset, is keyed by its content:
+``sha256:<hex>``, :func:`craft_cli.cache_files.file_key`), the package version and a digest of
+the package source. Because an input's digest is
 its upstream key, every key of a pipeline can be computed before anything runs (``--dry-run``).
 Nothing outside the root is deleted or hashed (symlinks are not followed out of it), and an
 input is checked against its manifest before a stage reads it (:mod:`craft_cli.cache_checks`).
@@ -40,6 +42,7 @@ from craft_cli.cache_files import (
     MANIFEST_FORMAT,
     TAG_TEXT,
     cheap_check,
+    file_key,
     file_lock,
     hash_tree,
     inside,
@@ -113,7 +116,10 @@ class Cache(CacheMaintenance):
     # -- keys ----------------------------------------------------------------------------------
     @staticmethod
     def input_key(path: Path | str) -> str:
-        """The key of an input artifact, read from its manifest (BadInput if it is none)."""
+        """The key of an input artifact, read from its manifest (BadInput if it is none); of a
+        plain file (a user's dataset file), ``sha256:`` + the hash of its bytes."""
+        if Path(path).is_file():
+            return file_key(Path(path))
         manifest = read_manifest(Path(path))
         if manifest is None:
             raise BadInput(f"{path} is not a craft artifact (no {MANIFEST}); "
@@ -218,7 +224,7 @@ class Cache(CacheMaintenance):
             found = self.lookup(stage, key)
             if found is not None:
                 return Outcome(found, key, True, stage)
-            self.check_inputs(inputs, verify=verify_inputs)
+            self.check_inputs(inputs, verify=verify_inputs, keys=input_keys)
             work = self.work_dir(stage, key)
             work.mkdir(parents=True, exist_ok=True)
             if not inside(work, self.root):  # it is hashed and renamed into the cache
@@ -262,11 +268,22 @@ class Cache(CacheMaintenance):
                     from exc
         return Outcome(final, key, False, stage)
 
-    def check_inputs(self, inputs: InputPaths, verify: bool = False) -> None:
-        """BadInput if an input artifact no longer matches its manifest (:mod:`cache_checks`)."""
+    def check_inputs(self, inputs: InputPaths, verify: bool = False,
+                     keys: Mapping[str, str | list[str]] | None = None) -> None:
+        """BadInput if an input artifact no longer matches its manifest (:mod:`cache_checks`),
+        or a plain file input no longer has the content it was keyed by (``keys``: as
+        :meth:`input_keys` computed them; re-hashed if touched since, always with ``verify``)."""
         for name, value in inputs.items():
             paths = [value] if isinstance(value, (str, os.PathLike)) else list(value)
-            for path in paths:
+            keyed = (keys or {}).get(name)
+            keyed = [keyed] if isinstance(keyed, str) else list(keyed or [None] * len(paths))
+            for path, key in zip(paths, keyed):
+                if Path(path).is_file():
+                    now = file_key(Path(path), rehash=verify)
+                    if key is not None and now != key:
+                        raise BadInput(f"input {name} ({path}) changed while craft was keying "
+                                       "it; run the command again")
+                    continue
                 manifest = read_manifest(Path(path))
                 if manifest is None:
                     raise BadInput(f"input {name}: {path} is not a craft artifact (no {MANIFEST})")

@@ -46,6 +46,21 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+FILE_KEY_PREFIX = "sha256:"  # the key of a plain file input: "sha256:<hex of its bytes>"
+_file_keys: dict[tuple[str, int, int, int], str] = {}
+
+
+def file_key(path: Path, rehash: bool = False) -> str:
+    """The key of a plain file given as a stage input (a user's dataset file, not an artifact):
+    ``sha256:`` + the sha256 of its bytes, so a changed file is another input. Hashed once per
+    process while the file's size, mtime and inode stay (``rehash``: hash it again anyway)."""
+    st = path.stat()
+    stamp = (str(path.absolute()), st.st_size, st.st_mtime_ns, st.st_ino)
+    if rehash or stamp not in _file_keys:
+        _file_keys[stamp] = FILE_KEY_PREFIX + sha256_file(path)
+    return _file_keys[stamp]
+
+
 # the temp names of every writer in craft (``.x.h5.tmp-<pid>``, ``dataset.hdf5.tmp-<pid>``,
 # ``metrics.jsonl.tmp``, ``.manifest.json.<hex>.tmp``, ``.tmp-step_<n>/``): debris of a writer
 # that was killed, never part of an artifact
