@@ -71,7 +71,7 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
             raise BadInput(f"features needs inputs 'dataset' and 'base'; got {sorted(inputs)}")
     info = validate_dataset(dataset_path(inputs))
     net, _, base_config = load_model(Path(inputs["base"]))
-    missing = [k for k in net.cfg.cameras if k not in schema.OBS_IMAGE_KEYS]
+    missing = [k for k in net.cfg.cameras if k not in info.cameras]
     if missing:
         raise BadInput(f"{inputs['base']}: the base encodes cameras {missing} the dataset lacks")
     out_dir = Path(out_dir)

@@ -44,7 +44,7 @@ from stages.common.schedules import (
     warmup_lr,
 )
 from stages.common.settings import MAX_SEED, check, setting
-from stages.policy.variants import ACTION_MODES, check_policy, get_variant
+from stages.policy.variants import ACTION_MODES, check_policy, check_streams, get_variant
 
 LR_SCHEDULES = ("cosine", "constant")
 ENCODERS = ("train", "frozen")
@@ -198,12 +198,15 @@ def run(
     shared with other busy processes, 1 can be many times faster); ``device``: auto (CUDA when
     present, else the CPU), cpu, cuda or cuda:N; ``embeddings``: the train split's instruction
     embeddings (N, 384) in sorted-text order, if already computed (skips the language model).
-    inputs: "dataset" (a convert artifact) or "datasets" (a list of them, for pretraining);
+    inputs: "dataset" (a convert artifact, or a dataset file that passes the validator) or
+    "datasets" (a list of them, for pretraining);
     optionally "base", a pretrain artifact the network starts from (else from scratch).
     """
     from stages.data.validate import validate_dataset
 
     infos = [validate_dataset(p) for p in dataset_paths(inputs)]
+    for i in infos:  # before torch: an imported dataset may lack what the variant needs
+        check_streams(get_variant(config.variant), i.missing_streams, str(i.path))
     info = infos[0] if len(infos) == 1 else infos
     base = inputs.get("base")
     features = inputs.get("features")

@@ -58,10 +58,12 @@ def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = Non
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def build_net(config, variant: Variant, stats: dict) -> PolicyNet:
-    """A freshly initialised network for ``config`` (drawn from torch's global RNG)."""
+def build_net(config, variant: Variant, stats: dict,
+              cameras: tuple[str, ...] = schema.OBS_IMAGE_KEYS) -> PolicyNet:
+    """A freshly initialised network for ``config`` (drawn from torch's global RNG), with one
+    image encoder per camera of ``cameras`` (the dataset's: an imported one may have one)."""
     cfg = ModelConfig(
-        cameras=schema.OBS_IMAGE_KEYS,
+        cameras=tuple(cameras),
         proprio_key=variant.proprio,
         proprio_dim=schema.proprio_dim(variant.proprio),
         vib=variant.vib,

@@ -173,7 +173,7 @@ def load_demos(
         first = groups[0][schema.OBS]
         if feature_file is None:
             images = {k: np.empty((n_total, *first[k].shape[1:]), np.uint8)
-                      for k in schema.OBS_IMAGE_KEYS}
+                      for k in schema.OBS_IMAGE_KEYS if k in first}  # the cameras it has
         else:
             cached = feature_file[names[0]]
             images = {k: np.empty((n_total, *cached[k].shape[1:]), np.float32) for k in cached}

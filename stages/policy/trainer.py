@@ -24,7 +24,7 @@ from stages.policy.checkpoint import write_json_atomic
 from stages.policy.dataset import Demos, concat_demos, demo_stats, load_demos, window_batch
 from stages.policy.encoders import encoder_digest, features_file
 from stages.policy.model import PolicyNet
-from stages.policy.variants import Variant
+from stages.policy.variants import Variant, check_streams
 
 
 def resolve_device(device: str | None) -> torch.device:
@@ -159,6 +159,8 @@ def setup(
     info = infos[0]
     cached = features_file(features) if features is not None else None
     aux = AUX_KEY if aux_weight(config) > 0 else None
+    for i in infos:  # a stream the variant needs that an imported dataset lacks: refused here
+        check_streams(variant, i.missing_streams, str(i.path), (aux,) if aux else ())
     train = concat_demos([load_demos(i.path, i.train_demos, variant.proprio, features=cached,
                                      aux_key=aux) for i in infos])
     valids = [i for i in infos if i.valid_demos]
@@ -188,7 +190,7 @@ def setup(
                  schema.ACTIONS: demo_stats(train, config.chunk, config.action_mode)["actions"]}
     with torch.random.fork_rng(devices=[]):  # seed the initialisation, leave the global RNG be
         torch.manual_seed(config.seed)
-        net = build_net(config, variant, stats)
+        net = build_net(config, variant, stats, info.cameras)
     base_key = None
     if base is not None:
         base_key = init_from_base(net, Path(base), config.action_mode)

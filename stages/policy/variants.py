@@ -6,9 +6,10 @@ Torch-free, so the CLI can list the names without importing torch.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-from stages.common.errors import UnknownName
+from stages.common.errors import BadInput, UnknownName
 
 # absolute: a chunk's joint targets as recorded; relative: minus the last command sent before
 # the observation (stages.policy.dataset.chunk_actions, to_absolute)
@@ -60,6 +61,20 @@ def get_variant(name: str) -> Variant:
         raise UnknownName("variant", name, VARIANTS)
     return VARIANTS[name]
 
+
+def check_streams(variant: Variant, missing: Sequence[str], dataset: str,
+                  extra: Sequence[str] = ()) -> None:
+    """BadInput naming the first obs key ``variant`` needs (its proprioception, and ``extra``:
+    e.g. an auxiliary target) that the dataset lacks (``missing``: its missing streams,
+    ``stages.data.schema``), before any training step."""
+    if not missing:
+        return
+    from stages.data.schema import proprio_keys  # h5py, numpy: not when the CLI lists names
+
+    for key in (*proprio_keys(variant.proprio), *extra):
+        if key in missing:
+            raise BadInput(f"variant {variant.name} needs obs '{key}', which {dataset} lacks "
+                           f"(missing streams: {', '.join(missing)})")
 
 
 def check_policy(name: str) -> str:
