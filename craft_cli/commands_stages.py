@@ -73,25 +73,69 @@ def collect(
     emit(opts, outcome)
 
 
+SOURCES = ("collect", "robomimic")  # what craft convert's SOURCE is (--from)
+
+
 @guard
-@options_from(ConvertConfig, "rate_hz", "image_size", into="settings")
+@options_from(ConvertConfig, "rate_hz", "image_size", "instruction", "task", into="settings")
 def convert(
     ctx: typer.Context,
-    raw: Annotated[str, typer.Argument(metavar="RAW", show_default=False,
-                                       help="A collect artifact (directory or key prefix).")],
+    raw: Annotated[str, typer.Argument(
+        metavar="SOURCE", show_default=False,
+        help="A collect artifact (directory or key prefix); with --from robomimic, an HDF5 file "
+             "of robomimic's layout.")],
     settings: dict[str, Any],
+    from_: Annotated[str, typer.Option(
+        "--from", metavar="FORMAT",
+        help="What SOURCE is: collect (craft's raw episodes) | robomimic (your own recordings: "
+             "/data/demo_N/{actions, obs/KEY}; the policy rate is --rate, else the file's "
+             "env_args).")] = "collect",
+    obs_map: Annotated[list[str] | None, typer.Option(
+        "--map", metavar="KEY=OBSKEY", show_default=False,
+        help="--from robomimic: the file's obs key of a craft obs key (repeatable), e.g. "
+             "robot0_joint_torque=joint_effort; a key without one keeps its own name.")] = None,
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
-    """Synchronise RAW's multi-rate streams to the policy rate and write dataset.hdf5.
+    """Synchronise SOURCE's multi-rate streams to the policy rate and write dataset.hdf5.
 
     The actions are the commands the follower executed at each policy tick; joint signals are
     read at the ticks, images take the last frame at or before each tick and are resized; train/valid masks and normalisation statistics are added. The
-    file follows the robomimic-style layout of stages/data/schema.py. Prints the dataset artifact's path.
+    file follows the robomimic-style layout of stages/data/schema.py. With --from robomimic,
+    SOURCE is a file of your own in robomimic's layout: its demos are imported as they are
+    (actions 8 wide: 7 joint targets + gripper), the streams it lacks named. Prints the
+    dataset artifact's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
-    path = resolve_artifact(open_cache(opts), raw, "collect", "RAW")
-    outcome = run_stage(opts, "convert", settings, {"raw": path}, "convert", verify_inputs)
+    if from_ not in SOURCES:
+        raise BadInput(f"--from {from_!r}: known {', '.join(SOURCES)}")
+    if from_ == "collect":
+        given = [f"--{n}" for n in ("instruction", "task") if settings[n] is not None]
+        if obs_map:
+            given.insert(0, "--map")
+        if given:
+            raise BadInput(f"{', '.join(given)}: for --from robomimic (an imported file), not a "
+                           "collect artifact")
+        values = {k: v for k, v in settings.items() if k not in ("instruction", "task")}
+        path = resolve_artifact(open_cache(opts), raw, "collect", "RAW")
+        outcome = run_stage(opts, "convert", values, {"raw": path}, "convert", verify_inputs)
+        emit(opts, outcome)
+        return
+    from stages.data import robomimic  # h5py: only when a file is imported
+
+    file = Path(raw)
+    if not file.is_file():
+        raise BadInput(f"SOURCE {raw}: no such file (--from robomimic imports an HDF5 file)")
+    pairs = robomimic.parse_map(obs_map)
+    values = {**settings, "obs_map": [f"{k}={v}" for k, v in pairs.items()] or None}
+    # refused before any work: a bad setting, a file craft cannot import (demo and key named)
+    config = pipeline.make_config(pipeline.load_stage("convert"), values)
+    source = robomimic.inspect(file, pairs, config.rate_hz, config.instruction)
+    outcome = run_stage(opts, "convert", values, {robomimic.FORMAT: file.absolute()},
+                        f"convert {file.name}", verify_inputs)
+    if source.missing and not opts.json:
+        typer.echo(f"missing_streams: {', '.join(source.missing)} (variants that need them "
+                   "refuse this dataset)")
     emit(opts, outcome)
 
 
@@ -99,8 +143,10 @@ def convert(
 @options_from(TrainConfig, "policy", "variant", "steps", "seed", "encoder", into="settings")
 def train(
     ctx: typer.Context,
-    dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
-                                           help="A convert artifact (directory or key prefix).")],
+    dataset: Annotated[str, typer.Argument(
+        metavar="DATASET", show_default=False,
+        help="A convert artifact (directory or key prefix), or a dataset .hdf5 file that "
+             "passes the validator (its content hash keys the run).")],
     settings: dict[str, Any],
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
@@ -125,7 +171,8 @@ def train(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     if base is not None and from_scratch:
         raise BadInput("--base and --from-scratch exclude each other")
-    path = resolve_artifact(open_cache(opts), dataset, "convert", "DATASET")
+    path = resolve_dataset(open_cache(opts), dataset, "DATASET")
+    check_variant_streams(path, settings["variant"], dataset)
     inputs: dict[str, Any] = {"dataset": path}
     if base is not None:
         inputs["base"] = resolve_artifact(open_cache(opts), base, "pretrain", "--base")
@@ -149,7 +196,7 @@ def train(
 def pretrain(
     ctx: typer.Context,
     datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,
-                                                  help="Convert artifacts, one per task.")],
+                                                  help="Convert artifacts (or dataset .hdf5 files), one per task.")],
     settings: dict[str, Any],
     resume: Annotated[bool, typer.Option(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
@@ -162,7 +209,7 @@ def pretrain(
     Prints the checkpoint's path."""
     opts = merge_options(ctx, cache_dir, json_, verbose)
     cache = open_cache(opts)
-    paths = [resolve_artifact(cache, d, "convert", "DATASET") for d in datasets]
+    paths = [resolve_dataset(cache, d, "DATASET") for d in datasets]
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":
         runtime["device"] = device
@@ -200,6 +247,32 @@ def evaluate(
     outcome = run_stage(opts, "eval", settings, {"checkpoint": path},
                          f"eval {task} @ {variant}", verify_inputs, **Runtime(**runtime).kwargs())
     emit(opts, outcome)
+
+
+def resolve_dataset(cache: Cache, ref: str, what: str) -> Path:
+    """A dataset argument: a plain ``.hdf5`` file (not in an artifact), validated here (the
+    validator's one line otherwise), or a convert artifact (:func:`resolve_artifact`)."""
+    file = Path(ref)
+    if file.is_file() and read_manifest(file.parent) is None:
+        from stages.data.validate import validate_dataset  # h5py: only for a plain file
+
+        validate_dataset(file)
+        return file.absolute()
+    if file.suffix in (".hdf5", ".h5") and not file.exists() and not (cache.root / ref).exists():
+        raise BadInput(f"{what} {ref}: no such file")
+    return resolve_artifact(cache, ref, "convert", what)
+
+
+def check_variant_streams(path: Path, variant: str, ref: str) -> None:
+    """BadInput before any work when the dataset lacks a stream ``variant`` needs (an imported
+    one: its missing streams); a dataset file that is not there is left to the cache's input
+    check, which names it."""
+    from stages.data.schema import dataset_file, missing_streams
+    from stages.policy.variants import check_streams, get_variant
+
+    file = dataset_file(path)
+    if file.is_file():
+        check_streams(get_variant(variant), missing_streams(file), ref)
 
 
 def _trained_task(cache: Cache, artifact: Path) -> str:

@@ -16,6 +16,13 @@ For each raw episode (``episodes/episode_*.h5``, format in docs/ARCHITECTURE.md)
 
 The result is written with :class:`stages.data.writer.DatasetWriter` and checked by
 :func:`stages.data.validate.validate_dataset` before the stage returns.
+
+Or, with the input ``robomimic`` (a file of robomimic's layout, another recorder's demos:
+:mod:`stages.data.robomimic`; ``craft convert --from robomimic FILE``): its demos are imported
+as they are — actions and low-dim obs exactly, under craft's key names (``obs_map``), images
+resized to ``image_size``, timestamps the file's or ``k / rate_hz``, the file's train/valid
+masks if it has them (else the seeded split), the streams it lacks named in
+``missing_streams``. The artifact is a convert artifact like any other.
 """
 
 from __future__ import annotations
@@ -53,9 +60,37 @@ class ConvertConfig:
     valid_fraction: float = setting(0.1, "Share of the kept demos in the valid mask.", low=0,
                                     below=1)
     seed: int = setting(0, "Seed of the train/valid permutation.", low=0)
+    # an imported file's (input "robomimic"), refused for a collect artifact
+    obs_map: tuple[str, ...] | None = setting(
+        None, "Imported file: KEY=OBSKEY pairs, the file's obs key of a craft obs key (a key "
+        "without a pair keeps its own name).")
+    instruction: str | None = setting(
+        None, "Imported file: every demo's instruction (default: each demo's own "
+        "'instruction' attr; needed when the demos carry none).")
+    task: str | None = setting(
+        None, "Imported file: the task name recorded (default: the file's env_args task or "
+        "env_name).")
 
     def __post_init__(self) -> None:
         check(self, "convert")
+        if self.obs_map is not None:  # one canonical form: sorted, identities dropped
+            pairs: dict[str, str] = {}
+            for item in self.obs_map:
+                key, sep, value = item.partition("=")
+                if not sep or not key.strip() or not value.strip():
+                    raise BadInput(f"convert.obs_map: {item!r} is not KEY=OBSKEY")
+                key, value = key.strip(), value.strip()
+                if pairs.get(key, value) != value:
+                    raise BadInput(f"convert.obs_map maps {key} twice ({pairs[key]!r}, "
+                                   f"{value!r})")
+                pairs[key] = value
+            canon = tuple(f"{k}={v}" for k, v in sorted(pairs.items()) if k != v)
+            object.__setattr__(self, "obs_map", canon or None)
+
+    @property
+    def imports(self) -> bool:
+        """Whether a field only an imported file takes is set."""
+        return any(v is not None for v in (self.obs_map, self.instruction, self.task))
 
 
 def run(
@@ -75,8 +110,13 @@ def run(
     from stages.data.writer import DatasetWriter
 
     progress = progress or no_progress
+    if IMPORT_INPUT in inputs:
+        return _import(config, Path(inputs[IMPORT_INPUT]), Path(out_dir), progress)
     if "raw" not in inputs:
-        raise BadInput(f"convert needs an input 'raw', got {sorted(inputs)}")
+        raise BadInput(f"convert needs an input 'raw' (or '{IMPORT_INPUT}'), got {sorted(inputs)}")
+    if config.imports:
+        raise BadInput("convert.obs_map, instruction and task are for an imported file "
+                       "(craft convert --from robomimic FILE), not a collect artifact")
     raw_dir = Path(inputs["raw"])
     files = sorted((raw_dir / "episodes").glob("episode_*.h5"), key=_episode_sort_key)
     if not files:
@@ -149,6 +189,99 @@ def run(
         "rate_hz": rate_hz,
         "image_size": int(config.image_size),
         "sync": SYNC_METHOD,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return dataset_path
+
+
+IMPORT_INPUT = "robomimic"  # the input name of an imported file (stages.data.robomimic)
+IMPORTED_OPERATOR = "imported"
+
+
+def _import(config: ConvertConfig, path: Path, out_dir: Path, progress: ProgressFn) -> Path:
+    """``path`` (robomimic's layout) -> ``out_dir/dataset.hdf5``; see the module docstring."""
+    import h5py
+
+    from stages.data import robomimic, schema
+    from stages.data.validate import validate_dataset
+    from stages.data.writer import DatasetWriter
+
+    obs_map = robomimic.parse_map(config.obs_map)
+    source = robomimic.inspect(path, obs_map, config.rate_hz, config.instruction)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset_path = out_dir / schema.DATASET_FILE
+    for stale in out_dir.glob(f"{dataset_path.name}.tmp-*"):  # left by a killed earlier run
+        stale.unlink()
+    candidates = [d for d in source.demos if d not in source.left_out]
+    task = config.task or str(source.env_args.get("task") or source.env_args.get("env_name")
+                              or path.stem)
+    with h5py.File(path, "r") as f:
+        headers = {name: robomimic.read_attrs(f, name) for name in candidates}
+        kept = [d for d in candidates
+                if headers[d].get("success", True) or not config.successful_only]
+        if not kept:
+            raise BadInput(f"{path}: none of the {len(candidates)} demos succeeded (attr "
+                           "success); nothing to convert (set successful_only = false)")
+        if source.splits:
+            splits = {d: source.splits[d] for d in kept}
+        else:
+            valid_idx = _valid_indices(len(kept), config.valid_fraction, config.seed)
+            splits = {d: schema.VALID if i in valid_idx else schema.TRAIN
+                      for i, d in enumerate(kept)}
+        if schema.TRAIN not in splits.values():
+            raise BadInput(f"{path}: no demo of /mask/train is left to train on")
+        instructions = sorted({config.instruction or str(headers[d]["instruction"])
+                               for d in kept})
+        env_args = {
+            "task": task,
+            "rate_hz": source.rate_hz,
+            "image_size": int(config.image_size),
+            "camera_size": robomimic.camera_size(f, source),
+            "cameras": list(schema.cameras(source.missing)),
+            "instruction": instructions[0],
+            "instructions": instructions,
+            "action_contract": "imported: a_k as the file records it (7 joint targets + "
+                               "gripper), taken as the command sent at t_k",
+            "missing_streams": list(source.missing),
+            "source": {"format": robomimic.FORMAT, "file": path.name,
+                       "obs_keys": dict(source.keys), "env_args": source.env_args,
+                       "timestamps": "file" if source.has_timestamps else "k / rate_hz"},
+        }
+        samples = 0
+        progress(0, len(kept), "convert")
+        with DatasetWriter(dataset_path, source.missing) as writer:
+            writer.set_env_args(env_args)
+            for i, name in enumerate(kept):
+                demo = robomimic.read_demo(f, source, name, config.image_size)
+                attrs = {
+                    "task": task,
+                    "instruction": config.instruction or demo.attrs["instruction"],
+                    "seed": demo.attrs.get("seed", i),
+                    "success": demo.attrs.get("success", True),
+                    "operator": demo.attrs.get("operator", IMPORTED_OPERATOR),
+                }
+                writer.add_demo(name, demo.obs, demo.actions, demo.times, attrs,
+                                split=splits[name], rewards=demo.rewards, dones=demo.dones)
+                samples += len(demo.times)
+                progress(i + 1, len(kept), f"convert {name}")
+    info = validate_dataset(dataset_path)
+    summary = {
+        "dataset": dataset_path.name,
+        "source": robomimic.FORMAT,
+        "file": str(path),
+        "task": task,
+        "demos": len(source.demos),
+        "kept": len(kept),
+        "dropped_failed": len(candidates) - len(kept),
+        "left_out": len(source.left_out),  # in neither of the file's masks
+        "train": len(info.train_demos),
+        "valid": len(info.valid_demos),
+        "masks": "file" if source.splits else "seeded",
+        "samples": samples,
+        "rate_hz": source.rate_hz,
+        "image_size": int(config.image_size),
+        "obs_keys": dict(source.keys),
+        "missing_streams": list(info.missing_streams),
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return dataset_path
