@@ -24,8 +24,11 @@ convert --from robomimic``) may lack some obs keys — every low-dim key but
 ``robot0_joint_pos``, and either camera (one is required). Those it lacks are *named* in the
 ``/data`` attr ``missing_streams`` and *absent* (never zero-filled): no ``obs/<key>`` in any
 demo, no ``/stats/obs/<key>``. A dataset of ``craft convert RAW`` lacks none. A consumer that
-needs a missing key refuses, naming it (``stages.policy.variants.check_streams``). :mod:`stages.data.writer` writes the file, :mod:`stages.data.validate`
-checks it (convert after writing, train before reading).
+needs a missing key refuses, naming it (``stages.policy.variants.check_streams``). An imported
+demo keeps the file's own rewards and dones when it has them.
+
+:mod:`stages.data.writer` writes the file, :mod:`stages.data.validate` checks it (convert after
+writing, train before reading).
 """
 
 from __future__ import annotations
