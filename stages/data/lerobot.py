@@ -1,0 +1,863 @@
+"""A craft dataset as a LeRobotDataset v3.0 directory (:func:`export_lerobot`), and any v3.0
+directory read back into numpy (:func:`read_lerobot`, :func:`iter_lerobot_episodes`).
+
+The layout written is LeRobot's ``codebase_version`` v3.0, file for file::
+
+    meta/info.json                       fps, totals, splits, path templates, every feature
+    meta/stats.json                      per feature: min, max, mean, std, count, q01 ... q99
+    meta/tasks.parquet                   the task strings (the pandas index) -> task_index
+    meta/episodes/chunk-000/file-000.parquet
+                                         one row per episode: tasks, length, where its rows and
+                                         frames are, its own stats (``stats/<feature>/<stat>``)
+    data/chunk-000/file-000.parquet      one row per frame
+    videos/<video key>/chunk-000/file-000.mp4
+                                         the episodes of a camera one after another
+
+Mapping (craft key -> LeRobot feature; ``FEATURES`` below is the one list):
+
+    obs/robot0_joint_pos          observation.state          float32 (7)  panda_joint1..7 [rad]
+    obs/robot0_joint_vel          observation.velocity       float32 (7)  [rad/s]
+    obs/robot0_joint_torque       observation.effort         float32 (7)  applied torque [N·m]
+    obs/robot0_tau_ext            observation.tau_ext        float32 (7)  [N·m]
+    obs/robot0_gripper_qpos       observation.gripper        float32 (2)  finger joints [m]
+    obs/robot0_eef_pos            observation.eef_pos        float32 (3)  [m], world frame
+    obs/privileged_object_pose    observation.privileged_object_pose  float32 (9)
+    actions                       action                     float32 (8)  joint targets + finger
+    rewards, dones                next.reward, next.done
+    obs/agentview_image           observation.images.agentview    video (H, W, 3)
+    obs/robot0_eye_in_hand_image  observation.images.eye_in_hand  video (H, W, 3)
+    the demo's instruction        the episode's task (meta/tasks.parquet, task_index)
+
+Episode order: the train demos first, then the valid ones (each in demo index order), so that
+``info.json``'s ``splits`` are LeRobot's episode ranges (``{"train": "0:45", "valid": "45:50"}``);
+every episode row names its source demo (``craft/demo``) and split (``craft/split``).
+``stats.json`` is over every episode, as LeRobot computes it (craft's ``/stats`` are over the
+train demos only). Videos are yuv420p mp4 at the dataset's rate, a keyframe every 2 frames (as
+LeRobot encodes), h264 (libx264, High profile) or AV1 (libsvtav1), near-lossless by default.
+
+pyarrow and av (PyAV, with its own ffmpeg) are imported inside the functions: the extra
+``craft[lerobot]``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stages.common.errors import BadInput, StageFailed
+from stages.common.progress import ProgressFn, no_progress
+from stages.data import schema
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000  # files per chunk directory
+DATA_FILES_SIZE_IN_MB = 100  # a new data file once one reaches this (LeRobot's defaults)
+VIDEO_FILES_SIZE_IN_MB = 200
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+CRAFT_PATH = "meta/craft.json"  # where the export came from (LeRobot ignores it)
+EPISODES_DIR = "meta/episodes"
+EPISODES_PATH = EPISODES_DIR + "/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+TOLERANCE_S = 1e-4  # LeRobot's: a data timestamp and its video frame agree to this
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+NEEDS = "craft export lerobot needs pyarrow and av: pip install 'craft[lerobot]'"
+
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))  # stages.sim.robot.ARM_JOINTS
+FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+# craft obs key -> (LeRobot feature, the names of its dimensions)
+FEATURES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "robot0_joint_pos": ("observation.state", ARM_JOINTS),
+    "robot0_joint_vel": ("observation.velocity", ARM_JOINTS),
+    "robot0_joint_torque": ("observation.effort", ARM_JOINTS),
+    "robot0_tau_ext": ("observation.tau_ext", ARM_JOINTS),
+    "robot0_gripper_qpos": ("observation.gripper", FINGER_JOINTS),
+    "robot0_eef_pos": ("observation.eef_pos", ("x", "y", "z")),
+    # position in the tcp frame, then the rotation's first two columns (stages.sim.env)
+    "privileged_object_pose": ("observation.privileged_object_pose",
+                               ("x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21")),
+}
+ACTION = "action"
+ACTION_NAMES = (*ARM_JOINTS, "gripper")
+REWARD, DONE = "next.reward", "next.done"
+CAMERAS = {"agentview_image": "observation.images.agentview",
+           "robot0_eye_in_hand_image": "observation.images.eye_in_hand"}
+# LeRobot's DEFAULT_FEATURES, in its order
+INDEX_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64",
+                  "index": "int64", "task_index": "int64"}
+# --codec -> the PyAV encoder and its options ({crf} filled in); g=2 as LeRobot encodes
+CODECS = {
+    "h264": ("libx264", {"g": "2", "preset": "medium"}),
+    "av1": ("libsvtav1", {"g": "2", "preset": "8"}),
+}
+# near-lossless: on rendered 32 px craft frames the mean error is 2.7 (of 255) at crf 10 and
+# 2.4 lossless (crf 0), which is yuv420p's chroma subsampling; a High-profile h264 stream
+DEFAULT_CRF = 10
+
+
+def _deps() -> tuple[Any, Any, Any]:
+    """(pyarrow, pyarrow.parquet, av), or BadInput saying how to install them."""
+    try:
+        import av
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise BadInput(NEEDS) from None
+    return pa, pq, av
+
+
+# ============================================================================================
+# export
+
+
+@dataclass(frozen=True)
+class ExportSummary:
+    """What :func:`export_lerobot` wrote."""
+
+    out: Path
+    dataset: Path
+    episodes: int
+    frames: int
+    tasks: tuple[str, ...]
+    fps: int
+    codec: str
+    crf: int
+    splits: dict[str, str]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"codebase_version": CODEBASE_VERSION, "dataset": str(self.dataset),
+                "episodes": self.episodes, "frames": self.frames, "tasks": list(self.tasks),
+                "fps": self.fps, "codec": self.codec, "crf": self.crf, "splits": self.splits,
+                "out": str(self.out)}
+
+
+def export_lerobot(
+    dataset: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    codec: str = "h264",
+    crf: int = DEFAULT_CRF,
+    force: bool = False,
+    robot_type: str = "panda",
+    data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB,
+    video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB,
+    progress: ProgressFn | None = None,
+) -> ExportSummary:
+    """Write the craft dataset file ``dataset`` as a LeRobotDataset v3.0 directory ``out``.
+
+    ``out`` must not exist, or be an empty directory (``force``: any directory, replaced). The
+    export is built in a temp directory beside ``out`` and renamed into place at the end: a
+    crash leaves no half-written ``out``. BadInput, before anything is written, for a dataset
+    that fails :func:`stages.data.validate.validate_dataset`, a rate that is not a whole number
+    of Hz, timestamps off that clock, odd image sizes (yuv420p), an unknown codec or an
+    encoder this PyAV lacks, or an unusable ``out``; StageFailed when writing fails (a full
+    disk), nothing left behind.
+    """
+    from stages.data.validate import validate_dataset
+
+    pa, pq, av = _deps()
+    if codec not in CODECS:
+        raise BadInput(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
+    if not 0 <= crf <= 51:
+        raise BadInput(f"crf {crf}: expected 0..51")
+    encoder = CODECS[codec][0]
+    if encoder not in av.codecs_available:
+        raise BadInput(f"--codec {codec} needs the {encoder} encoder, which this PyAV "
+                       f"({av.__version__}) lacks; pip install -U av, or --codec h264")
+    src = schema.dataset_file(dataset)
+    info = validate_dataset(src)
+    out = Path(os.path.abspath(out))
+    _check_out(out, src, force)
+    fps = _fps(info.env_args, src)
+    if info.image_size % 2:
+        raise BadInput(f"{src}: images are {info.image_size} px; yuv420p video needs an even size")
+    train = [d for d in info.demos if d in set(info.train_demos)]
+    valid = [d for d in info.demos if d in set(info.valid_demos) and d not in train]
+    order = train + valid + [d for d in info.demos if d not in train and d not in valid]
+    splits = {"train": f"0:{len(train)}"}
+    if valid:
+        splits["valid"] = f"{len(train)}:{len(train) + len(valid)}"
+    _check_clock(src, order, fps)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a killed earlier export
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        summary = _write(tmp, src, info, order, splits, fps, codec, crf, robot_type,
+                         data_files_size_in_mb, video_files_size_in_mb,
+                         progress or no_progress, pa, pq, av)
+        _publish(tmp, out)
+    except OSError as e:
+        raise StageFailed(f"writing {out}: {e}") from e
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return ExportSummary(out=out.absolute(), dataset=src.absolute(), **summary)
+
+
+def _check_out(out: Path, src: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out {out}: is a file, not a directory")
+    if src.absolute().is_relative_to(out.absolute()) or src.resolve().is_relative_to(out.resolve()):
+        raise BadInput(f"--out {out}: holds the dataset {src}; choose another directory")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise BadInput(f"--out {out}: exists and is not empty (--force replaces it)")
+
+
+def _fps(env_args: dict[str, Any], src: Path) -> int:
+    rate = env_args.get("rate_hz")
+    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or rate <= 0:
+        raise BadInput(f"{src}: env_args has no rate_hz; LeRobot needs the frame rate")
+    fps = round(rate)
+    if abs(rate - fps) > 1e-9:
+        raise BadInput(f"{src}: rate {rate} Hz is not a whole number; LeRobot's fps is an integer")
+    return fps
+
+
+def _check_clock(src: Path, demos: list[str], fps: int) -> None:
+    """BadInput unless every demo's timestamps are k / fps (within LeRobot's tolerance): its
+    frame k is looked up at that time in the video."""
+    import h5py
+
+    with h5py.File(src, "r") as f:
+        for name in demos:
+            t = f[f"{schema.DATA}/{name}/{schema.TIMESTAMPS}"][()]
+            off = np.abs(t - np.arange(len(t)) / fps)
+            if off.max() > TOLERANCE_S:
+                i = int(np.argmax(off))
+                raise BadInput(f"{src}: {name}: timestamps are not on the {fps} Hz clock "
+                               f"(t[{i}] = {t[i]:.6f} s, expected {i / fps:.6f} s)")
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """``tmp`` becomes ``out``; an existing ``out`` (empty, or replaced under --force) goes."""
+    if not out.exists():
+        os.rename(tmp, out)
+        return
+    old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    os.rename(out, old)
+    os.rename(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _text(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str, str], fps: int,
+           codec: str, crf: int, robot_type: str, data_mb: float, video_mb: float,
+           progress: ProgressFn, pa: Any, pq: Any, av: Any) -> dict[str, Any]:
+    import h5py
+
+    size = info.image_size
+    data_schema = _data_schema(pa)
+    data_files = _DataFiles(root, pq, data_schema, int(data_mb * 2**20))
+    videos = {key: _VideoFiles(root, key, fps, codec, crf, size, int(video_mb * 2**20), av)
+              for key in CAMERAS.values()}
+    tasks: dict[str, int] = {}
+    rows: list[dict[str, Any]] = []
+    vectors: dict[str, list[np.ndarray]] = {}  # feature -> its per-episode arrays
+    histograms = {key: np.zeros((3, 256), np.int64) for key in CAMERAS.values()}
+    frames_total = 0
+    split_of = {d: "train" for d in info.train_demos}
+    split_of.update({d: "valid" for d in info.valid_demos if d not in split_of})
+    progress(0, len(order), "")
+    try:
+        with h5py.File(src, "r") as f:
+            for ep, name in enumerate(order):
+                g = f[f"{schema.DATA}/{name}"]
+                n = int(g.attrs["num_samples"])
+                t = g[schema.TIMESTAMPS][()]  # k / fps: _check_clock
+                k = np.arange(n)
+                task = _text(g.attrs["instruction"])
+                task_index = tasks.setdefault(task, len(tasks))
+                columns: dict[str, np.ndarray] = {
+                    "timestamp": t.astype(np.float32),
+                    "frame_index": k.astype(np.int64),
+                    "episode_index": np.full(n, ep, np.int64),
+                    "index": np.arange(frames_total, frames_total + n, dtype=np.int64),
+                    "task_index": np.full(n, task_index, np.int64),
+                }
+                for craft_key, (feature, _) in FEATURES.items():
+                    columns[feature] = g[f"{schema.OBS}/{craft_key}"][()].astype(np.float32)
+                columns[ACTION] = g[schema.ACTIONS][()].astype(np.float32)
+                columns[REWARD] = g[schema.REWARDS][()].astype(np.float32)
+                columns[DONE] = g[schema.DONES][()].astype(bool)
+                chunk, file = data_files.add(_data_table(pa, data_schema, columns))
+
+                row: dict[str, Any] = {
+                    "episode_index": ep, "tasks": [task], "length": n,
+                    "data/chunk_index": chunk, "data/file_index": file,
+                    "dataset_from_index": frames_total, "dataset_to_index": frames_total + n,
+                }
+                ep_stats = {key: _vector_stats(value) for key, value in columns.items()}
+                for craft_key, key in CAMERAS.items():
+                    frames = g[f"{schema.OBS}/{craft_key}"][()]
+                    where = videos[key].add(frames)
+                    row.update({f"videos/{key}/{k_}": v for k_, v in where.items()})
+                    hist = _histogram(frames)
+                    histograms[key] += hist
+                    ep_stats[key] = _image_stats(hist, n)
+                for key, stats in ep_stats.items():
+                    for stat, value in stats.items():
+                        row[f"stats/{key}/{stat}"] = value.tolist()
+                row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                            "craft/demo": name, "craft/split": split_of.get(name, ""),
+                            "craft/task": _text(g.attrs["task"]),
+                            "craft/seed": int(g.attrs["seed"]),
+                            "craft/success": bool(g.attrs["success"]),
+                            "craft/operator": _text(g.attrs["operator"])})
+                rows.append(row)
+                for key, value in columns.items():
+                    vectors.setdefault(key, []).append(value)
+                frames_total += n
+                progress(ep + 1, len(order), name)
+    finally:
+        data_files.close()
+        for v in videos.values():
+            v.close()
+
+    pq.write_table(pa.Table.from_pylist(rows), _made(root / EPISODES_PATH.format(
+        chunk_index=0, file_index=0)), compression="snappy")
+    _write_tasks(root, list(tasks), pa, pq)
+    stats: dict[str, Any] = {key: _vector_stats(np.concatenate(parts))
+                             for key, parts in vectors.items()}
+    stats.update({key: _image_stats(h, frames_total) for key, h in histograms.items()})
+    _write_json(root / STATS_PATH, {key: {s: v.tolist() for s, v in st.items()}
+                                    for key, st in stats.items()})
+    first = root / VIDEO_PATH.format(video_key=next(iter(CAMERAS.values())), chunk_index=0,
+                                     file_index=0)
+    video_info = _video_info(first, codec, av)
+    _write_json(root / INFO_PATH, {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot_type,
+        "total_episodes": len(order),
+        "total_frames": frames_total,
+        "total_tasks": len(tasks),
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": data_mb,
+        "video_files_size_in_mb": video_mb,
+        "fps": fps,
+        "splits": splits,
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "features": _features(size, video_info),
+    })
+    _write_json(root / CRAFT_PATH, {
+        "source": str(src.absolute()), "schema_version": schema.SCHEMA_VERSION,
+        "env_args": info.env_args, "episode_order": "train demos, then valid (craft/demo, "
+        "craft/split in the episodes parquet)", "stats": "over every episode",
+        "video": {"codec": codec, "encoder": CODECS[codec][0], "crf": crf, "pix_fmt": "yuv420p",
+                  "g": 2},
+        "features": {**{f"obs/{k}": v[0] for k, v in FEATURES.items()},
+                     schema.ACTIONS: ACTION, schema.REWARDS: REWARD, schema.DONES: DONE,
+                     **{f"obs/{k}": v for k, v in CAMERAS.items()}},
+    })
+    return {"episodes": len(order), "frames": frames_total, "tasks": tuple(tasks), "fps": fps,
+            "codec": codec, "crf": crf, "splits": splits}
+
+
+def _made(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _write_json(path: Path, value: Any) -> None:
+    _made(path).write_text(json.dumps(value, indent=4, ensure_ascii=False) + "\n")
+
+
+def _features(size: int, video_info: dict[str, Any]) -> dict[str, Any]:
+    """info.json's features: every column's dtype, shape and names (LeRobot's order: the
+    recorded features, then the index features)."""
+    features: dict[str, Any] = {}
+    for key in CAMERAS.values():
+        features[key] = {"dtype": "video", "shape": [size, size, 3],
+                         "names": ["height", "width", "channels"], "info": dict(video_info)}
+    for feature, names in FEATURES.values():
+        features[feature] = {"dtype": "float32", "shape": [len(names)], "names": list(names)}
+    features[ACTION] = {"dtype": "float32", "shape": [len(ACTION_NAMES)],
+                        "names": list(ACTION_NAMES)}
+    features[REWARD] = {"dtype": "float32", "shape": [1], "names": None}
+    features[DONE] = {"dtype": "bool", "shape": [1], "names": None}
+    for key, dtype in INDEX_FEATURES.items():
+        features[key] = {"dtype": dtype, "shape": [1], "names": None}
+    return features
+
+
+def _data_schema(pa: Any) -> Any:
+    """The data parquet's schema: a vector is a fixed-size list (HF datasets' Sequence with a
+    length), a shape-(1,) feature a plain value."""
+    fields = [pa.field(key, pa.float32() if dtype == "float32" else pa.int64())
+              for key, dtype in INDEX_FEATURES.items()]
+    fields += [pa.field(feature, pa.list_(pa.float32(), len(names)))
+               for feature, names in FEATURES.values()]
+    fields += [pa.field(ACTION, pa.list_(pa.float32(), len(ACTION_NAMES))),
+               pa.field(REWARD, pa.float32()), pa.field(DONE, pa.bool_())]
+    return pa.schema(fields)
+
+
+def _data_table(pa: Any, data_schema: Any, columns: dict[str, np.ndarray]) -> Any:
+    arrays = []
+    for f in data_schema:
+        value = columns[f.name]
+        if pa.types.is_fixed_size_list(f.type):
+            arrays.append(pa.FixedSizeListArray.from_arrays(
+                pa.array(np.ascontiguousarray(value).ravel(), f.type.value_type),
+                f.type.list_size))
+        else:
+            arrays.append(pa.array(value, f.type))
+    return pa.Table.from_arrays(arrays, schema=data_schema)
+
+
+def _write_tasks(root: Path, tasks: list[str], pa: Any, pq: Any) -> None:
+    """meta/tasks.parquet as pandas writes ``DataFrame({"task_index": ...}, index=tasks)``
+    (LeRobot reads it with pandas: the task strings are the index), the index named ``task``
+    so that a reader without pandas finds the column ``task`` too."""
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                      "task": pa.array(tasks, pa.string())})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    table = table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
+    pq.write_table(table, _made(root / TASKS_PATH))
+
+
+def _vector_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot's statistics of a feature over frames: per dimension (a scalar: shape (1,))."""
+    v = np.asarray(x, np.float64).reshape(len(x), -1)
+    stats = {"min": v.min(axis=0), "max": v.max(axis=0), "mean": v.mean(axis=0),
+             "std": v.std(axis=0), "count": np.array([len(v)], np.int64)}
+    for q in QUANTILES:
+        stats[f"q{round(q * 100):02d}"] = np.quantile(v, q, axis=0)
+    return stats
+
+
+def _histogram(frames: np.ndarray) -> np.ndarray:
+    """Per-channel counts of each 8-bit value, (3, 256), of uint8 frames [T, H, W, 3]."""
+    return np.stack([np.bincount(frames[..., c].ravel(), minlength=256) for c in range(3)])
+
+
+def _image_stats(hist: np.ndarray, frames: int) -> dict[str, np.ndarray]:
+    """LeRobot's image statistics: per channel, of values in [0, 1], shape (3, 1, 1); exact,
+    from the 8-bit histogram; ``count`` is the number of frames."""
+    values = np.arange(256) / 255.0
+    n = hist.sum(axis=1)
+    mean = hist @ values / n
+    std = np.sqrt(np.maximum(hist @ values**2 / n - mean**2, 0.0))
+    cdf = np.cumsum(hist, axis=1)
+    stats = {
+        "min": values[np.argmax(hist > 0, axis=1)],
+        "max": values[255 - np.argmax(hist[:, ::-1] > 0, axis=1)],
+        "mean": mean, "std": std,
+    }
+    for q in QUANTILES:
+        stats[f"q{round(q * 100):02d}"] = values[np.argmax(cdf >= q * n[:, None], axis=1)]
+    out = {k: v.reshape(3, 1, 1) for k, v in stats.items()}
+    out["count"] = np.array([frames], np.int64)
+    return {k: out[k] for k in ("min", "max", "mean", "std", "count", *list(stats)[4:])}
+
+
+def _next_file(chunk: int, file: int) -> tuple[int, int]:
+    return (chunk + 1, 0) if file == CHUNKS_SIZE - 1 else (chunk, file + 1)
+
+
+class _DataFiles:
+    """The data parquet files: one row group per episode; a new file once the current one
+    would pass the size limit (uncompressed bytes, as LeRobot measures)."""
+
+    def __init__(self, root: Path, pq: Any, data_schema: Any, limit: int):
+        self.root, self.pq, self.schema, self.limit = root, pq, data_schema, limit
+        self.chunk = self.file = 0
+        self.writer: Any = None
+        self.bytes = 0
+
+    def add(self, table: Any) -> tuple[int, int]:
+        if self.writer is not None and self.bytes + table.nbytes >= self.limit:
+            self.close()
+            self.chunk, self.file = _next_file(self.chunk, self.file)
+        if self.writer is None:
+            path = _made(self.root / DATA_PATH.format(chunk_index=self.chunk,
+                                                      file_index=self.file))
+            self.writer = self.pq.ParquetWriter(path, self.schema, compression="snappy")
+            self.bytes = 0
+        self.writer.write_table(table)
+        self.bytes += table.nbytes
+        return self.chunk, self.file
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+class _VideoFiles:
+    """One camera's mp4 files: episodes appended in order, frame k of a file at pts k/fps; a
+    new file once the current one would pass the size limit (an episode is never split)."""
+
+    def __init__(self, root: Path, key: str, fps: int, codec: str, crf: int, size: int,
+                 limit: int, av: Any):
+        self.root, self.key, self.fps, self.size, self.limit, self.av = root, key, fps, size, limit, av
+        encoder, options = CODECS[codec]
+        self.encoder, self.options = encoder, {**options, "crf": str(crf)}
+        if encoder == "libsvtav1":
+            os.environ.setdefault("SVT_LOG", "1")  # errors only: SVT-AV1 prints its config
+        self.chunk = self.file = 0
+        self.container: Any = None
+        self.stream: Any = None
+        self.frames = 0  # in the current file
+        self.bytes = 0  # of the packets muxed into it so far (the encoder lags a few frames)
+
+    def add(self, frames: np.ndarray) -> dict[str, Any]:
+        if (self.container is not None and self.frames
+                and self.bytes + self.bytes / self.frames * len(frames) >= self.limit):
+            self.close()
+            self.chunk, self.file = _next_file(self.chunk, self.file)
+        if self.container is None:
+            self._open()
+        start = self.frames
+        for img in frames:
+            frame = self.av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+            frame.pts = self.frames
+            frame.time_base = Fraction(1, self.fps)
+            self._mux(self.stream.encode(frame))
+            self.frames += 1
+        return {"chunk_index": self.chunk, "file_index": self.file,
+                "from_timestamp": start / self.fps, "to_timestamp": self.frames / self.fps}
+
+    def _mux(self, packets: Any) -> None:
+        for packet in packets:
+            self.bytes += packet.size
+            self.container.mux(packet)
+
+    def _open(self) -> None:
+        path = _made(self.root / VIDEO_PATH.format(
+            video_key=self.key, chunk_index=self.chunk, file_index=self.file))
+        self.container = self.av.open(str(path), "w", format="mp4")
+        self.stream = self.container.add_stream(self.encoder, rate=self.fps,
+                                                options=dict(self.options))
+        self.stream.width = self.stream.height = self.size
+        self.stream.pix_fmt = "yuv420p"
+        self.stream.time_base = Fraction(1, self.fps)
+        self.frames = self.bytes = 0
+
+    def close(self) -> None:
+        if self.container is None:
+            return
+        try:
+            if self.stream is not None:
+                self._mux(self.stream.encode())
+        finally:
+            self.container.close()
+            self.container = self.stream = None
+
+
+def _video_info(path: Path, codec: str, av: Any) -> dict[str, Any]:
+    """A feature's ``info`` as LeRobot's get_video_info reads it off the file (``codec``, the
+    --codec name, where PyAV < 13 has no canonical codec name)."""
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        return {
+            "video.height": stream.height,
+            "video.width": stream.width,
+            "video.codec": getattr(stream.codec_context.codec, "canonical_name", codec),
+            "video.pix_fmt": stream.codec_context.pix_fmt or "yuv420p",
+            "video.is_depth_map": False,
+            "video.fps": int(stream.base_rate or stream.average_rate),
+            "video.channels": 3,
+            "has_audio": False,
+        }
+
+
+# ============================================================================================
+# reading any v3.0 directory
+
+
+@dataclass
+class LeRobotEpisode:
+    """One episode of a LeRobot dataset, in numpy.
+
+    ``data``: every non-visual column of the data parquet, in frame order — (T,) for a
+    shape-(1,) feature, (T, D) for a vector (``timestamp``, ``frame_index``, ``index``,
+    ``task_index``, ``observation.state``, ``action`` ...). ``frames``: every video or image
+    feature, uint8 (T, H, W, 3). ``meta``: the episode's row of the episodes parquet without
+    its stats (``tasks``, ``length``, ``data/...``, ``videos/...``, and any extra column).
+    """
+
+    index: int
+    tasks: list[str]
+    length: int
+    data: dict[str, np.ndarray]
+    frames: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class LeRobotMeta:
+    """A v3.0 directory's metadata: info.json, the tasks (by task_index), the episode rows
+    (by episode_index, without stats) and stats.json (None without one)."""
+
+    root: Path
+    info: dict[str, Any]
+    tasks: list[str]
+    episodes: list[dict[str, Any]]
+    stats: dict[str, dict[str, np.ndarray]] | None
+
+    @property
+    def fps(self) -> int:
+        return int(self.info["fps"])
+
+    @property
+    def features(self) -> dict[str, Any]:
+        return self.info["features"]
+
+    @property
+    def video_keys(self) -> list[str]:
+        return [k for k, ft in self.features.items() if ft.get("dtype") == "video"]
+
+
+@dataclass
+class LeRobotData:
+    """:func:`read_lerobot`'s result: the metadata and every episode read."""
+
+    meta: LeRobotMeta
+    episodes: list[LeRobotEpisode]
+
+    @property
+    def fps(self) -> int:
+        return self.meta.fps
+
+    @property
+    def tasks(self) -> list[str]:
+        return self.meta.tasks
+
+
+def read_lerobot_meta(root: str | os.PathLike[str]) -> LeRobotMeta:
+    """The metadata of the LeRobotDataset v3.0 directory ``root`` (BadInput naming what is
+    missing or of another version)."""
+    _, pq, _ = _deps()
+    root = Path(root)
+    info_path = root / INFO_PATH
+    if not info_path.is_file():
+        raise BadInput(f"{root}: not a LeRobot dataset (no {INFO_PATH})")
+    try:
+        info = json.loads(info_path.read_text())
+    except ValueError as e:
+        raise BadInput(f"{info_path}: not JSON ({e})") from None
+    version = str(info.get("codebase_version", "?"))
+    if not version.startswith("v3."):
+        raise BadInput(f"{root}: LeRobot dataset version {version}; this reads v3.x")
+    for key in ("fps", "features", "data_path"):
+        if key not in info:
+            raise BadInput(f"{info_path}: missing key {key!r}")
+    tasks = _read_tasks(root, pq)
+    files = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
+    if not files:
+        raise BadInput(f"{root}: no episodes ({EPISODES_DIR}/chunk-*/file-*.parquet)")
+    rows: list[dict[str, Any]] = []
+    for path in files:
+        names = [n for n in pq.read_schema(path).names if not n.startswith("stats/")]
+        rows += pq.read_table(path, columns=names).to_pylist()
+    rows.sort(key=lambda r: r["episode_index"])
+    stats = None
+    if (root / STATS_PATH).is_file():
+        stats = {k: {s: np.asarray(v) for s, v in d.items()}
+                 for k, d in json.loads((root / STATS_PATH).read_text()).items()}
+    return LeRobotMeta(root=root, info=info, tasks=tasks, episodes=rows, stats=stats)
+
+
+def _read_tasks(root: Path, pq: Any) -> list[str]:
+    """The task strings by task_index: the column ``task``, else the pandas index column
+    (``__index_level_0__`` where pandas wrote an unnamed index)."""
+    path = root / TASKS_PATH
+    if not path.is_file():
+        raise BadInput(f"{root}: no {TASKS_PATH}")
+    table = pq.read_table(path)
+    names = table.column_names
+    column = "task" if "task" in names else None
+    if column is None:
+        meta = (table.schema.metadata or {}).get(b"pandas")
+        index = json.loads(meta).get("index_columns", []) if meta else []
+        column = next((c for c in index if isinstance(c, str) and c in names), None)
+    if column is None or "task_index" not in names:
+        raise BadInput(f"{path}: expected columns task_index and task (or the pandas index)")
+    by_index = dict(zip(table.column("task_index").to_pylist(), table.column(column).to_pylist(),
+                        strict=True))
+    return [str(by_index[i]) for i in sorted(by_index)]
+
+
+def read_lerobot(root: str | os.PathLike[str], *, episodes: list[int] | None = None,
+                 decode_video: bool = True, tolerance_s: float = TOLERANCE_S) -> LeRobotData:
+    """Read a LeRobotDataset v3.0 directory into numpy: metadata and every episode (or those
+    in ``episodes``), its parquet columns and decoded frames. For a large dataset iterate with
+    :func:`iter_lerobot_episodes` instead (one episode in memory at a time)."""
+    meta = read_lerobot_meta(root)
+    return LeRobotData(meta=meta, episodes=list(iter_lerobot_episodes(
+        meta, episodes=episodes, decode_video=decode_video, tolerance_s=tolerance_s)))
+
+
+def iter_lerobot_episodes(
+    root: str | os.PathLike[str] | LeRobotMeta, *, episodes: list[int] | None = None,
+    decode_video: bool = True, tolerance_s: float = TOLERANCE_S,
+) -> Iterator[LeRobotEpisode]:
+    """The episodes of a v3.0 directory one at a time, in episode_index order: each one's
+    rows from the data file its episode row names, and (``decode_video``) its frames from each
+    video file, the frame of data timestamp ``ts`` being the one at ``from_timestamp + ts``
+    (within ``tolerance_s``, as LeRobot decodes). Episodes may be spread over any number of
+    files. BadInput naming the episode for a missing file, row or frame."""
+    _, pq, av = _deps()
+    import pyarrow.compute as pc
+
+    meta = root if isinstance(root, LeRobotMeta) else read_lerobot_meta(root)
+    fps = meta.fps
+    features = meta.features
+    visual = {k for k, ft in features.items() if ft.get("dtype") in ("video", "image")}
+    by_index = {int(r["episode_index"]): r for r in meta.episodes}
+    wanted = sorted(by_index) if episodes is None else list(episodes)
+    tables: dict[Path, Any] = {}
+    readers: dict[str, _VideoReader] = {}
+    try:
+        for ep in wanted:
+            if ep not in by_index:
+                raise BadInput(f"{meta.root}: no episode {ep} (episodes: {len(by_index)})")
+            row = by_index[ep]
+            path = meta.root / meta.info["data_path"].format(
+                chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+            if path not in tables:
+                if not path.is_file():
+                    raise BadInput(f"{meta.root}: episode {ep}: no data file {path}")
+                tables.clear()  # one data file in memory at a time
+                tables[path] = pq.read_table(path)
+            table = tables[path]
+            rows = table.filter(pc.equal(table.column("episode_index"), ep))
+            if "frame_index" in rows.column_names:
+                rows = rows.sort_by("frame_index")
+            length = int(row.get("length") or rows.num_rows)
+            if rows.num_rows != length:
+                raise BadInput(f"{path}: episode {ep} has {rows.num_rows} rows, its episode "
+                               f"row says {length}")
+            data = {name: _column(rows.column(name)) for name in rows.column_names
+                    if features.get(name, {}).get("dtype") != "image"}
+            frames: dict[str, np.ndarray] = {}
+            for name in rows.column_names:
+                if features.get(name, {}).get("dtype") == "image":
+                    frames[name] = _images(rows.column(name), meta.root, av)
+            if decode_video:
+                ts = (data["timestamp"].astype(np.float64) if "timestamp" in data
+                      else np.arange(length) / fps)
+                for key in (k for k in features if k in visual and k not in frames):
+                    vpath = meta.root / meta.info["video_path"].format(
+                        video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
+                        file_index=int(row[f"videos/{key}/file_index"]))
+                    if key not in readers or readers[key].path != vpath:
+                        if key in readers:
+                            readers.pop(key).close()
+                        if not vpath.is_file():
+                            raise BadInput(f"{meta.root}: episode {ep}: no video file {vpath}")
+                        readers[key] = _VideoReader(vpath, av)
+                    start = float(row[f"videos/{key}/from_timestamp"])
+                    frames[key] = readers[key].frames(start + ts, tolerance_s, f"episode {ep}")
+            tasks = row.get("tasks")
+            if not tasks and "task_index" in data:
+                tasks = sorted({meta.tasks[int(i)] for i in data["task_index"]})
+            yield LeRobotEpisode(index=ep, tasks=list(tasks or []), length=length, data=data,
+                                 frames=frames, meta=dict(row))
+    finally:
+        for reader in readers.values():
+            reader.close()
+
+
+def _column(col: Any) -> np.ndarray:
+    """A parquet column as numpy: a fixed-size list of numbers (T, D), a scalar (T,), anything
+    else through Python lists."""
+    import pyarrow as pa
+
+    arr = col.combine_chunks()
+    if pa.types.is_fixed_size_list(arr.type) and (pa.types.is_integer(arr.type.value_type)
+                                                  or pa.types.is_floating(arr.type.value_type)
+                                                  or pa.types.is_boolean(arr.type.value_type)):
+        values = arr.flatten().to_numpy(zero_copy_only=False)
+        return values.reshape(len(arr), arr.type.list_size)
+    if pa.types.is_integer(arr.type) or pa.types.is_floating(arr.type) \
+            or pa.types.is_boolean(arr.type):
+        return arr.to_numpy(zero_copy_only=False)
+    return np.array(arr.to_pylist())
+
+
+def _images(col: Any, root: Path, av: Any) -> np.ndarray:
+    """An ``image`` feature (HF datasets' Image: {bytes, path}) decoded to uint8 (T, H, W, 3)."""
+    out = []
+    for item in col.to_pylist():
+        raw = item.get("bytes") if isinstance(item, dict) else None
+        source: Any = io.BytesIO(raw) if raw else str(root / item["path"])
+        with av.open(source) as container:
+            out.append(next(container.decode(video=0)).to_ndarray(format="rgb24"))
+    return np.stack(out)
+
+
+class _VideoReader:
+    """Frames of one mp4 by timestamp, decoding forward from where the last call stopped and
+    seeking (to the keyframe before) only to go back or far ahead."""
+
+    SEEK_AHEAD_S = 1.0
+
+    def __init__(self, path: Path, av: Any):
+        self.path = path
+        self.container = av.open(str(path))
+        self.stream = self.container.streams.video[0]
+        self._decoded: Iterator[Any] | None = None
+        self._time = -np.inf  # of the last frame read
+
+    def close(self) -> None:
+        self.container.close()
+
+    def _seek(self, t: float) -> None:
+        offset = max(0, int(t / self.stream.time_base)) if self.stream.time_base else 0
+        self.container.seek(offset, stream=self.stream, backward=True, any_frame=False)
+        self._decoded = iter(self.container.decode(self.stream))
+        self._time = -np.inf
+
+    def frames(self, times: np.ndarray, tolerance: float, what: str) -> np.ndarray:
+        first = float(times[0])
+        if (self._decoded is None or first < self._time - tolerance
+                or first > self._time + self.SEEK_AHEAD_S):
+            self._seek(first)
+        assert self._decoded is not None
+        out: list[np.ndarray] = []
+        j = 0
+        while j < len(times):
+            frame = next(self._decoded, None)
+            if frame is None:
+                raise BadInput(f"{self.path}: {what}: no frame at {times[j]:.4f} s "
+                               f"(the video ends at {self._time:.4f} s)")
+            t = float(frame.time) if frame.time is not None else float(frame.pts * frame.time_base)
+            self._time = t
+            if t < times[j] - tolerance:
+                continue
+            if abs(t - times[j]) > tolerance:
+                raise BadInput(f"{self.path}: {what}: no frame within {tolerance} s of "
+                               f"{times[j]:.4f} s (next frame at {t:.4f} s)")
+            out.append(frame.to_ndarray(format="rgb24"))
+            j += 1
+        return np.stack(out)
