@@ -6,8 +6,9 @@ Exit codes: 0 ok, 1 stage failure, 2 bad input. Everything heavy (torch, mujoco,
 modules, rich) is imported inside the command functions, so ``craft --help`` stays fast.
 
 This module holds the Typer app, its root options and the registration of the commands; the
-commands live in :mod:`craft_cli.commands_stages` (collect ... run) and
-:mod:`craft_cli.commands_utility` (cache ls/verify/gc, tasks), the helpers they share in
+commands live in :mod:`craft_cli.commands_stages` (collect ... run),
+:mod:`craft_cli.commands_utility` (cache ls/verify/gc, tasks) and
+:mod:`craft_cli.commands_export` (export lerobot), the helpers they share in
 :mod:`craft_cli.cli_common`.
 """
 
@@ -21,6 +22,7 @@ import typer
 
 from craft_cli import __version__
 from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt
+from craft_cli.commands_export import export_lerobot
 from craft_cli.commands_stages import collect, convert, evaluate, pretrain, report, run, train
 from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, tasks
 from stages.common.errors import CraftError
@@ -39,6 +41,9 @@ app = typer.Typer(
 cache_app = typer.Typer(help="Inspect and maintain the stage cache (ls, verify, gc).",
                         no_args_is_help=True, rich_markup_mode="markdown")
 app.add_typer(cache_app, name="cache")
+export_app = typer.Typer(help="Write a dataset in another project's format (lerobot).",
+                         no_args_is_help=True, rich_markup_mode="markdown")
+app.add_typer(export_app, name="export")
 
 
 def _version(value: bool) -> None:
@@ -76,6 +81,7 @@ cache_app.command("ls")(cache_ls)
 cache_app.command("verify")(cache_verify)
 cache_app.command("gc")(cache_gc)
 app.command()(tasks)
+export_app.command("lerobot")(export_lerobot)
 
 
 def main(argv: list[str] | None = None) -> None:
