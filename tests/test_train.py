@@ -316,3 +316,26 @@ def test_summary_scores_the_policy_open_loop_against_holding_still(
         "relative"]["open_loop_windows"]
     for key in ("open_loop_error_rad", "hold_error_rad"):
         assert again[key] == pytest.approx(scores["relative"][key], rel=1e-6), key
+
+
+def test_ema_update_is_the_lerp_of_every_trained_tensor_and_leaves_frozen_ones() -> None:
+    import torch
+
+    from stages.policy.trainer import update_ema
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 2))
+    net[2].requires_grad_(False)
+    net(torch.randn(5, 3))  # BatchNorm's running stats (buffers) move
+    ema = {k: torch.randn_like(v) if v.dtype.is_floating_point else v.clone() - 1
+           for k, v in net.state_dict().items()}
+    before = {k: v.clone() for k, v in ema.items()}
+    update_ema(ema, net, 0.9)
+    state = net.state_dict()
+    for k, v in state.items():
+        if k.startswith("2."):  # frozen: never changes, its initial copy stays
+            assert torch.equal(ema[k], before[k]), k
+        elif v.dtype.is_floating_point:
+            assert torch.allclose(ema[k], 0.9 * before[k] + 0.1 * v, atol=1e-6), k
+        else:
+            assert torch.equal(ema[k], v), k  # num_batches_tracked: copied

@@ -210,8 +210,9 @@ def setup(
 
         ids = [device.index] if device.type == "cuda" else None
         model = DistributedDataParallel(net, device_ids=ids)
+    # foreach: one kernel per op over every tensor (torch defaults to it on CUDA only)
     optimizer = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad],
-                                  lr=config.lr, weight_decay=config.weight_decay)
+                                  lr=config.lr, weight_decay=config.weight_decay, foreach=True)
     ema = None
     if config.ema > 0:
         ema = {k: v.detach().clone() for k, v in net.state_dict().items()}
@@ -291,12 +292,21 @@ def optimizer_step(
 
 @torch.no_grad()
 def update_ema(ema: dict[str, torch.Tensor], net: torch.nn.Module, decay: float) -> None:
-    """ema ← decay · ema + (1 − decay) · weights, for every float tensor of the state dict."""
-    for k, v in net.state_dict().items():
-        if v.dtype.is_floating_point:
-            ema[k].lerp_(v, 1.0 - decay)
-        else:
-            ema[k].copy_(v)
+    """ema ← decay · ema + (1 − decay) · weights, for every float tensor of the state dict that
+    can change: the trained parameters (a frozen one keeps its initial copy) and the buffers."""
+    averaged, current = [], []
+    for k, p in net.named_parameters():
+        if p.requires_grad and k in ema:
+            averaged.append(ema[k])
+            current.append(p.detach())
+    if averaged:
+        torch._foreach_lerp_(averaged, current, 1.0 - decay)
+    for k, b in net.named_buffers():
+        if k in ema:
+            if b.dtype.is_floating_point:
+                ema[k].lerp_(b, 1.0 - decay)
+            else:
+                ema[k].copy_(b)
 
 
 def ema_decay(step: int, decay: float) -> float:
