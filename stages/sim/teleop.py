@@ -11,6 +11,7 @@ Each stream is recorded at its own rate with its own timestamps (the raw episode
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -54,7 +55,8 @@ class OperatorCommand:
 
 
 class Operator(Protocol):
-    """A person at the leader arm (``stages.tasks.operator`` scripts one per task)."""
+    """A person at the leader arm (``stages.tasks.operator`` scripts one per task; a person at
+    a keyboard is :class:`stages.sim.human.HumanOperator`)."""
 
     def act(self, view: OperatorView) -> OperatorCommand:
         """The intent at this operator tick (``OPERATOR_RATE_HZ``)."""
@@ -120,7 +122,11 @@ class Streams:
         return out
 
 
-def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
+OnTick = Callable[[Env, OperatorView, OperatorCommand], None]
+
+
+def run_episode(env: Env, operator: Operator, record: bool = True,
+                on_tick: OnTick | None = None) -> Streams:
     """Teleoperate one episode of ``env`` (already reset) until the operator is done or time is up.
 
     Every stream is sampled at the instant it is stamped with: at step i (time i·dt) the
@@ -128,6 +134,10 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
     and on policy ticks the leader's joints and the operator's finger command are sent to the
     follower as the command a_k (the action contract, :mod:`stages.sim.command`), recorded in the
     ``command`` stream.
+
+    ``on_tick(env, view, command)``, when given, is called at every operator tick after the
+    operator acted (the viewer draws the force and paces the loop to the wall clock there);
+    it changes nothing of the episode.
     """
     dt = env.dt_s
     leader = Leader(dt)
@@ -159,9 +169,12 @@ def run_episode(env: Env, operator: Operator, record: bool = True) -> Streams:
             gain = env.task.feedback_gain
             felt = (felt_force(leader_kin.jacobian(leader.q), tau_fb)[:3] / gain if gain > 0
                     else np.zeros(3))
-            command = operator.act(OperatorView(t, W_p, felt, env.follower.tcp_pos))
+            view = OperatorView(t, W_p, felt, env.follower.tcp_pos)
+            command = operator.act(view)
             if command.done:
                 break
+            if on_tick is not None:
+                on_tick(env, view, command)
             q_intent = leader_kin.solve(q_intent, command.W_p_tcp, command.W_R_tcp, iters=20)
             finger = command.finger_m
             if command.phase != phase:

@@ -52,6 +52,7 @@ class Task(ABC):
     start_z_m: float = 0.22  # [m] the start tcp's height
     force_every: int = 10  # [ticks] how often on_tick samples the contact force
     force_geoms: tuple[str, ...] = ()  # the geoms whose summed contact force is sampled
+    force_cap_n: float = 0.0  # [N] the peak contact force success allows (0: no cap)
 
     @abstractmethod
     def add_objects(self, spec, variant: str) -> None:

@@ -279,7 +279,7 @@ class CartonOperator(ScriptedOperator):
 TASK = FlipCarton(
     name="flip_carton", instruction="flip the carton upright", object_body="carton",
     variants=("nominal", "ood-object"), trials={"nominal": 20, "ood-object": 20},
-    max_duration_s=16.0,
+    max_duration_s=16.0, force_cap_n=CRUSH_N,
     torque_reveals="whether the fingertip still bears on the carton: the push rises as it lifts "
                    "and vanishes at the tipping point, when it falls onto the stop (pressing on "
                    "crushes it); and how heavy the carton is")

@@ -262,7 +262,7 @@ TASK = RollPlasticine(
     name="roll_plasticine", instruction="roll the plasticine into a long cylinder",
     variants=("nominal", "ood-object"), trials={"nominal": 12, "ood-object": 20}, payload=PALM,
     max_duration_s=40.0, timestep_s=TIMESTEP_S, start_z_m=0.09, force_every=5,
-    force_geoms=("robot/palm",),
+    force_geoms=("robot/palm",), force_cap_n=MAX_PALM_FORCE_N,
     feedback_gain=0.25,  # a stiff hand: the commanded palm height is what the palm does
     torque_reveals="whether the palm rolls the log (a few newtons, the flow threshold) or "
                    "crushes it (force rising past the cap): a millimetre of palm height, "
