@@ -36,7 +36,7 @@ from craft_cli.cli_common import (
     run_stage,
 )
 from craft_cli.recipe import load_recipe
-from stages.collect import CollectConfig
+from stages.collect import COUNTDOWN_S, HUMAN_OPERATORS, CollectConfig, new_session
 from stages.common.backends import Runtime
 from stages.common.errors import BadInput
 from stages.convert import ConvertConfig
@@ -49,14 +49,20 @@ from stages.train import TrainConfig
 
 
 @guard
-@options_from(CollectConfig, "episodes", "seed", "variant", "operator", "camera_size", "rate_hz",
-              into="settings")
+@options_from(CollectConfig, "episodes", "seed", "variant", "operator", "session", "camera_size",
+              "rate_hz", into="settings")
 @options_from(Runtime, into="runtime")
 def collect(
     ctx: typer.Context,
     task: Annotated[str, typer.Argument(metavar="TASK", show_default=False,
                                         help="Task name (see `craft tasks`).")],
     settings: dict[str, Any], runtime: dict[str, Any],
+    keys: Annotated[Path | None, typer.Option(
+        show_default=False, help="--operator keyboard without the viewer: replay this JSON key "
+        "log, one list of [time_s, key] per attempt (an episode's 'keys' attribute is one).")
+    ] = None,
+    countdown: Annotated[float, typer.Option(
+        help="--operator keyboard: seconds between a person's episodes [s].")] = COUNTDOWN_S,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Record teleoperated demonstrations of TASK in simulation (leader-follower, force feedback).
@@ -64,12 +70,32 @@ def collect(
     Writes one raw episode file per demonstration (joint state and torque at 500 Hz, both
     cameras at 30 Hz, the leader at 250 Hz, the commands the follower executed at --rate). A
     killed run resumes from its finished episodes.
+    --operator keyboard: you drive the leader in the MuJoCo viewer (keys in the README), the
+    force shown as an arrow and a scope; each kept episode is written at once, esc ends the
+    session and publishes what was kept; --session ID resumes a crashed session.
     Prints the operator's success rate, then the raw artifact's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
     check_task_variant(registry_task(task), settings["variant"])
+    human = settings["operator"] in HUMAN_OPERATORS
+    session = settings.pop("session") or None
+    extra: dict[str, Any] = {}
+    if human:
+        if session is None:
+            session = new_session()
+            typer.echo(f"session {session}: each episode is written as you keep it; after a "
+                       f"crash, the same command with --session {session} resumes", err=True)
+        extra["countdown_s"] = countdown
+        if keys is not None:
+            from stages.sim.human import load_key_script
+
+            extra["keys"] = load_key_script(keys)
+    elif keys is not None:
+        raise BadInput("--keys replays a person's keys: it needs --operator keyboard")
+    if session is not None:
+        settings["session"] = session
     outcome = run_stage(opts, "collect", {"task": task, **settings}, {}, f"collect {task}",
-                         **Runtime(**runtime).kwargs())
+                         **Runtime(**runtime).kwargs(), **extra)
     emit(opts, outcome)
 
 

@@ -3,18 +3,26 @@
 Episodes are independent and deterministic in their seed, so a collect that was killed resumes
 from the finished files in its work directory, and worker processes give the same files as a
 serial run.
+
+With ``operator = "keyboard"`` a person drives the leader from the MuJoCo viewer
+(:mod:`stages.sim.human`, :mod:`stages.sim.viewer`) through the same leader, follower, force
+feedback and streams; such episodes carry ``operator = "human"``. A person's demos are not a
+function of the config, so a human collect's config carries a ``session`` id (a fresh one per
+``craft collect``, :func:`new_session`): its cache key is never another session's, and the same
+id resumes a session that crashed from the episodes it had kept (each is written as it is kept).
 """
 
 from __future__ import annotations
 
 import json
+import secrets
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from stages.common.backends import Runtime, map_jobs
-from stages.common.errors import BadInput
+from stages.common.errors import BadInput, StageFailed
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import MAX_SEED, check, check_seed, setting
 from stages.sim.clocks import (
@@ -26,8 +34,19 @@ from stages.sim.clocks import (
     ticks_per_period,
 )
 
-OPERATORS = ("scripted",)
+OPERATORS = ("scripted", "keyboard", "spacemouse", "gamepad")
+HUMAN_OPERATORS = ("keyboard",)  # a person at the viewer; the other devices are refused
+MISSING_DEVICE = {
+    "spacemouse": "a 3Dconnexion SpaceMouse driver (no HID reader is built in)",
+    "gamepad": "a joystick driver (no gamepad reader is built in)",
+}
 PREVIEW_FILE = "preview.png"
+COUNTDOWN_S = 3.0  # [s] between a person's episodes
+
+
+def new_session() -> str:
+    """A fresh session id for a human collect: the time it started and 4 random hex digits."""
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(2)
 
 
 @dataclass(frozen=True)
@@ -39,7 +58,11 @@ class CollectConfig:
     seed: int = setting(0, "Collection seed: episode i has the scene seed seed + i.", low=0,
                         high=MAX_SEED)
     variant: str = setting("nominal", "Task variant: nominal or an OOD variant.")
-    operator: str = setting("scripted", "Who drives the leader arm.", choices=OPERATORS)
+    operator: str = setting("scripted", "Who drives the leader arm: the task's scripted "
+                            "operator, or a person at the keyboard in the MuJoCo viewer.",
+                            choices=OPERATORS)
+    session: str = setting("", "A human collect's session id (new for each craft collect; the "
+                           "same id resumes a crashed session).")
     camera_size: int = setting(CAMERA_SIZE_PX, "Rendered camera size.", low=16, high=256,
                                unit="px")
     rate_hz: float = setting(
@@ -58,14 +81,30 @@ class CollectConfig:
             ticks_per_period(self.rate_hz, task.timestep_s)
         except ValueError as e:
             raise BadInput(f"collect.rate_hz = {self.rate_hz:g}: {e}") from None
+        if self.operator in MISSING_DEVICE:
+            raise BadInput(f"collect.operator = {self.operator}: needs "
+                           f"{MISSING_DEVICE[self.operator]}; record with operator keyboard")
+        if self.human and not self.session:
+            raise BadInput(f"collect.operator = {self.operator} is a person: the config needs a "
+                           "session id (craft collect makes one)")
+        if not self.human and self.session:
+            raise BadInput("collect.session is for a person's demos; a scripted collect is "
+                           "reproducible from its config")
+
+    @property
+    def human(self) -> bool:
+        return self.operator in HUMAN_OPERATORS
 
 
 def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
-        progress: ProgressFn | None = None, **runtime: Any) -> Path:
+        progress: ProgressFn | None = None, *, keys: Any = None,
+        countdown_s: float = COUNTDOWN_S, **runtime: Any) -> Path:
     """Collect ``config.episodes`` episodes into ``out_dir/episodes``; write ``summary.json``.
 
     ``runtime`` (:class:`~stages.common.backends.Runtime`'s fields) says where episodes run.
-    On dask the workers must see ``out_dir`` (a shared file system)."""
+    On dask the workers must see ``out_dir`` (a shared file system). A human collect runs here:
+    ``keys`` (a :class:`~stages.sim.human.KeyScript`) replays keys headless; without it the
+    viewer opens and a person types them (``countdown_s`` between episodes)."""
     from stages.data import raw
 
     where = Runtime(**runtime)
@@ -77,6 +116,21 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
     start = time.perf_counter()
     done = len(seeds) - len(todo)
     progress(done, len(seeds), f"collect {config.task}: {done} resumed")
+    if config.human:
+        if where.workers > 1 or where.backend != "local":
+            raise BadInput("a person's collect runs in this process: workers 1, backend local")
+        discarded = _collect_human(config, episodes_dir, todo, keys, countdown_s,
+                                   lambda n: progress(done + n, len(seeds),
+                                                      f"collect {config.task}"))
+        records = [raw.read_attrs(raw.episode_path(episodes_dir, s)) for s in seeds]
+        if not any(records):
+            raise StageFailed(f"collect session {config.session}: no episode was kept, "
+                              "nothing to publish")
+        summary = _summary(config, records, time.perf_counter() - start, done)
+        summary.update(operator="human", device=config.operator, session=config.session,
+                       requested=config.episodes, discarded=discarded)
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        return out_dir
     jobs = [(asdict(config), episodes_dir, s) for s in todo]
     for _ in map_jobs(_collect_one, jobs, where):
         done += 1
@@ -110,25 +164,41 @@ _ENVS: dict[tuple, Any] = {}
 def _collect_one(job: tuple[dict, Path, int]) -> None:
     """Teleoperate the episode of ``seed`` and write its raw file (runs in a worker, too)."""
     from stages.common import seeds as seed_streams
-    from stages.data import raw
-    from stages.sim.env import Env
     from stages.sim.teleop import run_episode
     from stages.tasks import get_task
 
     config_dict, episodes_dir, seed = job
     config = CollectConfig(**config_dict)
     task = get_task(config.task)
-    key = (config.task, config.variant, config.camera_size, config.rate_hz)
-    env = _ENVS.get(key)
-    if env is None:
-        env = _ENVS[key] = Env(task, config.variant, config.camera_size, rate_hz=config.rate_hz)
+    env = _env(config)
     env.reset(seed, split="train")
     operator = task.make_operator(env, seed_streams.rng("train", seed, seed_streams.OPERATOR))
     streams = run_episode(env, operator)
+    _write(config, env, streams, episodes_dir, seed, {"operator": config.operator})
+
+
+def _env(config: CollectConfig) -> Any:
+    """The env of ``config``'s task world, built once per process."""
+    from stages.sim.env import Env
+    from stages.tasks import get_task
+
+    key = (config.task, config.variant, config.camera_size, config.rate_hz)
+    env = _ENVS.get(key)
+    if env is None:
+        env = _ENVS[key] = Env(get_task(config.task), config.variant, config.camera_size,
+                               rate_hz=config.rate_hz)
+    return env
+
+
+def _write(config: CollectConfig, env: Any, streams: Any, episodes_dir: Path, seed: int,
+           extra: dict[str, Any]) -> None:
+    """The raw file of the episode just run in ``env`` (and the preview, for the first seed)."""
+    from stages.data import raw
+
+    task = env.task
     attrs = {
         "task": task.name, "variant": config.variant, "instruction": task.instruction,
-        "seed": seed, "success": env.success(), "operator": config.operator,
-        "duration_s": env.time_s,
+        "seed": seed, "success": env.success(), "duration_s": env.time_s,
         "env_args": {
             "rates": {"follower": FOLLOWER_RATE_HZ, "leader": LEADER_RATE_HZ,
                       "camera": CAMERA_RATE_HZ, "command": env.rate_hz,
@@ -138,11 +208,67 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
         },
         "metrics": json.dumps(env.metrics()),
         "phases": json.dumps(streams.phases),
+        **extra,
     }
     arrays = streams.arrays()
     raw.write_episode(raw.episode_path(episodes_dir, seed), arrays, attrs)
     if seed == config.seed:
         write_preview(episodes_dir.parent / PREVIEW_FILE, arrays)
+
+
+def _collect_human(config: CollectConfig, episodes_dir: Path, todo: list[int], keys: Any,
+                   countdown_s: float, kept: Any) -> int:
+    """A person records the scenes of ``todo`` in order, each written the moment it is kept
+    (then ``kept(n)``, n kept so far): ``right`` or the task's time limit keeps an episode,
+    ``left`` records its scene again, ``escape`` (or closing the viewer) ends the session and
+    drops the episode in progress. Returns the number of discarded attempts."""
+    from stages.sim.human import HumanOperator, KeyQueue
+    from stages.sim.teleop import run_episode
+
+    env = _env(config)
+    task = env.task
+    display = None
+    if keys is None:  # a person at the keyboard, in the viewer
+        from stages.sim.viewer import ViewerSession
+
+        keys = KeyQueue()
+        display = ViewerSession(env, keys, task.force_cap_n, lambda: task.contact_force(env),
+                                f"{task.name} ({config.variant}): {task.instruction}")
+    attempt = discarded = n_kept = 0
+    message = f"session {config.session}: right keeps an episode, left records it again"
+    try:
+        for seed in todo:
+            while True:
+                env.reset(seed, split="train")
+                if display is not None and not display.countdown(countdown_s, message):
+                    return discarded
+                operator = HumanOperator(keys.attempt(attempt), env.follower.tcp_pos,
+                                         env.follower.tcp_rot, task.finger_m)
+                attempt += 1
+                on_tick = None
+                if display is not None:
+                    display.start(operator, f"episode {seed - config.seed + 1} of "
+                                            f"{config.episodes} (scene {seed}), attempt {attempt}")
+                    on_tick = display.on_tick
+                streams = run_episode(env, operator, on_tick=on_tick)
+                if operator.outcome == "quit":
+                    return discarded
+                if operator.outcome == "discard":
+                    discarded += 1
+                    message = f"scene {seed} discarded: again"
+                    continue
+                _write(config, env, streams, episodes_dir, seed, {
+                    "operator": "human", "device": config.operator, "session": config.session,
+                    "ended": operator.outcome or "time limit", "keys": json.dumps(operator.log)})
+                n_kept += 1
+                kept(n_kept)
+                ok = "success" if env.success() else "failure"
+                message = f"scene {seed} kept ({ok}, {env.time_s:.1f} s)"
+                break
+    finally:
+        if display is not None:
+            display.close()
+    return discarded
 
 
 def write_preview(path: Path, arrays: dict[str, dict]) -> None:
