@@ -81,6 +81,10 @@ def collect(
     session = settings.pop("session") or None
     extra: dict[str, Any] = {}
     if human:
+        if keys is None:  # the viewer: refuse before any work where it cannot open
+            from stages.sim.viewer import check_display
+
+            check_display()
         if session is None:
             session = new_session()
             typer.echo(f"session {session}: each episode is written as you keep it; after a "

@@ -144,6 +144,8 @@ def test_the_viewer_is_refused_without_a_display_or_beside_glfw_cameras(monkeypa
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(BadInput, match="needs a display: DISPLAY and WAYLAND_DISPLAY are unset"):
         collect.run(config, {}, tmp_path)
+    out = craft("collect", TASK, "--operator", "keyboard", "--cache-dir", str(tmp_path / "c"))
+    assert out.exit_code == 2 and not (tmp_path / "c").exists()  # refused before any work
     monkeypatch.setenv("MUJOCO_GL", "glfw")
     with pytest.raises(BadInput, match="MUJOCO_GL=glfw"):
         collect.run(config, {}, tmp_path)
