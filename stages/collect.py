@@ -240,8 +240,10 @@ def _collect_human(config: CollectConfig, episodes_dir: Path, todo: list[int], k
         for seed in todo:
             while True:
                 env.reset(seed, split="train")
-                if display is not None and not display.countdown(countdown_s, message):
-                    return discarded
+                if display is not None:
+                    if not display.countdown(countdown_s, message):
+                        return discarded
+                    env.reset(seed, split="train")  # the same scene: undo a viewer reset
                 operator = HumanOperator(keys.attempt(attempt), env.follower.tcp_pos,
                                          env.follower.tcp_rot, task.finger_m)
                 attempt += 1

@@ -61,7 +61,8 @@ def test_turns_gripper_step_size_workspace_and_episode_control() -> None:
     for _ in range(60):  # the commanded orientation turns at most 60 deg/s
         command = op.act(view(0.0))
     np.testing.assert_allclose(command.W_R_tcp, op.goal_R, atol=1e-9)
-    for key, outcome in (("right", "end"), ("left", "discard"), ("escape", "quit")):
+    for key, outcome in (("right", "end"), ("left", "discard"), ("backspace", "discard"),
+                         ("escape", "quit")):
         op = operator([(0.2, key), (0.3, "left")])
         assert not op.act(view(0.1)).done
         assert op.act(view(0.3)).done and op.outcome == outcome  # the first control key wins
@@ -69,15 +70,18 @@ def test_turns_gripper_step_size_workspace_and_episode_control() -> None:
 
 def test_key_queue_takes_viewer_codes_and_scripts_replay_in_time(tmp_path: Path) -> None:
     keys = KeyQueue()
-    for code in (87, 262, 999, 256, 32, 45):  # W, right, (no name), escape, space, minus
+    for code in (87, 262, 999, 256, 32, 45, 259):  # W, right, -, escape, space, minus, backspace
         keys.push(code)
-    assert keys.poll() == ["w", "right", "escape", "space", "minus"] and keys.poll() == []
+    assert keys.poll() == ["w", "right", "escape", "space", "minus", "backspace"]
+    assert keys.poll() == []
     keys.push(65)
-    assert keys.attempt(3) is keys and keys.poll() == []  # an attempt starts empty
+    assert keys.attempt(3) is keys and keys.poll() == []  # an attempt starts empty ...
+    keys.push(259)
+    assert keys.attempt(4).poll() == ["backspace"]  # ... but of a viewer reset on its way
     script = ScriptedKeys([(0.2, "d"), (0.1, "a")])
     assert script.poll(0.05) == [] and script.poll(0.2) == ["a", "d"] and script.poll(9) == []
-    with pytest.raises(ValueError, match="unknown keys \\['backspace'\\]"):
-        ScriptedKeys([(0.0, "backspace")])
+    with pytest.raises(ValueError, match="unknown keys \\['tab'\\]"):
+        ScriptedKeys([(0.0, "tab")])
     assert KeyScript([[(0.0, "w")]]).attempt(1).poll(0.0) == ["escape"]  # past the script
     path = tmp_path / "keys.json"
     path.write_text(json.dumps([[0.5, "w"], [1, "right"]]))  # one attempt, unwrapped

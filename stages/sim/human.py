@@ -32,7 +32,8 @@ from stages.sim.teleop import OperatorCommand, OperatorView
 
 # GLFW key codes (what the viewer's key callback gets) -> key names
 GLFW_KEYS = {**{ord(c): c.lower() for c in "ABCDEFGHIJKLMNOPQRSTUVWXYZ"},
-             32: "space", 45: "minus", 61: "equal", 256: "escape", 262: "right", 263: "left"}
+             32: "space", 45: "minus", 61: "equal", 256: "escape", 259: "backspace",
+             262: "right", 263: "left"}
 KEY_NAMES = frozenset(GLFW_KEYS.values())
 
 # translation keys -> world direction; rotation keys -> (world axis, sign)
@@ -40,7 +41,9 @@ MOVES = {"w": (1.0, 0.0, 0.0), "s": (-1.0, 0.0, 0.0), "a": (0.0, 1.0, 0.0),
          "d": (0.0, -1.0, 0.0), "r": (0.0, 0.0, 1.0), "f": (0.0, 0.0, -1.0)}
 TURNS = {"z": (0, 1.0), "x": (0, -1.0), "t": (1, 1.0), "g": (1, -1.0), "c": (2, 1.0),
          "v": (2, -1.0)}
-CONTROL = {"right": "end", "left": "discard", "escape": "quit"}
+# backspace is the viewer's own reset of the simulation (it zeroes the follower's state at the
+# next sync): the episode it hit is discarded
+CONTROL = {"right": "end", "left": "discard", "backspace": "discard", "escape": "quit"}
 KEYMAP = {  # key -> what it does (the README's table and the viewer's help text)
     "w / s": "tcp target +x / -x (away from / towards the robot's base)",
     "a / d": "tcp target +y / -y (left / right, seen from behind the robot)",
@@ -52,6 +55,7 @@ KEYMAP = {  # key -> what it does (the README's table and the viewer's help text
     "= / -": "step size up / down",
     "right": "end the episode: keep it (success is the task's check)",
     "left": "discard the episode and record that scene again",
+    "backspace": "(the viewer's reset of the simulation) discards the episode too",
     "escape": "quit: keep the episodes kept so far, drop the one in progress",
 }
 STEPS_M = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02)  # [m] the step a press moves the target
@@ -95,8 +99,11 @@ class KeyQueue:
                 return out
 
     def attempt(self, index: int) -> KeyQueue:
-        """The source of attempt ``index``: this queue, emptied of keys pressed before it."""
-        self.poll()
+        """The source of attempt ``index``: this queue, emptied of the keys pressed before it but
+        a backspace (the viewer's reset reaches the simulation at its next sync: the attempt it
+        would start with is discarded)."""
+        if "backspace" in self.poll():
+            self._queue.put("backspace")
         return self
 
 

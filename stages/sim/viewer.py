@@ -14,8 +14,8 @@ runs with the wall clock, redraws at ``FRAME_HZ`` and shows the countdown betwee
 
 The viewer's own single-letter shortcuts toggle display flags (``w`` wireframe, ``c`` contact
 points, ...), and every letter is one of them; the letters the keymap uses get their flags put
-back at each frame, so a key moves the arm and nothing else. Backspace (the viewer's reset of
-the simulation) is bound to nothing here.
+back at each frame, so a key moves the arm and nothing else. Backspace resets the simulation in
+the viewer; the episode it hits is discarded (:data:`stages.sim.human.CONTROL`).
 """
 
 from __future__ import annotations
