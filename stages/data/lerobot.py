@@ -28,6 +28,11 @@ Mapping (craft key -> LeRobot feature; ``FEATURES`` below is the one list):
     obs/robot0_eye_in_hand_image  observation.images.eye_in_hand  video (H, W, 3)
     the demo's instruction        the episode's task (meta/tasks.parquet, task_index)
 
+The streams a dataset lacks (its ``missing_streams``: an imported one's) are left out, not
+filled in: no feature in info.json, no column, no stats, no video; ``meta/craft.json`` names
+them. ``craft convert --from lerobot`` (:mod:`stages.data.lerobot_import`) reads an export, or
+anyone's v3.0 directory, back into a craft dataset.
+
 Episode order: the train demos first, then the valid ones (each in demo index order), so that
 ``info.json``'s ``splits`` are LeRobot's episode ranges (``{"train": "0:45", "valid": "45:50"}``);
 every episode row names its source demo (``craft/demo``) and split (``craft/split``).
@@ -106,14 +111,14 @@ CODECS = {
 DEFAULT_CRF = 10
 
 
-def _deps() -> tuple[Any, Any, Any]:
-    """(pyarrow, pyarrow.parquet, av), or BadInput saying how to install them."""
+def _deps(needs: str = NEEDS) -> tuple[Any, Any, Any]:
+    """(pyarrow, pyarrow.parquet, av), or BadInput ``needs`` (how to install them)."""
     try:
         import av
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
-        raise BadInput(NEEDS) from None
+        raise BadInput(needs) from None
     return pa, pq, av
 
 
@@ -262,14 +267,15 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
     import h5py
 
     size = info.image_size
-    data_schema = _data_schema(pa)
+    features, cameras = present(info.missing_streams)
+    data_schema = _data_schema(pa, features)
     data_files = _DataFiles(root, pq, data_schema, int(data_mb * 2**20))
     videos = {key: _VideoFiles(root, key, fps, codec, crf, size, int(video_mb * 2**20), av)
-              for key in CAMERAS.values()}
+              for key in cameras.values()}
     tasks: dict[str, int] = {}
     rows: list[dict[str, Any]] = []
     vectors: dict[str, list[np.ndarray]] = {}  # feature -> its per-episode arrays
-    histograms = {key: np.zeros((3, 256), np.int64) for key in CAMERAS.values()}
+    histograms = {key: np.zeros((3, 256), np.int64) for key in cameras.values()}
     frames_total = 0
     split_of = {d: "train" for d in info.train_demos}
     split_of.update({d: "valid" for d in info.valid_demos if d not in split_of})
@@ -290,7 +296,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
                     "index": np.arange(frames_total, frames_total + n, dtype=np.int64),
                     "task_index": np.full(n, task_index, np.int64),
                 }
-                for craft_key, (feature, _) in FEATURES.items():
+                for craft_key, (feature, _) in features.items():
                     columns[feature] = g[f"{schema.OBS}/{craft_key}"][()].astype(np.float32)
                 columns[ACTION] = g[schema.ACTIONS][()].astype(np.float32)
                 columns[REWARD] = g[schema.REWARDS][()].astype(np.float32)
@@ -303,7 +309,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
                     "dataset_from_index": frames_total, "dataset_to_index": frames_total + n,
                 }
                 ep_stats = {key: _vector_stats(value) for key, value in columns.items()}
-                for craft_key, key in CAMERAS.items():
+                for craft_key, key in cameras.items():
                     frames = g[f"{schema.OBS}/{craft_key}"][()]
                     where = videos[key].add(frames)
                     row.update({f"videos/{key}/{k_}": v for k_, v in where.items()})
@@ -337,7 +343,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
     stats.update({key: _image_stats(h, frames_total) for key, h in histograms.items()})
     _write_json(root / STATS_PATH, {key: {s: v.tolist() for s, v in st.items()}
                                     for key, st in stats.items()})
-    first = root / VIDEO_PATH.format(video_key=next(iter(CAMERAS.values())), chunk_index=0,
+    first = root / VIDEO_PATH.format(video_key=next(iter(cameras.values())), chunk_index=0,
                                      file_index=0)
     video_info = _video_info(first, codec, av)
     _write_json(root / INFO_PATH, {
@@ -353,7 +359,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
         "splits": splits,
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH,
-        "features": _features(size, video_info),
+        "features": _features(size, video_info, features, cameras),
     })
     _write_json(root / CRAFT_PATH, {
         "source": str(src.absolute()), "schema_version": schema.SCHEMA_VERSION,
@@ -361,9 +367,10 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
         "craft/split in the episodes parquet)", "stats": "over every episode",
         "video": {"codec": codec, "encoder": CODECS[codec][0], "crf": crf, "pix_fmt": "yuv420p",
                   "g": 2},
-        "features": {**{f"obs/{k}": v[0] for k, v in FEATURES.items()},
+        "features": {**{f"obs/{k}": v[0] for k, v in features.items()},
                      schema.ACTIONS: ACTION, schema.REWARDS: REWARD, schema.DONES: DONE,
-                     **{f"obs/{k}": v for k, v in CAMERAS.items()}},
+                     **{f"obs/{k}": v for k, v in cameras.items()}},
+        "missing_streams": list(info.missing_streams),
     })
     return {"episodes": len(order), "frames": frames_total, "tasks": tuple(tasks), "fps": fps,
             "codec": codec, "crf": crf, "splits": splits}
@@ -378,14 +385,24 @@ def _write_json(path: Path, value: Any) -> None:
     _made(path).write_text(json.dumps(value, indent=4, ensure_ascii=False) + "\n")
 
 
-def _features(size: int, video_info: dict[str, Any]) -> dict[str, Any]:
+def present(missing: tuple[str, ...] | list[str] = ()) -> tuple[
+        dict[str, tuple[str, tuple[str, ...]]], dict[str, str]]:
+    """(``FEATURES``, ``CAMERAS``) without the entries of the ``missing`` streams: what the
+    export of a dataset lacking them writes."""
+    return ({k: v for k, v in FEATURES.items() if k not in missing},
+            {k: v for k, v in CAMERAS.items() if k not in missing})
+
+
+def _features(size: int, video_info: dict[str, Any],
+              vectors: dict[str, tuple[str, tuple[str, ...]]],
+              cameras: dict[str, str]) -> dict[str, Any]:
     """info.json's features: every column's dtype, shape and names (LeRobot's order: the
     recorded features, then the index features)."""
     features: dict[str, Any] = {}
-    for key in CAMERAS.values():
+    for key in cameras.values():
         features[key] = {"dtype": "video", "shape": [size, size, 3],
                          "names": ["height", "width", "channels"], "info": dict(video_info)}
-    for feature, names in FEATURES.values():
+    for feature, names in vectors.values():
         features[feature] = {"dtype": "float32", "shape": [len(names)], "names": list(names)}
     features[ACTION] = {"dtype": "float32", "shape": [len(ACTION_NAMES)],
                         "names": list(ACTION_NAMES)}
@@ -396,13 +413,13 @@ def _features(size: int, video_info: dict[str, Any]) -> dict[str, Any]:
     return features
 
 
-def _data_schema(pa: Any) -> Any:
+def _data_schema(pa: Any, vectors: dict[str, tuple[str, tuple[str, ...]]]) -> Any:
     """The data parquet's schema: a vector is a fixed-size list (HF datasets' Sequence with a
     length), a shape-(1,) feature a plain value."""
     fields = [pa.field(key, pa.float32() if dtype == "float32" else pa.int64())
               for key, dtype in INDEX_FEATURES.items()]
     fields += [pa.field(feature, pa.list_(pa.float32(), len(names)))
-               for feature, names in FEATURES.values()]
+               for feature, names in vectors.values()]
     fields += [pa.field(ACTION, pa.list_(pa.float32(), len(ACTION_NAMES))),
                pa.field(REWARD, pa.float32()), pa.field(DONE, pa.bool_())]
     return pa.schema(fields)
@@ -720,10 +737,12 @@ def read_lerobot(root: str | os.PathLike[str], *, episodes: list[int] | None = N
 def iter_lerobot_episodes(
     root: str | os.PathLike[str] | LeRobotMeta, *, episodes: list[int] | None = None,
     decode_video: bool = True, tolerance_s: float = TOLERANCE_S,
+    video_keys: list[str] | tuple[str, ...] | None = None,
 ) -> Iterator[LeRobotEpisode]:
-    """The episodes of a v3.0 directory one at a time, in episode_index order: each one's
-    rows from the data file its episode row names, and (``decode_video``) its frames from each
-    video file, the frame of data timestamp ``ts`` being the one at ``from_timestamp + ts``
+    """The episodes of a v3.0 directory one at a time, in episode_index order (or the order of
+    ``episodes``): each one's rows from the data file its episode row names, and
+    (``decode_video``) its frames from each video file (only those of ``video_keys`` when
+    given), the frame of data timestamp ``ts`` being the one at ``from_timestamp + ts``
     (within ``tolerance_s``, as LeRobot decodes). Episodes may be spread over any number of
     files. BadInput naming the episode for a missing file, row or frame."""
     _, pq, av = _deps()
@@ -766,7 +785,8 @@ def iter_lerobot_episodes(
             if decode_video:
                 ts = (data["timestamp"].astype(np.float64) if "timestamp" in data
                       else np.arange(length) / fps)
-                for key in (k for k in features if k in visual and k not in frames):
+                for key in (k for k in features if k in visual and k not in frames
+                            and (video_keys is None or k in video_keys)):
                     vpath = meta.root / meta.info["video_path"].format(
                         video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
                         file_index=int(row[f"videos/{key}/file_index"]))
