@@ -12,7 +12,9 @@ Layout of a cache directory::
 The key of a stage run is the sha256 of the canonical JSON of :func:`key_material`: the stage
 name, its schema version, ``asdict(config)``, the *keys* of its input artifacts (read from their
 manifests; a plain file given as an input, a user's dataset, is keyed by its content:
-``sha256:<hex>``, :func:`craft_cli.cache_files.file_key`), the package version and a digest of
+``sha256:<hex>``, :func:`craft_cli.cache_files.file_key`; a user's dataset directory, given as
+a :class:`~craft_cli.cache_files.ContentDir`, by the content of its files: ``sha256-tree:<hex>``,
+:func:`craft_cli.cache_files.tree_key`), the package version and a digest of
 the package source. Because an input's digest is
 its upstream key, every key of a pipeline can be computed before anything runs (``--dry-run``).
 Nothing outside the root is deleted or hashed (symlinks are not followed out of it), and an
@@ -41,6 +43,7 @@ from craft_cli.cache_files import (
     MANIFEST,
     MANIFEST_FORMAT,
     TAG_TEXT,
+    ContentDir,
     cheap_check,
     file_key,
     file_lock,
@@ -50,6 +53,7 @@ from craft_cli.cache_files import (
     read_summary,
     temp_debris,
     timestamp_now,
+    tree_key,
     write_json_atomic,
 )
 from craft_cli.cache_maintenance import CacheMaintenance
@@ -115,9 +119,14 @@ class Cache(CacheMaintenance):
 
     # -- keys ----------------------------------------------------------------------------------
     @staticmethod
-    def input_key(path: Path | str) -> str:
+    def input_key(path: Path | str | ContentDir) -> str:
         """The key of an input artifact, read from its manifest (BadInput if it is none); of a
-        plain file (a user's dataset file), ``sha256:`` + the hash of its bytes."""
+        plain file (a user's dataset file), ``sha256:`` + the hash of its bytes; of a
+        :class:`ContentDir` (a user's dataset directory), ``sha256-tree:`` + that of its files."""
+        if isinstance(path, ContentDir):
+            if not path.path.is_dir():
+                raise BadInput(f"{path.path}: no such directory")
+            return tree_key(path.path)
         if Path(path).is_file():
             return file_key(Path(path))
         manifest = read_manifest(Path(path))
@@ -129,7 +138,9 @@ class Cache(CacheMaintenance):
     def input_keys(self, inputs: InputPaths) -> dict[str, str | list[str]]:
         keys: dict[str, str | list[str]] = {}
         for name, value in inputs.items():
-            if isinstance(value, (str, os.PathLike)):
+            if isinstance(value, ContentDir):
+                keys[name] = self.input_key(value)
+            elif isinstance(value, (str, os.PathLike)):
                 keys[name] = self.input_key(Path(value))
             else:
                 keys[name] = [self.input_key(Path(v)) for v in value]
@@ -272,13 +283,20 @@ class Cache(CacheMaintenance):
     def check_inputs(self, inputs: InputPaths, verify: bool = False,
                      keys: Mapping[str, str | list[str]] | None = None) -> None:
         """BadInput if an input artifact no longer matches its manifest (:mod:`cache_checks`),
-        or a plain file input no longer has the content it was keyed by (``keys``: as
-        :meth:`input_keys` computed them; re-hashed if touched since, always with ``verify``)."""
+        or a plain file (or :class:`ContentDir`) input no longer has the content it was keyed
+        by (``keys``: as :meth:`input_keys` computed them; a file re-hashed if touched since,
+        always with ``verify``)."""
         for name, value in inputs.items():
             paths = [value] if isinstance(value, (str, os.PathLike)) else list(value)
             keyed = (keys or {}).get(name)
             keyed = [keyed] if isinstance(keyed, str) else list(keyed or [None] * len(paths))
             for path, key in zip(paths, keyed):
+                if isinstance(path, ContentDir):
+                    now = tree_key(path.path, rehash=verify) if path.path.is_dir() else None
+                    if key is not None and now != key:
+                        raise BadInput(f"input {name} ({path.path}) changed while craft was "
+                                       "keying it; run the command again")
+                    continue
                 if Path(path).is_file():
                     now = file_key(Path(path), rehash=verify)
                     if key is not None and now != key:

@@ -16,6 +16,7 @@ import re
 import uuid
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +60,52 @@ def file_key(path: Path, rehash: bool = False) -> str:
     if rehash or stamp not in _file_keys:
         _file_keys[stamp] = FILE_KEY_PREFIX + sha256_file(path)
     return _file_keys[stamp]
+
+
+TREE_KEY_PREFIX = "sha256-tree:"  # the key of a directory input keyed by its content
+
+
+@dataclass(frozen=True)
+class ContentDir(os.PathLike):
+    """A directory given as a stage input that is keyed by its content (a user's dataset
+    directory, ``craft convert --from lerobot DIR``), not by a manifest: it is no artifact.
+    The stage receives a plain :class:`Path`."""
+
+    path: Path
+
+    def __fspath__(self) -> str:
+        return os.fspath(self.path)
+
+
+def content_files(root: Path) -> list[tuple[str, Path]]:
+    """(relative posix path, path) of every file under ``root``, sorted by relative path:
+    symlinks followed (a Hugging Face snapshot is links into its blob store; a link seen twice
+    counts once), hidden entries skipped (``.git``, ``.cache/huggingface``: not the data)."""
+    out: list[tuple[str, Path]] = []
+    seen: set[str] = set()
+    for here, dirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(here)
+        if real in seen:  # a link back up the tree
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs[:] = [d for d in dirs if not d.startswith(".")]
+        for name in files:
+            p = Path(here) / name
+            if not name.startswith(".") and p.is_file():
+                out.append((p.relative_to(root).as_posix(), p))
+    return sorted(out)
+
+
+def tree_key(root: Path, rehash: bool = False) -> str:
+    """The key of a directory given as an input (:class:`ContentDir`): ``sha256-tree:`` + the
+    sha256 over every file's relative path and :func:`file_key` (its bytes), in
+    :func:`content_files` order, so that a changed, added, removed or renamed file is another
+    input. Each file is hashed once per process while it stays (``rehash``: again anyway)."""
+    h = hashlib.sha256()
+    for rel, path in content_files(root):
+        h.update(f"{rel}\0{file_key(path, rehash)}\n".encode())
+    return TREE_KEY_PREFIX + h.hexdigest()
 
 
 # the temp names of every writer in craft (``.x.h5.tmp-<pid>``, ``dataset.hdf5.tmp-<pid>``,
