@@ -18,7 +18,7 @@ import typer
 
 from craft_cli import pipeline
 from craft_cli.cache import Cache
-from craft_cli.cache_files import KEY_PREFIX_LEN, read_manifest
+from craft_cli.cache_files import KEY_PREFIX_LEN, ContentDir, read_manifest
 from craft_cli.cli_common import (
     CacheDirOpt,
     JsonOpt,
@@ -73,7 +73,7 @@ def collect(
     emit(opts, outcome)
 
 
-SOURCES = ("collect", "robomimic")  # what craft convert's SOURCE is (--from)
+SOURCES = ("collect", "robomimic", "lerobot")  # what craft convert's SOURCE is (--from)
 
 
 @guard
@@ -83,17 +83,23 @@ def convert(
     raw: Annotated[str, typer.Argument(
         metavar="SOURCE", show_default=False,
         help="A collect artifact (directory or key prefix); with --from robomimic, an HDF5 file "
-             "of robomimic's layout.")],
+             "of robomimic's layout; with --from lerobot, a LeRobotDataset v3.0 directory.")],
     settings: dict[str, Any],
     from_: Annotated[str, typer.Option(
         "--from", metavar="FORMAT",
         help="What SOURCE is: collect (craft's raw episodes) | robomimic (your own recordings: "
              "/data/demo_N/{actions, obs/KEY}; the policy rate is --rate, else the file's "
-             "env_args).")] = "collect",
+             "env_args) | lerobot (a LeRobotDataset v3.0 directory, a craft export or "
+             "anyone's; the rate is its fps, each episode's task its instruction; extra "
+             "lerobot).")] = "collect",
     obs_map: Annotated[list[str] | None, typer.Option(
         "--map", metavar="KEY=OBSKEY", show_default=False,
         help="--from robomimic: the file's obs key of a craft obs key (repeatable), e.g. "
-             "robot0_joint_torque=joint_effort; a key without one keeps its own name.")] = None,
+             "robot0_joint_torque=joint_effort; a key without one keeps its own name. --from "
+             "lerobot: the feature of a craft obs key, e.g. "
+             "agentview_image=observation.images.front; a key without one takes the "
+             "exporter's feature (observation.state, observation.effort, ...), else a feature "
+             "of its own name.")] = None,
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -103,8 +109,9 @@ def convert(
     read at the ticks, images take the last frame at or before each tick and are resized; train/valid masks and normalisation statistics are added. The
     file follows the robomimic-style layout of stages/data/schema.py. With --from robomimic,
     SOURCE is a file of your own in robomimic's layout: its demos are imported as they are
-    (actions 8 wide: 7 joint targets + gripper), the streams it lacks named. Prints the
-    dataset artifact's path.
+    (actions 8 wide: 7 joint targets + gripper), the streams it lacks named. With --from
+    lerobot, SOURCE is a LeRobotDataset v3.0 directory (`craft export lerobot` writes one),
+    imported the same way. Prints the dataset artifact's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
     if from_ not in SOURCES:
@@ -114,8 +121,8 @@ def convert(
         if obs_map:
             given.insert(0, "--map")
         if given:
-            raise BadInput(f"{', '.join(given)}: for --from robomimic (an imported file), not a "
-                           "collect artifact")
+            raise BadInput(f"{', '.join(given)}: for --from robomimic or --from lerobot (an "
+                           "import), not a collect artifact")
         values = {k: v for k, v in settings.items() if k not in ("instruction", "task")}
         path = resolve_artifact(open_cache(opts), raw, "collect", "RAW")
         outcome = run_stage(opts, "convert", values, {"raw": path}, "convert", verify_inputs)
@@ -124,15 +131,28 @@ def convert(
     from stages.data import robomimic  # h5py: only when a file is imported
 
     file = Path(raw)
-    if not file.is_file():
-        raise BadInput(f"SOURCE {raw}: no such file (--from robomimic imports an HDF5 file)")
-    pairs = robomimic.parse_map(obs_map)
+    if from_ == "lerobot":
+        if not file.is_dir():
+            raise BadInput(f"SOURCE {raw}: no such directory (--from lerobot imports a "
+                           "LeRobotDataset v3.0 directory)")
+        pairs = robomimic.parse_map(obs_map, "FEATURE", "the dataset's feature")
+    else:
+        if not file.is_file():
+            raise BadInput(f"SOURCE {raw}: no such file (--from robomimic imports an HDF5 file)")
+        pairs = robomimic.parse_map(obs_map)
     values = {**settings, "obs_map": [f"{k}={v}" for k, v in pairs.items()] or None}
-    # refused before any work: a bad setting, a file craft cannot import (demo and key named)
+    # refused before any work: a bad setting, a source craft cannot import (demo and key named)
     config = pipeline.make_config(pipeline.load_stage("convert"), values)
-    source = robomimic.inspect(file, pairs, config.rate_hz, config.instruction)
-    outcome = run_stage(opts, "convert", values, {robomimic.FORMAT: file.absolute()},
-                        f"convert {file.name}", verify_inputs)
+    if from_ == "lerobot":
+        from stages.data import lerobot_import  # pyarrow, av: only for a LeRobot directory
+
+        source: Any = lerobot_import.inspect(file, pairs, config.rate_hz, config.instruction)
+        inputs: dict[str, Any] = {lerobot_import.FORMAT: ContentDir(file.absolute())}
+    else:
+        source = robomimic.inspect(file, pairs, config.rate_hz, config.instruction)
+        inputs = {robomimic.FORMAT: file.absolute()}
+    outcome = run_stage(opts, "convert", values, inputs,
+                        f"convert {file.absolute().name}", verify_inputs)
     if source.missing and not opts.json:
         typer.echo(f"missing_streams: {', '.join(source.missing)} (variants that need them "
                    "refuse this dataset)")

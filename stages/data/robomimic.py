@@ -56,16 +56,20 @@ class Source:
         return tuple(d for d in self.demos if self.splits and d not in self.splits)
 
 
-def parse_map(pairs: tuple[str, ...] | list[str] | None) -> dict[str, str]:
+def parse_map(pairs: tuple[str, ...] | list[str] | None, value_name: str = "OBSKEY",
+              whose: str = "the file's") -> dict[str, str]:
     """``("KEY=OBSKEY", ...)`` -> {craft obs key: the file's key}; BadInput naming an item that
-    is not ``KEY=OBSKEY``, a KEY that is no craft obs key, or a KEY mapped twice."""
+    is not ``KEY=OBSKEY``, a KEY that is no craft obs key, or a KEY mapped twice.
+    (``value_name``, ``whose``: how the error names the value; a LeRobot import's is a
+    FEATURE.)"""
     known = (*schema.OBS_IMAGE_KEYS, *schema.OBS_LOWDIM_KEYS)
     out: dict[str, str] = {}
     for item in pairs or ():
         key, sep, value = str(item).partition("=")
         key, value = key.strip(), value.strip()
         if not sep or not key or not value:
-            raise BadInput(f"--map {item!r}: expected KEY=OBSKEY (a craft obs key = the file's)")
+            raise BadInput(f"--map {item!r}: expected KEY={value_name} (a craft obs key = "
+                           f"{whose})")
         if key not in known:
             raise BadInput(f"--map {item!r}: {key!r} is no craft obs key; known: "
                            f"{', '.join(known)}")
