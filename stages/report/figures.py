@@ -93,13 +93,15 @@ def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.4 * rows), squeeze=False)
     for ax in axes.flat[len(tasks):]:
         ax.set_visible(False)
+    colours = {label: f"C{i % 10}"  # one colour per policy/variant across the panels
+               for i, label in enumerate(sorted({lb for t in tasks for lb in runs[t]}))}
     if not tasks:
         axes[0, 0].set_visible(True)
         axes[0, 0].text(0.5, 0.5, "no training metrics", ha="center", va="center",
                         transform=axes[0, 0].transAxes)
     for ax, task in zip(axes.flat, tasks):
         drawn = 0
-        for i, (label, seeds) in enumerate(sorted(runs[task].items())):
+        for label, seeds in sorted(runs[task].items()):
             curves = [s[TRAINING_METRIC] for s in seeds if s[TRAINING_METRIC][0]]
             if not curves:
                 continue
@@ -107,7 +109,7 @@ def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
             steps = np.asarray(curves[0][0][:n])
             window = max(1, n // 50)
             values = np.stack([_smooth(np.asarray(c[1][:n]), window) for c in curves])
-            colour = f"C{i % 10}"
+            colour = colours[label]
             seeds_text = f" ({len(curves)} seeds)" if len(curves) > 1 else ""
             ax.plot(steps, values.mean(axis=0), color=colour, linewidth=1.4,
                     label=label + seeds_text)
