@@ -209,11 +209,12 @@ def test_report_from_a_fixture_has_every_paper_table(tmp_path: Path) -> None:
     text = report.run(report.ReportConfig(title="paper"), {"results": arts}, out).read_text()
     for name in ("Table I", "Table II", "Table III", "Fig. 4", "Fig. 5"):
         assert name in text, name
-    # Table I: flow pooled over 2 seeds x 2 tasks: base 4/20 and 4/12 -> mean (20% + 33.3%) / 2
-    assert "26.7% (mean of 2 tasks; pooled 16/64," in text  # base, flow and diffusion alike
+    # Table I: flow over 2 seeds x 2 tasks: base 4/20 and 4/12 -> mean (20% + 33.3%) / 2 a seed
+    assert ("26.7 ± 0.0% over seeds (mean of 2 tasks per seed: 0: 26.7%, 1: 26.7%; pooled "
+            "16/64, [") in text  # base, flow and diffusion alike
     assert "| flow (π0-style) | usb_insertion, wipe_whiteboard |" in text
     assert "25.32% → 60.68%" in text and "22.66% → 48.32%" in text
-    assert "train seeds 0, 1" in text
+    assert "(mean of 2 tasks; pooled 12/32, [" in text and "; train seeds 0)" in text  # +VIB
     # Table II: the cell present, the missing one named, the paper's counts beside them
     assert "| usb_insertion | ood-task | 10.0% (1/10, [" in text and "1/10 → 4/10" in text
     assert "flip_carton / ood-object: no flow/base result" in text
@@ -337,3 +338,26 @@ def test_training_figure_groups_runs_per_task_and_variant_over_seeds(tmp_path: P
     ramp = np.arange(10.0)
     assert np.allclose(_smooth(ramp, 1), ramp) and np.allclose(_smooth(np.ones(9), 3), 1.0)
     assert np.allclose(_smooth(ramp, 3)[1:-1], ramp[1:-1])  # a centred mean keeps a line
+
+
+def test_cells_with_several_training_seeds_give_each_seeds_rate_and_mean_and_std(
+        tmp_path: Path) -> None:
+    """Per-seed rates, their mean ± sample std, and the pooled Wilson interval: usb 4/20, 8/20,
+    6/20 over seeds 0–2 is 30 ± 10%; with wipe 3/12, 6/12, 9/12 the seed means over the two
+    tasks are 22.5, 45, 52.5%."""
+    from stages.report.loading import load_result
+    from stages.report.tables import paper_tables
+
+    arts = []
+    for task, n, counts in (("usb_insertion", 20, (4, 8, 6)), ("wipe_whiteboard", 12, (3, 6, 9))):
+        for seed, k in enumerate(counts):
+            for tv in ("base", "craft"):
+                arts.append(_fixture_result(tmp_path, task, "ood-task", "flow", tv, k, n, seed))
+                arts.append(_fixture_result(tmp_path, task, "nominal", "flow", tv, k, n, seed))
+    tables = {t.name: t for t in paper_tables([load_result(a) for a in arts])}
+    usb = next(r for r in tables["Table II"].rows if r[0] == "usb_insertion")
+    assert usb[2] == ("30.0 ± 10.0% over seeds (0: 20%, 1: 40%, 2: 30%; pooled 18/60, "
+                      "[19.9%, 42.5%])")
+    flow = tables["Table I"].rows[0]
+    assert flow[2].startswith("40.0 ± 15.6% over seeds (mean of 2 tasks per seed: 0: 22.5%, "
+                              "1: 45.0%, 2: 52.5%; pooled 36/96, [")

@@ -2,7 +2,9 @@
 
 Results that share a cell (several training seeds of one task x eval variant x policy x train
 variant) are pooled: their trials are summed and the Wilson interval is that of the pooled
-counts. Rates are printed in percent, differences in percentage points (pp).
+counts. With two or more training seeds a cell also gives each seed's rate and their mean ± the
+sample standard deviation over seeds; an average over tasks does the same with each seed's mean
+over the tasks. Rates are printed in percent, differences in percentage points (pp).
 """
 
 from __future__ import annotations
@@ -56,16 +58,41 @@ class _Cell:
     successes: int
     trials: int
     train_seeds: tuple[int, ...]
+    # (training seed, successes, trials) of each result pooled here, by seed (None: unknown)
+    per_seed: tuple[tuple[int | None, int, int], ...] = ()
 
     @property
     def rate(self) -> float:
         return self.successes / self.trials if self.trials else 0.0
 
+    def seed_rates(self) -> dict[int, float]:
+        """Each known training seed's rate (its results pooled)."""
+        counts: dict[int, tuple[int, int]] = {}
+        for seed, s, n in self.per_seed:
+            if seed is not None:
+                old = counts.get(seed, (0, 0))
+                counts[seed] = (old[0] + s, old[1] + n)
+        return {seed: s / n for seed, (s, n) in sorted(counts.items()) if n}
+
     def text(self) -> str:
         lo, hi = wilson_interval(self.successes, self.trials)
+        rates = self.seed_rates()
+        if len(rates) > 1:
+            mean, std = _mean_std(list(rates.values()))
+            per_seed = ", ".join(f"{seed}: {100 * r:.0f}%" for seed, r in rates.items())
+            return (f"{100 * mean:.1f} ± {100 * std:.1f}% over seeds ({per_seed}; pooled "
+                    f"{self.successes}/{self.trials}, [{100 * lo:.1f}%, {100 * hi:.1f}%])")
         seeds = f"; train seeds {', '.join(map(str, self.train_seeds))}" if self.train_seeds else ""
         return (f"{100 * self.rate:.1f}% ({self.successes}/{self.trials}, "
                 f"[{100 * lo:.1f}%, {100 * hi:.1f}%]{seeds})")
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (n − 1; 0 for one value)."""
+    mean = sum(values) / len(values)
+    if len(values) < 2:
+        return mean, 0.0
+    return mean, (sum((v - mean) ** 2 for v in values) / (len(values) - 1)) ** 0.5
 
 
 def _cells(results: list[Result]) -> dict[tuple[str, str, str, str], _Cell]:
@@ -76,15 +103,26 @@ def _cells(results: list[Result]) -> dict[tuple[str, str, str, str], _Cell]:
         old = cells.get(key, _Cell(0, 0, ()))
         seeds = old.train_seeds + ((r.train_seed,) if r.train_seed is not None else ())
         cells[key] = _Cell(old.successes + r.successes, old.trials + r.trials,
-                           tuple(sorted(set(seeds))))
+                           tuple(sorted(set(seeds))),
+                           old.per_seed + ((r.train_seed, r.successes, r.trials),))
     return cells
 
 
 def _average(cells: list[_Cell]) -> str:
-    """Mean of per-task rates, with the pooled counts and their Wilson interval."""
+    """Mean of per-task rates, with the pooled counts and their Wilson interval; with two or
+    more training seeds common to every task, also each seed's mean over the tasks and their
+    mean ± std."""
     mean = sum(c.rate for c in cells) / len(cells)
     s, n = sum(c.successes for c in cells), sum(c.trials for c in cells)
     lo, hi = wilson_interval(s, n)
+    rates = [c.seed_rates() for c in cells]
+    common = sorted(set.intersection(*(set(r) for r in rates))) if rates else []
+    if len(common) > 1:
+        by_seed = {seed: sum(r[seed] for r in rates) / len(rates) for seed in common}
+        m, sd = _mean_std(list(by_seed.values()))
+        per_seed = ", ".join(f"{seed}: {100 * v:.1f}%" for seed, v in by_seed.items())
+        return (f"{100 * m:.1f} ± {100 * sd:.1f}% over seeds (mean of {len(cells)} tasks per "
+                f"seed: {per_seed}; pooled {s}/{n}, [{100 * lo:.1f}%, {100 * hi:.1f}%])")
     seeds = sorted({x for c in cells for x in c.train_seeds})
     seed_text = f"; train seeds {', '.join(map(str, seeds))}" if seeds else ""
     return (f"{100 * mean:.1f}% (mean of {len(cells)} tasks; pooled {s}/{n}, "
