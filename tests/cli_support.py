@@ -16,7 +16,11 @@ from craft_cli.pipeline import StageImpl
 from stages.common.errors import BadInput
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = ["collect", "convert", "train", "eval", "report", "run", "cache", "tasks"]
+COMMANDS = ["collect", "convert", "train", "pretrain", "eval", "report", "run", "export", "cache",
+            "tasks"]
+# the commands that take the root options (--cache-dir, --json): every one but `tasks`
+CACHE_COMMANDS = ["collect", "convert", "train", "pretrain", "eval", "report", "run",
+                  "export lerobot", "cache ls", "cache verify", "cache gc"]
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cli_support import COMMANDS, RECIPE, ROOT, Calls, craft, fake_stages, last_line  # noqa: F401
+from cli_support import CACHE_COMMANDS, COMMANDS, RECIPE, ROOT, Calls, craft, fake_stages, last_line  # noqa: F401
 from typer.testing import CliRunner
 
 from craft_cli.app import app
@@ -23,7 +23,7 @@ def test_help_lists_every_command() -> None:
     assert result.exit_code == 0
     for command in COMMANDS:
         assert command in result.stdout
-    for command in COMMANDS[:-2] + ["cache ls", "cache verify", "cache gc"]:
+    for command in CACHE_COMMANDS:
         sub = craft(*command.split(), "--help")
         assert sub.exit_code == 0 and "--cache-dir" in sub.stdout and "--json" in sub.stdout
 
