@@ -76,9 +76,9 @@ def test_a_person_records_an_episode_in_the_viewer(display: str, tmp_path: Path)
         xdotool("windowfocus", window)
         time.sleep(3.0)  # past the countdown
         # over the carton's near end, down to just above it, then 1 mm steps onto it (~20 N)
-        for key in ["w"] * 10 + ["f"] * 36 + ["minus"] * 2 + ["f"] * 9:
-            xdotool("key", key)
-            time.sleep(0.05)
+        # one xdotool for the lot: on a loaded machine a process per key took longer than the
+        # task's 16 s time limit
+        xdotool("key", "--delay", "50", *(["w"] * 10 + ["f"] * 36 + ["minus"] * 2 + ["f"] * 9))
         screenshot = os.environ.get("CRAFT_TELEOP_SCREENSHOT")
         if screenshot and shutil.which("import"):
             time.sleep(float(os.environ.get("CRAFT_TELEOP_SCREENSHOT_WAIT_S", "8")))
