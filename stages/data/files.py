@@ -37,3 +37,23 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
         raise OSError(e.errno, e.strerror or str(e), str(path)) from e
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def one_line(e: BaseException) -> str:
+    """An exception's message on one line (h5py's span several)."""
+    return " ".join(str(e).split())
+
+
+def open_hdf5(path: Path, missing: str = "no such file"):
+    """``h5py.File(path, "r")``, or BadInput (one line) for a missing file (``missing`` says
+    what was expected), one that is not HDF5 or one truncated before its superblock."""
+    import h5py
+
+    from stages.common.errors import BadInput
+
+    if not path.is_file():
+        raise BadInput(f"{path}: {missing}")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise BadInput(f"{path}: not an HDF5 file or truncated ({one_line(e)})") from None

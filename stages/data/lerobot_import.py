@@ -41,6 +41,7 @@ import numpy as np
 
 from stages.common.errors import BadInput
 from stages.data import lerobot, schema
+from stages.data.files import one_line
 from stages.data.images import resize_images
 from stages.data.robomimic import Demo
 
@@ -94,9 +95,6 @@ def _demo_sort_key(name: str) -> tuple[int, str]:
     return (int(suffix), name) if suffix.isdigit() else (1 << 62, name)
 
 
-def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split())
-
 
 def inspect(root: str | Path, obs_map: dict[str, str], rate_hz: float | None = None,
             instruction: str | None = None) -> Source:
@@ -111,10 +109,10 @@ def inspect(root: str | Path, obs_map: dict[str, str], rate_hz: float | None = N
         meta = lerobot.read_lerobot_meta(root)
         return _inspect(root, meta, obs_map, rate_hz, instruction)
     except (OSError, ValueError) as e:  # pyarrow's ArrowInvalid is a ValueError
-        raise BadInput(f"{root}: unreadable, truncated or corrupt ({_one_line(e)})") from None
+        raise BadInput(f"{root}: unreadable, truncated or corrupt ({one_line(e)})") from None
     except (KeyError, TypeError, AttributeError) as e:  # a value of the wrong type
         raise BadInput(f"{root}: malformed LeRobot metadata ({type(e).__name__}: "
-                       f"{_one_line(e)})") from None
+                       f"{one_line(e)})") from None
 
 
 def _inspect(root: Path, meta: lerobot.LeRobotMeta, obs_map: dict[str, str],

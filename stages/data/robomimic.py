@@ -31,6 +31,7 @@ import numpy as np
 
 from stages.common.errors import BadInput
 from stages.data import schema
+from stages.data.files import one_line, open_hdf5
 from stages.data.images import resize_images
 
 FORMAT = "robomimic"
@@ -88,26 +89,18 @@ def _text(value: Any) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
-def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split())
-
 
 def inspect(path: Path, obs_map: dict[str, str], rate_hz: float | None = None,
             instruction: str | None = None) -> Source:
     """Check a robomimic file's structure against what craft needs; BadInput (one line)
     naming the file, the demo and the key otherwise. Reads shapes and attrs, no data."""
     path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise BadInput(f"{path}: not an HDF5 file or truncated ({_one_line(e)})") from None
+    f = open_hdf5(path)
     try:
         with f:
             return _inspect(path, f, obs_map, rate_hz, instruction)
     except OSError as e:
-        raise BadInput(f"{path}: unreadable, truncated or corrupt ({_one_line(e)})") from None
+        raise BadInput(f"{path}: unreadable, truncated or corrupt ({one_line(e)})") from None
 
 
 def _inspect(path: Path, f: h5py.File, obs_map: dict[str, str], rate_hz: float | None,

@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 
 from stages.common.errors import BadInput
+from stages.data.files import one_line, open_hdf5
 from stages.data.schema import (
     ACTION_DIM,
     ACTIONS,
@@ -78,25 +79,17 @@ def validate_dataset(path: str | os.PathLike[str], *, check_data: bool = False) 
     its fletcher32 checksums (slower: decompresses every image).
     """
     path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such dataset file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise BadInput(f"{path}: not an HDF5 file or truncated ({_one_line(e)})") from None
+    f = open_hdf5(path, "no such dataset file")
     try:
         with f:
             return _validate(path, f, check_data)
     except (TypeError, ValueError) as e:  # an attr of the wrong type
-        raise BadInput(f"{path}: malformed dataset ({_one_line(e)})") from None
+        raise BadInput(f"{path}: malformed dataset ({one_line(e)})") from None
     except OSError as e:  # a damaged chunk or checksum mismatch while reading
         raise BadInput(
-            f"{path}: unreadable data, file truncated or corrupt ({_one_line(e)})"
+            f"{path}: unreadable data, file truncated or corrupt ({one_line(e)})"
         ) from None
 
-
-def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split())
 
 
 def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
@@ -120,11 +113,11 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
         try:
             missing = check_missing(json.loads(data.attrs[MISSING_STREAMS]))
         except (TypeError, ValueError) as e:
-            raise fail(f"/{DATA} attr {MISSING_STREAMS}: {_one_line(e)}") from None
+            raise fail(f"/{DATA} attr {MISSING_STREAMS}: {one_line(e)}") from None
     try:
         env_args = json.loads(data.attrs["env_args"])
     except (TypeError, ValueError) as e:
-        raise fail(f"/{DATA} attr env_args is not JSON ({_one_line(e)})") from None
+        raise fail(f"/{DATA} attr env_args is not JSON ({one_line(e)})") from None
     if not isinstance(env_args, dict):
         raise fail(f"/{DATA} attr env_args is not a JSON object")
 
