@@ -294,7 +294,7 @@ def _import_lerobot(config: ConvertConfig, root: Path, out_dir: Path,
                     progress: ProgressFn) -> Path:
     """``root`` (a LeRobotDataset v3.0 directory) -> ``out_dir/dataset.hdf5``; see
     :mod:`stages.data.lerobot_import`."""
-    from stages.data import lerobot, lerobot_import, robomimic, schema
+    from stages.data import lerobot_import, lerobot_read, robomimic, schema
 
     obs_map = robomimic.parse_map(config.obs_map, "FEATURE", "the dataset's feature")
     source = lerobot_import.inspect(root, obs_map, config.rate_hz, config.instruction)
@@ -324,7 +324,7 @@ def _import_lerobot(config: ConvertConfig, root: Path, out_dir: Path,
 
     def demos():
         by_index = {e.index: e for e in kept}
-        for episode in lerobot.iter_lerobot_episodes(
+        for episode in lerobot_read.iter_lerobot_episodes(
                 source.meta, episodes=[e.index for e in kept], video_keys=cameras):
             header = by_index[episode.index]
             yield header.demo, lerobot_import.read_demo(episode, source, config.image_size), \

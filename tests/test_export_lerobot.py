@@ -1,5 +1,5 @@
 """craft export lerobot: a craft dataset as a LeRobotDataset v3.0 directory, read back (with
-pyarrow and PyAV, through stages.data.lerobot.read_lerobot) against the source HDF5."""
+pyarrow and PyAV, through stages.data.lerobot_read.read_lerobot) against the source HDF5."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from cli_support import craft, last_line
 
-from stages.data import lerobot, schema
+from stages.data import lerobot, lerobot_read, schema
 from stages.data.writer import DatasetWriter
 
 pa = pytest.importorskip("pyarrow")  # the extra craft[lerobot] (in dev)
@@ -86,10 +86,10 @@ def _demo(f: h5py.File, name: str) -> dict[str, np.ndarray]:
     return d
 
 
-def check_round_trip(source: Path, out: Path) -> lerobot.LeRobotData:
+def check_round_trip(source: Path, out: Path) -> lerobot_read.LeRobotData:
     """Everything read back from ``out`` equals the source (frames within FRAME_MAE, each the
     nearest of all the source's frames of its camera to the one it should be)."""
-    back = lerobot.read_lerobot(out)
+    back = lerobot_read.read_lerobot(out)
     assert back.fps == FPS and [e.index for e in back.episodes] == [0, 1, 2]
     with h5py.File(source) as f:
         demos = {name: _demo(f, name) for name in ORDER}
@@ -228,7 +228,7 @@ def test_episodes_spread_over_files_read_back(source: Path, tmp_path: Path) -> N
     assert [e.meta["data/file_index"] for e in back.episodes] == [0, 1, 2]
     assert all(e.meta["videos/observation.images.eye_in_hand/from_timestamp"] == 0.0
                for e in back.episodes)
-    one = lerobot.read_lerobot(out, episodes=[2], decode_video=False)
+    one = lerobot_read.read_lerobot(out, episodes=[2], decode_video=False)
     assert [e.index for e in one.episodes] == [2] and not one.episodes[0].frames
 
 

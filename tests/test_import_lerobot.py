@@ -22,7 +22,7 @@ from test_export_lerobot import FRAME_MAE, SIZE, _frames, make_craft_dataset
 from test_import import MAP, robomimic_file
 
 from craft_cli.cache_files import TREE_KEY_PREFIX, ContentDir, read_manifest, tree_key
-from stages.data import lerobot, schema
+from stages.data import lerobot, lerobot_read, schema
 from stages.data.validate import validate_dataset
 
 pa = pytest.importorskip("pyarrow")  # the extra craft[lerobot] (in dev)
@@ -182,7 +182,7 @@ def test_missing_streams_export_and_import(tmp_path: Path) -> None:
                        for c in episodes)
     assert sorted(p.name for p in (out / "videos").iterdir()) == ["observation.images.agentview"]
     assert json.loads((out / "meta/craft.json").read_text())["missing_streams"] == missing
-    back = lerobot.read_lerobot(out)
+    back = lerobot_read.read_lerobot(out)
     assert [sorted(e.frames) for e in back.episodes] == [["observation.images.agentview"]] * 3
 
     code, summary, err = convert(cache, out, "--image-size", "32")

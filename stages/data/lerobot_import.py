@@ -27,7 +27,7 @@ What each part of the craft dataset is taken from::
 The optional streams (:mod:`stages.data.schema`) whose feature the dataset lacks are named, not
 invented. :func:`inspect` reads the metadata and the data files' index and timestamp columns
 (so that the command refuses bad input before any work); :func:`read_demo` turns one episode
-of :func:`stages.data.lerobot.iter_lerobot_episodes` into a demo as craft stores it.
+of :func:`stages.data.lerobot_read.iter_lerobot_episodes` into a demo as craft stores it.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from stages.common.errors import BadInput
-from stages.data import lerobot, schema
+from stages.data import lerobot, lerobot_read, schema
 from stages.data.files import one_line
 from stages.data.images import resize_images
 from stages.data.robomimic import Demo
@@ -72,7 +72,7 @@ class Source:
     """What :func:`inspect` learned about a LeRobot directory."""
 
     root: Path
-    meta: lerobot.LeRobotMeta
+    meta: lerobot_read.LeRobotMeta
     keys: dict[str, str]  # craft obs key -> feature, for every stream the dataset has
     missing: tuple[str, ...]  # the optional streams it lacks (schema order)
     episodes: tuple[Episode, ...]  # every episode, in demo order
@@ -106,7 +106,7 @@ def inspect(root: str | Path, obs_map: dict[str, str], rate_hz: float | None = N
     if not root.is_dir():
         raise BadInput(f"{root}: no such directory (a LeRobotDataset v3.0 directory)")
     try:
-        meta = lerobot.read_lerobot_meta(root)
+        meta = lerobot_read.read_lerobot_meta(root)
         return _inspect(root, meta, obs_map, rate_hz, instruction)
     except (OSError, ValueError) as e:  # pyarrow's ArrowInvalid is a ValueError
         raise BadInput(f"{root}: unreadable, truncated or corrupt ({one_line(e)})") from None
@@ -115,7 +115,7 @@ def inspect(root: str | Path, obs_map: dict[str, str], rate_hz: float | None = N
                        f"{one_line(e)})") from None
 
 
-def _inspect(root: Path, meta: lerobot.LeRobotMeta, obs_map: dict[str, str],
+def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str],
              rate_hz: float | None, instruction: str | None) -> Source:
     def fail(msg: str) -> BadInput:
         return BadInput(f"{root}: {msg}")
@@ -224,7 +224,7 @@ def _resolve(features: dict[str, Any], obs_map: dict[str, str], fail: Any
                                                         else None)
 
 
-def _check_data(root: Path, meta: lerobot.LeRobotMeta, rows: list[dict[str, Any]],
+def _check_data(root: Path, meta: lerobot_read.LeRobotMeta, rows: list[dict[str, Any]],
                 keys: dict[str, str], features: dict[str, Any], fail: Any) -> dict[str, Any]:
     """Every data file an episode row names is there with the mapped columns, each episode's
     row count is its length and its timestamps strictly increase. Returns {"names": the
@@ -365,7 +365,7 @@ def times_of(t: np.ndarray | None, n: int, fps: float) -> np.ndarray:
     return t
 
 
-def read_demo(episode: lerobot.LeRobotEpisode, source: Source, image_size: int) -> Demo:
+def read_demo(episode: lerobot_read.LeRobotEpisode, source: Source, image_size: int) -> Demo:
     """One episode (frames decoded) as a demo: the mapped features under craft's names,
     low-dim values exactly (as float32), frames area-resized to ``image_size`` (as convert
     resizes), the timestamps of :func:`times_of`."""
