@@ -5,7 +5,8 @@ versus computing (noise draws, host→device copy, forward, backward, AdamW), fr
 stage's own per-step timers.
 
     python benchmarks/train_throughput.py [--steps 30] [--batch-size 32] [--image-size 96]
-        [--dataset PATH/dataset.hdf5] [--device auto] [--threads N] [--variant craft] [--json]
+        [--dataset PATH/dataset.hdf5] [--device auto] [--threads N] [--variant craft]
+        [--cnn-width 32] [--keypoint-stride 16] [--json]
 
 Without --dataset it writes a synthetic one (the tests' generator) of --demos demos at
 --image-size px. The frozen runs start from a base pretrained for a few steps on that dataset
@@ -39,6 +40,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--variant", default="craft")
     parser.add_argument("--policies", default="flow,diffusion,act")
+    parser.add_argument("--cnn-width", type=int, default=None,
+                        help="the camera encoders' width (default: the train stage's)")
+    parser.add_argument("--keypoint-stride", type=int, default=None,
+                        help="the camera encoders' total stride, 8 or 16 (default: the train "
+                        "stage's)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
 
@@ -60,18 +66,21 @@ def main() -> None:
         n_text = len(load_demos(info.path, info.train_demos, "robot0_joint_pos").instructions)
         embeddings = np.random.default_rng(0).normal(size=(n_text, 384)).astype(np.float32)
         device = resolve_device(args.device)
-        base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args)
+        encoder = {k: v for k, v in (("cnn_width", args.cnn_width),
+                                      ("keypoint_stride", args.keypoint_stride)) if v is not None}
+        base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args, encoder)
         rows = []
         for policy in args.policies.split(","):
             row = {"policy": policy}
-            for encoder in ("train", "frozen"):
+            for mode in ("train", "frozen"):
                 config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
                                      batch_size=args.batch_size, chunk=args.chunk,
-                                     checkpoints=1, reliance_windows=2, encoder=encoder)
+                                     checkpoints=1, reliance_windows=2, encoder=mode,
+                                     **encoder)
                 inputs = {"dataset": dataset}
-                if encoder == "frozen":
+                if mode == "frozen":
                     inputs.update(base=base[policy], features=features[policy])
-                out = Path(tmp) / f"{policy}-{encoder}"
+                out = Path(tmp) / f"{policy}-{mode}"
                 run(config, inputs, out, threads=args.threads, device=str(device),
                     embeddings=embeddings)
                 records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -79,7 +88,7 @@ def main() -> None:
                 data_s = sum(r["data_s"] for r in timed)
                 compute_s = sum(r["compute_s"] for r in timed)
                 summary = json.loads((out / "summary.json").read_text())
-                row[encoder] = {"params": summary["params"],
+                row[mode] = {"params": summary["params"],
                                 "samples_per_s": len(timed) * args.batch_size / (data_s + compute_s),
                                 "data_share": data_s / (data_s + compute_s),
                                 "ms_per_step": 1e3 * (data_s + compute_s) / len(timed)}
@@ -89,6 +98,7 @@ def main() -> None:
         print(json.dumps({
             "device": str(device), "variant": args.variant, "batch_size": args.batch_size,
             "image_size": info.image_size, "timed_steps": len(timed),
+            "cnn_width": config.cnn_width, "keypoint_stride": config.keypoint_stride,
             "backbones": {r["policy"]: {
                 "image_samples_per_s": round(r["train"]["samples_per_s"], 2),
                 "feature_samples_per_s": round(r["frozen"]["samples_per_s"], 2),
@@ -97,7 +107,8 @@ def main() -> None:
                 "feature_data_share": round(r["frozen"]["data_share"], 3)} for r in rows}}))
         return
     print(f"device {device}, variant {args.variant}, batch {args.batch_size}, chunk "
-          f"{args.chunk}, {info.image_size} px images, {len(timed)} timed steps per run")
+          f"{args.chunk}, {info.image_size} px images, encoders of width {config.cnn_width} "
+          f"and stride {config.keypoint_stride}, {len(timed)} timed steps per run")
     print(f"{'backbone':<10} {'encoder':<8} {'params':>9} {'samples/s':>10} {'data %':>7} "
           f"{'ms/step':>8} {'ratio':>6}")
     for r in rows:
@@ -108,7 +119,8 @@ def main() -> None:
                   f"{100 * x['data_share']:>7.1f} {x['ms_per_step']:>8.1f} {ratio:>6.1f}")
 
 
-def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args) -> tuple[dict, dict]:
+def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args,
+                   encoder: dict) -> tuple[dict, dict]:
     """Per backbone: a briefly pretrained base and its cached features of ``dataset``."""
     from stages import features
     from stages.pretrain import PretrainConfig
@@ -117,7 +129,7 @@ def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args) -> tuple[dict, di
     bases, feats = {}, {}
     for policy in args.policies.split(","):
         config = PretrainConfig(policy=policy, steps=2, batch_size=4, chunk=args.chunk,
-                                warmup_steps=1, checkpoints=1, reliance_windows=2)
+                                warmup_steps=1, checkpoints=1, reliance_windows=2, **encoder)
         bases[policy] = pretrain(config, {"datasets": [dataset]}, tmp / f"base-{policy}",
                                  threads=args.threads, embeddings=embeddings)
         feats[policy] = features.run(features.FeaturesConfig(), {"dataset": dataset,

@@ -48,6 +48,7 @@ from stages.policy.variants import ACTION_MODES, check_policy, check_streams, ge
 
 LR_SCHEDULES = ("cosine", "constant")
 ENCODERS = ("train", "frozen")
+KEYPOINT_STRIDES = (8, 16)  # stages.policy.encoders.ConvEncoder's total stride
 
 DATASET_FILE = "dataset.hdf5"
 CKPT_DIR = "checkpoints"
@@ -98,6 +99,9 @@ class TrainConfig:
     bottleneck_dim: int = setting(64, "Width of F_c.", low=1)
     cnn_width: int = setting(32, "Channels of the camera encoders' second stage (W/2, W, 2W, "
                              "2W); a multiple of 16 (group norms of 8).", low=16)
+    keypoint_stride: int = setting(16, "The camera encoders' total stride: 16 (a 6x6 keypoint "
+                                   "map at 96 px) | 8 (12x12: finer, about twice the "
+                                   "arithmetic).", choices=KEYPOINT_STRIDES)
     image_feat_dim: int = setting(128, "Features per camera after the spatial-softmax "
                                   "keypoints.", low=1)
     image_shift: int = setting(4, "Random-shift augmentation; 0 turns it off.", low=0,

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from cli_support import craft, last_line
 
-from stages.data import lerobot, lerobot_read, schema
+from stages.data import lerobot, lerobot_format, lerobot_read, schema
 from stages.data.writer import DatasetWriter
 
 pa = pytest.importorskip("pyarrow")  # the extra craft[lerobot] (in dev)
@@ -110,13 +110,13 @@ def check_round_trip(source: Path, out: Path) -> lerobot_read.LeRobotData:
         np.testing.assert_array_equal(data["frame_index"], np.arange(n))
         np.testing.assert_array_equal(data["episode_index"], np.full(n, ep))
         np.testing.assert_array_equal(data["timestamp"], demo["timestamps"].astype(np.float32))
-        for craft_key, (feature, names) in lerobot.FEATURES.items():
+        for craft_key, (feature, names) in lerobot_format.FEATURES.items():
             assert data[feature].dtype == np.float32 and data[feature].shape == (n, len(names))
             np.testing.assert_array_equal(data[feature], demo[craft_key])
         np.testing.assert_array_equal(data["action"], demo["actions"])
         np.testing.assert_array_equal(data["next.reward"], demo["rewards"])
         np.testing.assert_array_equal(data["next.done"], demo["dones"].astype(bool))
-        for craft_key, key in lerobot.CAMERAS.items():
+        for craft_key, key in lerobot_format.CAMERAS.items():
             got = episode.frames[key]
             assert got.shape == (n, SIZE, SIZE, 3) and got.dtype == np.uint8
             err = np.abs(got.astype(np.int16) - demo[craft_key]).mean(axis=(1, 2, 3))
@@ -168,7 +168,7 @@ def test_export_writes_lerobot_v3_and_reads_back(source: Path, exported) -> None
     }
     assert ft["observation.state"]["names"] == [f"panda_joint{i}" for i in range(1, 8)]
     assert ft["action"]["names"][-1] == "gripper" and ft["timestamp"]["dtype"] == "float32"
-    for key in lerobot.CAMERAS.values():
+    for key in lerobot_format.CAMERAS.values():
         assert ft[key]["dtype"] == "video"
         assert ft[key]["names"] == ["height", "width", "channels"]
         assert ft[key]["info"] == {
@@ -186,7 +186,7 @@ def test_export_writes_lerobot_v3_and_reads_back(source: Path, exported) -> None
     for ep, row in enumerate(rows):
         assert row["episode_index"] == ep and row["length"] == ends[ep + 1] - ends[ep]
         assert (row["data/chunk_index"], row["data/file_index"]) == (0, 0)
-        for key in lerobot.CAMERAS.values():
+        for key in lerobot_format.CAMERAS.values():
             assert (row[f"videos/{key}/chunk_index"], row[f"videos/{key}/file_index"]) == (0, 0)
             assert row[f"videos/{key}/from_timestamp"] == pytest.approx(ends[ep] / FPS)
             assert row[f"videos/{key}/to_timestamp"] == pytest.approx(ends[ep + 1] / FPS)
@@ -221,7 +221,7 @@ def test_episodes_spread_over_files_read_back(source: Path, tmp_path: Path) -> N
     summary = lerobot.export_lerobot(source, out, data_files_size_in_mb=0,
                                      video_files_size_in_mb=0)
     assert (summary.episodes, summary.frames) == (3, sum(LENGTHS))
-    for key in ("data", f"videos/{lerobot.CAMERAS['agentview_image']}"):
+    for key in ("data", f"videos/{lerobot_format.CAMERAS['agentview_image']}"):
         assert sorted(p.name for p in (out / key / "chunk-000").iterdir()) == \
             [f"file-00{i}.{'parquet' if key == 'data' else 'mp4'}" for i in range(3)]
     back = check_round_trip(source, out)
@@ -323,11 +323,11 @@ def test_bad_input_exits_2_with_one_line(source: Path, tmp_path: Path, monkeypat
 
 
 def test_the_mapping_covers_the_schema() -> None:
-    assert set(lerobot.FEATURES) == set(schema.OBS_LOWDIM_KEYS)
-    assert set(lerobot.CAMERAS) == set(schema.OBS_IMAGE_KEYS)
+    assert set(lerobot_format.FEATURES) == set(schema.OBS_LOWDIM_KEYS)
+    assert set(lerobot_format.CAMERAS) == set(schema.OBS_IMAGE_KEYS)
     assert all(len(names) == schema.OBS_LOWDIM_KEYS[k]
-               for k, (_, names) in lerobot.FEATURES.items())
-    assert len(lerobot.ACTION_NAMES) == schema.ACTION_DIM
+               for k, (_, names) in lerobot_format.FEATURES.items())
+    assert len(lerobot_format.ACTION_NAMES) == schema.ACTION_DIM
 
 
 def test_export_help_names_the_options() -> None:

@@ -82,7 +82,7 @@ def test_a_read_only_cache_is_refused_up_front_and_gc_says_what_it_kept(tmp_path
 
 def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     from stages import evaluate, report
-    from stages.report.loading import load_curves, load_result
+    from stages.report.loading import load_curves, load_result, read_runs
 
     cache = Cache(tmp_path / "a")
 
@@ -110,7 +110,8 @@ def test_a_copied_cache_reads_its_own_training_curves(tmp_path: Path) -> None:
     copied = tmp_path / "b" / "eval" / evaluated.path.name
     result = load_result(copied)
     assert result.metrics_path == tmp_path / "b" / "train" / trained.path.name / "metrics.jsonl"
-    curves, notes = load_curves([result])
+    runs, notes = read_runs([result])
+    curves = load_curves(runs)
     assert notes == [] and curves["flow/craft seed 0"]["loss"][0] == [0, 1, 2, 3, 4]
     after = report.run(report.ReportConfig(), {"results": [copied]}, tmp_path / "r2")
     assert after.read_text() == before.read_text()

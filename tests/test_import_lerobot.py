@@ -22,7 +22,7 @@ from test_export_lerobot import FRAME_MAE, SIZE, _frames, make_craft_dataset
 from test_import import MAP, robomimic_file
 
 from craft_cli.cache_files import TREE_KEY_PREFIX, ContentDir, read_manifest, tree_key
-from stages.data import lerobot, lerobot_read, schema
+from stages.data import lerobot, lerobot_format, lerobot_read, schema
 from stages.data.validate import validate_dataset
 
 pa = pytest.importorskip("pyarrow")  # the extra craft[lerobot] (in dev)
@@ -212,9 +212,9 @@ def _rename(directory: Path, old: str, new: str) -> None:
     table = pq.read_table(data)
     pq.write_table(table.rename_columns([new if c == old else c for c in table.column_names]),
                    data)
-    info = json.loads((directory / lerobot.INFO_PATH).read_text())
+    info = json.loads((directory / lerobot_format.INFO_PATH).read_text())
     info["features"] = {new if k == old else k: v for k, v in info["features"].items()}
-    (directory / lerobot.INFO_PATH).write_text(json.dumps(info))
+    (directory / lerobot_format.INFO_PATH).write_text(json.dumps(info))
 
 
 def _strip_craft(directory: Path, splits: dict[str, str]) -> None:
@@ -222,9 +222,9 @@ def _strip_craft(directory: Path, splits: dict[str, str]) -> None:
     table = pq.read_table(directory / EPISODES)
     table = table.select([c for c in table.column_names if not c.startswith("craft/")])
     pq.write_table(table, directory / EPISODES)
-    (directory / lerobot.CRAFT_PATH).unlink(missing_ok=True)
-    info = json.loads((directory / lerobot.INFO_PATH).read_text())
-    (directory / lerobot.INFO_PATH).write_text(json.dumps({**info, "splits": splits}))
+    (directory / lerobot_format.CRAFT_PATH).unlink(missing_ok=True)
+    info = json.loads((directory / lerobot_format.INFO_PATH).read_text())
+    (directory / lerobot_format.INFO_PATH).write_text(json.dumps({**info, "splits": splits}))
 
 
 def test_anyones_dataset_splits_and_names(source: Path, exported: Path, tmp_path: Path) -> None:
@@ -261,9 +261,9 @@ def test_anyones_dataset_splits_and_names(source: Path, exported: Path, tmp_path
 
 
 def _edit_info(directory: Path, edit) -> None:
-    info = json.loads((directory / lerobot.INFO_PATH).read_text())
+    info = json.loads((directory / lerobot_format.INFO_PATH).read_text())
     edit(info)
-    (directory / lerobot.INFO_PATH).write_text(json.dumps(info))
+    (directory / lerobot_format.INFO_PATH).write_text(json.dumps(info))
 
 
 @pytest.mark.parametrize("args, edit, says", [
@@ -279,7 +279,7 @@ def _edit_info(directory: Path, edit) -> None:
      "no feature 'observation.state' (robot0_joint_pos), which craft needs"),
     ([], lambda i: i["features"]["observation.state"].update(shape=[14]),
      "feature 'observation.state' (robot0_joint_pos) is float32 [14], expected numbers [7]"),
-    ([], lambda i: [i["features"].pop(k) for k in lerobot.CAMERAS.values()], "no camera"),
+    ([], lambda i: [i["features"].pop(k) for k in lerobot_format.CAMERAS.values()], "no camera"),
     ([], lambda i: i.update(codebase_version="v2.1"), "LeRobot dataset version v2.1"),
     ([], lambda i: i.update(splits={"train": "0:2", "valid": "1:3"}),
      "splits train and valid both hold episodes [1]"),

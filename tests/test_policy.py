@@ -309,3 +309,24 @@ def test_forward_with_predrawn_noise_equals_drawing_from_the_generator() -> None
         noise = net.draw_noise(B, torch.Generator().manual_seed(1))
         b = net.loss({**batch, "noise": noise})
         torch.testing.assert_close(a, b)
+
+
+def test_keypoint_stride_sets_the_encoders_keypoint_map() -> None:
+    """Stride 8 keeps a 12x12 map at 96 px (16: 6x6): the keypoints' grid, not just their count,
+    and the weights have the same shapes (the stride is not a weight)."""
+    from stages.policy.encoders import ConvEncoder
+
+    images = torch.rand(2, 3, 96, 96)
+    maps = {s: ConvEncoder(32, width=16, stride=s).net(images - 0.5).shape for s in (8, 16)}
+    assert maps[16][-2:] == (6, 6) and maps[8][-2:] == (12, 12)
+    shapes = [{k: v.shape for k, v in ConvEncoder(32, 16, s).state_dict().items()} for s in (8, 16)]
+    assert shapes[0] == shapes[1]
+    with pytest.raises(ValueError, match="8 or 16"):
+        ConvEncoder(32, 16, stride=4)
+
+
+def test_train_config_names_the_allowed_keypoint_strides() -> None:
+    from stages.train import TrainConfig
+
+    with pytest.raises(BadInput, match="keypoint_stride.*8, 16"):
+        TrainConfig(keypoint_stride=12)

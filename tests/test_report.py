@@ -302,7 +302,8 @@ def test_the_curriculum_figure_shows_craft_beside_base(tmp_path: Path) -> None:
     report.run(report.ReportConfig(), {"results": arts}, out)
     assert (out / "curriculum.png").read_bytes()[:4] == b"\x89PNG"
     assert "curriculum.png" in (out / "report.md").read_text()
-    runs = report.loading.curriculum_runs([report.loading.load_result(a) for a in arts])
+    read, _ = report.loading.read_runs([report.loading.load_result(a) for a in arts])
+    runs = report.loading.curriculum_runs(read)
     assert list(runs) == [("shaft_in_hole", "flow")]
     (_, series), = runs[("shaft_in_hole", "flow")]["craft"]
     assert series["kl"][1][:2] == [0.0, 0.1] and series["reliance/images"][1] == [0.1, 0.2]
@@ -318,7 +319,7 @@ def test_training_figure_groups_runs_per_task_and_variant_over_seeds(tmp_path: P
     from dataclasses import replace
 
     from stages.report.figures import _smooth, plot_training
-    from stages.report.loading import load_result, training_runs
+    from stages.report.loading import load_result, read_runs, training_runs
 
     base = load_result(write_results(tmp_path, "a", "craft", 3))
     other_seed = load_result(write_results(tmp_path, "b", "craft", 4))
@@ -328,7 +329,9 @@ def test_training_figure_groups_runs_per_task_and_variant_over_seeds(tmp_path: P
         replace(other_seed, train_seed=1),
         replace(load_result(write_results(tmp_path, "c", "base", 1)), task="usb_insertion"),
     ]
-    runs = training_runs(results)
+    read, _ = read_runs(results)
+    assert len(read) == 3  # the repeated eval's checkpoint read once
+    runs = training_runs(read)
     assert sorted(runs) == ["shaft_in_hole", "usb_insertion"]
     assert len(runs["shaft_in_hole"]["flow/craft"]) == 2  # two seeds, the repeated eval once
     assert list(runs["usb_insertion"]) == ["flow/base"]

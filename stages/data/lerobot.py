@@ -13,7 +13,8 @@ The layout written is LeRobot's ``codebase_version`` v3.0, file for file::
     videos/<video key>/chunk-000/file-000.mp4
                                          the episodes of a camera one after another
 
-Mapping (craft key -> LeRobot feature; ``FEATURES`` below is the one list):
+Mapping (craft key -> LeRobot feature; ``stages.data.lerobot_format.FEATURES`` is the one list;
+the file writers and statistics are in :mod:`stages.data.lerobot_files`):
 
     obs/robot0_joint_pos          observation.state          float32 (7)  panda_joint1..7 [rad]
     obs/robot0_joint_vel          observation.velocity       float32 (7)  [rad/s]
@@ -51,7 +52,6 @@ import os
 import shutil
 import uuid
 from dataclasses import dataclass
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -60,65 +60,39 @@ import numpy as np
 from stages.common.errors import BadInput, StageFailed
 from stages.common.progress import ProgressFn, no_progress
 from stages.data import schema
-
-CODEBASE_VERSION = "v3.0"
-CHUNKS_SIZE = 1000  # files per chunk directory
-DATA_FILES_SIZE_IN_MB = 100  # a new data file once one reaches this (LeRobot's defaults)
-VIDEO_FILES_SIZE_IN_MB = 200
-INFO_PATH = "meta/info.json"
-STATS_PATH = "meta/stats.json"
-TASKS_PATH = "meta/tasks.parquet"
-CRAFT_PATH = "meta/craft.json"  # where the export came from (LeRobot ignores it)
-EPISODES_DIR = "meta/episodes"
-EPISODES_PATH = EPISODES_DIR + "/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-TOLERANCE_S = 1e-4  # LeRobot's: a data timestamp and its video frame agree to this
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-NEEDS = "craft export lerobot needs pyarrow and av: pip install 'craft[lerobot]'"
-
-ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))  # stages.sim.robot.ARM_JOINTS
-FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
-# craft obs key -> (LeRobot feature, the names of its dimensions)
-FEATURES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "robot0_joint_pos": ("observation.state", ARM_JOINTS),
-    "robot0_joint_vel": ("observation.velocity", ARM_JOINTS),
-    "robot0_joint_torque": ("observation.effort", ARM_JOINTS),
-    "robot0_tau_ext": ("observation.tau_ext", ARM_JOINTS),
-    "robot0_gripper_qpos": ("observation.gripper", FINGER_JOINTS),
-    "robot0_eef_pos": ("observation.eef_pos", ("x", "y", "z")),
-    # position in the tcp frame, then the rotation's first two columns (stages.sim.env)
-    "privileged_object_pose": ("observation.privileged_object_pose",
-                               ("x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21")),
-}
-ACTION = "action"
-ACTION_NAMES = (*ARM_JOINTS, "gripper")
-REWARD, DONE = "next.reward", "next.done"
-CAMERAS = {"agentview_image": "observation.images.agentview",
-           "robot0_eye_in_hand_image": "observation.images.eye_in_hand"}
-# LeRobot's DEFAULT_FEATURES, in its order
-INDEX_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64",
-                  "index": "int64", "task_index": "int64"}
-# --codec -> the PyAV encoder and its options ({crf} filled in); g=2 as LeRobot encodes
-CODECS = {
-    "h264": ("libx264", {"g": "2", "preset": "medium"}),
-    "av1": ("libsvtav1", {"g": "2", "preset": "8"}),
-}
-# near-lossless: on rendered 32 px craft frames the mean error is 2.7 (of 255) at crf 10 and
-# 2.4 lossless (crf 0), which is yuv420p's chroma subsampling; a High-profile h264 stream
-DEFAULT_CRF = 10
-
-
-def _deps(needs: str = NEEDS) -> tuple[Any, Any, Any]:
-    """(pyarrow, pyarrow.parquet, av), or BadInput ``needs`` (how to install them)."""
-    try:
-        import av
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError:
-        raise BadInput(needs) from None
-    return pa, pq, av
-
+from stages.data.lerobot_files import (
+    DataFiles,
+    VideoFiles,
+    histogram,
+    image_stats,
+    made,
+    vector_stats,
+    video_info,
+    write_json,
+)
+from stages.data.lerobot_format import (
+    ACTION,
+    ACTION_NAMES,
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    CODECS,
+    CRAFT_PATH,
+    DATA_FILES_SIZE_IN_MB,
+    DATA_PATH,
+    DEFAULT_CRF,
+    DONE,
+    EPISODES_PATH,
+    INDEX_FEATURES,
+    INFO_PATH,
+    REWARD,
+    STATS_PATH,
+    TASKS_PATH,
+    TOLERANCE_S,
+    VIDEO_FILES_SIZE_IN_MB,
+    VIDEO_PATH,
+    deps,
+    present,
+)
 
 # ============================================================================================
 # export
@@ -169,7 +143,7 @@ def export_lerobot(
     """
     from stages.data.validate import validate_dataset
 
-    pa, pq, av = _deps()
+    pa, pq, av = deps()
     if codec not in CODECS:
         raise BadInput(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
     if not 0 <= crf <= 51:
@@ -267,8 +241,8 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
     size = info.image_size
     features, cameras = present(info.missing_streams)
     data_schema = _data_schema(pa, features)
-    data_files = _DataFiles(root, pq, data_schema, int(data_mb * 2**20))
-    videos = {key: _VideoFiles(root, key, fps, codec, crf, size, int(video_mb * 2**20), av)
+    data_files = DataFiles(root, pq, data_schema, int(data_mb * 2**20))
+    videos = {key: VideoFiles(root, key, fps, codec, crf, size, int(video_mb * 2**20), av)
               for key in cameras.values()}
     tasks: dict[str, int] = {}
     rows: list[dict[str, Any]] = []
@@ -306,14 +280,14 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
                     "data/chunk_index": chunk, "data/file_index": file,
                     "dataset_from_index": frames_total, "dataset_to_index": frames_total + n,
                 }
-                ep_stats = {key: _vector_stats(value) for key, value in columns.items()}
+                ep_stats = {key: vector_stats(value) for key, value in columns.items()}
                 for craft_key, key in cameras.items():
                     frames = g[f"{schema.OBS}/{craft_key}"][()]
                     where = videos[key].add(frames)
                     row.update({f"videos/{key}/{k_}": v for k_, v in where.items()})
-                    hist = _histogram(frames)
+                    hist = histogram(frames)
                     histograms[key] += hist
-                    ep_stats[key] = _image_stats(hist, n)
+                    ep_stats[key] = image_stats(hist, n)
                 for key, stats in ep_stats.items():
                     for stat, value in stats.items():
                         row[f"stats/{key}/{stat}"] = value.tolist()
@@ -333,18 +307,18 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
         for v in videos.values():
             v.close()
 
-    pq.write_table(pa.Table.from_pylist(rows), _made(root / EPISODES_PATH.format(
+    pq.write_table(pa.Table.from_pylist(rows), made(root / EPISODES_PATH.format(
         chunk_index=0, file_index=0)), compression="snappy")
     _write_tasks(root, list(tasks), pa, pq)
-    stats: dict[str, Any] = {key: _vector_stats(np.concatenate(parts))
+    stats: dict[str, Any] = {key: vector_stats(np.concatenate(parts))
                              for key, parts in vectors.items()}
-    stats.update({key: _image_stats(h, frames_total) for key, h in histograms.items()})
-    _write_json(root / STATS_PATH, {key: {s: v.tolist() for s, v in st.items()}
+    stats.update({key: image_stats(h, frames_total) for key, h in histograms.items()})
+    write_json(root / STATS_PATH, {key: {s: v.tolist() for s, v in st.items()}
                                     for key, st in stats.items()})
     first = root / VIDEO_PATH.format(video_key=next(iter(cameras.values())), chunk_index=0,
                                      file_index=0)
-    video_info = _video_info(first, codec, av)
-    _write_json(root / INFO_PATH, {
+    first_info = video_info(first, codec, av)
+    write_json(root / INFO_PATH, {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": robot_type,
         "total_episodes": len(order),
@@ -357,9 +331,9 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
         "splits": splits,
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH,
-        "features": _features(size, video_info, features, cameras),
+        "features": _features(size, first_info, features, cameras),
     })
-    _write_json(root / CRAFT_PATH, {
+    write_json(root / CRAFT_PATH, {
         "source": str(src.absolute()), "schema_version": schema.SCHEMA_VERSION,
         "env_args": info.env_args, "episode_order": "train demos, then valid (craft/demo, "
         "craft/split in the episodes parquet)", "stats": "over every episode",
@@ -372,23 +346,6 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
     })
     return {"episodes": len(order), "frames": frames_total, "tasks": tuple(tasks), "fps": fps,
             "codec": codec, "crf": crf, "splits": splits}
-
-
-def _made(path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path
-
-
-def _write_json(path: Path, value: Any) -> None:
-    _made(path).write_text(json.dumps(value, indent=4, ensure_ascii=False) + "\n")
-
-
-def present(missing: tuple[str, ...] | list[str] = ()) -> tuple[
-        dict[str, tuple[str, tuple[str, ...]]], dict[str, str]]:
-    """(``FEATURES``, ``CAMERAS``) without the entries of the ``missing`` streams: what the
-    export of a dataset lacking them writes."""
-    return ({k: v for k, v in FEATURES.items() if k not in missing},
-            {k: v for k, v in CAMERAS.items() if k not in missing})
 
 
 def _features(size: int, video_info: dict[str, Any],
@@ -456,150 +413,6 @@ def _write_tasks(root: Path, tasks: list[str], pa: Any, pq: Any) -> None:
         "pandas_version": "2.2.3",
     }
     table = table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
-    pq.write_table(table, _made(root / TASKS_PATH))
+    pq.write_table(table, made(root / TASKS_PATH))
 
 
-def _vector_stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot's statistics of a feature over frames: per dimension (a scalar: shape (1,))."""
-    v = np.asarray(x, np.float64).reshape(len(x), -1)
-    stats = {"min": v.min(axis=0), "max": v.max(axis=0), "mean": v.mean(axis=0),
-             "std": v.std(axis=0), "count": np.array([len(v)], np.int64)}
-    for q in QUANTILES:
-        stats[f"q{round(q * 100):02d}"] = np.quantile(v, q, axis=0)
-    return stats
-
-
-def _histogram(frames: np.ndarray) -> np.ndarray:
-    """Per-channel counts of each 8-bit value, (3, 256), of uint8 frames [T, H, W, 3]."""
-    return np.stack([np.bincount(frames[..., c].ravel(), minlength=256) for c in range(3)])
-
-
-def _image_stats(hist: np.ndarray, frames: int) -> dict[str, np.ndarray]:
-    """LeRobot's image statistics: per channel, of values in [0, 1], shape (3, 1, 1); exact,
-    from the 8-bit histogram; ``count`` is the number of frames."""
-    values = np.arange(256) / 255.0
-    n = hist.sum(axis=1)
-    mean = hist @ values / n
-    std = np.sqrt(np.maximum(hist @ values**2 / n - mean**2, 0.0))
-    cdf = np.cumsum(hist, axis=1)
-    stats = {
-        "min": values[np.argmax(hist > 0, axis=1)],
-        "max": values[255 - np.argmax(hist[:, ::-1] > 0, axis=1)],
-        "mean": mean, "std": std,
-    }
-    for q in QUANTILES:
-        stats[f"q{round(q * 100):02d}"] = values[np.argmax(cdf >= q * n[:, None], axis=1)]
-    out = {k: v.reshape(3, 1, 1) for k, v in stats.items()}
-    out["count"] = np.array([frames], np.int64)
-    return {k: out[k] for k in ("min", "max", "mean", "std", "count", *list(stats)[4:])}
-
-
-def _next_file(chunk: int, file: int) -> tuple[int, int]:
-    return (chunk + 1, 0) if file == CHUNKS_SIZE - 1 else (chunk, file + 1)
-
-
-class _DataFiles:
-    """The data parquet files: one row group per episode; a new file once the current one
-    would pass the size limit (uncompressed bytes, as LeRobot measures)."""
-
-    def __init__(self, root: Path, pq: Any, data_schema: Any, limit: int):
-        self.root, self.pq, self.schema, self.limit = root, pq, data_schema, limit
-        self.chunk = self.file = 0
-        self.writer: Any = None
-        self.bytes = 0
-
-    def add(self, table: Any) -> tuple[int, int]:
-        if self.writer is not None and self.bytes + table.nbytes >= self.limit:
-            self.close()
-            self.chunk, self.file = _next_file(self.chunk, self.file)
-        if self.writer is None:
-            path = _made(self.root / DATA_PATH.format(chunk_index=self.chunk,
-                                                      file_index=self.file))
-            self.writer = self.pq.ParquetWriter(path, self.schema, compression="snappy")
-            self.bytes = 0
-        self.writer.write_table(table)
-        self.bytes += table.nbytes
-        return self.chunk, self.file
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-
-
-class _VideoFiles:
-    """One camera's mp4 files: episodes appended in order, frame k of a file at pts k/fps; a
-    new file once the current one would pass the size limit (an episode is never split)."""
-
-    def __init__(self, root: Path, key: str, fps: int, codec: str, crf: int, size: int,
-                 limit: int, av: Any):
-        self.root, self.key, self.fps, self.size, self.limit, self.av = root, key, fps, size, limit, av
-        encoder, options = CODECS[codec]
-        self.encoder, self.options = encoder, {**options, "crf": str(crf)}
-        if encoder == "libsvtav1":
-            os.environ.setdefault("SVT_LOG", "1")  # errors only: SVT-AV1 prints its config
-        self.chunk = self.file = 0
-        self.container: Any = None
-        self.stream: Any = None
-        self.frames = 0  # in the current file
-        self.bytes = 0  # of the packets muxed into it so far (the encoder lags a few frames)
-
-    def add(self, frames: np.ndarray) -> dict[str, Any]:
-        if (self.container is not None and self.frames
-                and self.bytes + self.bytes / self.frames * len(frames) >= self.limit):
-            self.close()
-            self.chunk, self.file = _next_file(self.chunk, self.file)
-        if self.container is None:
-            self._open()
-        start = self.frames
-        for img in frames:
-            frame = self.av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
-            frame.pts = self.frames
-            frame.time_base = Fraction(1, self.fps)
-            self._mux(self.stream.encode(frame))
-            self.frames += 1
-        return {"chunk_index": self.chunk, "file_index": self.file,
-                "from_timestamp": start / self.fps, "to_timestamp": self.frames / self.fps}
-
-    def _mux(self, packets: Any) -> None:
-        for packet in packets:
-            self.bytes += packet.size
-            self.container.mux(packet)
-
-    def _open(self) -> None:
-        path = _made(self.root / VIDEO_PATH.format(
-            video_key=self.key, chunk_index=self.chunk, file_index=self.file))
-        self.container = self.av.open(str(path), "w", format="mp4")
-        self.stream = self.container.add_stream(self.encoder, rate=self.fps,
-                                                options=dict(self.options))
-        self.stream.width = self.stream.height = self.size
-        self.stream.pix_fmt = "yuv420p"
-        self.stream.time_base = Fraction(1, self.fps)
-        self.frames = self.bytes = 0
-
-    def close(self) -> None:
-        if self.container is None:
-            return
-        try:
-            if self.stream is not None:
-                self._mux(self.stream.encode())
-        finally:
-            self.container.close()
-            self.container = self.stream = None
-
-
-def _video_info(path: Path, codec: str, av: Any) -> dict[str, Any]:
-    """A feature's ``info`` as LeRobot's get_video_info reads it off the file (``codec``, the
-    --codec name, where PyAV < 13 has no canonical codec name)."""
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        return {
-            "video.height": stream.height,
-            "video.width": stream.width,
-            "video.codec": getattr(stream.codec_context.codec, "canonical_name", codec),
-            "video.pix_fmt": stream.codec_context.pix_fmt or "yuv420p",
-            "video.is_depth_map": False,
-            "video.fps": int(stream.base_rate or stream.average_rate),
-            "video.channels": 3,
-            "has_audio": False,
-        }

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from stages.common.errors import BadInput
-from stages.data import lerobot, lerobot_read, schema
+from stages.data import lerobot_format, lerobot_read, schema
 from stages.data.files import one_line
 from stages.data.images import resize_images
 from stages.data.robomimic import Demo
@@ -48,8 +48,8 @@ from stages.data.robomimic import Demo
 FORMAT = "lerobot"
 NEEDS = "craft convert --from lerobot needs pyarrow and av: pip install 'craft[lerobot]'"
 # craft obs key -> its feature in a craft export: the default mapping
-DEFAULT_FEATURES: dict[str, str] = {**lerobot.CAMERAS,
-                                    **{k: v[0] for k, v in lerobot.FEATURES.items()}}
+DEFAULT_FEATURES: dict[str, str] = {**lerobot_format.CAMERAS,
+                                    **{k: v[0] for k, v in lerobot_format.FEATURES.items()}}
 VALID_SPLITS = ("valid", "validation", "val")  # the names of a valid split in info.json
 VISUAL = ("video", "image")
 CRAFT_COLUMNS = {"craft/task": ("task", str), "craft/seed": ("seed", int),
@@ -101,7 +101,7 @@ def inspect(root: str | Path, obs_map: dict[str, str], rate_hz: float | None = N
     """Check a LeRobot directory against what craft needs; BadInput (one line) naming the
     directory, the episode and the feature otherwise. Reads the metadata, the data files'
     schemas and their episode_index, task_index and timestamp columns; no frame."""
-    lerobot._deps(NEEDS)
+    lerobot_format.deps(NEEDS)
     root = Path(root)
     if not root.is_dir():
         raise BadInput(f"{root}: no such directory (a LeRobotDataset v3.0 directory)")
@@ -122,20 +122,20 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
 
     features = meta.features
     if not isinstance(features, dict):
-        raise fail(f"{lerobot.INFO_PATH}: 'features' is not an object")
+        raise fail(f"{lerobot_format.INFO_PATH}: 'features' is not an object")
     keys, missing, camera_size = _resolve(features, obs_map, fail)
-    action = features.get(lerobot.ACTION)
+    action = features.get(lerobot_format.ACTION)
     if action is None:
-        raise fail(f"no feature '{lerobot.ACTION}' (features: {_names(features)})")
+        raise fail(f"no feature '{lerobot_format.ACTION}' (features: {_names(features)})")
     width = _shape(action)
     if len(width) != 1 or width[0] != schema.ACTION_DIM:
-        raise fail(f"actions are {_width(width)} wide ('{lerobot.ACTION}' has shape "
+        raise fail(f"actions are {_width(width)} wide ('{lerobot_format.ACTION}' has shape "
                    f"{list(width)}); craft's policies take {schema.ACTION_DIM} (7 joint "
                    "position targets [rad] + the gripper command)")
     fps = meta.info["fps"]
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) \
             or fps <= 0:
-        raise fail(f"{lerobot.INFO_PATH}: fps {fps!r} is not a positive number")
+        raise fail(f"{lerobot_format.INFO_PATH}: fps {fps!r} is not a positive number")
     if rate_hz is not None and abs(float(rate_hz) - float(fps)) > 1e-9:
         raise fail(f"--rate {rate_hz:g}: the dataset's fps is {fps:g}, the clock of its "
                    "timestamps and videos; leave --rate out")
@@ -143,7 +143,7 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
     rows = meta.episodes
     videos = [f for k, f in keys.items() if features[f].get("dtype") == "video"]
     if videos and "video_path" not in meta.info:
-        raise fail(f"{lerobot.INFO_PATH}: missing key 'video_path' (features {videos} are "
+        raise fail(f"{lerobot_format.INFO_PATH}: missing key 'video_path' (features {videos} are "
                    "videos)")
     for row in rows:
         need = ["data/chunk_index", "data/file_index",
@@ -159,8 +159,8 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
                   episodes=tuple(sorted(episodes.values(), key=lambda e: _demo_sort_key(e.demo))),
                   splits=splits, left_out=left_out, masks=masks, rate_hz=float(fps),
                   camera_size=camera_size, has_timestamps="timestamp" in columns["names"],
-                  has_rewards=lerobot.REWARD in features and lerobot.REWARD in columns["names"],
-                  has_dones=lerobot.DONE in features and lerobot.DONE in columns["names"])
+                  has_rewards=lerobot_format.REWARD in features and lerobot_format.REWARD in columns["names"],
+                  has_dones=lerobot_format.DONE in features and lerobot_format.DONE in columns["names"])
 
 
 def _names(features: dict[str, Any]) -> str:
@@ -229,7 +229,7 @@ def _check_data(root: Path, meta: lerobot_read.LeRobotMeta, rows: list[dict[str,
     """Every data file an episode row names is there with the mapped columns, each episode's
     row count is its length and its timestamps strictly increase. Returns {"names": the
     columns of the data files, "tasks": {episode: its task indices}}."""
-    _, pq, _ = lerobot._deps(NEEDS)
+    _, pq, _ = lerobot_format.deps(NEEDS)
     import pyarrow.compute as pc
 
     by_file: dict[Path, list[dict[str, Any]]] = {}
@@ -237,7 +237,7 @@ def _check_data(root: Path, meta: lerobot_read.LeRobotMeta, rows: list[dict[str,
         path = root / meta.info["data_path"].format(chunk_index=int(row["data/chunk_index"]),
                                                     file_index=int(row["data/file_index"]))
         by_file.setdefault(path, []).append(row)
-    needed = [lerobot.ACTION, "episode_index",
+    needed = [lerobot_format.ACTION, "episode_index",
               *(f for f in keys.values() if features[f].get("dtype") != "video")]
     names: set[str] = set()
     tasks: dict[int, set[int]] = {}
@@ -311,11 +311,11 @@ def _ranges(text: Any, split: str, known: set[int], fail: Any) -> set[int]:
     for part in str(text).split(","):
         a, sep, b = part.strip().partition(":")
         if not sep or not a.strip().isdigit() or not b.strip().isdigit():
-            raise fail(f"{lerobot.INFO_PATH}: splits {split!r} = {text!r}: expected episode "
+            raise fail(f"{lerobot_format.INFO_PATH}: splits {split!r} = {text!r}: expected episode "
                        "ranges START:END")
         out |= set(range(int(a), int(b)))
     if out - known:
-        raise fail(f"{lerobot.INFO_PATH}: splits {split!r} = {text!r} names episodes that "
+        raise fail(f"{lerobot_format.INFO_PATH}: splits {split!r} = {text!r} names episodes that "
                    f"do not exist (episodes: {len(known)})")
     return out
 
@@ -338,10 +338,10 @@ def _splits(info: dict[str, Any], rows: list[dict[str, Any]], episodes: dict[int
     valid = _ranges(given[valid_name], valid_name, known, fail) if valid_name else set()
     both = sorted(train & valid)
     if both:
-        raise fail(f"{lerobot.INFO_PATH}: splits train and {valid_name} both hold episodes "
+        raise fail(f"{lerobot_format.INFO_PATH}: splits train and {valid_name} both hold episodes "
                    f"{both[:5]}")
     if not train:
-        raise fail(f"{lerobot.INFO_PATH}: splits train is empty (training needs at least one "
+        raise fail(f"{lerobot_format.INFO_PATH}: splits train is empty (training needs at least one "
                    "demo)")
     left_out = tuple(episodes[e].demo for e in sorted(known - train - valid))
     if not valid:  # train alone: convert's seeded split of the train episodes
@@ -360,7 +360,7 @@ def times_of(t: np.ndarray | None, n: int, fps: float) -> np.ndarray:
     t = np.asarray(t, np.float64).reshape(-1)
     t = t - t[0]
     k = np.rint(t * fps)
-    if np.all(np.abs(t - k / fps) <= lerobot.TOLERANCE_S) and np.all(np.diff(k) > 0):
+    if np.all(np.abs(t - k / fps) <= lerobot_format.TOLERANCE_S) and np.all(np.diff(k) > 0):
         return k / fps
     return t
 
@@ -370,7 +370,7 @@ def read_demo(episode: lerobot_read.LeRobotEpisode, source: Source, image_size: 
     low-dim values exactly (as float32), frames area-resized to ``image_size`` (as convert
     resizes), the timestamps of :func:`times_of`."""
     data, n = episode.data, episode.length
-    actions = np.asarray(data[lerobot.ACTION], np.float32).reshape(n, schema.ACTION_DIM)
+    actions = np.asarray(data[lerobot_format.ACTION], np.float32).reshape(n, schema.ACTION_DIM)
     obs: dict[str, np.ndarray] = {}
     for craft_key, feature in source.keys.items():
         if craft_key in schema.OBS_IMAGE_KEYS:
@@ -379,8 +379,8 @@ def read_demo(episode: lerobot_read.LeRobotEpisode, source: Source, image_size: 
             obs[craft_key] = np.asarray(data[feature], np.float32).reshape(n, -1)
     times = times_of(data.get("timestamp") if source.has_timestamps else None, n,
                      source.rate_hz)
-    rewards = (np.asarray(data[lerobot.REWARD], np.float32).reshape(-1)
+    rewards = (np.asarray(data[lerobot_format.REWARD], np.float32).reshape(-1)
                if source.has_rewards else None)
-    dones = (np.asarray(data[lerobot.DONE]).reshape(-1).astype(bool).astype(np.uint8)
+    dones = (np.asarray(data[lerobot_format.DONE]).reshape(-1).astype(bool).astype(np.uint8)
              if source.has_dones else None)
     return Demo(obs, actions, times, rewards, dones, {})

@@ -17,13 +17,13 @@ from typing import Any
 import numpy as np
 
 from stages.common.errors import BadInput
-from stages.data.lerobot import (
+from stages.data.lerobot_format import (
     EPISODES_DIR,
     INFO_PATH,
     STATS_PATH,
     TASKS_PATH,
     TOLERANCE_S,
-    _deps,
+    deps,
 )
 
 
@@ -89,7 +89,7 @@ class LeRobotData:
 def read_lerobot_meta(root: str | os.PathLike[str]) -> LeRobotMeta:
     """The metadata of the LeRobotDataset v3.0 directory ``root`` (BadInput naming what is
     missing or of another version)."""
-    _, pq, _ = _deps()
+    _, pq, _ = deps()
     root = Path(root)
     info_path = root / INFO_PATH
     if not info_path.is_file():
@@ -161,7 +161,7 @@ def iter_lerobot_episodes(
     given), the frame of data timestamp ``ts`` being the one at ``from_timestamp + ts``
     (within ``tolerance_s``, as LeRobot decodes). Episodes may be spread over any number of
     files. BadInput naming the episode for a missing file, row or frame."""
-    _, pq, av = _deps()
+    _, pq, av = deps()
     import pyarrow.compute as pc
 
     meta = root if isinstance(root, LeRobotMeta) else read_lerobot_meta(root)

@@ -30,7 +30,7 @@ def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = Non
 
     base, _, base_config = ckpt.load_model(base_dir)
     mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim",
-                            "cnn_width", "image_feat_dim")
+                            "cnn_width", "keypoint_stride", "image_feat_dim")
                 if getattr(base.cfg, f) != getattr(net.cfg, f)]
     if mismatch:
         raise BadInput(f"{base_dir}: pretrained with other {', '.join(mismatch)} "
@@ -71,6 +71,7 @@ def build_net(config, variant: Variant, stats: dict,
         horizon=config.chunk,
         bottleneck_dim=config.bottleneck_dim,
         cnn_width=config.cnn_width,
+        keypoint_stride=config.keypoint_stride,
         image_feat_dim=config.image_feat_dim,
         head=config.policy,
         flow_steps=config.sample_steps,

@@ -43,23 +43,29 @@ class SpatialSoftmax(nn.Module):
 class ConvEncoder(nn.Module):
     """Images (B, 3, H, W) as floats in [0, 1] -> features (B, out_dim).
 
-    Four stride-2 convolutions (H/16 at the end: 4x4 at 64 px, 6x6 at 96 px), spatial-softmax
-    keypoints, then a linear layer. Any image size works; the weights do not depend on it.
+    Four convolutions, stride 2 each (``stride`` 16: a 6x6 keypoint map at 96 px) or the last
+    at stride 1 (``stride`` 8: 12x12 at 96 px, finer keypoints for about twice the
+    arithmetic), spatial-softmax keypoints, then a linear layer. Any image size works; the
+    weights do not depend on it.
     """
 
-    def __init__(self, out_dim: int = 128, width: int = 32):
+    def __init__(self, out_dim: int = 128, width: int = 32, stride: int = 16):
         super().__init__()
+        if stride not in (8, 16):  # stages.train.KEYPOINT_STRIDES
+            raise ValueError(f"keypoint stride: expected 8 or 16, got {stride}")
         chans = [3, width // 2, width, 2 * width, 2 * width]
+        strides = [2, 2, 2, stride // 8]
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(pairwise(chans)):
             k = 5 if i == 0 else 3
-            layers += [nn.Conv2d(a, b, k, stride=2, padding=k // 2), nn.GroupNorm(8, b), nn.GELU()]
+            layers += [nn.Conv2d(a, b, k, stride=strides[i], padding=k // 2), nn.GroupNorm(8, b),
+                       nn.GELU()]
         self.net = nn.Sequential(*layers)
         self.keypoints = SpatialSoftmax()
         self.out = nn.Linear(2 * chans[-1], out_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = self.net(images - 0.5)  # (B, 2W, H/16, W/16)
+        x = self.net(images - 0.5)  # (B, 2W, H/stride, W/stride)
         return self.out(self.keypoints(x))  # (B, out_dim)
 
 

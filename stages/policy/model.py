@@ -35,6 +35,7 @@ class ModelConfig:
     horizon: int = 16  # H, the action chunk [steps at the policy rate]
     image_feat_dim: int = 128
     cnn_width: int = 32
+    keypoint_stride: int = 16  # the camera encoders' total stride (8: a finer keypoint map)
     lang_dim: int = 384
     lang_proj_dim: int = 64
     fused_dim: int = 256  # F
@@ -73,7 +74,7 @@ class PolicyNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.image_encoders = nn.ModuleDict(
-            {k: ConvEncoder(cfg.image_feat_dim, cfg.cnn_width) for k in cfg.cameras}
+            {k: ConvEncoder(cfg.image_feat_dim, cfg.cnn_width, cfg.keypoint_stride) for k in cfg.cameras}
         )
         self.lang_proj = nn.Linear(cfg.lang_dim, cfg.lang_proj_dim)
         fuse_in = len(cfg.cameras) * cfg.image_feat_dim + cfg.lang_proj_dim

@@ -38,6 +38,7 @@ from stages.report.loading import (
     curriculum_runs,
     load_curves,
     load_result,
+    read_runs,
     training_runs,
 )
 from stages.report.tables import (
@@ -115,17 +116,18 @@ def run(
     out_dir.mkdir(parents=True, exist_ok=True)
     progress(0, 3, "report: results")
 
-    curves, notes = load_curves(results)
+    runs, notes = read_runs(results)  # every checkpoint's metrics.jsonl, read once
+    curves = load_curves(runs)
     progress(1, 3, "report: figures")
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
     plot_success(results, success_png)
-    plot_training(training_runs(results), training_png)
+    plot_training(training_runs(runs), training_png)
     reliance_png = out_dir / "reliance.png"
     figures = [success_png, training_png]
     if plot_reliance(curves, reliance_png):
         figures.append(reliance_png)
     curriculum_png = out_dir / "curriculum.png"
-    if plot_curriculum(curriculum_runs(results), curriculum_png):
+    if plot_curriculum(curriculum_runs(runs), curriculum_png):
         figures.append(curriculum_png)
     torque_png = out_dir / "torque.png"
     torque_note = plot_torque(results, torque_png)

@@ -2,8 +2,9 @@
 
 :func:`load_result` reads one eval artifact's ``results.json`` into a :class:`Result` (its
 checkpoint found by cache key in the cache the results lie in, :func:`_metrics_file`);
-:func:`load_curves` reads each checkpoint's ``metrics.jsonl`` (and the ``reliance.jsonl`` beside
-it) into training curves. Malformed inputs raise ``BadInput`` naming the file.
+:func:`read_runs` reads each checkpoint's ``metrics.jsonl`` (and the ``reliance.jsonl`` beside
+it) once into training series, which :func:`load_curves`, :func:`training_runs` and
+:func:`curriculum_runs` arrange for the tables and figures. Malformed inputs raise ``BadInput`` naming the file.
 """
 
 from __future__ import annotations
@@ -141,11 +142,15 @@ def _metrics_file(results: Path, ckpt: dict[str, Any]) -> Path | None:
     return moved if moved.is_file() else old
 
 
-def load_curves(
-    results: list[Result],
-) -> tuple[dict[str, dict[str, tuple[list[float], list[float]]]], list[str]]:
-    """Training curves per checkpoint label: {label: {metric: (steps, values)}}, and notes."""
-    curves: dict[str, dict[str, tuple[list[float], list[float]]]] = {}
+Series = dict[str, tuple[list[float], list[float]]]  # metric -> (steps, values)
+Run = tuple[Result, Series]  # a checkpoint's first result and its training series
+
+
+def read_runs(results: list[Result]) -> tuple[list[Run], list[str]]:
+    """Every distinct checkpoint's training series (``TRAINING_CURVES`` from metrics.jsonl and
+    the reliance curves beside it), each file read once, in the results' order; and notes on
+    what was missing or unreadable. The report's curve tables and figures all read these."""
+    runs: list[Run] = []
     notes: list[str] = []
     seen: set[Path] = set()
     for r in results:
@@ -158,15 +163,20 @@ def load_curves(
         series, bad = _read_metrics(r.metrics_path)
         if bad:
             notes.append(f"{bad} unreadable line(s) skipped in `{r.metrics_path}`")
+        series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
+        runs.append((r, series))
+    return runs, notes
+
+
+def load_curves(runs: list[Run]) -> dict[str, Series]:
+    """Training curves per checkpoint label: {label: {metric: (steps, values)}}."""
+    curves: dict[str, Series] = {}
+    for r, series in runs:
         label = r.label if r.train_seed is None else f"{r.label} seed {r.train_seed}"
         while label in curves:  # two checkpoints of one variant: keep both apart
             label += "'"
-        series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
         curves[label] = series
-    return curves, notes
-
-
-Series = dict[str, tuple[list[float], list[float]]]  # metric -> (steps, values)
+    return curves
 
 
 def _read_metrics(path: Path) -> tuple[Series, int]:
@@ -190,36 +200,24 @@ def _read_metrics(path: Path) -> tuple[Series, int]:
     return series, bad
 
 
-def training_runs(results: list[Result]) -> dict[str, dict[str, list[Series]]]:
+def training_runs(runs: list[Run]) -> dict[str, dict[str, list[Series]]]:
     """The training curves grouped for the report's training figure: {task: {"policy/train
-    variant": [one series per training run (seed)]}}, each checkpoint counted once."""
-    runs: dict[str, dict[str, list[Series]]] = {}
-    seen: set[Path] = set()
-    for r in sorted(results, key=lambda r: (r.task, r.label, str(r.train_seed))):
-        if r.metrics_path is None or r.metrics_path in seen or not r.metrics_path.is_file():
-            continue
-        seen.add(r.metrics_path)
-        series, _ = _read_metrics(r.metrics_path)
-        runs.setdefault(r.task, {}).setdefault(r.label, []).append(series)
-    return runs
+    variant": [one series per training run (seed)]}}."""
+    grouped: dict[str, dict[str, list[Series]]] = {}
+    for r, series in sorted(runs, key=lambda x: (x[0].task, x[0].label, str(x[0].train_seed))):
+        grouped.setdefault(r.task, {}).setdefault(r.label, []).append(series)
+    return grouped
 
 
-def curriculum_runs(results: list[Result]) -> dict[tuple[str, str], dict[str, list[tuple]]]:
+def curriculum_runs(runs: list[Run]) -> dict[tuple[str, str], dict[str, list[tuple]]]:
     """For every (task, policy) with a CRAFT checkpoint: {"craft": [(seed, series)], "base":
     [...]}, each series holding KL, λ and the reliance curves of one training run."""
-    runs: dict[tuple[str, str], dict[str, list[tuple]]] = {}
-    seen: set[Path] = set()
-    for r in sorted(results, key=lambda r: (r.task, r.policy, str(r.train_seed))):
-        if r.train_variant not in ("craft", "base") or r.metrics_path is None:
-            continue
-        if r.metrics_path in seen or not r.metrics_path.is_file():
-            continue
-        seen.add(r.metrics_path)
-        series, _ = _read_metrics(r.metrics_path)
-        series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
-        runs.setdefault((r.task, r.policy), {"craft": [], "base": []})[r.train_variant].append(
-            (r.train_seed, series))
-    return {k: v for k, v in runs.items() if v["craft"]}
+    grouped: dict[tuple[str, str], dict[str, list[tuple]]] = {}
+    for r, series in sorted(runs, key=lambda x: (x[0].task, x[0].policy, str(x[0].train_seed))):
+        if r.train_variant in ("craft", "base"):
+            grouped.setdefault((r.task, r.policy), {"craft": [], "base": []})[
+                r.train_variant].append((r.train_seed, series))
+    return {k: v for k, v in grouped.items() if v["craft"]}
 
 
 CHECKPOINT_COLUMNS = (  # train summary.json key -> column of the checkpoints table
