@@ -215,6 +215,7 @@ def test_variants_table() -> None:
     privileged = get_variant("privileged")
     assert schema.proprio_keys(privileged.proprio) == ("robot0_joint_pos", "privileged_object_pose")
     assert schema.proprio_dim(privileged.proprio) == 7 + 9 and not privileged.vib
+    assert schema.proprio_dim(get_variant("privileged-force").proprio) == 7 + 7 + 9
     with pytest.raises(BadInput, match="unknown obs keys"):
         schema.proprio_keys("robot0_joint_pos+object")
     with pytest.raises(UnknownName, match="craft"):

@@ -47,6 +47,9 @@ VARIANTS: dict[str, Variant] = {
         # upper bound: base + the object's true pose in the tool frame (simulation state, no
         # sensor gives it): how much of a failure is perception
         Variant("privileged", vib=False, proprio="robot0_joint_pos+privileged_object_pose"),
+        # the same upper bound with torque beside it: what force adds once perception is solved
+        Variant("privileged-force", vib=False,
+                proprio="robot0_joint_torque+robot0_joint_pos+privileged_object_pose"),
     )
 }
 
