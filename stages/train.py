@@ -67,7 +67,8 @@ class TrainConfig:
         "craft", "craft (VIB + torque: the paper's) | craft-q (VIB + torque + joint positions, "
         "for absolute actions) | base (joint positions) | vib (VIB + positions) | force "
         "(torque, no VIB) | factr (torque token, images blurred by a decaying Gaussian "
-        "curriculum) | privileged (base + the object's true pose: an upper bound).",
+        "curriculum) | privileged (base + the object's true pose: an upper bound) | "
+        "privileged-force (privileged + torque: the upper bound with force).",
         choices=get_variant)
     steps: int = setting(2000, "Optimizer steps.", low=1, high=10_000_000)
     batch_size: int = setting(32, low=1)
