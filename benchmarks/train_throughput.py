@@ -5,8 +5,14 @@ versus computing (noise draws, host→device copy, forward, backward, AdamW), fr
 stage's own per-step timers.
 
     python benchmarks/train_throughput.py [--steps 30] [--batch-size 32] [--image-size 96]
-        [--dataset PATH/dataset.hdf5] [--device auto] [--threads N] [--variant craft]
-        [--cnn-width 32] [--keypoint-stride 16] [--json]
+        [--dataset PATH/dataset.hdf5] [--device auto] [--threads 1] [--variant craft]
+        [--cnn-width 64] [--keypoint-stride 8] [--json]
+
+The encoder defaults to the one ``recipes/pretrained_cpu.toml`` pretrains and fine-tunes
+(width 64, a 12 x 12 keypoint map); ``--cnn-width 32 --keypoint-stride 16`` measures the train
+stage's default. One thread by default: samples per core-second, the figure that says how
+many fine-tunes a machine trains at once; a frozen fine-tune's small matrix products gain
+little from a second thread while the convolutions do, so ``--threads 2`` shows a lower ratio.
 
 Without --dataset it writes a synthetic one (the tests' generator) of --demos demos at
 --image-size px. The frozen runs start from a base pretrained for a few steps on that dataset
@@ -37,14 +43,15 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=4)
     parser.add_argument("--dataset", type=Path, default=None)
     parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads per run (default 1: per core)")
     parser.add_argument("--variant", default="craft")
     parser.add_argument("--policies", default="flow,diffusion,act")
-    parser.add_argument("--cnn-width", type=int, default=None,
-                        help="the camera encoders' width (default: the train stage's)")
-    parser.add_argument("--keypoint-stride", type=int, default=None,
-                        help="the camera encoders' total stride, 8 or 16 (default: the train "
-                        "stage's)")
+    parser.add_argument("--cnn-width", type=int, default=64,
+                        help="the camera encoders' width (default: recipes/pretrained_cpu.toml's)")
+    parser.add_argument("--keypoint-stride", type=int, default=8,
+                        help="the camera encoders' total stride, 8 or 16 (default: "
+                        "recipes/pretrained_cpu.toml's)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
 
@@ -66,8 +73,7 @@ def main() -> None:
         n_text = len(load_demos(info.path, info.train_demos, "robot0_joint_pos").instructions)
         embeddings = np.random.default_rng(0).normal(size=(n_text, 384)).astype(np.float32)
         device = resolve_device(args.device)
-        encoder = {k: v for k, v in (("cnn_width", args.cnn_width),
-                                      ("keypoint_stride", args.keypoint_stride)) if v is not None}
+        encoder = {"cnn_width": args.cnn_width, "keypoint_stride": args.keypoint_stride}
         base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args, encoder)
         rows = []
         for policy in args.policies.split(","):

@@ -66,3 +66,37 @@ def test_dry_run_lists_the_skipped_evaluations(tmp_path):
                          check=False, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "skipped: eval flip_carton @ ood-task: task flip_carton has no 'ood-task'" in out.stdout
+
+
+def test_pretrained_recipe_fine_tunes_every_variant_from_one_base_on_cached_features():
+    plan = plan_recipe(load_recipe(Path(__file__).parents[1] / "recipes" / "pretrained_cpu.toml"))
+    by_stage: dict[str, list] = {}
+    for s in plan.steps:
+        by_stage.setdefault(s.stage, []).append(s)
+    demos = {s.config.task: range(s.config.seed, s.config.seed + s.config.episodes)
+             for s in by_stage["collect"] if s.config.seed < 100_000}
+    corpus = [s for s in by_stage["collect"] if s.config.seed >= 100_000]
+    assert set(demos) == {"usb_insertion", "shaft_in_hole", "flip_carton", "wipe_whiteboard"}
+    assert all(len(r) == 50 for r in demos.values())
+    assert {(s.config.task, s.config.variant) for s in corpus} >= {
+        (t, "nominal") for t in demos}  # every task's corpus, its variants too
+    pretrains = {s.config.policy: s for s in by_stage["pretrain"]}
+    assert set(pretrains) == {"flow", "diffusion"}
+    for s in by_stage["train"]:
+        assert s.config.encoder == "frozen" and "features" in s.inputs
+        base = pretrains[s.config.policy].config
+        assert (s.config.cnn_width, s.config.keypoint_stride) == (base.cnn_width,
+                                                                    base.keypoint_stride)
+        assert s.config.lambda_calibrate > 0  # λ(0) calibrated against the task loss
+    seeds: dict[tuple, set] = {}
+    for s in by_stage["train"]:
+        seeds.setdefault((s.config.policy, s.config.variant), set()).add(s.config.seed)
+    for policy in ("flow", "diffusion"):
+        assert seeds[(policy, "base")] == seeds[(policy, "craft")] == {0, 1, 2}
+    evals = by_stage["eval"]
+    trial_seeds = set()
+    for s in evals:
+        trial_seeds |= set(range(s.config.seed, s.config.seed + s.config.trials))
+    collected = set().union(*map(set, demos.values()),
+                            *(range(s.config.seed, s.config.seed + s.config.episodes) for s in corpus))
+    assert trial_seeds and not trial_seeds & collected  # held-out scenes only
