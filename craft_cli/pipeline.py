@@ -133,6 +133,7 @@ class Plan:
     steps: list[Step]
     impls: dict[str, StageImpl]
     skipped: list[str] = field(default_factory=list)  # what the recipe asks for but cannot run
+    workers: dict[str, int] = field(default_factory=dict)  # stage -> its steps run at once
 
     def step(self, step_id: str) -> Step:
         return next(s for s in self.steps if s.id == step_id)
@@ -246,7 +247,8 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                     train = Step(f"train {run_name}", "train", make_config(
                         impls["train"], {"policy": policy, "variant": variant, "seed": seed,
                                          **t.values}, t.options, f"recipe {src}: [train]"),
-                        inputs={"dataset": convert.id})
+                        inputs={"dataset": convert.id},
+                        runtime={"threads": 1} if t.workers > 1 else {})
                     if policy in bases and not t.from_scratch:
                         train.inputs["base"] = bases[policy]
                     if features is not None:
@@ -272,7 +274,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         impls["report"], recipe.report.values, recipe.report.options, f"recipe {src}: [report]"),
         inputs={"results": results}))
     _assign_keys(steps, impls)
-    return Plan(recipe, steps, impls, skipped)
+    return Plan(recipe, steps, impls, skipped, workers={"train": t.workers})
 
 
 def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -> bool:
@@ -324,22 +326,54 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     """Run every step of the plan through the cache, in order; the last outcome is the report.
 
     A train or pretrain step whose work dir exists (a killed run) resumes from its last
-    checkpoint (:mod:`craft_cli.resume`); ``verify_inputs`` re-hashes every input first."""
+    checkpoint (:mod:`craft_cli.resume`); ``verify_inputs`` re-hashes every input first.
+    With ``plan.workers[stage]`` = N > 1, a step of that stage runs together with the next
+    N − 1 steps of the same stage whose inputs are ready (cache misses only), each in a process
+    of its own (:mod:`craft_cli.workers`); every other step runs alone, in plan order."""
+    from craft_cli.workers import StepPool
+
     reporter = reporter or Reporter()
     paths: dict[str, Path] = {}
-    outcomes = []
-    for step in plan.steps:
-        inputs = {name: (paths[ref] if isinstance(ref, str) else [paths[r] for r in ref])
-                  for name, ref in step.inputs.items()}
-        impl = plan.impls[step.stage]
-        runtime = resume_mod.runtime_for(step.stage, cache.work_dir(step.stage, step.key),
-                                         step.runtime)
-        outcome = cache.run(step.stage, impl.run, step.config, inputs,
-                            progress=reporter.progress(step), schema_version=impl.schema_version,
-                            verify_inputs=verify_inputs, **runtime)
-        if outcome.key != step.key:  # the plan's keys and the cache's must be one function
-            raise StageFailed(f"{step.id}: planned key {step.key[:16]} != cache key {outcome.key[:16]}")
-        paths[step.id] = outcome.path
-        outcomes.append(outcome)
-        reporter.done(step, outcome)
-    return outcomes
+    done: dict[str, Outcome] = {}
+    with StepPool(max(plan.workers.values(), default=1)) as pool:
+        for i, step in enumerate(plan.steps):
+            if step.id in done:
+                continue
+            n = plan.workers.get(step.stage, 1)
+            batch = [step]
+            if n > 1 and cache.lookup(step.stage, step.key) is None:
+                batch += [s for s in plan.steps[i + 1:] if s.stage == step.stage
+                          and s.id not in done and _ready(s, paths)
+                          and cache.lookup(s.stage, s.key) is None][:n - 1]
+            calls = [_call(plan, cache, s, paths, verify_inputs) for s in batch]
+            if len(batch) == 1:
+                outcomes = [cache.run(*calls[0][0], progress=reporter.progress(step),
+                                      **calls[0][1])]
+            else:
+                outcomes = pool.run(cache, batch, calls, reporter)
+            for s, outcome in zip(batch, outcomes):
+                if outcome.key != s.key:  # the plan's keys and the cache's must be one function
+                    raise StageFailed(f"{s.id}: planned key {s.key[:16]} != cache key "
+                                      f"{outcome.key[:16]}")
+                paths[s.id] = outcome.path
+                done[s.id] = outcome
+                if len(batch) == 1:
+                    reporter.done(s, outcome)
+    return [done[s.id] for s in plan.steps]
+
+
+def _ready(step: Step, paths: Mapping[str, Path]) -> bool:
+    return all((ref in paths) if isinstance(ref, str) else all(r in paths for r in ref)
+               for ref in step.inputs.values())
+
+
+def _call(plan: Plan, cache: Cache, step: Step, paths: Mapping[str, Path],
+          verify_inputs: bool) -> tuple[tuple, dict[str, Any]]:
+    """The arguments of ``cache.run`` for ``step`` (its inputs must be done)."""
+    inputs = {name: (paths[ref] if isinstance(ref, str) else [paths[r] for r in ref])
+              for name, ref in step.inputs.items()}
+    impl = plan.impls[step.stage]
+    runtime = resume_mod.runtime_for(step.stage, cache.work_dir(step.stage, step.key),
+                                     step.runtime)
+    return ((step.stage, impl.run, step.config, inputs),
+            {"schema_version": impl.schema_version, "verify_inputs": verify_inputs, **runtime})

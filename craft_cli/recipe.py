@@ -13,6 +13,7 @@ example)::
                episodes, corpus_seed, tasks   # a corpus of its own: episodes per task and
                                  # variant from seed corpus_seed (disjoint from [collect]'s)
     [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch,
+               workers,         # trainings at once, one thread each (runtime only)
                seeds_per_variant = {craft = [0, 1, 2]},   # per-variant overrides of the grid
                policies_per_variant = {vib = ["flow"]}
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
@@ -96,6 +97,10 @@ class TrainTable(StageTable):
     policies_per_variant: Mapping[str, tuple[str, ...]] = setting(
         {}, "variant -> the backbones it is trained on (default: every policy), e.g. the "
         "ablation's +VIB row on the pi0-style backbone only.")
+    workers: int = setting(
+        1, "Trainings run at once, each in a process of its own on one thread (not in the "
+        "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
+        "threads each.", low=1, high=64)
 
     def seeds_for(self, variant: str) -> tuple[int, ...]:
         return self.seeds_per_variant.get(variant, self.seeds)

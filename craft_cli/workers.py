@@ -1,0 +1,112 @@
+"""Steps of a plan run at once, each in a process of its own (``[train] workers = N``).
+
+On a CPU a frozen-encoder fine-tune is a stream of small matrix products that a second
+thread barely speeds up (``benchmarks/train_throughput.py --threads 2``), so N trainings on a
+core each finish sooner than N trainings one after another on every core. Each step runs
+through the same cache (``Cache.run``: a lock per key, an artifact published whole), its
+progress and the cache's notes forwarded to the parent's reporter through a queue.
+Processes are spawned (no forked torch or MuJoCo state) and started on the first batch.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import queue
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Self
+
+from stages.common.errors import BadInput, CraftError, StageFailed
+
+if TYPE_CHECKING:
+    from craft_cli.cache import Cache
+
+_QUEUE: Any = None  # the worker process's end of the parent's message queue
+
+
+def _init(messages: Any) -> None:
+    global _QUEUE
+    _QUEUE = messages
+
+
+def _run_step(root: str, step_id: str, args: tuple, kwargs: dict) -> tuple[str, Any]:
+    """In a worker: ``Cache(root).run(*args, **kwargs)``; -> ("ok", outcome) or, for an error
+    of craft's own, ("error", (exit code, message)) (its class need not pickle)."""
+    from craft_cli.cache import Cache
+
+    def note(message: str) -> None:
+        _QUEUE.put((step_id, "note", message))
+
+    def progress(done: int, total: int, description: str = "") -> None:
+        _QUEUE.put((step_id, "progress", (done, total, description)))
+
+    try:
+        return "ok", Cache(root, log=note).run(*args, progress=progress, **kwargs)
+    except CraftError as exc:
+        return "error", (exc.exit_code, str(exc))
+
+
+class StepPool:
+    """Up to ``size`` worker processes (none until a batch of two or more arrives)."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self._pool: ProcessPoolExecutor | None = None
+        self._messages: Any = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=exc_type is None, cancel_futures=True)
+
+    def _start(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            ctx = multiprocessing.get_context("spawn")
+            self._messages = ctx.Queue()
+            self._pool = ProcessPoolExecutor(self.size, mp_context=ctx, initializer=_init,
+                                             initargs=(self._messages,))
+        return self._pool
+
+    def run(self, cache: Cache, steps: list, calls: list[tuple[tuple, dict]],
+            reporter: Any) -> list:
+        """Run ``cache.run(*args, **kwargs)`` of every (args, kwargs) of ``calls`` at once;
+        -> their outcomes in the order of ``steps``. The reporter hears each step's progress
+        and its end as it happens; when one fails, the others still finish (and are cached),
+        then its error is raised."""
+        pool = self._start()
+        updates = {s.id: reporter.progress(s) for s in steps}
+        futures: dict[Future, Any] = {
+            pool.submit(_run_step, str(Path(cache.root)), s.id, args, kwargs): s
+            for s, (args, kwargs) in zip(steps, calls)}
+        outcomes: dict[str, Any] = {}
+        failure: CraftError | None = None
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            self._drain(cache, updates)
+            for future in finished:
+                step = futures[future]
+                status, value = future.result()
+                if status == "ok":
+                    outcomes[step.id] = value
+                    reporter.done(step, value)
+                elif failure is None:
+                    code, message = value
+                    failure = (BadInput if code == BadInput.exit_code else StageFailed)(message)
+        self._drain(cache, updates)
+        if failure is not None:
+            raise failure
+        return [outcomes[s.id] for s in steps]
+
+    def _drain(self, cache: Cache, updates: dict[str, Any]) -> None:
+        while True:
+            try:
+                step_id, kind, payload = self._messages.get_nowait()
+            except queue.Empty:
+                return
+            if kind == "note":
+                cache.log(payload)
+            elif updates.get(step_id) is not None:
+                updates[step_id](*payload)
