@@ -364,3 +364,37 @@ def test_cells_with_several_training_seeds_give_each_seeds_rate_and_mean_and_std
     flow = tables["Table I"].rows[0]
     assert flow[2].startswith("40.0 ± 15.6% over seeds (mean of 2 tasks per seed: 0: 22.5%, "
                               "1: 45.0%, 2: 52.5%; pooled 36/96, [")
+
+
+def test_the_report_says_whether_each_craft_run_reintegrated_vision(tmp_path: Path) -> None:
+    def seeded(name: str, variant: str, seed: int, images: float, lam: float | None = None):
+        art = write_results(tmp_path, name, variant, successes=1)
+        data = json.loads((art / "results.json").read_text())
+        data["checkpoint"]["seed"] = seed
+        (art / "results.json").write_text(json.dumps(data))
+        train = tmp_path / f"train-{name}"
+        (train / "summary.json").write_text(json.dumps(
+            {"reliance_images": images, **({"lambda_init": lam} if lam else {})}))
+        (train / "config.json").write_text(json.dumps({"train": {"t_decay": 600.0,
+                                                                 "steps": 3000}}))
+        return art
+
+    arts = [seeded("b0", "base", 0, 0.8), seeded("b1", "base", 1, 0.4),
+            seeded("c0", "craft", 0, 0.5, lam=0.02), seeded("c1", "craft", 1, 0.1, lam=0.03)]
+    out = tmp_path / "out"
+    text = report.run(report.ReportConfig(), {"results": arts}, out).read_text()
+    assert "1 of 2 CRAFT runs end training with an image reliance of at least 50%" in text
+    assert ("In the other 1 the curriculum did not reintegrate vision (tried with λ(0) 0.03, "
+            "T_decay 600 steps, of 3000 steps)") in text
+    assert "| shaft_in_hole | flow | 0 | 0.02 | 600 | 0.5 | 0.8 | 62% | yes |" in text
+    assert "| shaft_in_hole | flow | 1 | 0.03 | 600 | 0.1 | 0.4 | 25% | no |" in text
+    entries = json.loads((out / "summary.json").read_text())["reintegration"]
+    assert [(e["seed"], e["reintegrated"]) for e in entries] == [(0, True), (1, False)]
+    assert "Does vision come back?" in (out / "report.html").read_text()
+    # a CRAFT seed without a base run of its own is compared with the mean of the base runs
+    alone = report.run(report.ReportConfig(), {"results": [arts[0], arts[1], arts[3]]},
+                       tmp_path / "alone").read_text()
+    assert "| shaft_in_hole | flow | 1 | 0.03 | 600 | 0.1 | 0.4 | 25% | no |" in alone
+    lone = report.run(report.ReportConfig(), {"results": [arts[0], seeded(
+        "c5", "craft", 5, 0.2)]}, tmp_path / "lone").read_text()
+    assert "| shaft_in_hole | flow | 5 | — | 600 | 0.2 | 0.8 | 25% | no |" in lone

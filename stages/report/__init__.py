@@ -11,12 +11,14 @@ that check the numbers: task, eval_variant, policy, train_variant, seed, success
 
 The stage is split by concept: :mod:`.loading` (results.json, metrics/reliance logs),
 :mod:`.tables` (the paper's Tables I–III and numbers, pooling over training seeds),
-:mod:`.figures` (the PNGs) and :mod:`.text` (markdown and HTML); this module keeps the stage's
-config and :func:`run`.
+:mod:`.figures` (the PNGs), :mod:`.reintegration` (each CRAFT run's end-of-training image
+reliance against its base run's: did vision come back?) and :mod:`.text` (markdown and HTML);
+this module keeps the stage's config and :func:`run`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +43,7 @@ from stages.report.loading import (
     read_runs,
     training_runs,
 )
+from stages.report.reintegration import reintegration as reintegration_of
 from stages.report.tables import (
     ABLATION_ROWS,
     PAPER_NOTE,
@@ -161,6 +164,9 @@ def run(
             }
             for r in results
         ],
+        # each CRAFT run's end-of-training image reliance against its base run's
+        "reintegration": [{**dataclasses.asdict(e), "ratio": e.ratio,
+                           "reintegrated": e.reintegrated} for e in reintegration_of(results)],
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out_dir / CELLS_FILE).write_text(json.dumps(cells(results), indent=1) + "\n")

@@ -8,6 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from stages.report.loading import CHECKPOINT_COLUMNS, Result, is_number, load_checkpoints
+from stages.report.reintegration import HEADER as REINTEGRATION_HEADER
+from stages.report.reintegration import Reintegration, reintegration, verdict
 from stages.report.tables import PAPER_NOTE, PaperTable
 
 _HEADER = (
@@ -153,6 +155,13 @@ def _progress_md(results: list[Result]) -> list[str]:
     return lines
 
 
+def _reintegration_md(entries: list[Reintegration]) -> list[str]:
+    if not entries:
+        return []
+    return ["## Does vision come back? (each CRAFT run's image reliance against base's)", "",
+            verdict(entries), "", *_md_table(REINTEGRATION_HEADER, [e.row() for e in entries]), ""]
+
+
 def markdown_report(title: str, results: list[Result], notes: list[str], reliance: bool = False,
               tables: list[PaperTable] | None = None, torque: bool = False,
               curriculum: bool = False) -> str:
@@ -200,6 +209,7 @@ def markdown_report(title: str, results: list[Result], notes: list[str], relianc
         *([("The VIB curriculum of every CRAFT run (solid) beside the matching base runs "
             "(dashed): KL and λ over training, and how much the actions depend on the images:"),
            "", "![the VIB curriculum](curriculum.png)", ""] if curriculum else []),
+        *_reintegration_md(reintegration(results)),
         *(f"- note: {n}" for n in notes),
         *([""] if notes else []),
         "## Paper context",
@@ -242,6 +252,11 @@ def html_report(title: str, results: list[Result], notes: list[str], figures: li
     if ckpt_rows:
         extra += (f"<h2>Checkpoints</h2><p>{esc(_CHECKPOINT_NOTE)}</p>"
                   + _html_table(_CHECKPOINT_HEADER, ckpt_rows))
+    entries = reintegration(results)
+    if entries:
+        extra += ("<h2>Does vision come back?</h2>"
+                  f"<p>{esc(verdict(entries))}</p>"
+                  + _html_table(REINTEGRATION_HEADER, [e.row() for e in entries]))
     note_items = "".join(f"<li>{esc(n)}</li>" for n in notes)
     paper_note = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
     return (
