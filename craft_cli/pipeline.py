@@ -213,7 +213,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                     else fallback
                 for variant in known or fallback:
                     values = {**collect_values_for(task), "variant": variant,
-                              "episodes": p.episodes, "seed": p.corpus_seed}
+                              "episodes": p.episodes_for(task), "seed": p.corpus_seed}
                     name = f"{task} {variant} (corpus)"
                     col = Step(f"collect {name}", "collect", make_config(
                         impls["collect"], values, c.options, f"recipe {src}: [pretrain]"),
@@ -242,7 +242,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
             for variant in t.variants:
                 if not t.trains(policy, variant):
                     continue
-                for seed in t.seeds_for(variant):
+                for seed in t.seeds_for(variant, task):
                     run_name = f"{task} {policy}/{variant} seed {seed}"
                     train = Step(f"train {run_name}", "train", make_config(
                         impls["train"], {"policy": policy, "variant": variant, "seed": seed,

@@ -12,9 +12,11 @@ example)::
                                  # policy); training fine-tunes from it unless from_scratch;
                episodes, corpus_seed, tasks   # a corpus of its own: episodes per task and
                                  # variant from seed corpus_seed (disjoint from [collect]'s)
+               episodes_per_task = {roll_plasticine = 20}   # per-task overrides
     [train]    policy | policies, variant | variants, steps, seed | seeds, from_scratch,
                workers,         # trainings at once, one thread each (runtime only)
                seeds_per_variant = {craft = [0, 1, 2]},   # per-variant overrides of the grid
+               seeds_per_task = {roll_plasticine = [0]},  # per-task: every variant's seeds
                policies_per_variant = {vib = ["flow"]}
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
                splits = ["eval", "train"]   # also roll out on the demos' own scenes
@@ -83,6 +85,12 @@ class PretrainTable(StageTable):
                             "0: pretrain on the fine-tuning datasets.", low=0)
     corpus_seed: int = setting(100_000, "The corpus's first collection seed (disjoint from "
                                "[collect]'s).", low=0, high=MAX_SEED)
+    episodes_per_task: Mapping[str, int] = setting(
+        {}, "task -> its corpus's demos per variant, overriding episodes for that task (e.g. "
+        "fewer of a task whose simulation is slow).")
+
+    def episodes_for(self, task: str) -> int:
+        return self.episodes_per_task.get(task, self.episodes)
 
 
 @dataclass(frozen=True)
@@ -97,12 +105,18 @@ class TrainTable(StageTable):
     policies_per_variant: Mapping[str, tuple[str, ...]] = setting(
         {}, "variant -> the backbones it is trained on (default: every policy), e.g. the "
         "ablation's +VIB row on the pi0-style backbone only.")
+    seeds_per_task: Mapping[str, tuple[int, ...]] = setting(
+        {}, "task -> its training seeds for every variant, overriding seeds and "
+        "seeds_per_variant for that task (e.g. one seed of a task whose trials are slow).",
+        low=0, high=MAX_SEED)
     workers: int = setting(
         1, "Trainings run at once, each in a process of its own on one thread (not in the "
         "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
         "threads each.", low=1, high=64)
 
-    def seeds_for(self, variant: str) -> tuple[int, ...]:
+    def seeds_for(self, variant: str, task: str | None = None) -> tuple[int, ...]:
+        if task is not None and task in self.seeds_per_task:
+            return self.seeds_per_task[task]
         return self.seeds_per_variant.get(variant, self.seeds)
 
     def trains(self, policy: str, variant: str) -> bool:
@@ -201,13 +215,25 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
                   "[train] variants")
     _policies_known(t, train.policies_per_variant, train.policies)
 
+    t.per_variant("seeds_per_task", train.seeds_per_task, collect.tasks, "[collect] tasks")
+
     p, pkw = tables["pretrain"]
     pretrain = PretrainTable(**{**pkw, "values": seeded["pretrain"], "enabled": "pretrain" in data})
+    for name, n in pretrain.episodes_per_task.items():  # a table of integers: checked here
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise p.error(f"{p.where('episodes_per_task')}: '{name}' must be an integer >= 1, "
+                          f"got {n!r}")
+    if pretrain.episodes_per_task and not pretrain.episodes:
+        raise p.error(f"{p.where('episodes_per_task')} needs a corpus of its own: set "
+                      f"{p.where('episodes')} too")
+    p.per_variant("episodes_per_task", pretrain.episodes_per_task,
+                  pretrain.tasks or collect.tasks, "the corpus's tasks")
     if pretrain.episodes:
         first = collect.values["seed"]
         fine_tuning = range(first, first + collect.values.get(
             "episodes", default(CollectConfig, "episodes")))
-        corpus = range(pretrain.corpus_seed, pretrain.corpus_seed + pretrain.episodes)
+        most = max([pretrain.episodes, *pretrain.episodes_per_task.values()])
+        corpus = range(pretrain.corpus_seed, pretrain.corpus_seed + most)
         if corpus.start < fine_tuning.stop and fine_tuning.start < corpus.stop:
             raise p.error(f"{p.where('corpus_seed')}: the corpus's seeds {corpus.start}–"
                           f"{corpus.stop - 1} overlap the fine-tuning demos' {fine_tuning.start}–"

@@ -273,3 +273,53 @@ policies_per_variant = {ood-task = ["flow"]}
 ])
 def test_per_variant_tables_name_the_bad_entry(body: str, expected: str) -> None:
     assert expected in error(MINIMAL + body)
+
+
+def test_per_task_overrides_of_seeds_and_corpus() -> None:
+    from craft_cli.pipeline import load_stage, plan_recipe
+
+    text = """
+[collect]
+tasks = ["usb_insertion", "roll_plasticine"]
+episodes = 4
+[pretrain]
+steps = 5
+episodes = 10
+episodes_per_task = {roll_plasticine = 3}
+[train]
+variants = ["base", "craft"]
+seeds_per_variant = {base = [0, 1, 2], craft = [0, 1, 2]}
+seeds_per_task = {roll_plasticine = [0]}
+steps = 5
+"""
+    recipe = parse(text)
+    assert recipe.train.seeds_for("craft", "usb_insertion") == (0, 1, 2)
+    assert recipe.train.seeds_for("craft", "roll_plasticine") == (0,)
+    assert recipe.pretrain.episodes_for("roll_plasticine") == 3
+    assert recipe.pretrain.episodes_for("usb_insertion") == 10
+    registry = {"usb_insertion": SimpleNamespace(variants=("nominal",)),
+                "roll_plasticine": SimpleNamespace(variants=("nominal", "ood-object"))}
+    plan = plan_recipe(recipe, loader=load_stage, tasks=registry)
+    trains = [(s.id.split()[1], s.config.seed) for s in plan.steps if s.stage == "train"]
+    assert sorted(seed for name, seed in trains if "roll" in name) == [0, 0]  # base, craft
+    assert sorted(seed for name, seed in trains if "usb" in name) == [0, 0, 1, 1, 2, 2]
+    corpus = {(s.config.task, s.config.variant): s.config.episodes for s in plan.steps
+              if s.stage == "collect" and "corpus" in s.id}
+    assert corpus == {("usb_insertion", "nominal"): 10, ("roll_plasticine", "nominal"): 3,
+                      ("roll_plasticine", "ood-object"): 3}
+
+
+@pytest.mark.parametrize("body, expected", [
+    ('[train]\nseeds_per_task = {wipe_whiteboard = [0]}\n',
+     "'seeds_per_task' in [train] names 'wipe_whiteboard', not in [collect] tasks"),
+    ('[pretrain]\nepisodes = 5\nepisodes_per_task = {wipe_whiteboard = 2}\n',
+     "'episodes_per_task' in [pretrain] names 'wipe_whiteboard', not in the corpus's tasks"),
+    ('[pretrain]\nepisodes_per_task = {peg = 2}\n',
+     "'episodes_per_task' in [pretrain] needs a corpus of its own: set 'episodes'"),
+    ('[pretrain]\nepisodes = 5\nepisodes_per_task = {peg = 0}\n',
+     "'episodes_per_task' in [pretrain]: 'peg' must be an integer >= 1, got 0"),
+    ('[pretrain]\nepisodes = 5\nepisodes_per_task = {peg = "many"}\n',
+     "'episodes_per_task' in [pretrain]: 'peg' must be an integer >= 1, got 'many'"),
+])
+def test_per_task_tables_name_the_bad_entry(body: str, expected: str) -> None:
+    assert expected in error(MINIMAL + body)
