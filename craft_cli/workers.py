@@ -11,11 +11,13 @@ Processes are spawned (no forked torch or MuJoCo state) and started on the first
 from __future__ import annotations
 
 import multiprocessing
+import os
 import queue
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
+from stages.common.backends import _die_with_parent
 from stages.common.errors import BadInput, CraftError, StageFailed
 
 if TYPE_CHECKING:
@@ -24,9 +26,12 @@ if TYPE_CHECKING:
 _QUEUE: Any = None  # the worker process's end of the parent's message queue
 
 
-def _init(messages: Any) -> None:
+def _init(parent: int, messages: Any) -> None:
+    """Worker initializer: die with the parent (a killed ``craft run`` leaves no training
+    behind, as collect's and eval's workers), then keep the queue."""
     global _QUEUE
     _QUEUE = messages
+    _die_with_parent(parent, None)
 
 
 def _run_step(root: str, step_id: str, args: tuple, kwargs: dict) -> tuple[str, Any]:
@@ -66,7 +71,7 @@ class StepPool:
             ctx = multiprocessing.get_context("spawn")
             self._messages = ctx.Queue()
             self._pool = ProcessPoolExecutor(self.size, mp_context=ctx, initializer=_init,
-                                             initargs=(self._messages,))
+                                             initargs=(os.getpid(), self._messages))
         return self._pool
 
     def run(self, cache: Cache, steps: list, calls: list[tuple[tuple, dict]],

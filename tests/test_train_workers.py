@@ -55,6 +55,22 @@ def fake_train(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
     return out_dir
 
 
+def lingering_train(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
+    """Writes its pid, then keeps appending to a heartbeat file for 60 s."""
+    (out_dir / f"worker-{os.getpid()}").write_text("")
+    with open(out_dir / "beat", "a") as beat:
+        for _ in range(3000):
+            beat.write("x")
+            beat.flush()
+            time.sleep(0.02)
+    return out_dir
+
+
+def lingering_loader(name: str) -> pipeline.StageImpl:
+    return pipeline.StageImpl(name, AnyConfig,
+                              lingering_train if name == "train" else fake_other)
+
+
 def fake_other(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
     (out_dir / "ran.json").write_text(json.dumps({"pid": os.getpid(), "start": time.time(),
                                                   "end": time.time(), "runtime": runtime}))
@@ -137,3 +153,35 @@ def test_a_failing_training_is_raised_after_its_batch_mate_is_cached(tmp_path: P
 def test_workers_must_be_positive() -> None:
     with pytest.raises(BadInput, match="workers"):
         parse_recipe(RECIPE.format(workers=0, steps=5), "w.toml")
+
+
+def test_training_workers_die_when_craft_run_is_killed(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    import faults_support as fs
+
+    script = ("import sys\n"
+              "from pathlib import Path\n"
+              "import test_train_workers as t\n"
+              "from craft_cli import pipeline\n"
+              "from craft_cli.cache import Cache\n"
+              "from craft_cli.recipe import parse_recipe\n"
+              "recipe = parse_recipe(t.RECIPE.format(workers=2, steps=5), 'w.toml')\n"
+              "plan = pipeline.plan_recipe(recipe, t.lingering_loader, None)\n"
+              f"pipeline.execute(plan, Cache({str(tmp_path / 'cache')!r}))\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], env=fs.env(),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    work = tmp_path / "cache" / ".work"
+    workers: list[int] = []
+
+    def two_workers() -> bool:
+        workers[:] = [int(p.name.split("-")[1]) for p in work.glob("train-*/worker-*")]
+        return len(workers) == 2
+
+    try:
+        fs.wait_for(two_workers, 120, "two trainings at once")
+    finally:
+        if len(workers) < 2:
+            parent.kill()
+    fs.kill_and_check_workers(parent, workers, work)
