@@ -6,7 +6,8 @@ Exit codes: 0 ok, 1 stage failure, 2 bad input. Everything heavy (torch, mujoco,
 modules, rich) is imported inside the command functions, so ``craft --help`` stays fast.
 
 This module holds the Typer app, its root options and the registration of the commands; the
-commands live in :mod:`craft_cli.commands_stages` (collect ... run),
+commands live in :mod:`craft_cli.commands_stages` (collect ... eval),
+:mod:`craft_cli.commands_run` (report, run),
 :mod:`craft_cli.commands_utility` (cache ls/verify/gc, tasks) and
 :mod:`craft_cli.commands_export` (export lerobot), the helpers they share in
 :mod:`craft_cli.cli_common`.
@@ -23,7 +24,8 @@ import typer
 from craft_cli import __version__
 from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt
 from craft_cli.commands_export import export_lerobot
-from craft_cli.commands_stages import collect, convert, evaluate, pretrain, report, run, train
+from craft_cli.commands_run import report, run
+from craft_cli.commands_stages import collect, convert, evaluate, pretrain, train
 from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, tasks
 from stages.common.errors import CraftError
 
@@ -67,7 +69,7 @@ def _root(
 # --------------------------------------------------------------------------------------------
 # registration; the order here is the order of `craft --help`
 
-# stage commands (craft_cli.commands_stages)
+# stage commands (craft_cli.commands_stages, craft_cli.commands_run)
 app.command()(collect)
 app.command()(convert)
 app.command()(train)

@@ -333,7 +333,6 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     from craft_cli.workers import StepPool
 
     reporter = reporter or Reporter()
-    paths: dict[str, Path] = {}
     done: dict[str, Outcome] = {}
     with StepPool(max(plan.workers.values(), default=1)) as pool:
         for i, step in enumerate(plan.steps):
@@ -343,9 +342,9 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
             batch = [step]
             if n > 1 and cache.lookup(step.stage, step.key) is None:
                 batch += [s for s in plan.steps[i + 1:] if s.stage == step.stage
-                          and s.id not in done and _ready(s, paths)
+                          and s.id not in done and _ready(s, done)
                           and cache.lookup(s.stage, s.key) is None][:n - 1]
-            calls = [_call(plan, cache, s, paths, verify_inputs) for s in batch]
+            calls = [_call(plan, cache, s, done, verify_inputs) for s in batch]
             if len(batch) == 1:
                 outcomes = [cache.run(*calls[0][0], progress=reporter.progress(step),
                                       **calls[0][1])]
@@ -355,22 +354,21 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
                 if outcome.key != s.key:  # the plan's keys and the cache's must be one function
                     raise StageFailed(f"{s.id}: planned key {s.key[:16]} != cache key "
                                       f"{outcome.key[:16]}")
-                paths[s.id] = outcome.path
                 done[s.id] = outcome
                 if len(batch) == 1:
                     reporter.done(s, outcome)
     return [done[s.id] for s in plan.steps]
 
 
-def _ready(step: Step, paths: Mapping[str, Path]) -> bool:
-    return all((ref in paths) if isinstance(ref, str) else all(r in paths for r in ref)
+def _ready(step: Step, done: Mapping[str, Outcome]) -> bool:
+    return all((ref in done) if isinstance(ref, str) else all(r in done for r in ref)
                for ref in step.inputs.values())
 
 
-def _call(plan: Plan, cache: Cache, step: Step, paths: Mapping[str, Path],
+def _call(plan: Plan, cache: Cache, step: Step, done: Mapping[str, Outcome],
           verify_inputs: bool) -> tuple[tuple, dict[str, Any]]:
     """The arguments of ``cache.run`` for ``step`` (its inputs must be done)."""
-    inputs = {name: (paths[ref] if isinstance(ref, str) else [paths[r] for r in ref])
+    inputs = {name: (done[ref].path if isinstance(ref, str) else [done[r].path for r in ref])
               for name, ref in step.inputs.items()}
     impl = plan.impls[step.stage]
     runtime = resume_mod.runtime_for(step.stage, cache.work_dir(step.stage, step.key),

@@ -1,0 +1,146 @@
+"""The commands that end a chain: ``craft report`` (eval artifacts -> tables and plots) and
+``craft run`` (a whole recipe through the cache, or ``--dry-run``: every stage's key and
+hit/miss). Like the stage commands in :mod:`craft_cli.commands_stages`, each prints its
+artifact's path as the last line of stdout and imports the heavy modules inside.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from craft_cli import pipeline
+from craft_cli.cache_files import KEY_PREFIX_LEN
+from craft_cli.cli_common import (
+    CacheDirOpt,
+    JsonOpt,
+    Options,
+    VerboseOpt,
+    VerifyInputsOpt,
+    emit,
+    guard,
+    merge_options,
+    open_cache,
+    resolve_artifact,
+    run_stage,
+)
+from craft_cli.recipe import load_recipe
+from stages.common.errors import BadInput
+
+
+@guard
+def report(
+    ctx: typer.Context,
+    results: Annotated[list[str], typer.Argument(metavar="RESULTS...", show_default=False,
+                                                 help="Eval artifacts (directories or key prefixes).")],
+    out: Annotated[Path | None, typer.Option(
+        show_default=False, help="Also copy the report's files into this directory.")] = None,
+    verify_inputs: VerifyInputsOpt = False,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Write a Markdown report and PNG plots: success per variant with Wilson intervals,
+    training curves. Prints the report artifact's path."""
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    paths = [resolve_artifact(cache, r, "eval", "RESULTS") for r in results]
+    outcome = run_stage(opts, "report", {}, {"results": paths}, "report", verify_inputs)
+    extra = {}
+    if out is not None:
+        _export(outcome.path, out)
+        extra["exported"] = str(out.absolute())
+        print(f"copied the report to {out}", file=sys.stderr)
+    emit(opts, outcome, extra)
+
+
+def _export(artifact: Path, out: Path) -> None:
+
+    try:
+        shutil.copytree(artifact, out, dirs_exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"--out {out}: cannot copy the report there: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# craft run
+
+
+@guard
+def run(
+    ctx: typer.Context,
+    recipe: Annotated[Path, typer.Argument(metavar="RECIPE.toml", show_default=False,
+                                           help="A recipe file (see recipes/quickstart.toml).")],
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="Show each stage's key and hit/miss (with the reason); run nothing.")] = False,
+    out: Annotated[Path | None, typer.Option(
+        show_default=False, help="Also copy the report's files into this directory.")] = None,
+    verify_inputs: VerifyInputsOpt = False,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Run the whole chain of a recipe, every stage through the cache.
+
+    collect (per task) -> convert -> train (per policy x variant x seed) -> eval (per checkpoint x
+    eval variant) -> report. A second run of the same recipe is all cache hits; changing one
+    field re-runs exactly the stages downstream of it. Prints the report's path last.
+    """
+
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    loaded = load_recipe(recipe)
+    plan = pipeline.plan_recipe(loaded)
+    cache = open_cache(opts)
+    if dry_run:
+        _print_dry_run(opts, plan, pipeline.status(plan, cache))
+        return
+    from craft_cli.console import StageConsole
+
+    with StageConsole() as ui:
+        cache.log = ui.note
+        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui), verify_inputs=verify_inputs)
+    final = outcomes[-1]
+    steps = [{"id": s.id, "stage": s.stage, "key": o.key, "hit": o.hit, "artifact": str(o.path)}
+             for s, o in zip(plan.steps, outcomes)]
+    built = sum(not o.hit for o in outcomes)
+    print(f"{len(outcomes)} stages: {built} built, {len(outcomes) - built} cached", file=sys.stderr)
+    extra: dict[str, Any] = {"steps": steps} if opts.json else {}
+    if out is not None:
+        _export(final.path, out)
+        extra["exported"] = str(out.absolute())
+        print(f"copied the report to {out}", file=sys.stderr)
+    emit(opts, final, extra or None)
+
+
+class _ConsoleReporter:
+    def __init__(self, ui: Any):
+        self.ui = ui
+
+    def progress(self, step: Any) -> Any:
+        return self.ui.progress(step.id)
+
+    def done(self, step: Any, outcome: Any) -> None:
+        self.ui.finished(step.id, outcome)
+
+
+def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
+    from craft_cli.console import stdout_table
+
+    final = statuses[-1]
+    if opts.json:
+        typer.echo(json.dumps({"dry_run": True, "recipe": plan.recipe.source,
+                               "skipped": list(getattr(plan, "skipped", [])),
+                               "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
+                                          "hit": s.hit, "reason": s.reason, "artifact": str(s.path)}
+                                         for s in statuses],
+                               "artifact": str(final.path)}))
+        return
+    rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
+             s.reason] for s in statuses]
+    stdout_table(["stage", "step", "key", "status", "reason"], rows)
+    for skipped in getattr(plan, "skipped", []):
+        typer.echo(f"skipped: {skipped}")
+    misses = sum(not s.hit for s in statuses)
+    typer.echo(f"{misses} of {len(statuses)} stages would run")
+    typer.echo(str(final.path))
