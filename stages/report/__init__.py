@@ -12,7 +12,9 @@ that check the numbers: task, eval_variant, policy, train_variant, seed, success
 The stage is split by concept: :mod:`.loading` (results.json, metrics/reliance logs),
 :mod:`.tables` (the paper's Tables I–III and numbers, pooling over training seeds),
 :mod:`.figures` (the PNGs), :mod:`.reintegration` (each CRAFT run's end-of-training image
-reliance against its base run's: did vision come back?) and :mod:`.text` (markdown and HTML);
+reliance against its base run's: did vision come back?), :mod:`.diagnosis` (where each task
+fails: base beside its training scenes, ``privileged`` and ``privileged-force``) and
+:mod:`.text` (markdown and HTML);
 this module keeps the stage's config and :func:`run`.
 """
 
@@ -27,6 +29,7 @@ from typing import Any
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
+from stages.report.diagnosis import diagnose
 from stages.report.figures import (
     plot_curriculum,
     plot_reliance,
@@ -167,6 +170,11 @@ def run(
         # each CRAFT run's end-of-training image reliance against its base run's
         "reintegration": [{**dataclasses.asdict(e), "ratio": e.ratio,
                            "reintegrated": e.reintegrated} for e in reintegration_of(results)],
+        # per task and backbone: base's nominal success beside privileged, privileged-force
+        "diagnosis": [{"task": d.task, "policy": d.policy,
+                       "cells": {k: list(v) for k, v in d.cells.items()},
+                       "metrics": {k: list(v) for k, v in d.metrics.items()},
+                       "verdict": d.verdict} for d in diagnose(results)],
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out_dir / CELLS_FILE).write_text(json.dumps(cells(results), indent=1) + "\n")

@@ -7,6 +7,8 @@ import html
 from pathlib import Path
 from typing import Any
 
+from stages.report.diagnosis import HEADER as DIAGNOSIS_HEADER
+from stages.report.diagnosis import diagnose
 from stages.report.loading import CHECKPOINT_COLUMNS, Result, is_number, load_checkpoints
 from stages.report.reintegration import HEADER as REINTEGRATION_HEADER
 from stages.report.reintegration import Reintegration, reintegration, verdict
@@ -162,6 +164,20 @@ def _reintegration_md(entries: list[Reintegration]) -> list[str]:
             verdict(entries), "", *_md_table(REINTEGRATION_HEADER, [e.row() for e in entries]), ""]
 
 
+_DIAGNOSIS_NOTE = ("Base's nominal success (pooled over its training seeds) beside the runs "
+                   "that locate a failure: base on its own training scenes (a failure to fit), "
+                   "`privileged` with the object's true pose (perception), `privileged-force` "
+                   "with the pose and torque (force).")
+
+
+def _diagnosis_md(results: list[Result]) -> list[str]:
+    entries = diagnose(results)
+    if not entries:
+        return []
+    return ["## Where does each task fail?", "", _DIAGNOSIS_NOTE, "",
+            *_md_table(DIAGNOSIS_HEADER, [e.row() for e in entries]), ""]
+
+
 def markdown_report(title: str, results: list[Result], notes: list[str], reliance: bool = False,
               tables: list[PaperTable] | None = None, torque: bool = False,
               curriculum: bool = False) -> str:
@@ -210,6 +226,7 @@ def markdown_report(title: str, results: list[Result], notes: list[str], relianc
             "(dashed): KL and λ over training, and how much the actions depend on the images:"),
            "", "![the VIB curriculum](curriculum.png)", ""] if curriculum else []),
         *_reintegration_md(reintegration(results)),
+        *_diagnosis_md(results),
         *(f"- note: {n}" for n in notes),
         *([""] if notes else []),
         "## Paper context",
@@ -257,6 +274,10 @@ def html_report(title: str, results: list[Result], notes: list[str], figures: li
         extra += ("<h2>Does vision come back?</h2>"
                   f"<p>{esc(verdict(entries))}</p>"
                   + _html_table(REINTEGRATION_HEADER, [e.row() for e in entries]))
+    diagnoses = diagnose(results)
+    if diagnoses:
+        extra += (f"<h2>Where does each task fail?</h2><p>{esc(_DIAGNOSIS_NOTE)}</p>"
+                  + _html_table(DIAGNOSIS_HEADER, [d.row() for d in diagnoses]))
     note_items = "".join(f"<li>{esc(n)}</li>" for n in notes)
     paper_note = "<br>".join(esc(line) for line in PAPER_NOTE.splitlines())
     return (
