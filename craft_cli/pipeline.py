@@ -204,7 +204,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         converts[task] = convert
     bases: dict[str, str] = {}  # policy -> its pretrain step
     if p.enabled:
-        corpus = [converts[task].id for task in c.tasks]
+        corpus = [converts[task].id for task in p.tasks or c.tasks]
         if p.episodes:
             corpus = []
             fallback = (c.values.get("variant", default(impls["collect"].config_cls, "variant")),)
@@ -240,7 +240,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                                 inputs={"dataset": convert.id, "base": bases[policy]})
                 steps.append(features)
             for variant in t.variants:
-                if not t.trains(policy, variant):
+                if not t.trains(policy, variant, task):
                     continue
                 for seed in t.seeds_for(variant, task):
                     run_name = f"{task} {policy}/{variant} seed {seed}"

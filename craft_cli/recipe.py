@@ -17,6 +17,7 @@ example)::
                workers,         # trainings at once, one thread each (runtime only)
                seeds_per_variant = {craft = [0, 1, 2]},   # per-variant overrides of the grid
                seeds_per_task = {roll_plasticine = [0]},  # per-task: every variant's seeds
+               variants_per_task = {roll_plasticine = ["base", "craft"]},  # a task's variants
                policies_per_variant = {vib = ["flow"]}
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
                splits = ["eval", "train"]   # also roll out on the demos' own scenes
@@ -109,6 +110,9 @@ class TrainTable(StageTable):
         {}, "task -> its training seeds for every variant, overriding seeds and "
         "seeds_per_variant for that task (e.g. one seed of a task whose trials are slow).",
         low=0, high=MAX_SEED)
+    variants_per_task: Mapping[str, tuple[str, ...]] = setting(
+        {}, "task -> the variants trained for it (default: every variant), e.g. only base, "
+        "+VIB and CRAFT for a task whose trials are slow.")
     workers: int = setting(
         1, "Trainings run at once, each in a process of its own on one thread (not in the "
         "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
@@ -119,7 +123,9 @@ class TrainTable(StageTable):
             return self.seeds_per_task[task]
         return self.seeds_per_variant.get(variant, self.seeds)
 
-    def trains(self, policy: str, variant: str) -> bool:
+    def trains(self, policy: str, variant: str, task: str | None = None) -> bool:
+        if task is not None and variant not in self.variants_per_task.get(task, (variant,)):
+            return False
         return policy in self.policies_per_variant.get(variant, (policy,))
 
 
@@ -159,7 +165,7 @@ TABLES: dict[str, tuple[type, type, tuple[str, ...], dict[str, str]]] = {
     "collect": (CollectTable, CollectConfig,
                 ("episodes", "seed", "variant", "operator", "camera_size"), {"tasks": "task"}),
     "convert": (StageTable, ConvertConfig, ("rate_hz", "image_size"), {}),
-    "pretrain": (PretrainTable, PretrainConfig, ("steps", "seed"), {"tasks": "task"}),
+    "pretrain": (PretrainTable, PretrainConfig, ("steps", "seed"), {}),
     "train": (TrainTable, TrainConfig, ("steps",),
               {"policies": "policy", "variants": "variant", "seeds": "seed"}),
     "eval": (EvalTable, EvalConfig, ("trials", "seed"), {"variants": "variant"}),
@@ -216,6 +222,13 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
     _policies_known(t, train.policies_per_variant, train.policies)
 
     t.per_variant("seeds_per_task", train.seeds_per_task, collect.tasks, "[collect] tasks")
+    t.per_variant("variants_per_task", train.variants_per_task, collect.tasks, "[collect] tasks")
+    for task, names in train.variants_per_task.items():
+        unknown = [v for v in names if v not in train.variants]
+        if unknown:
+            raise t.error(f"{t.where('variants_per_task')}: '{task}' names "
+                          f"{', '.join(unknown)}, not in [train] variants "
+                          f"({', '.join(train.variants)})")
 
     p, pkw = tables["pretrain"]
     pretrain = PretrainTable(**{**pkw, "values": seeded["pretrain"], "enabled": "pretrain" in data})
@@ -228,6 +241,10 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
                       f"{p.where('episodes')} too")
     p.per_variant("episodes_per_task", pretrain.episodes_per_task,
                   pretrain.tasks or collect.tasks, "the corpus's tasks")
+    if not pretrain.episodes:  # pretraining on the fine-tuning datasets: [collect]'s tasks
+        p.per_variant("tasks", {name: None for name in pretrain.tasks}, collect.tasks,
+                      "[collect] tasks (without 'episodes' the corpus is the fine-tuning "
+                      "datasets)")
     if pretrain.episodes:
         first = collect.values["seed"]
         fine_tuning = range(first, first + collect.values.get(

@@ -290,10 +290,20 @@ episodes_per_task = {roll_plasticine = 3}
 variants = ["base", "craft"]
 seeds_per_variant = {base = [0, 1, 2], craft = [0, 1, 2]}
 seeds_per_task = {roll_plasticine = [0]}
+variants_per_task = {usb_insertion = ["base", "craft"], roll_plasticine = ["craft"]}
 steps = 5
 """
     recipe = parse(text)
     assert recipe.train.seeds_for("craft", "usb_insertion") == (0, 1, 2)
+    # the corpus's tasks, apart from the fine-tuning tasks: a task new to the base
+    only_usb = plan_recipe(parse(text.replace("[pretrain]\n", '[pretrain]\ntasks = ["usb_insertion"]\n')
+                                 .replace("episodes_per_task = {roll_plasticine = 3}\n", "")),
+                           loader=load_stage, tasks={
+                               "usb_insertion": SimpleNamespace(variants=("nominal",)),
+                               "roll_plasticine": SimpleNamespace(variants=("nominal",))})
+    assert [s.config.task for s in only_usb.steps if "corpus" in s.id and s.stage == "collect"] \
+        == ["usb_insertion"]
+    assert any(s.stage == "train" and "roll_plasticine" in s.id for s in only_usb.steps)
     assert recipe.train.seeds_for("craft", "roll_plasticine") == (0,)
     assert recipe.pretrain.episodes_for("roll_plasticine") == 3
     assert recipe.pretrain.episodes_for("usb_insertion") == 10
@@ -301,7 +311,8 @@ steps = 5
                 "roll_plasticine": SimpleNamespace(variants=("nominal", "ood-object"))}
     plan = plan_recipe(recipe, loader=load_stage, tasks=registry)
     trains = [(s.id.split()[1], s.config.seed) for s in plan.steps if s.stage == "train"]
-    assert sorted(seed for name, seed in trains if "roll" in name) == [0, 0]  # base, craft
+    assert [s.config.variant for s in plan.steps if s.stage == "train" and "roll" in s.id] == [
+        "craft"]  # variants_per_task: roll_plasticine's craft only, one seed
     assert sorted(seed for name, seed in trains if "usb" in name) == [0, 0, 1, 1, 2, 2]
     corpus = {(s.config.task, s.config.variant): s.config.episodes for s in plan.steps
               if s.stage == "collect" and "corpus" in s.id}
@@ -312,8 +323,16 @@ steps = 5
 @pytest.mark.parametrize("body, expected", [
     ('[train]\nseeds_per_task = {wipe_whiteboard = [0]}\n',
      "'seeds_per_task' in [train] names 'wipe_whiteboard', not in [collect] tasks"),
+    ('[train]\nvariants_per_task = {wipe_whiteboard = ["base"]}\n',
+     "'variants_per_task' in [train] names 'wipe_whiteboard', not in [collect] tasks"),
+    ('[train]\nvariants = ["base", "craft"]\nvariants_per_task = {peg = ["vib"]}\n',
+     "'variants_per_task' in [train]: 'peg' names vib, not in [train] variants (base, craft)"),
+    ('[train]\nvariants_per_task = {peg = []}\n',
+     "'variants_per_task' in [train]: 'peg' must not be empty"),
     ('[pretrain]\nepisodes = 5\nepisodes_per_task = {wipe_whiteboard = 2}\n',
      "'episodes_per_task' in [pretrain] names 'wipe_whiteboard', not in the corpus's tasks"),
+    ('[pretrain]\ntasks = ["hole"]\n',
+     "'tasks' in [pretrain] names 'hole', not in [collect] tasks (without 'episodes'"),
     ('[pretrain]\nepisodes_per_task = {peg = 2}\n',
      "'episodes_per_task' in [pretrain] needs a corpus of its own: set 'episodes'"),
     ('[pretrain]\nepisodes = 5\nepisodes_per_task = {peg = 0}\n',

@@ -76,10 +76,16 @@ def test_pretrained_recipe_fine_tunes_every_variant_from_one_base_on_cached_feat
     demos = {s.config.task: range(s.config.seed, s.config.seed + s.config.episodes)
              for s in by_stage["collect"] if s.config.seed < 100_000}
     corpus = [s for s in by_stage["collect"] if s.config.seed >= 100_000]
-    assert set(demos) == {"usb_insertion", "shaft_in_hole", "flip_carton", "wipe_whiteboard"}
+    rigid = {"usb_insertion", "shaft_in_hole", "flip_carton", "wipe_whiteboard"}
+    assert set(demos) == rigid | {"roll_plasticine"}
     assert all(len(r) == 50 for r in demos.values())
     assert {(s.config.task, s.config.variant) for s in corpus} >= {
-        (t, "nominal") for t in demos}  # every task's corpus, its variants too
+        (t, "nominal") for t in rigid}  # every rigid task's corpus, its variants too
+    assert {s.config.task for s in corpus} == rigid  # roll_plasticine: new to the base
+    roll = {(s.config.policy, s.config.variant, s.config.seed) for s in by_stage["train"]
+            if s.config.seed is not None and "roll_plasticine" in s.id}
+    assert roll == {("flow", "base", 0), ("flow", "vib", 0), ("flow", "craft", 0),
+                    ("diffusion", "base", 0), ("diffusion", "craft", 0)}
     pretrains = {s.config.policy: s for s in by_stage["pretrain"]}
     assert set(pretrains) == {"flow", "diffusion"}
     for s in by_stage["train"]:
