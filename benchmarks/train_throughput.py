@@ -6,7 +6,7 @@ stage's own per-step timers.
 
     python benchmarks/train_throughput.py [--steps 30] [--batch-size 32] [--image-size 96]
         [--dataset PATH/dataset.hdf5] [--device auto] [--threads 1] [--variant craft]
-        [--cnn-width 64] [--keypoint-stride 8] [--json]
+        [--cnn-width 64] [--keypoint-stride 8] [--repeats 1] [--json]
 
 The encoder defaults to the one ``recipes/pretrained_cpu.toml`` pretrains and fine-tunes
 (width 64, a 12 x 12 keypoint map); ``--cnn-width 32 --keypoint-stride 16`` measures the train
@@ -52,6 +52,10 @@ def main() -> None:
     parser.add_argument("--keypoint-stride", type=int, default=8,
                         help="the camera encoders' total stride, 8 or 16 (default: "
                         "recipes/pretrained_cpu.toml's)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs of each mode, interleaved (train, frozen, train, ...); the "
+                        "figures are the medians, the spread is printed (this machine's "
+                        "step times vary by ±20%% from run to run)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
 
@@ -77,27 +81,35 @@ def main() -> None:
         base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args, encoder)
         rows = []
         for policy in args.policies.split(","):
+            runs: dict[str, list[dict]] = {"train": [], "frozen": []}
+            for repeat in range(args.repeats):
+                for mode in ("train", "frozen"):
+                    config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
+                                         batch_size=args.batch_size, chunk=args.chunk,
+                                         checkpoints=1, reliance_windows=2, encoder=mode,
+                                         **encoder)
+                    inputs = {"dataset": dataset}
+                    if mode == "frozen":
+                        inputs.update(base=base[policy], features=features[policy])
+                    out = Path(tmp) / f"{policy}-{mode}-{repeat}"
+                    run(config, inputs, out, threads=args.threads, device=str(device),
+                        embeddings=embeddings)
+                    lines = (out / "metrics.jsonl").read_text().splitlines()
+                    timed = [json.loads(x) for x in lines][args.warmup:]
+                    data_s = sum(r["data_s"] for r in timed)
+                    compute_s = sum(r["compute_s"] for r in timed)
+                    summary = json.loads((out / "summary.json").read_text())
+                    runs[mode].append({"params": summary["params"],
+                                       "data_share": data_s / (data_s + compute_s),
+                                       "ms_per_step": 1e3 * (data_s + compute_s) / len(timed)})
             row = {"policy": policy}
-            for mode in ("train", "frozen"):
-                config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
-                                     batch_size=args.batch_size, chunk=args.chunk,
-                                     checkpoints=1, reliance_windows=2, encoder=mode,
-                                     **encoder)
-                inputs = {"dataset": dataset}
-                if mode == "frozen":
-                    inputs.update(base=base[policy], features=features[policy])
-                out = Path(tmp) / f"{policy}-{mode}"
-                run(config, inputs, out, threads=args.threads, device=str(device),
-                    embeddings=embeddings)
-                records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-                timed = records[args.warmup:]
-                data_s = sum(r["data_s"] for r in timed)
-                compute_s = sum(r["compute_s"] for r in timed)
-                summary = json.loads((out / "summary.json").read_text())
-                row[mode] = {"params": summary["params"],
-                                "samples_per_s": len(timed) * args.batch_size / (data_s + compute_s),
-                                "data_share": data_s / (data_s + compute_s),
-                                "ms_per_step": 1e3 * (data_s + compute_s) / len(timed)}
+            for mode, measured in runs.items():
+                ms = [m["ms_per_step"] for m in measured]
+                median = float(np.median(ms))
+                row[mode] = {"params": measured[0]["params"],
+                             "samples_per_s": 1e3 * args.batch_size / median,
+                             "data_share": float(np.median([m["data_share"] for m in measured])),
+                             "ms_per_step": median, "ms_range": (min(ms), max(ms))}
             rows.append(row)
 
     if args.json:
@@ -109,20 +121,25 @@ def main() -> None:
                 "image_samples_per_s": round(r["train"]["samples_per_s"], 2),
                 "feature_samples_per_s": round(r["frozen"]["samples_per_s"], 2),
                 "ratio": round(r["frozen"]["samples_per_s"] / r["train"]["samples_per_s"], 2),
+                "image_ms_per_step": [round(x, 1) for x in r["train"]["ms_range"]],
+                "feature_ms_per_step": [round(x, 1) for x in r["frozen"]["ms_range"]],
                 "image_data_share": round(r["train"]["data_share"], 3),
                 "feature_data_share": round(r["frozen"]["data_share"], 3)} for r in rows}}))
         return
     print(f"device {device}, variant {args.variant}, batch {args.batch_size}, chunk "
           f"{args.chunk}, {info.image_size} px images, encoders of width {config.cnn_width} "
-          f"and stride {config.keypoint_stride}, {len(timed)} timed steps per run")
+          f"and stride {config.keypoint_stride}, {len(timed)} timed steps per run, "
+          f"{args.repeats} run(s) of each (medians; ms/step range)")
     print(f"{'backbone':<10} {'encoder':<8} {'params':>9} {'samples/s':>10} {'data %':>7} "
-          f"{'ms/step':>8} {'ratio':>6}")
+          f"{'ms/step':>8} {'range':>13} {'ratio':>6}")
     for r in rows:
         for encoder in ("train", "frozen"):
             x = r[encoder]
             ratio = x["samples_per_s"] / r["train"]["samples_per_s"]
+            spread = f"{x['ms_range'][0]:.1f}–{x['ms_range'][1]:.1f}"
             print(f"{r['policy']:<10} {encoder:<8} {x['params']:>9,} {x['samples_per_s']:>10.1f} "
-                  f"{100 * x['data_share']:>7.1f} {x['ms_per_step']:>8.1f} {ratio:>6.1f}")
+                  f"{100 * x['data_share']:>7.1f} {x['ms_per_step']:>8.1f} {spread:>13} "
+                  f"{ratio:>6.1f}")
 
 
 def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args,
