@@ -138,11 +138,16 @@ _CHECKPOINT_NOTE = ("Open loop on the validation demos: the largest joint error 
                     "that input is swapped for another window's.")
 
 
-def _checkpoints_md(results: list[Result]) -> list[str]:
-    rows = load_checkpoints(results)
+def _section_md(title: str, text: str, header: tuple[str, ...], rows: list) -> list[str]:
+    """A markdown section of a paragraph and a table; nothing without rows."""
     if not rows:
         return []
-    return ["## Checkpoints", "", _CHECKPOINT_NOTE, "", *_md_table(_CHECKPOINT_HEADER, rows), ""]
+    return [f"## {title}", "", text, "", *_md_table(header, rows), ""]
+
+
+def _checkpoints_md(results: list[Result]) -> list[str]:
+    return _section_md("Checkpoints", _CHECKPOINT_NOTE, _CHECKPOINT_HEADER,
+                       load_checkpoints(results))
 
 
 def _progress_md(results: list[Result]) -> list[str]:
@@ -158,10 +163,9 @@ def _progress_md(results: list[Result]) -> list[str]:
 
 
 def _reintegration_md(entries: list[Reintegration]) -> list[str]:
-    if not entries:
-        return []
-    return ["## Does vision come back? (each CRAFT run's image reliance against base's)", "",
-            verdict(entries), "", *_md_table(REINTEGRATION_HEADER, [e.row() for e in entries]), ""]
+    return _section_md("Does vision come back? (each CRAFT run's image reliance against "
+                       "base's)", verdict(entries) if entries else "", REINTEGRATION_HEADER,
+                       [e.row() for e in entries])
 
 
 _DIAGNOSIS_NOTE = ("Base's nominal success (pooled over its training seeds) beside the runs "
@@ -171,11 +175,8 @@ _DIAGNOSIS_NOTE = ("Base's nominal success (pooled over its training seeds) besi
 
 
 def _diagnosis_md(results: list[Result]) -> list[str]:
-    entries = diagnose(results)
-    if not entries:
-        return []
-    return ["## Where does each task fail?", "", _DIAGNOSIS_NOTE, "",
-            *_md_table(DIAGNOSIS_HEADER, [e.row() for e in entries]), ""]
+    return _section_md("Where does each task fail?", _DIAGNOSIS_NOTE, DIAGNOSIS_HEADER,
+                       [d.row() for d in diagnose(results)])
 
 
 def markdown_report(title: str, results: list[Result], notes: list[str], reliance: bool = False,
