@@ -330,8 +330,12 @@ def check_variant_streams(path: Path, variant: str, ref: str) -> None:
         check_streams(get_variant(variant), missing_streams(file), ref)
 
 
+_UPSTREAM = ("checkpoint", "dataset", "raw")  # the inputs that lead to the demos' task
+
+
 def _trained_task(cache: Cache, artifact: Path) -> str:
-    """The collect task upstream of a checkpoint, found by walking the manifests' inputs."""
+    """The collect task upstream of a checkpoint, found by walking the manifests' inputs
+    (through the dataset, never a fine-tune's base or its feature cache)."""
 
     path: Path | None = artifact
     for _ in range(8):
@@ -341,7 +345,8 @@ def _trained_task(cache: Cache, artifact: Path) -> str:
         task = (manifest.get("config") or {}).get("task")
         if isinstance(task, str):
             return task
-        refs = [v for v in (manifest.get("inputs") or {}).values() if isinstance(v, dict)]
+        inputs = manifest.get("inputs") or {}
+        refs = [inputs[name] for name in _UPSTREAM if isinstance(inputs.get(name), dict)]
         if not refs:
             break
         ref = Path(refs[0]["path"])

@@ -53,6 +53,10 @@ def test_pretrain_then_train_from_its_base(calls: Calls) -> None:
     trained = craft("train", str(dataset), "--base", base.name[:8], "--json")
     assert trained.exit_code == 0, trained.output
     assert json.loads(trained.stdout)["inputs"] == {"dataset": str(dataset), "base": str(base)}
+    # eval finds the task through the dataset, not the base (which has none)
+    evaluated = craft("eval", json.loads(trained.stdout)["artifact"], "--json")
+    assert evaluated.exit_code == 0, evaluated.output
+    assert "task='peg'" in (Path(json.loads(evaluated.stdout)["artifact"]) / "eval.txt").read_text()
     both = craft("train", str(dataset), "--base", str(base), "--from-scratch")
     assert both.exit_code == 2 and "exclude each other" in both.stderr
     wrong = craft("train", str(dataset), "--base", str(dataset))
