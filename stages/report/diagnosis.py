@@ -20,9 +20,8 @@ demonstrations' own actions through the same executor) are a benchmark, not a re
 
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass
-
-import numpy as np
 
 from stages.report.loading import Result, is_number
 
@@ -79,7 +78,7 @@ def _medians(results: list[Result]) -> dict[str, float]:
             for name, value in record.items():
                 if name not in _SKIPPED_METRICS and is_number(value):
                     values.setdefault(name, []).append(float(value))
-    return {name: float(np.median(v)) for name, v in sorted(values.items()) if v}
+    return {name: statistics.median(v) for name, v in sorted(values.items()) if v}
 
 
 def diagnose(results: list[Result]) -> list[Diagnosis]:
