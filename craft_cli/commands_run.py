@@ -125,22 +125,33 @@ class _ConsoleReporter:
 
 
 def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
-    from craft_cli.console import stdout_table
+    from craft_cli.console import duration, stdout_table
 
     final = statuses[-1]
+    built: dict[str, list[float]] = {}  # stage -> the build times of its cached steps
+    for s in statuses:
+        if s.hit and s.wall_s is not None:
+            built.setdefault(s.step.stage, []).append(s.wall_s)
+    total = sum(sum(v) for v in built.values())
     if opts.json:
         typer.echo(json.dumps({"dry_run": True, "recipe": plan.recipe.source,
                                "skipped": list(getattr(plan, "skipped", [])),
                                "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
-                                          "hit": s.hit, "reason": s.reason, "artifact": str(s.path)}
+                                          "hit": s.hit, "reason": s.reason, "artifact": str(s.path),
+                                          "wall_s": s.wall_s}
                                          for s in statuses],
+                               "built_wall_s": {stage: sum(v) for stage, v in built.items()},
                                "artifact": str(final.path)}))
         return
     rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
-             s.reason] for s in statuses]
-    stdout_table(["stage", "step", "key", "status", "reason"], rows)
+             duration(s.wall_s) if s.wall_s is not None else "", s.reason] for s in statuses]
+    stdout_table(["stage", "step", "key", "status", "built in", "reason"], rows)
     for skipped in getattr(plan, "skipped", []):
         typer.echo(f"skipped: {skipped}")
     misses = sum(not s.hit for s in statuses)
     typer.echo(f"{misses} of {len(statuses)} stages would run")
+    if built:
+        parts = ", ".join(f"{stage} {len(v)} in {duration(sum(v))}" for stage, v in built.items())
+        typer.echo(f"the cached ones took {duration(total)} of stage time (summed: trainings run "
+                   f"at once overlap): {parts}")
     typer.echo(str(final.path))

@@ -103,10 +103,11 @@ class StageConsole:
             self.note(f"  cached  {label}  [{where}]")
         else:
             wall = time.perf_counter() - self._started.get(label, time.perf_counter())
-            self.note(f"  built   {label}  [{where}] in {_duration(wall)}")
+            self.note(f"  built   {label}  [{where}] in {duration(wall)}")
 
 
-def _duration(seconds: float) -> str:
+def duration(seconds: float) -> str:
+    """``12.3 s``, ``4 min 26 s``, ``2 h 05 min``."""
     if seconds < 60:
         return f"{seconds:.1f} s"
     minutes, secs = divmod(round(seconds), 60)

@@ -23,6 +23,7 @@ from typing import Any
 
 from craft_cli import resume as resume_mod
 from craft_cli.cache import Cache, Outcome
+from craft_cli.cache_files import read_manifest
 from craft_cli.keys import compute_key, key_material
 from craft_cli.recipe import Recipe, check_names
 from stages.common.errors import BadInput, StageFailed
@@ -149,6 +150,7 @@ class StepStatus:
     hit: bool
     path: Path
     reason: str  # "" for a hit
+    wall_s: float | None = None  # a hit's build time, from its manifest (None: not recorded)
 
 
 _UNSET: Any = object()
@@ -303,7 +305,10 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
     for step in plan.steps:
         path = cache.lookup(step.stage, step.key)
         if path is not None:
-            out.append(StepStatus(step, True, path, ""))
+            timings = (read_manifest(path) or {}).get("timings") or {}
+            wall = timings.get("wall_s") if isinstance(timings, dict) else None
+            out.append(StepStatus(step, True, path, "",
+                                  float(wall) if isinstance(wall, (int, float)) else None))
         else:
             note = functools.partial(resume_mod.work_note, step.stage)
             out.append(StepStatus(step, False, cache.artifact_dir(step.stage, step.key),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from cli_support import COMMANDS, RECIPE, ROOT, Calls, craft, fake_stages, last_line  # noqa: F401
 
 from craft_cli import pipeline
@@ -134,6 +135,13 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
 
     dry = craft("run", "r.toml", "--dry-run", "--json")
     assert all(step["hit"] for step in json.loads(dry.stdout)["steps"]) and calls == []
+    # what the cached stages cost, from their manifests: per step, and summed per stage
+    built = {s["id"]: s["wall_s"] for s in json.loads(dry.stdout)["steps"]}
+    manifest = json.loads((report / "manifest.json").read_text())
+    assert built["report tiny"] == manifest["timings"]["wall_s"] >= 0
+    assert json.loads(dry.stdout)["built_wall_s"]["train"] == pytest.approx(
+        built["train peg flow/craft seed 0"] + built["train peg flow/base seed 0"])
+    assert "the cached ones took " in craft("run", "r.toml", "--dry-run").stdout
 
     Path("r.toml").write_text(RECIPE.replace("steps = 5", "steps = 6"))
     dry = json.loads(craft("run", "r.toml", "--dry-run", "--json").stdout)
