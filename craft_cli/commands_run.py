@@ -133,6 +133,7 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
         if s.hit and s.wall_s is not None:
             built.setdefault(s.step.stage, []).append(s.wall_s)
     total = sum(sum(v) for v in built.values())
+    busy = pipeline.busy_seconds(s.span for s in statuses if s.hit and s.span is not None)
     if opts.json:
         typer.echo(json.dumps({"dry_run": True, "recipe": plan.recipe.source,
                                "skipped": list(getattr(plan, "skipped", [])),
@@ -141,6 +142,7 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
                                           "wall_s": s.wall_s}
                                          for s in statuses],
                                "built_wall_s": {stage: sum(v) for stage, v in built.items()},
+                               "built_busy_s": busy,
                                "artifact": str(final.path)}))
         return
     rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
@@ -152,6 +154,6 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
     typer.echo(f"{misses} of {len(statuses)} stages would run")
     if built:
         parts = ", ".join(f"{stage} {len(v)} in {duration(sum(v))}" for stage, v in built.items())
-        typer.echo(f"the cached ones took {duration(total)} of stage time (summed: trainings run "
-                   f"at once overlap): {parts}")
+        typer.echo(f"the cached ones took {duration(total)} of stage time (summed: {parts}) "
+                   f"and {duration(busy)} of wall time (their builds' intervals merged)")
     typer.echo(str(final.path))

@@ -142,6 +142,7 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
     assert json.loads(dry.stdout)["built_wall_s"]["train"] == pytest.approx(
         built["train peg flow/craft seed 0"] + built["train peg flow/base seed 0"])
     assert "the cached ones took " in craft("run", "r.toml", "--dry-run").stdout
+    assert json.loads(dry.stdout)["built_busy_s"] > 0
 
     Path("r.toml").write_text(RECIPE.replace("steps = 5", "steps = 6"))
     dry = json.loads(craft("run", "r.toml", "--dry-run", "--json").stdout)
@@ -182,3 +183,9 @@ def test_run_options_reach_the_config(calls: Calls) -> None:
     trains = [s for s in plan.steps if s.stage == "train"]
     assert [s.config.batch_size for s in trains] == [8, 8]
     assert {s.config.variant for s in trains} == {"craft", "base"}
+
+
+def test_busy_seconds_is_the_length_of_the_union_of_the_intervals() -> None:
+    assert pipeline.busy_seconds([]) == 0
+    assert pipeline.busy_seconds([(0, 10), (5, 12), (20, 21), (20.5, 20.7)]) == 13
+    assert pipeline.busy_seconds([(3, 4), (0, 10)]) == 10
