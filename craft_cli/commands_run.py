@@ -139,7 +139,8 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
                                "skipped": list(getattr(plan, "skipped", [])),
                                "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
                                           "hit": s.hit, "reason": s.reason, "artifact": str(s.path),
-                                          "wall_s": s.wall_s}
+                                          "wall_s": s.wall_s,
+                                          "span": list(s.span) if s.span else None}
                                          for s in statuses],
                                "built_wall_s": {stage: sum(v) for stage, v in built.items()},
                                "built_busy_s": busy,
