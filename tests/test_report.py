@@ -430,7 +430,9 @@ def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) ->
             "(base 5%)") in text
     assert ("| usb_insertion | flow | 0/10 (0%) | 0/10 (0%) | 0/10 (0%) | 1/10 (10%) | "
             "off_axis_m 0.02 → 0.004; peak_force_n 12 → 12 | not perception alone: even given the object's true "
-            "pose the fine-tune succeeds in 0% (10% with torque)") in text
+            "pose the fine-tune succeeds in 0% (10% with torque); what fails is turning it into "
+            "actions precise enough (perception is part of it: with the true pose the medians "
+            "fall, off_axis_m 0.02 → 0.004)") in text
     assert "base fails on its own training scenes too (0%): a failure to fit" in text
     assert "| wipe_whiteboard | flow | 5/10 (50%) |" in text and "off the floor" in text
     entries = json.loads((out / "summary.json").read_text())["diagnosis"]

@@ -135,6 +135,11 @@ def _verdict(d: Diagnosis) -> str:
                 f"succeeds in {_pct(privileged)}"
                 + ("" if with_force is None else f" ({_pct(with_force)} with torque)")
                 + "; what fails is turning it into actions precise enough")
+        closer = [f"{name} {b:.3g} → {q:.3g}" for name, (b, q) in d.metrics.items()
+                  if q is not None and b > 0 and 0 <= q <= b / 2]
+        if closer:
+            text += (f" (perception is part of it: with the true pose the medians fall, "
+                     f"{', '.join(closer)})")
         if train is not None:
             text += (f"; base fails on its own training scenes too ({_pct(train)}): a failure "
                      f"to fit, not to generalise")
