@@ -274,7 +274,8 @@ def pretrain(
 
 
 @guard
-@options_from(EvalConfig, "task", "variant", "trials", "seed", "split", into="settings")
+@options_from(EvalConfig, "task", "variant", "trials", "seed", "split", "action_steps",
+              "temporal_ensemble", "videos", into="settings")
 @options_from(Runtime, into="runtime")
 def evaluate(
     ctx: typer.Context,

@@ -66,6 +66,9 @@ class EvalConfig:
     trials: int = 20
     seed: int | None = None  # as the real one: the split's first seed
     split: str = "eval"
+    action_steps: int = 8
+    temporal_ensemble: float = 0.0
+    videos: int = 2
 
     def __post_init__(self) -> None:
         if self.seed is None:

@@ -44,12 +44,18 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
     assert craft("collect", "peg", "--backend", "ray").exit_code == 2
     manifest = json.loads((results / "manifest.json").read_text())
     assert manifest["config"] == {"task": "peg", "variant": "nominal", "trials": 4, "seed": 1000,
-                                  "split": "eval"}
+                                  "split": "eval", "action_steps": 8, "temporal_ensemble": 0.0,
+                                  "videos": 2}
     on_train = craft("eval", ckpt.name[:8], "--split", "train", "--json")  # the demos' scenes
     assert on_train.exit_code == 0, on_train.output
     train_manifest = json.loads((Path(json.loads(on_train.stdout)["artifact"])
                                  / "manifest.json").read_text())
     assert train_manifest["config"]["split"] == "train" and train_manifest["config"]["seed"] == 0
+    chunked = craft("eval", ckpt.name[:8], "--action-steps", "4", "--temporal-ensemble", "0.01",
+                    "--json")  # how chunks are executed: in the key, a result of its own
+    chunked_config = json.loads((Path(json.loads(chunked.stdout)["artifact"])
+                                 / "manifest.json").read_text())["config"]
+    assert (chunked_config["action_steps"], chunked_config["temporal_ensemble"]) == (4, 0.01)
 
     reported = craft("report", str(results), "--out", "exported")
     assert reported.exit_code == 0 and Path(last_line(reported.stdout)).parent.name == "report"
