@@ -26,18 +26,22 @@ from craft_cli.cli_common import (
     guard,
     merge_options,
     open_cache,
+    options_from,
     resolve_artifact,
     run_stage,
 )
 from craft_cli.recipe import load_recipe
 from stages.common.errors import BadInput
+from stages.report import ReportConfig
 
 
 @guard
+@options_from(ReportConfig, "title", into="settings")
 def report(
     ctx: typer.Context,
     results: Annotated[list[str], typer.Argument(metavar="RESULTS...", show_default=False,
                                                  help="Eval artifacts (directories or key prefixes).")],
+    settings: dict[str, Any],
     out: Annotated[Path | None, typer.Option(
         show_default=False, help="Also copy the report's files into this directory.")] = None,
     verify_inputs: VerifyInputsOpt = False,
@@ -48,7 +52,7 @@ def report(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     cache = open_cache(opts)
     paths = [resolve_artifact(cache, r, "eval", "RESULTS") for r in results]
-    outcome = run_stage(opts, "report", {}, {"results": paths}, "report", verify_inputs)
+    outcome = run_stage(opts, "report", settings, {"results": paths}, "report", verify_inputs)
     extra = {}
     if out is not None:
         _export(outcome.path, out)

@@ -57,9 +57,9 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
                                  / "manifest.json").read_text())["config"]
     assert (chunked_config["action_steps"], chunked_config["temporal_ensemble"]) == (4, 0.01)
 
-    reported = craft("report", str(results), "--out", "exported")
+    reported = craft("report", str(results), "--out", "exported", "--title", "Mine")
     assert reported.exit_code == 0 and Path(last_line(reported.stdout)).parent.name == "report"
-    assert (Path("exported") / "report.txt").exists()
+    assert "title='Mine'" in (Path("exported") / "report.txt").read_text()
 
     again = craft("collect", "peg", "--episodes", "2")
     assert last_line(again.stdout) == str(raw) and calls.stages().count("collect") == 1
