@@ -35,7 +35,7 @@ bench: setup
 	$(PY) benchmarks/control_step.py
 
 lint: setup
-	$(VENV)/bin/ruff check craft_cli stages tests benchmarks
+	$(VENV)/bin/ruff check craft_cli stages tests benchmarks tools
 
 clean:
 	rm -rf .craft

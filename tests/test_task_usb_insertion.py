@@ -35,11 +35,12 @@ def test_success_true_when_seated_false_when_idle():
     assert not env.success()
 
 
-def _press(env, offset_socket_xy):
-    """Command the tip 3 mm below the face at an offset from the slot centre (socket frame)."""
+def _press(env, offset_socket_xy, yaw_offset=0.0):
+    """Command the tip 3 mm below the face at an offset from the slot centre (socket frame),
+    turned ``yaw_offset`` [rad] from the slot."""
     top, pos, yaw = env.state.top, env.state.pos, env.state.yaw
     xy = pos[:2] + (rot_z(yaw) @ np.r_[offset_socket_xy, 0.0])[:2]
-    R = rot_z(yaw) @ GRIPPER_DOWN
+    R = rot_z(yaw + yaw_offset) @ GRIPPER_DOWN
     q0 = env.follower.q.copy()
     above = env.kinematics.solve(q0, np.r_[xy, top + TIP_M + 0.005], R, iters=200)[:7]
     pressed = env.kinematics.solve(q0, np.r_[xy, top + TIP_M - 0.003], R, iters=200)[:7]
@@ -62,3 +63,32 @@ def test_face_contact_1mm_off_the_slot_is_plain_in_tau_ext():
     assert on_face[2] > 3.0, on_face  # the face pushes the plug up
     assert abs(on_face[2] - truth[2]) < 0.15 * abs(truth[2]), (on_face, truth)
     assert abs(in_slot[2]) < 0.5, in_slot
+
+
+def test_the_end_state_tool_reads_where_each_trial_ended_from_its_traces(tmp_path):
+    """tools/insertion_end_states.py, over an eval artifact of two trials made here: the plug
+    pressed on the slot enters it; turned 5° (more than the ~2.7° the slot's clearance admits)
+    it rests on the face, and the tool names the turn."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "insertion_end_states", Path(__file__).parents[1] / "tools" / "insertion_end_states.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    env = Env(TASK, render=False)
+    (tmp_path / "traces").mkdir()
+    records = []
+    for seed, degrees in ((0, 0.0), (1, 5.0)):
+        env.reset(seed)
+        _press(env, [0.0, 0.0], yaw_offset=np.radians(degrees))
+        np.savez(tmp_path / "traces" / f"trial_{seed:06d}.npz", q=env.follower.q[None].copy())
+        records.append({"seed": seed, "success": False, **TASK.metrics(env)})
+    (tmp_path / "results.json").write_text(json.dumps({
+        "task": TASK.name, "variant": "nominal", "policy": "flow", "train_variant": "base",
+        "seed_stream": "eval", "trial_records": records}))
+    pressed, turned = tool.end_states(tmp_path)["trials"]
+    assert pressed["where"] == "in the hole" and pressed["turn_deg"] < 0.3
+    assert pressed["depth_mm"] == pytest.approx(1e3 * records[0]["depth_m"], abs=0.05)
+    assert turned["where"] == "on the face" and turned["turn_deg"] == pytest.approx(5.0, abs=0.3)
