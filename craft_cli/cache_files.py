@@ -304,3 +304,29 @@ def try_lock(path: Path) -> int | None:
         os.close(fd)
         return None
     return fd
+
+
+def build_time(manifest: dict | None) -> tuple[float | None, tuple[float, float] | None]:
+    """An artifact's build time [s] and its start and end [POSIX s], from its manifest's
+    ``timings`` (None where not recorded)."""
+    from datetime import datetime
+
+    timings = (manifest or {}).get("timings")
+    timings = timings if isinstance(timings, dict) else {}
+    wall = timings.get("wall_s")
+    wall = float(wall) if isinstance(wall, (int, float)) and not isinstance(wall, bool) else None
+    try:
+        start, end = (datetime.fromisoformat(timings[k]).timestamp() for k in ("start", "end"))
+    except (KeyError, TypeError, ValueError):
+        return wall, None
+    return wall, ((start, end) if end >= start else None)
+
+
+def busy_seconds(spans) -> float:
+    """The length of the union of the intervals: the wall time they occupied, overlaps once."""
+    total, end = 0.0, float("-inf")
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total

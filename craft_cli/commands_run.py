@@ -15,7 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from craft_cli import pipeline
-from craft_cli.cache_files import KEY_PREFIX_LEN
+from craft_cli.cache_files import KEY_PREFIX_LEN, busy_seconds
 from craft_cli.cli_common import (
     CacheDirOpt,
     JsonOpt,
@@ -137,7 +137,7 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
         if s.hit and s.wall_s is not None:
             built.setdefault(s.step.stage, []).append(s.wall_s)
     total = sum(sum(v) for v in built.values())
-    busy = pipeline.busy_seconds(s.span for s in statuses if s.hit and s.span is not None)
+    busy = busy_seconds(s.span for s in statuses if s.hit and s.span is not None)
     if opts.json:
         typer.echo(json.dumps({"dry_run": True, "recipe": plan.recipe.source,
                                "skipped": list(getattr(plan, "skipped", [])),

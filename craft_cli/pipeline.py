@@ -23,7 +23,7 @@ from typing import Any
 
 from craft_cli import resume as resume_mod
 from craft_cli.cache import Cache, Outcome
-from craft_cli.cache_files import read_manifest
+from craft_cli.cache_files import build_time, read_manifest
 from craft_cli.keys import compute_key, key_material
 from craft_cli.recipe import Recipe, check_names
 from stages.common.errors import BadInput, StageFailed
@@ -306,37 +306,13 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
     for step in plan.steps:
         path = cache.lookup(step.stage, step.key)
         if path is not None:
-            timings = (read_manifest(path) or {}).get("timings")
-            timings = timings if isinstance(timings, dict) else {}
-            wall = timings.get("wall_s")
-            out.append(StepStatus(step, True, path, "",
-                                  float(wall) if isinstance(wall, (int, float)) else None,
-                                  _span(timings)))
+            wall, span = build_time(read_manifest(path))
+            out.append(StepStatus(step, True, path, "", wall, span))
         else:
             note = functools.partial(resume_mod.work_note, step.stage)
             out.append(StepStatus(step, False, cache.artifact_dir(step.stage, step.key),
                                   cache.explain(step.stage, step.key, step.material, note)))
     return out
-
-
-def _span(timings: dict) -> tuple[float, float] | None:
-    from datetime import datetime
-
-    try:
-        start, end = (datetime.fromisoformat(timings[k]).timestamp() for k in ("start", "end"))
-    except (KeyError, TypeError, ValueError):
-        return None
-    return (start, end) if end >= start else None
-
-
-def busy_seconds(spans: Iterable[tuple[float, float]]) -> float:
-    """The length of the union of the intervals: the wall time they occupied, overlaps once."""
-    total, end = 0.0, float("-inf")
-    for a, b in sorted(spans):
-        if b > end:
-            total += b - max(a, end)
-            end = b
-    return total
 
 
 class Reporter:

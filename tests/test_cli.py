@@ -192,6 +192,8 @@ def test_run_options_reach_the_config(calls: Calls) -> None:
 
 
 def test_busy_seconds_is_the_length_of_the_union_of_the_intervals() -> None:
-    assert pipeline.busy_seconds([]) == 0
-    assert pipeline.busy_seconds([(0, 10), (5, 12), (20, 21), (20.5, 20.7)]) == 13
-    assert pipeline.busy_seconds([(3, 4), (0, 10)]) == 10
+    from craft_cli.cache_files import busy_seconds
+
+    assert busy_seconds([]) == 0
+    assert busy_seconds([(0, 10), (5, 12), (20, 21), (20.5, 20.7)]) == 13
+    assert busy_seconds([(3, 4), (0, 10)]) == 10
