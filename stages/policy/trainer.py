@@ -131,6 +131,7 @@ class Setup:
     dist: Dist = dataclasses.field(default_factory=Dist)
     model: torch.nn.Module | None = None  # what the loss is called through (net, or DDP(net))
     ema: dict[str, torch.Tensor] | None = None  # EMA of net.state_dict() when config.ema > 0
+    ema_pairs: EMAPairs | None = None  # ema's tensors beside the net's, paired once
 
 
 def setup(
@@ -210,9 +211,10 @@ def setup(
 
         ids = [device.index] if device.type == "cuda" else None
         model = DistributedDataParallel(net, device_ids=ids)
-    # foreach: one kernel per op over every tensor (torch defaults to it on CUDA only)
+    # fused: one kernel for the whole update (CPU and CUDA; half the step time of foreach on a
+    # frozen fine-tune's small tensors, benchmarks/train_throughput.py)
     optimizer = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad],
-                                  lr=config.lr, weight_decay=config.weight_decay, foreach=True)
+                                  lr=config.lr, weight_decay=config.weight_decay, fused=True)
     ema = None
     if config.ema > 0:
         ema = {k: v.detach().clone() for k, v in net.state_dict().items()}
@@ -275,10 +277,13 @@ def optimizer_step(
     loss = task_loss + lam * kl_mean
     s.optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(s.net.parameters(), grad_clip)
+    trained = [p for group in s.optimizer.param_groups for p in group["params"]]
+    torch.nn.utils.clip_grad_norm_(trained, grad_clip, foreach=True)
     s.optimizer.step()
     if s.ema is not None:
-        update_ema(s.ema, s.net, ema_decay)
+        if s.ema_pairs is None:
+            s.ema_pairs = EMAPairs.of(s.ema, s.net)
+        s.ema_pairs.update(ema_decay)
     names, scalars = ["loss", "task_loss", "kl"], [loss.item(), task_loss.item(), kl_mean.item()]
     act_kl = getattr(s.net.expert, "last_kl", None)  # ACT's CVAE: inside task_loss, logged apart
     if act_kl is not None:
@@ -290,23 +295,42 @@ def optimizer_step(
     return dict(zip(names, all_mean(scalars, s.dist)))
 
 
-@torch.no_grad()
+@dataclasses.dataclass(frozen=True)
+class EMAPairs:
+    """The EMA's tensors paired with the net's that move: the trained parameters (a frozen one
+    keeps its initial copy), the float buffers (lerped) and the others (copied). Paired once:
+    the net's tensors keep their identity through training (``load_state_dict`` and resuming
+    copy into them)."""
+
+    averaged: list[torch.Tensor]
+    current: list[torch.Tensor]
+    float_buffers: list[tuple[torch.Tensor, torch.Tensor]]
+    other_buffers: list[tuple[torch.Tensor, torch.Tensor]]
+
+    @classmethod
+    def of(cls, ema: dict[str, torch.Tensor], net: torch.nn.Module) -> EMAPairs:
+        params = [(ema[k], p.detach()) for k, p in net.named_parameters()
+                  if p.requires_grad and k in ema]
+        buffers = [(ema[k], b) for k, b in net.named_buffers() if k in ema]
+        return cls([e for e, _ in params], [p for _, p in params],
+                   [(e, b) for e, b in buffers if b.dtype.is_floating_point],
+                   [(e, b) for e, b in buffers if not b.dtype.is_floating_point])
+
+    @torch.no_grad()
+    def update(self, decay: float) -> None:
+        """ema ← decay · ema + (1 − decay) · weights."""
+        if self.averaged:
+            torch._foreach_lerp_(self.averaged, self.current, 1.0 - decay)
+        for e, b in self.float_buffers:
+            e.lerp_(b, 1.0 - decay)
+        for e, b in self.other_buffers:
+            e.copy_(b)
+
+
 def update_ema(ema: dict[str, torch.Tensor], net: torch.nn.Module, decay: float) -> None:
     """ema ← decay · ema + (1 − decay) · weights, for every float tensor of the state dict that
-    can change: the trained parameters (a frozen one keeps its initial copy) and the buffers."""
-    averaged, current = [], []
-    for k, p in net.named_parameters():
-        if p.requires_grad and k in ema:
-            averaged.append(ema[k])
-            current.append(p.detach())
-    if averaged:
-        torch._foreach_lerp_(averaged, current, 1.0 - decay)
-    for k, b in net.named_buffers():
-        if k in ema:
-            if b.dtype.is_floating_point:
-                ema[k].lerp_(b, 1.0 - decay)
-            else:
-                ema[k].copy_(b)
+    can change (:class:`EMAPairs`)."""
+    EMAPairs.of(ema, net).update(decay)
 
 
 def ema_decay(step: int, decay: float) -> float:
