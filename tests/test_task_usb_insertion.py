@@ -65,6 +65,19 @@ def test_face_contact_1mm_off_the_slot_is_plain_in_tau_ext():
     assert abs(in_slot[2]) < 0.5, in_slot
 
 
+@pytest.mark.parametrize("degrees, enters", [(0.0, True), (2.0, True), (5.0, False)])
+def test_a_plug_turned_off_the_slot_by_more_than_its_clearance_stops_on_the_face(degrees, enters):
+    """The slot's 0.3 mm clearance a side over its 12.6 mm width allows about 2.7° of turn: on
+    the axis, the plug turned 2° slides in, turned 5° it rests on the face; the trial metric
+    names the turn."""
+    env = Env(TASK, render=False)
+    env.reset(0)
+    _press(env, [0.0, 0.0], yaw_offset=np.radians(degrees))
+    metrics = TASK.metrics(env)
+    assert (metrics["depth_m"] > 0.002) == enters and metrics["depth_m"] > -0.0005, metrics
+    assert metrics["yaw_err_deg"] == pytest.approx(degrees, abs=0.3)
+
+
 def test_the_end_state_tool_reads_where_each_trial_ended_from_its_traces(tmp_path):
     """tools/insertion_end_states.py, over an eval artifact of two trials made here: the plug
     pressed on the slot enters it; turned 5° (more than the ~2.7° the slot's clearance admits)

@@ -106,9 +106,17 @@ class Insertion(Task):
         inside = abs(x) < self.hole_half_m[0] and abs(y) < self.hole_half_m[1]
         return bool(inside and z <= env.state.top - self.success_depth_m)
 
+    def yaw_error(self, env: Env) -> float:
+        """The peg's yaw about the hole's axis against the hole's [rad], wrapped to the hole's
+        symmetry (a quarter turn for a square hole, a half turn for a slot)."""
+        rel = (rot_z(env.state.yaw) @ GRIPPER_DOWN).T @ env.follower.tcp_rot
+        period = np.pi / 2 if self.hole_half_m[0] == self.hole_half_m[1] else np.pi
+        return float((np.arctan2(rel[1, 0], rel[0, 0]) + period / 2) % period - period / 2)
+
     def metrics(self, env: Env) -> dict[str, float]:  # the depth below the face, off the axis
         x, y, z = self.tip_in_hole(env)
-        return {"depth_m": float(env.state.top - z), "off_axis_m": float(np.hypot(x, y))}
+        return {"depth_m": float(env.state.top - z), "off_axis_m": float(np.hypot(x, y)),
+                "yaw_err_deg": abs(float(np.degrees(self.yaw_error(env))))}
 
     def make_operator(self, env: Env, rng: np.random.Generator) -> InsertionOperator:
         return self.operator(self, env.state, env.follower.tcp_pos, rng)
