@@ -345,7 +345,7 @@ def test_a_failed_write_leaves_nothing(source: Path, tmp_path: Path, monkeypatch
     def full(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(lerobot, "_write_tasks", full)
+    monkeypatch.setattr(lerobot, "write_tasks", full)
     out = tmp_path / "full"
     result = craft("export", "lerobot", str(source), "--out", str(out))
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]

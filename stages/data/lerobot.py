@@ -47,7 +47,6 @@ pyarrow and av (PyAV, with its own ffmpeg) are imported inside the functions: th
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import uuid
@@ -63,16 +62,19 @@ from stages.data import schema
 from stages.data.lerobot_files import (
     DataFiles,
     VideoFiles,
+    data_schema,
+    data_table,
     histogram,
     image_stats,
+    info_features,
     made,
     vector_stats,
     video_info,
     write_json,
+    write_tasks,
 )
 from stages.data.lerobot_format import (
     ACTION,
-    ACTION_NAMES,
     CHUNKS_SIZE,
     CODEBASE_VERSION,
     CODECS,
@@ -82,11 +84,9 @@ from stages.data.lerobot_format import (
     DEFAULT_CRF,
     DONE,
     EPISODES_PATH,
-    INDEX_FEATURES,
     INFO_PATH,
     REWARD,
     STATS_PATH,
-    TASKS_PATH,
     TOLERANCE_S,
     VIDEO_FILES_SIZE_IN_MB,
     VIDEO_PATH,
@@ -240,8 +240,8 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
 
     size = info.image_size
     features, cameras = present(info.missing_streams)
-    data_schema = _data_schema(pa, features)
-    data_files = DataFiles(root, pq, data_schema, int(data_mb * 2**20))
+    parquet_schema = data_schema(pa, features)
+    data_files = DataFiles(root, pq, parquet_schema, int(data_mb * 2**20))
     videos = {key: VideoFiles(root, key, fps, codec, crf, size, int(video_mb * 2**20), av)
               for key in cameras.values()}
     tasks: dict[str, int] = {}
@@ -273,7 +273,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
                 columns[ACTION] = g[schema.ACTIONS][()].astype(np.float32)
                 columns[REWARD] = g[schema.REWARDS][()].astype(np.float32)
                 columns[DONE] = g[schema.DONES][()].astype(bool)
-                chunk, file = data_files.add(_data_table(pa, data_schema, columns))
+                chunk, file = data_files.add(data_table(pa, parquet_schema, columns))
 
                 row: dict[str, Any] = {
                     "episode_index": ep, "tasks": [task], "length": n,
@@ -309,7 +309,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
 
     pq.write_table(pa.Table.from_pylist(rows), made(root / EPISODES_PATH.format(
         chunk_index=0, file_index=0)), compression="snappy")
-    _write_tasks(root, list(tasks), pa, pq)
+    write_tasks(root, list(tasks), pa, pq)
     stats: dict[str, Any] = {key: vector_stats(np.concatenate(parts))
                              for key, parts in vectors.items()}
     stats.update({key: image_stats(h, frames_total) for key, h in histograms.items()})
@@ -331,7 +331,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
         "splits": splits,
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH,
-        "features": _features(size, first_info, features, cameras),
+        "features": info_features(size, first_info, features, cameras),
     })
     write_json(root / CRAFT_PATH, {
         "source": str(src.absolute()), "schema_version": schema.SCHEMA_VERSION,
@@ -346,73 +346,4 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
     })
     return {"episodes": len(order), "frames": frames_total, "tasks": tuple(tasks), "fps": fps,
             "codec": codec, "crf": crf, "splits": splits}
-
-
-def _features(size: int, video_info: dict[str, Any],
-              vectors: dict[str, tuple[str, tuple[str, ...]]],
-              cameras: dict[str, str]) -> dict[str, Any]:
-    """info.json's features: every column's dtype, shape and names (LeRobot's order: the
-    recorded features, then the index features)."""
-    features: dict[str, Any] = {}
-    for key in cameras.values():
-        features[key] = {"dtype": "video", "shape": [size, size, 3],
-                         "names": ["height", "width", "channels"], "info": dict(video_info)}
-    for feature, names in vectors.values():
-        features[feature] = {"dtype": "float32", "shape": [len(names)], "names": list(names)}
-    features[ACTION] = {"dtype": "float32", "shape": [len(ACTION_NAMES)],
-                        "names": list(ACTION_NAMES)}
-    features[REWARD] = {"dtype": "float32", "shape": [1], "names": None}
-    features[DONE] = {"dtype": "bool", "shape": [1], "names": None}
-    for key, dtype in INDEX_FEATURES.items():
-        features[key] = {"dtype": dtype, "shape": [1], "names": None}
-    return features
-
-
-def _data_schema(pa: Any, vectors: dict[str, tuple[str, tuple[str, ...]]]) -> Any:
-    """The data parquet's schema: a vector is a fixed-size list (HF datasets' Sequence with a
-    length), a shape-(1,) feature a plain value."""
-    fields = [pa.field(key, pa.float32() if dtype == "float32" else pa.int64())
-              for key, dtype in INDEX_FEATURES.items()]
-    fields += [pa.field(feature, pa.list_(pa.float32(), len(names)))
-               for feature, names in vectors.values()]
-    fields += [pa.field(ACTION, pa.list_(pa.float32(), len(ACTION_NAMES))),
-               pa.field(REWARD, pa.float32()), pa.field(DONE, pa.bool_())]
-    return pa.schema(fields)
-
-
-def _data_table(pa: Any, data_schema: Any, columns: dict[str, np.ndarray]) -> Any:
-    arrays = []
-    for f in data_schema:
-        value = columns[f.name]
-        if pa.types.is_fixed_size_list(f.type):
-            arrays.append(pa.FixedSizeListArray.from_arrays(
-                pa.array(np.ascontiguousarray(value).ravel(), f.type.value_type),
-                f.type.list_size))
-        else:
-            arrays.append(pa.array(value, f.type))
-    return pa.Table.from_arrays(arrays, schema=data_schema)
-
-
-def _write_tasks(root: Path, tasks: list[str], pa: Any, pq: Any) -> None:
-    """meta/tasks.parquet as pandas writes ``DataFrame({"task_index": ...}, index=tasks)``
-    (LeRobot reads it with pandas: the task strings are the index), the index named ``task``
-    so that a reader without pandas finds the column ``task`` too."""
-    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
-                      "task": pa.array(tasks, pa.string())})
-    pandas_meta = {
-        "index_columns": ["task"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
-                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-             "numpy_type": "int64", "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode",
-             "numpy_type": "object", "metadata": None},
-        ],
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.2.3",
-    }
-    table = table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
-    pq.write_table(table, made(root / TASKS_PATH))
-
 

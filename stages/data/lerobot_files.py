@@ -1,6 +1,7 @@
 """The LeRobot export's file writers and statistics: data parquet files (one row group per
-episode) and one camera's mp4 files, each started anew past LeRobot's size limits, and the
-per-feature statistics of ``meta/stats.json`` (vectors, and images from 8-bit histograms)."""
+episode) and one camera's mp4 files, each started anew past LeRobot's size limits, the
+per-feature statistics of ``meta/stats.json`` (vectors, and images from 8-bit histograms), the
+data parquet's schema, info.json's features and meta/tasks.parquet."""
 
 from __future__ import annotations
 
@@ -12,7 +13,19 @@ from typing import Any
 
 import numpy as np
 
-from stages.data.lerobot_format import CHUNKS_SIZE, CODECS, DATA_PATH, QUANTILES, VIDEO_PATH
+from stages.data.lerobot_format import (
+    ACTION,
+    ACTION_NAMES,
+    CHUNKS_SIZE,
+    CODECS,
+    DATA_PATH,
+    DONE,
+    INDEX_FEATURES,
+    QUANTILES,
+    REWARD,
+    TASKS_PATH,
+    VIDEO_PATH,
+)
 
 
 def made(path: Path) -> Path:
@@ -168,3 +181,71 @@ def video_info(path: Path, codec: str, av: Any) -> dict[str, Any]:
             "video.channels": 3,
             "has_audio": False,
         }
+
+
+def info_features(size: int, video_info: dict[str, Any],
+              vectors: dict[str, tuple[str, tuple[str, ...]]],
+              cameras: dict[str, str]) -> dict[str, Any]:
+    """info.json's features: every column's dtype, shape and names (LeRobot's order: the
+    recorded features, then the index features)."""
+    features: dict[str, Any] = {}
+    for key in cameras.values():
+        features[key] = {"dtype": "video", "shape": [size, size, 3],
+                         "names": ["height", "width", "channels"], "info": dict(video_info)}
+    for feature, names in vectors.values():
+        features[feature] = {"dtype": "float32", "shape": [len(names)], "names": list(names)}
+    features[ACTION] = {"dtype": "float32", "shape": [len(ACTION_NAMES)],
+                        "names": list(ACTION_NAMES)}
+    features[REWARD] = {"dtype": "float32", "shape": [1], "names": None}
+    features[DONE] = {"dtype": "bool", "shape": [1], "names": None}
+    for key, dtype in INDEX_FEATURES.items():
+        features[key] = {"dtype": dtype, "shape": [1], "names": None}
+    return features
+
+
+def data_schema(pa: Any, vectors: dict[str, tuple[str, tuple[str, ...]]]) -> Any:
+    """The data parquet's schema: a vector is a fixed-size list (HF datasets' Sequence with a
+    length), a shape-(1,) feature a plain value."""
+    fields = [pa.field(key, pa.float32() if dtype == "float32" else pa.int64())
+              for key, dtype in INDEX_FEATURES.items()]
+    fields += [pa.field(feature, pa.list_(pa.float32(), len(names)))
+               for feature, names in vectors.values()]
+    fields += [pa.field(ACTION, pa.list_(pa.float32(), len(ACTION_NAMES))),
+               pa.field(REWARD, pa.float32()), pa.field(DONE, pa.bool_())]
+    return pa.schema(fields)
+
+
+def data_table(pa: Any, data_schema: Any, columns: dict[str, np.ndarray]) -> Any:
+    arrays = []
+    for f in data_schema:
+        value = columns[f.name]
+        if pa.types.is_fixed_size_list(f.type):
+            arrays.append(pa.FixedSizeListArray.from_arrays(
+                pa.array(np.ascontiguousarray(value).ravel(), f.type.value_type),
+                f.type.list_size))
+        else:
+            arrays.append(pa.array(value, f.type))
+    return pa.Table.from_arrays(arrays, schema=data_schema)
+
+
+def write_tasks(root: Path, tasks: list[str], pa: Any, pq: Any) -> None:
+    """meta/tasks.parquet as pandas writes ``DataFrame({"task_index": ...}, index=tasks)``
+    (LeRobot reads it with pandas: the task strings are the index), the index named ``task``
+    so that a reader without pandas finds the column ``task`` too."""
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                      "task": pa.array(tasks, pa.string())})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    table = table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
+    pq.write_table(table, made(root / TASKS_PATH))
