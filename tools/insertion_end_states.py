@@ -6,7 +6,7 @@ the follower's forward kinematics, in the trial's own scene).
 
 EVAL_DIR: an eval artifact of usb_insertion or shaft_in_hole (``results.json`` and
 ``traces/trial_<seed>.npz``). The depth and off-axis distance are the task's own trial metrics
-(they match results.json's); the turn is the peg's yaw about the hole's axis against the
+(they match results.json's), and so is the turn (``yaw_err_deg``): the peg's yaw about the hole's axis against the
 hole's, wrapped to the hole's symmetry (a quarter turn for the square hole, a half turn for
 the slot). The usb slot admits about 2.7° (0.3 mm of clearance a side over 12.6 mm; tested in
 tests/test_task_usb_insertion.py). Each trial is classed: seated (success), in the hole (the
@@ -28,16 +28,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 INSERTIONS = ("usb_insertion", "shaft_in_hole")
 FACE_M = 0.001  # within this of the face: "on the face"
-
-
-def turn_deg(task, env) -> float:
-    """The peg's turn about the hole's axis against the hole's [deg], wrapped to its symmetry."""
-    from stages.sim.kinematics import GRIPPER_DOWN, rot_z
-
-    rel = (rot_z(env.state.yaw) @ GRIPPER_DOWN).T @ env.follower.tcp_rot
-    period = np.pi / 2 if task.hole_half_m[0] == task.hole_half_m[1] else np.pi
-    return abs(float(np.degrees((np.arctan2(rel[1, 0], rel[0, 0]) + period / 2) % period
-                                - period / 2)))
 
 
 def end_states(artifact: Path) -> dict:
@@ -63,7 +53,7 @@ def end_states(artifact: Path) -> dict:
                  else "on the face" if abs(depth) <= FACE_M else "elsewhere")
         trials.append({"seed": record["seed"], "success": bool(record["success"]),
                        "depth_mm": 1e3 * depth, "off_axis_mm": 1e3 * metrics["off_axis_m"],
-                       "turn_deg": turn_deg(task, env), "where": where})
+                       "turn_deg": metrics["yaw_err_deg"], "where": where})
     return {"artifact": str(artifact), "task": results["task"], "variant": results["variant"],
             "policy": results["policy"], "train_variant": results["train_variant"],
             "trials": trials}
