@@ -26,6 +26,14 @@ TRAINING_CURVES = (  # metrics.jsonl key -> plot title
 )
 
 
+SCENES_SUFFIX = " scenes)"  # "nominal (train scenes)": a result on another seed stream's scenes
+
+
+def on_eval_scenes(variant: str) -> bool:
+    """Whether a Result's variant is on the held-out eval scenes (not a diagnostic's)."""
+    return not variant.endswith(SCENES_SUFFIX)
+
+
 @dataclass(frozen=True)
 class Result:
     source: Path
@@ -72,7 +80,7 @@ def load_result(source: Path) -> Result:
 
     task, variant = need("task", str), need("variant", str)
     if data.get("seed_stream", "eval") != "eval":  # the demos' own scenes: never a paper cell
-        variant = f"{variant} ({data['seed_stream']} scenes)"
+        variant = f"{variant} ({data['seed_stream']}{SCENES_SUFFIX}"
     policy, train_variant = need("policy", str), need("train_variant", str)
     trials, successes = need("trials", int), need("successes", int)
     if trials < 0 or not 0 <= successes <= trials:

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from stages.common.metrics import wilson_interval
-from stages.report.loading import Result
+from stages.report.loading import Result, on_eval_scenes
 
 # The paper context that closes the report (the real-robot setup and its numbers).
 PAPER_NOTE = """\
@@ -165,7 +165,8 @@ def _table_i(cells) -> PaperTable:
 
 def _table_ii(cells) -> PaperTable:
     rows, missing = [], []
-    ood = sorted({(k[0], k[1]) for k in cells if k[1] != "nominal" and k[2] == "flow"})
+    ood = sorted({(k[0], k[1]) for k in cells if k[2] == "flow" and k[1] != "nominal"
+                  and on_eval_scenes(k[1])})
     with_both = []
     for task, variant in ood:
         base, craft = cells.get((task, variant, "flow", "base")), cells.get((task, variant, "flow", "craft"))
