@@ -10,7 +10,8 @@ from stages import report
 
 def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) -> None:
     """Base at 0% beside privileged and privileged-force: the first rule that holds names the
-    cause (perception when privileged succeeds, not perception alone when it fails too), and
+    cause (perception when privileged succeeds, not perception alone when it fails too,
+    generalisation only when the training scenes do better by the margin too), and
     the trial metrics' medians show base against privileged."""
     def result(name: str, task: str, train_variant: str, successes: int, off_axis: float,
                seed_stream: str = "eval") -> Path:
@@ -24,7 +25,10 @@ def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) ->
 
     arts = [result("s0", "shaft_in_hole", "base", 0, 0.02),
             result("s1", "shaft_in_hole", "base", 1, 0.02),  # seeds pooled: 1/20
+            result("st", "shaft_in_hole", "base", 2, 0.02, seed_stream="train"),  # 20%: < 5% + 20
             result("sp", "shaft_in_hole", "privileged", 6, 0.002),
+            result("c0", "flip_carton", "base", 0, 0.02),
+            result("ct", "flip_carton", "base", 3, 0.02, seed_stream="train"),
             result("u0", "usb_insertion", "base", 0, 0.01),
             result("ut", "usb_insertion", "base", 0, 0.01, seed_stream="train"),
             result("up", "usb_insertion", "privileged", 0, 0.002),
@@ -33,9 +37,12 @@ def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) ->
     out = tmp_path / "out"
     text = report.run(report.ReportConfig(), {"results": arts}, out).read_text()
     assert "## Where does each task fail?" in text
-    assert ("| shaft_in_hole | flow | 1/20 (5%) | — | 6/10 (60%) | — | off_axis_m 0.04 → 0.004; "
-            "peak_force_n 12 → 12 | perception: given the object's true pose the same fine-tune succeeds in 60% "
-            "(base 5%)") in text
+    assert ("| shaft_in_hole | flow | 1/20 (5%) | 2/10 (20%) | 6/10 (60%) | — | off_axis_m 0.04 "
+            "→ 0.004; peak_force_n 12 → 12 | perception: given the object's true pose the same "
+            "fine-tune succeeds in 60% (base 5%)") in text
+    assert "on its own training scenes base succeeds in 20%" in text
+    assert ("generalisation: base succeeds in 30% of its own training scenes but 0% of "
+            "held-out ones") in text
     assert ("| usb_insertion | flow | 0/10 (0%) | 0/10 (0%) | 0/10 (0%) | 1/10 (10%) | "
             "off_axis_m 0.02 → 0.004; peak_force_n 12 → 12 | not perception alone: even given the object's true "
             "pose the fine-tune succeeds in 0% (10% with torque); what fails is turning it into "
@@ -45,5 +52,6 @@ def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) ->
     assert "| wipe_whiteboard | flow | 5/10 (50%) |" in text and "off the floor" in text
     entries = json.loads((out / "summary.json").read_text())["diagnosis"]
     assert [(e["task"], e["cells"]["base"]) for e in entries] == [
-        ("shaft_in_hole", [1, 20]), ("usb_insertion", [0, 10]), ("wipe_whiteboard", [5, 10])]
+        ("flip_carton", [0, 10]), ("shaft_in_hole", [1, 20]), ("usb_insertion", [0, 10]),
+        ("wipe_whiteboard", [5, 10])]
     assert "Where does each task fail?" in (out / "report.html").read_text()

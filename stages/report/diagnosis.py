@@ -108,7 +108,8 @@ def _pct(x: float) -> str:
 
 def _verdict(d: Diagnosis) -> str:
     """The first rule that holds, in this order: base off the floor; base fits its training
-    scenes but not held-out ones; privileged does better (perception); privileged + torque
+    scenes (off the floor there, and by ``MARGIN`` above held-out ones) but not held-out ones;
+    privileged does better (perception); privileged + torque
     does better (force); privileged fails too (not perception alone); base fails its own
     training scenes (fitting); no diagnostic run."""
     base, train = d.rate("base"), d.rate(COLUMNS[1][1])
@@ -116,7 +117,7 @@ def _verdict(d: Diagnosis) -> str:
     assert base is not None
     if base >= FLOOR:
         return f"off the floor: base succeeds in {_pct(base)} of held-out scenes"
-    if train is not None and train >= FLOOR:
+    if train is not None and train >= max(FLOOR, base + MARGIN):
         return (f"generalisation: base succeeds in {_pct(train)} of its own training scenes "
                 f"but {_pct(base)} of held-out ones")
     if privileged is not None and privileged >= base + MARGIN:
@@ -125,6 +126,8 @@ def _verdict(d: Diagnosis) -> str:
                 f"the object well enough")
         if with_force is not None and with_force >= privileged + MARGIN:
             text += f"; torque beside the pose lifts it to {_pct(with_force)}"
+        if train is not None:
+            text += f"; on its own training scenes base succeeds in {_pct(train)}"
         return text
     if with_force is not None and with_force >= base + MARGIN:
         alone = "no run" if privileged is None else _pct(privileged)
