@@ -36,7 +36,6 @@ export's demo names and attrs restored.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,11 +119,11 @@ def run(
 
     progress = progress or no_progress
     if IMPORT_INPUT in inputs:
-        from stages.convert_import import import_robomimic
+        from stages.data.importing import import_robomimic
 
         return import_robomimic(config, Path(inputs[IMPORT_INPUT]), Path(out_dir), progress)
     if LEROBOT_INPUT in inputs:
-        from stages.convert_import import import_lerobot
+        from stages.data.importing import import_lerobot
 
         return import_lerobot(config, Path(inputs[LEROBOT_INPUT]), Path(out_dir), progress)
     if "raw" not in inputs:
@@ -147,7 +146,7 @@ def run(
             f"{raw_dir}: none of the {len(episodes)} episodes succeeded; "
             "nothing to convert (set successful_only = false to keep failed demos)"
         )
-    valid_idx = valid_indices(len(kept), config.valid_fraction, config.seed)
+    valid_idx = schema.valid_indices(len(kept), config.valid_fraction, config.seed)
     rate_hz = raw.command_rate(episodes, config.rate_hz)
 
     out_dir = Path(out_dir)
@@ -217,15 +216,3 @@ LEROBOT_INPUT = "lerobot"  # of an imported LeRobot directory (stages.data.lerob
 def _episode_sort_key(p: Path) -> tuple[int, str]:
     suffix = p.stem.rsplit("_", 1)[-1]
     return (int(suffix), p.name) if suffix.isdigit() else (1 << 62, p.name)
-
-
-def valid_indices(n: int, valid_fraction: float, seed: int) -> set[int]:
-    """Indices of the valid demos: a seeded permutation; at least one train demo, and at least
-    one valid demo when there are two or more and ``valid_fraction > 0``."""
-    if n < 2 or valid_fraction <= 0:
-        return set()
-    import numpy as np
-
-    n_valid = min(n - 1, max(1, math.floor(valid_fraction * n + 0.5)))
-    perm = np.random.default_rng(seed).permutation(n)
-    return {int(i) for i in perm[:n_valid]}

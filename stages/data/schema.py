@@ -34,6 +34,7 @@ writing, train before reading).
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -191,3 +192,13 @@ def _read_stats(f: h5py.File) -> dict[str, dict[str, np.ndarray]]:
                 raise BadInput(f"{f.filename}: missing key '/{skey}'")
             out[key][s] = f[skey][()]
     return out
+
+
+def valid_indices(n: int, valid_fraction: float, seed: int) -> set[int]:
+    """Indices of the valid demos: a seeded permutation; at least one train demo, and at least
+    one valid demo when there are two or more and ``valid_fraction > 0``."""
+    if n < 2 or valid_fraction <= 0:
+        return set()
+    n_valid = min(n - 1, max(1, math.floor(valid_fraction * n + 0.5)))
+    perm = np.random.default_rng(seed).permutation(n)
+    return {int(i) for i in perm[:n_valid]}

@@ -1,4 +1,4 @@
-"""Stage ``convert``, its imports: another recorder's demos -> a convert artifact.
+"""Another recorder's demos -> craft's HDF5 (what stage ``convert`` does with ``--from``).
 
 ``craft convert --from robomimic FILE`` (:func:`import_robomimic`, the layout of
 :mod:`stages.data.robomimic`) and ``--from lerobot DIR`` (:func:`import_lerobot`, a
@@ -14,12 +14,25 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn
-from stages.convert import ConvertConfig, valid_indices
 
 IMPORTED_OPERATOR = "imported"
+
+
+class ImportSettings(Protocol):
+    """What an import reads of :class:`stages.convert.ConvertConfig`."""
+
+    task: str | None
+    instruction: str | None
+    obs_map: tuple[str, ...] | None
+    rate_hz: float | None
+    image_size: int
+    successful_only: bool
+    valid_fraction: float
+    seed: int
 
 
 @dataclass(frozen=True)
@@ -30,7 +43,7 @@ class _Plan:
     path: Path  # the file or directory
     where: str  # its key in the summary: "file" | "dir"
     task: str
-    rate_hz: float
+    rate_hz: float | None
     camera_size: int | None
     missing: tuple[str, ...]
     obs_keys: dict[str, str]  # craft obs key -> the source's name of it
@@ -45,7 +58,7 @@ class _Plan:
     contract: str  # env_args["action_contract"]
 
 
-def _plan_splits(kept: list[str], given: dict[str, str], config: ConvertConfig,
+def _plan_splits(kept: list[str], given: dict[str, str], config: ImportSettings,
                  path: Path, what: str) -> dict[str, str]:
     """The source's own splits of the kept demos, else convert's seeded split."""
     from stages.data import schema
@@ -53,7 +66,7 @@ def _plan_splits(kept: list[str], given: dict[str, str], config: ConvertConfig,
     if given:
         splits = {d: given[d] for d in kept}
     else:
-        valid_idx = valid_indices(len(kept), config.valid_fraction, config.seed)
+        valid_idx = schema.valid_indices(len(kept), config.valid_fraction, config.seed)
         splits = {d: schema.VALID if i in valid_idx else schema.TRAIN
                   for i, d in enumerate(kept)}
     if schema.TRAIN not in splits.values():
@@ -61,7 +74,7 @@ def _plan_splits(kept: list[str], given: dict[str, str], config: ConvertConfig,
     return splits
 
 
-def import_robomimic(config: ConvertConfig, path: Path, out_dir: Path,
+def import_robomimic(config: ImportSettings, path: Path, out_dir: Path,
                      progress: ProgressFn) -> Path:
     """``path`` (robomimic's layout) -> ``out_dir/dataset.hdf5``; see the module docstring."""
     import h5py
@@ -102,7 +115,7 @@ def import_robomimic(config: ConvertConfig, path: Path, out_dir: Path,
     return _write_import(config, plan, demos(), out_dir, progress)
 
 
-def import_lerobot(config: ConvertConfig, root: Path, out_dir: Path,
+def import_lerobot(config: ImportSettings, root: Path, out_dir: Path,
                     progress: ProgressFn) -> Path:
     """``root`` (a LeRobotDataset v3.0 directory) -> ``out_dir/dataset.hdf5``; see
     :mod:`stages.data.lerobot_import`."""
@@ -145,7 +158,7 @@ def import_lerobot(config: ConvertConfig, root: Path, out_dir: Path,
     return _write_import(config, plan, demos(), out_dir, progress)
 
 
-def _write_import(config: ConvertConfig, plan: _Plan, demos, out_dir: Path,
+def _write_import(config: ImportSettings, plan: _Plan, demos, out_dir: Path,
                   progress: ProgressFn) -> Path:
     """Write the demos of an import (``demos``: (name, Demo, its own attrs) in ``plan.demos``
     order), validate the file, write summary.json."""
