@@ -26,10 +26,11 @@ demo: setup
 test: setup
 	$(PY) -m pytest -n auto --maxprocesses 4
 
-# the measurement behind docs/results.md (several hours on 2 cores; a killed run resumes: every
-# finished stage is cached); the report's files go to docs/results/
+# the measurement behind docs/results.md (about 8 h on 2 cores, 3 h of them the pretraining
+# corpus and the bases; a killed run resumes: every finished stage is cached); the report's
+# files go to docs/results/
 results: setup
-	$(VENV)/bin/craft run recipes/paper_cpu.toml --out docs/results
+	$(VENV)/bin/craft run recipes/pretrained_cpu.toml --out docs/results
 
 bench: setup
 	$(PY) benchmarks/control_step.py
