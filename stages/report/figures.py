@@ -32,37 +32,54 @@ def _save(plt: Any, fig: Any, path: Path) -> None:
 
 # --- success, training and reliance figures ---------------------------------------------------
 def plot_success(results: list[Result], path: Path) -> None:
-    """Bars of the success rate per (policy/train variant), grouped by (task, eval variant).
+    """Bars of the success rate per (policy/train variant), one panel per task, grouped by
+    eval variant; a variant keeps its colour across panels.
 
     Results sharing a bar (several training seeds) are pooled: their trials are summed and
     the Wilson interval is that of the pooled counts."""
     plt = _pyplot()
     pooled = pooled_counts(results)
-    groups = sorted({(task, variant) for task, variant, _ in pooled})
+    tasks = sorted({task for task, _, _ in pooled})
     labels = sorted({label for _, _, label in pooled})
-    width = 0.8 / len(labels)
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 + 1.4 * len(groups) * len(labels) ** 0.5), 3.6))
-    for j, label in enumerate(labels):
-        xs, ys, err_lo, err_hi = [], [], [], []
-        for g, (task, variant) in enumerate(groups):
-            if (task, variant, label) not in pooled:
-                continue
-            s, n = pooled[(task, variant, label)]
-            rate = s / n if n else 0.0
-            lo, hi = wilson_interval(s, n)
-            xs.append(g - 0.4 + width * (j + 0.5))
-            ys.append(rate)
-            err_lo.append(max(0.0, rate - lo))
-            err_hi.append(max(0.0, hi - rate))
-        ax.bar(xs, ys, width * 0.92, label=label, yerr=[err_lo, err_hi], capsize=3)
-    ax.set_xticks(range(len(groups)), [f"{t}\n{v}" for t, v in groups])
-    ax.set_ylim(0.0, 1.05)
-    ax.set_ylabel("success rate")
+    colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+    cols = min(2, len(tasks))
+    rows = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(7.0 * cols, 3.2 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        groups = sorted({v for t, v, _ in pooled if t == task})
+        present = [label for label in labels if any((task, v, label) in pooled for v in groups)]
+        width = 0.8 / len(present)
+        for j, label in enumerate(present):
+            xs, ys, err_lo, err_hi = [], [], [], []
+            for g, variant in enumerate(groups):
+                if (task, variant, label) not in pooled:
+                    continue
+                s, n = pooled[(task, variant, label)]
+                rate = s / n if n else 0.0
+                lo, hi = wilson_interval(s, n)
+                xs.append(g - 0.4 + width * (j + 0.5))
+                ys.append(rate)
+                err_lo.append(max(0.0, rate - lo))
+                err_hi.append(max(0.0, hi - rate))
+            ax.bar(xs, ys, width * 0.92, label=label, color=colours[label],
+                   yerr=[err_lo, err_hi], capsize=2)
+        ax.set_xticks(range(len(groups)), groups)
+        ax.set_ylim(0.0, 1.05)
+        ax.set_title(task, fontsize="medium")
+        ax.set_ylabel("success rate")
+        ax.grid(axis="y", alpha=0.3)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colours[label]) for label in labels]
     shared = " pooled over training seeds" if len(pooled) < len(results) else ""
-    ax.set_title(f"success rate (Wilson 95% interval){shared}")
-    ax.legend(fontsize="small", title="policy/train variant", title_fontsize="small")
-    ax.grid(axis="y", alpha=0.3)
-    _save(plt, fig, path)
+    fig.suptitle(f"success rate (Wilson 95% interval){shared}")
+    ncol = min(len(labels), 4 * cols)
+    legend_h = (0.35 + 0.22 * -(-len(labels) // ncol)) / (3.2 * rows)  # inches -> figure share
+    fig.tight_layout(rect=(0, legend_h, 1, 1 - 0.35 / (3.2 * rows)))
+    fig.legend(handles, labels, fontsize="small", title="policy/train variant",
+               title_fontsize="small", loc="lower center", ncol=ncol)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 TRAINING_METRIC = "task_loss"  # the loss every variant shares (without the KL term)
