@@ -272,16 +272,6 @@ def _base_and_craft(tmp_path: Path, **craft_changes) -> list[Path]:
     return arts
 
 
-def test_a_train_split_result_is_labelled_and_kept_out_of_the_paper_tables(tmp_path: Path) -> None:
-    arts = _base_and_craft(tmp_path, seed_stream="train")
-    text = report.run(report.ReportConfig(), {"results": arts}, tmp_path / "out").read_text()
-    assert "nominal (train scenes)" in text
-    assert "missing: flow: no task evaluated on nominal with both base and craft" in text
-    table_ii = text.split("## Table II", 1)[1].split("## Table III", 1)[0]
-    assert "train scenes" not in table_ii  # a diagnostic, not an OOD variant
-    assert "no out-of-distribution results of the flow backbone" in table_ii
-
-
 def test_cells_json_has_one_record_per_result(tmp_path: Path) -> None:
     checkpoint = {"train_variant": "craft", "policy": "flow", "steps": 20, "seed": 3}
     arts = _base_and_craft(tmp_path, checkpoint=checkpoint)

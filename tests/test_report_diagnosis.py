@@ -3,7 +3,7 @@
 import json
 from pathlib import Path
 
-from test_report import _fixture_result
+from test_report import _base_and_craft, _fixture_result
 
 from stages import report
 
@@ -55,3 +55,13 @@ def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) ->
         ("flip_carton", [0, 10]), ("shaft_in_hole", [1, 20]), ("usb_insertion", [0, 10]),
         ("wipe_whiteboard", [5, 10])]
     assert "Where does each task fail?" in (out / "report.html").read_text()
+
+
+def test_a_train_split_result_is_labelled_and_kept_out_of_the_paper_tables(tmp_path: Path) -> None:
+    arts = _base_and_craft(tmp_path, seed_stream="train")
+    text = report.run(report.ReportConfig(), {"results": arts}, tmp_path / "out").read_text()
+    assert "nominal (train scenes)" in text
+    assert "missing: flow: no task evaluated on nominal with both base and craft" in text
+    table_ii = text.split("## Table II", 1)[1].split("## Table III", 1)[0]
+    assert "train scenes" not in table_ii  # a diagnostic, not an OOD variant
+    assert "no out-of-distribution results of the flow backbone" in table_ii
