@@ -5,10 +5,10 @@ the follower's forward kinematics, in the trial's own scene).
     python tools/insertion_end_states.py EVAL_DIR [EVAL_DIR ...] [--json]
 
 EVAL_DIR: an eval artifact of usb_insertion or shaft_in_hole (``results.json`` and
-``traces/trial_<seed>.npz``). The depth and off-axis distance are the task's own trial metrics
-(they match results.json's), and so is the turn (``yaw_err_deg``): the peg's yaw about the hole's axis against the
-hole's, wrapped to the hole's symmetry (a quarter turn for the square hole, a half turn for
-the slot). The usb slot admits about 2.7° (0.3 mm of clearance a side over 12.6 mm; tested in
+``traces/trial_<seed>.npz``). Depth, off-axis distance and turn are the task's own trial
+metrics (``depth_m``, ``off_axis_m``, ``yaw_err_deg``; they match results.json's): the turn is
+the peg's yaw about the hole's axis against the hole's, wrapped to the hole's symmetry (a
+quarter turn for the square hole, a half turn for the slot). The usb slot admits about 2.7° (0.3 mm of clearance a side over 12.6 mm; tested in
 tests/test_task_usb_insertion.py). Each trial is classed: seated (success), in the hole (the
 tip inside the hole's outline, more than 1 mm below the face), on the face (within 1 mm of the
 face's height) or elsewhere (e.g. beside the block, pressed down to the table).
@@ -47,8 +47,7 @@ def end_states(artifact: Path) -> dict:
         env.follower.reset(q[:7], task.finger_m)
         metrics = task.metrics(env)
         depth = metrics["depth_m"]
-        x, y, _ = task.tip_in_hole(env)
-        inside = abs(x) < task.hole_half_m[0] and abs(y) < task.hole_half_m[1]
+        inside = task.tip_within_outline(env)
         where = ("seated" if record["success"] else "in the hole" if inside and depth > FACE_M
                  else "on the face" if abs(depth) <= FACE_M else "elsewhere")
         trials.append({"seed": record["seed"], "success": bool(record["success"]),

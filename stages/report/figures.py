@@ -23,9 +23,10 @@ def _pyplot() -> Any:
     return plt
 
 
-def _save(plt: Any, fig: Any, path: Path) -> None:
-    """Lay out, write the PNG (110 dpi) and free the figure."""
-    fig.tight_layout()
+def _save(plt: Any, fig: Any, path: Path, rect: tuple | None = None) -> None:
+    """Lay out (within ``rect`` of the figure, if given), write the PNG (110 dpi) and free the
+    figure."""
+    fig.tight_layout(rect=rect)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -75,11 +76,9 @@ def plot_success(results: list[Result], path: Path) -> None:
     fig.suptitle(f"success rate (Wilson 95% interval){shared}")
     ncol = min(len(labels), 4 * cols)
     legend_h = (0.35 + 0.22 * -(-len(labels) // ncol)) / (3.2 * rows)  # inches -> figure share
-    fig.tight_layout(rect=(0, legend_h, 1, 1 - 0.35 / (3.2 * rows)))
     fig.legend(handles, labels, fontsize="small", title="policy/train variant",
                title_fontsize="small", loc="lower center", ncol=ncol)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path, rect=(0, legend_h, 1, 1 - 0.35 / (3.2 * rows)))
 
 
 TRAINING_METRIC = "task_loss"  # the loss every variant shares (without the KL term)

@@ -101,10 +101,14 @@ class Insertion(Task):
         tip = env.follower.tcp_pos + env.follower.tcp_rot[:, 2] * self.tip_m
         return rot_z(-env.state.yaw) @ (tip - env.state.pos)
 
+    def tip_within_outline(self, env: Env) -> bool:
+        """Whether the peg's tip is inside the hole's outline (seen along the hole's axis)."""
+        x, y, _ = self.tip_in_hole(env)
+        return bool(abs(x) < self.hole_half_m[0] and abs(y) < self.hole_half_m[1])
+
     def success(self, env: Env) -> bool:
-        x, y, z = self.tip_in_hole(env)
-        inside = abs(x) < self.hole_half_m[0] and abs(y) < self.hole_half_m[1]
-        return bool(inside and z <= env.state.top - self.success_depth_m)
+        z = self.tip_in_hole(env)[2]
+        return bool(self.tip_within_outline(env) and z <= env.state.top - self.success_depth_m)
 
     def yaw_error(self, env: Env) -> float:
         """The peg's yaw about the hole's axis against the hole's [rad], wrapped to the hole's
