@@ -242,14 +242,17 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                                 make_config(impls["features"], {}, None, f"recipe {src}"),
                                 inputs={"dataset": convert.id, "base": bases[policy]})
                 steps.append(features)
-            for variant in t.variants:
-                if not t.trains(policy, variant, task):
-                    continue
-                for seed in t.seeds_for(variant, task):
-                    run_name = f"{task} {policy}/{variant} seed {seed}"
+            for variant, seed, run in ((v, s, r) for v in t.variants
+                                       if t.trains(policy, variant=v, task=task)
+                                       for s in t.seeds_for(v, task) for r in t.runs or ("",)):
+                    run_name = f"{task} {policy}/{variant} seed {seed}" + (
+                        f" [{run}]" if run else "")
+                    extra = dict(t.runs.get(run, {}))  # a run's settings win over the table's
+                    values = {k: v for k, v in t.values.items() if k not in extra}
+                    where = f"recipe {src}: [train]" + (f" runs.{run}" if run else "")
                     train = Step(f"train {run_name}", "train", make_config(
                         impls["train"], {"policy": policy, "variant": variant, "seed": seed,
-                                         **t.values}, t.options, f"recipe {src}: [train]"),
+                                         **values}, {**t.options, **extra}, where),
                         inputs={"dataset": convert.id},
                         runtime={"threads": 1} if t.workers > 1 else {})
                     if policy in bases and not t.from_scratch:
@@ -261,11 +264,15 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         if not task_has_variant(tasks, task, ev) or not e.evaluates(ev, policy):
                             continue
                         trials = e.values.get("trials") or default_trials(tasks, task, ev)
-                        for split in e.splits:
+                        for split, snapshot in eval_points(e, ev, train.config):
                             values = {**e.values, "task": task, "variant": ev, "trials": trials}
                             where = f" ({split} scenes)" if split != "eval" else ""
-                            if split != "eval":  # the demos' scenes: the collection seeds
-                                values.update(split=split, seed=c.values["seed"])
+                            if split != "eval":  # train: the training demos' own seeds;
+                                values["split"] = split  # valid: its range (5000...)
+                                values.pop("seed", None)
+                            if snapshot:
+                                values["snapshot"] = snapshot
+                                where += f" at step {snapshot}"
                             evaluate = Step(f"eval {run_name} @ {ev}{where}", "eval",
                                             make_config(impls["eval"], values, e.options,
                                                         f"recipe {src}: [eval]"),
@@ -278,6 +285,19 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         inputs={"results": results}))
     _assign_keys(steps, impls)
     return Plan(recipe, steps, impls, skipped, workers={"train": t.workers})
+
+
+def eval_points(e, variant: str, train_config: Any) -> list[tuple[str, int]]:
+    """The (split, snapshot step) rollouts of one training run on ``variant``: each of the
+    table's splits of the final policy (snapshot 0); with ``snapshots``, on the nominal
+    variant, also every policy the run kept along the way on the validation scenes."""
+    points = [(split, 0) for split in e.splits]
+    if not (e.snapshots and variant == "nominal" and getattr(train_config, "snapshots", False)):
+        return points
+    every, steps = train_config.checkpoint_every, train_config.steps
+    if ("valid", 0) not in points:
+        points.append(("valid", 0))
+    return points + [("valid", n) for n in range(every, steps, every)]
 
 
 def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -> bool:

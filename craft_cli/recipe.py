@@ -45,7 +45,7 @@ from craft_cli.recipe_table import Table, config_keys, keys_of
 from stages.collect import CollectConfig
 from stages.common.backends import Runtime, check_backend
 from stages.common.errors import BadInput
-from stages.common.settings import MAX_SEED, default, setting
+from stages.common.settings import MAX_SEED, default, setting, type_name
 from stages.convert import ConvertConfig
 from stages.evaluate import SPLITS, EvalConfig
 from stages.pretrain import PretrainConfig
@@ -113,6 +113,11 @@ class TrainTable(StageTable):
     variants_per_task: Mapping[str, tuple[str, ...]] = setting(
         {}, "task -> the variants trained for it (default: every variant), e.g. only base, "
         "+VIB and CRAFT for a task whose trials are slow.")
+    runs: Mapping[str, Any] = setting(
+        {}, "name -> training settings of one run, over [train.options] and the main keys "
+        "(e.g. { ee = { action_mode = \"ee\" }, long = { steps = 20000 } }): every policy, "
+        "variant and seed is trained once per run, so one recipe holds an ablation; default: "
+        "one run.")
     workers: int = setting(
         1, "Trainings run at once, each in a process of its own on one thread (not in the "
         "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
@@ -133,8 +138,13 @@ class TrainTable(StageTable):
 class EvalTable(StageTable):
     variants: tuple[str, ...] = setting((), "Scene variants, each evaluated on the tasks that "
                                         "have it.")
+    snapshots: bool = setting(
+        False, "Also roll out, on the validation scenes (nominal variant), every policy a "
+        "training run kept along the way ([train.options] snapshots = true): the points of its "
+        "learning curve, beside its final policy's.")
     splits: tuple[str, ...] = setting(
-        ("eval",), "Seed streams rolled out: eval (held-out scenes) and/or train (the "
+        ("eval",), "Scene splits rolled out: eval (held-out scenes, reported), valid "
+        "(held-out scenes from seed 5000, to choose settings on) and/or train (the training "
         "demonstrations' own scenes): 'cannot fit' vs 'cannot generalise'.", choices=SPLITS)
     policies_per_variant: Mapping[str, tuple[str, ...]] = setting(
         {}, "eval variant -> the backbones evaluated on it (default: every trained "
@@ -229,6 +239,11 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
             raise t.error(f"{t.where('variants_per_task')}: '{task}' names "
                           f"{', '.join(unknown)}, not in [train] variants "
                           f"({', '.join(train.variants)})")
+
+    for name, run in train.runs.items():
+        if not isinstance(run, Mapping):
+            raise t.error(f"{t.where('runs')}: '{name}' must be a table of training settings, "
+                          f"got {type_name(run)}")
 
     p, pkw = tables["pretrain"]
     pretrain = PretrainTable(**{**pkw, "values": seeded["pretrain"], "enabled": "pretrain" in data})

@@ -40,7 +40,7 @@ except ImportError as e:  # the optional extra
 from stages.common.errors import BadInput, UnknownName
 from stages.common.settings import check_seed
 from stages.data import schema
-from stages.evaluate import FIRST_SEED, SPLITS
+from stages.evaluate import FIRST_SEED, SPLITS, STREAM
 from stages.sim import scene
 from stages.sim.clocks import CAMERA_SIZE_PX, POLICY_RATE_HZ
 from stages.sim.env import Env
@@ -113,7 +113,7 @@ class CraftEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
         """Scene ``seed`` of the split (default: the next one); ``options``: ``{"split":
-        "eval" | "train"}``."""
+        "eval" | "valid" | "train"}``."""
         super().reset(seed=seed)
         options = dict(options or {})
         split = options.pop("split", "eval")
@@ -125,7 +125,8 @@ class CraftEnv(gymnasium.Env):
         check_seed("seed", scene_seed)
         self._next_seed[split] = scene_seed + 1
         self._episode = (split, scene_seed)
-        return self._observation(self.sim.reset(scene_seed, split=split)), self._info()
+        return (self._observation(self.sim.reset(scene_seed, split=STREAM[split])),
+                self._info())
 
     def step(self, action) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         """Send ``action`` (8,) and run one policy period."""

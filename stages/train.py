@@ -16,6 +16,8 @@ blurred by FACTR's curriculum (``stages.policy.variants``). The artifact directo
                                      (``stages.policy.reliance``): step, proprio, images, ...
     summary.json                     final losses, steps, wall time, throughput, data share,
                                      final reliance, parameter count
+    snapshots/step_<n>/              with ``snapshots``: the policy at each periodic
+                                     checkpoint (EMA weights), for a learning curve
 While training, ``checkpoints/step_<n>/`` (weights, optimizer, sampler RNG) lets
 ``resume=True`` continue from the last one; it is removed when the run completes.
 
@@ -44,7 +46,13 @@ from stages.common.schedules import (
     warmup_lr,
 )
 from stages.common.settings import MAX_SEED, check, setting
-from stages.policy.variants import ACTION_MODES, check_policy, check_streams, get_variant
+from stages.policy.variants import (
+    ACTION_MODES,
+    ACTION_NORMS,
+    check_policy,
+    check_streams,
+    get_variant,
+)
 
 LR_SCHEDULES = ("cosine", "constant")
 ENCODERS = ("train", "frozen")
@@ -52,6 +60,7 @@ KEYPOINT_STRIDES = (8, 16)  # stages.policy.encoders.ConvEncoder's total stride
 
 DATASET_FILE = "dataset.hdf5"
 CKPT_DIR = "checkpoints"
+SNAPSHOT_DIR = "snapshots"  # snapshots/step_<n>/: policies along the run (config.snapshots)
 
 
 @dataclass(frozen=True)
@@ -82,9 +91,15 @@ class TrainConfig:
     seed: int = setting(0, "Training seed.", low=0, high=MAX_SEED)
     chunk: int = setting(16, "H, actions predicted per observation.", low=1)
     action_mode: str = setting(
-        "relative", "relative: the chunk's joint targets relative to the last command sent "
-        "before the observation (stages.sim.command, stages.policy.dataset); absolute: as "
-        "recorded.", choices=ACTION_MODES)
+        "relative", "What a chunk is written in (stages.policy.actions): relative: joint "
+        "targets minus the last command sent before the observation | measured: minus the "
+        "joints measured at it | absolute: as recorded | ee: the tool poses the commands "
+        "place the tcp at, in the measured tool frame, turned into joint targets by IK at "
+        "execution.", choices=ACTION_MODES)
+    action_norm: str = setting(
+        "pooled", "Action normalisation: pooled (one mean/std per action dimension over the "
+        "chunk) | per_offset (one per chunk step and dimension: the executed first steps get "
+        "the resolution their small moves need).", choices=ACTION_NORMS)
     lambda_init: float = setting(0.1, "λ(0), the initial KL weight (VIB variants only).", low=0)
     lambda_calibrate: float = setting(
         0.0, "> 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = "
@@ -109,6 +124,10 @@ class TrainConfig:
                                unit="px")
     checkpoints: int = setting(10, "Periodic checkpoints over the run (every "
                                "steps/checkpoints).", low=1)
+    snapshots: bool = setting(
+        False, "Keep the policy of every periodic checkpoint (the weights the artifact holds: "
+        "the EMA when on) in snapshots/step_<n>/, each loadable by craft eval: the points of "
+        "a learning curve (success against epochs) from one run.")
     ema: float = setting(0.999, "EMA decay of the weights; 0 = off. On: the artifact's "
                          "weights are the EMA.", low=0, below=1)
     blur_sigma: float = setting(5.0, "FACTR blur σ at the start [px at the dataset's image "
@@ -349,7 +368,7 @@ def _checkpoint(s, config: TrainConfig, logs, record: dict, root: Path, done: in
     """At the checkpoint cadence: validation loss and modality reliance (with the weights the
     checkpoint stores: the EMA when on), both logs flushed, the checkpoint written."""
     from stages.policy import monitor, trainer
-    from stages.policy.train_state import save_checkpoint
+    from stages.policy.train_state import save_checkpoint, save_snapshot
 
     if s.valid is not None:
         with trainer.swapped_in(s.net, s.ema):
@@ -357,6 +376,8 @@ def _checkpoint(s, config: TrainConfig, logs, record: dict, root: Path, done: in
     logs[1].append({"step": done, **monitor.reliance(s, config)}, flush=True)
     logs[0].append(record, flush=True)
     save_checkpoint(root, done, s, record["wall_s"])
+    if config.snapshots:
+        save_snapshot(root.parent / SNAPSHOT_DIR, done, s)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -70,9 +70,9 @@ class EvalConfig:
     temporal_ensemble: float = 0.0
     videos: int = 2
 
-    def __post_init__(self) -> None:
-        if self.seed is None:
-            object.__setattr__(self, "seed", 0 if self.split == "train" else 1000)
+    def __post_init__(self) -> None:  # train: None (the training demos' own seeds)
+        if self.seed is None and self.split != "train":
+            object.__setattr__(self, "seed", 5000 if self.split == "valid" else 1000)
 
 
 @dataclass(frozen=True)

@@ -75,8 +75,39 @@ def test_split_train_rolls_out_on_the_demonstrations_scenes(checkpoint, tmp_path
     results = json.loads((out / "results.json").read_text())
     assert results["seed_stream"] == "train" and [r["seed"] for r in records] == [0, 1]
     assert resets == [(0, "train"), (1, "train")]  # the collection stream's scenes 0 and 1
-    with pytest.raises(BadInput, match="split must be one of eval, train"):
-        evaluate.EvalConfig(split="valid")
+    with pytest.raises(BadInput, match="split must be one of eval, valid, train"):
+        evaluate.EvalConfig(split="test")
+
+
+def test_split_train_without_a_seed_is_the_training_demos_and_valid_its_own_range(
+        tmp_path, monkeypatch):
+    from stages import train
+    from stages.sim.env import Env
+
+    # demos 0, 1 and 3 train, demo 2 validation: its scene is not a training scene
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12, valid=1)
+    import h5py
+
+    with h5py.File(dataset, "a") as f:  # a dropped failure: the train demos' seeds are 0, 4
+        f["data/demo_1"].attrs["seed"] = 4
+    config = train.TrainConfig(steps=2, batch_size=4, chunk=4, warmup_steps=1, checkpoints=1)
+    ckpt = Path(train.run(config, {"dataset": dataset}, tmp_path / "train", threads=1))
+    resets = []
+    original = Env.reset
+    monkeypatch.setattr(Env, "reset", lambda self, seed, split="eval": (
+        resets.append((seed, split)), original(self, seed, split))[1])
+    on_train = evaluate.EvalConfig(trials=2, videos=0, max_duration_s=0.1, split="train")
+    assert on_train.seed is None
+    assert [r["seed"] for r in _eval(ckpt, tmp_path / "t", on_train)] == [0, 4]
+    with pytest.raises(BadInput, match="2 training demos"):
+        evaluate.run(evaluate.EvalConfig(trials=3, videos=0, split="train"),
+                     {"checkpoint": ckpt}, tmp_path / "t3")
+    on_valid = evaluate.EvalConfig(trials=2, videos=0, max_duration_s=0.1, split="valid")
+    out = tmp_path / "v"
+    assert [r["seed"] for r in _eval(ckpt, out, on_valid)] == [5000, 5001]
+    results = json.loads((out / "results.json").read_text())
+    assert (results["split"], results["seed_stream"]) == ("valid", "eval")
+    assert resets == [(0, "train"), (4, "train"), (5000, "eval"), (5001, "eval")]
 
 
 def test_temporal_ensemble_runs_closed_loop(checkpoint, tmp_path):

@@ -50,7 +50,7 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
     assert on_train.exit_code == 0, on_train.output
     train_manifest = json.loads((Path(json.loads(on_train.stdout)["artifact"])
                                  / "manifest.json").read_text())
-    assert train_manifest["config"]["split"] == "train" and train_manifest["config"]["seed"] == 0
+    assert train_manifest["config"]["split"] == "train" and train_manifest["config"]["seed"] is None
     chunked = craft("eval", ckpt.name[:8], "--action-steps", "4", "--temporal-ensemble", "0.01",
                     "--json")  # how chunks are executed: in the key, a result of its own
     chunked_config = json.loads((Path(json.loads(chunked.stdout)["artifact"])

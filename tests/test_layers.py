@@ -18,7 +18,8 @@ MAY_IMPORT = {
     "stages.sim": ("stages.common",),
     "stages.data": ("stages.common",),
     "stages.tasks": ("stages.common", "stages.sim"),
-    "stages.policy": ("stages.common", "stages.data"),
+    # the policy acts on this robot: an end-effector chunk becomes joint targets by its IK
+    "stages.policy": ("stages.common", "stages.data", "stages.sim"),
     **{m: ("stages.common", "stages.sim", "stages.data", "stages.tasks", "stages.policy",
            *STAGE_MODULES) for m in STAGE_MODULES},
     # the gymnasium environments: the tasks' worlds stepped as craft eval steps them

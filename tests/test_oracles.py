@@ -53,7 +53,8 @@ def test_replay_reproduces_the_recorded_torque_contact_included(demos):
         assert result.success
         rms, ticks = oracles.torque_rms(result, demo)
         assert ticks == len(demo.torque) - 1
-        assert rms.max() <= 0.2, (mode, rms)
+        # ee: each pose back through the IK (the null space may settle elsewhere)
+        assert rms.max() <= (0.5 if mode == "ee" else 0.2), (mode, rms)
         if mode == "absolute":  # the very commands teleoperation sent: bit-identical physics
             assert rms.max() == 0.0
     # the torque does carry contact: its per-tick changes are far above free motion's
@@ -61,13 +62,19 @@ def test_replay_reproduces_the_recorded_torque_contact_included(demos):
 
 
 def test_demo_chunks_are_the_training_labels_and_hold_past_the_end(demos):
-    from stages.policy.dataset import chunk_actions
+    from stages.policy.dataset import chunk_actions, with_tool_poses
 
     d = demos("shaft_in_hole")[0].as_demos()
     n = len(d)
+    d = with_tool_poses(d)
     for mode in ACTION_MODES:
         labels, _ = chunk_actions(d, np.array([0, n // 2]), 16, mode)
         np.testing.assert_array_equal(oracles.demo_chunk(d, n // 2, 16, mode), labels[1])
+        held = np.repeat(d.actions[-1:], 16, axis=0)
+        np.testing.assert_array_equal(
+            oracles.demo_commands(d, n + 3, 16, mode, {}, d.actions[-1]), held)
+        if mode not in ("absolute", "relative"):  # from the measured joints: no label past it
+            continue
         past = oracles.demo_chunk(d, n + 3, 16, mode)
         want = d.actions[-1].copy()
         if mode == "relative":

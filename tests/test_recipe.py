@@ -177,14 +177,51 @@ steps = 3
 def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
     from craft_cli.pipeline import load_stage, plan_recipe
 
-    text = MINIMAL + '[collect.options]\n[eval]\nsplits = ["eval", "train"]\ntrials = 3\n'
+    text = MINIMAL + ('[collect.options]\n[eval]\nsplits = ["eval", "train", "valid"]\n'
+                      'trials = 3\nseed = 3000\n')
     plan = plan_recipe(parse(text.replace('task = "peg"', 'task = "shaft_in_hole"\nseed = 7')),
                        loader=load_stage, tasks=None)
     evals = [s for s in plan.steps if s.stage == "eval"]
-    assert [(s.config.split, s.config.seed) for s in evals] == [("eval", 1000), ("train", 7)]
-    assert evals[1].id.endswith("(train scenes)")
-    assert "'splits' in [eval] must hold only eval, train, got ['valid']" in error(
-        MINIMAL + '[eval]\nsplits = ["valid"]\n')
+    # train: the training demos' own seeds (the checkpoint knows them); valid: from 5000
+    assert [(s.config.split, s.config.seed) for s in evals] == [
+        ("eval", 3000), ("train", None), ("valid", 5000)]
+    assert evals[1].id.endswith("(train scenes)") and evals[2].id.endswith("(valid scenes)")
+    assert "'splits' in [eval] must hold only eval, valid, train, got ['test']" in error(
+        MINIMAL + '[eval]\nsplits = ["test"]\n')
+
+
+def test_runs_train_each_setting_and_snapshots_add_the_learning_curve() -> None:
+    from craft_cli.pipeline import load_stage, plan_recipe
+
+    text = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"') + """
+[train]
+variants = ["base"]
+steps = 30
+runs = { joint = {}, ee = { action_mode = "ee", steps = 60 } }
+[train.options]
+snapshots = true
+checkpoints = 3
+[eval]
+snapshots = true
+trials = 2
+"""
+    plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
+    trains = [s for s in plan.steps if s.stage == "train"]
+    assert [(s.config.action_mode, s.config.steps) for s in trains] == [("relative", 30),
+                                                                          ("ee", 60)]
+    assert trains[1].id.endswith("[ee]") and trains[0].key != trains[1].key
+    evals = [(s.inputs["checkpoint"], s.config.split, s.config.snapshot)
+             for s in plan.steps if s.stage == "eval"]
+    joint, ee = (t.id for t in trains)
+    assert evals == [(joint, "eval", 0), (joint, "valid", 0), (joint, "valid", 10),
+                     (joint, "valid", 20), (ee, "eval", 0), (ee, "valid", 0),
+                     (ee, "valid", 20), (ee, "valid", 40)]
+    assert "'ee' must be a table of training settings, got integer" in error(
+        MINIMAL + "[train]\nruns = { ee = 3 }\n")
+    with pytest.raises(BadInput, match=r"\[train\] runs.ee: TrainConfig has no field 'action_moda'"):
+        plan_recipe(parse(MINIMAL.replace("peg", "shaft_in_hole")
+                          + '[train]\nruns = { ee = { action_moda = "ee" } }\n'),
+                    loader=load_stage, tasks=None)
 
 
 def test_a_pretraining_corpus_is_collected_apart_over_every_variant() -> None:

@@ -20,13 +20,18 @@ from typing import Any
 
 from stages.common.backends import Runtime, map_jobs
 from stages.common.chunks import ACTION_STEPS
+from stages.common.errors import BadInput
 from stages.common.metrics import wilson_interval
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import MAX_SEED, check, check_seed, setting
 
 RESULTS_FILE = "results.json"
-SPLITS = ("eval", "train")  # seed streams of stages.common.seeds
-FIRST_SEED = {"eval": 1000, "train": 0}  # eval: held out from the collection seeds 0, 1, ...
+# eval: held-out scenes for the figures one reports; valid: held-out scenes of the same stream
+# (seeds 5000...) that every choice of a setting is made on; train: the training demos' scenes
+SPLITS = ("eval", "valid", "train")
+STREAM = {"eval": "eval", "valid": "eval", "train": "train"}  # the stages.common.seeds stream
+FIRST_SEED = {"eval": 1000, "valid": 5000, "train": 0}
+VALID_SEEDS = 5000  # the validation range's first seed: eval seeds stay below it
 
 
 @dataclass(frozen=True)
@@ -41,16 +46,22 @@ class EvalConfig:
     seed: int | None = setting(
         None, "First scene seed (seeds seed + i of the split's stream); default: "
         f"{FIRST_SEED['eval']} for eval (held out from the collection seeds), "
-        f"{FIRST_SEED['train']} for train (the first demonstrations' scenes).",
+        f"{FIRST_SEED['valid']} for valid; for train, the training demos' own seeds.",
         low=0, high=MAX_SEED)
-    split: str = setting("eval", "eval: held-out scenes | train: the demonstrations' own scenes "
-                         "(the collection seed stream), to tell 'cannot fit' from 'cannot "
-                         "generalise'.", choices=SPLITS)
+    split: str = setting(
+        "eval", "eval: held-out scenes, for the figures you report | valid: held-out scenes "
+        f"from seed {FIRST_SEED['valid']} on, to choose settings on | train: the training "
+        "demos' own scenes (validation demos excluded), to tell 'cannot fit' from 'cannot "
+        "generalise'.", choices=SPLITS)
     action_steps: int = setting(ACTION_STEPS, "Actions of each predicted chunk executed before "
                                 "predicting again.", low=1)
     videos: int = setting(2, "Trials (the first ones) recorded as mp4.", low=0)
     max_duration_s: float = setting(0.0, "A trial's time limit; 0: the task's.", low=0,
                                     unit="s")
+    snapshot: int = setting(
+        0, "Roll out the policy kept at this training step (the train artifact's "
+        "snapshots/step_<n>/, from train's snapshots option): a point of a learning curve; 0: "
+        "the final policy.", low=0)
     temporal_ensemble: float = setting(
         0.0, "0: off (execute action_steps of each chunk); else ACT's weight decay m: predict "
         "every step and execute the mean of every chunk's prediction for that step, weighted "
@@ -58,9 +69,25 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         check(self, "eval")
-        if self.seed is None:
+        if self.seed is None and self.split != "train":
             object.__setattr__(self, "seed", FIRST_SEED[self.split])
-        check_seed("eval.seed", self.seed, max(self.trials, 1))
+        if self.seed is not None:
+            check_seed("eval.seed", self.seed, max(self.trials, 1))
+
+
+def trial_seeds(config: EvalConfig, trials: int, meta: dict[str, Any]) -> list[int]:
+    """The scene seeds of ``trials`` rollouts: seed, seed + 1, ... of the split's stream; for
+    the train split without a seed, the training demos' own (``meta["train_seeds"]``, the
+    first ``trials``), so validation demos and dropped failures are never among them."""
+    if config.seed is not None:
+        return [config.seed + i for i in range(trials)]
+    known = meta.get("train_seeds")
+    if known is None:  # a checkpoint from before the seeds were kept: the first collection seeds
+        return list(range(FIRST_SEED["train"], FIRST_SEED["train"] + trials))
+    if trials > len(known):
+        raise BadInput(f"eval --split train: {trials} trials asked, the policy has "
+                       f"{len(known)} training demos; pass --trials {len(known)} or fewer")
+    return [int(s) for s in known[:trials]]
 
 
 def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, Any]]:
@@ -83,9 +110,9 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
     outcomes are the same wherever they do."""
     where = Runtime(**runtime)
     progress = progress or no_progress
-    checkpoint = Path(inputs["checkpoint"])
+    checkpoint = policy_dir(Path(inputs["checkpoint"]), config.snapshot)
     task_name, trials, ckpt_config = resolve(config, checkpoint)
-    seeds = [config.seed + i for i in range(trials)]
+    seeds = trial_seeds(config, trials, ckpt_config["meta"])
     (out_dir / "traces").mkdir(parents=True, exist_ok=True)
     (out_dir / "videos").mkdir(exist_ok=True)
     jobs = [(asdict(config), str(checkpoint), task_name, s, i < config.videos, str(out_dir))
@@ -106,6 +133,20 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
     return out_dir
 
 
+def policy_dir(checkpoint: Path, snapshot: int) -> Path:
+    """The policy to roll out: the train artifact ``checkpoint`` itself, or its snapshot at
+    training step ``snapshot`` (BadInput naming the steps it kept)."""
+    if not snapshot:
+        return checkpoint
+    path = checkpoint / "snapshots" / f"step_{snapshot:07d}"
+    if not (path / "config.json").is_file():
+        kept = sorted(int(p.name[5:]) for p in (checkpoint / "snapshots").glob("step_*"))
+        raise BadInput(f"eval.snapshot = {snapshot}: {checkpoint} kept no policy at that step "
+                       + (f"(kept: {', '.join(map(str, kept))})" if kept else
+                          "(trained without the snapshots option)"))
+    return path
+
+
 def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
     return f"eval {task}/{config.variant}: {sum(r['success'] for r in records)}/{len(records)} ok"
 
@@ -113,6 +154,7 @@ def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
 def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dict[str, Any]:
     successes = sum(r["success"] for r in records)
     train = ckpt_config.get("train", {})
+    step = config.snapshot or train.get("steps")
     return {
         "task": task_name, "variant": config.variant,
         "policy": train.get("policy", ckpt_config["meta"].get("policy", "flow")),
@@ -120,14 +162,25 @@ def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dic
         "trials": len(records), "successes": successes,
         "success_rate": successes / max(len(records), 1),
         "wilson95": list(wilson_interval(successes, len(records))),
-        "seeds": [r["seed"] for r in records], "seed_stream": config.split,
+        "seeds": [r["seed"] for r in records], "seed_stream": STREAM[config.split],
+        "split": config.split,
         "trial_records": records,
         "checkpoint": {**checkpoint_ref(checkpoint),
                        "train_variant": ckpt_config["meta"]["variant"],
                        "policy": train.get("policy", "flow"), "steps": train.get("steps"),
-                       "seed": train.get("seed")},
+                       "seed": train.get("seed"), "step": step,
+                       "epochs": epochs(step, train, ckpt_config["meta"]),
+                       "train": train},  # every training setting: the report tells runs apart
         "wall_s": round(wall_s, 3),
     }
+
+
+def epochs(step: int | None, train: dict[str, Any], meta: dict[str, Any]) -> float | None:
+    """Passes over the training demos' samples after ``step`` steps of the run's batch size."""
+    n = meta.get("train_samples")
+    if not step or not n or not train.get("batch_size"):
+        return None
+    return round(step * int(train["batch_size"]) / int(n), 2)
 
 
 def checkpoint_ref(checkpoint: Path) -> dict[str, Any]:
@@ -183,7 +236,7 @@ def _trial(job: tuple) -> dict[str, Any]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        result = rollout(env, plan, seed, config.split, action_steps=config.action_steps,
+        result = rollout(env, plan, seed, STREAM[config.split], action_steps=config.action_steps,
                          temporal_ensemble=config.temporal_ensemble,
                          limit_s=config.max_duration_s, video=video)
     finally:

@@ -28,7 +28,13 @@ import h5py
 import numpy as np
 
 from stages.data import schema
-from stages.policy.dataset import Demos, chunk_actions, previous_commands, to_absolute
+from stages.policy.dataset import (
+    Demos,
+    chunk_actions,
+    previous_commands,
+    to_absolute,
+    with_tool_poses,
+)
 from stages.sim.rollout import Rollout, rollout
 
 ORACLES = ("replay", "chunk", "chunk_ensemble", "state")
@@ -77,16 +83,31 @@ def read_demos(dataset: Path, limit: int = 0) -> tuple[dict, list[Demo]]:
 
 
 def demo_chunk(demos: Demos, k: int, horizon: int, mode: str) -> np.ndarray:
-    """The label chunk (H, 8) of tick ``k`` in ``mode``, as training cuts it; past the demo's
-    end the demonstrator holds its last command (relative: zero joint deltas)."""
+    """The label chunk (H, A) of tick ``k`` in ``mode``, as training cuts it; past the demo's
+    end (absolute and relative modes) the demonstrator holds its last command (relative: zero
+    joint deltas); the measured and ee modes' labels need an observation there
+    (:func:`demo_commands`)."""
     n = len(demos)
     if k < n:
         chunk, _ = chunk_actions(demos, np.array([k]), horizon, mode)
         return chunk[0]
+    if mode not in ("absolute", "relative"):
+        raise ValueError(f"a {mode} label past the demo's end needs an observation")
     held = np.repeat(demos.actions[-1:], horizon, axis=0).copy()
     if mode == "relative":
         held[:, : demos.anchor.shape[1]] = 0.0
     return held
+
+
+def demo_commands(demos: Demos, k: int, horizon: int, mode: str, obs: dict,
+                  last_command: np.ndarray) -> np.ndarray:
+    """The absolute commands (H, 8) an oracle sends at tick ``k``: the demo's label chunk in
+    ``mode`` turned into commands as a policy's is (from the current observation and the last
+    command); past the demo's end, its last command held."""
+    if k >= len(demos):
+        return np.repeat(demos.actions[-1:], horizon, axis=0).astype(np.float32)
+    return to_absolute(demo_chunk(demos, k, horizon, mode), mode, last_command,
+                       obs["robot0_joint_pos"])
 
 
 class NearestState:
@@ -100,26 +121,27 @@ class NearestState:
         nq = self.demos.joint_pos.shape[1]
         x = np.r_[obs["robot0_joint_pos"], STATE_COMMAND_WEIGHT * last_command[:nq]]
         j = int(np.argmin(((self.features - x) ** 2).sum(axis=1)))
-        return to_absolute(demo_chunk(self.demos, j, self.horizon, self.mode), self.mode,
-                           last_command)
+        return demo_commands(self.demos, j, self.horizon, self.mode, obs, last_command)
 
 
 def run_oracle(env, demo: Demo, oracle: str, mode: str, *, horizon: int = HORIZON,
                action_steps: int = ACTION_STEPS) -> Rollout:
     """One rollout of ``oracle`` on ``demo``'s scene (train split, the demo's seed)."""
     demos = demo.as_demos()
+    if mode == "ee":
+        demos = with_tool_poses(demos)
     n = len(demos)
     if oracle == "replay":
         whole = demo_chunk(demos, 0, n, mode)
 
         def plan(k, obs, last):
-            return to_absolute(whole, mode, last)
+            return to_absolute(whole, mode, last, obs["robot0_joint_pos"])
 
         return rollout(env, plan, demo.seed, "train", action_steps=n, stop_on_success=False,
                        limit_s=n / env.rate_hz)
     if oracle in ("chunk", "chunk_ensemble"):
         def plan(k, obs, last):
-            return to_absolute(demo_chunk(demos, k, horizon, mode), mode, last)
+            return demo_commands(demos, k, horizon, mode, obs, last)
 
         return rollout(env, plan, demo.seed, "train", action_steps=action_steps,
                        temporal_ensemble=ENSEMBLE_M if oracle == "chunk_ensemble" else 0.0)

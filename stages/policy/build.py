@@ -12,6 +12,7 @@ import torch
 from stages.common.errors import BadInput
 from stages.data import schema
 from stages.policy import checkpoint as ckpt
+from stages.policy.actions import action_dim
 from stages.policy.model import ModelConfig, PolicyNet
 from stages.policy.variants import Variant
 
@@ -29,16 +30,16 @@ def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = Non
     import hashlib
 
     base, _, base_config = ckpt.load_model(base_dir)
-    mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim",
-                            "cnn_width", "keypoint_stride", "image_feat_dim")
-                if getattr(base.cfg, f) != getattr(net.cfg, f)]
-    if mismatch:
-        raise BadInput(f"{base_dir}: pretrained with other {', '.join(mismatch)} "
-                       f"({', '.join(f'{f}={getattr(base.cfg, f)!r}' for f in mismatch)})")
     base_mode = base_config.get("meta", {}).get("action_mode", "absolute")
     if action_mode is not None and action_mode != base_mode:
         raise BadInput(f"{base_dir}: pretrained on {base_mode} actions; this training uses "
                        f"{action_mode} (set action_mode = {base_mode!r} or pretrain again)")
+    mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim",
+                            "action_dim", "cnn_width", "keypoint_stride", "image_feat_dim")
+                if getattr(base.cfg, f) != getattr(net.cfg, f)]
+    if mismatch:
+        raise BadInput(f"{base_dir}: pretrained with other {', '.join(mismatch)} "
+                       f"({', '.join(f'{f}={getattr(base.cfg, f)!r}' for f in mismatch)})")
     src, dst = base.state_dict(), net.state_dict()
     skip = ("action_mean", "action_std", "proprio_mean", "proprio_std")
     same_proprio = base.cfg.proprio_key == net.cfg.proprio_key
@@ -67,8 +68,9 @@ def build_net(config, variant: Variant, stats: dict,
         proprio_key=variant.proprio,
         proprio_dim=schema.proprio_dim(variant.proprio),
         vib=variant.vib,
-        action_dim=schema.ACTION_DIM,
+        action_dim=action_dim(config.action_mode),
         horizon=config.chunk,
+        action_norm=config.action_norm,
         bottleneck_dim=config.bottleneck_dim,
         cnn_width=config.cnn_width,
         keypoint_stride=config.keypoint_stride,
@@ -125,4 +127,15 @@ def policy_meta(config, info, instruction: str) -> dict:
         "chunk": config.chunk,
         "action_mode": config.action_mode,
         "instruction": instruction,
+        # the training demos' scene seeds, in mask order: what `craft eval --split train`
+        # rolls out (validation demos excluded)
+        "train_seeds": demo_seeds(info.path, info.train_demos),
     }
+
+
+def demo_seeds(path: Path, names: tuple[str, ...]) -> list[int]:
+    """The ``seed`` attribute of each demo ``names`` of the dataset file ``path``."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return [int(f[f"{schema.DATA}/{n}"].attrs["seed"]) for n in names]

@@ -25,7 +25,7 @@ from stages.common.chunks import ACTION_STEPS, ChunkQueue
 from stages.common.errors import BadInput, StageFailed
 from stages.data import schema
 from stages.data.images import resize_images
-from stages.policy.dataset import to_absolute
+from stages.policy.dataset import JOINT_POS_KEY, to_absolute
 from stages.policy.model import ModelConfig, PolicyNet
 
 FORMAT = "craft-policy/2"  # 2: actions under the command contract of stages.sim.command
@@ -180,9 +180,11 @@ class Policy:
         units (q_d [rad], gripper [m]); execute them under the action contract (:mod:`stages.sim.command`).
 
         obs: HDF5 obs keys -> arrays of one time step: images uint8 (S, S, 3) with
-        S = meta["image_size"] and the proprioception key float (P,). last_command: the last
-        command sent to the follower (7 or 8,), which a policy trained on relative actions
-        (``action_mode``) adds its chunk to (``Env.command`` in the simulation).
+        S = meta["image_size"] and the proprioception key float (P,); ``robot0_joint_pos``
+        too for the measured and ee action modes (``action_mode``), whose chunks start from
+        the measured joints. last_command: the last command sent to the follower (7 or 8,),
+        which a relative chunk is added to and an ee chunk's IK starts from (``Env.command``
+        in the simulation).
         """
         cfg, size, dev = self.net.cfg, self.meta.get("image_size"), self.net.device
         keys = schema.proprio_keys(cfg.proprio_key)
@@ -190,9 +192,13 @@ class Policy:
         missing = [k for k in needed if k not in obs]
         if missing:
             raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")
-        if self.action_mode == "relative" and last_command is None:
-            raise BadInput("this policy predicts relative actions: pass last_command, the last "
-                           "command sent to the follower")
+        if self.action_mode in ("relative", "ee") and last_command is None:
+            raise BadInput(f"this policy predicts {self.action_mode} actions: pass "
+                           "last_command, the last command sent to the follower")
+        joint_pos = obs.get(JOINT_POS_KEY)
+        if self.action_mode in ("measured", "ee") and joint_pos is None:
+            raise BadInput(f"this policy predicts {self.action_mode} actions: the observation "
+                           f"needs {JOINT_POS_KEY!r}, the measured joint positions")
         images = {}
         for key in cfg.cameras:
             img = np.asarray(obs[key])
@@ -205,8 +211,8 @@ class Policy:
             np.concatenate([np.asarray(obs[k], np.float32).reshape(-1) for k in keys]))[None]
         lang = self._language(instruction)[None]  # (1, 384)
         chunk = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
-        chunk = chunk[0].cpu().numpy().astype(np.float32)  # (H, 8)
-        return to_absolute(chunk, self.action_mode, last_command)
+        chunk = chunk[0].cpu().numpy().astype(np.float32)  # (H, A)
+        return to_absolute(chunk, self.action_mode, last_command, joint_pos)
 
 
 def load_policy(checkpoint_dir: Path) -> Policy:

@@ -4,18 +4,20 @@ The whole split is read once into flat arrays (every demo back to back; images s
 drawing a batch is a few fancy-indexing operations: no workers, no per-sample Python.
 
 The chunk of sample k is (a_k, ..., a_{k+H-1}), the commands sent at t_k and after (the action
-contract, :mod:`stages.sim.command`). Action modes: ``absolute`` chunks are the commands' joint
-targets q_d [rad] as they are; ``relative`` chunks hold a_{k+i} − a_{k-1}, the targets relative
-to the last command sent before the observation (a_{-1} = the joints at the reset; the gripper
-stays absolute), which the executor adds back to the last command it actually sent. A policy
-whose input carries no joint positions (CRAFT's torque token) cannot know where the arm is
-except by eye, so absolute targets make it regress the arm's pose from images; relative ones
-ask only where to move from the current command — which contact does not move, unlike the
-measured joints.
+contract, :mod:`stages.sim.command`), written in one of the action modes of
+:mod:`stages.policy.actions`: ``absolute`` joint targets q_d [rad] as they are; ``relative``
+a_{k+i} − a_{k-1}, from the last command sent before the observation (a_{-1} = the joints at
+the reset; the gripper stays absolute), which the executor adds back to the last command it
+actually sent; ``measured`` a_{k+i} − q_k, from the joints measured at the observation; ``ee``
+the tool poses the commands place the tcp at, in the frame of the measured tool pose at o_k.
+A policy whose input carries no joint positions (CRAFT's torque token) cannot know where the
+arm is except by eye, so absolute targets make it regress the arm's pose from images; the
+other modes ask only where to move from where the arm is (or was last told to be).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -28,6 +30,7 @@ from torch.nn import functional as F
 
 from stages.common.errors import BadInput
 from stages.data import schema
+from stages.policy import actions as action_space
 from stages.policy.variants import ACTION_MODES
 
 
@@ -46,6 +49,10 @@ class Demos:
     joint_pos: np.ndarray  # float32 (N, 7): measured q at the observation
     anchor: np.ndarray  # float32 (N, 7): a_{k-1}, the last command before sample k (relative mode)
     aux: np.ndarray | None = None  # float32 (N, D): auxiliary targets (pretraining), if any
+    # the ee action mode's frames (with_tool_poses): float64 (N, 4, 4) tcp poses of the
+    # measured joints at each observation and of each command a_k
+    tool_pose: np.ndarray | None = None
+    command_pose: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -74,6 +81,9 @@ def concat_demos(parts: list[Demos]) -> Demos:
         joint_pos=np.concatenate([p.joint_pos for p in parts]),
         anchor=np.concatenate([p.anchor for p in parts]),
         aux=None if any(p.aux is None for p in parts) else np.concatenate([p.aux for p in parts]),
+        **{name: (None if any(getattr(p, name) is None for p in parts)
+                  else np.concatenate([getattr(p, name) for p in parts]))
+           for name in ("tool_pose", "command_pose")},
         demo_end=np.concatenate([p.demo_end + o for p, o in zip(parts, offsets)]),
         instruction=np.concatenate([
             np.array([vocab.index(p.instructions[i]) for i in p.instruction], np.int64)
@@ -91,19 +101,36 @@ def chunk_actions(demos: Demos, idx: np.ndarray, horizon: int, mode: str = "abso
     """The action chunks t..t+H−1 for the samples ``idx`` (B,) in action mode ``mode``.
 
     The chunk is cut at the demo's end and padded by repeating its last action. ->
-    (actions float32 (B, H, 8), mask bool (B, H): False on the padding).
+    (actions float32 (B, H, A), mask bool (B, H): False on the padding); A = 7 for ``ee``
+    (which needs :func:`with_tool_poses`), 8 otherwise.
     """
     if mode not in ACTION_MODES:
         raise BadInput(f"action mode {mode!r}: known {', '.join(ACTION_MODES)}")
     steps = idx[:, None] + np.arange(horizon)[None]  # (B, H)
     end = demos.demo_end[idx][:, None]  # (B, 1)
     mask = steps < end
-    actions = demos.actions[np.minimum(steps, end - 1)]  # (B, H, 8)
-    if mode == "relative":
-        nq = demos.anchor.shape[1]
+    at = np.minimum(steps, end - 1)
+    actions = demos.actions[at]  # (B, H, 8)
+    nq = demos.anchor.shape[1]
+    if mode in ("relative", "measured"):
         actions = actions.copy()
-        actions[..., :nq] -= demos.anchor[idx][:, None, :]
+        actions[..., :nq] -= (demos.anchor if mode == "relative" else demos.joint_pos)[idx][:, None]
+    elif mode == "ee":
+        if demos.tool_pose is None or demos.command_pose is None:
+            raise ValueError("ee labels need the demos' tool poses: with_tool_poses(demos)")
+        pose = action_space.ee_labels(demos.tool_pose[idx], demos.command_pose[at])  # (B, H, 6)
+        actions = np.concatenate([pose, actions[..., nq:]], axis=-1)
     return actions, mask
+
+
+def with_tool_poses(demos: Demos) -> Demos:
+    """``demos`` with the tcp poses of its measured joints and of its commands (the ee action
+    mode's frames; forward kinematics, about 10 µs a sample). Unchanged if they are there."""
+    if demos.tool_pose is not None and demos.command_pose is not None:
+        return demos
+    nq = demos.joint_pos.shape[1]
+    return dataclasses.replace(demos, tool_pose=action_space.tool_poses(demos.joint_pos),
+                               command_pose=action_space.tool_poses(demos.actions[:, :nq]))
 
 
 def previous_commands(actions: np.ndarray, joint_pos: np.ndarray) -> np.ndarray:
@@ -113,30 +140,33 @@ def previous_commands(actions: np.ndarray, joint_pos: np.ndarray) -> np.ndarray:
     return np.concatenate([joint_pos[:1], actions[:-1, :nq]]).astype(np.float32)
 
 
-def to_absolute(chunk: np.ndarray, mode: str, last_command: np.ndarray | None) -> np.ndarray:
-    """A predicted chunk (H, 8) in ``mode`` as absolute commands: relative joint entries plus
-    the last command sent (7,), the inverse of :func:`chunk_actions`. A new float32 array."""
-    out = np.array(chunk, dtype=np.float32, copy=True)
-    if mode == "relative":
-        if last_command is None:
-            raise ValueError("a relative chunk needs the last command sent")
-        anchor = np.asarray(last_command, dtype=np.float32)[: out.shape[1] - 1]
-        out[:, : len(anchor)] += anchor[None]
-    elif mode != "absolute":
-        raise ValueError(f"action mode {mode!r}: known {', '.join(ACTION_MODES)}")
-    return out
+def to_absolute(chunk: np.ndarray, mode: str, last_command: np.ndarray | None,
+                joint_pos: np.ndarray | None = None) -> np.ndarray:
+    """A predicted chunk (H, A) in ``mode`` as absolute commands (H, 8), the inverse of
+    :func:`chunk_actions` (:func:`stages.policy.actions.to_commands`): ``last_command`` the
+    last command sent (7 or 8,), ``joint_pos`` the joints measured at the observation (7,).
+    A new float32 array."""
+    return action_space.to_commands(chunk, mode, last_command, joint_pos)
 
 
-def demo_stats(demos: Demos, horizon: int = 1, mode: str = "absolute"
+def demo_stats(demos: Demos, horizon: int = 1, mode: str = "absolute", norm: str = "pooled"
                ) -> dict[str, dict[str, np.ndarray]]:
     """Mean and std of the actions and the proprioception over ``demos``, in the layout of
-    ``schema.read_stats`` (keys "actions" and "proprio"). Relative actions depend on the
-    offset k in the chunk, so their statistics run over every (t, k < horizon) pair."""
-    if mode == "absolute":
+    ``schema.read_stats`` (keys "actions" and "proprio"). Actions in a mode other than
+    absolute depend on the offset i in the chunk, so their statistics run over every
+    (t, i < horizon) pair: pooled over the offsets (A,), or with ``norm = "per_offset"`` one
+    mean and std per offset (H, A) — the first steps, the ones executed, move least."""
+    if mode == "absolute" and norm == "pooled":
         actions = demos.actions
     else:
         chunks, mask = chunk_actions(demos, np.arange(len(demos)), horizon, mode)
-        actions = chunks[mask]  # (M, 8): the real (unpadded) entries
+        if norm == "per_offset":
+            w = mask[..., None].astype(np.float64)  # (N, H, 1)
+            mean = (chunks * w).sum(0) / w.sum(0).clip(min=1)
+            std = np.sqrt((((chunks - mean) ** 2) * w).sum(0) / w.sum(0).clip(min=1))
+            return {"actions": {"mean": mean.astype(np.float32), "std": std.astype(np.float32)},
+                    "proprio": {"mean": demos.proprio.mean(0), "std": demos.proprio.std(0)}}
+        actions = chunks[mask]  # (M, A): the real (unpadded) entries
     return {
         name: {"mean": arr.mean(axis=0), "std": arr.std(axis=0)}
         for name, arr in (("actions", actions), ("proprio", demos.proprio))
@@ -275,6 +305,6 @@ def window_batch(
         "images": images,
         "language": language[torch.from_numpy(demos.instruction[idx])],  # (B, 384)
         "proprio": torch.from_numpy(demos.proprio[idx]),  # (B, P)
-        "actions": torch.from_numpy(actions),  # (B, H, 8)
+        "actions": torch.from_numpy(actions),  # (B, H, A)
         "mask": torch.from_numpy(mask),  # (B, H)
     }

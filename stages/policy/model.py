@@ -3,7 +3,7 @@
     cameras ─► CNN (one per camera) ───────────┐
     instruction ─► MiniLM (frozen) ─► linear ──┴► MLP ─► F ─► VIB | linear ─► F_c ─► token
     proprioception (τ or q) ─► normalise ─► MLP ─────────────────────────────────► token
-    [F_c token, proprio token] ─► action head (flow | diffusion | act) ─► action chunk (H, 8)
+    [F_c token, proprio token] ─► action head (flow | diffusion | act) ─► action chunk (H, A)
 
 The proprioception token never passes through the bottleneck: that is the point of CRAFT, the
 KL squeezes vision and language while force flows freely. The network owns the normalisation
@@ -31,8 +31,9 @@ class ModelConfig:
     proprio_key: str
     proprio_dim: int
     vib: bool
-    action_dim: int = 8
+    action_dim: int = 8  # 7 for the ee action mode (stages.policy.actions.action_dim)
     horizon: int = 16  # H, the action chunk [steps at the policy rate]
+    action_norm: str = "pooled"  # pooled: one action mean/std per dim | per_offset: per (i, dim)
     image_feat_dim: int = 128
     cnn_width: int = 32
     keypoint_stride: int = 16  # the camera encoders' total stride (8: a finer keypoint map)
@@ -87,10 +88,12 @@ class PolicyNet(nn.Module):
         self.aux_head = (mlp(len(cfg.cameras) * cfg.image_feat_dim, cfg.d_model, cfg.aux_dim)
                          if cfg.aux_dim else None)
         self.last_aux: torch.Tensor | None = None  # per-sample auxiliary error, detached
-        buffers = [("action", cfg.action_dim), ("proprio", cfg.proprio_dim)]
-        for name, dim in buffers + ([("aux", cfg.aux_dim)] if cfg.aux_dim else []):
-            self.register_buffer(f"{name}_mean", torch.zeros(dim))
-            self.register_buffer(f"{name}_std", torch.ones(dim))
+        action_shape = ((cfg.horizon, cfg.action_dim) if cfg.action_norm == "per_offset"
+                        else (cfg.action_dim,))
+        buffers = [("action", action_shape), ("proprio", (cfg.proprio_dim,))]
+        for name, shape in buffers + ([("aux", (cfg.aux_dim,))] if cfg.aux_dim else []):
+            self.register_buffer(f"{name}_mean", torch.zeros(shape))
+            self.register_buffer(f"{name}_std", torch.ones(shape))
 
     @property
     def device(self) -> torch.device:
@@ -98,13 +101,14 @@ class PolicyNet(nn.Module):
 
     def set_normalization(self, action_mean, action_std, proprio_mean, proprio_std,
                           aux_mean=None, aux_std=None) -> None:
-        """Per-dimension stats in dataset units; std is floored at 1e-3 (constant dims -> 0)."""
+        """Per-dimension stats in dataset units (the actions' (H, A) with ``action_norm =
+        "per_offset"``); std is floored at 1e-3 (constant dims -> 0)."""
         pairs = [("action_mean", action_mean), ("action_std", action_std),
                  ("proprio_mean", proprio_mean), ("proprio_std", proprio_std)]
         if aux_mean is not None:
             pairs += [("aux_mean", aux_mean), ("aux_std", aux_std)]
         for name, value in pairs:
-            t = torch.as_tensor(value, dtype=torch.float32).reshape(-1)
+            t = torch.as_tensor(value, dtype=torch.float32).reshape(getattr(self, name).shape)
             if name.endswith("std"):
                 t = t.clamp_min(1e-3)
             getattr(self, name).copy_(t)
@@ -169,7 +173,7 @@ class PolicyNet(nn.Module):
         ``task_loss``; ``net.expert.last_kl`` holds it alone); the KL returned is the VIB's.
 
         batch: "images" {key: uint8 (B, H, W, 3)}, "language" (B, 384), "proprio" (B, P),
-        "actions" (B, H, 8) dataset units, "mask" (B, H) bool (False on end-of-demo padding),
+        "actions" (B, H, A) dataset units, "mask" (B, H) bool (False on end-of-demo padding),
         optionally "noise" (from :meth:`draw_noise`; drawn from ``generator`` otherwise).
         """
         b = batch["actions"].shape[0]
@@ -208,7 +212,7 @@ class PolicyNet(nn.Module):
         proprio: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """-> action chunk (B, H, 8) in dataset units (the VIB uses μ outside training)."""
+        """-> action chunk (B, H, A) in dataset units (the VIB uses μ outside training)."""
         context, _ = self.encode(images, language, proprio, generator)
         a = self.expert.sample(context, generator)  # (B, H, A) normalised
         return a * self.action_std + self.action_mean

@@ -14,7 +14,7 @@ import torch
 
 from stages.data.validate import validate_dataset
 from stages.policy.checkpoint import load_model
-from stages.policy.dataset import Demos, load_demos, window_batch
+from stages.policy.dataset import Demos, load_demos, to_absolute, window_batch
 from stages.policy.model import PolicyNet
 from stages.policy.reliance import modality_reliance
 from stages.policy.trainer import Setup, swapped_in, to_device
@@ -150,10 +150,13 @@ def open_loop_scores(net: PolicyNet, demos: Demos, language: torch.Tensor, chunk
     dev = net.device
     pred = net.sample({c: v.to(dev) for c, v in batch["images"].items()},
                       batch["language"].to(dev), batch["proprio"].to(dev),
-                      torch.Generator().manual_seed(seed))[:, :k, :7].cpu().numpy()
+                      torch.Generator().manual_seed(seed))[:, :k].cpu().numpy()
     net.train(was_training)
-    if action_mode == "relative":
-        pred = pred + q
+    if action_mode != "absolute":  # as the executor turns them into joint targets
+        joints = demos.joint_pos[index.numpy()]
+        pred = np.stack([to_absolute(p, action_mode, a, j)[:, :7]
+                         for p, a, j in zip(pred, q[:, 0], joints)])
+    pred = pred[..., :7]
 
     def score(guess: np.ndarray) -> float:
         per_step = np.abs(guess - truth).max(axis=2)  # (n, k) largest joint error

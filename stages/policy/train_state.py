@@ -85,6 +85,18 @@ def save_checkpoint(root: Path, step: int, s: Setup, wall_s: float) -> Path:
     return final
 
 
+def save_snapshot(root: Path, step: int, s: Setup) -> Path:
+    """The policy as the artifact would hold it now (the EMA weights when on) in
+    ``root/step_<n>/`` (temp dir + rename), kept: one point of a learning curve."""
+    root.mkdir(parents=True, exist_ok=True)
+    final, tmp = _step_dir(root, step), root / f".tmp-step_{step:07d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_model(tmp, s.net, s.language, s.ckpt_config, state=s.ema)
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    return final
+
+
 def restore_latest(root: Path, s: Setup) -> tuple[int, float]:
     """Load the newest complete checkpoint under ``root`` -> (step, wall_s); (0, 0.0) if none.
 

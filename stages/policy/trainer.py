@@ -21,7 +21,14 @@ from stages.common.errors import BadInput
 from stages.data import schema
 from stages.policy.build import AUX_KEY, aux_weight, build_net, init_from_base, policy_meta
 from stages.policy.checkpoint import write_json_atomic
-from stages.policy.dataset import Demos, concat_demos, demo_stats, load_demos, window_batch
+from stages.policy.dataset import (
+    Demos,
+    concat_demos,
+    demo_stats,
+    load_demos,
+    window_batch,
+    with_tool_poses,
+)
 from stages.policy.encoders import encoder_digest, features_file
 from stages.policy.model import PolicyNet
 from stages.policy.variants import Variant, check_streams
@@ -186,9 +193,13 @@ def setup(
         stats = {schema.ACTIONS: both["actions"], f"{schema.OBS}/{variant.proprio}": both["proprio"]}
     if train.aux is not None:
         stats = {**stats, "aux": {"mean": train.aux.mean(0), "std": train.aux.std(0)}}
-    if config.action_mode != "absolute":  # the file's statistics are of the absolute targets
-        stats = {**stats,
-                 schema.ACTIONS: demo_stats(train, config.chunk, config.action_mode)["actions"]}
+    if config.action_mode == "ee":  # the labels' frames: the tcp poses (forward kinematics)
+        train = with_tool_poses(train)
+        valid = with_tool_poses(valid) if valid is not None else None
+    if config.action_mode != "absolute" or config.action_norm != "pooled":
+        # the file's statistics are of the absolute targets, pooled over the chunk
+        stats = {**stats, schema.ACTIONS: demo_stats(train, config.chunk, config.action_mode,
+                                                     config.action_norm)["actions"]}
     with torch.random.fork_rng(devices=[]):  # seed the initialisation, leave the global RNG be
         torch.manual_seed(config.seed)
         net = build_net(config, variant, stats, info.cameras)
@@ -226,6 +237,7 @@ def setup(
         "meta": policy_meta(config, info, train.default_instruction),
         "base": base_key,  # the pretrain checkpoint fine-tuning started from (None: scratch)
     }
+    ckpt_config["meta"]["train_samples"] = len(train)  # an epoch, for learning curves
     if len(infos) > 1:
         ckpt_config["meta"]["tasks"] = [i.env_args.get("task") for i in infos]
     generator = torch.Generator().manual_seed(config.seed)  # same on every rank: one global draw

@@ -11,9 +11,11 @@ from dataclasses import dataclass
 
 from stages.common.errors import BadInput, UnknownName
 
-# absolute: a chunk's joint targets as recorded; relative: minus the last command sent before
-# the observation (stages.policy.dataset.chunk_actions, to_absolute)
-ACTION_MODES = ("absolute", "relative")
+# what a chunk is written in (stages.policy.actions): absolute joint targets as recorded;
+# relative: minus the last command sent before the observation; measured: minus the joints
+# measured at it; ee: the tool poses the commands place the tcp at, in the measured tool frame
+ACTION_MODES = ("absolute", "relative", "measured", "ee")
+ACTION_NORMS = ("pooled", "per_offset")  # one mean/std per action dimension, or per (offset, dim)
 
 
 @dataclass(frozen=True)

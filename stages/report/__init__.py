@@ -29,6 +29,18 @@ from typing import Any
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
+from stages.report.curves import (
+    ABLATION_HEADER,
+    ABLATION_NOTE,
+    CURVE_HEADER,
+    CURVE_NOTE,
+    Curve,
+    ablation_rows,
+    curve_rows,
+    learning_curves,
+    plot_learning_curves,
+    run_labels,
+)
 from stages.report.diagnosis import diagnose
 from stages.report.figures import (
     plot_curriculum,
@@ -93,10 +105,32 @@ CELLS_FILE = "cells.json"
 def cells(results) -> list[dict[str, Any]]:
     """One record per eval result: ``{task, eval_variant, policy, train_variant, seed,
     successes, trials}`` (seed: the checkpoint's training seed; eval_variant "<v> (train
-    scenes)" for a rollout on the demonstrations' scenes)."""
-    return [{"task": r.task, "eval_variant": r.variant, "policy": r.policy,
-             "train_variant": r.train_variant, "seed": r.train_seed,
-             "successes": r.successes, "trials": r.trials} for r in results]
+    scenes)" for a rollout on the demonstrations' scenes, "<v> (valid scenes)" on the
+    validation range), and where they are known ``run`` (the settings that tell the run
+    apart, :func:`~stages.report.curves.run_labels`), ``step`` and ``epochs``."""
+    labels = run_labels(results)
+    out = []
+    for r in results:
+        cell = {"task": r.task, "eval_variant": r.variant, "policy": r.policy,
+                "train_variant": r.train_variant, "seed": r.train_seed,
+                "successes": r.successes, "trials": r.trials}
+        if labels.get(r.source):
+            cell["run"] = labels[r.source]
+        if r.step is not None:
+            cell.update(step=r.step, epochs=r.epochs)
+        out.append(cell)
+    return out
+
+
+def fit_sections(curves: list[Curve], figure: bool) -> list[tuple]:
+    """The learning curves' and the ablation's sections: (title, text, header, rows[, the
+    figure's file])."""
+    if not curves:
+        return []
+    return [("Learning curves (validation scenes)", CURVE_NOTE, CURVE_HEADER, curve_rows(curves),
+             "learning_curves.png" if figure else None),
+            ("What each setting bought (validation scenes)", ABLATION_NOTE, ABLATION_HEADER,
+             ablation_rows(curves))]
 
 
 def run(
@@ -142,18 +176,26 @@ def run(
     else:
         notes.append(torque_note)
     tables = paper_tables(results)
+    curves = learning_curves(results)
+    curves_png = out_dir / "learning_curves.png"
+    if plot_learning_curves(curves, curves_png):
+        figures.append(curves_png)
+    sections = fit_sections(curves, curves_png in figures)
     progress(2, 3, "report: markdown")
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
     md_path.write_text(markdown_report(config.title, results, notes, reliance_png in figures, tables,
-                                 torque_png in figures, curriculum_png in figures))
-    html_path.write_text(html_report(config.title, results, notes, figures, tables))
+                                 torque_png in figures, curriculum_png in figures, sections))
+    html_path.write_text(html_report(config.title, results, notes, figures, tables, sections))
     summary = {
         # relative to the artifact directory: the work dir is renamed when it is published
         "report": md_path.name,
         "html": html_path.name,
         "figures": [f.name for f in figures],
         "tables": {t.name: {"rows": t.rows, "missing": t.missing} for t in tables},
+        "learning_curves": [{"task": c.task, "policy": c.policy, "train_variant": c.train_variant,
+                             "run": c.label, "seed": c.train_seed,
+                             "points": [list(p) for p in c.points]} for c in curves],
         "rows": [
             {
                 "task": r.task,

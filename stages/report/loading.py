@@ -49,6 +49,10 @@ class Result:
     metrics_path: Path | None
     steps: int | None
     train_seed: int | None  # the checkpoint's training seed, where results.json gives it
+    split: str = "eval"  # the scenes: eval (held out, reported) | valid (choices) | train
+    step: int | None = None  # the training step of the policy rolled out (a snapshot's)
+    epochs: float | None = None  # passes over the training samples at ``step``
+    train_config: dict[str, Any] | None = None  # every training setting, where given
 
     @property
     def rate(self) -> float:
@@ -79,8 +83,9 @@ def load_result(source: Path) -> Result:
         return value
 
     task, variant = need("task", str), need("variant", str)
-    if data.get("seed_stream", "eval") != "eval":  # the demos' own scenes: never a paper cell
-        variant = f"{variant} ({data['seed_stream']}{SCENES_SUFFIX}"
+    split = data.get("split", data.get("seed_stream", "eval"))
+    if split != "eval":  # the demos' own scenes or the validation range: never a paper cell
+        variant = f"{variant} ({split}{SCENES_SUFFIX}"
     policy, train_variant = need("policy", str), need("train_variant", str)
     trials, successes = need("trials", int), need("successes", int)
     if trials < 0 or not 0 <= successes <= trials:
@@ -117,6 +122,11 @@ def load_result(source: Path) -> Result:
         metrics_path=_metrics_file(path, ckpt),
         steps=ckpt.get("steps") if isinstance(ckpt.get("steps"), int) else None,
         train_seed=ckpt.get("seed") if isinstance(ckpt.get("seed"), int) else None,
+        split=split if isinstance(split, str) else "eval",
+        step=ckpt.get("step") if isinstance(ckpt.get("step"), int) else None,
+        epochs=(float(ckpt["epochs"]) if isinstance(ckpt.get("epochs"), (int, float))
+                and not isinstance(ckpt.get("epochs"), bool) else None),
+        train_config=ckpt.get("train") if isinstance(ckpt.get("train"), dict) else None,
     )
 
 

@@ -138,11 +138,14 @@ _CHECKPOINT_NOTE = ("Open loop on the validation demos: the largest joint error 
                     "that input is swapped for another window's.")
 
 
-def _section_md(title: str, text: str, header: tuple[str, ...], rows: list) -> list[str]:
-    """A markdown section of a paragraph and a table; nothing without rows."""
+def _section_md(title: str, text: str, header: tuple[str, ...], rows: list,
+                image: str | None = None) -> list[str]:
+    """A markdown section of a paragraph and a table (and a figure, ``image``: its file name);
+    nothing without rows."""
     if not rows:
         return []
-    return [f"## {title}", "", text, "", *_md_table(header, rows), ""]
+    figure = [f"![{title}]({image})", ""] if image else []
+    return [f"## {title}", "", text, "", *_md_table(header, rows), "", *figure]
 
 
 def _checkpoints_md(results: list[Result]) -> list[str]:
@@ -181,7 +184,10 @@ def _diagnosis_md(results: list[Result]) -> list[str]:
 
 def markdown_report(title: str, results: list[Result], notes: list[str], reliance: bool = False,
               tables: list[PaperTable] | None = None, torque: bool = False,
-              curriculum: bool = False) -> str:
+              curriculum: bool = False, sections: list | None = None) -> str:
+    """The report in Markdown; ``sections``: extra (title, text, header, rows) sections after
+    the training's (the learning curves and the ablation)."""
+    fit = [line for section in sections or [] for line in _section_md(*section)]
     paper: list[str] = []
     for t in tables or []:
         paper += [f"## {t.name}: {t.title}", "", t.caption, ""]
@@ -226,6 +232,7 @@ def markdown_report(title: str, results: list[Result], notes: list[str], relianc
         *([("The VIB curriculum of every CRAFT run (solid) beside the matching base runs "
             "(dashed): KL and λ over training, and how much the actions depend on the images:"),
            "", "![the VIB curriculum](curriculum.png)", ""] if curriculum else []),
+        *fit,
         *_reintegration_md(reintegration(results)),
         *_diagnosis_md(results),
         *(f"- note: {n}" for n in notes),
@@ -247,7 +254,7 @@ def _html_table(header: tuple[str, ...] | list[str], rows) -> str:
 
 
 def html_report(title: str, results: list[Result], notes: list[str], figures: list[Path],
-          tables: list[PaperTable] | None = None) -> str:
+          tables: list[PaperTable] | None = None, sections: list | None = None) -> str:
     esc = html.escape
     paper = ""
     for t in tables or []:
@@ -270,6 +277,8 @@ def html_report(title: str, results: list[Result], notes: list[str], figures: li
     if ckpt_rows:
         extra += (f"<h2>Checkpoints</h2><p>{esc(_CHECKPOINT_NOTE)}</p>"
                   + _html_table(_CHECKPOINT_HEADER, ckpt_rows))
+    for name, text, header, rows, *_ in sections or []:
+        extra += f"<h2>{esc(name)}</h2><p>{esc(text)}</p>" + _html_table(header, rows)
     entries = reintegration(results)
     if entries:
         extra += ("<h2>Does vision come back?</h2>"

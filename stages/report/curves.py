@@ -1,0 +1,150 @@
+"""Learning curves and the settings ablation, both on the validation scenes.
+
+A training run is told apart from the others of its task, backbone and variant by the training
+settings that differ among them (:func:`run_labels`: e.g. ``action_mode=ee``); its learning
+curve is its success on the validation scenes (``craft eval --split valid``) against the epochs
+its policy had trained (the final policy and the snapshots kept along the run,
+``craft eval --snapshot``). The ablation table puts each run's last point beside the others,
+so a reader sees what each setting bought, and the curve says whether more epochs would.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from stages.common.metrics import wilson_interval
+from stages.report.loading import Result
+
+# settings that never tell runs apart: replicates, logging, the curve's own bookkeeping
+UNLABELLED = ("seed", "checkpoints", "snapshots", "reliance_windows", "t_decay")
+CURVE_SPLIT = "valid"
+
+
+def run_labels(results: Iterable[Result]) -> dict[Path, str]:
+    """Each result's run label: the training settings whose values differ among the results
+    of its task, backbone and variant (sorted ``key=value`` pairs; "" where none differ or
+    results.json gives no settings)."""
+    results = list(results)
+    groups: dict[tuple[str, str, str], list[Result]] = {}
+    for r in results:
+        groups.setdefault((r.task, r.policy, r.train_variant), []).append(r)
+    labels: dict[Path, str] = {}
+    for members in groups.values():
+        configs = [r.train_config or {} for r in members]
+        keys = sorted({k for c in configs for k in c} - set(UNLABELLED))
+        varying = [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]
+        for r, c in zip(members, configs):
+            labels[r.source] = ", ".join(f"{k}={c.get(k)}" for k in varying)
+    return labels
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One training run's validation success against epochs."""
+
+    task: str
+    policy: str
+    train_variant: str
+    label: str  # run_labels' settings, "" for the only run
+    train_seed: int | None
+    points: tuple[tuple[float, int, int], ...]  # (epochs, successes, trials), by epochs
+
+    @property
+    def name(self) -> str:
+        run = f"{self.policy}/{self.train_variant}"
+        return f"{run} ({self.label})" if self.label else run
+
+    @property
+    def last(self) -> tuple[float, int, int]:
+        return self.points[-1]
+
+    @property
+    def best(self) -> tuple[float, int, int]:
+        return max(self.points, key=lambda p: (p[1] / max(p[2], 1), -p[0]))
+
+
+def learning_curves(results: Iterable[Result]) -> list[Curve]:
+    """The curves of every run with results on the validation scenes of the nominal variant,
+    sorted by task, backbone, variant, label and training seed."""
+    results = list(results)
+    labels = run_labels(results)
+    runs: dict[tuple, dict[float, tuple[int, int]]] = {}
+    for r in results:
+        if r.split != CURVE_SPLIT or r.epochs is None or not r.variant.startswith("nominal"):
+            continue
+        key = (r.task, r.policy, r.train_variant, labels.get(r.source, ""), r.train_seed)
+        s, n = runs.setdefault(key, {}).get(r.epochs, (0, 0))
+        runs[key][r.epochs] = (s + r.successes, n + r.trials)
+    return [Curve(*key, points=tuple((e, s, n) for e, (s, n) in sorted(pts.items())))
+            for key, pts in sorted(runs.items(), key=lambda kv: tuple(map(str, kv[0])))]
+
+
+CURVE_HEADER = ("task", "run", "training seed", "epochs: successes/trials on validation scenes")
+ABLATION_HEADER = ("task", "run", "training seed", "epochs", "validation success", "95% CI",
+                   "best along the curve")
+
+
+def curve_rows(curves: list[Curve]) -> list[tuple[str, ...]]:
+    return [(c.task, c.name, "—" if c.train_seed is None else str(c.train_seed),
+             " · ".join(f"{e:g}: {s}/{n}" for e, s, n in c.points)) for c in curves]
+
+
+def ablation_rows(curves: list[Curve]) -> list[tuple[str, ...]]:
+    """Per task, one row per run: its final validation success (the last point of its curve)
+    and the best point along it, so a run stopped too early shows."""
+    rows = []
+    for c in curves:
+        e, s, n = c.last
+        lo, hi = wilson_interval(s, n)
+        be, bs, bn = c.best
+        rows.append((c.task, c.name, "—" if c.train_seed is None else str(c.train_seed),
+                     f"{e:g}", f"{s}/{n} ({100 * s / max(n, 1):.0f}%)",
+                     f"[{100 * lo:.0f}%, {100 * hi:.0f}%]",
+                     f"{bs}/{bn} at {be:g} epochs"))
+    return rows
+
+
+CURVE_NOTE = ("Success on the validation scenes (eval seeds from 5000: every setting is chosen "
+              "on these, none on the reported eval scenes) against the epochs the policy had "
+              "trained: the final policy and the snapshots kept along each run. A run is named "
+              "by the training settings that differ among the runs of its task, backbone and "
+              "variant.")
+ABLATION_NOTE = ("Each run's last point on the validation scenes beside the other runs of its "
+                 "task: what each setting bought. 'best along the curve' says whether the run "
+                 "peaked earlier.")
+
+
+def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
+    """One panel per task: each run's validation success [%] against epochs, with the Wilson
+    95% band; False (nothing written) when there is no curve with two points or more."""
+    curves = [c for c in curves if len(c.points) >= 2]
+    if not curves:
+        return False
+    from stages.report.figures import _pyplot, _save
+
+    plt = _pyplot()
+    tasks = sorted({c.task for c in curves})
+    cols = min(3, len(tasks))
+    rows = (len(tasks) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.8 * rows), squeeze=False)
+    for ax in axes.flat[len(tasks):]:
+        ax.set_visible(False)
+    for ax, task in zip(axes.flat, tasks):
+        for c in (c for c in curves if c.task == task):
+            x = [e for e, _, _ in c.points]
+            y = [100 * s / max(n, 1) for _, s, n in c.points]
+            band = [wilson_interval(s, n) for _, s, n in c.points]
+            seed = "" if c.train_seed is None else f", seed {c.train_seed}"
+            (line,) = ax.plot(x, y, marker="o", label=c.name + seed)
+            ax.fill_between(x, [100 * lo for lo, _ in band], [100 * hi for _, hi in band],
+                            color=line.get_color(), alpha=0.15, linewidth=0)
+        ax.set_title(task)
+        ax.set_xlabel("epochs of the training demos")
+        ax.set_ylabel("validation success [%]")
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    _save(plt, fig, path)
+    return True

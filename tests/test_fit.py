@@ -1,0 +1,101 @@
+"""What a fit is judged by: end-effector and per-offset actions trained and executed, policies
+kept along a run (snapshots) and rolled out on the validation scenes, and the report's
+learning curves and settings ablation over them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stages import evaluate, report, train
+from stages.common.errors import BadInput
+from tests.policy_data import make_dataset
+
+
+@pytest.fixture(scope="module")
+def ee_run(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("fit")
+    dataset = make_dataset(root / "dataset.hdf5", demos=2, steps=20, valid=1)
+    config = train.TrainConfig(variant="base", steps=6, batch_size=4, chunk=4, warmup_steps=1,
+                               checkpoints=3, snapshots=True, action_mode="ee",
+                               action_norm="per_offset")
+    return Path(train.run(config, {"dataset": dataset}, root / "train", threads=1))
+
+
+def test_an_ee_policy_keeps_its_snapshots_and_acts_in_joint_space(ee_run):
+    from stages.policy.checkpoint import load_policy
+    from stages.sim.robot import HOME_Q
+
+    kept = sorted(p.name for p in (ee_run / "snapshots").iterdir())
+    assert kept == ["step_0000002", "step_0000004", "step_0000006"]
+    final = load_policy(ee_run)
+    last = load_policy(ee_run / "snapshots" / "step_0000006")
+    # the last snapshot is the artifact's policy (the EMA weights both)
+    assert all(np.array_equal(a, b) for a, b in zip(final.net.state_dict().values(),
+                                                     last.net.state_dict().values()))
+    assert final.net.cfg.action_dim == 7 and final.net.action_mean.shape == (4, 7)
+    assert final.meta["train_samples"] == 40 and final.meta["train_seeds"] == [0, 1]
+    size = final.meta["image_size"]
+    obs = {k: np.zeros((size, size, 3), np.uint8) for k in final.net.cfg.cameras}
+    obs["robot0_joint_pos"] = HOME_Q.astype(np.float32)
+    chunk = final.predict(obs, last_command=np.r_[HOME_Q, 0.04])
+    assert chunk.shape == (4, 8) and np.isfinite(chunk).all()
+    # joint targets near the arm: the IK turned small tool moves into small joint moves
+    assert np.abs(chunk[:, :7] - HOME_Q).max() < 1.0
+    with pytest.raises(BadInput, match="robot0_joint_pos"):
+        final.predict({k: v for k, v in obs.items() if k != "robot0_joint_pos"},
+                      last_command=np.r_[HOME_Q, 0.04])
+
+
+def test_eval_rolls_out_a_snapshot_and_says_its_epochs(ee_run, tmp_path):
+    config = evaluate.EvalConfig(trials=1, videos=0, max_duration_s=0.2, split="valid",
+                                 snapshot=4)
+    out = tmp_path / "e"
+    out.mkdir()
+    evaluate.run(config, {"checkpoint": ee_run}, out)
+    results = json.loads((out / "results.json").read_text())
+    assert results["checkpoint"]["step"] == 4 and results["seeds"] == [5000]
+    assert results["checkpoint"]["epochs"] == 4 * 4 / 40  # steps x batch / training samples
+    assert results["checkpoint"]["train"]["action_mode"] == "ee"
+    with pytest.raises(BadInput, match=r"no policy at that step \(kept: 2, 4, 6\)"):
+        evaluate.run(evaluate.EvalConfig(trials=1, snapshot=5), {"checkpoint": ee_run},
+                     tmp_path / "x")
+
+
+def _curve_result(root: Path, name: str, mode: str, step: int, successes: int,
+                  split: str = "valid") -> Path:
+    art = root / name
+    art.mkdir()
+    (art / "results.json").write_text(json.dumps({
+        "task": "shaft_in_hole", "variant": "nominal", "policy": "flow", "train_variant": "base",
+        "trials": 10, "successes": successes, "seeds": list(range(5000, 5010)), "split": split,
+        "seed_stream": "eval", "trial_records": [],
+        "checkpoint": {"steps": 300, "seed": 0, "step": step, "epochs": step / 10,
+                       "train": {"action_mode": mode, "seed": 0, "steps": 300, "lr": 3e-4}}}))
+    return art
+
+
+def test_the_report_draws_learning_curves_and_the_settings_ablation(tmp_path):
+    arts = [_curve_result(tmp_path, f"{mode}{step}", mode, step, s)
+            for mode, points in (("relative", ((100, 1), (300, 2))),
+                                 ("ee", ((100, 4), (200, 9), (300, 7))))
+            for step, s in points]
+    arts.append(_curve_result(tmp_path, "held_out", "ee", 300, 6, split="eval"))
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert "learning_curves.png" in summary["figures"]
+    curves = {c["run"]: c["points"] for c in summary["learning_curves"]}
+    assert curves == {"action_mode=ee": [[10.0, 4, 10], [20.0, 9, 10], [30.0, 7, 10]],
+                      "action_mode=relative": [[10.0, 1, 10], [30.0, 2, 10]]}
+    md = (out / "report.md").read_text()
+    assert "## Learning curves (validation scenes)" in md
+    assert "| shaft_in_hole | flow/base (action_mode=ee) | 0 | 30 | 7/10 (70%) |" in md
+    assert "9/10 at 20 epochs" in md  # the run peaked before its end
+    cells = json.loads((out / "cells.json").read_text())
+    held = [c for c in cells if c["eval_variant"] == "nominal"]
+    assert len(held) == 1 and held[0]["run"] == "action_mode=ee" and held[0]["epochs"] == 30
+    assert sum(c["eval_variant"] == "nominal (valid scenes)" for c in cells) == 5
