@@ -1,6 +1,7 @@
 """Oracle success rates and torque replay per task and action mode, on fresh demonstrations.
 
-    python benchmarks/oracles.py [--task T ...] [--episodes 20] [--seed 100] [--workers 2] [--json]
+    python benchmarks/oracles.py [--task T ...] [--mode M ...] [--episodes 20] [--seed 100]
+        [--workers 2] [--json]
 
 For every task: collect ``--episodes`` scripted demos (train seeds ``seed .. seed+N-1``, 32 px
 cameras), convert them, then run every oracle of :mod:`stages.evaluate.oracles` on every demo's scene in
@@ -46,25 +47,24 @@ def _job(job: tuple) -> tuple[bool, list[float], int]:
     return result.success, list(np.asarray(rms) ** 2 * n), n
 
 
-def run_task(task: str, episodes: int, seed: int, workers: int, tmp: Path) -> dict:
+def run_task(task: str, episodes: int, seed: int, workers: int, tmp: Path,
+             modes: tuple[str, ...]) -> dict:
     import numpy as np
 
     from stages import collect, convert
     from stages.common.backends import Runtime, map_jobs
     from stages.evaluate import oracles
-    from stages.policy.variants import ACTION_MODES
-
     raw = tmp / task / "raw"
     collect.run(collect.CollectConfig(task=task, episodes=episodes, seed=seed, camera_size=32),
                 {}, raw, workers=workers)
     dataset = convert.run(convert.ConvertConfig(image_size=16, valid_fraction=0.0),
                           {"raw": raw}, tmp / task / "convert")
     _, demos = oracles.read_demos(dataset)
-    jobs = [(task, str(dataset), i, oracle, mode) for mode in ACTION_MODES
+    jobs = [(task, str(dataset), i, oracle, mode) for mode in modes
             for oracle in oracles.ORACLES for i in range(len(demos))]
     results = list(map_jobs(_job, jobs, Runtime(workers=workers)))
     out: dict = {}
-    for mode in ACTION_MODES:
+    for mode in modes:
         rec: dict = {"failed": {}}
         for oracle in oracles.ORACLES:
             rows = [(j, r) for j, r in zip(jobs, results, strict=True)
@@ -84,6 +84,7 @@ def run_task(task: str, episodes: int, seed: int, workers: int, tmp: Path) -> di
 
 def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from stages.policy.variants import ACTION_MODES
     from stages.tasks import TASKS
 
     parser = argparse.ArgumentParser(description=__doc__,
@@ -93,8 +94,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=100, help="first train seed of the demos")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--mode", action="append", choices=list(ACTION_MODES),
+                        help="an action mode (repeat for several; default: every mode)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
+    modes = tuple(args.mode or ACTION_MODES)
     tasks = args.task or list(TASKS)
     report: dict = {"tasks": {}, "seeds": [args.seed, args.seed + args.episodes - 1],
                     "workers": args.workers}
@@ -103,7 +107,7 @@ def main() -> None:
         for task in tasks:
             t0 = time.perf_counter()
             report["tasks"][task] = run_task(task, args.episodes, args.seed, args.workers,
-                                             Path(tmp))
+                                             Path(tmp), modes)
             report["tasks"][task]["wall_s"] = round(time.perf_counter() - t0, 1)
             if not args.json:
                 _print_task(task, report["tasks"][task])
@@ -115,9 +119,8 @@ def main() -> None:
 
 def _print_task(task: str, rec: dict) -> None:
     from stages.evaluate.oracles import ORACLES
-    from stages.policy.variants import ACTION_MODES
 
-    for mode in ACTION_MODES:
+    for mode in (m for m in rec if isinstance(rec[m], dict) and "replay" in rec[m]):
         rates = "  ".join(f"{o} {rec[mode][o]:4.0%}" for o in ORACLES)
         rms = max(rec[mode]["torque_rms_nm"])
         print(f"{task:16} {mode:9} {rates}  torque rms max {rms:.4f} N·m  "

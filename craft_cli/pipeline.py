@@ -246,7 +246,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                                        if t.trains(policy, variant=v, task=task)
                                        for s in t.seeds_for(v, task) for r in t.runs or ("",)):
                     run_name = f"{task} {policy}/{variant} seed {seed}" + (
-                        f" [{run}]" if run else "")
+                        f" run {run}" if run else "")
                     extra = dict(t.runs.get(run, {}))  # a run's settings win over the table's
                     values = {k: v for k, v in t.values.items() if k not in extra}
                     where = f"recipe {src}: [train]" + (f" runs.{run}" if run else "")

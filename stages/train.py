@@ -100,6 +100,10 @@ class TrainConfig:
         "pooled", "Action normalisation: pooled (one mean/std per action dimension over the "
         "chunk) | per_offset (one per chunk step and dimension: the executed first steps get "
         "the resolution their small moves need).", choices=ACTION_NORMS)
+    proprio: str = setting(
+        "", "The proprioception token's obs keys joined by '+', in place of the variant's "
+        "(e.g. robot0_joint_pos+robot0_joint_vel; robot0_joint_torque is CRAFT's); '': the "
+        "variant's own.")
     lambda_init: float = setting(0.1, "λ(0), the initial KL weight (VIB variants only).", low=0)
     lambda_calibrate: float = setting(
         0.0, "> 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = "
@@ -154,6 +158,13 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check(self, self.STAGE)
+        if self.proprio:
+            from stages.data.schema import proprio_keys  # h5py: only when the option is set
+
+            try:
+                proprio_keys(self.proprio)
+            except BadInput as exc:
+                raise BadInput(f"{self.STAGE}.proprio: {exc}") from None
         if self.cnn_width % 16:
             raise BadInput(f"train.cnn_width: expected a multiple of 16 (group norms of 8), "
                            f"got {self.cnn_width}")
@@ -181,6 +192,14 @@ class TrainConfig:
         if not get_variant(self.variant).blur:
             return 0.0
         return blur_sigma(step, self.steps, self.blur_sigma, self.blur_schedule, self.blur_hold)
+
+
+def effective_variant(config: TrainConfig):
+    """The config's variant, with its proprioception replaced by ``config.proprio`` if set."""
+    import dataclasses
+
+    variant = get_variant(config.variant)
+    return dataclasses.replace(variant, proprio=config.proprio) if config.proprio else variant
 
 
 def dataset_path(inputs: dict) -> Path:
@@ -234,7 +253,7 @@ def run(
     check_logger(logger)
     infos = [validate_dataset(p) for p in dataset_paths(inputs)]
     for i in infos:  # before torch: an imported dataset may lack what the variant needs
-        check_streams(get_variant(config.variant), i.missing_streams, str(i.path))
+        check_streams(effective_variant(config), i.missing_streams, str(i.path))
     info = infos[0] if len(infos) == 1 else infos
     base = inputs.get("base")
     features = inputs.get("features")
@@ -296,7 +315,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     from stages.policy.dataset import gaussian_blur, window_batch
     from stages.policy.train_state import restore_latest
 
-    variant = get_variant(config.variant)
+    variant = effective_variant(config)
     out_dir.mkdir(parents=True, exist_ok=True)
     # data in memory, network (on device, DDP-wrapped under torchrun), optimizer, generator
     s = trainer.setup(config, variant, info, device, d, embeddings, base, features)

@@ -99,3 +99,16 @@ def test_the_report_draws_learning_curves_and_the_settings_ablation(tmp_path):
     held = [c for c in cells if c["eval_variant"] == "nominal"]
     assert len(held) == 1 and held[0]["run"] == "action_mode=ee" and held[0]["epochs"] == 30
     assert sum(c["eval_variant"] == "nominal (valid scenes)" for c in cells) == 5
+
+
+def test_the_proprioception_is_a_setting_of_its_own(tmp_path):
+    from stages.policy.checkpoint import load_policy
+
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12)
+    config = train.TrainConfig(variant="base", steps=2, batch_size=4, chunk=4, warmup_steps=1,
+                               checkpoints=1, proprio="robot0_joint_pos+robot0_joint_vel")
+    policy = load_policy(train.run(config, {"dataset": dataset}, tmp_path / "t", threads=1))
+    assert policy.net.cfg.proprio_key == "robot0_joint_pos+robot0_joint_vel"
+    assert policy.net.cfg.proprio_dim == 14
+    with pytest.raises(BadInput, match=r"train.proprio: .*unknown obs keys \['robot0_speed'\]"):
+        train.TrainConfig(proprio="robot0_joint_pos+robot0_speed")

@@ -78,8 +78,8 @@ def test_ids_seed_streams_and_bad_names():
     assert (info["split"], info["seed"]) == ("train", 0)
     want = env.unwrapped.sim.reset(0, split="train")["robot0_joint_pos"]
     np.testing.assert_array_equal(obs["robot0_joint_pos"], want)
-    with pytest.raises(UnknownName, match="unknown split 'valid'; known: eval, train"):
-        env.reset(options={"split": "valid"})
+    with pytest.raises(UnknownName, match="unknown split 'test'; known: eval, train, valid"):
+        env.reset(options={"split": "test"})
     with pytest.raises(UnknownName, match="unknown reset option 'scene'; known: split"):
         env.reset(options={"scene": 3})
     with pytest.raises(BadInput, match=r"shape \(8,\); got shape \(7,\)"):

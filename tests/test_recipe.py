@@ -209,7 +209,7 @@ trials = 2
     trains = [s for s in plan.steps if s.stage == "train"]
     assert [(s.config.action_mode, s.config.steps) for s in trains] == [("relative", 30),
                                                                           ("ee", 60)]
-    assert trains[1].id.endswith("[ee]") and trains[0].key != trains[1].key
+    assert trains[1].id.endswith(" run ee") and trains[0].key != trains[1].key
     evals = [(s.inputs["checkpoint"], s.config.split, s.config.snapshot)
              for s in plan.steps if s.stage == "eval"]
     joint, ee = (t.id for t in trains)
