@@ -6,7 +6,7 @@ stage's own per-step timers.
 
     python benchmarks/train_throughput.py [--steps 30] [--batch-size 32] [--image-size 96]
         [--dataset PATH/dataset.hdf5] [--device auto] [--threads 1] [--variant craft]
-        [--cnn-width 64] [--keypoint-stride 8] [--repeats 1] [--json]
+        [--cnn-width 64] [--keypoint-stride 8] [--d-model 128] [--repeats 1] [--json]
 
 The encoder defaults to the one ``recipes/pretrained_cpu.toml`` pretrains and fine-tunes
 (width 64, a 12 x 12 keypoint map); ``--cnn-width 32 --keypoint-stride 16`` measures the train
@@ -52,6 +52,9 @@ def main() -> None:
     parser.add_argument("--keypoint-stride", type=int, default=8,
                         help="the camera encoders' total stride, 8 or 16 (default: "
                         "recipes/pretrained_cpu.toml's)")
+    parser.add_argument("--d-model", type=int, default=None,
+                        help="the action head's width (default: the train stage's); most of a "
+                        "cached-feature step's arithmetic")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs of each mode, interleaved (train, frozen, train, ...); the "
                         "figures are the medians, the spread is printed (this machine's "
@@ -77,8 +80,10 @@ def main() -> None:
         n_text = len(load_demos(info.path, info.train_demos, "robot0_joint_pos").instructions)
         embeddings = np.random.default_rng(0).normal(size=(n_text, 384)).astype(np.float32)
         device = resolve_device(args.device)
-        encoder = {"cnn_width": args.cnn_width, "keypoint_stride": args.keypoint_stride}
-        base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args, encoder)
+        arch = {"cnn_width": args.cnn_width, "keypoint_stride": args.keypoint_stride}
+        if args.d_model is not None:  # the head's width: the base's and the fine-tune's
+            arch["d_model"] = args.d_model
+        base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args, arch)
         rows = []
         for policy in args.policies.split(","):
             runs: dict[str, list[dict]] = {"train": [], "frozen": []}
@@ -87,7 +92,7 @@ def main() -> None:
                     config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
                                          batch_size=args.batch_size, chunk=args.chunk,
                                          checkpoints=1, reliance_windows=2, encoder=mode,
-                                         **encoder)
+                                         **arch)
                     inputs = {"dataset": dataset}
                     if mode == "frozen":
                         inputs.update(base=base[policy], features=features[policy])
@@ -117,6 +122,7 @@ def main() -> None:
             "device": str(device), "variant": args.variant, "batch_size": args.batch_size,
             "image_size": info.image_size, "timed_steps": len(timed),
             "cnn_width": config.cnn_width, "keypoint_stride": config.keypoint_stride,
+            "d_model": config.d_model,
             "backbones": {r["policy"]: {
                 "image_samples_per_s": round(r["train"]["samples_per_s"], 2),
                 "feature_samples_per_s": round(r["frozen"]["samples_per_s"], 2),
@@ -128,7 +134,8 @@ def main() -> None:
         return
     print(f"device {device}, variant {args.variant}, batch {args.batch_size}, chunk "
           f"{args.chunk}, {info.image_size} px images, encoders of width {config.cnn_width} "
-          f"and stride {config.keypoint_stride}, {len(timed)} timed steps per run, "
+          f"and stride {config.keypoint_stride}, head width {config.d_model}, {len(timed)} "
+          f"timed steps per run, "
           f"{args.repeats} run(s) of each (medians; ms/step range)")
     print(f"{'backbone':<10} {'encoder':<8} {'params':>9} {'samples/s':>10} {'data %':>7} "
           f"{'ms/step':>8} {'range':>13} {'ratio':>6}")
@@ -143,7 +150,7 @@ def main() -> None:
 
 
 def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args,
-                   encoder: dict) -> tuple[dict, dict]:
+                   arch: dict) -> tuple[dict, dict]:
     """Per backbone: a briefly pretrained base and its cached features of ``dataset``."""
     from stages import features
     from stages.pretrain import PretrainConfig
@@ -152,7 +159,7 @@ def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args,
     bases, feats = {}, {}
     for policy in args.policies.split(","):
         config = PretrainConfig(policy=policy, steps=2, batch_size=4, chunk=args.chunk,
-                                warmup_steps=1, checkpoints=1, reliance_windows=2, **encoder)
+                                warmup_steps=1, checkpoints=1, reliance_windows=2, **arch)
         bases[policy] = pretrain(config, {"datasets": [dataset]}, tmp / f"base-{policy}",
                                  threads=args.threads, embeddings=embeddings)
         feats[policy] = features.run(features.FeaturesConfig(), {"dataset": dataset,

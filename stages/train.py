@@ -102,8 +102,9 @@ class TrainConfig:
         "the resolution their small moves need).", choices=ACTION_NORMS)
     proprio: str = setting(
         "", "The proprioception token's obs keys joined by '+', in place of the variant's "
-        "(e.g. robot0_joint_pos+robot0_joint_vel; robot0_joint_torque is CRAFT's); '': the "
-        "variant's own.")
+        "(e.g. robot0_joint_pos+robot0_joint_vel; robot0_joint_torque is CRAFT's; "
+        "robot0_command_offset, derived: the last command minus the measured joints, how far "
+        "the impedance spring is stretched); '': the variant's own.")
     lambda_init: float = setting(0.1, "λ(0), the initial KL weight (VIB variants only).", low=0)
     lambda_calibrate: float = setting(
         0.0, "> 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = "
@@ -117,6 +118,10 @@ class TrainConfig:
         "bottleneck starts open, F_c ≈ μ carries the (pretrained) feature; 0: torch's default "
         "initialisation (σ ≈ 1, F_c noise from step 0).", low=0)
     bottleneck_dim: int = setting(64, "Width of F_c.", low=1)
+    d_model: int = setting(
+        128, "Width of the action head's tokens (a multiple of its 4 attention heads); the "
+        "head's arithmetic, most of a cached-feature step's, grows with its square.", low=4,
+        high=4096)
     cnn_width: int = setting(32, "Channels of the camera encoders' second stage (W/2, W, 2W, "
                              "2W); a multiple of 16 (group norms of 8).", low=16)
     keypoint_stride: int = setting(16, "The camera encoders' total stride: 16 (a 6x6 keypoint "
@@ -165,6 +170,9 @@ class TrainConfig:
                 proprio_keys(self.proprio)
             except BadInput as exc:
                 raise BadInput(f"{self.STAGE}.proprio: {exc}") from None
+        if self.d_model % 4:
+            raise BadInput(f"{self.STAGE}.d_model: expected a multiple of 4 (the head's "
+                           f"attention heads), got {self.d_model}")
         if self.cnn_width % 16:
             raise BadInput(f"train.cnn_width: expected a multiple of 16 (group norms of 8), "
                            f"got {self.cnn_width}")

@@ -112,3 +112,62 @@ def test_the_proprioception_is_a_setting_of_its_own(tmp_path):
     assert policy.net.cfg.proprio_dim == 14
     with pytest.raises(BadInput, match=r"train.proprio: .*unknown obs keys \['robot0_speed'\]"):
         train.TrainConfig(proprio="robot0_joint_pos+robot0_speed")
+
+
+def test_the_command_offset_is_derived_in_training_and_at_every_step(tmp_path):
+    """robot0_command_offset is no stream of the file: a_{k-1} − q_k from the demo's commands
+    in training, from the last command sent at eval; a policy that reads it needs that."""
+    from stages.data.schema import COMMAND_OFFSET_KEY
+    from stages.data.validate import validate_dataset
+    from stages.policy.checkpoint import load_policy
+    from stages.policy.dataset import load_demos
+
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12)
+    spec = f"robot0_joint_torque+{COMMAND_OFFSET_KEY}"
+    info = validate_dataset(dataset)
+    demos = load_demos(info.path, info.train_demos, spec)
+    offset = demos.proprio[:, 7:]
+    assert np.array_equal(offset, demos.anchor - demos.joint_pos)
+    # after the first sample of a demo: the previous recorded command minus the joints now
+    assert np.allclose(offset[1:12], demos.actions[:11, :7] - demos.joint_pos[1:12])
+    assert np.abs(offset).max() > 0
+    config = train.TrainConfig(variant="base", steps=2, batch_size=4, chunk=4, warmup_steps=1,
+                               checkpoints=1, proprio=spec)
+    policy = load_policy(train.run(config, {"dataset": dataset}, tmp_path / "t", threads=1))
+    assert policy.net.cfg.proprio_dim == 14
+    # its statistics are the training demos' (the file has none of a derived key)
+    assert np.allclose(policy.net.proprio_mean[7:].numpy(), offset.mean(0), atol=1e-6)
+    size = policy.meta["image_size"]
+    obs = {k: np.zeros((size, size, 3), np.uint8) for k in policy.net.cfg.cameras}
+    obs["robot0_joint_torque"] = np.zeros(7, np.float32)
+    obs["robot0_joint_pos"] = demos.joint_pos[0]
+    with pytest.raises(BadInput, match=COMMAND_OFFSET_KEY):
+        policy.predict(obs)
+    seen = []
+    sample = policy.net.sample
+    policy.net.sample = lambda images, lang, proprio, gen: seen.append(proprio) or sample(
+        images, lang, proprio, gen)
+    chunk = policy.predict(obs, last_command=np.r_[demos.joint_pos[0] + 0.5, 0.04])
+    assert chunk.shape == (4, 8) and np.isfinite(chunk).all()
+    assert np.allclose(seen[0][0, 7:].numpy(), 0.5)  # the offset the network was given
+
+
+def test_the_heads_width_is_a_setting_a_fine_tune_takes_from_its_base(tmp_path):
+    from stages.policy.checkpoint import load_policy
+    from stages.pretrain import PretrainConfig
+    from stages.pretrain import run as pretrain
+
+    with pytest.raises(BadInput, match=r"train.d_model: expected a multiple of 4"):
+        train.TrainConfig(d_model=30)
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12)
+    small = {"steps": 1, "batch_size": 4, "chunk": 4, "warmup_steps": 1, "checkpoints": 1,
+             "d_model": 32}
+    base = pretrain(PretrainConfig(**small), {"datasets": [dataset]}, tmp_path / "b", threads=1)
+    net = load_policy(base).net
+    assert net.cfg.d_model == 32 and net.expert.action_in.out_features == 32
+    fine = train.TrainConfig(variant="base", **small)
+    assert load_policy(train.run(fine, {"dataset": dataset, "base": base}, tmp_path / "t",
+                                 threads=1)).net.cfg.d_model == 32
+    other = train.TrainConfig(variant="base", **{**small, "d_model": 64})
+    with pytest.raises(BadInput, match=r"pretrained with other d_model \(d_model=32\)"):
+        train.run(other, {"dataset": dataset, "base": base}, tmp_path / "u", threads=1)

@@ -188,6 +188,13 @@ class Policy:
         """
         cfg, size, dev = self.net.cfg, self.meta.get("image_size"), self.net.device
         keys = schema.proprio_keys(cfg.proprio_key)
+        if schema.COMMAND_OFFSET_KEY in keys and schema.COMMAND_OFFSET_KEY not in obs:
+            if last_command is None or JOINT_POS_KEY not in obs:
+                raise BadInput(f"this policy's proprioception has {schema.COMMAND_OFFSET_KEY}: "
+                               f"pass last_command and the observation's {JOINT_POS_KEY!r}")
+            nq = len(obs[JOINT_POS_KEY])
+            offset = np.asarray(last_command, np.float32)[:nq] - np.asarray(obs[JOINT_POS_KEY])
+            obs = {**obs, schema.COMMAND_OFFSET_KEY: offset}
         needed = (*cfg.cameras, *keys)
         missing = [k for k in needed if k not in obs]
         if missing:

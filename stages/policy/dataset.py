@@ -225,10 +225,12 @@ def load_demos(
                     raise BadInput(f"{features}: {k} of {g.name} has {source[k].shape[0]} "
                                    f"frames, the dataset {n}")
                 source[k].read_direct(images[k], dest_sel=np.s_[start:end])
-            proprio[start:end] = np.concatenate([g[schema.OBS][k][()] for k in keys], axis=1)
             actions[start:end] = g[schema.ACTIONS][()]
             joint_pos[start:end] = g[schema.OBS][JOINT_POS_KEY][()]
             anchor[start:end] = previous_commands(actions[start:end], joint_pos[start:end])
+            derived = {schema.COMMAND_OFFSET_KEY: anchor[start:end] - joint_pos[start:end]}
+            proprio[start:end] = np.concatenate(
+                [derived[k] if k in derived else g[schema.OBS][k][()] for k in keys], axis=1)
             if aux is not None:
                 aux[start:end] = g[schema.OBS][aux_key][()]
             demo_end[start:end] = end

@@ -191,6 +191,9 @@ def setup(
     else:
         both = demo_stats(train)
         stats = {schema.ACTIONS: both["actions"], f"{schema.OBS}/{variant.proprio}": both["proprio"]}
+    if any(k in schema.DERIVED_LOWDIM_KEYS for k in schema.proprio_keys(variant.proprio)):
+        # a derived key has no statistics in the file: the training demos' own
+        stats = {**stats, f"{schema.OBS}/{variant.proprio}": demo_stats(train)["proprio"]}
     if train.aux is not None:
         stats = {**stats, "aux": {"mean": train.aux.mean(0), "std": train.aux.std(0)}}
     if config.action_mode == "ee":  # the labels' frames: the tcp poses (forward kinematics)
