@@ -23,7 +23,7 @@ import typer
 
 from craft_cli import __version__
 from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt
-from craft_cli.commands_export import export_lerobot
+from craft_cli.commands_export import export_lerobot, export_policy
 from craft_cli.commands_run import report, run
 from craft_cli.commands_stages import collect, convert, evaluate, pretrain, train
 from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, tasks
@@ -43,7 +43,8 @@ app = typer.Typer(
 cache_app = typer.Typer(help="Inspect and maintain the stage cache (ls, verify, gc).",
                         no_args_is_help=True, rich_markup_mode="markdown")
 app.add_typer(cache_app, name="cache")
-export_app = typer.Typer(help="Write a dataset in another project's format (lerobot).",
+export_app = typer.Typer(help="Write a dataset in another project's format (lerobot), or copy a "
+                         "policy out of the cache (policy).",
                          no_args_is_help=True, rich_markup_mode="markdown")
 app.add_typer(export_app, name="export")
 
@@ -84,6 +85,7 @@ cache_app.command("verify")(cache_verify)
 cache_app.command("gc")(cache_gc)
 app.command()(tasks)
 export_app.command("lerobot")(export_lerobot)
+export_app.command("policy")(export_policy)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,4 +1,5 @@
-"""The export commands of ``craft``: ``export lerobot`` (a dataset as a LeRobotDataset v3.0).
+"""The export commands of ``craft``: ``export lerobot`` (a dataset as a LeRobotDataset v3.0),
+``export policy`` (a pretrain or train artifact copied out of the cache, e.g. into ``models/``).
 
 Registered on the Typer app's ``export`` group in :mod:`craft_cli.app`; the exporter
 (:mod:`stages.data.lerobot`, with pyarrow and av) is imported inside the command.
@@ -7,12 +8,14 @@ Registered on the Typer app's ``export`` group in :mod:`craft_cli.app`; the expo
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from craft_cli.cache_files import read_manifest
+from craft_cli.cache_files import CACHEDIR_TAG, MANIFEST, cheap_check, read_manifest, safe_member
 from craft_cli.cli_common import (
     CacheDirOpt,
     JsonOpt,
@@ -87,3 +90,82 @@ def _dataset_path(opts: Options, ref: str) -> tuple[Path, Path | None]:
         return path, path.parent.absolute() if read_manifest(path.parent) is not None else None
     artifact = resolve_artifact(open_cache(opts), ref, "convert", "DATASET")
     return artifact / DATASET_FILE, artifact
+
+
+POLICY_STAGES = ("pretrain", "train")
+
+
+@guard
+def export_policy(
+    ctx: typer.Context,
+    artifact: Annotated[str, typer.Argument(
+        metavar="ARTIFACT", show_default=False,
+        help="A pretrain or train artifact (directory or key prefix).")],
+    out: Annotated[Path, typer.Option(
+        "--out", show_default=False,
+        help="The directory to write, outside any cache (new, or empty; --force replaces "
+             "one), e.g. models/<name>.")],
+    force: Annotated[bool, typer.Option(
+        "--force", help="Replace --out if it exists and is not empty.")] = False,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Copy a policy out of the cache: the artifact's files as its manifest lists them, the
+    manifest too, so the copy is the same artifact under the same key.
+
+    `craft train DATASET --base DIR` fine-tunes from a copied base and `craft eval DIR` rolls
+    out a copied policy, on a machine that never built them; a fine-tune from it is keyed as
+    one from the cached artifact. Built beside --out and renamed into place. Prints the
+    directory's path.
+    """
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    source = _policy_artifact(opts, artifact)
+    out = out.absolute()
+    cache = next((p for p in (out, *out.parents) if (p / CACHEDIR_TAG).is_file()), None)
+    if cache is not None:
+        raise BadInput(f"--out {out}: inside the craft cache {cache}; choose a directory "
+                       "outside it")
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise BadInput(f"--out {out}: exists and is not empty (--force replaces it)")
+    manifest = read_manifest(source)
+    problem = cheap_check(source, manifest)
+    if problem is not None:
+        raise BadInput(f"{source}: {problem}; rebuild it (craft cache verify names the damage)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    temp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(temp, ignore_errors=True)
+    try:
+        for rel in (*manifest["files"], MANIFEST):
+            target = safe_member(temp, rel)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source / rel, target)  # mtimes too: the manifest records them
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(temp, out)
+    finally:
+        shutil.rmtree(temp, ignore_errors=True)
+    size = sum(int(m["size"]) for m in manifest["files"].values())
+    if opts.json:
+        typer.echo(json.dumps({"path": str(out), "stage": manifest["stage"],
+                               "key": manifest["key"], "bytes": size}))
+        return
+    typer.echo(f"stage: {manifest['stage']}")
+    typer.echo(f"key: {manifest['key']}")
+    typer.echo(f"size: {size / 1e6:.1f} MB")
+    typer.echo(str(out))
+
+
+def _policy_artifact(opts: Options, ref: str) -> Path:
+    """A pretrain or train artifact, resolved as ``craft train --base`` resolves its base."""
+    manifest = read_manifest(Path(ref)) if Path(ref).is_dir() else None
+    stage = manifest.get("stage") if manifest is not None else None
+    if stage in POLICY_STAGES:
+        return Path(ref).absolute()
+    errors = []
+    for stage in POLICY_STAGES:
+        try:
+            return resolve_artifact(open_cache(opts), ref, stage, "ARTIFACT")
+        except BadInput as exc:
+            errors.append(str(exc))
+    raise BadInput(f"ARTIFACT {ref}: not a pretrain or train artifact ({errors[-1]})")

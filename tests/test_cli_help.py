@@ -63,6 +63,30 @@ def test_pretrain_then_train_from_its_base(calls: Calls) -> None:
     assert wrong.exit_code == 2 and "expected pretrain" in wrong.stderr
 
 
+def test_a_policy_exported_out_of_the_cache_is_the_same_base(calls: Calls, tmp_path) -> None:
+    raw = Path(last_line(craft("collect", "peg", "--episodes", "2").stdout))
+    dataset = Path(last_line(craft("convert", str(raw)).stdout))
+    base = Path(last_line(craft("pretrain", str(dataset), "--steps", "3").stdout))
+    shipped = tmp_path / "models" / "peg_base"
+    out = craft("export", "policy", base.name[:8], "--out", str(shipped), "--json")
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.stdout)["key"].startswith(base.name)  # the dir: a prefix of the key
+    assert (shipped / "manifest.json").is_file()
+    assert sorted(p.name for p in shipped.iterdir()) == sorted(p.name for p in base.iterdir())
+    first = craft("train", str(dataset), "--base", str(base), "--json")
+    again = craft("train", str(dataset), "--base", str(shipped), "--json")
+    assert first.exit_code == again.exit_code == 0, again.output
+    # keyed by the base's key, not its path: the fine-tune from the copy is the cached one
+    assert json.loads(again.stdout)["artifact"] == json.loads(first.stdout)["artifact"]
+    assert calls.stages().count("train") == 1
+    refused = craft("export", "policy", str(shipped), "--out", str(base.parent / "copy"))
+    assert refused.exit_code == 2 and "inside the craft cache" in refused.stderr
+    kept = craft("export", "policy", str(shipped), "--out", str(shipped))
+    assert kept.exit_code == 2 and "not empty" in kept.stderr
+    wrong = craft("export", "policy", str(dataset), "--out", str(tmp_path / "x"))
+    assert wrong.exit_code == 2 and "not a pretrain or train artifact" in wrong.stderr
+
+
 def test_importing_the_app_imports_no_heavy_module() -> None:
     """The options come from the stage configs, so the app imports the stage modules: those
     (and what their configs need) import nothing heavy until a stage runs."""
