@@ -129,6 +129,11 @@ class TrainConfig:
                                    "arithmetic).", choices=KEYPOINT_STRIDES)
     image_feat_dim: int = setting(128, "Features per camera after the spatial-softmax "
                                   "keypoints.", low=1)
+    obs_steps: int = setting(
+        1, "Observations per prediction (Diffusion Policy's n_obs_steps): the last n frames' "
+        "camera features and proprioception at the policy rate, oldest first (a demo's first "
+        "frame repeated before its start, as a rollout's first observation is).", low=1,
+        high=16)
     image_shift: int = setting(4, "Random-shift augmentation; 0 turns it off.", low=0,
                                unit="px")
     checkpoints: int = setting(10, "Periodic checkpoints over the run (every "
@@ -350,7 +355,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
             index = torch.randint(len(s.train), (config.batch_size,), generator=s.generator)
             batch = window_batch(
                 s.train, index, config.chunk, s.language, config.image_shift, s.generator,
-                config.action_mode,
+                config.action_mode, config.obs_steps,
             )
             if sigma > 0:
                 batch["images"] = {k: gaussian_blur(v, sigma) for k, v in batch["images"].items()}

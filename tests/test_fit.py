@@ -132,7 +132,7 @@ def test_the_command_offset_is_derived_in_training_and_at_every_step(tmp_path):
     assert np.allclose(offset[1:12], demos.actions[:11, :7] - demos.joint_pos[1:12])
     assert np.abs(offset).max() > 0
     config = train.TrainConfig(variant="base", steps=2, batch_size=4, chunk=4, warmup_steps=1,
-                               checkpoints=1, proprio=spec)
+                               checkpoints=1, proprio=spec, action_mode="measured")
     policy = load_policy(train.run(config, {"dataset": dataset}, tmp_path / "t", threads=1))
     assert policy.net.cfg.proprio_dim == 14
     # its statistics are the training demos' (the file has none of a derived key)

@@ -238,7 +238,8 @@ def _trial(job: tuple) -> dict[str, Any]:
     try:
         result = rollout(env, plan, seed, STREAM[config.split], action_steps=config.action_steps,
                          temporal_ensemble=config.temporal_ensemble,
-                         limit_s=config.max_duration_s, video=video)
+                         limit_s=config.max_duration_s, video=video,
+                         observe=policy.observe if policy.obs_steps > 1 else None)
     finally:
         torch.set_num_threads(threads)
     np.savez(Path(out_dir) / "traces" / f"trial_{seed:06d}.npz", **result.trace)

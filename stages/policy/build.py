@@ -24,8 +24,12 @@ def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = Non
     fine-tuning dataset's own), the proprioception token when the base saw another
     proprioception key (joint positions vs torque), and the bottleneck when its kind differs;
     a VIB on a base without one starts with μ = the base's projection (so F_c starts as the
-    pretrained feature) and a fresh log σ². action_mode: the fine-tuning's, which must be the
-    base's (its head learned that kind of target). -> the base's ``config.json`` "train" digest.
+    pretrained feature) and a fresh log σ². A net with an observation history (``obs_steps``
+    > 1) from a base without one: the fusion MLP's and the proprioception token's first
+    layers take the base's weights on the current frame's inputs and zeros on the earlier
+    frames', so the fine-tune starts as the base. action_mode: the fine-tuning's, which must
+    be the base's (its head learned that kind of target). -> the base's ``config.json``
+    "train" digest.
     """
     import hashlib
 
@@ -52,11 +56,30 @@ def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = Non
                 continue
             if k in src and src[k].shape == v.shape:
                 v.copy_(src[k])
+        if net.cfg.obs_steps > 1 and base.cfg.obs_steps == 1:
+            vision = len(net.cfg.cameras) * net.cfg.image_feat_dim  # one frame's features
+            _expand_to_history(dst["fuse.0.weight"], src["fuse.0.weight"], vision, tail=True)
+            if same_proprio:
+                _expand_to_history(dst["proprio_token.0.weight"],
+                                   src["proprio_token.0.weight"], net.cfg.proprio_dim)
         if net.cfg.vib and not base.cfg.vib:  # VIB μ from the base's linear projection
             dst["bottleneck.mu.weight"].copy_(src["bottleneck.proj.weight"])
             dst["bottleneck.mu.bias"].copy_(src["bottleneck.proj.bias"])
     text = json.dumps(base_config.get("train", {}), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _expand_to_history(dst: torch.Tensor, src: torch.Tensor, frame: int,
+                       tail: bool = False) -> None:
+    """A one-frame first layer ``src`` (out, frame [+ rest]) into ``dst`` (out, n·frame
+    [+ rest]): the current (last) frame's columns and the rest (``tail``: the language's,
+    after the frames) are the base's, the earlier frames' columns zero."""
+    rest = src.shape[1] - frame if tail else 0
+    start = dst.shape[1] - rest - frame  # the current frame's first column
+    dst.zero_()
+    dst[:, start:start + frame].copy_(src[:, :frame])
+    if rest:
+        dst[:, -rest:].copy_(src[:, frame:])
 
 
 def build_net(config, variant: Variant, stats: dict,
@@ -85,6 +108,7 @@ def build_net(config, variant: Variant, stats: dict,
         act_latent_dim=config.act_latent_dim,
         aux_dim=schema.OBS_LOWDIM_KEYS[AUX_KEY] if aux_weight(config) > 0 else 0,
         aux_weight=aux_weight(config),
+        obs_steps=config.obs_steps,
     )
     net = PolicyNet(cfg)
     if variant.vib and config.vib_init_sigma > 0:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -125,6 +126,12 @@ class Policy:
         self._generator = torch.Generator().manual_seed(0)
         self._queue = ChunkQueue()
         self._last_action: np.ndarray | None = None
+        self._history: deque[dict[str, np.ndarray]] = deque(maxlen=self.obs_steps - 1)
+
+    @property
+    def obs_steps(self) -> int:
+        """Observations per prediction: > 1 when trained with a history (``obs_steps``)."""
+        return int(self.net.cfg.obs_steps)
 
     def reset(self, seed: int = 0, *, action_steps: int = ACTION_STEPS,
               temporal_ensemble: float = 0.0) -> None:
@@ -134,6 +141,16 @@ class Policy:
         self._generator = torch.Generator().manual_seed(int(seed))
         self._queue = ChunkQueue(action_steps, temporal_ensemble)
         self._last_action = None
+        self._history.clear()
+
+    def observe(self, obs: dict[str, np.ndarray], last_command: np.ndarray | None = None) -> None:
+        """Keep this tick's observation for the next predictions' history (a policy trained
+        with ``obs_steps`` > 1; a no-op otherwise). Call it once per policy tick, after the
+        tick's :meth:`predict` if there is one: ``craft eval`` does (``rollout``'s
+        ``observe``), and so does :meth:`select_action`. ``last_command``: as for predict,
+        needed when the proprioception has the command offset."""
+        if self.obs_steps > 1:
+            self._history.append(self._frame(self.resized(obs), last_command))
 
     def resized(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """``obs`` with its camera images (any square size) resized to ``meta["image_size"]``,
@@ -159,6 +176,7 @@ class Policy:
             if last_command is None:
                 last_command = self._last_action
             self._queue.add(self.predict(self.resized(obs), instruction, last_command))
+        self.observe(obs, self._last_action if last_command is None else last_command)
         self._last_action = np.array(self._queue.pop())  # float32; float64 when ensembled
         return self._last_action.copy()
 
@@ -174,6 +192,34 @@ class Policy:
     def action_mode(self) -> str:
         return self.meta.get("action_mode", "absolute")
 
+    def _frame(self, obs: dict[str, np.ndarray],
+               last_command: np.ndarray | None) -> dict[str, np.ndarray]:
+        """One observation as the network reads it: each camera's uint8 (S, S, 3) image and
+        the proprioception vector float32 (P,) (``PROPRIO``), derived keys computed."""
+        cfg, size = self.net.cfg, self.meta.get("image_size")
+        keys = schema.proprio_keys(cfg.proprio_key)
+        if schema.COMMAND_OFFSET_KEY in keys and schema.COMMAND_OFFSET_KEY not in obs:
+            if last_command is None or JOINT_POS_KEY not in obs:
+                raise BadInput(f"this policy's proprioception has {schema.COMMAND_OFFSET_KEY}: "
+                               f"pass last_command and the observation's {JOINT_POS_KEY!r}")
+            nq = len(obs[JOINT_POS_KEY])
+            offset = np.asarray(last_command, np.float32)[:nq] - np.asarray(obs[JOINT_POS_KEY])
+            obs = {**obs, schema.COMMAND_OFFSET_KEY: offset}
+        missing = [k for k in (*cfg.cameras, *keys) if k not in obs]
+        if missing:
+            raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")
+        frame = {}
+        for key in cfg.cameras:
+            img = np.asarray(obs[key])
+            if img.dtype != np.uint8 or img.ndim != 3 or (size and img.shape[:2] != (size, size)):
+                raise BadInput(
+                    f"{key}: expected uint8 ({size}, {size}, 3), got {img.dtype} {img.shape}"
+                )
+            frame[key] = np.ascontiguousarray(img)
+        frame[PROPRIO] = np.concatenate([np.asarray(obs[k], np.float32).reshape(-1)
+                                         for k in keys])
+        return frame
+
     def predict(self, obs: dict[str, np.ndarray], instruction: str | None = None,
                 last_command: np.ndarray | None = None) -> np.ndarray:
         """One observation -> the commands a_k..a_{k+H-1}, float32 (H, 8), absolute, in dataset
@@ -184,21 +230,10 @@ class Policy:
         too for the measured and ee action modes (``action_mode``), whose chunks start from
         the measured joints. last_command: the last command sent to the follower (7 or 8,),
         which a relative chunk is added to and an ee chunk's IK starts from (``Env.command``
-        in the simulation).
+        in the simulation). A policy with an observation history (``obs_steps`` > 1) reads
+        the frames :meth:`observe` kept before this one too.
         """
-        cfg, size, dev = self.net.cfg, self.meta.get("image_size"), self.net.device
-        keys = schema.proprio_keys(cfg.proprio_key)
-        if schema.COMMAND_OFFSET_KEY in keys and schema.COMMAND_OFFSET_KEY not in obs:
-            if last_command is None or JOINT_POS_KEY not in obs:
-                raise BadInput(f"this policy's proprioception has {schema.COMMAND_OFFSET_KEY}: "
-                               f"pass last_command and the observation's {JOINT_POS_KEY!r}")
-            nq = len(obs[JOINT_POS_KEY])
-            offset = np.asarray(last_command, np.float32)[:nq] - np.asarray(obs[JOINT_POS_KEY])
-            obs = {**obs, schema.COMMAND_OFFSET_KEY: offset}
-        needed = (*cfg.cameras, *keys)
-        missing = [k for k in needed if k not in obs]
-        if missing:
-            raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")
+        dev = self.net.device
         if self.action_mode in ("relative", "ee") and last_command is None:
             raise BadInput(f"this policy predicts {self.action_mode} actions: pass "
                            "last_command, the last command sent to the follower")
@@ -206,20 +241,24 @@ class Policy:
         if self.action_mode in ("measured", "ee") and joint_pos is None:
             raise BadInput(f"this policy predicts {self.action_mode} actions: the observation "
                            f"needs {JOINT_POS_KEY!r}, the measured joint positions")
-        images = {}
-        for key in cfg.cameras:
-            img = np.asarray(obs[key])
-            if img.dtype != np.uint8 or img.ndim != 3 or (size and img.shape[:2] != (size, size)):
-                raise BadInput(
-                    f"{key}: expected uint8 ({size}, {size}, 3), got {img.dtype} {img.shape}"
-                )
-            images[key] = torch.from_numpy(np.ascontiguousarray(img))[None].to(dev)  # (1,S,S,3)
-        proprio = torch.as_tensor(
-            np.concatenate([np.asarray(obs[k], np.float32).reshape(-1) for k in keys]))[None]
+        frames = [self._frame(obs, last_command)]
+        if self.obs_steps > 1:  # the history before it, its oldest repeated back to n frames
+            frames = [*self._history, *frames][-self.obs_steps:]
+            frames = [frames[0]] * (self.obs_steps - len(frames)) + frames
+
+        def stacked(key: str) -> torch.Tensor:  # (1, ...) or (1, n, ...) with a history
+            x = torch.from_numpy(np.stack([f[key] for f in frames]))
+            return (x[None] if self.obs_steps > 1 else x).to(dev)
+
+        images = {key: stacked(key) for key in self.net.cfg.cameras}
+        proprio = stacked(PROPRIO)
         lang = self._language(instruction)[None]  # (1, 384)
         chunk = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
         chunk = chunk[0].cpu().numpy().astype(np.float32)  # (H, A)
         return to_absolute(chunk, self.action_mode, last_command, joint_pos)
+
+
+PROPRIO = "proprio"  # a frame's proprioception vector (Policy._frame)
 
 
 def load_policy(checkpoint_dir: Path) -> Policy:

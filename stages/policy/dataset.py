@@ -18,6 +18,7 @@ other modes ask only where to move from where the arm is (or was last told to be
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -56,6 +57,20 @@ class Demos:
 
     def __len__(self) -> int:
         return len(self.actions)
+
+    @functools.cached_property
+    def demo_start(self) -> np.ndarray:
+        """int64 (N,): the index of each sample's demo's first sample."""
+        n = len(self.demo_end)
+        first = np.r_[True, self.demo_end[1:] != self.demo_end[:-1]] if n else np.zeros(0, bool)
+        return np.maximum.accumulate(np.where(first, np.arange(n), 0)).astype(np.int64)
+
+    def history(self, idx: np.ndarray, steps: int) -> np.ndarray:
+        """int64 (B, steps): the samples k−steps+1 … k for each k of ``idx`` (B,), oldest
+        first, at the policy rate; before its demo's start a sample repeats the first (as a
+        rollout's first observation stands for the ones before it)."""
+        back = np.arange(steps - 1, -1, -1)[None]  # (1, n): n−1 … 0
+        return np.maximum(idx[:, None] - back, self.demo_start[idx][:, None])
 
     @property
     def default_instruction(self) -> str:
@@ -284,29 +299,37 @@ def window_batch(
     image_shift: int = 0,
     generator: torch.Generator | None = None,
     action_mode: str = "absolute",
+    obs_steps: int = 1,
 ) -> dict:
     """The batch for sample indices ``index`` (B,), in the layout ``PolicyNet.loss`` takes.
 
     The chunk t..t+H−1 in ``action_mode`` (:func:`chunk_actions`); ``mask`` is False on the
-    padding. language: (num_instructions, 384) embeddings.
+    padding. language: (num_instructions, 384) embeddings. obs_steps n > 1: each observation
+    is its last n (:meth:`Demos.history`), images (B, n, S, S, 3) or features (B, n, D) and
+    proprio (B, n, P), oldest first; a sample's cached-feature copy (its augmentation) is
+    the same over its history.
     """
     idx = index.numpy()
     actions, mask = chunk_actions(demos, idx, horizon, action_mode)
+    at = demos.history(idx, obs_steps) if obs_steps > 1 else idx  # (B, n) or (B,)
     images = {}
     for k, arr in demos.images.items():
         if arr.ndim == 3:  # cached features (N, 1 + copies, D): a random copy, or copy 0
             copy = (torch.randint(arr.shape[1], (len(idx),), generator=generator).numpy()
                     if generator is not None else np.zeros(len(idx), np.int64))
-            images[k] = torch.from_numpy(arr[idx, copy])  # (B, D)
+            images[k] = torch.from_numpy(arr[at, copy[:, None] if at.ndim == 2 else copy])
             continue
-        img = torch.from_numpy(arr[idx])  # (B, S, S, 3)
-        images[k] = random_shift(img, image_shift, generator) if generator is not None else img
+        img = torch.from_numpy(arr[at])  # (B, S, S, 3) or (B, n, S, S, 3)
+        if generator is not None:
+            img = random_shift(img.reshape(-1, *img.shape[-3:]), image_shift,
+                               generator).reshape(img.shape)
+        images[k] = img
     extra = {"aux": torch.from_numpy(demos.aux[idx])} if demos.aux is not None else {}
     return {
         **extra,
         "images": images,
         "language": language[torch.from_numpy(demos.instruction[idx])],  # (B, 384)
-        "proprio": torch.from_numpy(demos.proprio[idx]),  # (B, P)
+        "proprio": torch.from_numpy(demos.proprio[at]),  # (B, P) or (B, n, P)
         "actions": torch.from_numpy(actions),  # (B, H, A)
         "mask": torch.from_numpy(mask),  # (B, H)
     }

@@ -55,6 +55,10 @@ class ModelConfig:
     # (the privileged object pose), weight aux_weight on its normalised squared error; 0: none
     aux_dim: int = 0
     aux_weight: float = 0.0
+    # observations per prediction (Diffusion Policy's n_obs_steps): the last obs_steps frames'
+    # camera features and proprioception, oldest first, side by side into the fusion MLP and
+    # the proprioception token
+    obs_steps: int = 1
 
     @staticmethod
     def from_json(d: dict) -> ModelConfig:
@@ -78,12 +82,12 @@ class PolicyNet(nn.Module):
             {k: ConvEncoder(cfg.image_feat_dim, cfg.cnn_width, cfg.keypoint_stride) for k in cfg.cameras}
         )
         self.lang_proj = nn.Linear(cfg.lang_dim, cfg.lang_proj_dim)
-        fuse_in = len(cfg.cameras) * cfg.image_feat_dim + cfg.lang_proj_dim
+        fuse_in = cfg.obs_steps * len(cfg.cameras) * cfg.image_feat_dim + cfg.lang_proj_dim
         self.fuse = mlp(fuse_in, cfg.fused_dim, cfg.fused_dim)
         bottleneck = VIB if cfg.vib else NoBottleneck
         self.bottleneck = bottleneck(cfg.fused_dim, cfg.bottleneck_dim)
         self.vl_token = nn.Linear(cfg.bottleneck_dim, cfg.d_model)
-        self.proprio_token = mlp(cfg.proprio_dim, cfg.d_model, cfg.d_model)
+        self.proprio_token = mlp(cfg.obs_steps * cfg.proprio_dim, cfg.d_model, cfg.d_model)
         self.expert = make_head(cfg)  # named "expert" for the flow head's checkpoint keys
         self.aux_head = (mlp(len(cfg.cameras) * cfg.image_feat_dim, cfg.d_model, cfg.aux_dim)
                          if cfg.aux_dim else None)
@@ -128,20 +132,34 @@ class PolicyNet(nn.Module):
         numbers, without the CNN); language: (B, 384) sentence embeddings;
         proprio: (B, P) in dataset units (N·m for torque, rad for joint positions);
         eps: the VIB's ε (B, F_c) if drawn beforehand (else from ``generator``).
+        With ``obs_steps`` n > 1 the images are (B, n, H, W, 3) or features (B, n, D) and
+        proprio (B, n, P): the last n observations, oldest first.
         """
         return self._context(self._camera_feats(images), language, proprio, generator, eps)
 
     def _camera_feats(self, images: dict[str, torch.Tensor]) -> list[torch.Tensor]:
-        return [images[k] if images[k].dim() == 2 else self.camera_feature(k, images[k])
-                for k in self.cfg.cameras]
+        """Per camera its features (B, D), or (B, n, D) for a history of n frames."""
+        feats = []
+        for k in self.cfg.cameras:
+            x = images[k]
+            if x.dim() in (2, 3):  # cached features
+                feats.append(x)
+            elif x.dim() == 5:  # (B, n, S, S, 3): every frame through the encoder
+                feats.append(self.camera_feature(k, x.flatten(0, 1)).unflatten(0, x.shape[:2]))
+            else:
+                feats.append(self.camera_feature(k, x))
+        return feats
 
     def _context(self, camera_feats: list[torch.Tensor], language: torch.Tensor,
                  proprio: torch.Tensor, generator: torch.Generator | None,
                  eps: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        feats = [*camera_feats, self.lang_proj(language)]  # + (B, lang_proj_dim)
-        f = self.fuse(torch.cat(feats, dim=-1))  # (B, F)
+        # frames oldest first, each frame its cameras in order, then the instruction: the
+        # current frame's block sits just before the language (stages.policy.build)
+        vision = torch.stack(camera_feats, dim=-2) if camera_feats[0].dim() == 3 else None
+        frames = [vision.flatten(1)] if vision is not None else camera_feats  # (B, n·C·D)
+        f = self.fuse(torch.cat([*frames, self.lang_proj(language)], dim=-1))  # (B, F)
         f_c, kl = self.bottleneck(f, generator, eps)  # (B, F_c), (B,)
-        p = (proprio - self.proprio_mean) / self.proprio_std  # (B, P)
+        p = ((proprio - self.proprio_mean) / self.proprio_std).flatten(1)  # (B, n·P)
         context = torch.stack([self.vl_token(f_c), self.proprio_token(p)], dim=1)  # (B, 2, d)
         return context, kl
 
@@ -192,7 +210,8 @@ class PolicyNet(nn.Module):
         err_sum, count = (err * m).sum(dim=1), m.sum(dim=1)
         if self.aux_head is not None and "aux" in batch:  # added per valid step: the masked
             target = (batch["aux"].to(dev) - self.aux_mean) / self.aux_std  # mean gains w·aux
-            aux = (self.aux_head(torch.cat(camera_feats, dim=-1)) - target).square().mean(-1)
+            now = [f[:, -1] if f.dim() == 3 else f for f in camera_feats]  # the current frame
+            aux = (self.aux_head(torch.cat(now, dim=-1)) - target).square().mean(-1)
             self.last_aux = aux.detach()
             err_sum = err_sum + self.cfg.aux_weight * aux * count
         return err_sum, count, kl

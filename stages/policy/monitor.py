@@ -100,7 +100,8 @@ def valid_loss(s: Setup, config) -> float:
     total = 0.0
     for chunk in index.split(64):
         batch = to_device(window_batch(valid, chunk, config.chunk, language,
-                                       action_mode=config.action_mode), s.device)
+                                       action_mode=config.action_mode,
+                                       obs_steps=config.obs_steps), s.device)
         task, _ = net.loss(batch, generator)
         total += task.item() * len(chunk)
     net.train(was_training)
@@ -141,7 +142,8 @@ def open_loop_scores(net: PolicyNet, demos: Demos, language: torch.Tensor, chunk
     way."""
     n = min(windows, len(demos))
     index = torch.from_numpy(np.linspace(0, len(demos) - 1, n).round().astype(np.int64))
-    batch = window_batch(demos, index, chunk, language)  # absolute targets
+    batch = window_batch(demos, index, chunk, language,  # absolute targets
+                         obs_steps=net.cfg.obs_steps)
     k = min(OPEN_LOOP_STEPS, chunk)
     truth, mask = batch["actions"][:, :k, :7].numpy(), batch["mask"][:, :k].numpy()
     q = demos.anchor[index.numpy()][:, None, :]  # (n, 1, 7) a_{k-1}

@@ -31,7 +31,7 @@ def modality_reliance(
         return {"proprio": float("nan"), "images": float("nan"),
                 "proprio_share": float("nan"), "windows": n}
     index = torch.from_numpy(np.linspace(0, len(demos) - 1, n).round().astype(np.int64))
-    batch = window_batch(demos, index, horizon, language)
+    batch = window_batch(demos, index, horizon, language, obs_steps=net.cfg.obs_steps)
     perm = torch.roll(torch.arange(n), n // 2)  # window i borrows from window i + n/2: far apart
     dev = net.device
     images = {k: v.to(dev) for k, v in batch["images"].items()}

@@ -387,7 +387,8 @@ def lambda_init(s: Setup, config, variant: Variant, out_dir: Path, start: int,
         return float(json.loads(path.read_text())["lambda_init"])
     generator = torch.Generator().manual_seed(config.seed + 4)
     index = torch.randint(len(s.train), (config.batch_size,), generator=generator)
-    batch = window_batch(s.train, index, config.chunk, s.language, 0, None, config.action_mode)
+    batch = window_batch(s.train, index, config.chunk, s.language, 0, None, config.action_mode,
+                         config.obs_steps)
     with torch.no_grad():
         task, kl = s.net.loss(to_device(batch, s.device), generator)
     value = config.lambda_calibrate * float(task) / max(float(kl), 1e-8)

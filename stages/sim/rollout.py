@@ -50,9 +50,11 @@ def time_up(env, limit_s: float) -> bool:
 
 def rollout(env, plan: Planner, seed: int, split: str = "eval", *, action_steps: int = 8,
             temporal_ensemble: float = 0.0, limit_s: float = 0.0, stop_on_success: bool = True,
-            video: bool = False) -> Rollout:
+            video: bool = False,
+            observe: Callable[[dict, np.ndarray], None] | None = None) -> Rollout:
     """Reset ``env`` to scene ``seed`` of ``split`` and execute ``plan`` until success (when
-    ``stop_on_success``) or ``limit_s`` (0 = the task's limit)."""
+    ``stop_on_success``) or ``limit_s`` (0 = the task's limit). ``observe(obs, last_command)``,
+    if given, sees every tick's observation after that tick's plan (a policy's history)."""
     obs = env.reset(seed, split=split)
     limit_s = limit_s or env.task.max_duration_s
     trace: dict[str, list] = {"t": [], "tau": [], "tau_ext": [], "q": []}
@@ -63,6 +65,8 @@ def rollout(env, plan: Planner, seed: int, split: str = "eval", *, action_steps:
     while not time_up(env, limit_s) and time_to_success is None:
         if queue.due():
             queue.add(plan(queue.tick, obs, env.command.copy()))
+        if observe is not None:
+            observe(obs, env.command.copy())
         action = queue.pop()
         obs = env.step(action)
         commands.append(np.asarray(action, dtype=np.float64))
