@@ -169,7 +169,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check(self, self.STAGE)
         if self.proprio:
-            from stages.data.schema import proprio_keys  # h5py: only when the option is set
+            from stages.policy.variants import proprio_keys
 
             try:
                 proprio_keys(self.proprio)

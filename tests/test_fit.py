@@ -117,10 +117,10 @@ def test_the_proprioception_is_a_setting_of_its_own(tmp_path):
 def test_the_command_offset_is_derived_in_training_and_at_every_step(tmp_path):
     """robot0_command_offset is no stream of the file: a_{k-1} − q_k from the demo's commands
     in training, from the last command sent at eval; a policy that reads it needs that."""
-    from stages.data.schema import COMMAND_OFFSET_KEY
     from stages.data.validate import validate_dataset
     from stages.policy.checkpoint import load_policy
     from stages.policy.dataset import load_demos
+    from stages.policy.variants import COMMAND_OFFSET_KEY
 
     dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12)
     spec = f"robot0_joint_torque+{COMMAND_OFFSET_KEY}"

@@ -74,13 +74,6 @@ OBS_LOWDIM_KEYS = {
     # privileged (simulation state, no sensor gives it): for the `privileged` upper-bound variant
     "privileged_object_pose": 9,
 }
-# proprioception computed from the recorded streams rather than stored: the last command sent
-# before the observation minus the joints measured at it (7) [rad], the impedance spring's
-# deflection (times its stiffness, the torque the controller pushes with); the policy side
-# (stages.policy) derives it in training and at every step of a rollout
-COMMAND_OFFSET_KEY = "robot0_command_offset"
-DERIVED_LOWDIM_KEYS = {COMMAND_OFFSET_KEY: 7}
-PROPRIO_KEYS = {**OBS_LOWDIM_KEYS, **DERIVED_LOWDIM_KEYS}  # what a proprioception spec may name
 ACTION_DIM = 8
 REQUIRED_OBS_KEYS = ("robot0_joint_pos",)  # the anchor of relative actions (stages.policy.dataset)
 # what an imported dataset may lack (named in /data attr missing_streams); at most one camera
@@ -96,19 +89,18 @@ def dataset_file(path: str | os.PathLike[str]) -> Path:
 
 
 def proprio_keys(spec: str) -> tuple[str, ...]:
-    """The obs keys of a proprioception spec ("robot0_joint_pos+privileged_object_pose"): stored
-    low-dim keys and the derived ones (``DERIVED_LOWDIM_KEYS``)."""
+    """The obs keys of a proprioception spec ("robot0_joint_pos+privileged_object_pose")."""
     keys = tuple(spec.split(PROPRIO_JOIN))
-    unknown = [k for k in keys if k not in PROPRIO_KEYS]
+    unknown = [k for k in keys if k not in OBS_LOWDIM_KEYS]
     if unknown:
         raise BadInput(f"proprioception {spec!r}: unknown obs keys {unknown}; "
-                       f"known {', '.join(PROPRIO_KEYS)}")
+                       f"known {', '.join(OBS_LOWDIM_KEYS)}")
     return keys
 
 
 def proprio_dim(spec: str) -> int:
     """Width of the proprioception vector: the keys' widths, concatenated in order."""
-    return sum(PROPRIO_KEYS[k] for k in proprio_keys(spec))
+    return sum(OBS_LOWDIM_KEYS[k] for k in proprio_keys(spec))
 
 # attrs every demo group carries (besides num_samples, which the writer sets)
 DEMO_ATTRS = ("task", "instruction", "seed", "success", "operator")

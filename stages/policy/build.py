@@ -14,7 +14,7 @@ from stages.data import schema
 from stages.policy import checkpoint as ckpt
 from stages.policy.actions import action_dim
 from stages.policy.model import ModelConfig, PolicyNet
-from stages.policy.variants import Variant
+from stages.policy.variants import Variant, proprio_dim, proprio_keys
 
 
 def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = None) -> str:
@@ -89,7 +89,7 @@ def build_net(config, variant: Variant, stats: dict,
     cfg = ModelConfig(
         cameras=tuple(cameras),
         proprio_key=variant.proprio,
-        proprio_dim=schema.proprio_dim(variant.proprio),
+        proprio_dim=proprio_dim(variant.proprio),
         vib=variant.vib,
         action_dim=action_dim(config.action_mode),
         horizon=config.chunk,
@@ -135,7 +135,7 @@ def proprio_stats(stats: dict, spec: str) -> dict:
     per-key statistics of ``stats`` (``schema.read_stats`` layout) concatenated in order."""
     if f"{schema.OBS}/{spec}" in stats:
         return stats[f"{schema.OBS}/{spec}"]
-    parts = [stats[f"{schema.OBS}/{k}"] for k in schema.proprio_keys(spec)]
+    parts = [stats[f"{schema.OBS}/{k}"] for k in proprio_keys(spec)]
     return {name: np.concatenate([np.asarray(p[name]) for p in parts]) for name in ("mean", "std")}
 
 

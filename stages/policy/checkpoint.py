@@ -24,10 +24,10 @@ from safetensors.torch import load_file, save_file
 
 from stages.common.chunks import ACTION_STEPS, ChunkQueue
 from stages.common.errors import BadInput, StageFailed
-from stages.data import schema
 from stages.data.images import resize_images
 from stages.policy.dataset import JOINT_POS_KEY, to_absolute
 from stages.policy.model import ModelConfig, PolicyNet
+from stages.policy.variants import COMMAND_OFFSET_KEY, proprio_keys
 
 FORMAT = "craft-policy/2"  # 2: actions under the command contract of stages.sim.command
 MODEL_FILE, CONFIG_FILE = "model.safetensors", "config.json"
@@ -197,14 +197,14 @@ class Policy:
         """One observation as the network reads it: each camera's uint8 (S, S, 3) image and
         the proprioception vector float32 (P,) (``PROPRIO``), derived keys computed."""
         cfg, size = self.net.cfg, self.meta.get("image_size")
-        keys = schema.proprio_keys(cfg.proprio_key)
-        if schema.COMMAND_OFFSET_KEY in keys and schema.COMMAND_OFFSET_KEY not in obs:
+        keys = proprio_keys(cfg.proprio_key)
+        if COMMAND_OFFSET_KEY in keys and COMMAND_OFFSET_KEY not in obs:
             if last_command is None or JOINT_POS_KEY not in obs:
-                raise BadInput(f"this policy's proprioception has {schema.COMMAND_OFFSET_KEY}: "
+                raise BadInput(f"this policy's proprioception has {COMMAND_OFFSET_KEY}: "
                                f"pass last_command and the observation's {JOINT_POS_KEY!r}")
             nq = len(obs[JOINT_POS_KEY])
             offset = np.asarray(last_command, np.float32)[:nq] - np.asarray(obs[JOINT_POS_KEY])
-            obs = {**obs, schema.COMMAND_OFFSET_KEY: offset}
+            obs = {**obs, COMMAND_OFFSET_KEY: offset}
         missing = [k for k in (*cfg.cameras, *keys) if k not in obs]
         if missing:
             raise BadInput(f"observation lacks {missing}; has {sorted(obs)}")

@@ -32,7 +32,7 @@ from torch.nn import functional as F
 from stages.common.errors import BadInput
 from stages.data import schema
 from stages.policy import actions as action_space
-from stages.policy.variants import ACTION_MODES
+from stages.policy.variants import ACTION_MODES, COMMAND_OFFSET_KEY, proprio_dim, proprio_keys
 
 
 @dataclass(frozen=True)
@@ -222,8 +222,8 @@ def load_demos(
         else:
             cached = feature_file[names[0]]
             images = {k: np.empty((n_total, *cached[k].shape[1:]), np.float32) for k in cached}
-        keys = schema.proprio_keys(proprio_key)
-        proprio = np.empty((n_total, schema.proprio_dim(proprio_key)), np.float32)
+        keys = proprio_keys(proprio_key)
+        proprio = np.empty((n_total, proprio_dim(proprio_key)), np.float32)
         actions = np.empty((n_total, schema.ACTION_DIM), np.float32)
         joint_pos = np.empty((n_total, schema.OBS_LOWDIM_KEYS[JOINT_POS_KEY]), np.float32)
         anchor = np.empty_like(joint_pos)
@@ -243,7 +243,7 @@ def load_demos(
             actions[start:end] = g[schema.ACTIONS][()]
             joint_pos[start:end] = g[schema.OBS][JOINT_POS_KEY][()]
             anchor[start:end] = previous_commands(actions[start:end], joint_pos[start:end])
-            derived = {schema.COMMAND_OFFSET_KEY: anchor[start:end] - joint_pos[start:end]}
+            derived = {COMMAND_OFFSET_KEY: anchor[start:end] - joint_pos[start:end]}
             proprio[start:end] = np.concatenate(
                 [derived[k] if k in derived else g[schema.OBS][k][()] for k in keys], axis=1)
             if aux is not None:

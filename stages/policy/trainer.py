@@ -31,7 +31,7 @@ from stages.policy.dataset import (
 )
 from stages.policy.encoders import encoder_digest, features_file
 from stages.policy.model import PolicyNet
-from stages.policy.variants import Variant, check_streams
+from stages.policy.variants import DERIVED_KEYS, Variant, check_streams, proprio_keys
 
 
 def resolve_device(device: str | None) -> torch.device:
@@ -191,7 +191,7 @@ def setup(
     else:
         both = demo_stats(train)
         stats = {schema.ACTIONS: both["actions"], f"{schema.OBS}/{variant.proprio}": both["proprio"]}
-    if any(k in schema.DERIVED_LOWDIM_KEYS for k in schema.proprio_keys(variant.proprio)):
+    if any(k in DERIVED_KEYS for k in proprio_keys(variant.proprio)):
         # a derived key has no statistics in the file: the training demos' own
         stats = {**stats, f"{schema.OBS}/{variant.proprio}": demo_stats(train)["proprio"]}
     if train.aux is not None:

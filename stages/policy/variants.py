@@ -17,6 +17,13 @@ from stages.common.errors import BadInput, UnknownName
 ACTION_MODES = ("absolute", "relative", "measured", "ee")
 ACTION_NORMS = ("pooled", "per_offset")  # one mean/std per action dimension, or per (offset, dim)
 
+# proprioception the policy derives from the recorded streams instead of reading a stored one:
+# the last command sent before the observation minus the joints measured at it (7) [rad], the
+# impedance spring's stretch (times its stiffness, the torque the controller pushes with);
+# a_{k-1} − q_k in training (stages.policy.dataset), last command − q at every rollout step
+COMMAND_OFFSET_KEY = "robot0_command_offset"
+DERIVED_KEYS = {COMMAND_OFFSET_KEY: 7}
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -67,6 +74,28 @@ def get_variant(name: str) -> Variant:
     return VARIANTS[name]
 
 
+def proprio_keys(spec: str) -> tuple[str, ...]:
+    """The keys of a proprioception spec ("robot0_joint_pos+robot0_command_offset"): stored obs
+    keys (``stages.data.schema.OBS_LOWDIM_KEYS``) and derived ones (``DERIVED_KEYS``);
+    BadInput naming the known ones otherwise."""
+    from stages.data.schema import OBS_LOWDIM_KEYS, PROPRIO_JOIN
+
+    keys = tuple(spec.split(PROPRIO_JOIN))
+    known = {**OBS_LOWDIM_KEYS, **DERIVED_KEYS}
+    unknown = [k for k in keys if k not in known]
+    if unknown:
+        raise BadInput(f"proprioception {spec!r}: unknown obs keys {unknown}; "
+                       f"known {', '.join(known)}")
+    return keys
+
+
+def proprio_dim(spec: str) -> int:
+    """Width of the proprioception vector: the keys' widths, concatenated in order."""
+    from stages.data.schema import OBS_LOWDIM_KEYS
+
+    return sum({**OBS_LOWDIM_KEYS, **DERIVED_KEYS}[k] for k in proprio_keys(spec))
+
+
 def check_streams(variant: Variant, missing: Sequence[str], dataset: str,
                   extra: Sequence[str] = ()) -> None:
     """BadInput naming the first obs key ``variant`` needs (its proprioception, and ``extra``:
@@ -74,8 +103,6 @@ def check_streams(variant: Variant, missing: Sequence[str], dataset: str,
     ``stages.data.schema``), before any training step."""
     if not missing:
         return
-    from stages.data.schema import proprio_keys  # h5py, numpy: not when the CLI lists names
-
     for key in (*proprio_keys(variant.proprio), *extra):
         if key in missing:
             raise BadInput(f"variant {variant.name} needs obs '{key}', which {dataset} lacks "
