@@ -215,8 +215,10 @@ def train(
     Per-step metrics (loss, task loss, KL, lambda) and the modality-reliance diagnostic go to
     files in the artifact (their paths are printed when training starts; --logger tensorboard
     mirrors them as TensorBoard events); checkpoints load without pickle. --resume, --device and
-    --logger are not part of the cache key. Other TrainConfig fields (ema, lr_schedule, blur_*) are set in a recipe's
-    [train.options]. Prints the checkpoint's path.
+    --logger are not part of the cache key. With --base the action space (action_mode,
+    action_norm, chunk) and the shapes the base learned (d_model, cnn_width, keypoint_stride,
+    image_feat_dim, bottleneck_dim) are the base's. Other TrainConfig fields (ema, lr_schedule,
+    blur_*) are set in a recipe's [train.options]. Prints the checkpoint's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
     if base is not None and from_scratch:
@@ -229,6 +231,13 @@ def train(
     inputs: dict[str, Any] = {"dataset": path}
     if base is not None:
         inputs["base"] = resolve_artifact(open_cache(opts), base, "pretrain", "--base")
+        from stages.train import base_settings
+
+        adopted = base_settings(inputs["base"])  # its action space and shapes: the base's
+        settings = {**settings, **adopted}
+        if not opts.json:
+            typer.echo("from the base: " + ", ".join(f"{k}={v}" for k, v in adopted.items()),
+                       err=True)
     if settings["encoder"] == "frozen":
         if base is None:
             raise BadInput("--encoder frozen fine-tunes a pretrained encoder: give --base")

@@ -215,6 +215,29 @@ def effective_variant(config: TrainConfig):
     return dataclasses.replace(variant, proprio=config.proprio) if config.proprio else variant
 
 
+# the settings a fine-tune shares with its base (the base's head and encoders learned them):
+# ``craft train --base`` takes them from the base (stages.policy.build.init_from_base refuses
+# a mismatch)
+FROM_BASE = ("action_mode", "action_norm", "chunk", "d_model", "cnn_width", "keypoint_stride",
+             "image_feat_dim", "bottleneck_dim")
+
+
+def base_settings(base: Path) -> dict:
+    """The ``FROM_BASE`` settings a pretrain (or train) artifact was trained with, from its
+    config.json (a field an older base lacks is left out; none without the file: the stage
+    then says what the base lacks); BadInput if the file holds no training settings."""
+    import json
+
+    path = Path(base) / "config.json"
+    if not path.is_file():
+        return {}
+    try:
+        trained = json.loads(path.read_text())["train"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise BadInput(f"{path}: no training settings to fine-tune from ({exc})") from None
+    return {k: trained[k] for k in FROM_BASE if k in trained}
+
+
 def dataset_path(inputs: dict) -> Path:
     """The dataset file of ``inputs["dataset"]`` (a convert artifact dir, or the file itself)."""
     if "dataset" not in inputs:

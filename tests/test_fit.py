@@ -171,3 +171,23 @@ def test_the_heads_width_is_a_setting_a_fine_tune_takes_from_its_base(tmp_path):
     other = train.TrainConfig(variant="base", **{**small, "d_model": 64})
     with pytest.raises(BadInput, match=r"pretrained with other d_model \(d_model=32\)"):
         train.run(other, {"dataset": dataset, "base": base}, tmp_path / "u", threads=1)
+
+
+def test_a_fine_tune_from_the_shipped_base_takes_its_action_space(tmp_path, monkeypatch):
+    """The README's command on a fresh clone: craft train DATASET --base models/<flow base>."""
+    from typer.testing import CliRunner
+
+    from craft_cli.app import app
+    from stages.policy.checkpoint import load_policy
+
+    base = Path(__file__).resolve().parents[1] / "models" / "shaft_in_hole_flow_base_ee"
+    assert train.base_settings(base)["action_mode"] == "ee"
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12, size=64)
+    monkeypatch.setenv("CRAFT_CACHE_DIR", str(tmp_path / "cache"))
+    result = CliRunner().invoke(app, ["train", str(dataset), "--base", str(base), "--variant",
+                                      "base", "--steps", "3"])
+    assert result.exit_code == 0, result.output
+    assert "from the base: action_mode=ee, action_norm=per_offset" in result.stderr
+    policy = load_policy(Path(result.stdout.strip().splitlines()[-1]))
+    assert policy.action_mode == "ee" and policy.net.action_mean.shape == (16, 7)
+    assert policy.config["base"]  # the base it came from, by digest
