@@ -33,7 +33,10 @@ def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) ->
             result("ut", "usb_insertion", "base", 0, 0.01, seed_stream="train"),
             result("up", "usb_insertion", "privileged", 0, 0.002),
             result("uf", "usb_insertion", "privileged-force", 1, 0.002),
-            result("w0", "wipe_whiteboard", "base", 5, 0.0)]
+            result("w0", "wipe_whiteboard", "base", 5, 0.0),
+            result("f0", "roll_plasticine", "base", 4, 0.0),  # off the floor, short of the
+            result("ft", "roll_plasticine", "base", 7, 0.0, seed_stream="train"),  # others
+            result("fp", "roll_plasticine", "privileged", 9, 0.0)]
     out = tmp_path / "out"
     text = report.run(report.ReportConfig(), {"results": arts}, out).read_text()
     assert "## Where does each task fail?" in text
@@ -50,10 +53,13 @@ def test_the_report_says_which_run_locates_each_tasks_failure(tmp_path: Path) ->
             "fall, off_axis_m 0.02 → 0.004)") in text
     assert "base fails on its own training scenes too (0%): a failure to fit" in text
     assert "| wipe_whiteboard | flow | 5/10 (50%) |" in text and "off the floor" in text
+    assert ("off the floor: base succeeds in 40% of held-out scenes; the shortfall is "
+            "perception: given the object's true pose the same fine-tune succeeds in 90%; on "
+            "its own training scenes 70% (it generalises less than it fits)") in text
     entries = json.loads((out / "summary.json").read_text())["diagnosis"]
     assert [(e["task"], e["cells"]["base"]) for e in entries] == [
-        ("flip_carton", [0, 10]), ("shaft_in_hole", [1, 20]), ("usb_insertion", [0, 10]),
-        ("wipe_whiteboard", [5, 10])]
+        ("flip_carton", [0, 10]), ("roll_plasticine", [4, 10]), ("shaft_in_hole", [1, 20]),
+        ("usb_insertion", [0, 10]), ("wipe_whiteboard", [5, 10])]
     assert "Where does each task fail?" in (out / "report.html").read_text()
 
 

@@ -107,7 +107,8 @@ def _pct(x: float) -> str:
 
 
 def _verdict(d: Diagnosis) -> str:
-    """The first rule that holds, in this order: base off the floor; base fits its training
+    """The first rule that holds, in this order: base off the floor (and then what the runs
+    that do better by ``MARGIN`` say of the shortfall); base fits its training
     scenes (off the floor there, and by ``MARGIN`` above held-out ones) but not held-out ones;
     privileged does better (perception); privileged + torque
     does better (force); privileged fails too (not perception alone); base fails its own
@@ -115,8 +116,16 @@ def _verdict(d: Diagnosis) -> str:
     base, train = d.rate("base"), d.rate(COLUMNS[1][1])
     privileged, with_force = d.rate(COLUMNS[2][1]), d.rate(COLUMNS[3][1])
     assert base is not None
-    if base >= FLOOR:
-        return f"off the floor: base succeeds in {_pct(base)} of held-out scenes"
+    if base >= FLOOR:  # what still stands between base and the diagnostics that do better
+        text = f"off the floor: base succeeds in {_pct(base)} of held-out scenes"
+        if privileged is not None and privileged >= base + MARGIN:
+            text += (f"; the shortfall is perception: given the object's true pose the same "
+                     f"fine-tune succeeds in {_pct(privileged)}")
+        if with_force is not None and with_force >= max(base, privileged or 0.0) + MARGIN:
+            text += f"; the pose and torque give {_pct(with_force)}"
+        if train is not None and train >= base + MARGIN:
+            text += f"; on its own training scenes {_pct(train)} (it generalises less than it fits)"
+        return text
     if train is not None and train >= max(FLOOR, base + MARGIN):
         return (f"generalisation: base succeeds in {_pct(train)} of its own training scenes "
                 f"but {_pct(base)} of held-out ones")
