@@ -45,6 +45,30 @@ def test_shaft_success_true_on_scripted_insertion_false_when_idle():
     assert not env.success()
 
 
+def test_shaft_search_servoes_on_the_seen_offset_and_finds_the_hole_in_one_search():
+    """The shaft's search is a visual servo: each tick the hand moves against the tip's seen
+    offset from the hole (what the images show), no spiral angle or per-look bias; scene 0
+    lands off the hole, touches the face and drops in after one short search."""
+    from stages.sim.teleop import OperatorView
+    from stages.tasks.insertion import ShaftOperator
+
+    env = Env(get_task("shaft_in_hole"), render=False)
+    env.reset(0, split="train")
+    operator, phases = scripted_episode(env, 0)
+    assert env.success(), env.metrics()
+    assert phases.count("search") == 1 and "backoff" not in phases, phases
+    # a first look with the tip 2 mm off along +x: the hand moves SERVO_GAIN of what is seen
+    # (the true offset plus this look's eye error, drawn fresh) back along -x
+    operator.xy, operator.offset_since = np.zeros(2), None
+    operator.rng = np.random.default_rng(7)
+    eye = np.random.default_rng(7).normal(0.0, ShaftOperator.SERVO_EYE_M, 2)
+    tcp = np.r_[operator.hole_pos[:2] + [0.002, 0.0], 0.2]
+    R = np.diag([1.0, -1.0, -1.0])  # the peg pointing down
+    tip_z = operator.align(OperatorView(0.0, tcp, np.zeros(3), tcp, R))
+    assert tip_z == pytest.approx(0.2 - operator.tip_m)
+    np.testing.assert_allclose(operator.xy, -ShaftOperator.SERVO_GAIN * (np.r_[0.002, 0.0] + eye))
+
+
 def test_jam_is_plain_in_tau_ext():
     """Pressing the shaft on the fixture's top face (off the hole) shows in tau_ext."""
     from stages.sim.kinematics import GRIPPER_DOWN

@@ -4,11 +4,14 @@ Python API on cached inputs, rolled out on the validation scenes only (never the
 
     python tools/fit_pilot.py OUT --dataset .craft/convert/<key> --base .craft/pretrain/<key>
         [--corpus .craft/convert/<key> --pretrain-shift 0] [--copies 4] [--steps 9600]
+        [--variant base] [--obs-steps 1] [--proprio robot0_joint_pos+robot0_command_offset]
 
 With --corpus a new base is pretrained first (recipes/fit.toml's pretraining, its image
 shift set by --pretrain-shift) in place of --base. The fine-tune is recipes/fit.toml's (frozen
-encoder, ee actions, per-offset normalisation, snapshots at 6 checkpoints). Prints the
-validation successes of the final policy and two snapshots, then the training scenes'.
+encoder, ee actions, per-offset normalisation, snapshots at 6 checkpoints), its architecture
+the base's (``stages.train.base_settings``, as ``craft train --base``), with the variant, the
+observation history and the proprioception given. Prints the validation successes at each of
+the 6 checkpoints (the learning curve), then the training scenes' of the final policy.
 """
 
 from __future__ import annotations
@@ -29,13 +32,16 @@ def main() -> None:
     parser.add_argument("--pretrain-shift", type=int, default=4)
     parser.add_argument("--copies", type=int, default=4)
     parser.add_argument("--steps", type=int, default=9600)
+    parser.add_argument("--variant", default="base")
+    parser.add_argument("--obs-steps", type=int, default=1)
+    parser.add_argument("--proprio", default="", help="in place of the variant's (TrainConfig)")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     from stages import evaluate, features
     from stages.pretrain import PretrainConfig
     from stages.pretrain import run as pretrain
-    from stages.train import TrainConfig
+    from stages.train import TrainConfig, base_settings
     from stages.train import run as train
 
     def stage(name: str) -> Path:
@@ -58,12 +64,13 @@ def main() -> None:
                      {"dataset": args.dataset, "base": base}, feats, threads=1)
     policy = stage("train")
     if not (policy / "model.safetensors").is_file():
-        config = TrainConfig(variant="base", steps=args.steps, encoder="frozen", snapshots=True,
-                             checkpoints=6, **ee)
+        config = TrainConfig(**{**ee, **base_settings(base)}, variant=args.variant,
+                             steps=args.steps, encoder="frozen", snapshots=True, checkpoints=6,
+                             obs_steps=args.obs_steps, proprio=args.proprio)
         train(config, {"dataset": args.dataset, "base": base, "features": feats}, policy,
               threads=1)
     every = args.steps // 6
-    for split, snapshot in (("valid", 0), ("valid", 2 * every), ("valid", 4 * every),
+    for split, snapshot in (*(("valid", k * every) for k in range(1, 6)), ("valid", 0),
                             ("train", 0)):
         out = stage(f"eval_{split}_{snapshot or args.steps}")
         evaluate.run(evaluate.EvalConfig(split=split, trials=20, videos=0, snapshot=snapshot),

@@ -32,15 +32,16 @@ class OperatorView:
     """What the scripted operator perceives at one tick.
 
     leader_tcp_pos: W_p of the leader's tcp [m] (its own hand); felt_force: the force feedback
-    at the leader's handle [N], world frame, (3,); follower_tcp_pos: W_p of the follower's tcp
-    [m], what the person sees of the robot (operators add their own perception error);
-    time_s: since the episode start [s].
+    at the leader's handle [N], world frame, (3,); follower_tcp_pos, follower_tcp_rot: W_p and
+    W_R of the follower's tcp [m], what the person sees of the robot and what it holds
+    (operators add their own perception error); time_s: since the episode start [s].
     """
 
     time_s: float
     leader_tcp_pos: np.ndarray
     felt_force: np.ndarray
     follower_tcp_pos: np.ndarray
+    follower_tcp_rot: np.ndarray | None = None
 
 
 @dataclass
@@ -169,7 +170,7 @@ def run_episode(env: Env, operator: Operator, record: bool = True,
             gain = env.task.feedback_gain
             felt = (felt_force(leader_kin.jacobian(leader.q), tau_fb)[:3] / gain if gain > 0
                     else np.zeros(3))
-            view = OperatorView(t, W_p, felt, env.follower.tcp_pos)
+            view = OperatorView(t, W_p, felt, env.follower.tcp_pos, env.follower.tcp_rot)
             command = operator.act(view)
             if command.done:
                 break

@@ -22,7 +22,7 @@ from stages.sim.kinematics import GRIPPER_DOWN, rot_z
 from stages.sim.robot import Payload
 from stages.sim.teleop import OperatorCommand, OperatorView
 from stages.tasks.base import EpisodeState, Task
-from stages.tasks.operator import ScriptedOperator, Spiral, clipped_normal, per_tick
+from stages.tasks.operator import DT_S, ScriptedOperator, Spiral, clipped_normal, per_tick
 
 BOX = mujoco.mjtGeom.mjGEOM_BOX
 
@@ -167,9 +167,21 @@ class InsertionOperator(ScriptedOperator):
     the seen error corrected each tick); LOST_N (an upward feel below it while searching: the
     face gave way), STOP_AT_DROP (stop steering there), FORGET_ON_LOOK (drop the correction),
     LABEL_APPROACH_END (the approach's last command is labelled "approach", not "descend").
+
+    SEARCH picks how the face is searched. "spiral": an Archimedean spiral about the hole's
+    estimate, the peg steered onto it by eye (the estimate's error, the eye's bias, the spiral's
+    angle and the correction are the operator's own, fixed per look: nothing the policy sees
+    shows them). "servo": look at the peg's tip and the hole every tick (a fresh error of
+    SERVO_EYE_M each look, low-passed over SERVO_TAU_S, as an eye settles), and move the hand
+    SERVO_GAIN of the seen offset per tick until the face gives way (the seen tip SERVO_DROP_M
+    below the face: in the hole's mouth); after SERVO_GIVE_UP_S on the face, lift and
+    descend again. The servo's next move follows from what is seen and felt
+    now, so a policy given the images (or the hole's pose) can imitate it.
     """
 
     LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = -np.inf, False, False, False
+    SEARCH = "spiral"
+    SERVO_EYE_M, SERVO_TAU_S, SERVO_GAIN, SERVO_DROP_M, SERVO_GIVE_UP_S = 0.001, 0.1, 0.02, 0.0015, 3.0
 
     def __init__(self, task: Insertion, state: HoleState, tcp_start, rng: np.random.Generator):
         super().__init__(tcp_start, rng)
@@ -184,6 +196,7 @@ class InsertionOperator(ScriptedOperator):
         self.eye_bias = clipped_normal(rng, self.EYE[0], self.EYE[1], 2)  # [m] of the peg
         self.xy = self.est[:2].copy()
         self.tries = 0  # jams at one spot
+        self.offset, self.offset_since = np.zeros(2), None  # the servo's seen offset [m]
 
     def look(self) -> None:
         """Estimate the hole's pose by eye."""
@@ -226,6 +239,8 @@ class InsertionOperator(ScriptedOperator):
         return self.command()
 
     def search(self, view: OperatorView, tip_z: float, t: float) -> None:
+        if self.SEARCH == "servo":
+            return self.servo(view, tip_z, t)
         path = self.spiral.step(self.est[:2])
         # watch the peg and steer it onto the spiral: contact drags it sideways
         seen = view.follower_tcp_pos[:2] + self.eye_bias
@@ -244,6 +259,29 @@ class InsertionOperator(ScriptedOperator):
             self.xy = self.est[:2].copy()
             self.goto("descend", t)
 
+    def servo(self, view: OperatorView, tip_z: float, t: float) -> None:
+        """One tick of the servo search: the seen offset of the tip from the hole, low-passed,
+        a share of it taken off the hand's target; in when the face gives way."""
+        seen_z = self.align(view)
+        if seen_z < self.top - self.SERVO_DROP_M or self.fz < self.LOST_N:
+            if self.STOP_AT_DROP:
+                self.xy = view.leader_tcp_pos[:2].copy()
+            self.goto("insert", t)
+        elif t - self.t_phase > self.SERVO_GIVE_UP_S:
+            self.z_target = self.top + self.AGAIN_M
+            self.goto("descend", t)
+
+    def align(self, view: OperatorView) -> float:
+        """Look at the tip and the hole, low-pass the seen offset, move the hand a share of it;
+        the seen tip's height [m]."""
+        tip = view.follower_tcp_pos + view.follower_tcp_rot[:, 2] * self.tip_m
+        seen = tip[:2] - self.hole_pos[:2] + self.rng.normal(0.0, self.SERVO_EYE_M, 2)
+        if self.offset_since is None:  # the first look on the face
+            self.offset, self.offset_since = seen, view.time_s
+        self.offset += (DT_S / self.SERVO_TAU_S) * (seen - self.offset)
+        self.xy = self.xy - self.SERVO_GAIN * self.offset
+        return float(tip[2])
+
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
         """The member's phases after the search; a command ends the act early."""
         raise NotImplementedError
@@ -257,6 +295,7 @@ class ShaftOperator(InsertionOperator):
     TOUCH_N, PRESS_M, DROP_M = 3.0, 0.004, 0.0025
     SEARCH_SPEED, SPIRAL_PITCH_M, MIN_RADIUS_M, SEARCH_RADIUS_M = 0.008, 0.0007, 0.0005, 0.0035
     STEER_GAIN, AGAIN_M = 0.05, 0.004
+    SEARCH = "servo"
     JAM_N = 14.0  # [N] upward feel while inserting that means "jammed"
 
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
