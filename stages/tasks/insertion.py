@@ -327,6 +327,7 @@ class UsbOperator(InsertionOperator):
     SEARCH_SPEED, SPIRAL_PITCH_M, MIN_RADIUS_M, SEARCH_RADIUS_M = 0.006, 0.0004, 0.0004, 0.0024
     STEER_GAIN, AGAIN_M = 0.01, 0.003
     LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = 0.5, True, True, True
+    SEARCH, SERVO_EYE_M, SERVO_DROP_M = "servo", 0.0005, 0.001
     SEAT_N = 3.0  # [N] upward feel, tip deep enough: the housing sits on the face
     JAM_N = 8.0  # [N] upward feel with the tip shallow: jammed
     RETRIES = 2  # jams at one spot before the search goes on
