@@ -45,16 +45,20 @@ def test_shaft_success_true_on_scripted_insertion_false_when_idle():
     assert not env.success()
 
 
-def test_shaft_search_servoes_on_the_seen_offset_and_finds_the_hole_in_one_search():
-    """The shaft's search is a visual servo: each tick the hand moves against the tip's seen
-    offset from the hole (what the images show), no spiral angle or per-look bias; scene 0
+def test_servo_search_moves_on_the_seen_offset_and_finds_the_hole_in_one_search():
+    """The insertions' other search (SEARCH = "servo"): each tick the hand moves against the
+    tip's seen offset from the hole, no spiral angle or per-look bias; on scene 0 the shaft
     lands off the hole, touches the face and drops in after one short search."""
     from stages.sim.teleop import OperatorView
     from stages.tasks.insertion import ShaftOperator
 
+    def servo(operator):
+        operator.SEARCH = "servo"
+        return operator
+
     env = Env(get_task("shaft_in_hole"), render=False)
     env.reset(0, split="train")
-    operator, phases = scripted_episode(env, 0)
+    operator, phases = scripted_episode(env, 0, wrap=servo)
     assert env.success(), env.metrics()
     assert phases.count("search") == 1 and "backoff" not in phases, phases
     # a first look with the tip 2 mm off along +x: the hand moves SERVO_GAIN of what is seen

@@ -175,8 +175,11 @@ class InsertionOperator(ScriptedOperator):
     SERVO_EYE_M each look, low-passed over SERVO_TAU_S, as an eye settles), and move the hand
     SERVO_GAIN of the seen offset per tick until the face gives way (the seen tip SERVO_DROP_M
     below the face: in the hole's mouth); after SERVO_GIVE_UP_S on the face, lift and
-    descend again. The servo's next move follows from what is seen and felt
-    now, so a policy given the images (or the hole's pose) can imitate it.
+    descend again. The servo's next move follows from what is seen now, so a policy given the
+    hole's true pose imitates it (shaft_in_hole privileged: 17/20 on validation scenes) — but
+    only a policy that sees the offset to a fraction of a millimetre: base, from 64 px images,
+    learns a feedback it cannot close and drifts 2–5 cm off (4/20, against the spiral's 13/20,
+    docs/fit.md). The spiral is the default: a blind sweep that needs no such precision.
     """
 
     LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = -np.inf, False, False, False
@@ -295,7 +298,7 @@ class ShaftOperator(InsertionOperator):
     TOUCH_N, PRESS_M, DROP_M = 3.0, 0.004, 0.0025
     SEARCH_SPEED, SPIRAL_PITCH_M, MIN_RADIUS_M, SEARCH_RADIUS_M = 0.008, 0.0007, 0.0005, 0.0035
     STEER_GAIN, AGAIN_M = 0.05, 0.004
-    SEARCH = "servo"
+    SERVO_EYE_M = 0.001  # with SEARCH = "servo"
     JAM_N = 14.0  # [N] upward feel while inserting that means "jammed"
 
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
@@ -327,7 +330,7 @@ class UsbOperator(InsertionOperator):
     SEARCH_SPEED, SPIRAL_PITCH_M, MIN_RADIUS_M, SEARCH_RADIUS_M = 0.006, 0.0004, 0.0004, 0.0024
     STEER_GAIN, AGAIN_M = 0.01, 0.003
     LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = 0.5, True, True, True
-    SEARCH, SERVO_EYE_M, SERVO_DROP_M = "servo", 0.0005, 0.001
+    SERVO_EYE_M, SERVO_DROP_M = 0.0005, 0.001  # with SEARCH = "servo"
     SEAT_N = 3.0  # [N] upward feel, tip deep enough: the housing sits on the face
     JAM_N = 8.0  # [N] upward feel with the tip shallow: jammed
     RETRIES = 2  # jams at one spot before the search goes on
