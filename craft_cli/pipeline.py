@@ -2,10 +2,9 @@
 
 The chain is collect (per task) -> convert (per task) -> [pretrain (per policy, over every
 task's dataset), when the recipe has a [pretrain] table] -> [features (per task x policy: the
-base's cached image features, when [train.options] encoder = "frozen")] -> train (per task x policy x variant x
-seed, from the pretrained base unless [train] from_scratch) -> eval (per checkpoint x eval
-variant, on the checkpoint's own task) -> report (all eval
-results). Keys are computed for the whole plan before anything runs: an input's digest is its
+base's cached image features, when [train.options] encoder = "frozen")] -> train (per task x
+policy x variant x seed, from the pretrained base unless [train] from_scratch) -> eval (per
+checkpoint x eval variant, on the checkpoint's own task) -> report (all eval results). Keys are computed for the whole plan before anything runs: an input's digest is its
 upstream key, so a dry run knows exactly what a real run would hit.
 
 Stage modules are imported lazily through :func:`load_stage`; tests pass their own loader.

@@ -11,7 +11,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGE_MODULES = ("stages.collect", "stages.convert", "stages.pretrain", "stages.features",
-                 "stages.train", "stages.evaluate", "stages.report")
+                 "stages.train", "stages.train_io", "stages.evaluate", "stages.report")
 # a layer -> the layers it may import (besides itself); a module's layer is its longest prefix
 MAY_IMPORT = {
     "stages.common": (),
