@@ -63,7 +63,7 @@ def test_servo_search_moves_on_the_seen_offset_and_finds_the_hole_in_one_search(
     assert phases.count("search") == 1 and "backoff" not in phases, phases
     # a first look with the tip 2 mm off along +x: the hand moves SERVO_GAIN of what is seen
     # (the true offset plus this look's eye error, drawn fresh) back along -x
-    operator.xy, operator.offset_since = np.zeros(2), None
+    operator.xy, operator.offset = np.zeros(2), None
     operator.rng = np.random.default_rng(7)
     eye = np.random.default_rng(7).normal(0.0, ShaftOperator.SERVO_EYE_M, 2)
     tcp = np.r_[operator.hole_pos[:2] + [0.002, 0.0], 0.2]

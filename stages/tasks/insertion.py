@@ -199,7 +199,7 @@ class InsertionOperator(ScriptedOperator):
         self.eye_bias = clipped_normal(rng, self.EYE[0], self.EYE[1], 2)  # [m] of the peg
         self.xy = self.est[:2].copy()
         self.tries = 0  # jams at one spot
-        self.offset, self.offset_since = np.zeros(2), None  # the servo's seen offset [m]
+        self.offset: np.ndarray | None = None  # the servo's seen offset [m], low-passed
 
     def look(self) -> None:
         """Estimate the hole's pose by eye."""
@@ -279,8 +279,8 @@ class InsertionOperator(ScriptedOperator):
         the seen tip's height [m]."""
         tip = view.follower_tcp_pos + view.follower_tcp_rot[:, 2] * self.tip_m
         seen = tip[:2] - self.hole_pos[:2] + self.rng.normal(0.0, self.SERVO_EYE_M, 2)
-        if self.offset_since is None:  # the first look on the face
-            self.offset, self.offset_since = seen, view.time_s
+        if self.offset is None:  # the first look on the face
+            self.offset = seen
         self.offset += (DT_S / self.SERVO_TAU_S) * (seen - self.offset)
         self.xy = self.xy - self.SERVO_GAIN * self.offset
         return float(tip[2])
