@@ -9,8 +9,8 @@ stage's own per-step timers.
         [--cnn-width 64] [--keypoint-stride 8] [--d-model 128] [--repeats 1] [--json]
 
 The encoder defaults to the one ``recipes/pretrained_cpu.toml`` pretrains and fine-tunes
-(width 64, a 12 x 12 keypoint map); ``--cnn-width 32 --keypoint-stride 16`` measures the train
-stage's default. One thread by default: samples per core-second, the figure that says how
+(width 64, a 12 x 12 keypoint map); ``--cnn-width 32`` measures the train stage's default
+width (stride 8 both). One thread by default: samples per core-second, the figure that says how
 many fine-tunes a machine trains at once; a frozen fine-tune's small matrix products gain
 little from a second thread while the convolutions do, so ``--threads 2`` shows a lower ratio.
 

@@ -256,7 +256,7 @@ def train(
 
 
 @guard
-@options_from(PretrainConfig, "policy", "steps", "seed", into="settings")
+@options_from(PretrainConfig, "policy", "steps", "seed", "aux_pose_weight", into="settings")
 def pretrain(
     ctx: typer.Context,
     datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,

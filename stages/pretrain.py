@@ -36,10 +36,10 @@ class PretrainConfig(train.TrainConfig):
     variant: str = override(train.TrainConfig, "variant", PRETRAIN_VARIANT)
     steps: int = override(train.TrainConfig, "steps", 4000)
     aux_pose_weight: float = setting(
-        0.0, "> 0: an auxiliary head on the camera features learns the privileged object pose "
-        "(privileged_object_pose, simulation state) with this weight on its normalised squared "
-        "error, a stand-in for web-scale visual pretraining; it never enters fine-tuning.",
-        low=0)
+        1.0, "The weight of an auxiliary head on the camera features that learns the privileged "
+        "object pose (privileged_object_pose, simulation state), on its normalised squared "
+        "error: a stand-in for web-scale visual pretraining; it never enters fine-tuning. 0: "
+        "none (a corpus that lacks the pose, e.g. imported data).", low=0)
 
     def __post_init__(self) -> None:
         if self.variant != PRETRAIN_VARIANT:

@@ -101,13 +101,13 @@ class TrainConfig:
     seed: int = setting(0, "Training seed.", low=0, high=MAX_SEED)
     chunk: int = setting(16, "H, actions predicted per observation.", low=1)
     action_mode: str = setting(
-        "relative", "What a chunk is written in (stages.policy.actions): relative: joint "
+        "ee", "What a chunk is written in (stages.policy.actions): relative: joint "
         "targets minus the last command sent before the observation | measured: minus the "
         "joints measured at it | absolute: as recorded | ee: the tool poses the commands "
         "place the tcp at, in the measured tool frame, turned into joint targets by IK at "
         "execution.", choices=ACTION_MODES)
     action_norm: str = setting(
-        "pooled", "Action normalisation: pooled (one mean/std per action dimension over the "
+        "per_offset", "Action normalisation: pooled (one mean/std per action dimension over the "
         "chunk) | per_offset (one per chunk step and dimension: the executed first steps get "
         "the resolution their small moves need).", choices=ACTION_NORMS)
     proprio: str = setting(
@@ -134,9 +134,9 @@ class TrainConfig:
         high=4096)
     cnn_width: int = setting(32, "Channels of the camera encoders' second stage (W/2, W, 2W, "
                              "2W); a multiple of 16 (group norms of 8).", low=16)
-    keypoint_stride: int = setting(16, "The camera encoders' total stride: 16 (a 6x6 keypoint "
-                                   "map at 96 px) | 8 (12x12: finer, about twice the "
-                                   "arithmetic).", choices=KEYPOINT_STRIDES)
+    keypoint_stride: int = setting(8, "The camera encoders' total stride: 8 (a 12x12 keypoint "
+                                   "map at 96 px, 8x8 at 64) | 16 (6x6: coarser, about half "
+                                   "the arithmetic).", choices=KEYPOINT_STRIDES)
     image_feat_dim: int = setting(128, "Features per camera after the spatial-softmax "
                                   "keypoints.", low=1)
     obs_steps: int = setting(

@@ -14,6 +14,7 @@ from policy_data import make_dataset
 from stages import features as features_stage
 from stages.common.errors import BadInput
 from stages.policy.checkpoint import load_policy
+from stages.policy.dataset import to_absolute
 from stages.policy.encoders import encoder_digest
 from stages.pretrain import PretrainConfig
 from stages.pretrain import run as pretrain
@@ -21,7 +22,11 @@ from stages.train import TrainConfig
 from stages.train import run as train
 
 EMB = np.random.default_rng(0).normal(size=(1, 384)).astype(np.float32)
-TINY = {"steps": 12, "batch_size": 8, "chunk": 4, "warmup_steps": 2, "checkpoints": 2}
+# joint targets relative to the measured joints: the image and cached-feature paths' chunks are
+# compared as joints (the synthetic joints sit near their limits, where the default ee mode's
+# IK turns a 1e-6 difference of features into radians)
+TINY = {"steps": 12, "batch_size": 8, "chunk": 4, "warmup_steps": 2, "checkpoints": 2,
+        "action_mode": "measured"}
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +78,9 @@ def test_frozen_fine_tuning_keeps_the_encoder_and_its_policy_sees_images(setup, 
     proprio = torch.from_numpy(obs["robot0_joint_torque"])[None]
     lang = policy._language(None)[None]
     chunk = policy.net.sample(feats, lang, proprio, torch.Generator().manual_seed(0))[0].numpy()
-    chunk[:, :7] += obs["robot0_joint_pos"]
-    np.testing.assert_allclose(from_images, chunk, atol=1e-4)
+    q = obs["robot0_joint_pos"]
+    np.testing.assert_allclose(from_images, to_absolute(chunk, config.action_mode, q, q),
+                               atol=1e-4)
 
 
 def test_frozen_needs_its_inputs_and_matching_features(setup, tmp_path):

@@ -167,6 +167,12 @@ def test_train_on_an_import_and_on_a_plain_file(tmp_path: Path, capsys) -> None:
         "(missing streams: robot0_eye_in_hand_image, robot0_joint_vel, robot0_tau_ext, "
         "privileged_object_pose)")
     assert not (cache / ".work").exists() or not any((cache / ".work").iterdir())
+    # pretraining's auxiliary target (on by default) is simulator state: the fix is named
+    code, _, err = cli(capsys, cache, "pretrain", str(imported))
+    assert code == 2 and "aux_pose_weight = 0 (--aux-pose-weight 0) pretrains without it" in err
+    code, out, err = cli(capsys, cache, "pretrain", str(imported), "--aux-pose-weight", "0",
+                         "--steps", "1", "--json")
+    assert code == 0, err
     # a plain .hdf5 that passes the validator: its content hash keys the run
     plain = tmp_path / "elsewhere" / "data.hdf5"
     plain.parent.mkdir()

@@ -60,10 +60,11 @@ def test_init_from_base_copies_the_trunk_not_the_force_token(
     from stages.policy.build import build_net, init_from_base
     from stages.policy.variants import get_variant
 
-    base = pretrain(PretrainConfig(**{**TINY, "steps": 2}), {"datasets": datasets},
+    modes = {"action_mode": "absolute", "action_norm": "pooled"}  # read_stats' (the file's)
+    base = pretrain(PretrainConfig(**{**TINY, "steps": 2}, **modes), {"datasets": datasets},
                     tmp_path / "base", threads=1, embeddings=EMB)
     base_sd = load_policy(base).net.state_dict()
-    config = TrainConfig(variant="craft", **TINY)
+    config = TrainConfig(variant="craft", **TINY, **modes)
     stats = read_stats(datasets[0] / "dataset.hdf5")
     torch.manual_seed(1)
     net = build_net(config, get_variant("craft"), stats)
@@ -89,7 +90,7 @@ def test_pretrain_config_refuses_force() -> None:
 def test_the_auxiliary_pose_head_learns_in_pretraining_and_stays_out_of_fine_tuning(
     datasets: list[Path], tmp_path: Path
 ) -> None:
-    config = PretrainConfig(**{**TINY, "steps": 30}, aux_pose_weight=1.0)
+    config = PretrainConfig(**{**TINY, "steps": 60}, aux_pose_weight=1.0)
     base = pretrain(config, {"datasets": datasets}, tmp_path / "base", threads=1, embeddings=EMB)
     records = [json.loads(x) for x in (base / "metrics.jsonl").read_text().splitlines()]
     assert all(r["aux_pose"] > 0 for r in records)

@@ -197,7 +197,7 @@ def test_runs_train_each_setting_and_snapshots_add_the_learning_curve() -> None:
 [train]
 variants = ["base"]
 steps = 30
-runs = { joint = {}, ee = { action_mode = "ee", steps = 60 } }
+runs = { ee = {}, joint = { action_mode = "relative", steps = 60 } }
 [train.options]
 snapshots = true
 checkpoints = 3
@@ -207,15 +207,15 @@ trials = 2
 """
     plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
     trains = [s for s in plan.steps if s.stage == "train"]
-    assert [(s.config.action_mode, s.config.steps) for s in trains] == [("relative", 30),
-                                                                          ("ee", 60)]
-    assert trains[1].id.endswith(" run ee") and trains[0].key != trains[1].key
+    assert [(s.config.action_mode, s.config.steps) for s in trains] == [("ee", 30),
+                                                                          ("relative", 60)]
+    assert trains[1].id.endswith(" run joint") and trains[0].key != trains[1].key
     evals = [(s.inputs["checkpoint"], s.config.split, s.config.snapshot)
              for s in plan.steps if s.stage == "eval"]
-    joint, ee = (t.id for t in trains)
-    assert evals == [(joint, "eval", 0), (joint, "valid", 0), (joint, "valid", 10),
-                     (joint, "valid", 20), (ee, "eval", 0), (ee, "valid", 0),
-                     (ee, "valid", 20), (ee, "valid", 40)]
+    ee, joint = (t.id for t in trains)
+    assert evals == [(ee, "eval", 0), (ee, "valid", 0), (ee, "valid", 10),
+                     (ee, "valid", 20), (joint, "eval", 0), (joint, "valid", 0),
+                     (joint, "valid", 20), (joint, "valid", 40)]
     assert "'ee' must be a table of training settings, got integer" in error(
         MINIMAL + "[train]\nruns = { ee = 3 }\n")
     with pytest.raises(BadInput, match=r"\[train\] runs.ee: TrainConfig has no field 'action_moda'"):

@@ -142,7 +142,8 @@ def test_the_bottleneck_starts_open_and_lambda_calibrates_to_the_task_loss(
     from stages.data.schema import read_stats
     from stages.policy.build import build_net
 
-    net = build_net(TINY, VARIANTS["craft"], read_stats(dataset / "dataset.hdf5"))
+    joints = dataclasses.replace(TINY, action_mode="absolute", action_norm="pooled")
+    net = build_net(joints, VARIANTS["craft"], read_stats(dataset / "dataset.hdf5"))  # the file's
     f = torch.randn(5, net.cfg.fused_dim)
     logvar = net.bottleneck.logvar(f)
     torch.testing.assert_close(logvar, torch.full_like(logvar, 2 * np.log(0.1)))  # σ = 0.1
