@@ -27,6 +27,7 @@ from craft_cli.keys import compute_key, key_material
 from craft_cli.recipe import Recipe, check_names
 from stages.common.errors import BadInput, StageFailed
 from stages.common.settings import default
+from stages.train_io import FROM_BASE
 
 # stage name -> (module, config class, input names); "results" is a list input.
 STAGES: dict[str, tuple[str, str, tuple[str, ...]]] = {
@@ -204,7 +205,11 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
             inputs={"raw": collect.id})
         steps += [collect, convert]
         converts[task] = convert
-    bases: dict[str, str] = {}  # policy -> its pretrain step
+    # (policy, run) -> the pretrain step of its base: run "" is [pretrain]'s, shared by every
+    # run without a base of its own (a run's `pretrain` table: its options over [pretrain]'s)
+    bases: dict[tuple[str, str], Step] = {}
+    own = {run: dict(settings["pretrain"]) for run, settings in t.runs.items()
+           if "pretrain" in settings}
     if p.enabled:
         corpus = [converts[task].id for task in p.tasks or c.tasks]
         if p.episodes:
@@ -225,39 +230,58 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         inputs={"raw": col.id})
                     steps += [col, con]
                     corpus.append(con.id)
+        shared = not t.runs or any(run not in own for run in t.runs)
         for policy in t.policies:
-            pretrain = Step(f"pretrain {policy}", "pretrain", make_config(
-                impls["pretrain"], {"policy": policy, **p.values}, p.options,
-                f"recipe {src}: [pretrain]"),
-                inputs={"datasets": corpus})
-            steps.append(pretrain)
-            bases[policy] = pretrain.id
+            alike: dict[str, Step] = {}  # runs whose bases are configured alike share one
+            for run, extra in ([("", {})] if shared else []) + list(own.items()):
+                same = repr(sorted(extra.items()))
+                if same in alike:
+                    bases[(policy, run)] = alike[same]
+                    continue
+                values = {k: x for k, x in p.values.items() if k not in extra}
+                pretrain = Step(
+                    f"pretrain {policy}" + (f" run {run}" if run else ""), "pretrain",
+                    make_config(impls["pretrain"], {"policy": policy, **values},
+                                {**p.options, **extra}, f"recipe {src}: [pretrain]"
+                                + (f" (runs.{run}.pretrain)" if run else "")),
+                    inputs={"datasets": corpus})
+                steps.append(pretrain)
+                bases[(policy, run)] = alike[same] = pretrain
     for task in c.tasks:
         convert = converts[task]
         for policy in t.policies:
-            features = None
-            if frozen:  # one feature cache per (base, dataset), shared by variants and seeds
-                features = Step(f"features {task} {policy}", "features",
-                                make_config(impls["features"], {}, None, f"recipe {src}"),
-                                inputs={"dataset": convert.id, "base": bases[policy]})
-                steps.append(features)
+            features: dict[str, Step] = {}  # one cache per (base, dataset): variants, seeds share
             for variant, seed, run in ((v, s, r) for v in t.variants
                                        if t.trains(policy, variant=v, task=task)
                                        for s in t.seeds_for(v, task) for r in t.runs or ("",)):
                     run_name = f"{task} {policy}/{variant} seed {seed}" + (
                         f" run {run}" if run else "")
-                    extra = dict(t.runs.get(run, {}))  # a run's settings win over the table's
-                    values = {k: v for k, v in t.values.items() if k not in extra}
+                    # a run's settings win over the table's; its `pretrain` table is its base's
+                    extra = {k: x for k, x in t.runs.get(run, {}).items() if k != "pretrain"}
+                    values = {k: x for k, x in t.values.items() if k not in extra}
                     where = f"recipe {src}: [train]" + (f" runs.{run}" if run else "")
+                    base = None if t.from_scratch else bases.get(
+                        (policy, run if run in own else ""))
+                    adopted = {} if base is None else from_base(
+                        base, impls["train"].config_cls,
+                        {**{k: x for k, x in values.items() if x is not None}, **t.options,
+                         **extra}, where)
                     train = Step(f"train {run_name}", "train", make_config(
                         impls["train"], {"policy": policy, "variant": variant, "seed": seed,
-                                         **values}, {**t.options, **extra}, where),
+                                         **values}, {**adopted, **t.options, **extra}, where),
                         inputs={"dataset": convert.id},
                         runtime={"threads": 1} if t.workers > 1 else {})
-                    if policy in bases and not t.from_scratch:
-                        train.inputs["base"] = bases[policy]
-                    if features is not None:
-                        train.inputs["features"] = features.id
+                    if base is not None:
+                        train.inputs["base"] = base.id
+                    if frozen and base is not None:
+                        if base.id not in features:
+                            features[base.id] = Step(
+                                f"features {task} {policy}" + (
+                                    f" run {run}" if run in own else ""), "features",
+                                make_config(impls["features"], {}, None, f"recipe {src}"),
+                                inputs={"dataset": convert.id, "base": base.id})
+                            steps.append(features[base.id])
+                        train.inputs["features"] = features[base.id].id
                     steps.append(train)
                     for ev in e.variants:
                         if not task_has_variant(tasks, task, ev) or not e.evaluates(ev, policy):
@@ -284,6 +308,26 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         inputs={"results": results}))
     _assign_keys(steps, impls)
     return Plan(recipe, steps, impls, skipped, workers={"train": t.workers})
+
+
+def from_base(base: Step, train_cls: type, explicit: Mapping[str, Any], where: str
+              ) -> dict[str, Any]:
+    """The settings a fine-tune takes from its planned base (``stages.train.FROM_BASE``: its
+    action space and shapes) that the recipe leaves out; one the recipe sets otherwise is
+    BadInput naming both values (the train stage would refuse the base)."""
+    fields = config_fields(train_cls)
+    adopted = {}
+    for name in FROM_BASE:
+        if name not in fields or not hasattr(base.config, name):
+            continue
+        value = getattr(base.config, name)
+        if name not in explicit:
+            adopted[name] = value
+        elif explicit[name] != value:
+            raise BadInput(f"{where}: {name} = {explicit[name]!r}, but its base ({base.id}) "
+                           f"is trained with {value!r}, and a fine-tune takes its base's: "
+                           f"leave {name} out (or set it in the base's [pretrain] options)")
+    return adopted
 
 
 def eval_points(e, variant: str, train_config: Any) -> list[tuple[str, int]]:

@@ -18,7 +18,9 @@ example)::
                seeds_per_variant = {craft = [0, 1, 2]},   # per-variant overrides of the grid
                seeds_per_task = {roll_plasticine = [0]},  # per-task: every variant's seeds
                variants_per_task = {roll_plasticine = ["base", "craft"]},  # a task's variants
-               policies_per_variant = {vib = ["flow"]}
+               policies_per_variant = {vib = ["flow"]},
+               runs = {joint = {action_mode = "relative"},   # each run trains the grid once
+                       coarse = {pretrain = {keypoint_stride = 16}}}  # a base of its own
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
                splits = ["eval", "train"]   # also roll out on the demos' own scenes
                policies_per_variant = {ood-task = ["flow"]}  # backbones evaluated on a variant
@@ -115,9 +117,11 @@ class TrainTable(StageTable):
         "+VIB and CRAFT for a task whose trials are slow.")
     runs: Mapping[str, Any] = setting(
         {}, "name -> training settings of one run, over [train.options] and the main keys "
-        "(e.g. { ee = { action_mode = \"ee\" }, long = { steps = 20000 } }): every policy, "
-        "variant and seed is trained once per run, so one recipe holds an ablation; default: "
-        "one run.")
+        "(e.g. { joint = { action_mode = \"relative\" }, long = { steps = 20000 } }): every "
+        "policy, variant and seed is trained once per run, so one recipe holds an ablation; "
+        "a run's `pretrain` table gives it a base of its own (pretraining settings over "
+        "[pretrain.options], e.g. { pretrain = { keypoint_stride = 16 } }); a fine-tune takes "
+        "its base's action space and shapes. Default: one run.")
     workers: int = setting(
         1, "Trainings run at once, each in a process of its own on one thread (not in the "
         "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
@@ -244,6 +248,13 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
         if not isinstance(run, Mapping):
             raise t.error(f"{t.where('runs')}: '{name}' must be a table of training settings, "
                           f"got {type_name(run)}")
+        if "pretrain" in run and not isinstance(run["pretrain"], Mapping):
+            raise t.error(f"[train] runs.{name}.pretrain must be a table of pretraining "
+                          f"settings (its base's, over [pretrain.options]), got "
+                          f"{type_name(run['pretrain'])}")
+        if "pretrain" in run and "pretrain" not in data:
+            raise t.error(f"[train] runs.{name}.pretrain: a base of its own needs a "
+                          f"[pretrain] table (its corpus and budget)")
 
     p, pkw = tables["pretrain"]
     pretrain = PretrainTable(**{**pkw, "values": seeded["pretrain"], "enabled": "pretrain" in data})

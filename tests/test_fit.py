@@ -66,7 +66,7 @@ def test_eval_rolls_out_a_snapshot_and_says_its_epochs(ee_run, tmp_path):
 
 
 def _curve_result(root: Path, name: str, mode: str, step: int, successes: int,
-                  split: str = "valid") -> Path:
+                  split: str = "valid", base: dict | None = None) -> Path:
     art = root / name
     art.mkdir()
     (art / "results.json").write_text(json.dumps({
@@ -74,8 +74,22 @@ def _curve_result(root: Path, name: str, mode: str, step: int, successes: int,
         "trials": 10, "successes": successes, "seeds": list(range(5000, 5010)), "split": split,
         "seed_stream": "eval", "trial_records": [],
         "checkpoint": {"steps": 300, "seed": 0, "step": step, "epochs": step / 10,
-                       "train": {"action_mode": mode, "seed": 0, "steps": 300, "lr": 3e-4}}}))
+                       "train": {"action_mode": mode, "seed": 0, "steps": 300, "lr": 3e-4},
+                       "base_train": base}}))
     return art
+
+
+def test_runs_that_differ_in_their_base_are_told_apart_by_its_settings(tmp_path):
+    """Two fine-tunes alike but for their bases' pretraining: labelled base.<setting>."""
+    arts = [_curve_result(tmp_path, f"w{weight}", "ee", 300, s,
+                          base={"aux_pose_weight": weight, "seed": weight, "steps": 8000,
+                                "action_mode": "ee"})
+            for weight, s in ((1.0, 7), (10.0, 4))]
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    runs = sorted(c["run"] for c in json.loads((out / "cells.json").read_text()))
+    # the seeds differ too, but never tell runs apart; the shared action mode is the run's own
+    assert runs == ["base.aux_pose_weight=1.0", "base.aux_pose_weight=10.0"]
 
 
 def test_the_report_draws_learning_curves_and_the_settings_ablation(tmp_path):

@@ -102,6 +102,9 @@ def test_the_auxiliary_pose_head_learns_in_pretraining_and_stays_out_of_fine_tun
                   tmp_path / "tuned", threads=1, embeddings=EMB)
     tuned_net = load_policy(tuned).net
     assert tuned_net.aux_head is None and tuned_net.cfg.aux_dim == 0
+    # the fine-tune records its base's settings (the report tells runs of other bases apart)
+    based = json.loads((tuned / "config.json").read_text())["base_train"]
+    assert based["aux_pose_weight"] == 1.0 and based["steps"] == 60
     key = "image_encoders.agentview_image.out.weight"
     assert not torch.equal(tuned_net.state_dict()[key], net.state_dict()[key])  # end to end
     with pytest.raises(BadInput, match="aux_pose_weight"):

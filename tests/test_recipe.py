@@ -190,6 +190,55 @@ def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
         MINIMAL + '[eval]\nsplits = ["test"]\n')
 
 
+def test_a_fine_tune_takes_its_base_s_shapes_and_a_run_may_pretrain_its_own() -> None:
+    from craft_cli.pipeline import load_stage, plan_recipe
+
+    text = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"') + """
+[pretrain]
+steps = 40
+[pretrain.options]
+keypoint_stride = 16
+[train]
+variants = ["base"]
+steps = 30
+runs = { shared = {}, fine = { pretrain = { keypoint_stride = 8, steps = 50 } } }
+[train.options]
+encoder = "frozen"
+"""
+    plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
+    by_stage = {stage: [s for s in plan.steps if s.stage == stage]
+                for stage in ("pretrain", "features", "train")}
+    shared, fine = by_stage["pretrain"]
+    assert (shared.id, fine.id) == ("pretrain flow", "pretrain flow run fine")
+    assert (shared.config.keypoint_stride, shared.config.steps) == (16, 40)
+    assert (fine.config.keypoint_stride, fine.config.steps) == (8, 50)
+    assert shared.key != fine.key
+    trains = {s.id.rsplit(" run ", 1)[1]: s for s in by_stage["train"]}
+    # each fine-tune takes its own base's encoder, which [train.options] does not repeat
+    assert trains["shared"].inputs["base"] == shared.id
+    assert trains["fine"].inputs["base"] == fine.id
+    assert (trains["shared"].config.keypoint_stride, trains["fine"].config.keypoint_stride) == (
+        16, 8)
+    # one feature cache per base
+    assert [f.inputs["base"] for f in by_stage["features"]] == [shared.id, fine.id]
+    assert trains["fine"].inputs["features"] == by_stage["features"][1].id
+    # runs whose every one has a base of its own: no shared base; bases alike are one
+    only = plan_recipe(parse(text.replace(
+        "shared = {}, ", "again = { pretrain = { steps = 50, keypoint_stride = 8 } }, ")),
+        loader=load_stage, tasks=None)
+    assert [s.id for s in only.steps if s.stage == "pretrain"] == ["pretrain flow run again"]
+    assert len({s.inputs["base"] for s in only.steps if s.stage == "train"}) == 1
+    # the recipe setting a shape its base does not have: refused at planning, both named
+    with pytest.raises(BadInput, match=r"\[train\] runs.shared: keypoint_stride = 8, but its "
+                       r"base \(pretrain flow\) is trained with 16"):
+        plan_recipe(parse(text.replace('encoder = "frozen"', 'encoder = "frozen"\n'
+                                       'keypoint_stride = 8')), loader=load_stage, tasks=None)
+    assert "runs.fine.pretrain must be a table of pretraining settings" in error(
+        MINIMAL + "[pretrain]\n[train]\nruns = { fine = { pretrain = 8 } }\n")
+    assert "runs.fine.pretrain: a base of its own needs a [pretrain] table" in error(
+        MINIMAL + "[train]\nruns = { fine = { pretrain = { steps = 3 } } }\n")
+
+
 def test_runs_train_each_setting_and_snapshots_add_the_learning_curve() -> None:
     from craft_cli.pipeline import load_stage, plan_recipe
 

@@ -170,7 +170,8 @@ def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dic
                        "policy": train.get("policy", "flow"), "steps": train.get("steps"),
                        "seed": train.get("seed"), "step": step,
                        "epochs": epochs(step, train, ckpt_config["meta"]),
-                       "train": train},  # every training setting: the report tells runs apart
+                       "train": train,  # every training setting: the report tells runs apart
+                       "base_train": ckpt_config.get("base_train")},  # and its base's
         "wall_s": round(wall_s, 3),
     }
 

@@ -206,9 +206,10 @@ def setup(
     with torch.random.fork_rng(devices=[]):  # seed the initialisation, leave the global RNG be
         torch.manual_seed(config.seed)
         net = build_net(config, variant, stats, info.cameras)
-    base_key = None
+    base_key = base_train = None
     if base is not None:
         base_key = init_from_base(net, Path(base), config.action_mode)
+        base_train = base_training_settings(Path(base))
     if cached is not None:  # frozen: the base's encoders, exactly those the cache is of
         import h5py
 
@@ -239,6 +240,7 @@ def setup(
         "instructions": list(train.instructions),
         "meta": policy_meta(config, info, train.default_instruction),
         "base": base_key,  # the pretrain checkpoint fine-tuning started from (None: scratch)
+        "base_train": base_train,  # its training settings: the report tells bases apart
     }
     ckpt_config["meta"]["train_samples"] = len(train)  # an epoch, for learning curves
     if len(infos) > 1:
@@ -246,6 +248,18 @@ def setup(
     generator = torch.Generator().manual_seed(config.seed)  # same on every rank: one global draw
     return Setup(train, valid, language, net, optimizer, generator, ckpt_config, device, d,
                  model, ema)
+
+
+def base_training_settings(base: Path) -> dict | None:
+    """The training settings a base (a pretrain artifact) was trained with, from its
+    config.json; None where it records none."""
+    import json
+
+    try:
+        trained = json.loads((base / "config.json").read_text())["train"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return trained if isinstance(trained, dict) else None
 
 
 def to_device(x, device: torch.device):

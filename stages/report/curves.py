@@ -24,8 +24,8 @@ CURVE_SPLIT = "valid"
 
 def run_labels(results: Iterable[Result]) -> dict[Path, str]:
     """Each result's run label: the training settings whose values differ among the results
-    of its task, backbone and variant (sorted ``key=value`` pairs; "" where none differ or
-    results.json gives no settings)."""
+    of its task, backbone and variant, its base's as ``base.<name>`` (sorted ``key=value``
+    pairs; "" where none differ or results.json gives no settings)."""
     results = list(results)
     groups: dict[tuple[str, str, str], list[Result]] = {}
     for r in results:
@@ -33,7 +33,8 @@ def run_labels(results: Iterable[Result]) -> dict[Path, str]:
     labels: dict[Path, str] = {}
     for members in groups.values():
         configs = [r.train_config or {} for r in members]
-        keys = sorted({k for c in configs for k in c} - set(UNLABELLED))
+        keys = sorted(k for k in {k for c in configs for k in c}
+                      if k.removeprefix("base.") not in UNLABELLED)  # base.<k>: its base's
         varying = [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]
         for r, c in zip(members, configs):
             labels[r.source] = ", ".join(f"{k}={c.get(k)}" for k in varying)

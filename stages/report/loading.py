@@ -126,8 +126,20 @@ def load_result(source: Path) -> Result:
         step=ckpt.get("step") if isinstance(ckpt.get("step"), int) else None,
         epochs=(float(ckpt["epochs"]) if isinstance(ckpt.get("epochs"), (int, float))
                 and not isinstance(ckpt.get("epochs"), bool) else None),
-        train_config=ckpt.get("train") if isinstance(ckpt.get("train"), dict) else None,
+        train_config=_train_config(ckpt),
     )
+
+
+def _train_config(ckpt: dict[str, Any]) -> dict[str, Any] | None:
+    """A checkpoint's training settings, with those of its base (``base.<name>``) that the
+    fine-tune's own do not repeat: runs that differ only in their base's pretraining."""
+    train = ckpt.get("train")
+    if not isinstance(train, dict):
+        return None
+    base = ckpt.get("base_train")
+    if not isinstance(base, dict):
+        return train
+    return {**train, **{f"base.{k}": v for k, v in base.items() if train.get(k, object()) != v}}
 
 
 def _metrics_file(results: Path, ckpt: dict[str, Any]) -> Path | None:
