@@ -14,7 +14,7 @@ from typing import Annotated, Any
 
 import typer
 
-from craft_cli import pipeline
+from craft_cli import pipeline, planning
 from craft_cli.cache_files import KEY_PREFIX_LEN, busy_seconds
 from craft_cli.cli_common import (
     CacheDirOpt,
@@ -94,7 +94,7 @@ def run(
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
     loaded = load_recipe(recipe)
-    plan = pipeline.plan_recipe(loaded)
+    plan = planning.plan_recipe(loaded)
     cache = open_cache(opts)
     if dry_run:
         _print_dry_run(opts, plan, pipeline.status(plan, cache))

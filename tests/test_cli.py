@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from cli_support import COMMANDS, RECIPE, ROOT, Calls, craft, fake_stages, last_line  # noqa: F401
 
-from craft_cli import pipeline
+from craft_cli import pipeline, planning
 
 # --------------------------------------------------------------------------------------------
 # stage commands over fake stages
@@ -185,7 +185,7 @@ def test_run_validates_every_config_before_any_work(calls: Calls) -> None:
 
 def test_run_options_reach_the_config(calls: Calls) -> None:
     Path("r.toml").write_text(RECIPE + "[train.options]\nbatch_size = 8\n")
-    plan = pipeline.plan_recipe(__import__("craft_cli.recipe").recipe.load_recipe("r.toml"))
+    plan = planning.plan_recipe(__import__("craft_cli.recipe").recipe.load_recipe("r.toml"))
     trains = [s for s in plan.steps if s.stage == "train"]
     assert [s.config.batch_size for s in trains] == [8, 8]
     assert {s.config.variant for s in trains} == {"craft", "base"}

@@ -247,12 +247,12 @@ def test_convert_on_a_full_disk_raises_one_clean_error(tmp_path: Path) -> None:
 def test_craft_run_resumes_killed_trainings_and_the_plan_says_so(tmp_path: Path) -> None:
     from faults_support import fake_loader
 
-    from craft_cli import pipeline
+    from craft_cli import pipeline, planning
     from craft_cli.recipe import load_recipe
 
     (tmp_path / "r.toml").write_text(fs.RECIPE)
     calls: list = []
-    plan = pipeline.plan_recipe(load_recipe(tmp_path / "r.toml"), fake_loader(calls), None)
+    plan = planning.plan_recipe(load_recipe(tmp_path / "r.toml"), fake_loader(calls), None)
     cache = Cache(tmp_path / "cache")
     steps = {s.stage: s for s in plan.steps}
     (cache.work_dir("train", steps["train"].key) / "checkpoints" / "step_0000003").mkdir(

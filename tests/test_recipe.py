@@ -45,7 +45,8 @@ def test_quickstart_loads_and_has_a_plain_steps_line() -> None:
 
 def test_defaults_are_the_stage_configs() -> None:
     """A recipe holds what it sets; every other field is its config's default (one source)."""
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
     from stages.collect import CollectConfig
     from stages.convert import ConvertConfig
     from stages.evaluate import EvalConfig
@@ -144,7 +145,8 @@ def test_check_names_against_a_registry() -> None:
 
 
 def test_pretrain_table_adds_a_base_per_policy_that_training_starts_from() -> None:
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
 
     text = """
 [collect]
@@ -175,7 +177,8 @@ steps = 3
 
 
 def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
 
     text = MINIMAL + ('[collect.options]\n[eval]\nsplits = ["eval", "train", "valid"]\n'
                       'trials = 3\nseed = 3000\n')
@@ -191,7 +194,8 @@ def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
 
 
 def test_a_fine_tune_takes_its_base_s_shapes_and_a_run_may_pretrain_its_own() -> None:
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
 
     text = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"') + """
 [pretrain]
@@ -240,7 +244,8 @@ encoder = "frozen"
 
 
 def test_runs_train_each_setting_and_snapshots_add_the_learning_curve() -> None:
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
 
     text = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"') + """
 [train]
@@ -274,7 +279,8 @@ trials = 2
 
 
 def test_a_pretraining_corpus_is_collected_apart_over_every_variant() -> None:
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
 
     registry = {"usb_insertion": SimpleNamespace(variants=("nominal", "ood-task")),
                 "shaft_in_hole": SimpleNamespace(variants=("nominal",))}
@@ -300,7 +306,8 @@ steps = 5
 
 
 def test_a_frozen_encoder_plans_one_feature_cache_per_task_and_backbone() -> None:
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
 
     text = """
 [collect]
@@ -362,7 +369,8 @@ def test_per_variant_tables_name_the_bad_entry(body: str, expected: str) -> None
 
 
 def test_per_task_overrides_of_seeds_and_corpus() -> None:
-    from craft_cli.pipeline import load_stage, plan_recipe
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
 
     text = """
 [collect]

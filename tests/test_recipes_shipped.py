@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from craft_cli.pipeline import plan_recipe
+from craft_cli.planning import plan_recipe
 from craft_cli.recipe import load_recipe
 
 RECIPES = sorted((Path(__file__).parents[1] / "recipes").glob("*.toml"))

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from faults_support import AnyConfig
 
-from craft_cli import pipeline
+from craft_cli import pipeline, planning
 from craft_cli.cache import Cache
 from craft_cli.recipe import parse_recipe
 from stages.common.errors import BadInput
@@ -83,7 +83,7 @@ def loader(name: str) -> pipeline.StageImpl:
 
 def plan(workers: int, steps: int = 5) -> pipeline.Plan:
     recipe = parse_recipe(RECIPE.format(workers=workers, steps=steps), "w.toml")
-    return pipeline.plan_recipe(recipe, loader, None)
+    return planning.plan_recipe(recipe, loader, None)
 
 
 def ran(outcome) -> dict:
@@ -164,11 +164,11 @@ def test_training_workers_die_when_craft_run_is_killed(tmp_path: Path) -> None:
     script = ("import sys\n"
               "from pathlib import Path\n"
               "import test_train_workers as t\n"
-              "from craft_cli import pipeline\n"
+              "from craft_cli import pipeline, planning\n"
               "from craft_cli.cache import Cache\n"
               "from craft_cli.recipe import parse_recipe\n"
               "recipe = parse_recipe(t.RECIPE.format(workers=2, steps=5), 'w.toml')\n"
-              "plan = pipeline.plan_recipe(recipe, t.lingering_loader, None)\n"
+              "plan = planning.plan_recipe(recipe, t.lingering_loader, None)\n"
               f"pipeline.execute(plan, Cache({str(tmp_path / 'cache')!r}))\n")
     parent = subprocess.Popen([sys.executable, "-c", script], env=fs.env(),
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

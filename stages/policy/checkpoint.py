@@ -83,6 +83,16 @@ def non_finite(tensors: dict[str, torch.Tensor]) -> list[str]:
                   if v.is_floating_point() and not bool(torch.isfinite(v).all()))
 
 
+def training_settings(ckpt_dir: Path) -> dict | None:
+    """The training settings a checkpoint (a train or pretrain artifact) was trained with, from
+    its config.json; None where it records none."""
+    try:
+        trained = json.loads((Path(ckpt_dir) / CONFIG_FILE).read_text())["train"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return trained if isinstance(trained, dict) else None
+
+
 def load_model(ckpt_dir: Path) -> tuple[PolicyNet, torch.Tensor, dict]:
     """-> (network in eval mode, instruction embeddings (N, 384), config.json contents)."""
     ckpt_dir = Path(ckpt_dir)

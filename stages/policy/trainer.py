@@ -20,7 +20,7 @@ import torch
 from stages.common.errors import BadInput
 from stages.data import schema
 from stages.policy.build import AUX_KEY, aux_weight, build_net, init_from_base, policy_meta
-from stages.policy.checkpoint import write_json_atomic
+from stages.policy.checkpoint import training_settings, write_json_atomic
 from stages.policy.dataset import (
     Demos,
     concat_demos,
@@ -209,7 +209,7 @@ def setup(
     base_key = base_train = None
     if base is not None:
         base_key = init_from_base(net, Path(base), config.action_mode)
-        base_train = base_training_settings(Path(base))
+        base_train = training_settings(Path(base))
     if cached is not None:  # frozen: the base's encoders, exactly those the cache is of
         import h5py
 
@@ -248,18 +248,6 @@ def setup(
     generator = torch.Generator().manual_seed(config.seed)  # same on every rank: one global draw
     return Setup(train, valid, language, net, optimizer, generator, ckpt_config, device, d,
                  model, ema)
-
-
-def base_training_settings(base: Path) -> dict | None:
-    """The training settings a base (a pretrain artifact) was trained with, from its
-    config.json; None where it records none."""
-    import json
-
-    try:
-        trained = json.loads((base / "config.json").read_text())["train"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return trained if isinstance(trained, dict) else None
 
 
 def to_device(x, device: torch.device):

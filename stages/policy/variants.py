@@ -105,8 +105,8 @@ def check_streams(variant: Variant, missing: Sequence[str], dataset: str,
         return
     for key in (*proprio_keys(variant.proprio), *extra):
         if key in missing:
-            fix = (f"; it is pretraining's auxiliary target: aux_pose_weight = 0 "
-                   f"(--aux-pose-weight 0) pretrains without it" if key in extra else "")
+            fix = ("; it is pretraining's auxiliary target: aux_pose_weight = 0 "
+                   "(--aux-pose-weight 0) pretrains without it" if key in extra else "")
             raise BadInput(f"variant {variant.name} needs obs '{key}', which {dataset} lacks "
                            f"(missing streams: {', '.join(missing)}){fix}")
 
