@@ -45,7 +45,7 @@ from stages.train import TrainConfig
 
 @guard
 @options_from(CollectConfig, "episodes", "seed", "variant", "operator", "session", "camera_size",
-              "rate_hz", into="settings")
+              "rate_hz", "perturb_rad", into="settings")
 @options_from(Runtime, into="runtime")
 def collect(
     ctx: typer.Context,

@@ -14,6 +14,7 @@ id resumes a session that crashed from the episodes it had kept (each is written
 
 from __future__ import annotations
 
+import functools
 import json
 import secrets
 import time
@@ -69,6 +70,12 @@ class CollectConfig:
         POLICY_RATE_HZ, "Command rate: the leader's joints are sent to the follower, and a policy "
         "trained on these demos acts, this often (the action contract, stages.sim.command).",
         above=0, high=100, unit="Hz", name="rate")
+    perturb_rad: float = setting(
+        0.0, "DART-style recovery data: Gaussian noise of this std on every joint target sent "
+        "to the follower, drawn each policy tick from the episode's own stream; the operator "
+        "corrects from where the arm lands, and the demo records the command the operator "
+        "sent (the label), so a policy sees states off the path with the way back. 0: off.",
+        low=0, high=0.05, unit="rad", name="perturb")
 
     def __post_init__(self) -> None:
         check(self, "collect")
@@ -87,6 +94,9 @@ class CollectConfig:
         if self.human and not self.session:
             raise BadInput(f"collect.operator = {self.operator} is a person: the config needs a "
                            "session id (craft collect makes one)")
+        if self.human and self.perturb_rad:
+            raise BadInput(f"collect.perturb_rad = {self.perturb_rad:g}: perturbations are for the "
+                           "scripted operator (a person's demos are recorded as driven)")
         if not self.human and self.session:
             raise BadInput("collect.session is for a person's demos; a scripted collect is "
                            "reproducible from its config")
@@ -164,6 +174,7 @@ _ENVS: dict[tuple, Any] = {}
 def _collect_one(job: tuple[dict, Path, int]) -> None:
     """Teleoperate the episode of ``seed`` and write its raw file (runs in a worker, too)."""
     from stages.common import seeds as seed_streams
+    from stages.sim.robot import NQ_ARM
     from stages.sim.teleop import run_episode
     from stages.tasks import get_task
 
@@ -173,8 +184,13 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
     env = _env(config)
     env.reset(seed, split="train")
     operator = task.make_operator(env, seed_streams.rng("train", seed, seed_streams.OPERATOR))
-    streams = run_episode(env, operator)
-    _write(config, env, streams, episodes_dir, seed, {"operator": config.operator})
+    perturb = None
+    if config.perturb_rad:  # its own stream: the scene and the operator draw as without it
+        noise = seed_streams.rng("train", seed, seed_streams.PERTURB)
+        perturb = functools.partial(noise.normal, 0.0, config.perturb_rad, NQ_ARM)
+    streams = run_episode(env, operator, perturb=perturb)
+    _write(config, env, streams, episodes_dir, seed,
+           {"operator": config.operator, "perturb_rad": config.perturb_rad})
 
 
 def _env(config: CollectConfig) -> Any:

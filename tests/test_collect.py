@@ -59,6 +59,27 @@ def test_resume_rebuilds_only_the_missing_episode_identically(collected):
         np.testing.assert_array_equal(f["follower/tau"][:], before)
 
 
+def test_perturbed_demos_record_the_operators_command_and_recover(collected, tmp_path):
+    """DART-style: noise on the joint targets sent, its own stream (the scene is the same), the
+    command the operator sent as the label, and the operator still succeeds from where the
+    noise takes the arm."""
+    sigma = 0.003
+    collect.run(collect.CollectConfig(episodes=1, camera_size=32, perturb_rad=sigma), {}, tmp_path)
+    with h5py.File(raw.episode_path(tmp_path / "episodes", 0)) as f, \
+            h5py.File(raw.episode_path(collected / "episodes", 0)) as plain:
+        assert f.attrs["success"] and f.attrs["perturb_rad"] == sigma
+        np.testing.assert_array_equal(f["follower/object_pose"][0], plain["follower/object_pose"][0])
+        noise = f["command/sent_q"][:] - f["command/q"][:]
+        assert noise.shape[1] == 7 and abs(noise.std() / sigma - 1) < 0.2
+        assert abs(noise.mean()) < sigma / 5  # zero-mean: the label is not biased by it
+        assert "sent_q" not in plain["command"]
+        n = min(len(f["follower/q"]), len(plain["follower/q"]))
+        assert np.abs(f["follower/q"][:n] - plain["follower/q"][:n]).max() > sigma / 3
+    assert json.loads((tmp_path / "summary.json").read_text())["success_rate"] == 1.0
+    with pytest.raises(BadInput, match="perturb_rad"):
+        collect.CollectConfig(perturb_rad=0.5)
+
+
 def test_bad_config_names_the_field():
     with pytest.raises(UnknownName, match="shaft_in_hole"):
         collect.CollectConfig(task="nope")

@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 TRAIN, EVAL = 0, 1
-SCENE, OPERATOR = 0, 1
+SCENE, OPERATOR, PERTURB = 0, 1, 2  # PERTURB: a collect's DART noise (perturb_rad)
 SPLITS = {"train": TRAIN, "eval": EVAL}
 
 
 def rng(split: str, seed: int, purpose: int = SCENE) -> np.random.Generator:
-    """The generator for one episode's ``purpose`` (scene or operator) in ``split``."""
+    """The generator for one episode's ``purpose`` (scene, operator, perturbation) in ``split``."""
     return np.random.default_rng(np.random.SeedSequence([SPLITS[split], purpose, int(seed)]))

@@ -127,7 +127,8 @@ OnTick = Callable[[Env, OperatorView, OperatorCommand], None]
 
 
 def run_episode(env: Env, operator: Operator, record: bool = True,
-                on_tick: OnTick | None = None) -> Streams:
+                on_tick: OnTick | None = None,
+                perturb: Callable[[], np.ndarray] | None = None) -> Streams:
     """Teleoperate one episode of ``env`` (already reset) until the operator is done or time is up.
 
     Every stream is sampled at the instant it is stamped with: at step i (time i·dt) the
@@ -139,6 +140,11 @@ def run_episode(env: Env, operator: Operator, record: bool = True,
     ``on_tick(env, view, command)``, when given, is called at every operator tick after the
     operator acted (the viewer draws the force and paces the loop to the wall clock there);
     it changes nothing of the episode.
+
+    ``perturb()``, when given, is drawn at every policy tick and added to the arm's joint
+    targets sent to the follower (DART-style recovery data): the follower is pushed off the
+    operator's path and the operator corrects from where it lands, while the ``command``
+    stream records the command the operator sent (the label), the noisy one as ``sent_q``.
     """
     dt = env.dt_s
     leader = Leader(dt)
@@ -184,9 +190,17 @@ def run_episode(env: Env, operator: Operator, record: bool = True,
         if tick % env.period_ticks == 0:  # a policy tick: the leader's joints are the command
             # float32, as the dataset stores it: a replay sends bit-identical commands
             action = np.r_[leader.q[:NQ_ARM], finger].astype(np.float32)
-            env.send(action)
-            if record:
-                Streams.add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger)
+            if perturb is None:
+                env.send(action)
+                if record:
+                    Streams.add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger)
+            else:
+                sent = action.copy()
+                sent[:NQ_ARM] += np.asarray(perturb(), dtype=np.float32)
+                env.send(sent)
+                if record:
+                    Streams.add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger,
+                                sent_q=sent[:NQ_ARM])
         if record and tick % lead_every == 0:
             Streams.add(streams.leader, t=t, q=leader.q[:NQ_ARM], gripper=finger,
                          tau_feedback=tau_fb)
