@@ -63,6 +63,7 @@ from stages.train_io import (  # noqa: F401  (re-exported: the stage's inputs an
     check_logger,
     dataset_path,
     dataset_paths,
+    first_demos,
     live_logs,
     write_checkpoint,
 )
@@ -170,6 +171,10 @@ class TrainConfig:
     act_latent_dim: int = setting(32, "ACT's CVAE: width of the latent z.", low=1)
     reliance_windows: int = setting(64, "Windows the modality-reliance diagnostic averages "
                                     "over.", low=2)
+    max_demos: int = setting(
+        0, "Train on the first n training demos of each dataset only (in index order, so a "
+        "smaller n is a subset of a larger; the validation demos unchanged): a curve of "
+        "success against the number of demos from one dataset. 0: all.", low=0)
     encoder: str = setting(
         "train", "train: the image encoders learn with the rest, on images | frozen: the base's "
         "encoders stay as pretrained; their features of the dataset are computed once and "
@@ -252,7 +257,7 @@ def run(
     from stages.data.validate import validate_dataset
 
     check_logger(logger)
-    infos = [validate_dataset(p) for p in dataset_paths(inputs)]
+    infos = [first_demos(validate_dataset(p), config.max_demos) for p in dataset_paths(inputs)]
     for i in infos:  # before torch: an imported dataset may lack what the variant needs
         check_streams(effective_variant(config), i.missing_streams, str(i.path))
     info = infos[0] if len(infos) == 1 else infos

@@ -36,6 +36,19 @@ def base_settings(base: Path) -> dict:
     return {k: trained[k] for k in FROM_BASE if k in trained}
 
 
+def first_demos(info, n: int):
+    """``info`` (a ``DatasetInfo``) with only its first ``n`` training demos (0: all of
+    them); BadInput if it has fewer."""
+    import dataclasses
+
+    if not n:
+        return info
+    if n > len(info.train_demos):
+        raise BadInput(f"train.max_demos = {n}, but {info.path} has {len(info.train_demos)} "
+                       f"training demos")
+    return dataclasses.replace(info, train_demos=info.train_demos[:n])
+
+
 def dataset_path(inputs: dict) -> Path:
     """The dataset file of ``inputs["dataset"]`` (a convert artifact dir, or the file itself)."""
     if "dataset" not in inputs:

@@ -115,6 +115,19 @@ def test_the_report_draws_learning_curves_and_the_settings_ablation(tmp_path):
     assert sum(c["eval_variant"] == "nominal (valid scenes)" for c in cells) == 5
 
 
+def test_max_demos_trains_on_a_nested_subset_and_says_which(tmp_path):
+    """A curve against the number of demos from one dataset: the first n training demos."""
+    from stages.policy.checkpoint import load_policy
+
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=3, steps=12, valid=1)
+    config = train.TrainConfig(variant="base", steps=2, batch_size=4, chunk=4, warmup_steps=1,
+                               checkpoints=1, max_demos=2)
+    policy = load_policy(train.run(config, {"dataset": dataset}, tmp_path / "t", threads=1))
+    assert policy.meta["train_seeds"] == [0, 1] and policy.meta["train_samples"] == 24
+    with pytest.raises(BadInput, match=r"train.max_demos = 4, but .* has 3 training demos"):
+        train.run(train.TrainConfig(max_demos=4), {"dataset": dataset}, tmp_path / "x")
+
+
 def test_the_proprioception_is_a_setting_of_its_own(tmp_path):
     from stages.policy.checkpoint import load_policy
 
