@@ -14,7 +14,6 @@ id resumes a session that crashed from the episodes it had kept (each is written
 
 from __future__ import annotations
 
-import functools
 import json
 import secrets
 import time
@@ -76,6 +75,11 @@ class CollectConfig:
         "corrects from where the arm lands, and the demo records the command the operator "
         "sent (the label), so a policy sees states off the path with the way back. 0: off.",
         low=0, high=0.05, unit="rad", name="perturb")
+    perturb_tau_s: float = setting(
+        0.0, "The perturbation's correlation time: an Ornstein-Uhlenbeck process of std "
+        "perturb_rad, smooth for a tau of many policy ticks (a white draw per tick jerks the "
+        "joint targets: in contact, force spikes). 0: white.", low=0, high=60, unit="s",
+        name="perturb_tau")
 
     def __post_init__(self) -> None:
         check(self, "collect")
@@ -186,11 +190,33 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
     operator = task.make_operator(env, seed_streams.rng("train", seed, seed_streams.OPERATOR))
     perturb = None
     if config.perturb_rad:  # its own stream: the scene and the operator draw as without it
-        noise = seed_streams.rng("train", seed, seed_streams.PERTURB)
-        perturb = functools.partial(noise.normal, 0.0, config.perturb_rad, NQ_ARM)
+        perturb = Perturbation(seed_streams.rng("train", seed, seed_streams.PERTURB),
+                               config.perturb_rad, config.perturb_tau_s, 1.0 / env.rate_hz,
+                               NQ_ARM)
     streams = run_episode(env, operator, perturb=perturb)
     _write(config, env, streams, episodes_dir, seed,
            {"operator": config.operator, "perturb_rad": config.perturb_rad})
+
+
+class Perturbation:
+    """DART-style noise on the joint targets, one draw per policy tick: white, or an
+    Ornstein-Uhlenbeck process of correlation time ``tau_s`` (std ``sigma`` at every tick,
+    the first draw included)."""
+
+    def __init__(self, rng: Any, sigma: float, tau_s: float, dt_s: float, n: int):
+        import math
+
+        self.rng, self.sigma, self.n = rng, sigma, n
+        self.a = math.exp(-dt_s / tau_s) if tau_s > 0 else 0.0
+        self.x = None
+
+    def __call__(self) -> Any:
+        draw = self.rng.normal(0.0, self.sigma, self.n)
+        if self.x is None or self.a == 0.0:
+            self.x = draw
+        else:
+            self.x = self.a * self.x + (1.0 - self.a**2) ** 0.5 * draw
+        return self.x
 
 
 def _env(config: CollectConfig) -> Any:

@@ -80,6 +80,18 @@ def test_perturbed_demos_record_the_operators_command_and_recover(collected, tmp
         collect.CollectConfig(perturb_rad=0.5)
 
 
+def test_a_smooth_perturbation_is_an_ou_process_of_the_same_std():
+    tau, dt, sigma = 0.5, 0.05, 0.003
+    draw = collect.Perturbation(np.random.default_rng(0), sigma, tau, dt, 7)
+    x = np.array([draw() for _ in range(20000)])
+    assert abs(x.std() / sigma - 1) < 0.05
+    lag1 = np.mean([np.corrcoef(x[:-1, j], x[1:, j])[0, 1] for j in range(7)])
+    assert abs(lag1 - np.exp(-dt / tau)) < 0.02  # smooth: no jump from tick to tick
+    white = collect.Perturbation(np.random.default_rng(0), sigma, 0.0, dt, 7)
+    w = np.array([white() for _ in range(20000)])
+    assert abs(np.corrcoef(w[:-1, 0], w[1:, 0])[0, 1]) < 0.03
+
+
 def test_bad_config_names_the_field():
     with pytest.raises(UnknownName, match="shaft_in_hole"):
         collect.CollectConfig(task="nope")
