@@ -72,6 +72,10 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         return values
 
     convert_values = dict(v.values)
+    if "rate_hz" in v.values and "rate_hz" in config_fields(impls["collect"].config_cls):
+        # the demos are commanded at that rate, and convert takes theirs (None): one key
+        # whether the recipe writes the default rate or not
+        convert_values["rate_hz"] = None
     if "seed" not in config_fields(impls["convert"].config_cls):
         convert_values.pop("seed", None)
     for task in c.tasks:

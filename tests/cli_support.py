@@ -36,6 +36,8 @@ class CollectConfig:
     operator: str = "scripted"
     camera_size: int = 128
     rate_hz: float = 20.0
+    perturb_rad: float = 0.0
+    perturb_tau_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,7 @@ class PretrainConfig:
     policy: str = "flow"
     steps: int = 100
     seed: int = 0
+    aux_pose_weight: float = 1.0
 
 
 @dataclass(frozen=True)

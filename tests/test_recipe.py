@@ -193,6 +193,20 @@ def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
         MINIMAL + '[eval]\nsplits = ["test"]\n')
 
 
+def test_the_default_rate_written_out_gives_the_same_keys() -> None:
+    """`rate = 20` (the default) sets the demos' command rate; convert takes theirs."""
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
+
+    plain = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"')
+    keys = [[(s.id, s.key) for s in plan_recipe(parse(text), loader=load_stage, tasks=None).steps
+             if s.stage in ("collect", "convert")]
+            for text in (plain, plain + "[convert]\nrate = 20\n", plain + "[convert]\nrate = 20.0\n")]
+    assert keys[0] == keys[1] == keys[2]
+    other = plan_recipe(parse(plain + "[convert]\nrate = 25\n"), loader=load_stage, tasks=None)
+    assert other.steps[0].config.rate_hz == 25.0 and other.steps[0].key != keys[0][0][1]
+
+
 def test_a_fine_tune_takes_its_base_s_shapes_and_a_run_may_pretrain_its_own() -> None:
     from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
