@@ -27,9 +27,15 @@ def test_build_reset_step_no_nan(name, variant):
     env.close()
 
 
-def test_unknown_task_lists_the_known_ones():
+def test_unknown_task_lists_the_known_ones_and_the_closest():
     with pytest.raises(UnknownName, match="shaft_in_hole"):
         get_task("peg_in_hole")
+    with pytest.raises(UnknownName, match=r"^unknown task 'shaft_in_hol' \(did you mean "
+                       r"'shaft_in_hole'\?\); known: flip_carton, "):
+        get_task("shaft_in_hol")
+    with pytest.raises(UnknownName) as far:
+        get_task("xyz")
+    assert "did you mean" not in str(far.value)
 
 
 def test_shaft_success_true_on_scripted_insertion_false_when_idle():

@@ -26,8 +26,12 @@ class UnknownName(BadInput):
     """A name (task, variant, policy, key) that does not exist; the message lists what does."""
 
     def __init__(self, kind: str, name: str, known: Iterable[str]):
+        import difflib
+
         self.kind, self.name, self.known = kind, name, sorted(known)
-        super().__init__(f"unknown {kind} {name!r}; known: {', '.join(self.known)}")
+        close = difflib.get_close_matches(str(name), self.known, n=1, cutoff=0.6)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        super().__init__(f"unknown {kind} {name!r}{hint}; known: {', '.join(self.known)}")
 
 
 class StageFailed(CraftError):
