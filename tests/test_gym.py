@@ -61,8 +61,9 @@ def test_ids_seed_streams_and_bad_names():
         gymnasium.make("craft/UsbInsertion-v0", variant="ood")
     with pytest.raises(UnknownName, match="unknown render mode 'human'; known: rgb_array"):
         stages.gym_env.CraftEnv("shaft_in_hole", render_mode="human")  # make would wrap it
-    with pytest.raises(UnknownName, match="unknown argument of craft/FlipCarton-v0 'camera'; "
-                                          "known: camera_size, max_duration_s, "):
+    with pytest.raises(UnknownName, match=r"unknown argument of craft/FlipCarton-v0 'camera' "
+                                          r"\(did you mean 'camera_size'\?\); known: "
+                                          "camera_size, max_duration_s, "):
         gymnasium.make("craft/FlipCarton-v0", camera=32)
     with pytest.raises(UnknownName, match="unknown task 'peg'; known: flip_carton, "):
         stages.gym_env.CraftEnv("peg")
