@@ -148,7 +148,8 @@ def policy_dir(checkpoint: Path, snapshot: int) -> Path:
 
 
 def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
-    return f"eval {task}/{config.variant}: {sum(r['success'] for r in records)}/{len(records)} ok"
+    won = sum(r["success"] for r in records)
+    return f"eval {task}/{config.variant}: {won} of {len(records)} trials succeeded"
 
 
 def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dict[str, Any]:
