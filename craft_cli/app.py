@@ -22,7 +22,7 @@ from typing import Annotated
 import typer
 
 from craft_cli import __version__
-from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt
+from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt, flag
 from craft_cli.commands_export import export_lerobot, export_policy
 from craft_cli.commands_run import report, run
 from craft_cli.commands_stages import collect, convert, evaluate, pretrain, train
@@ -61,7 +61,7 @@ def _root(
     cache_dir: CacheDirOpt = None,
     json_: JsonOpt = False,
     verbose: VerboseOpt = False,
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+    version: Annotated[bool, flag("--version", callback=_version, is_eager=True,
                                           help="Print the version and exit.")] = False,
 ) -> None:
     ctx.obj = Options(cache_dir, json_, verbose)

@@ -35,12 +35,17 @@ DEFAULT_CACHE_DIR = ".craft"
 # common options
 
 
+def flag(*decls: str, **kwargs: Any) -> Any:
+    """``typer.Option`` for a boolean flag: no ``<bool>`` placeholder in the help."""
+    return typer.Option(*decls, metavar="", **kwargs)
+
+
 CacheDirOpt = Annotated[Path | None, typer.Option(
     "--cache-dir", envvar="CRAFT_CACHE_DIR", show_default=False,
     help="Stage cache directory (default: .craft/ in the working dir).")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print one machine-readable JSON object.")]
-VerboseOpt = Annotated[bool, typer.Option("-v", "--verbose", help="More output; tracebacks on errors.")]
-VerifyInputsOpt = Annotated[bool, typer.Option(
+JsonOpt = Annotated[bool, flag("--json", help="Print one machine-readable JSON object.")]
+VerboseOpt = Annotated[bool, flag("-v", "--verbose", help="More output; tracebacks on errors.")]
+VerifyInputsOpt = Annotated[bool, flag(
     "--verify-inputs", help="Re-hash every file of the input artifacts before a stage reads "
     "them (sizes, added files and files touched since they were cached are always checked).")]
 
@@ -98,7 +103,8 @@ def options_from(cls: type, *names: str, into: str) -> Callable[[F], F]:
             if isinstance(spec.choices, tuple):
                 words.append(f"(one of: {', '.join(map(str, spec.choices))})")
             option = typer.Option(flag, help=" ".join(words) + ".",
-                                  show_default=default(cls, name) is not None)
+                                  show_default=default(cls, name) is not None,
+                                  metavar="" if hint is bool else None)  # a flag: no <bool>
             added.append(inspect.Parameter(prefix + name, inspect.Parameter.POSITIONAL_OR_KEYWORD,
                                            default=default(cls, name),
                                            annotation=Annotated[hint, option]))

@@ -21,6 +21,7 @@ from craft_cli.cli_common import (
     JsonOpt,
     Options,
     VerboseOpt,
+    flag,
     guard,
     merge_options,
     open_cache,
@@ -44,7 +45,7 @@ def export_lerobot(
     crf: Annotated[int, typer.Option(
         min=0, max=51, help="Video quality, lower is better (0: lossless; h264 then needs a "
                             "High 4:4:4 decoder). The default is near-lossless.")] = 10,
-    force: Annotated[bool, typer.Option(
+    force: Annotated[bool, flag(
         "--force", help="Replace --out if it exists and is not empty.")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -105,7 +106,7 @@ def export_policy(
         "--out", show_default=False,
         help="The directory to write, outside any cache (new, or empty; --force replaces "
              "one), e.g. models/<name>.")],
-    force: Annotated[bool, typer.Option(
+    force: Annotated[bool, flag(
         "--force", help="Replace --out if it exists and is not empty.")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:

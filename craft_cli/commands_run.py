@@ -23,6 +23,7 @@ from craft_cli.cli_common import (
     VerboseOpt,
     VerifyInputsOpt,
     emit,
+    flag,
     guard,
     merge_options,
     open_cache,
@@ -78,7 +79,7 @@ def run(
     ctx: typer.Context,
     recipe: Annotated[Path, typer.Argument(metavar="RECIPE.toml", show_default=False,
                                            help="A recipe file (see recipes/quickstart.toml).")],
-    dry_run: Annotated[bool, typer.Option(
+    dry_run: Annotated[bool, flag(
         "--dry-run", help="Show each stage's key and hit/miss (with the reason); run nothing.")] = False,
     out: Annotated[Path | None, typer.Option(
         show_default=False, help="Also copy the report's files into this directory.")] = None,

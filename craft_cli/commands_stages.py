@@ -23,6 +23,7 @@ from craft_cli.cli_common import (
     VerifyInputsOpt,
     check_task_variant,
     emit,
+    flag,
     guard,
     merge_options,
     open_cache,
@@ -193,7 +194,7 @@ def train(
         help="A convert artifact (directory or key prefix), or a dataset .hdf5 file that "
              "passes the validator (its content hash keys the run).")],
     settings: dict[str, Any],
-    resume: Annotated[bool, typer.Option(
+    resume: Annotated[bool, flag(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(
         help="auto (CUDA when present, else CPU) | cpu | cuda | cuda:N. Not in the cache key.")
@@ -204,7 +205,7 @@ def train(
              "the cache key.")] = "jsonl",
     base: Annotated[str | None, typer.Option(
         show_default=False, help="A pretrain artifact (craft pretrain) to fine-tune from.")] = None,
-    from_scratch: Annotated[bool, typer.Option(
+    from_scratch: Annotated[bool, flag(
         "--from-scratch", help="Start from a random initialisation (the default without "
                                "--base; refuses --base).")] = False,
     verify_inputs: VerifyInputsOpt = False,
@@ -262,7 +263,7 @@ def pretrain(
     datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,
                                                   help="Convert artifacts (or dataset .hdf5 files), one per task.")],
     settings: dict[str, Any],
-    resume: Annotated[bool, typer.Option(
+    resume: Annotated[bool, flag(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
     verify_inputs: VerifyInputsOpt = False,

@@ -14,7 +14,15 @@ import typer
 
 from craft_cli import pipeline
 from craft_cli.cache_files import KEY_PREFIX_LEN
-from craft_cli.cli_common import CacheDirOpt, JsonOpt, VerboseOpt, guard, merge_options, open_cache
+from craft_cli.cli_common import (
+    CacheDirOpt,
+    JsonOpt,
+    VerboseOpt,
+    flag,
+    guard,
+    merge_options,
+    open_cache,
+)
 
 # --------------------------------------------------------------------------------------------
 # craft cache ...
@@ -86,7 +94,7 @@ def cache_verify(
 @guard
 def cache_gc(
     ctx: typer.Context,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="List what would go; delete nothing.")] = False,
+    dry_run: Annotated[bool, flag("--dry-run", help="List what would go; delete nothing.")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Remove what is not a valid artifact: work dirs of crashed runs (their resumable partial
