@@ -185,6 +185,12 @@ def convert(
     emit(opts, outcome)
 
 
+LoggerOpt = Annotated[str, typer.Option(
+    help="jsonl (metrics.jsonl and reliance.jsonl, always written) | tensorboard (also "
+         "TensorBoard events in the artifact's tensorboard/; the tensorboard extra). Not in "
+         "the cache key.")]
+
+
 @guard
 @options_from(TrainConfig, "policy", "variant", "steps", "seed", "encoder", into="settings")
 def train(
@@ -199,10 +205,7 @@ def train(
     device: Annotated[str, typer.Option(
         help="auto (CUDA when present, else CPU) | cpu | cuda | cuda:N. Not in the cache key.")
     ] = "auto",
-    logger: Annotated[str, typer.Option(
-        help="jsonl (metrics.jsonl and reliance.jsonl, always written) | tensorboard (also "
-             "TensorBoard events in the artifact's tensorboard/; the tensorboard extra). Not in "
-             "the cache key.")] = "jsonl",
+    logger: LoggerOpt = "jsonl",
     base: Annotated[str | None, typer.Option(
         show_default=False, help="A pretrain artifact (craft pretrain) to fine-tune from.")] = None,
     from_scratch: Annotated[bool, flag(
@@ -266,6 +269,7 @@ def pretrain(
     resume: Annotated[bool, flag(
         help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
+    logger: LoggerOpt = "jsonl",
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -275,9 +279,14 @@ def pretrain(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     cache = open_cache(opts)
     paths = [resolve_dataset(cache, d, "DATASET") for d in datasets]
+    from stages.train import check_logger
+
+    check_logger(logger)  # before any stage runs
     runtime: dict[str, Any] = {"resume": resume}
     if device != "auto":
         runtime["device"] = device
+    if logger != "jsonl":
+        runtime["logger"] = logger
     outcome = run_stage(opts, "pretrain", settings, {"datasets": paths},
                          f"pretrain {settings['policy']}", verify_inputs, **runtime)
     emit(opts, outcome)

@@ -64,3 +64,6 @@ def run(
     datasets = inputs["datasets"]
     datasets = [datasets] if isinstance(datasets, (str, Path)) else list(datasets)
     return train.run(config, {"datasets": datasets}, out_dir, progress, **runtime)
+
+
+run.live_logs = train.live_logs  # type: ignore[attr-defined]  # the same logs as training

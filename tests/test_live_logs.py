@@ -41,9 +41,12 @@ def test_the_cache_names_a_stages_live_log_and_each_record_is_on_disk_at_once(tm
     assert (outcome.path / "metrics.jsonl").is_file()
 
 
-def test_training_declares_its_live_logs():
-    assert set(train.run.live_logs({})) == {"metrics.jsonl", "reliance.jsonl"}
-    assert "tensorboard" in train.run.live_logs({"logger": "tensorboard"})
+def test_training_and_pretraining_declare_their_live_logs():
+    from stages import pretrain
+
+    for stage in (train, pretrain):
+        assert set(stage.run.live_logs({})) == {"metrics.jsonl", "reliance.jsonl"}
+        assert "tensorboard" in stage.run.live_logs({"logger": "tensorboard"})
 
 
 def test_tensorboard_logger_writes_the_jsonl_scalars_as_events(tmp_path):
