@@ -129,13 +129,12 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
     todo = [s for s in seeds if raw.read_attrs(raw.episode_path(episodes_dir, s)) is None]
     start = time.perf_counter()
     done = len(seeds) - len(todo)
-    progress(done, len(seeds), f"collect {config.task}: {done} resumed")
+    progress(done, len(seeds), f"{done} resumed" if done else "episodes")
     if config.human:
         if where.workers > 1 or where.backend != "local":
             raise BadInput("a person's collect runs in this process: workers 1, backend local")
         discarded = _collect_human(config, episodes_dir, todo, keys, countdown_s,
-                                   lambda n: progress(done + n, len(seeds),
-                                                      f"collect {config.task}"))
+                                   lambda n: progress(done + n, len(seeds), "episodes"))
         records = [raw.read_attrs(raw.episode_path(episodes_dir, s)) for s in seeds]
         if not any(records):
             raise StageFailed(f"collect session {config.session}: no episode was kept, "
@@ -148,7 +147,7 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
     jobs = [(asdict(config), episodes_dir, s) for s in todo]
     for _ in map_jobs(_collect_one, jobs, where):
         done += 1
-        progress(done, len(seeds), f"collect {config.task}")
+        progress(done, len(seeds), "episodes")
     records = [raw.read_attrs(raw.episode_path(episodes_dir, s)) for s in seeds]
     summary = _summary(config, records, time.perf_counter() - start, len(seeds) - len(todo))
     if (out_dir / PREVIEW_FILE).exists():

@@ -173,7 +173,7 @@ def run(
         "sync": SYNC_METHOD,
     }
     samples = 0
-    progress(0, len(kept), "convert")
+    progress(0, len(kept), "episodes")
     with DatasetWriter(dataset_path) as writer:
         writer.set_env_args(env_args)
         for i, ep in enumerate(kept):
@@ -188,7 +188,7 @@ def run(
             split = schema.VALID if i in valid_idx else schema.TRAIN
             writer.add_demo(schema.demo_name(i), obs, actions, times, attrs, split=split)
             samples += len(times)
-            progress(i + 1, len(kept), f"convert {ep.path.name}")
+            progress(i + 1, len(kept), ep.path.name)
     info = validate_dataset(dataset_path)
 
     summary = {

@@ -78,7 +78,7 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     final = out_dir / FEATURES_FILE
     generator = torch.Generator().manual_seed(config.seed)
-    progress(0, len(info.demos), "features")
+    progress(0, len(info.demos), "demos")
     # built in memory and written with plain I/O (stages.data.files): a full disk is one error
     with TorchSettings(threads), torch.no_grad(), h5py.File(info.path, "r") as src, \
             h5py.File(memory_name(final), "w", driver="core", backing_store=False) as dst:
@@ -97,7 +97,7 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
                     feats = [net.camera_feature(camera, v) for v in views]  # (b, D) each
                     out.append(torch.stack(feats, dim=1))  # (b, 1 + copies, D)
                 group.create_dataset(camera, data=torch.cat(out).numpy())
-            progress(i + 1, len(info.demos), f"features {demo}")
+            progress(i + 1, len(info.demos), demo)
         dst.flush()
         image = dst.id.get_file_image()
     write_bytes_atomic(final, image)

@@ -119,11 +119,11 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
             for i, s in enumerate(seeds)]
     start = time.perf_counter()
     records: list[dict[str, Any]] = []
-    progress(0, trials, f"eval {task_name}/{config.variant}")
+    progress(0, trials, "trials")
     alone = where.workers <= 1 and where.backend == "local"
     for record in map_jobs(_trial, jobs, where, initializer=None if alone else _one_thread):
         records.append(record)
-        progress(len(records), trials, _progress_text(task_name, config, records))
+        progress(len(records), trials, _progress_text(records))
     results = _results(config, task_name, ckpt_config, checkpoint, records,
                        time.perf_counter() - start)
     (out_dir / RESULTS_FILE).write_text(json.dumps(results, indent=2))
@@ -147,9 +147,9 @@ def policy_dir(checkpoint: Path, snapshot: int) -> Path:
     return path
 
 
-def _progress_text(task: str, config: EvalConfig, records: list[dict]) -> str:
-    won = sum(r["success"] for r in records)
-    return f"eval {task}/{config.variant}: {won} of {len(records)} trials succeeded"
+def _progress_text(records: list[dict]) -> str:
+    """What the progress line says after each trial (the console names the stage)."""
+    return f"{sum(r['success'] for r in records)} of {len(records)} trials succeeded"
 
 
 def _results(config, task_name, ckpt_config, checkpoint, records, wall_s) -> dict[str, Any]:
