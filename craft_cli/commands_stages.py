@@ -46,7 +46,7 @@ from stages.train import TrainConfig
 
 @guard
 @options_from(CollectConfig, "episodes", "seed", "variant", "operator", "session", "camera_size",
-              "rate_hz", "perturb_rad", "perturb_tau_s", into="settings")
+              "rate_hz", "search", "perturb_rad", "perturb_tau_s", into="settings")
 @options_from(Runtime, into="runtime")
 def collect(
     ctx: typer.Context,

@@ -177,7 +177,7 @@ class Recipe:
 # table -> (its own keys, its stage config, the config fields set by main keys, plural -> field)
 TABLES: dict[str, tuple[type, type, tuple[str, ...], dict[str, str]]] = {
     "collect": (CollectTable, CollectConfig,
-                ("episodes", "seed", "variant", "operator", "camera_size", "perturb_rad",
+                ("episodes", "seed", "variant", "operator", "camera_size", "search", "perturb_rad",
                  "perturb_tau_s"),
                 {"tasks": "task"}),
     "convert": (StageTable, ConvertConfig, ("rate_hz", "image_size"), {}),

@@ -69,6 +69,12 @@ class CollectConfig:
         POLICY_RATE_HZ, "Command rate: the leader's joints are sent to the follower, and a policy "
         "trained on these demos acts, this often (the action contract, stages.sim.command).",
         above=0, high=100, unit="Hz", name="rate")
+    search: str = setting(
+        "", "The insertion operators' search on the face: spiral (an Archimedean spiral about "
+        "the hole's estimate, steered by eye) | field (the hand led along the spiral's "
+        "direction at the peg's place: a function of where the peg is) | servo (a fresh look "
+        "at the offset every tick); '': the task's own (spiral).",
+        choices=("", "spiral", "field", "servo"))
     perturb_rad: float = setting(
         0.0, "DART-style recovery data: Gaussian noise of this std on every joint target sent "
         "to the follower, drawn each policy tick from the episode's own stream; the operator "
@@ -98,6 +104,10 @@ class CollectConfig:
         if self.human and not self.session:
             raise BadInput(f"collect.operator = {self.operator} is a person: the config needs a "
                            "session id (craft collect makes one)")
+        searches = getattr(getattr(task, "operator", None), "SEARCHES", ())
+        if self.search and self.search not in searches:
+            raise BadInput(f"collect.search = {self.search!r}: the {self.task} operator does "
+                           f"not search a face (only the insertion tasks' do)")
         if self.human and self.perturb_rad:
             raise BadInput(f"collect.perturb_rad = {self.perturb_rad:g}: perturbations are for the "
                            "scripted operator (a person's demos are recorded as driven)")
@@ -187,6 +197,8 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
     env = _env(config)
     env.reset(seed, split="train")
     operator = task.make_operator(env, seed_streams.rng("train", seed, seed_streams.OPERATOR))
+    if config.search:
+        operator.SEARCH = config.search  # this operator's, over its class's
     perturb = None
     if config.perturb_rad:  # its own stream: the scene and the operator draw as without it
         perturb = Perturbation(seed_streams.rng("train", seed, seed_streams.PERTURB),
@@ -194,7 +206,8 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
                                NQ_ARM)
     streams = run_episode(env, operator, perturb=perturb)
     _write(config, env, streams, episodes_dir, seed,
-           {"operator": config.operator, "perturb_rad": config.perturb_rad})
+           {"operator": config.operator, "search": config.search or "default",
+            "perturb_rad": config.perturb_rad, "perturb_tau_s": config.perturb_tau_s})
 
 
 class Perturbation:

@@ -36,6 +36,7 @@ class CollectConfig:
     operator: str = "scripted"
     camera_size: int = 128
     rate_hz: float = 20.0
+    search: str = ""
     perturb_rad: float = 0.0
     perturb_tau_s: float = 0.0
 

@@ -80,6 +80,16 @@ def test_perturbed_demos_record_the_operators_command_and_recover(collected, tmp
         collect.CollectConfig(perturb_rad=0.5)
 
 
+def test_the_search_is_a_setting_of_the_insertions_collect(tmp_path):
+    collect.run(collect.CollectConfig(episodes=1, camera_size=16, search="field"), {}, tmp_path)
+    with h5py.File(raw.episode_path(tmp_path / "episodes", 0)) as f:
+        assert f.attrs["success"] and f.attrs["search"] == "field"
+    with pytest.raises(BadInput, match="the wipe_whiteboard operator does not search a face"):
+        collect.CollectConfig(task="wipe_whiteboard", search="field")
+    with pytest.raises(BadInput, match="search"):
+        collect.CollectConfig(search="zigzag")
+
+
 def test_a_smooth_perturbation_is_an_ou_process_of_the_same_std():
     tau, dt, sigma = 0.5, 0.05, 0.003
     draw = collect.Perturbation(np.random.default_rng(0), sigma, tau, dt, 7)

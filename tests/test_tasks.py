@@ -79,6 +79,35 @@ def test_servo_search_moves_on_the_seen_offset_and_finds_the_hole_in_one_search(
     np.testing.assert_allclose(operator.xy, -ShaftOperator.SERVO_GAIN * (np.r_[0.002, 0.0] + eye))
 
 
+def test_field_search_moves_on_where_the_peg_is_and_finds_the_hole():
+    """SEARCH = "field": the hand led FIELD_LEAD_M ahead of the seen peg, around the estimate
+    and a little out; the same place gives the same move whatever came before."""
+    from stages.sim.teleop import OperatorView
+    from stages.tasks.insertion import ShaftOperator
+
+    def field(operator):
+        operator.SEARCH = "field"
+        return operator
+
+    env = Env(get_task("shaft_in_hole"), render=False)
+    env.reset(0, split="train")
+    operator, phases = scripted_episode(env, 0, wrap=field)
+    assert env.success(), env.metrics()
+    assert "search" in phases, phases
+    R = np.diag([1.0, -1.0, -1.0])  # the peg pointing down
+    operator.phase, operator.surface_z = "search", 0.1
+    moves = []
+    for before in ([0.0, 0.001], [0.002, 0.0]):  # another history, then the same place
+        for offset in (before, [0.002, 0.0]):
+            tcp = np.r_[operator.est[:2] - operator.eye_bias + offset, 0.2]
+            operator.field(OperatorView(0.0, tcp, np.zeros(3), tcp, R), 0.1, 0.0)
+        moves.append(operator.xy - (tcp[:2] + operator.eye_bias))
+    np.testing.assert_array_equal(moves[0], moves[1])
+    lead = moves[0]
+    assert np.hypot(*lead) == pytest.approx(ShaftOperator.FIELD_LEAD_M)
+    assert lead[1] > 0 and 0 < lead[0] < 0.1 * lead[1]  # around (+y at +x), a little out
+
+
 def test_jam_is_plain_in_tau_ext():
     """Pressing the shaft on the fixture's top face (off the hole) shows in tau_ext."""
     from stages.sim.kinematics import GRIPPER_DOWN

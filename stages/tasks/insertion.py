@@ -180,11 +180,17 @@ class InsertionOperator(ScriptedOperator):
     only a policy that sees the offset to a fraction of a millimetre: base, from 64 px images,
     learns a feedback it cannot close and drifts 2–5 cm off (4/20, against the spiral's 13/20,
     docs/fit.md). The spiral is the default: a blind sweep that needs no such precision.
+    "field": the hand FIELD_LEAD_M ahead of the seen peg along an outward spiral's direction
+    at the peg's place about the estimate: the move is a function of where the peg is relative
+    to the hole (plus the estimate's error, fixed per look), not of a clock or a correction
+    summed over the search.
     """
 
     LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = -np.inf, False, False, False
     SEARCH = "spiral"
+    SEARCHES = ("spiral", "servo", "field")  # craft collect --search picks one per collect
     SERVO_EYE_M, SERVO_TAU_S, SERVO_GAIN, SERVO_DROP_M, SERVO_GIVE_UP_S = 0.001, 0.1, 0.02, 0.0015, 3.0
+    FIELD_LEAD_M = 0.002  # with SEARCH = "field": how far the hand leads the seen peg
 
     def __init__(self, task: Insertion, state: HoleState, tcp_start, rng: np.random.Generator):
         super().__init__(tcp_start, rng)
@@ -244,6 +250,8 @@ class InsertionOperator(ScriptedOperator):
     def search(self, view: OperatorView, tip_z: float, t: float) -> None:
         if self.SEARCH == "servo":
             return self.servo(view, tip_z, t)
+        if self.SEARCH == "field":
+            return self.field(view, tip_z, t)
         path = self.spiral.step(self.est[:2])
         # watch the peg and steer it onto the spiral: contact drags it sideways
         seen = view.follower_tcp_pos[:2] + self.eye_bias
@@ -261,6 +269,28 @@ class InsertionOperator(ScriptedOperator):
                 self.correction[:] = 0.0
             self.xy = self.est[:2].copy()
             self.goto("descend", t)
+
+    def field(self, view: OperatorView, tip_z: float, t: float) -> None:
+        """One tick of the field search: the hand FIELD_LEAD_M ahead of the seen peg along an
+        outward Archimedean spiral's direction at the peg's place about the estimate (around
+        it, and out by the pitch a turn); past SEARCH_RADIUS_M, look again. The move follows
+        from where the peg is now, not from a clock or a sum the images cannot show."""
+        seen = view.follower_tcp_pos[:2] + self.eye_bias
+        r = seen - self.est[:2]
+        d = float(np.hypot(*r))
+        if tip_z < self.surface_z - self.DROP_M or self.fz < self.LOST_N:
+            if self.STOP_AT_DROP:
+                self.xy = view.leader_tcp_pos[:2].copy()
+            return self.goto("insert", t)
+        if d > self.SEARCH_RADIUS_M:
+            self.look()
+            self.z_target = self.top + self.AGAIN_M
+            self.xy = self.est[:2].copy()
+            return self.goto("descend", t)
+        out = r / d if d > 1e-9 else np.array([1.0, 0.0])
+        along = np.array([-out[1], out[0]])  # counter-clockwise
+        step = along + min(self.SPIRAL_PITCH_M / (2 * np.pi * max(d, self.MIN_RADIUS_M)), 1.0) * out
+        self.xy = seen + self.FIELD_LEAD_M * step / np.hypot(*step)
 
     def servo(self, view: OperatorView, tip_z: float, t: float) -> None:
         """One tick of the servo search: the seen offset of the tip from the hole, low-passed,
