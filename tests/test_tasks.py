@@ -51,6 +51,21 @@ def test_shaft_success_true_on_scripted_insertion_false_when_idle():
     assert not env.success()
 
 
+def _shaft_scene_0_searching(search: str):
+    """shaft_in_hole's train scene 0 run by its operator with ``search``, which succeeds:
+    (the operator that ran, its phases)."""
+
+    def searching(operator):
+        operator.SEARCH = search
+        return operator
+
+    env = Env(get_task("shaft_in_hole"), render=False)
+    env.reset(0, split="train")
+    operator, phases = scripted_episode(env, 0, wrap=searching)
+    assert env.success(), env.metrics()
+    return operator, phases
+
+
 def test_servo_search_moves_on_the_seen_offset_and_finds_the_hole_in_one_search():
     """The insertions' other search (SEARCH = "servo"): each tick the hand moves against the
     tip's seen offset from the hole, no spiral angle or per-look bias; on scene 0 the shaft
@@ -58,14 +73,7 @@ def test_servo_search_moves_on_the_seen_offset_and_finds_the_hole_in_one_search(
     from stages.sim.teleop import OperatorView
     from stages.tasks.insertion import ShaftOperator
 
-    def servo(operator):
-        operator.SEARCH = "servo"
-        return operator
-
-    env = Env(get_task("shaft_in_hole"), render=False)
-    env.reset(0, split="train")
-    operator, phases = scripted_episode(env, 0, wrap=servo)
-    assert env.success(), env.metrics()
+    operator, phases = _shaft_scene_0_searching("servo")
     assert phases.count("search") == 1 and "backoff" not in phases, phases
     # a first look with the tip 2 mm off along +x: the hand moves SERVO_GAIN of what is seen
     # (the true offset plus this look's eye error, drawn fresh) back along -x
@@ -85,14 +93,7 @@ def test_field_search_moves_on_where_the_peg_is_and_finds_the_hole():
     from stages.sim.teleop import OperatorView
     from stages.tasks.insertion import ShaftOperator
 
-    def field(operator):
-        operator.SEARCH = "field"
-        return operator
-
-    env = Env(get_task("shaft_in_hole"), render=False)
-    env.reset(0, split="train")
-    operator, phases = scripted_episode(env, 0, wrap=field)
-    assert env.success(), env.metrics()
+    operator, phases = _shaft_scene_0_searching("field")
     assert "search" in phases, phases
     R = np.diag([1.0, -1.0, -1.0])  # the peg pointing down
     operator.phase, operator.surface_z = "search", 0.1
