@@ -83,11 +83,12 @@ def test_report_has_table_and_figures(tmp_path: Path) -> None:
     text = md.read_text()
     assert text.startswith("# shaft report")
     assert (
-        "| task | eval variant | policy | train variant | successes/trials | rate | Wilson 95% CI |"
+        "| task | eval variant | policy | train variant | training seed | policy at | "
+        "successes/trials | rate | Wilson 95% CI |"
     ) in text
-    assert "| shaft_in_hole | nominal | flow | craft | 7/10 | 70.0% | [39.7%, 89.2%] |" in text
-    assert "| shaft_in_hole | nominal | flow | base | 2/10 | 20.0% |" in text
-    assert "| shaft_in_hole | ood-object | flow | craft | 5/10 |" in text
+    assert "| shaft_in_hole | nominal | flow | craft | – | final | 7/10 | 70.0% | [39.7%, 89.2%] |" in text
+    assert "| shaft_in_hole | nominal | flow | base | – | final | 2/10 | 20.0% |" in text
+    assert "| shaft_in_hole | ood-object | flow | craft | – | final | 5/10 |" in text
     assert "1000–1009" in text and "60.68" in text  # seeds and the paper's numbers
     assert "unreadable line" in text
     for png in ("success.png", "training.png"):

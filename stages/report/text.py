@@ -7,6 +7,7 @@ import html
 from pathlib import Path
 from typing import Any
 
+from stages.report.curves import run_labels
 from stages.report.diagnosis import HEADER as DIAGNOSIS_HEADER
 from stages.report.diagnosis import diagnose
 from stages.report.loading import CHECKPOINT_COLUMNS, Result, is_number, load_checkpoints
@@ -14,30 +15,29 @@ from stages.report.reintegration import HEADER as REINTEGRATION_HEADER
 from stages.report.reintegration import Reintegration, reintegration, verdict
 from stages.report.tables import PAPER_NOTE, PaperTable
 
-_HEADER = (
-    "task",
-    "eval variant",
-    "policy",
-    "train variant",
-    "successes/trials",
-    "rate",
-    "Wilson 95% CI",
-)
+_HEADER = ("task", "eval variant", "policy", "train variant", "training seed", "policy at",
+           "successes/trials", "rate", "Wilson 95% CI")
 
 
-def _rows(results: list[Result]) -> list[tuple[str, ...]]:
-    return [
-        (
-            r.task,
-            r.variant,
-            r.policy,
-            r.train_variant,
-            f"{r.successes}/{r.trials}",
-            f"{100 * r.rate:.1f}%",
+def _rows(results: list[Result]) -> tuple[tuple[str, ...], list[tuple[str, ...]]]:
+    """The success table's header and rows: one per result, with its training seed and the
+    policy's point along its run (the final policy, or a snapshot's step and epochs), and a
+    run column where runs differ in their settings."""
+    labels = run_labels(results)
+    runs = any(labels.get(r.source) for r in results)
+    header = (*_HEADER[:4], "run", *_HEADER[4:]) if runs else _HEADER
+    rows = []
+    for r in results:
+        at = "final" if r.step is None else (
+            f"step {r.step} ({r.epochs:g} epochs)" if r.epochs is not None else f"step {r.step}")
+        rows.append((
+            r.task, r.variant, r.policy, r.train_variant,
+            *((labels.get(r.source) or "–",) if runs else ()),
+            "–" if r.train_seed is None else str(r.train_seed), at,
+            f"{r.successes}/{r.trials}", f"{100 * r.rate:.1f}%",
             f"[{100 * r.wilson95[0]:.1f}%, {100 * r.wilson95[1]:.1f}%]",
-        )
-        for r in results
-    ]
+        ))
+    return header, rows
 
 
 def _trial_stats(r: Result) -> str:
@@ -196,10 +196,10 @@ def markdown_report(title: str, results: list[Result], notes: list[str], relianc
     if torque:
         paper += ["## Torque traces: a success and a failure (the paper's Fig. 5)", "",
                   "![torque traces](torque.png)", ""]
-    rows = _rows(results)
+    header, rows = _rows(results)
     table = [
-        "| " + " | ".join(_HEADER) + " |",
-        "|" + "|".join("---" for _ in _HEADER) + "|",
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join("---" for _ in header) + "|",
         *("| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows),
     ]
     parts = [
@@ -296,7 +296,7 @@ def html_report(title: str, results: list[Result], notes: list[str], figures: li
         "body{font-family:sans-serif;max-width:60em;margin:2em auto}"
         "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.3em .6em}"
         "img{max-width:100%}</style></head><body>"
-        f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2>{_html_table(_HEADER, _rows(results))}"
+        f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2>{_html_table(*_rows(results))}"
         f"{imgs}{extra}<h2>Trials</h2><ul>{details}</ul>"
         + (f"<h2>Notes</h2><ul>{note_items}</ul>" if notes else "")
         + f"<h2>Paper context</h2><p>{paper_note}</p></body></html>\n"
