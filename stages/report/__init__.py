@@ -53,7 +53,6 @@ from stages.report.loading import (
     RELIANCE_KEYS,
     TRAINING_CURVES,
     curriculum_runs,
-    load_curves,
     load_result,
     read_runs,
     training_runs,
@@ -157,14 +156,13 @@ def run(
     progress(0, 3, "report: results")
 
     runs, notes = read_runs(results)  # every checkpoint's metrics.jsonl, read once
-    curves = load_curves(runs)
     progress(1, 3, "report: figures")
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
     plot_success(results, success_png)
     plot_training(training_runs(runs), training_png)
     reliance_png = out_dir / "reliance.png"
     figures = [success_png, training_png]
-    if plot_reliance(curves, reliance_png):
+    if plot_reliance(runs, reliance_png):
         figures.append(reliance_png)
     curriculum_png = out_dir / "curriculum.png"
     if plot_curriculum(curriculum_runs(runs), curriculum_png):

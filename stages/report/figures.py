@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from stages.common.metrics import wilson_interval
-from stages.report.loading import Result
+from stages.report.loading import Result, Run, Series
 from stages.report.tables import pooled_counts
 
 
@@ -148,30 +148,60 @@ def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
     _save(plt, fig, path)
 
 
-def plot_reliance(
-    curves: dict[str, dict[str, tuple[list[float], list[float]]]], path: Path
-) -> bool:
-    """How much the actions move when torque/proprio vs images are swapped, over training.
+def plot_reliance(runs: list[Run], path: Path) -> bool:
+    """How much the actions move when the proprioception (torque for CRAFT) vs the images are
+    swapped for another sample's, over training: small multiples, a panel per task (rows) and
+    backbone (columns) on shared axes, a colour per train variant (the mean over its seeds, the
+    band their range), solid for the proprioception swap and dashed for the images', one
+    legend outside the data. False (nothing written) when no checkpoint logged it."""
+    import numpy as np
 
-    Returns False (and writes nothing) when no checkpoint logged the diagnostic.
-    """
-    drawn = {label: s for label, s in curves.items() if s.get("reliance/proprio", ([], []))[0]}
-    if not drawn:
+    panels: dict[tuple[str, str], dict[str, list[Series]]] = {}
+    for r, series in runs:
+        if series.get("reliance/proprio", ([], []))[0]:
+            panels.setdefault((r.task, r.policy), {}).setdefault(r.train_variant, []).append(series)
+    if not panels:
         return False
+    tasks = sorted({t for t, _ in panels})
+    policies = sorted({p for _, p in panels})
+    variants = sorted({v for per in panels.values() for v in per})
+    colour = {v: f"C{i}" for i, v in enumerate(variants)}
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 4.0))
-    for i, (label, series) in enumerate(drawn.items()):
-        colour = f"C{i}"
-        for key, style in (("proprio", "-"), ("images", "--")):
-            steps, values = series[f"reliance/{key}"]
-            ax.plot(steps, values, style, color=colour, marker="o", markersize=3,
-                    label=f"{label}: swap {'proprio/torque' if key == 'proprio' else 'images'}")
-    ax.set_xlabel("step")
-    ax.set_ylabel("action change (normalised L2)")
-    ax.set_title("modality reliance: what the actions depend on")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize="x-small")
-    _save(plt, fig, path)
+    fig, axes = plt.subplots(len(tasks), len(policies), sharex=True, sharey=True,
+                             figsize=(3.4 * len(policies) + 1.8, 2.3 * len(tasks) + 0.8),
+                             squeeze=False)
+    for (task, policy), per in panels.items():
+        ax = axes[tasks.index(task), policies.index(policy)]
+        for variant, seeds in sorted(per.items()):
+            for key, style in (("proprio", "-"), ("images", "--")):
+                curves = [s[f"reliance/{key}"] for s in seeds if s[f"reliance/{key}"][0]]
+                n = min(len(c[0]) for c in curves)
+                steps = np.asarray(curves[0][0][:n])
+                values = np.asarray([c[1][:n] for c in curves])
+                ax.plot(steps, values.mean(0), style, color=colour[variant], linewidth=1.4)
+                if len(curves) > 1:
+                    ax.fill_between(steps, values.min(0), values.max(0), color=colour[variant],
+                                    alpha=0.12, linewidth=0)
+    for row, task in enumerate(tasks):
+        axes[row, 0].set_ylabel(f"{task}\naction change", fontsize="small")
+    for col, policy in enumerate(policies):
+        axes[0, col].set_title(policy, fontsize="medium")
+        axes[-1, col].set_xlabel("training step")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=colour[v], linewidth=2, label=v) for v in variants]
+    handles += [Line2D([], [], color="0.3", linestyle="-", label="swap proprio / torque"),
+                Line2D([], [], color="0.3", linestyle="--", label="swap images")]
+    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(1.0, 0.5),
+               fontsize="small", frameon=False)
+    fig.suptitle("modality reliance: how far the actions move when one input is\nswapped "
+                 "for another sample's (normalised L2; mean over seeds, band: range)",
+                 fontsize="small")
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
     return True
 
 
