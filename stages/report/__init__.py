@@ -150,7 +150,9 @@ def run(
     if not sources:
         raise BadInput("report needs at least one eval results artifact (inputs['results'])")
     results = [load_result(Path(p)) for p in sources]
-    results.sort(key=lambda r: (r.task, r.variant, r.policy, r.train_variant, str(r.source)))
+    results.sort(key=lambda r: (r.task, r.variant, r.policy, r.train_variant,
+                                -1 if r.train_seed is None else r.train_seed,
+                                r.step or 0, str(r.source)))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     progress(0, 3, "report: results")

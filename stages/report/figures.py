@@ -37,9 +37,10 @@ def plot_success(results: list[Result], path: Path) -> None:
     eval variant; a variant keeps its colour across panels.
 
     Results sharing a bar (several training seeds) are pooled: their trials are summed and
-    the Wilson interval is that of the pooled counts."""
+    the Wilson interval is that of the pooled counts. Each run's final policy only: the
+    snapshots along a run are the learning curves' (``learning_curves.png``)."""
     plt = _pyplot()
-    pooled = pooled_counts(results)
+    pooled = pooled_counts([r for r in results if r.final] or results)
     tasks = sorted({task for task, _, _ in pooled})
     labels = sorted({label for _, _, label in pooled})
     colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
@@ -51,7 +52,7 @@ def plot_success(results: list[Result], path: Path) -> None:
         present = [label for label in labels if any((task, v, label) in pooled for v in groups)]
         width = 0.8 / len(present)
         for j, label in enumerate(present):
-            xs, ys, err_lo, err_hi = [], [], [], []
+            xs, ys, err_lo, err_hi, counts = [], [], [], [], []
             for g, variant in enumerate(groups):
                 if (task, variant, label) not in pooled:
                     continue
@@ -62,10 +63,18 @@ def plot_success(results: list[Result], path: Path) -> None:
                 ys.append(rate)
                 err_lo.append(max(0.0, rate - lo))
                 err_hi.append(max(0.0, hi - rate))
+                counts.append((s, n, hi))
             ax.bar(xs, ys, width * 0.92, label=label, color=colours[label],
                    yerr=[err_lo, err_hi], capsize=2)
-        ax.set_xticks(range(len(groups)), groups)
-        ax.set_ylim(0.0, 1.05)
+            # a 0% bar has no height: a marker of its colour at the floor says whose it is
+            ax.plot(xs, [0.0] * len(xs), "s", color=colours[label], markersize=4, clip_on=False)
+            for x, (s, n, hi) in zip(xs, counts):  # the counts, above the whisker
+                ax.text(x, hi + 0.02, f"{s}/{n}", ha="center", va="bottom", rotation=90,
+                        fontsize="xx-small")
+        ax.set_xticks(range(len(groups)), [g.replace(" (", "\n(") for g in groups])
+        ax.set_xlim(-0.5, len(groups) - 0.5)
+        ax.set_ylim(0.0, 1.18)
+        ax.set_yticks([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
         ax.set_title(task, fontsize="medium")
         ax.set_ylabel("success rate")
         ax.grid(axis="y", alpha=0.3)

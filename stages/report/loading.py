@@ -55,6 +55,11 @@ class Result:
     train_config: dict[str, Any] | None = None  # every training setting, where given
 
     @property
+    def final(self) -> bool:
+        """The run's final policy (not a snapshot kept along it)."""
+        return self.step is None or self.step == self.steps
+
+    @property
     def rate(self) -> float:
         return self.successes / self.trials if self.trials else 0.0
 

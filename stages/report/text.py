@@ -28,8 +28,8 @@ def _rows(results: list[Result]) -> tuple[tuple[str, ...], list[tuple[str, ...]]
     header = (*_HEADER[:4], "run", *_HEADER[4:]) if runs else _HEADER
     rows = []
     for r in results:
-        at = "final" if r.step is None else (
-            f"step {r.step} ({r.epochs:g} epochs)" if r.epochs is not None else f"step {r.step}")
+        at = "final" if r.final else f"step {r.step}"
+        at += f" ({r.epochs:g} epochs)" if r.epochs is not None else ""
         rows.append((
             r.task, r.variant, r.policy, r.train_variant,
             *((labels.get(r.source) or "–",) if runs else ()),
