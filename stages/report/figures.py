@@ -99,7 +99,7 @@ def _smooth(values: Any, window: int) -> Any:
 
     if window <= 1 or len(values) < 3:
         return np.asarray(values, dtype=float)
-    kernel = np.ones(window)
+    kernel = np.ones(min(window, len(values)))  # "same" is as long as the longer of the two
     padded = np.convolve(values, kernel, mode="same")
     counts = np.convolve(np.ones(len(values)), kernel, mode="same")
     return padded / counts
@@ -214,34 +214,66 @@ def plot_reliance(runs: list[Run], path: Path) -> bool:
     return True
 
 
+def _seed_band(ax: Any, seeds: list[Series], key: str, style: str, colour: str,
+               smooth: int = 1) -> None:
+    """One curve per variant: the mean over its seeds of ``key`` (moving average of
+    ``smooth`` points), and the range of the seeds as a band."""
+    import numpy as np
+
+    curves = [s[key] for s in seeds if s.get(key, ([], []))[0]]
+    if not curves:
+        return
+    n = min(len(c[0]) for c in curves)
+    steps = np.asarray(curves[0][0][:n])
+    values = np.asarray([_smooth(c[1][:n], smooth) for c in curves])
+    ax.plot(steps, values.mean(0), style, color=colour, linewidth=1.4)
+    if len(curves) > 1:
+        ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.15,
+                        linewidth=0)
+
+
+CURRICULUM_PANELS = (("kl", "KL of the bottleneck [nats]"), ("lambda", "λ, the KL's weight"),
+                     ("reliance/images", "image reliance [normalised L2]"))
+
+
 def plot_curriculum(runs: dict[tuple[str, str], dict[str, list[tuple]]], path: Path) -> bool:
-    """The VIB curriculum per (task, backbone): KL, λ and the image reliance over training of
-    every CRAFT run (solid) next to the matching base runs (dashed). False if there is none."""
+    """The VIB curriculum per (task, backbone), a row each: the KL, λ and the image reliance
+    over training, a column each on shared, labelled axes; CRAFT solid, base dashed (its
+    image reliance only: base has no bottleneck), the mean over the seeds with their range as
+    a band; one legend outside the data. False if there is no CRAFT run."""
     if not runs:
         return False
     plt = _pyplot()
-    panels = (("kl", "KL [nats]"), ("lambda", "λ (VIB weight)"),
-              ("reliance/images", "image reliance"))
-    fig, axes = plt.subplots(len(runs), 3, figsize=(11.0, 2.6 * len(runs)), squeeze=False)
-    for row, ((task, policy), variants) in enumerate(sorted(runs.items())):
-        for col, (key, title) in enumerate(panels):
+    rows = sorted(runs)
+    fig, axes = plt.subplots(len(rows), 3, figsize=(10.5, 1.9 * len(rows) + 1.0),
+                             sharex=True, sharey="col", squeeze=False)
+    colours = {"craft": "C3", "base": "C0"}
+    for row, (task, policy) in enumerate(rows):
+        variants = runs[(task, policy)]
+        for col, (key, _) in enumerate(CURRICULUM_PANELS):
             ax = axes[row, col]
             for variant, style in (("craft", "-"), ("base", "--")):
-                for i, (seed, series) in enumerate(variants[variant]):
-                    steps, values = series.get(key, ([], []))
-                    if steps and (key == "reliance/images" or variant == "craft"):
-                        ax.plot(steps, values, style, color=f"C{i}", linewidth=1.2,
-                                marker="o" if key.startswith("reliance") else None,
-                                markersize=3, label=f"{variant} seed {seed}")
-            ax.set_title(f"{task}, {policy}: {title}", fontsize="small")
+                if variant == "base" and key != "reliance/images":
+                    continue
+                seeds = [series for _, series in variants[variant]]
+                _seed_band(ax, seeds, key, style, colours[variant],
+                           smooth=25 if key == "kl" else 1)
             ax.grid(alpha=0.3)
-            if key == "kl":
-                ax.set_yscale("symlog", linthresh=1.0)
-        if axes[row, 2].get_legend_handles_labels()[0]:
-            axes[row, 2].legend(fontsize="x-small")
-    for ax in axes[-1]:
-        ax.set_xlabel("step")
-    _save(plt, fig, path)
+        axes[row, 0].set_ylabel(f"{task}\n{policy}", fontsize="small")
+    for col, (key, title) in enumerate(CURRICULUM_PANELS):
+        axes[0, col].set_title(title, fontsize="small")
+        axes[-1, col].set_xlabel("training step")
+        if key == "kl":
+            axes[0, col].set_yscale("symlog", linthresh=1.0)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color="C3", linestyle="-", label="craft (VIB + torque)"),
+               Line2D([], [], color="C0", linestyle="--", label="base (image reliance)")]
+    fig.legend(handles=handles, loc="upper center", ncol=2, fontsize="small", frameon=False,
+               bbox_to_anchor=(0.5, 1.0))
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.45 / (1.9 * len(rows) + 1.0)))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
     return True
 
 
