@@ -135,17 +135,13 @@ def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
             window = max(1, n // 50)
             values = np.stack([_smooth(np.asarray(c[1][:n]), window) for c in curves])
             colour = colours[label]
-            seeds_text = f" ({len(curves)} seeds)" if len(curves) > 1 else ""
-            ax.plot(steps, values.mean(axis=0), color=colour, linewidth=1.4,
-                    label=label + seeds_text)
+            ax.plot(steps, values.mean(axis=0), color=colour, linewidth=1.4, label=label)
             if len(curves) > 1:
                 ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=colour,
                                 alpha=0.2, linewidth=0)
             drawn += 1
         if drawn:
             ax.set_yscale("log")
-            ax.legend(fontsize="x-small", title="policy/train variant",
-                      title_fontsize="x-small")
         else:
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
         ax.set_title(task, fontsize="medium")
@@ -154,7 +150,14 @@ def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
         ax.grid(alpha=0.3, which="both")
     fig.suptitle("training: task loss per task (mean over seeds; band: min–max over seeds)",
                  fontsize="medium")
-    _save(plt, fig, path)
+    if colours:  # one legend for every panel, outside the data
+        handles = [plt.Line2D([], [], color=c, linewidth=2) for c in colours.values()]
+        fig.legend(handles, list(colours), fontsize="small", title="policy/train variant",
+                   title_fontsize="small", loc="center left", bbox_to_anchor=(1.0, 0.5),
+                   frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
 
 
 def plot_reliance(runs: list[Run], path: Path) -> bool:
