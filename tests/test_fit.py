@@ -111,7 +111,7 @@ def test_the_report_draws_learning_curves_and_the_settings_ablation(tmp_path):
     assert "9/10 at 20 epochs" in md  # the run peaked before its end
     # the success table tells the runs, training seeds and snapshots apart
     assert ("| shaft_in_hole | nominal (valid scenes) | flow | base | action_mode=ee | 0 | "
-            "step 200 (20 epochs) | 9/10 |") in md
+            "step 200 (20.0 epochs) | 9/10 |") in md
     cells = json.loads((out / "cells.json").read_text())
     held = [c for c in cells if c["eval_variant"] == "nominal"]
     assert len(held) == 1 and held[0]["run"] == "action_mode=ee" and held[0]["epochs"] == 30

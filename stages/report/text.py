@@ -29,7 +29,7 @@ def _rows(results: list[Result]) -> tuple[tuple[str, ...], list[tuple[str, ...]]
     rows = []
     for r in results:
         at = "final" if r.final else f"step {r.step}"
-        at += f" ({r.epochs:g} epochs)" if r.epochs is not None else ""
+        at += f" ({r.epochs:.1f} epochs)" if r.epochs is not None else ""
         rows.append((
             r.task, r.variant, r.policy, r.train_variant,
             *((labels.get(r.source) or "–",) if runs else ()),
