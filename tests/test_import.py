@@ -147,6 +147,10 @@ def test_train_on_an_import_and_on_a_plain_file(tmp_path: Path, capsys) -> None:
     source = tmp_path / "mine.hdf5"
     robomimic_file(source, masks=False)  # no masks: convert's seeded split
     cache = tmp_path / "cache"
+    # the robomimic file itself: the error names the command that makes it a craft dataset
+    code, _, err = cli(capsys, cache, "train", str(source))
+    assert code == 2 and "a robomimic-style file" in err
+    assert f"craft convert --from robomimic {source}" in err
     code, out, err = cli(capsys, cache, "convert", "--from", "robomimic", str(source), *MAP,
                          "--instruction", INSTRUCTION, "--image-size", "16", "--json")
     assert code == 0, err
@@ -203,7 +207,7 @@ def test_a_variant_needing_a_missing_stream_is_refused(tmp_path: Path, capsys) -
 @pytest.mark.parametrize("content, says", [
     (b"not an hdf5 file\n", "not an HDF5 file or truncated"),
     (None, "not an HDF5 file or truncated"),  # a truncated dataset
-    ("robomimic", "missing attr 'schema_version' of /data"),  # not imported first
+    ("robomimic", "a robomimic-style file"),  # not imported first: the command is named
     ("absent", "DATASET data.hdf5: no such file"),
 ])
 def test_train_refuses_a_file_that_is_not_a_dataset(tmp_path: Path, capsys, monkeypatch,

@@ -100,6 +100,12 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
         raise fail(f"missing group '/{DATA}'")
     data = f[DATA]
     if "schema_version" not in data.attrs:
+        if "env_args" in data.attrs or any("actions" in g and "obs" in g for g in
+                                            (data[k] for k in list(data)[:3])
+                                            if isinstance(g, h5py.Group)):
+            raise fail(f"a robomimic-style file (/{DATA}/demo_N/{{actions, obs}}), not a craft "
+                       f"dataset: convert it first, `craft convert --from robomimic {path} "
+                       f"--map KEY=OBSKEY ...` (craft convert --help)")
         raise fail(f"missing attr 'schema_version' of /{DATA}")
     version = int(data.attrs["schema_version"])
     if version not in READ_VERSIONS:
