@@ -103,6 +103,7 @@ def test_import_carries_values_over_and_names_what_is_missing(tmp_path: Path, ca
     missing = ["robot0_eye_in_hand_image", "robot0_joint_vel", "robot0_tau_ext",
                "privileged_object_pose"]
     assert summary["missing_streams"] == missing and summary["masks"] == "file"
+    assert summary["obs_left_out"] == ["robot0_eef_quat"]  # read by no craft key: said so
     assert read_manifest(artifact)["stage"] == "convert"  # a convert artifact like any other
     info = validate_dataset(artifact / schema.DATASET_FILE)
     assert info.missing_streams == tuple(missing) and info.cameras == ("agentview_image",)

@@ -56,6 +56,7 @@ class _Plan:
     dropped_failed: int
     left_out: int  # in neither of the source's train and valid splits
     contract: str  # env_args["action_contract"]
+    unused: tuple[str, ...] = ()  # the source's obs keys no craft key reads (not imported)
 
 
 def _plan_splits(kept: list[str], given: dict[str, str], config: ImportSettings,
@@ -96,6 +97,7 @@ def import_robomimic(config: ImportSettings, path: Path, out_dir: Path,
     plan = _Plan(
         fmt=robomimic.FORMAT, path=path, where="file", task=task, rate_hz=source.rate_hz,
         camera_size=camera_size, missing=source.missing, obs_keys=dict(source.keys),
+        unused=source.unused,
         source={"file": path.name, "env_args": source.env_args,
                 "timestamps": "file" if source.has_timestamps else "k / rate_hz"},
         demos=tuple(kept),
@@ -217,6 +219,8 @@ def _write_import(config: ImportSettings, plan: _Plan, demos, out_dir: Path,
         "image_size": int(config.image_size),
         "obs_keys": dict(plan.obs_keys),
         "missing_streams": list(info.missing_streams),
+        # the source's observations that no craft key reads: not imported (--map names them)
+        "obs_left_out": list(plan.unused),
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return dataset_path

@@ -50,6 +50,7 @@ class Source:
     splits: dict[str, str]  # demo -> "train" | "valid" from the file's masks ({}: it has none)
     rate_hz: float  # the policy rate: --rate, else the file's env_args
     has_timestamps: bool  # every demo holds a ``timestamps`` dataset
+    unused: tuple[str, ...] = ()  # the first demo's obs keys no craft key reads (not imported)
 
     @property
     def left_out(self) -> tuple[str, ...]:
@@ -140,8 +141,10 @@ def _inspect(path: Path, f: h5py.File, obs_map: dict[str, str], rate_hz: float |
             raise fail(f"{name} carries no instruction; pass --instruction TEXT (the "
                        "policy's language encoder needs one)")
     rate = _rate(env_args, rate_hz, fail)
+    unused = tuple(sorted(set(first[schema.OBS].keys()) - set(keys.values())))
     return Source(path=path, env_args=env_args, keys=keys, missing=missing, demos=demos,
-                  splits=_splits(f, demos, fail), rate_hz=rate, has_timestamps=has_timestamps)
+                  splits=_splits(f, demos, fail), rate_hz=rate, has_timestamps=has_timestamps,
+                  unused=unused)
 
 
 def _resolve_keys(g: h5py.Group, name: str, obs_map: dict[str, str], fail: Any
