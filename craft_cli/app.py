@@ -26,7 +26,7 @@ from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt, flag
 from craft_cli.commands_export import export_lerobot, export_policy
 from craft_cli.commands_run import report, run
 from craft_cli.commands_stages import collect, convert, evaluate, pretrain, train
-from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, tasks
+from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, score, tasks
 from stages.common.errors import CraftError
 
 app = typer.Typer(
@@ -84,6 +84,7 @@ cache_app.command("ls")(cache_ls)
 cache_app.command("verify")(cache_verify)
 cache_app.command("gc")(cache_gc)
 app.command()(tasks)
+app.command()(score)
 export_app.command("lerobot")(export_lerobot)
 export_app.command("policy")(export_policy)
 

@@ -23,6 +23,7 @@ from craft_cli.cli_common import (
     merge_options,
     open_cache,
 )
+from stages.common.errors import BadInput
 
 # --------------------------------------------------------------------------------------------
 # craft cache ...
@@ -120,6 +121,43 @@ def cache_gc(
 
 # --------------------------------------------------------------------------------------------
 # craft tasks
+
+
+@guard
+def score(
+    ctx: typer.Context,
+    ckpt: Annotated[str, typer.Argument(metavar="CKPT", show_default=False,
+                                        help="A train or pretrain artifact (directory or key "
+                                             "prefix).")],
+    dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
+                                           help="A convert artifact (or key prefix), or a "
+                                                "dataset .hdf5 file.")],
+    windows: Annotated[int, typer.Option(min=1, help="Windows scored, spread over the demos.")] = 64,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Score CKPT open-loop on DATASET's validation demos (the train split's if it has none):
+    the largest joint error of its first predicted steps against the demos' own commands, and
+    the error of holding the last command (the baseline a policy must beat), as every
+    training's summary.json holds them."""
+    from craft_cli.cli_common import resolve_artifact
+    from craft_cli.commands_stages import resolve_dataset
+    from stages.policy.monitor import rescore  # torch: only for this command
+
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    try:
+        path = resolve_artifact(cache, ckpt, "train", "CKPT")
+    except BadInput as not_train:
+        try:  # a base scores the same way
+            path = resolve_artifact(cache, ckpt, "pretrain", "CKPT")
+        except BadInput:
+            raise not_train from None
+    scores = rescore(path, resolve_dataset(cache, dataset, "DATASET"), windows)
+    if opts.json:
+        typer.echo(json.dumps(scores))
+        return
+    for key, value in scores.items():
+        typer.echo(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")
 
 
 @guard

@@ -69,6 +69,19 @@ def test_every_stage_builds_and_the_report_exists(tiny):
     assert list((evaluation / "videos").glob("*.mp4"))
 
 
+def test_score_takes_key_prefixes_and_says_how_a_policy_does_open_loop(tiny):
+    root, _, result = tiny
+    keys = {s["stage"]: s["key"][:10] for s in result["steps"]}
+    out = craft(root / "cache", "score", keys["train"], keys["convert"], "--json")
+    assert out.returncode == 0, out.stderr
+    scores = json.loads(out.stdout)
+    assert scores["open_loop_error_rad"] >= 0 and scores["hold_error_rad"] >= 0
+    assert scores["open_loop_split"] in ("train", "valid")
+    wrong = craft(root / "cache", "score", keys["convert"], keys["convert"])
+    assert wrong.returncode == 2 and "no such artifact directory (expected a train" in wrong.stderr
+    assert "Traceback" not in wrong.stderr
+
+
 def test_second_run_is_all_hits(tiny):
     root, recipe, result = tiny
     again = craft(root / "cache", "run", str(recipe), "--json", "--out", str(root / "exported"))
