@@ -222,14 +222,6 @@ class TrainConfig:
         return blur_sigma(step, self.steps, self.blur_sigma, self.blur_schedule, self.blur_hold)
 
 
-def effective_variant(config: TrainConfig):
-    """The config's variant, with its proprioception replaced by ``config.proprio`` if set."""
-    import dataclasses
-
-    variant = get_variant(config.variant)
-    return dataclasses.replace(variant, proprio=config.proprio) if config.proprio else variant
-
-
 def run(
     config: TrainConfig,
     inputs: dict,
@@ -259,7 +251,7 @@ def run(
     check_logger(logger)
     infos = [first_demos(validate_dataset(p), config.max_demos) for p in dataset_paths(inputs)]
     for i in infos:  # before torch: an imported dataset may lack what the variant needs
-        check_streams(effective_variant(config), i.missing_streams, str(i.path))
+        check_streams(get_variant(config.variant, config.proprio), i.missing_streams, str(i.path))
     info = infos[0] if len(infos) == 1 else infos
     base = inputs.get("base")
     features = inputs.get("features")
@@ -290,6 +282,8 @@ def run(
 
 
 run.live_logs = live_logs  # type: ignore[attr-defined]
+
+
 def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resume: bool,
            device, d, embeddings, base=None, features=None, logger: str = "jsonl") -> Path:
     import torch
@@ -299,7 +293,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     from stages.policy.dataset import gaussian_blur, window_batch
     from stages.policy.train_state import restore_latest
 
-    variant = effective_variant(config)
+    variant = get_variant(config.variant, config.proprio)
     out_dir.mkdir(parents=True, exist_ok=True)
     # data in memory, network (on device, DDP-wrapped under torchrun), optimizer, generator
     s = trainer.setup(config, variant, info, device, d, embeddings, base, features)

@@ -24,15 +24,14 @@ def base_settings(base: Path) -> dict:
     """The ``FROM_BASE`` settings a pretrain (or train) artifact was trained with, from its
     config.json (a field an older base lacks is left out; none without the file: the stage
     then says what the base lacks); BadInput if the file holds no training settings."""
-    import json
+    from stages.policy.checkpoint import CONFIG_FILE, training_settings  # torch
 
-    path = Path(base) / "config.json"
+    path = Path(base) / CONFIG_FILE
     if not path.is_file():
         return {}
-    try:
-        trained = json.loads(path.read_text())["train"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise BadInput(f"{path}: no training settings to fine-tune from ({exc})") from None
+    trained = training_settings(base)
+    if trained is None:
+        raise BadInput(f"{path}: no training settings to fine-tune from")
     return {k: trained[k] for k in FROM_BASE if k in trained}
 
 

@@ -71,7 +71,7 @@ def test_servo_search_moves_on_the_seen_offset_and_finds_the_hole_in_one_search(
     tip's seen offset from the hole, no spiral angle or per-look bias; on scene 0 the shaft
     lands off the hole, touches the face and drops in after one short search."""
     from stages.sim.teleop import OperatorView
-    from stages.tasks.insertion import ShaftOperator
+    from stages.tasks.insertion_operator import ShaftOperator
 
     operator, phases = _shaft_scene_0_searching("servo")
     assert phases.count("search") == 1 and "backoff" not in phases, phases
@@ -91,7 +91,7 @@ def test_field_search_moves_on_where_the_peg_is_and_finds_the_hole():
     """SEARCH = "field": the hand led FIELD_LEAD_M ahead of the seen peg, around the estimate
     and a little out; the same place gives the same move whatever came before."""
     from stages.sim.teleop import OperatorView
-    from stages.tasks.insertion import ShaftOperator
+    from stages.tasks.insertion_operator import ShaftOperator
 
     operator, phases = _shaft_scene_0_searching("field")
     assert "search" in phases, phases

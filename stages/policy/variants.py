@@ -6,6 +6,7 @@ Torch-free, so the CLI can list the names without importing torch.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -67,11 +68,12 @@ VARIANTS: dict[str, Variant] = {
 POLICIES = ("flow", "diffusion", "act")
 
 
-def get_variant(name: str) -> Variant:
-    """The variant called ``name``; UnknownName listing the variants otherwise."""
+def get_variant(name: str, proprio: str = "") -> Variant:
+    """The variant called ``name``, its proprioception replaced by ``proprio`` if given (a
+    training's ``proprio`` setting); UnknownName listing the variants otherwise."""
     if name not in VARIANTS:
         raise UnknownName("variant", name, VARIANTS)
-    return VARIANTS[name]
+    return dataclasses.replace(VARIANTS[name], proprio=proprio) if proprio else VARIANTS[name]
 
 
 def proprio_keys(spec: str) -> tuple[str, ...]:

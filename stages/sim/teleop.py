@@ -190,17 +190,14 @@ def run_episode(env: Env, operator: Operator, record: bool = True,
         if tick % env.period_ticks == 0:  # a policy tick: the leader's joints are the command
             # float32, as the dataset stores it: a replay sends bit-identical commands
             action = np.r_[leader.q[:NQ_ARM], finger].astype(np.float32)
-            if perturb is None:
-                env.send(action)
-                if record:
-                    Streams.add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger)
-            else:
+            sent = action
+            if perturb is not None:  # the follower gets the noisy command, the label is clean
                 sent = action.copy()
                 sent[:NQ_ARM] += np.asarray(perturb(), dtype=np.float32)
-                env.send(sent)
-                if record:
-                    Streams.add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger,
-                                sent_q=sent[:NQ_ARM])
+            env.send(sent)
+            if record:
+                noisy = {} if perturb is None else {"sent_q": sent[:NQ_ARM]}
+                Streams.add(streams.command, t=t, q=action[:NQ_ARM], gripper=finger, **noisy)
         if record and tick % lead_every == 0:
             Streams.add(streams.leader, t=t, q=leader.q[:NQ_ARM], gripper=finger,
                          tau_feedback=tau_fb)
