@@ -205,7 +205,7 @@ class Cache(CacheMaintenance):
     def run(self, stage: str, fn: StageFn, config: Any, inputs: InputPaths | None = None, *,
             progress: Callable[[int, int, str], None] | None = None,
             schema_version: int | str = 1, verify_inputs: bool = False,
-            **runtime: Any) -> Outcome:
+            live_logs: Sequence[str] = (), **runtime: Any) -> Outcome:
         """Run ``fn(config, inputs, out_dir, progress=..., **runtime)`` through the cache.
 
         A hit returns at once. On a miss, under the key's lock: the cache directory must be
@@ -241,8 +241,7 @@ class Cache(CacheMaintenance):
             if not inside(work, self.root):  # it is hashed and renamed into the cache
                 raise BadInput(f"work dir {work} leads out of the cache {self.root} (a symlinked "
                                ".work?); make .work a directory of the cache")
-            live = getattr(fn, "live_logs", ())
-            live = list(live(runtime) if callable(live) else live)
+            live = list(live_logs)
             if live:  # a log a person can watch while the stage runs (flushed per record)
                 self.log(f"  logging {short}: {', '.join(str(work / n) for n in live)}")
             start, t0 = timestamp_now(), time.perf_counter()

@@ -211,7 +211,7 @@ def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[st
         cache.log = ui.note
         outcome = cache.run(stage, impl.run, config, inputs, progress=ui.progress(label),
                             schema_version=impl.schema_version, verify_inputs=verify_inputs,
-                            **runtime)
+                            live_logs=impl.logs(runtime), **runtime)
         ui.finished(label, outcome)
     return outcome
 

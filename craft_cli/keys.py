@@ -29,17 +29,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from stages.registry import STAGES
+
 SOURCE_PACKAGES = ("craft_cli", "stages")
 ROOT_PACKAGE = "stages"
-STAGE_MODULES = {  # stage name -> the module its run() lives in
-    "collect": "stages.collect",
-    "convert": "stages.convert",
-    "train": "stages.train",
-    "pretrain": "stages.pretrain",
-    "features": "stages.features",
-    "eval": "stages.evaluate",
-    "report": "stages.report",
-}
 InputKeys = Mapping[str, "str | Sequence[str]"]
 
 
@@ -55,7 +48,7 @@ def source_digest(stage: str | None = None) -> str:
     """sha256 over the source files ``stage`` runs (:func:`stage_sources`; path + bytes), or
     over every ``.py`` file of ``craft_cli/`` and ``stages/`` for a stage this table does not
     know (``None`` too). Once per process and stage."""
-    return digest_files(stage_sources(stage) if stage in STAGE_MODULES else _all_sources())
+    return digest_files(stage_sources(stage) if stage in STAGES else _all_sources())
 
 
 def digest_files(files: Sequence[tuple[str, Path]]) -> str:
@@ -100,7 +93,7 @@ def stage_sources(stage: str, root: Path | None = None) -> list[tuple[str, Path]
         return None
 
     seen: dict[str, Path] = {}
-    todo = [STAGE_MODULES[stage]]
+    todo = [STAGES[stage].module]
     while todo:
         module = todo.pop()
         path = path_of(module)

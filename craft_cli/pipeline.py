@@ -1,7 +1,7 @@
 """``craft run``: the stages a recipe runs, and a plan of them executed through the cache.
 
-The stage registry (:data:`STAGES`, imported lazily through :func:`load_stage`; tests pass
-their own loader), a plan's steps (:class:`Step`, :class:`Plan`, built from a recipe by
+The stages come from the registry (``stages.registry.STAGES``, through :func:`load_stage`;
+tests pass their own loader), a plan's steps (:class:`Step`, :class:`Plan`, built from a recipe by
 :func:`craft_cli.planning.plan_recipe`), their cache status and their execution
 (:func:`execute`: in plan order, trainings side by side with ``[train] workers``).
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,40 +20,15 @@ from craft_cli.cache import Cache, Outcome
 from craft_cli.cache_files import build_time, read_manifest
 from craft_cli.recipe import Recipe
 from stages.common.errors import BadInput, StageFailed
+from stages.common.stage import Stage
+from stages.registry import get_stage
 
-# stage name -> (module, config class, input names); "results" is a list input.
-STAGES: dict[str, tuple[str, str, tuple[str, ...]]] = {
-    "collect": ("stages.collect", "CollectConfig", ()),
-    "convert": ("stages.convert", "ConvertConfig", ("raw",)),
-    "pretrain": ("stages.pretrain", "PretrainConfig", ("datasets",)),
-    "features": ("stages.features", "FeaturesConfig", ("dataset", "base")),
-    "train": ("stages.train", "TrainConfig", ("dataset",)),
-    "eval": ("stages.evaluate", "EvalConfig", ("checkpoint",)),
-    "report": ("stages.report", "ReportConfig", ("results",)),
-}
+StageLoader = Callable[[str], Stage]
 
 
-@dataclass(frozen=True)
-class StageImpl:
-    """A stage's config class and run function (``run(config, inputs, out_dir, progress, **rt)``)."""
-
-    name: str
-    config_cls: type
-    run: Callable[..., Any]
-    schema_version: int | str = 1
-
-
-StageLoader = Callable[[str], StageImpl]
-
-
-def load_stage(name: str) -> StageImpl:
-    """Import ``stages.<module>`` of a stage (lazily: it may import torch or mujoco)."""
-    if name not in STAGES:
-        raise BadInput(f"unknown stage {name!r}; known: {', '.join(STAGES)}")
-    module_name, config_name, _ = STAGES[name]
-    module = importlib.import_module(module_name)
-    return StageImpl(name, getattr(module, config_name), module.run,
-                     getattr(module, "SCHEMA_VERSION", 1))
+def load_stage(name: str) -> Stage:
+    """The stage ``name`` of the registry (``stages.registry.STAGES``); UnknownName lists them."""
+    return get_stage(name)
 
 
 def load_tasks() -> Mapping[str, Any]:
@@ -68,7 +42,7 @@ def config_fields(cls: type) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(cls)) if dataclasses.is_dataclass(cls) else ()
 
 
-def make_config(impl: StageImpl, values: Mapping[str, Any], options: Mapping[str, Any] | None = None,
+def make_config(impl: Stage, values: Mapping[str, Any], options: Mapping[str, Any] | None = None,
                 where: str = "") -> Any:
     """Build ``impl.config_cls`` from ``values`` (None = the config's default) and ``options``.
 
@@ -125,7 +99,7 @@ class Step:
 class Plan:
     recipe: Recipe
     steps: list[Step]
-    impls: dict[str, StageImpl]
+    impls: dict[str, Stage]
     skipped: list[str] = field(default_factory=list)  # what the recipe asks for but cannot run
     workers: dict[str, int] = field(default_factory=dict)  # stage -> its steps run at once
 
@@ -156,7 +130,7 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
             wall, span = build_time(read_manifest(path))
             out.append(StepStatus(step, True, path, "", wall, span))
         else:
-            note = functools.partial(resume_mod.work_note, step.stage)
+            note = functools.partial(resume_mod.work_note, plan.impls[step.stage])
             out.append(StepStatus(step, False, cache.artifact_dir(step.stage, step.key),
                                   cache.explain(step.stage, step.key, step.material, note)))
     return out
@@ -222,7 +196,7 @@ def _call(plan: Plan, cache: Cache, step: Step, done: Mapping[str, Outcome],
     inputs = {name: (done[ref].path if isinstance(ref, str) else [done[r].path for r in ref])
               for name, ref in step.inputs.items()}
     impl = plan.impls[step.stage]
-    runtime = resume_mod.runtime_for(step.stage, cache.work_dir(step.stage, step.key),
-                                     step.runtime)
+    runtime = resume_mod.runtime_for(impl, cache.work_dir(step.stage, step.key), step.runtime)
     return ((step.stage, impl.run, step.config, inputs),
-            {"schema_version": impl.schema_version, "verify_inputs": verify_inputs, **runtime})
+            {"schema_version": impl.schema_version, "verify_inputs": verify_inputs,
+             "live_logs": impl.logs(runtime), **runtime})

@@ -18,9 +18,7 @@ from typing import Any
 from craft_cli import pipeline
 from craft_cli.keys import compute_key, key_material
 from craft_cli.pipeline import (
-    STAGES,
     Plan,
-    StageImpl,
     StageLoader,
     Step,
     config_fields,
@@ -30,6 +28,9 @@ from craft_cli.pipeline import (
 from craft_cli.recipe import Recipe, check_names
 from stages.common.errors import BadInput
 from stages.common.settings import default
+from stages.common.stage import Stage
+from stages.policy.config import checkpoint_every
+from stages.registry import STAGES
 from stages.train_io import FROM_BASE
 
 _UNSET: Any = object()
@@ -39,7 +40,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                 tasks: Mapping[str, Any] | None = _UNSET) -> Plan:
     """Expand a recipe into stage runs with their configs and keys; nothing runs.
 
-    ``loader`` maps a stage name to its :class:`StageImpl` (default: :func:`craft_cli.pipeline.load_stage`);
+    ``loader`` maps a stage name to its :class:`Stage` (default: :func:`craft_cli.pipeline.load_stage`);
     ``tasks`` is the task registry (default: :func:`craft_cli.pipeline.load_tasks`; None skips name checks).
     Every config is built here, so a bad name or value fails before any work.
     """
@@ -219,7 +220,8 @@ def eval_points(e, variant: str, train_config: Any) -> list[tuple[str, int]]:
     points = [(split, 0) for split in e.splits]
     if not (e.snapshots and variant == "nominal" and getattr(train_config, "snapshots", False)):
         return points
-    every, steps = train_config.checkpoint_every, train_config.steps
+    steps = train_config.steps
+    every = checkpoint_every(train_config, steps)
     if ("valid", 0) not in points:
         points.append(("valid", 0))
     return points + [("valid", n) for n in range(every, steps, every)]
@@ -233,7 +235,7 @@ def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -
     return not known or variant in known
 
 
-def _assign_keys(steps: Iterable[Step], impls: Mapping[str, StageImpl]) -> None:
+def _assign_keys(steps: Iterable[Step], impls: Mapping[str, Stage]) -> None:
     by_id: dict[str, Step] = {}
     for step in steps:
         input_keys = {name: (by_id[ref].key if isinstance(ref, str) else [by_id[r].key for r in ref])

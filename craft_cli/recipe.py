@@ -38,20 +38,19 @@ below the same way. The expansion into stage runs lives in :mod:`craft_cli.pipel
 from __future__ import annotations
 
 import tomllib
+import typing
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from craft_cli.recipe_table import Table, config_keys, keys_of
 from stages.collect import CollectConfig
 from stages.common.backends import Runtime, check_backend
 from stages.common.errors import BadInput
 from stages.common.settings import MAX_SEED, default, setting, type_name
-from stages.convert import ConvertConfig
 from stages.evaluate import SPLITS, EvalConfig
-from stages.pretrain import PretrainConfig
-from stages.report import ReportConfig
+from stages.registry import STAGES
 from stages.train import TrainConfig
 
 
@@ -66,15 +65,32 @@ class Top:
 
 @dataclass(frozen=True)
 class StageTable:
-    """A stage's table: the config fields its main keys set (``values``, checked by the fields'
-    settings) and ``[<stage>.options]``, further fields passed as they are."""
+    """A stage's table (named for the stage, whose config class ``stages.registry`` holds): the
+    config fields its main keys set (``values``, checked by the fields' settings) and
+    ``[<stage>.options]``, further fields passed as they are. ``MAIN``: the config fields that
+    are main keys; ``PLURALS``: a plural key -> the config field it lists."""
 
+    MAIN: ClassVar[tuple[str, ...]] = ()
+    PLURALS: ClassVar[Mapping[str, str]] = {}
     values: Mapping[str, Any] = field(default_factory=dict)
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
+class ConvertTable(StageTable):
+    MAIN = ("rate_hz", "image_size")
+
+
+@dataclass(frozen=True)
+class ReportTable(StageTable):
+    MAIN = ("title",)
+
+
+@dataclass(frozen=True)
 class CollectTable(StageTable):
+    MAIN = ("episodes", "seed", "variant", "operator", "camera_size", "search", "perturb_rad",
+            "perturb_tau_s")
+    PLURALS: ClassVar[Mapping[str, str]] = {"tasks": "task"}
     tasks: tuple[str, ...] = setting((), "The tasks, each collected on its own (task = ... for "
                                      "one).")
     runtime: Runtime = field(default_factory=Runtime)
@@ -82,6 +98,7 @@ class CollectTable(StageTable):
 
 @dataclass(frozen=True)
 class PretrainTable(StageTable):
+    MAIN = ("steps", "seed")
     enabled: bool = False  # the recipe has a [pretrain] table
     tasks: tuple[str, ...] = setting((), "The corpus's tasks; default: [collect]'s.")
     episodes: int = setting(0, "A corpus of its own: demos per task and variant of the task; "
@@ -98,6 +115,8 @@ class PretrainTable(StageTable):
 
 @dataclass(frozen=True)
 class TrainTable(StageTable):
+    MAIN = ("steps",)
+    PLURALS: ClassVar[Mapping[str, str]] = {"policies": "policy", "variants": "variant", "seeds": "seed"}
     policies: tuple[str, ...] = setting((), "Backbones, each trained.")
     variants: tuple[str, ...] = setting((), "Variants, each trained.")
     seeds: tuple[int, ...] = setting((), "Training seeds; default: the recipe's seed.")
@@ -140,6 +159,8 @@ class TrainTable(StageTable):
 
 @dataclass(frozen=True)
 class EvalTable(StageTable):
+    MAIN = ("trials", "seed")
+    PLURALS: ClassVar[Mapping[str, str]] = {"variants": "variant"}
     variants: tuple[str, ...] = setting((), "Scene variants, each evaluated on the tasks that "
                                         "have it.")
     snapshots: bool = setting(
@@ -167,39 +188,31 @@ class Recipe:
     name: str
     seed: int
     collect: CollectTable
-    convert: StageTable = field(default_factory=StageTable)
+    convert: ConvertTable = field(default_factory=ConvertTable)
     train: TrainTable = field(default_factory=TrainTable)
     pretrain: PretrainTable = field(default_factory=PretrainTable)
     eval: EvalTable = field(default_factory=EvalTable)
-    report: StageTable = field(default_factory=StageTable)
+    report: ReportTable = field(default_factory=ReportTable)
 
 
-# table -> (its own keys, its stage config, the config fields set by main keys, plural -> field)
-TABLES: dict[str, tuple[type, type, tuple[str, ...], dict[str, str]]] = {
-    "collect": (CollectTable, CollectConfig,
-                ("episodes", "seed", "variant", "operator", "camera_size", "search", "perturb_rad",
-                 "perturb_tau_s"),
-                {"tasks": "task"}),
-    "convert": (StageTable, ConvertConfig, ("rate_hz", "image_size"), {}),
-    "pretrain": (PretrainTable, PretrainConfig, ("steps", "seed"), {}),
-    "train": (TrainTable, TrainConfig, ("steps",),
-              {"policies": "policy", "variants": "variant", "seeds": "seed"}),
-    "eval": (EvalTable, EvalConfig, ("trials", "seed"), {"variants": "variant"}),
-    "report": (StageTable, ReportConfig, ("title",), {}),
-}
-RUNTIME_TABLES = ("collect", "eval")  # their keys include Runtime's (workers, ...)
+# the recipe's tables, each named for its stage, in the order of Recipe's fields
+TABLES: dict[str, type[StageTable]] = {
+    name: hint for name, hint in typing.get_type_hints(Recipe).items()
+    if isinstance(hint, type) and issubclass(hint, StageTable)}
 
 
 def _table(source: str, name: str, data: Any) -> tuple[Table, dict[str, Any]]:
     """The table ``name`` read: (the reader, its own keys and ``values``/``options``)."""
-    cls, config, main, plurals = TABLES[name]
+    cls = TABLES[name]
+    config, main, plurals = STAGES[name].config_cls, cls.MAIN, cls.PLURALS
+    runtime = "runtime" in {f.name for f in fields(cls)}  # their keys include Runtime's
     allowed = [*keys_of(cls), *config_keys(config, main), "options"]
     allowed += [p for p in plurals.values() if p not in allowed]
-    if name in RUNTIME_TABLES:
+    if runtime:
         allowed += keys_of(Runtime)
     table = Table(source, name, data, allowed)
     own = table.read(cls, plurals, config)  # a plural's singular is the config's field
-    if name in RUNTIME_TABLES:
+    if runtime:
         own["runtime"] = Runtime(**table.read(Runtime))
     options = table.data.get("options", {})
     if not isinstance(options, Mapping):
@@ -225,7 +238,7 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
     if not ckw.get("tasks"):
         raise c.error("missing key 'task' (or 'tasks') in [collect]")
     collect = CollectTable(**{**ckw, "values": seeded["collect"]})
-    convert = StageTable(**{**tables["convert"][1], "values": seeded["convert"]})
+    convert = ConvertTable(**{**tables["convert"][1], "values": seeded["convert"]})
 
     t, tkw = tables["train"]
     train = TrainTable(**{**tkw, "policies": tkw.get("policies") or (default(TrainConfig, "policy"),),
@@ -293,7 +306,7 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
 
     return Recipe(source=source, name=head.name or default_name, seed=head.seed,
                   collect=collect, convert=convert, train=train, pretrain=pretrain,
-                  eval=evaluate, report=StageTable(**tables["report"][1]))
+                  eval=evaluate, report=ReportTable(**tables["report"][1]))
 
 
 def _policies_known(table: Table, per_variant: Mapping[str, tuple[str, ...]],

@@ -15,34 +15,35 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-RESUMING = ("train", "pretrain")  # stages whose run(..., resume=True) continues a killed run
-CHECKPOINTS = "checkpoints"  # stages.train.CKPT_DIR: checkpoints/step_<n>/
+from stages.common.stage import Stage
+
 _STEP = re.compile(r"^step_(\d+)$")
 
 
-def runtime_for(stage: str, work: Path, runtime: Mapping[str, Any]) -> dict[str, Any]:
+def runtime_for(stage: Stage, work: Path, runtime: Mapping[str, Any]) -> dict[str, Any]:
     """``runtime`` plus ``resume=True`` for a resuming stage whose work dir exists."""
     out = dict(runtime)
-    if stage in RESUMING and work.is_dir():
+    if stage.resumes and work.is_dir():
         out["resume"] = True
     return out
 
 
-def last_checkpoint(work: Path) -> int | None:
-    """The step of the newest periodic checkpoint in a train work dir (None: there is none)."""
-    steps = [int(m.group(1)) for p in (work / CHECKPOINTS).glob("step_*")
+def last_checkpoint(work: Path, checkpoints: str = "checkpoints") -> int | None:
+    """The step of the newest periodic checkpoint in a train work dir's ``checkpoints`` folder
+    (``checkpoints/step_<n>/``; None: there is none)."""
+    steps = [int(m.group(1)) for p in (work / checkpoints).glob("step_*")
              if p.is_dir() and (m := _STEP.match(p.name))]
     return max(steps) if steps else None
 
 
-def work_note(stage: str, work: Path) -> str:
+def work_note(stage: Stage, work: Path) -> str:
     """What a run of ``stage`` will do with the partial work in ``work``."""
-    if stage in RESUMING:
-        step = last_checkpoint(work)
+    if stage.resumes:
+        step = last_checkpoint(work, stage.checkpoints)
         if step is None:
             return "partial work without a checkpoint yet: starts over"
         return f"resumes from its checkpoint at step {step}"
-    if stage == "collect":
+    if stage.name == "collect":
         episodes = [p for p in (work / "episodes").glob("episode_*.h5") if p.is_file()]
         return f"resumes: keeps {len(episodes)} finished episode(s)"
     return "partial work: starts over"

@@ -25,6 +25,7 @@ from stages.common.backends import Runtime, map_jobs
 from stages.common.errors import BadInput, StageFailed
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import MAX_SEED, check, check_seed, setting
+from stages.common.stage import Stage
 from stages.sim.clocks import (
     CAMERA_RATE_HZ,
     CAMERA_SIZE_PX,
@@ -164,6 +165,9 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
         summary["preview"] = PREVIEW_FILE
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return out_dir
+
+
+STAGE = Stage("collect", CollectConfig, run)
 
 
 def _summary(config: CollectConfig, records: list[dict[str, Any] | None], wall_s: float,

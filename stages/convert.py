@@ -42,6 +42,7 @@ from pathlib import Path
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
+from stages.common.stage import Stage
 
 SYNC_METHOD = {
     "clock": "t_k = k/rate_hz: the command stream's instants, up to the follower's last sample",
@@ -208,6 +209,8 @@ def run(
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return dataset_path
 
+
+STAGE = Stage("convert", ConvertConfig, run, inputs=("raw",))
 
 IMPORT_INPUT = "robomimic"  # the input name of an imported file (stages.data.robomimic)
 LEROBOT_INPUT = "lerobot"  # of an imported LeRobot directory (stages.data.lerobot_import)

@@ -25,6 +25,7 @@ from pathlib import Path
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
+from stages.common.stage import Stage
 from stages.data.files import memory_name, write_bytes_atomic
 
 WRIST_KEY = "robot0_eye_in_hand_image"
@@ -105,3 +106,6 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
                "cameras": list(net.cfg.cameras), "dim": net.cfg.image_feat_dim}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return out_dir
+
+
+STAGE = Stage("features", FeaturesConfig, run, inputs=("dataset", "base"))

@@ -23,23 +23,21 @@ from typing import ClassVar
 from stages import train
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn
-from stages.common.settings import override, setting
+from stages.common.settings import override
+from stages.common.stage import Stage
+from stages.policy.config import AuxConfig
 
 PRETRAIN_VARIANT = "base"  # vision + language + joint positions
 
 
 @dataclass(frozen=True)
-class PretrainConfig(train.TrainConfig):
-    """TrainConfig with the variant fixed to ``base``; longer by default (all tasks' data)."""
+class PretrainConfig(AuxConfig, train.TrainConfig):
+    """TrainConfig with the variant fixed to ``base``, longer by default (all tasks' data), and
+    the auxiliary pose loss (:class:`stages.policy.config.AuxConfig`)."""
 
     STAGE: ClassVar[str] = "pretrain"
     variant: str = override(train.TrainConfig, "variant", PRETRAIN_VARIANT)
     steps: int = override(train.TrainConfig, "steps", 4000)
-    aux_pose_weight: float = setting(
-        1.0, "The weight of an auxiliary head on the camera features that learns the privileged "
-        "object pose (privileged_object_pose, simulation state), on its normalised squared "
-        "error: a stand-in for web-scale visual pretraining; it never enters fine-tuning. 0: "
-        "none (a corpus that lacks the pose, e.g. imported data).", low=0)
 
     def __post_init__(self) -> None:
         if self.variant != PRETRAIN_VARIANT:
@@ -66,4 +64,5 @@ def run(
     return train.run(config, {"datasets": datasets}, out_dir, progress, **runtime)
 
 
-run.live_logs = train.live_logs  # type: ignore[attr-defined]  # the same logs as training
+STAGE = Stage("pretrain", PretrainConfig, run, inputs=("datasets",), resumes=True,
+              checkpoints=train.CKPT_DIR, live_logs=train.live_logs)  # as training

@@ -8,12 +8,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
+from faults_support import fake_stage
 from typer.testing import CliRunner
 
 from craft_cli import pipeline
 from craft_cli.app import app
-from craft_cli.pipeline import StageImpl
 from stages.common.errors import BadInput
+from stages.common.stage import Stage
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["collect", "convert", "train", "pretrain", "eval", "report", "run", "export", "cache",
@@ -97,7 +98,7 @@ class Calls(list):
 
 
 def fake_stages(calls: Calls, fail: str | None = None):
-    def make(name: str, config_cls: type) -> StageImpl:
+    def make(name: str, config_cls: type) -> Stage:
         def run(config, inputs, out_dir: Path, progress=None, **runtime):
             calls.append((name, runtime))
             if name == fail:
@@ -112,7 +113,7 @@ def fake_stages(calls: Calls, fail: str | None = None):
             (out_dir / f"{name}.txt").write_text(repr(config))
             return out_dir
 
-        return StageImpl(name, config_cls, run)
+        return fake_stage(name, run, config_cls)
 
     impls = {"collect": make("collect", CollectConfig), "convert": make("convert", ConvertConfig),
              "train": make("train", TrainConfig), "eval": make("eval", EvalConfig),

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from stages.common.stage import Stage
+
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
 
@@ -56,17 +58,24 @@ class AnyConfig:
     title: str | None = None
 
 
+def fake_stage(name: str, run, config_cls: type = AnyConfig) -> Stage:
+    """A stage of ``run`` declared as the real one of that name is (train and pretrain resume
+    from checkpoints/)."""
+    resumes = name in ("train", "pretrain")
+    return Stage(name, config_cls, run, resumes=resumes,
+                 checkpoints="checkpoints" if resumes else "")
+
+
 def fake_loader(calls: list):
     """A stage loader for ``craft_cli.pipeline`` whose stages record (stage, runtime)."""
-    from craft_cli.pipeline import StageImpl
 
-    def load(name: str) -> StageImpl:
+    def load(name: str) -> Stage:
         def run(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
             calls.append((name, runtime))
             (out_dir / f"{name}.txt").write_text(repr(config))
             return out_dir
 
-        return StageImpl(name, AnyConfig, run)
+        return fake_stage(name, run, AnyConfig)
 
     return load
 

@@ -83,14 +83,15 @@ def test_a_stage_key_covers_only_the_code_that_stage_runs(tmp_path) -> None:
     import shutil
 
     import stages
-    from craft_cli.keys import STAGE_MODULES, digest_files, stage_sources
+    from craft_cli.keys import digest_files, stage_sources
+    from stages.registry import STAGES
 
     root = tmp_path / "stages"
     shutil.copytree(Path(stages.__file__).parent, root,
                     ignore=shutil.ignore_patterns("__pycache__"))
 
     def digests() -> dict[str, str]:
-        return {st: digest_files(stage_sources(st, root)) for st in STAGE_MODULES}
+        return {st: digest_files(stage_sources(st, root)) for st in STAGES}
 
     before = digests()
     with open(root / "report" / "text.py", "a") as f:

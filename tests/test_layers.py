@@ -9,9 +9,12 @@ from pathlib import Path
 
 import pytest
 
+from stages.registry import STAGES
+
 ROOT = Path(__file__).resolve().parents[1]
-STAGE_MODULES = ("stages.collect", "stages.convert", "stages.pretrain", "stages.features",
-                 "stages.train", "stages.train_io", "stages.evaluate", "stages.report")
+
+# the stage layer: every stage's module (the registry's), the train stage's edges, the registry
+STAGE_LAYER = (*sorted({s.module for s in STAGES.values()}), "stages.train_io", "stages.registry")
 # a layer -> the layers it may import (besides itself); a module's layer is its longest prefix
 MAY_IMPORT = {
     "stages.common": (),
@@ -21,7 +24,7 @@ MAY_IMPORT = {
     # the policy acts on this robot: an end-effector chunk becomes joint targets by its IK
     "stages.policy": ("stages.common", "stages.data", "stages.sim"),
     **{m: ("stages.common", "stages.sim", "stages.data", "stages.tasks", "stages.policy",
-           *STAGE_MODULES) for m in STAGE_MODULES},
+           *STAGE_LAYER) for m in STAGE_LAYER},
     # the gymnasium environments: the tasks' worlds stepped as craft eval steps them
     "stages.gym_env": ("stages.common", "stages.sim", "stages.data", "stages.tasks",
                        "stages.evaluate"),
@@ -95,7 +98,7 @@ def test_imports_point_down(module: str) -> None:
 
 
 def test_sim_imports_nothing_above_it() -> None:
-    above = ("stages.tasks", "stages.policy", "stages.data", *STAGE_MODULES, "craft_cli")
+    above = ("stages.tasks", "stages.policy", "stages.data", *STAGE_LAYER, "craft_cli")
     wrong = {m: sorted(i for i in GRAPH[m] if _within(i, above))
              for m in GRAPH if _within(m, ("stages.sim",))}
     assert not {m: i for m, i in wrong.items() if i}
@@ -139,3 +142,35 @@ def test_no_module_getattr() -> None:
         tree = ast.parse(path.read_text(encoding="utf-8"))
         functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
         assert "__getattr__" not in functions, module
+
+
+def test_the_policy_layer_reads_no_config_of_the_stages_above_it() -> None:
+    """stages/policy types what it reads with its own configs (stages.policy.config): no
+    module of it names a class defined in a stage module (TrainConfig, PretrainConfig, ...)."""
+    above = {node.name for m in STAGE_LAYER for node in ast.walk(ast.parse(
+        MODULES[m].read_text(encoding="utf-8"))) if isinstance(node, ast.ClassDef)}
+    assert {"TrainConfig", "PretrainConfig"} <= above
+    named = {(m, node.id if isinstance(node, ast.Name) else node.attr)
+             for m in MODULES if _within(m, ("stages.policy",))
+             for node in ast.walk(ast.parse(MODULES[m].read_text(encoding="utf-8")))
+             if isinstance(node, (ast.Name, ast.Attribute))
+             and (node.id if isinstance(node, ast.Name) else node.attr) in above}
+    assert not named, named
+
+
+def test_one_list_of_stages() -> None:
+    """The registry is the only list of stages: no module of craft_cli or stages writes the
+    stages' names out as a collection of its own."""
+    names = set(STAGES)
+    lists = []
+    for m, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
+                items = {e.value for e in node.elts if isinstance(e, ast.Constant)}
+            elif isinstance(node, ast.Dict):
+                items = {k.value for k in node.keys if isinstance(k, ast.Constant)}
+            else:
+                continue
+            if len(items & names) >= 4:
+                lists.append((m, node.lineno, sorted(items & names)))
+    assert not lists, lists

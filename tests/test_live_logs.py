@@ -34,8 +34,8 @@ def test_the_cache_names_a_stages_live_log_and_each_record_is_on_disk_at_once(tm
         (out_dir / "summary.json").write_text("{}")
         return out_dir
 
-    stage.live_logs = ("metrics.jsonl",)
-    outcome = Cache(tmp_path / "cache", log=lines.append).run("train", stage, Cfg())
+    outcome = Cache(tmp_path / "cache", log=lines.append).run("train", stage, Cfg(),
+                                                              live_logs=("metrics.jsonl",))
     assert lines and lines[-1].startswith("  logging train/") and "metrics.jsonl" in lines[-1]
     assert seen == [{"step": 0, "loss": 1.5}]
     assert (outcome.path / "metrics.jsonl").is_file()
@@ -44,9 +44,9 @@ def test_the_cache_names_a_stages_live_log_and_each_record_is_on_disk_at_once(tm
 def test_training_and_pretraining_declare_their_live_logs():
     from stages import pretrain
 
-    for stage in (train, pretrain):
-        assert set(stage.run.live_logs({})) == {"metrics.jsonl", "reliance.jsonl"}
-        assert "tensorboard" in stage.run.live_logs({"logger": "tensorboard"})
+    for stage in (train.STAGE, pretrain.STAGE):
+        assert set(stage.logs({})) == {"metrics.jsonl", "reliance.jsonl"}
+        assert "tensorboard" in stage.logs({"logger": "tensorboard"})
 
 
 def test_tensorboard_logger_writes_the_jsonl_scalars_as_events(tmp_path):

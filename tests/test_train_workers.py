@@ -10,12 +10,13 @@ import time
 from pathlib import Path
 
 import pytest
-from faults_support import AnyConfig
+from faults_support import fake_stage
 
 from craft_cli import pipeline, planning
 from craft_cli.cache import Cache
 from craft_cli.recipe import parse_recipe
 from stages.common.errors import BadInput
+from stages.common.stage import Stage
 
 RECIPE = """
 [collect]
@@ -66,9 +67,8 @@ def lingering_train(config, inputs, out_dir: Path, progress=None, **runtime) -> 
     return out_dir
 
 
-def lingering_loader(name: str) -> pipeline.StageImpl:
-    return pipeline.StageImpl(name, AnyConfig,
-                              lingering_train if name == "train" else fake_other)
+def lingering_loader(name: str) -> Stage:
+    return fake_stage(name, lingering_train if name == "train" else fake_other)
 
 
 def fake_other(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
@@ -77,8 +77,8 @@ def fake_other(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
     return out_dir
 
 
-def loader(name: str) -> pipeline.StageImpl:
-    return pipeline.StageImpl(name, AnyConfig, fake_train if name == "train" else fake_other)
+def loader(name: str) -> Stage:
+    return fake_stage(name, fake_train if name == "train" else fake_other)
 
 
 def plan(workers: int, steps: int = 5) -> pipeline.Plan:

@@ -24,6 +24,7 @@ from stages.common.errors import BadInput
 from stages.common.metrics import wilson_interval
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import MAX_SEED, check, check_seed, setting
+from stages.common.stage import Stage
 
 RESULTS_FILE = "results.json"
 # eval: held-out scenes for the figures one reports; valid: held-out scenes of the same stream
@@ -131,6 +132,9 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
                                        "successes", "success_rate", "wilson95", "wall_s")}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return out_dir
+
+
+STAGE = Stage("eval", EvalConfig, run, inputs=("checkpoint",))
 
 
 def policy_dir(checkpoint: Path, snapshot: int) -> Path:

@@ -3,6 +3,7 @@ from a pretrain checkpoint, and the meta evaluation needs to run the policy."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -13,8 +14,11 @@ from stages.common.errors import BadInput
 from stages.data import schema
 from stages.policy import checkpoint as ckpt
 from stages.policy.actions import action_dim
+from stages.policy.config import PolicyTrainingConfig, aux_weight
 from stages.policy.model import ModelConfig, PolicyNet
 from stages.policy.variants import Variant, proprio_dim, proprio_keys
+
+AUX_KEY = "privileged_object_pose"  # pretraining's auxiliary target (aux_pose_weight > 0)
 
 
 def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = None) -> str:
@@ -82,34 +86,11 @@ def _expand_to_history(dst: torch.Tensor, src: torch.Tensor, frame: int,
         dst[:, -rest:].copy_(src[:, frame:])
 
 
-def build_net(config, variant: Variant, stats: dict,
+def build_net(config: PolicyTrainingConfig, variant: Variant, stats: dict,
               cameras: tuple[str, ...] = schema.OBS_IMAGE_KEYS) -> PolicyNet:
     """A freshly initialised network for ``config`` (drawn from torch's global RNG), with one
     image encoder per camera of ``cameras`` (the dataset's: an imported one may have one)."""
-    cfg = ModelConfig(
-        cameras=tuple(cameras),
-        proprio_key=variant.proprio,
-        proprio_dim=proprio_dim(variant.proprio),
-        vib=variant.vib,
-        action_dim=action_dim(config.action_mode),
-        horizon=config.chunk,
-        action_norm=config.action_norm,
-        bottleneck_dim=config.bottleneck_dim,
-        d_model=config.d_model,
-        cnn_width=config.cnn_width,
-        keypoint_stride=config.keypoint_stride,
-        image_feat_dim=config.image_feat_dim,
-        head=config.policy,
-        flow_steps=config.sample_steps,
-        ddim_steps=config.sample_steps,
-        diffusion_steps=config.diffusion_steps,
-        beta_schedule=config.beta_schedule,
-        act_kl_weight=float(config.act_kl_weight),
-        act_latent_dim=config.act_latent_dim,
-        aux_dim=schema.OBS_LOWDIM_KEYS[AUX_KEY] if aux_weight(config) > 0 else 0,
-        aux_weight=aux_weight(config),
-        obs_steps=config.obs_steps,
-    )
+    cfg = model_config(config, variant, cameras)
     net = PolicyNet(cfg)
     if variant.vib and config.vib_init_sigma > 0:
         net.bottleneck.open(config.vib_init_sigma)
@@ -122,12 +103,29 @@ def build_net(config, variant: Variant, stats: dict,
     return net
 
 
-AUX_KEY = "privileged_object_pose"  # pretraining's auxiliary target (aux_pose_weight > 0)
-
-
-def aux_weight(config) -> float:
-    """The auxiliary pose loss's weight: a pretraining option (0 for fine-tuning)."""
-    return float(getattr(config, "aux_pose_weight", 0.0))
+def model_config(config: PolicyTrainingConfig, variant: Variant,
+                 cameras: tuple[str, ...]) -> ModelConfig:
+    """The network ``config`` trains: every field the two configs share by name (the widths
+    of :class:`ArchConfig`, the bottleneck's, the heads'), the four the network names for what
+    it is (horizon = chunk, head = policy, flow_steps = ddim_steps = sample_steps), and what
+    the variant and the dataset decide."""
+    shared = ({f.name for f in dataclasses.fields(ModelConfig)}
+              & {f.name for f in dataclasses.fields(config)})
+    weight = aux_weight(config)
+    return ModelConfig(
+        **{name: getattr(config, name) for name in sorted(shared)},
+        cameras=tuple(cameras),
+        proprio_key=variant.proprio,
+        proprio_dim=proprio_dim(variant.proprio),
+        vib=variant.vib,
+        action_dim=action_dim(config.action_mode),
+        horizon=config.chunk,
+        head=config.policy,
+        flow_steps=config.sample_steps,
+        ddim_steps=config.sample_steps,
+        aux_dim=schema.OBS_LOWDIM_KEYS[AUX_KEY] if weight > 0 else 0,
+        aux_weight=weight,
+    )
 
 
 def proprio_stats(stats: dict, spec: str) -> dict:
@@ -139,7 +137,7 @@ def proprio_stats(stats: dict, spec: str) -> dict:
     return {name: np.concatenate([np.asarray(p[name]) for p in parts]) for name in ("mean", "std")}
 
 
-def policy_meta(config, info, instruction: str) -> dict:
+def policy_meta(config: PolicyTrainingConfig, info, instruction: str) -> dict:
     """What evaluation needs to run the policy (``Policy.meta``)."""
     env = info.env_args
     return {

@@ -51,7 +51,7 @@ class ConvEncoder(nn.Module):
 
     def __init__(self, out_dim: int = 128, width: int = 32, stride: int = 16):
         super().__init__()
-        if stride not in (8, 16):  # stages.train.KEYPOINT_STRIDES
+        if stride not in (8, 16):  # stages.policy.config.KEYPOINT_STRIDES
             raise ValueError(f"keypoint stride: expected 8 or 16, got {stride}")
         chans = [3, width // 2, width, 2 * width, 2 * width]
         strides = [2, 2, 2, stride // 8]

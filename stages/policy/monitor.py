@@ -14,6 +14,7 @@ import torch
 
 from stages.data.validate import validate_dataset
 from stages.policy.checkpoint import load_model
+from stages.policy.config import PolicyTrainingConfig
 from stages.policy.dataset import Demos, load_demos, to_absolute, window_batch
 from stages.policy.model import PolicyNet
 from stages.policy.reliance import modality_reliance
@@ -88,7 +89,7 @@ class TensorBoardLog:
 
 
 @torch.no_grad()
-def valid_loss(s: Setup, config) -> float:
+def valid_loss(s: Setup, config: PolicyTrainingConfig) -> float:
     """Task loss on fixed validation windows, fixed noise (comparable across checkpoints)."""
     net, valid, language = s.net, s.valid, s.language
     assert valid is not None
@@ -108,7 +109,7 @@ def valid_loss(s: Setup, config) -> float:
     return total / n
 
 
-def reliance(s: Setup, config) -> dict:
+def reliance(s: Setup, config: PolicyTrainingConfig) -> dict:
     """The modality-reliance diagnostic (``stages.policy.reliance``) on the validation windows
     (the train split's if there is none), with the weights the checkpoint stores."""
 
@@ -122,7 +123,7 @@ def reliance(s: Setup, config) -> dict:
 OPEN_LOOP_STEPS = 8  # chunk steps scored open loop: evaluation executes 8 per prediction
 
 
-def open_loop(s: Setup, config, windows: int = 64) -> dict:
+def open_loop(s: Setup, config: PolicyTrainingConfig, windows: int = 64) -> dict:
     """:func:`open_loop_scores` of the trained network (the weights the artifact stores) on
     the validation demos (the train split's if there is none)."""
     demos = s.valid if s.valid is not None else s.train
@@ -185,7 +186,7 @@ def rescore(checkpoint: Path, dataset: Path, windows: int = 64) -> dict:
 
 
 def summarize(
-    metrics_path: Path, config, net: PolicyNet, num_samples: int, reliance_path: Path,
+    metrics_path: Path, config: PolicyTrainingConfig, net: PolicyNet, num_samples: int, reliance_path: Path,
     open_loop_scores: dict | None = None,
 ) -> dict:
     """summary.json: means over the last min(50, steps) steps, wall time, size of the model,

@@ -19,8 +19,9 @@ import torch
 
 from stages.common.errors import BadInput
 from stages.data import schema
-from stages.policy.build import AUX_KEY, aux_weight, build_net, init_from_base, policy_meta
+from stages.policy.build import AUX_KEY, build_net, init_from_base, policy_meta
 from stages.policy.checkpoint import training_settings, write_json_atomic
+from stages.policy.config import PolicyTrainingConfig, aux_weight, t_decay_steps
 from stages.policy.dataset import (
     Demos,
     concat_demos,
@@ -142,7 +143,7 @@ class Setup:
 
 
 def setup(
-    config,
+    config: PolicyTrainingConfig,
     variant: Variant,
     info,
     device: torch.device | None = None,
@@ -234,7 +235,7 @@ def setup(
     if config.ema > 0:
         ema = {k: v.detach().clone() for k, v in net.state_dict().items()}
     ckpt_config = {
-        "train": {**dataclasses.asdict(config), "t_decay": config.t_decay_steps},
+        "train": {**dataclasses.asdict(config), "t_decay": t_decay_steps(config, config.steps)},
         "variant": dataclasses.asdict(variant),
         "env_args": info.env_args,
         "instructions": list(train.instructions),
@@ -376,7 +377,7 @@ class swapped_in:
 CALIBRATION_FILE = "calibration.json"
 
 
-def lambda_init(s: Setup, config, variant: Variant, out_dir: Path, start: int,
+def lambda_init(s: Setup, config: PolicyTrainingConfig, variant: Variant, out_dir: Path, start: int,
                 write: bool = True) -> float:
     """λ(0): ``config.lambda_init``, or with ``lambda_calibrate`` > 0 the value that makes
     λ(0)·KL = lambda_calibrate · L_task on a fixed first batch of the initial network

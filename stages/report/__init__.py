@@ -29,6 +29,7 @@ from typing import Any
 from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
+from stages.common.stage import Stage
 from stages.report.curves import (
     ABLATION_HEADER,
     ABLATION_NOTE,
@@ -222,3 +223,6 @@ def run(
     (out_dir / CELLS_FILE).write_text(json.dumps(cells(results), indent=1) + "\n")
     progress(3, 3, "report")
     return md_path
+
+
+STAGE = Stage("report", ReportConfig, run, inputs=("results",))
