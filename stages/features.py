@@ -26,7 +26,6 @@ from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
 from stages.common.stage import Stage
-from stages.data.files import memory_name, write_bytes_atomic
 
 WRIST_KEY = "robot0_eye_in_hand_image"
 
@@ -59,6 +58,7 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
     import torch
 
     from stages.data import schema
+    from stages.data.files import memory_name, write_bytes_atomic
     from stages.data.validate import validate_dataset
     from stages.policy.checkpoint import load_model
     from stages.policy.dataset import random_shift

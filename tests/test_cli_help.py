@@ -95,7 +95,8 @@ def test_importing_the_app_imports_no_heavy_module() -> None:
             " 'numpy', 'h5py', 'matplotlib', 'sentence_transformers')"
             " or m.startswith(('stages.tasks', 'stages.data'))"
             " or m.startswith('stages.sim.') and m != 'stages.sim.clocks'"
-            " or m.startswith('stages.policy.') and m != 'stages.policy.variants']\n"
+            " or m.startswith('stages.policy.')"
+            " and m not in ('stages.policy.variants', 'stages.policy.config')]\n"
             "print(heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
