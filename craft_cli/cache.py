@@ -287,8 +287,10 @@ class Cache(CacheMaintenance):
         always with ``verify``)."""
         for name, value in inputs.items():
             paths = [value] if isinstance(value, (str, os.PathLike)) else list(value)
-            keyed = (keys or {}).get(name)
-            keyed = [keyed] if isinstance(keyed, str) else list(keyed or [None] * len(paths))
+            given = (keys or {}).get(name)
+            unkeyed: list[str | None] = [None] * len(paths)
+            keyed: list[str | None] = ([given] if isinstance(given, str)
+                                       else list(given) if given else unkeyed)
             for path, key in zip(paths, keyed):
                 if isinstance(path, ContentDir):
                     now = tree_key(path.path, rehash=verify) if path.path.is_dir() else None

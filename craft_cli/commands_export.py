@@ -130,6 +130,8 @@ def export_policy(
     if out.is_dir() and any(out.iterdir()) and not force:
         raise BadInput(f"--out {out}: exists and is not empty (--force replaces it)")
     manifest = read_manifest(source)
+    if manifest is None:  # _policy_artifact found a manifest: it went away since
+        raise BadInput(f"{source}: not a craft artifact (no manifest.json)")
     problem = cheap_check(source, manifest)
     if problem is not None:
         raise BadInput(f"{source}: {problem}; rebuild it (craft cache verify names the damage)")
@@ -139,6 +141,8 @@ def export_policy(
     try:
         for rel in (*manifest["files"], MANIFEST):
             target = safe_member(temp, rel)
+            if target is None:  # cheap_check has refused such a manifest already
+                raise BadInput(f"{source}: manifest entry {rel!r} leads out of the artifact")
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(source / rel, target)  # mtimes too: the manifest records them
         if out.exists():

@@ -118,7 +118,7 @@ def run(
     emit(opts, final, extra or None)
 
 
-class _ConsoleReporter:
+class _ConsoleReporter(pipeline.Reporter):
     def __init__(self, ui: Any):
         self.ui = ui
 

@@ -366,7 +366,7 @@ def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
                        f"{which}; known: {', '.join(known)}")
     variant = recipe.collect.values.get("variant", default(CollectConfig, "variant"))
     for name in (*names, *recipe.pretrain.tasks):
-        known = tuple(getattr(tasks[name], "variants", ()) or ())
-        if known and variant not in known:
+        has = tuple(getattr(tasks[name], "variants", ()) or ())
+        if has and variant not in has:
             raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in "
-                           f"[collect] for task {name!r}; known: {', '.join(known)}")
+                           f"[collect] for task {name!r}; known: {', '.join(has)}")

@@ -194,6 +194,7 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
     from stages.sim.robot import NQ_ARM
     from stages.sim.teleop import run_episode
     from stages.tasks import get_task
+    from stages.tasks.insertion_operator import InsertionOperator
 
     config_dict, episodes_dir, seed = job
     config = CollectConfig(**config_dict)
@@ -201,7 +202,8 @@ def _collect_one(job: tuple[dict, Path, int]) -> None:
     env = _env(config)
     env.reset(seed, split="train")
     operator = task.make_operator(env, seed_streams.rng("train", seed, seed_streams.OPERATOR))
-    if config.search:
+    if config.search:  # checked: only an insertion operator searches a face
+        assert isinstance(operator, InsertionOperator)
         operator.SEARCH = config.search  # this operator's, over its class's
     perturb = None
     if config.perturb_rad:  # its own stream: the scene and the operator draw as without it

@@ -27,7 +27,7 @@ anchor), and the task's metrics (``time_s`` [s], ``peak_force_n`` [N], ...).
 from __future__ import annotations
 
 import inspect
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -68,8 +68,8 @@ class CraftEnv(gymnasium.Env):
     policy variant). ``sim`` is the underlying :class:`~stages.sim.env.Env`.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(RENDER_MODES),
-                                          "render_fps": POLICY_RATE_HZ}
+    metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES),  # noqa: RUF012 (gymnasium's)
+                                "render_fps": POLICY_RATE_HZ}
 
     def __init__(self, task: str, variant: str = "nominal", camera_size: int = CAMERA_SIZE_PX,
                  render_mode: str | None = None, rate_hz: float = POLICY_RATE_HZ,
@@ -101,10 +101,12 @@ class CraftEnv(gymnasium.Env):
         image = spaces.Box(0, 255, (camera_size, camera_size, 3), dtype=np.uint8)
         lowdim = {k: spaces.Box(-np.inf, np.inf, (n,), dtype=np.float32)
                   for k, n in schema.OBS_LOWDIM_KEYS.items() if k != PRIVILEGED or privileged}
-        self.observation_space = spaces.Dict({
+        observed: dict[str, spaces.Space] = {
             **{k: image for k in schema.OBS_IMAGE_KEYS}, **lowdim,
-            "instruction": spaces.Text(INSTRUCTION_CHARS, charset=_instruction_charset()),
-        })
+            "instruction": spaces.Text(INSTRUCTION_CHARS, charset=_instruction_charset())}
+        observation_space = spaces.Dict(observed)
+        self.observation_space = observation_space
+        self._observation_keys = tuple(observation_space.spaces)  # its order
         self._next_seed = dict(FIRST_SEED)  # per split: the scene of a reset without a seed
         self._episode: tuple[str, int] | None = None  # (split, seed) since the last reset
         self._frame: np.ndarray | None = None  # the scene camera's latest frame
@@ -157,13 +159,14 @@ class CraftEnv(gymnasium.Env):
             self._closed = True
 
     def _observation(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
-        out: dict[str, Any] = {k: np.array(obs[k]) for k in self.observation_space.spaces
-                               if k != "instruction"}  # copies: the env reuses its frames
+        keys = self._observation_keys  # copies below: the env reuses its frames
+        out: dict[str, Any] = {k: np.array(obs[k]) for k in keys if k != "instruction"}
         out["instruction"] = self.sim.instruction
         self._frame = obs[schema.OBS_IMAGE_KEYS[0]]  # the env's own: a new array each frame
         return out
 
     def _info(self, success: bool | None = None) -> dict[str, Any]:
+        assert self._episode is not None  # after a reset
         split, seed = self._episode
         success = self.sim.success() if success is None else success
         return {"seed": seed, "split": split, "success": bool(success),

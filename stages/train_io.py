@@ -5,7 +5,9 @@ import (torch and the policy only inside the functions that run)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from stages.common.errors import BadInput
 
@@ -87,7 +89,7 @@ def check_logger(logger: str) -> None:
 
 # the logs a person can watch while training runs (flushed per record); the cache names them
 # in the work dir when the stage starts
-def live_logs(runtime: dict) -> tuple[str, ...]:
+def live_logs(runtime: Mapping[str, Any]) -> tuple[str, ...]:
     tensorboard = ("tensorboard",) if runtime.get("logger") == "tensorboard" else ()
     return ("metrics.jsonl", "reliance.jsonl", *tensorboard)
 

@@ -99,7 +99,9 @@ def fields_of(cls: type) -> dict[str, tuple[dataclasses.Field, Any]]:
 def default(cls: type, name: str) -> Any:
     """The default of the field ``name`` of the dataclass ``cls``."""
     f = fields_of(cls)[name][0]
-    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+    if f.default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return f.default
 
 
 # --- values -----------------------------------------------------------------------------------
@@ -237,7 +239,8 @@ def check_value(value: Any, hint: Any, spec: Setting) -> Any:
 def check(config: Any, where: str) -> None:
     """Check every field of the frozen dataclass ``config`` and store its canonical value;
     BadInput "<where>.<field> must be ...". For a config's ``__post_init__``."""
-    for name, (f, hint) in fields_of(type(config)).items():
+    cls: type = type(config)
+    for name, (f, hint) in fields_of(cls).items():
         try:
             value = check_value(getattr(config, name), hint, spec_of(f))
         except Invalid as exc:

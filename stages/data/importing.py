@@ -25,14 +25,22 @@ IMPORTED_OPERATOR = "imported"
 class ImportSettings(Protocol):
     """What an import reads of :class:`stages.convert.ConvertConfig`."""
 
-    task: str | None
-    instruction: str | None
-    obs_map: tuple[str, ...] | None
-    rate_hz: float | None
-    image_size: int
-    successful_only: bool
-    valid_fraction: float
-    seed: int
+    @property
+    def task(self) -> str | None: ...
+    @property
+    def instruction(self) -> str | None: ...
+    @property
+    def obs_map(self) -> tuple[str, ...] | None: ...
+    @property
+    def rate_hz(self) -> float | None: ...
+    @property
+    def image_size(self) -> int: ...
+    @property
+    def successful_only(self) -> bool: ...
+    @property
+    def valid_fraction(self) -> float: ...
+    @property
+    def seed(self) -> int: ...
 
 
 @dataclass(frozen=True)

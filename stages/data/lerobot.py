@@ -310,11 +310,11 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
     pq.write_table(pa.Table.from_pylist(rows), made(root / EPISODES_PATH.format(
         chunk_index=0, file_index=0)), compression="snappy")
     write_tasks(root, list(tasks), pa, pq)
-    stats: dict[str, Any] = {key: vector_stats(np.concatenate(parts))
-                             for key, parts in vectors.items()}
-    stats.update({key: image_stats(h, frames_total) for key, h in histograms.items()})
+    all_stats: dict[str, Any] = {key: vector_stats(np.concatenate(parts))
+                                 for key, parts in vectors.items()}
+    all_stats.update({key: image_stats(h, frames_total) for key, h in histograms.items()})
     write_json(root / STATS_PATH, {key: {s: v.tolist() for s, v in st.items()}
-                                    for key, st in stats.items()})
+                                    for key, st in all_stats.items()})
     first = root / VIDEO_PATH.format(video_key=next(iter(cameras.values())), chunk_index=0,
                                      file_index=0)
     first_info = video_info(first, codec, av)

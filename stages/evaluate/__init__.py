@@ -248,7 +248,8 @@ def _trial(job: tuple) -> dict[str, Any]:
                          observe=policy.observe if policy.obs_steps > 1 else None)
     finally:
         torch.set_num_threads(threads)
-    np.savez(Path(out_dir) / "traces" / f"trial_{seed:06d}.npz", **result.trace)
+    trace: dict[str, Any] = result.trace
+    np.savez(Path(out_dir) / "traces" / f"trial_{seed:06d}.npz", **trace)
     if video and result.frames:
         _write_video(Path(out_dir) / "videos" / f"trial_{seed:06d}.mp4", result.frames,
                      env.rate_hz)
@@ -262,6 +263,7 @@ def _trial(job: tuple) -> dict[str, Any]:
 def _write_video(path: Path, frames: list, fps: float) -> None:
     import imageio.v2 as imageio
 
+    writer: Any
     with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1,
                             ffmpeg_log_level="error") as writer:
         for frame in frames:

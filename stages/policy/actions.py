@@ -140,6 +140,7 @@ def to_commands(chunk: np.ndarray, mode: str, last_command: np.ndarray | None = 
     if mode in ("measured", "ee") and joint_pos is None:
         raise ValueError(f"a {mode} chunk needs the measured joint positions")
     if mode == "ee":
+        assert joint_pos is not None and last_command is not None  # checked above
         return ee_to_joints(chunk, joint_pos, last_command)
     out = np.array(chunk, dtype=np.float32, copy=True)
     if mode == "absolute":

@@ -17,6 +17,7 @@ from stages.policy.actions import action_dim
 from stages.policy.config import PolicyTrainingConfig, aux_weight
 from stages.policy.model import ModelConfig, PolicyNet
 from stages.policy.variants import Variant, proprio_dim, proprio_keys
+from stages.policy.vib import VIB
 
 AUX_KEY = "privileged_object_pose"  # pretraining's auxiliary target (aux_pose_weight > 0)
 
@@ -92,7 +93,7 @@ def build_net(config: PolicyTrainingConfig, variant: Variant, stats: dict,
     image encoder per camera of ``cameras`` (the dataset's: an imported one may have one)."""
     cfg = model_config(config, variant, cameras)
     net = PolicyNet(cfg)
-    if variant.vib and config.vib_init_sigma > 0:
+    if isinstance(net.bottleneck, VIB) and config.vib_init_sigma > 0:  # the VIB variants
         net.bottleneck.open(config.vib_init_sigma)
     a, p = stats[schema.ACTIONS], proprio_stats(stats, variant.proprio)
     aux: dict = {}

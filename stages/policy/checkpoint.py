@@ -263,8 +263,8 @@ class Policy:
         images = {key: stacked(key) for key in self.net.cfg.cameras}
         proprio = stacked(PROPRIO)
         lang = self._language(instruction)[None]  # (1, 384)
-        chunk = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
-        chunk = chunk[0].cpu().numpy().astype(np.float32)  # (H, A)
+        sampled = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
+        chunk = sampled[0].cpu().numpy().astype(np.float32)  # (H, A)
         return to_absolute(chunk, self.action_mode, last_command, joint_pos)
 
 

@@ -21,6 +21,8 @@ same on any device and lets data-parallel ranks slice one global draw.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import torch
 from torch import nn
 
@@ -103,6 +105,8 @@ class DiffusionHead(nn.Module):
     Sampling (DDIM, η = 0) on the evenly spaced sub-sequence K−1 = k_0 > ... > k_{S−1} = 0:
     ε̂ = (x − √ᾱ_k x̂0) / √(1 − ᾱ_k),  x ← √ᾱ_prev · x̂0 + √(1 − ᾱ_prev) · ε̂  (ᾱ_prev = 1 last).
     """
+
+    alpha_bar: torch.Tensor  # ᾱ_k, (K,): a buffer
 
     def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int,
                  train_steps: int = 100, sample_steps: int = 10, schedule: str = "cosine"):
@@ -235,7 +239,21 @@ class ACTHead(nn.Module):
         return self(context)  # z = 0
 
 
-def make_head(cfg) -> nn.Module:
+class ActionHead(Protocol):
+    """The contract above, as the network calls it."""
+
+    horizon: int
+
+    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]: ...
+
+    def error(self, context: torch.Tensor, actions: torch.Tensor, draws: dict
+              ) -> torch.Tensor: ...
+
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None
+               ) -> torch.Tensor: ...
+
+
+def make_head(cfg) -> ActionHead:
     """The head ``cfg.head`` (a ModelConfig) names."""
     args = (cfg.action_dim, cfg.horizon, cfg.d_model, cfg.heads, cfg.layers)
     if cfg.head == "flow":

@@ -14,12 +14,13 @@ statistics (buffers saved with the weights), so it takes and returns dataset uni
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
 
 from stages.policy.encoders import ConvEncoder, mlp
-from stages.policy.heads import make_head
+from stages.policy.heads import ActionHead, make_head
 from stages.policy.vib import VIB, NoBottleneck
 
 
@@ -74,6 +75,16 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
 
 class PolicyNet(nn.Module):
     """The VLA in miniature. Inputs are dataset units; see :meth:`encode` for shapes."""
+
+    # the buffers set_normalization fills (the aux pair only with an auxiliary head)
+    action_mean: torch.Tensor
+    action_std: torch.Tensor
+    proprio_mean: torch.Tensor
+    proprio_std: torch.Tensor
+    aux_mean: torch.Tensor
+    aux_std: torch.Tensor
+    bottleneck: VIB | NoBottleneck
+    expert: ActionHead
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -176,7 +187,7 @@ class PolicyNet(nn.Module):
     def draw_noise(self, b: int, generator: torch.Generator | None = None) -> dict:
         """Every random draw of one loss evaluation for a batch of ``b``, on the CPU, batch
         first (so one global draw can be sliced between data-parallel ranks)."""
-        draws = {"head": self.expert.draw(b, generator)}
+        draws: dict[str, Any] = {"head": self.expert.draw(b, generator)}
         if self.cfg.vib:
             draws["vib"] = torch.randn((b, self.cfg.bottleneck_dim), generator=generator)
         return draws

@@ -102,7 +102,7 @@ def restore_latest(root: Path, s: Setup) -> tuple[int, float]:
 
     BadInput if it was written by a different training config (a resume never mixes runs).
     """
-    files = (MODEL_FILE, CONFIG_FILE, OPTIM_FILE)
+    files: tuple[str, ...] = (MODEL_FILE, CONFIG_FILE, OPTIM_FILE)
     if s.ema is not None:
         files = (*files, EMA_FILE)
     for d in sorted(root.glob("step_*"), reverse=True):

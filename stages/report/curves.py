@@ -78,8 +78,10 @@ def learning_curves(results: Iterable[Result]) -> list[Curve]:
         key = (r.task, r.policy, r.train_variant, labels.get(r.source, ""), r.train_seed)
         s, n = runs.setdefault(key, {}).get(r.epochs, (0, 0))
         runs[key][r.epochs] = (s + r.successes, n + r.trials)
-    return [Curve(*key, points=tuple((e, s, n) for e, (s, n) in sorted(pts.items())))
-            for key, pts in sorted(runs.items(), key=lambda kv: tuple(map(str, kv[0])))]
+    return [Curve(task, policy, variant, label, seed,
+                  tuple((e, s, n) for e, (s, n) in sorted(pts.items())))
+            for (task, policy, variant, label, seed), pts
+            in sorted(runs.items(), key=lambda kv: tuple(map(str, kv[0])))]
 
 
 CURVE_HEADER = ("task", "run", "training seed", "epochs: successes/trials on validation scenes")
@@ -95,7 +97,7 @@ def curve_rows(curves: list[Curve]) -> list[tuple[str, ...]]:
 def ablation_rows(curves: list[Curve]) -> list[tuple[str, ...]]:
     """Per task, one row per run: its final validation success (the last point of its curve)
     and the best point along it, so a run stopped too early shows."""
-    rows = []
+    rows: list[tuple[str, ...]] = []
     for c in curves:
         e, s, n = c.last
         lo, hi = wilson_interval(s, n)

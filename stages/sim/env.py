@@ -81,7 +81,7 @@ class Env:
         self.rate_hz = float(rate_hz)
         self.period_ticks = ticks_per_period(self.rate_hz, self.dt_s)
         self.reference = command.CommandInterpolator(self.period_ticks, self.dt_s)
-        self.state: dict = {}
+        self.state: Any = {}  # the task's episode state (its EpisodeState, set at reset)
         self.ticks = 0  # physics steps since the reset
         self.peak_force_n = 0.0
         self.command = np.zeros(NQ_ARM + 1)  # the last command sent: q_d (7), finger (1)
@@ -172,6 +172,7 @@ class Env:
             s = s * s * s * (10 - 15 * s + 6 * s * s)
             obs = self.step(np.r_[start[:NQ_ARM] + s * (goal[:NQ_ARM] - start[:NQ_ARM]),
                                   goal[NQ_ARM]])
+        assert obs is not None  # n + 1 >= 2 steps
         return obs
 
     # observations --------------------------------------------------------------------------

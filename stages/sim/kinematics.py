@@ -86,7 +86,7 @@ def slerp(R0: np.ndarray, R1: np.ndarray, u: float) -> np.ndarray:
     vel = np.zeros(3)
     mujoco.mju_quat2Vel(vel, quat, 1.0)
     step = np.zeros(4)
-    mujoco.mju_axisAngle2Quat(step, vel / max(np.linalg.norm(vel), 1e-12), np.linalg.norm(vel) * u)
+    mujoco.mju_axisAngle2Quat(step, vel / max(float(np.linalg.norm(vel)), 1e-12), np.linalg.norm(vel) * u)
     mat = np.zeros(9)
     mujoco.mju_quat2Mat(mat, step)
     return R0 @ mat.reshape(3, 3)

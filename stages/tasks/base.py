@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -32,9 +33,13 @@ class EpisodeState:
     yaw: float  # [rad] about world z
 
 
+S = TypeVar("S", bound=EpisodeState)
+
+
 @dataclass
-class Task(ABC):
-    """A contact-rich task. Subclasses set the fields and implement the abstract methods."""
+class Task(ABC, Generic[S]):
+    """A contact-rich task. Subclasses set the fields and implement the abstract methods; ``S``
+    is the type of its episode state (``env.state``, what :meth:`place` returns)."""
 
     name: str = ""
     instruction: str = ""
@@ -62,13 +67,13 @@ class Task(ABC):
         """Add non-rigid tool parts to the robot's ``panda_hand_tcp`` body (default: none)."""
 
     @abstractmethod
-    def place(self, env: Env, rng: np.random.Generator) -> EpisodeState:
+    def place(self, env: Env, rng: np.random.Generator) -> S:
         """Put the task's objects at seeded poses in ``env``; the episode's state."""
 
-    def tint(self, env: Env, state: EpisodeState, rng: np.random.Generator) -> None:
+    def tint(self, env: Env, state: S, rng: np.random.Generator) -> None:
         """Seeded colours of the task's own objects (default: none)."""
 
-    def start_tcp(self, env: Env, state: EpisodeState, rng: np.random.Generator
+    def start_tcp(self, env: Env, state: S, rng: np.random.Generator
                   ) -> tuple[np.ndarray, np.ndarray]:
         """The arm's seeded start pose (W_p_tcp, W_R_tcp): in the ``start_*`` ranges, tool down."""
         x, y = rng.uniform(*self.start_x_m), rng.uniform(*self.start_y_m)

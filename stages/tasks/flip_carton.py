@@ -62,7 +62,7 @@ class CartonState(EpisodeState):  # pos: the carton's centre; yaw: its long axis
     geom: int  # the carton's geom
 
 
-class FlipCarton(Task):
+class FlipCarton(Task[CartonState]):
     def add_objects(self, spec, variant: str) -> None:
         carton = CARTONS[variant]
         hu, hv, hz = carton.half_m

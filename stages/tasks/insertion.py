@@ -48,7 +48,7 @@ class HoleState(EpisodeState):  # pos, yaw: the hole's frame on the table
 
 
 @dataclass
-class Insertion(Task):
+class Insertion(Task[HoleState]):
     """The family: a hole of half size ``hole_half_m``, ``depth_m`` deep, in a block of half size
     ``block_half_m`` whose face is ``top_m[variant]`` high (a base below the hole's floor, four
     walls around it: the geoms ``<object_body>_box<i>``)."""
@@ -122,6 +122,7 @@ class Insertion(Task):
                 "yaw_err_deg": abs(float(np.degrees(self.yaw_error(env))))}
 
     def make_operator(self, env: Env, rng: np.random.Generator) -> InsertionOperator:
+        assert self.operator is not None, f"{self.name}: a member of the family sets its operator"
         return self.operator(self, env.state, env.follower.tcp_pos, rng)
 
 

@@ -6,7 +6,7 @@ off a jam and holds; the plug pushes in until the housing seats, with retries on
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -67,6 +67,21 @@ class InsertionOperator(ScriptedOperator):
     summed over the search.
     """
 
+    # set by each member (see above)
+    LOOK: ClassVar[tuple[float, float]]
+    EYE: ClassVar[tuple[float, float]]
+    APPROACH_M: ClassVar[float]
+    SLOW_M: ClassVar[float]
+    SLOW_MPS: ClassVar[float]
+    TOUCH_N: ClassVar[float]
+    PRESS_M: ClassVar[float]
+    DROP_M: ClassVar[float]
+    SEARCH_SPEED: ClassVar[float]
+    SPIRAL_PITCH_M: ClassVar[float]
+    MIN_RADIUS_M: ClassVar[float]
+    SEARCH_RADIUS_M: ClassVar[float]
+    STEER_GAIN: ClassVar[float]
+    AGAIN_M: ClassVar[float]
     LOST_N, STOP_AT_DROP, FORGET_ON_LOOK, LABEL_APPROACH_END = -np.inf, False, False, False
     SEARCH = "spiral"
     SEARCHES = ("spiral", "servo", "field")  # craft collect --search picks one per collect
@@ -83,7 +98,7 @@ class InsertionOperator(ScriptedOperator):
         self.spiral = Spiral(self.SPIRAL_PITCH_M, self.SEARCH_SPEED, self.MIN_RADIUS_M)
         self.surface_z = self.top  # [m] where the tip last touched the face
         self.correction = np.zeros(2)  # [m] visual correction of the hand's xy
-        self.eye_bias = clipped_normal(rng, self.EYE[0], self.EYE[1], 2)  # [m] of the peg
+        self.eye_bias = clipped_normal(rng, self.EYE[0], self.EYE[1], size=2)  # [m] of the peg
         self.xy = self.est[:2].copy()
         self.tries = 0  # jams at one spot
         self.offset: np.ndarray | None = None  # the servo's seen offset [m], low-passed
@@ -190,12 +205,13 @@ class InsertionOperator(ScriptedOperator):
     def align(self, view: OperatorView) -> float:
         """Look at the tip and the hole, low-pass the seen offset, move the hand a share of it;
         the seen tip's height [m]."""
+        assert view.follower_tcp_rot is not None  # the env's views carry the follower's pose
         tip = view.follower_tcp_pos + view.follower_tcp_rot[:, 2] * self.tip_m
         seen = tip[:2] - self.hole_pos[:2] + self.rng.normal(0.0, self.SERVO_EYE_M, 2)
-        if self.offset is None:  # the first look on the face
-            self.offset = seen
-        self.offset += (DT_S / self.SERVO_TAU_S) * (seen - self.offset)
-        self.xy = self.xy - self.SERVO_GAIN * self.offset
+        offset = seen if self.offset is None else self.offset  # None: the first look on the face
+        offset = offset + (DT_S / self.SERVO_TAU_S) * (seen - offset)
+        self.offset = offset
+        self.xy = self.xy - self.SERVO_GAIN * offset
         return float(tip[2])
 
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
@@ -251,7 +267,9 @@ class UsbOperator(InsertionOperator):
     @property
     def shell_m(self) -> float:
         """[m] the plug's metal shell, the payload, along the tcp z axis."""
-        return 2.0 * self.task.payload.half_size_m[2]
+        payload = self.task.payload
+        assert payload is not None  # the usb task holds its plug as a payload
+        return 2.0 * payload.half_size_m[2]
 
     def finish(self, view: OperatorView, tip_z: float, t: float) -> OperatorCommand | None:
         top, deep = self.top, self.top - self.task.success_depth_m

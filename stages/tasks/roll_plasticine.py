@@ -65,7 +65,7 @@ def _set_contact(geom) -> None:
     geom.friction, geom.solref, geom.solimp = CONTACT["friction"], CONTACT["solref"], CONTACT["solimp"]
 
 
-class RollPlasticine(Task):
+class RollPlasticine(Task[EpisodeState]):
     def add_objects(self, spec, variant: str) -> None:
         spec.option.timestep = TIMESTEP_S
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_DISCRETE

@@ -68,7 +68,7 @@ class BoardState(EpisodeState):  # pos: the centre of the board's top face
     cleared: np.ndarray  # bool (len(CELLS),): the cells wiped so far
 
 
-class WipeWhiteboard(Task):
+class WipeWhiteboard(Task[BoardState]):
     # scene ---------------------------------------------------------------------------------
     def add_objects(self, spec, variant: str) -> None:
         box = mujoco.mjtGeom.mjGEOM_BOX
