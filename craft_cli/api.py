@@ -11,8 +11,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from craft_cli.cache import Cache
-from craft_cli.cli_common import DEFAULT_CACHE_DIR, resolve_artifact
+from craft_cli.cache.store import DEFAULT_CACHE_DIR, Cache, resolve_artifact
 
 if TYPE_CHECKING:
     from stages.policy.checkpoint import Policy

@@ -6,11 +6,11 @@ Exit codes: 0 ok, 1 stage failure, 2 bad input. Everything heavy (torch, mujoco,
 modules, rich) is imported inside the command functions, so ``craft --help`` stays fast.
 
 This module holds the Typer app, its root options and the registration of the commands; the
-commands live in :mod:`craft_cli.commands_stages` (collect ... eval),
-:mod:`craft_cli.commands_run` (report, run),
-:mod:`craft_cli.commands_utility` (cache ls/verify/gc, tasks) and
-:mod:`craft_cli.commands_export` (export lerobot), the helpers they share in
-:mod:`craft_cli.cli_common`.
+commands live in :mod:`craft_cli.commands.stages` (collect ... eval),
+:mod:`craft_cli.commands.run` (report, run),
+:mod:`craft_cli.commands.utility` (cache ls/verify/gc, tasks) and
+:mod:`craft_cli.commands.export` (export lerobot), the helpers they share in
+:mod:`craft_cli.commands.common`.
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from typing import Annotated
 import typer
 
 from craft_cli import __version__
-from craft_cli.cli_common import CacheDirOpt, JsonOpt, Options, VerboseOpt, flag
-from craft_cli.commands_export import export_lerobot, export_policy
-from craft_cli.commands_run import report, run
-from craft_cli.commands_stages import collect, convert, evaluate, pretrain, train
-from craft_cli.commands_utility import cache_gc, cache_ls, cache_verify, score, tasks
+from craft_cli.commands.common import CacheDirOpt, JsonOpt, Options, VerboseOpt, flag
+from craft_cli.commands.export import export_lerobot, export_policy
+from craft_cli.commands.run import report, run
+from craft_cli.commands.stages import collect, convert, evaluate, pretrain, train
+from craft_cli.commands.utility import cache_gc, cache_ls, cache_verify, score, tasks
 from stages.common.errors import CraftError
 
 app = typer.Typer(
@@ -70,7 +70,7 @@ def _root(
 # --------------------------------------------------------------------------------------------
 # registration; the order here is the order of `craft --help`
 
-# stage commands (craft_cli.commands_stages, craft_cli.commands_run)
+# stage commands (craft_cli.commands.stages, craft_cli.commands.run)
 app.command()(collect)
 app.command()(convert)
 app.command()(train)
@@ -79,7 +79,7 @@ app.command("eval")(evaluate)
 app.command()(report)
 app.command()(run)
 
-# utility commands (craft_cli.commands_utility)
+# utility commands (craft_cli.commands.utility)
 cache_app.command("ls")(cache_ls)
 cache_app.command("verify")(cache_verify)
 cache_app.command("gc")(cache_gc)

@@ -10,8 +10,8 @@ import time
 from collections.abc import Callable
 from typing import Any, Self
 
-from craft_cli.cache import Outcome
-from craft_cli.cache_files import KEY_PREFIX_LEN
+from craft_cli.cache.files import KEY_PREFIX_LEN
+from craft_cli.cache.store import Outcome
 
 ProgressFn = Callable[[int, int, str], None]
 

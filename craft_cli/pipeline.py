@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from craft_cli import resume as resume_mod
-from craft_cli.cache import Cache, Outcome
-from craft_cli.cache_files import build_time, read_manifest
+from craft_cli.cache import resume as resume_mod
+from craft_cli.cache.files import build_time, read_manifest
+from craft_cli.cache.store import Cache, Outcome
 from craft_cli.recipe import Recipe
 from stages.common.errors import BadInput, StageFailed
 from stages.common.stage import Stage
@@ -151,11 +151,11 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     """Run every step of the plan through the cache, in order; the last outcome is the report.
 
     A train or pretrain step whose work dir exists (a killed run) resumes from its last
-    checkpoint (:mod:`craft_cli.resume`); ``verify_inputs`` re-hashes every input first.
+    checkpoint (:mod:`craft_cli.cache.resume`); ``verify_inputs`` re-hashes every input first.
     With ``plan.workers[stage]`` = N > 1, a step of that stage runs together with the next
     N − 1 steps of the same stage whose inputs are ready (cache misses only), each in a process
-    of its own (:mod:`craft_cli.workers`); every other step runs alone, in plan order."""
-    from craft_cli.workers import StepPool
+    of its own (:mod:`craft_cli.cache.workers`); every other step runs alone, in plan order."""
+    from craft_cli.cache.workers import StepPool
 
     reporter = reporter or Reporter()
     done: dict[str, Outcome] = {}

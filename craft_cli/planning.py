@@ -16,7 +16,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from craft_cli import pipeline
-from craft_cli.keys import compute_key, key_material
+from craft_cli.cache.keys import compute_key, key_material
 from craft_cli.pipeline import (
     Plan,
     StageLoader,

@@ -18,14 +18,14 @@ The result is written with :class:`stages.data.writer.DatasetWriter` and checked
 :func:`stages.data.validate.validate_dataset` before the stage returns.
 
 Or, with the input ``robomimic`` (a file of robomimic's layout, another recorder's demos:
-:mod:`stages.data.robomimic`; ``craft convert --from robomimic FILE``): its demos are imported
+:mod:`stages.data.interop.robomimic`; ``craft convert --from robomimic FILE``): its demos are imported
 as they are — actions and low-dim obs exactly, under craft's key names (``obs_map``), images
 resized to ``image_size``, timestamps the file's or ``k / rate_hz``, the file's train/valid
 masks if it has them (else the seeded split), the streams it lacks named in
 ``missing_streams``. The artifact is a convert artifact like any other.
 
 Or, with the input ``lerobot`` (a LeRobotDataset v3.0 directory: a craft export or anyone's,
-:mod:`stages.data.lerobot_import`; ``craft convert --from lerobot DIR``): its episodes are
+:mod:`stages.data.interop.lerobot_import`; ``craft convert --from lerobot DIR``): its episodes are
 imported the same way — features mapped to craft's keys (the exporter's mapping, or
 ``obs_map``), actions and low-dim values exactly, frames decoded and resized, each episode's
 task its instruction, the rate its ``fps``, the timestamps its ``timestamp`` column, the
@@ -120,11 +120,11 @@ def run(
 
     progress = progress or no_progress
     if IMPORT_INPUT in inputs:
-        from stages.data.importing import import_robomimic
+        from stages.data.interop.importing import import_robomimic
 
         return import_robomimic(config, Path(inputs[IMPORT_INPUT]), Path(out_dir), progress)
     if LEROBOT_INPUT in inputs:
-        from stages.data.importing import import_lerobot
+        from stages.data.interop.importing import import_lerobot
 
         return import_lerobot(config, Path(inputs[LEROBOT_INPUT]), Path(out_dir), progress)
     if "raw" not in inputs:
@@ -212,8 +212,8 @@ def run(
 
 STAGE = Stage("convert", ConvertConfig, run, inputs=("raw",))
 
-IMPORT_INPUT = "robomimic"  # the input name of an imported file (stages.data.robomimic)
-LEROBOT_INPUT = "lerobot"  # of an imported LeRobot directory (stages.data.lerobot_import)
+IMPORT_INPUT = "robomimic"  # the input name of an imported file (stages.data.interop.robomimic)
+LEROBOT_INPUT = "lerobot"  # of an imported LeRobot directory (stages.data.interop.lerobot_import)
 
 
 def _episode_sort_key(p: Path) -> tuple[int, str]:

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from craft_cli.cache import Cache
-from craft_cli.cache_files import MANIFEST, file_lock, read_manifest
-from craft_cli.keys import compute_key, key_material
+from craft_cli.cache.files import MANIFEST, file_lock, read_manifest
+from craft_cli.cache.keys import compute_key, key_material
+from craft_cli.cache.store import Cache
 from stages.common.errors import BadInput, StageFailed
 
 
@@ -73,9 +73,9 @@ def test_key_changes_with_config_inputs_schema_and_code(cache: Cache, monkeypatc
     assert compute_key("other", Cfg(), {}) != base
     assert compute_key("fake", Cfg(), {"raw": "ab" * 32}) != base
     assert compute_key("fake", Cfg(), {}, schema_version=2) != base
-    import craft_cli.keys
+    import craft_cli.cache.keys
 
-    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda stage=None: "edited")
+    monkeypatch.setattr(craft_cli.cache.keys, "source_digest", lambda stage=None: "edited")
     assert compute_key("fake", Cfg(), {}) != base
 
 
@@ -83,7 +83,7 @@ def test_a_stage_key_covers_only_the_code_that_stage_runs(tmp_path) -> None:
     import shutil
 
     import stages
-    from craft_cli.keys import digest_files, stage_sources
+    from craft_cli.cache.keys import digest_files, stage_sources
     from stages.registry import STAGES
 
     root = tmp_path / "stages"
@@ -339,9 +339,9 @@ def test_explain_names_the_reason_for_a_miss(cache: Cache, monkeypatch) -> None:
     assert reason("new", Cfg(), {}) == "no artifact"
     assert reason("up", Cfg(n=4), {}) == "config changed: n"
     assert reason("down", Cfg(), {"raw": "f" * 64}) == "input changed"
-    import craft_cli.keys
+    import craft_cli.cache.keys
 
-    monkeypatch.setattr(craft_cli.keys, "source_digest", lambda stage=None: "edited")
+    monkeypatch.setattr(craft_cli.cache.keys, "source_digest", lambda stage=None: "edited")
     assert reason("up", Cfg(), {}) == "code changed"
 
 

@@ -192,7 +192,7 @@ def test_run_options_reach_the_config(calls: Calls) -> None:
 
 
 def test_busy_seconds_is_the_length_of_the_union_of_the_intervals() -> None:
-    from craft_cli.cache_files import busy_seconds
+    from craft_cli.cache.files import busy_seconds
 
     assert busy_seconds([]) == 0
     assert busy_seconds([(0, 10), (5, 12), (20, 21), (20.5, 20.7)]) == 13

@@ -1,5 +1,5 @@
 """craft export lerobot: a craft dataset as a LeRobotDataset v3.0 directory, read back (with
-pyarrow and PyAV, through stages.data.lerobot_read.read_lerobot) against the source HDF5."""
+pyarrow and PyAV, through stages.data.interop.lerobot_read.read_lerobot) against the source HDF5."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from cli_support import craft, last_line
 
-from stages.data import lerobot, lerobot_format, lerobot_read, schema
+from stages.data import schema
+from stages.data.interop import lerobot, lerobot_format, lerobot_read
 from stages.data.writer import DatasetWriter
 
 pa = pytest.importorskip("pyarrow")  # the extra craft[lerobot] (in dev)
@@ -263,7 +264,7 @@ class _CopyConfig:
 
 
 def test_dataset_by_artifact_dir_and_key_prefix(source: Path, tmp_path: Path) -> None:
-    from craft_cli.cache import Cache
+    from craft_cli.cache.store import Cache
 
     def copy(config, inputs, out_dir, progress=None):
         shutil.copy(config.source, out_dir / schema.DATASET_FILE)

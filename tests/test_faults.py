@@ -21,8 +21,8 @@ import faults_support as fs
 import numpy as np
 import pytest
 
-from craft_cli.cache import Cache
-from craft_cli.cache_files import MANIFEST, read_manifest, sha256_file
+from craft_cli.cache.files import MANIFEST, read_manifest, sha256_file
+from craft_cli.cache.store import Cache
 from stages.common.errors import BadInput, StageFailed
 
 
@@ -128,7 +128,7 @@ def test_non_finite_weights_are_never_saved_nor_loaded(cache: Cache, tmp_path: P
 def test_a_full_disk_at_the_manifest_keeps_the_work_to_resume(tmp_path: Path) -> None:
     root = tmp_path / "cache"
     script = ("import resource, sys\n"
-              "from craft_cli.cache import Cache\n"
+              "from craft_cli.cache.store import Cache\n"
               "from faults_support import Cfg, files_stage\n"
               "resource.setrlimit(resource.RLIMIT_FSIZE, (8000, 8000))\n"
               f"Cache({str(root)!r}).run('collect', files_stage, Cfg(n=300), {{}})\n")

@@ -12,7 +12,7 @@ from pathlib import Path
 import faults_support as fs
 import pytest
 
-from craft_cli.cache import Cache
+from craft_cli.cache.store import Cache
 
 # 9. exit codes and messages ---------------------------------------------------------------------
 

@@ -258,7 +258,7 @@ def _publish(checkpoint: Path, root: Path):
     """The fixture's checkpoint as a train artifact of the cache at ``root``; its Outcome."""
     import shutil
 
-    from craft_cli.cache import Cache
+    from craft_cli.cache.store import Cache
 
     def publish(config, inputs, out_dir, progress=None, **runtime):
         for f in Path(checkpoint).iterdir():

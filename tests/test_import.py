@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from craft_cli.cache_files import read_manifest, sha256_file
+from craft_cli.cache.files import read_manifest, sha256_file
 from stages.common.errors import BadInput
 from stages.data import schema
 from stages.data.images import resize_images

@@ -21,8 +21,9 @@ from cli_support import craft
 from test_export_lerobot import FRAME_MAE, SIZE, _frames, make_craft_dataset
 from test_import import MAP, robomimic_file
 
-from craft_cli.cache_files import TREE_KEY_PREFIX, ContentDir, read_manifest, tree_key
-from stages.data import lerobot, lerobot_format, lerobot_read, schema
+from craft_cli.cache.files import TREE_KEY_PREFIX, ContentDir, read_manifest, tree_key
+from stages.data import schema
+from stages.data.interop import lerobot, lerobot_format, lerobot_read
 from stages.data.validate import validate_dataset
 
 pa = pytest.importorskip("pyarrow")  # the extra craft[lerobot] (in dev)

@@ -28,9 +28,20 @@ MAY_IMPORT = {
     # the gymnasium environments: the tasks' worlds stepped as craft eval steps them
     "stages.gym_env": ("stages.common", "stages.sim", "stages.data", "stages.tasks",
                        "stages.evaluate"),
+    # the ecosystem's formats sit on craft's own dataset files, never the reverse
+    "stages.data.interop": ("stages.common", "stages.data"),
+    # the cache knows the stages (their registry, for the keys' code digests), not the CLI
+    "craft_cli.cache": ("stages",),
+    "craft_cli.commands": ("stages", "craft_cli"),
     "craft_cli": ("stages",),
     "stages": (),
 }
+# within a layer's own prefix, what a grouped package may not reach back into
+NOT_INTO = {
+    "stages.data": ("stages.data.interop",),  # the core formats never import an interop one
+    "craft_cli": ("craft_cli.commands",),  # only the app registers the commands
+}
+TOP = ("craft_cli.app",)  # imports the commands
 
 
 def _modules() -> dict[str, Path]:
@@ -94,6 +105,14 @@ def test_imports_point_down(module: str) -> None:
     assert layer in MAY_IMPORT, f"{module} is in no layer of MAY_IMPORT"
     allowed = (layer, *MAY_IMPORT[layer])
     wrong = sorted(m for m in GRAPH[module] if not _within(m, allowed))
+    assert not wrong, f"{module} (layer {layer}) imports {wrong}"
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_grouped_packages_are_not_reached_into(module: str) -> None:
+    layer = _layer(module)
+    banned = () if module in TOP else NOT_INTO.get(layer, ())
+    wrong = sorted(m for m in GRAPH[module] if _within(m, banned))
     assert not wrong, f"{module} (layer {layer}) imports {wrong}"
 
 

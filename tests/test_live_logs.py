@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from craft_cli.cache import Cache
+from craft_cli.cache.store import Cache
 from craft_cli.console import StageConsole
 from stages import train
 from stages.policy.monitor import MetricsLog

@@ -13,7 +13,7 @@ import pytest
 from faults_support import fake_stage
 
 from craft_cli import pipeline, planning
-from craft_cli.cache import Cache
+from craft_cli.cache.store import Cache
 from craft_cli.recipe import parse_recipe
 from stages.common.errors import BadInput
 from stages.common.stage import Stage
@@ -165,7 +165,7 @@ def test_training_workers_die_when_craft_run_is_killed(tmp_path: Path) -> None:
               "from pathlib import Path\n"
               "import test_train_workers as t\n"
               "from craft_cli import pipeline, planning\n"
-              "from craft_cli.cache import Cache\n"
+              "from craft_cli.cache.store import Cache\n"
               "from craft_cli.recipe import parse_recipe\n"
               "recipe = parse_recipe(t.RECIPE.format(workers=2, steps=5), 'w.toml')\n"
               "plan = planning.plan_recipe(recipe, t.lingering_loader, None)\n"

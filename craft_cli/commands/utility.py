@@ -13,8 +13,8 @@ from typing import Annotated, Any
 import typer
 
 from craft_cli import pipeline
-from craft_cli.cache_files import KEY_PREFIX_LEN
-from craft_cli.cli_common import (
+from craft_cli.cache.files import KEY_PREFIX_LEN
+from craft_cli.commands.common import (
     CacheDirOpt,
     JsonOpt,
     VerboseOpt,
@@ -139,8 +139,8 @@ def score(
     the largest joint error of its first predicted steps against the demos' own commands, and
     the error of holding the last command (the baseline a policy must beat), as every
     training's summary.json holds them."""
-    from craft_cli.cli_common import resolve_artifact
-    from craft_cli.commands_stages import resolve_dataset
+    from craft_cli.commands.common import resolve_artifact
+    from craft_cli.commands.stages import resolve_dataset
     from stages.policy.monitor import rescore  # torch: only for this command
 
     opts = merge_options(ctx, cache_dir, json_, verbose)

@@ -1,5 +1,5 @@
 """A craft dataset as a LeRobotDataset v3.0 directory (:func:`export_lerobot`); any v3.0
-directory is read back into numpy by :mod:`stages.data.lerobot_read`.
+directory is read back into numpy by :mod:`stages.data.interop.lerobot_read`.
 
 The layout written is LeRobot's ``codebase_version`` v3.0, file for file::
 
@@ -13,8 +13,8 @@ The layout written is LeRobot's ``codebase_version`` v3.0, file for file::
     videos/<video key>/chunk-000/file-000.mp4
                                          the episodes of a camera one after another
 
-Mapping (craft key -> LeRobot feature; ``stages.data.lerobot_format.FEATURES`` is the one list;
-the file writers and statistics are in :mod:`stages.data.lerobot_files`):
+Mapping (craft key -> LeRobot feature; ``stages.data.interop.lerobot_format.FEATURES`` is the one list;
+the file writers and statistics are in :mod:`stages.data.interop.lerobot_files`):
 
     obs/robot0_joint_pos          observation.state          float32 (7)  panda_joint1..7 [rad]
     obs/robot0_joint_vel          observation.velocity       float32 (7)  [rad/s]
@@ -31,7 +31,7 @@ the file writers and statistics are in :mod:`stages.data.lerobot_files`):
 
 The streams a dataset lacks (its ``missing_streams``: an imported one's) are left out, not
 filled in: no feature in info.json, no column, no stats, no video; ``meta/craft.json`` names
-them. ``craft convert --from lerobot`` (:mod:`stages.data.lerobot_import`) reads an export, or
+them. ``craft convert --from lerobot`` (:mod:`stages.data.interop.lerobot_import`) reads an export, or
 anyone's v3.0 directory, back into a craft dataset.
 
 Episode order: the train demos first, then the valid ones (each in demo index order), so that
@@ -59,7 +59,7 @@ import numpy as np
 from stages.common.errors import BadInput, StageFailed
 from stages.common.progress import ProgressFn, no_progress
 from stages.data import schema
-from stages.data.lerobot_files import (
+from stages.data.interop.lerobot_files import (
     DataFiles,
     VideoFiles,
     data_schema,
@@ -73,7 +73,7 @@ from stages.data.lerobot_files import (
     write_json,
     write_tasks,
 )
-from stages.data.lerobot_format import (
+from stages.data.interop.lerobot_format import (
     ACTION,
     CHUNKS_SIZE,
     CODEBASE_VERSION,

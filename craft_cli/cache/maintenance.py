@@ -1,5 +1,5 @@
 """Maintenance of the stage cache: ``verify`` (re-hash, quarantine) and ``gc`` (remove what is
-not a valid artifact), mixed into :class:`craft_cli.cache.Cache`.
+not a valid artifact), mixed into :class:`craft_cli.cache.store.Cache`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from craft_cli.cache_files import (
+from craft_cli.cache.files import (
     CACHEDIR_TAG,
     KEY_PREFIX_LEN,
     MANIFEST,
@@ -47,7 +47,7 @@ class Problem:
 
 class CacheMaintenance:
     """The cache root's layout (stage dirs, locks, the tag), ``verify`` and ``gc``: the base of
-    :class:`craft_cli.cache.Cache`."""
+    :class:`craft_cli.cache.store.Cache`."""
 
     root: Path
 

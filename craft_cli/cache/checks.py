@@ -8,7 +8,7 @@ silently wrong:
 - after a failure: one line naming what failed, where, and what was kept
   (:func:`failure_message`).
 
-Everything here is used by :class:`craft_cli.cache.Cache`.
+Everything here is used by :class:`craft_cli.cache.store.Cache`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from craft_cli.cache_files import (
+from craft_cli.cache.files import (
     KEY_PREFIX_LEN,
     MANIFEST,
     is_temp,

@@ -1,8 +1,8 @@
 """Another recorder's demos -> craft's HDF5 (what stage ``convert`` does with ``--from``).
 
 ``craft convert --from robomimic FILE`` (:func:`import_robomimic`, the layout of
-:mod:`stages.data.robomimic`) and ``--from lerobot DIR`` (:func:`import_lerobot`, a
-LeRobotDataset v3.0: :mod:`stages.data.lerobot_import`) both plan what they write (:class:`_Plan`:
+:mod:`stages.data.interop.robomimic`) and ``--from lerobot DIR`` (:func:`import_lerobot`, a
+LeRobotDataset v3.0: :mod:`stages.data.interop.lerobot_import`) both plan what they write (:class:`_Plan`:
 the kept demos, their splits and instructions, the streams the source lacks) and write it the
 same way (:func:`_write_import`). What is imported, and how, is described in
 :mod:`stages.convert`; :func:`stages.convert.run` calls these when its input is ``robomimic`` or
@@ -88,7 +88,8 @@ def import_robomimic(config: ImportSettings, path: Path, out_dir: Path,
     """``path`` (robomimic's layout) -> ``out_dir/dataset.hdf5``; see the module docstring."""
     import h5py
 
-    from stages.data import robomimic, schema
+    from stages.data import schema
+    from stages.data.interop import robomimic
 
     obs_map = robomimic.parse_map(config.obs_map)
     source = robomimic.inspect(path, obs_map, config.rate_hz, config.instruction)
@@ -128,8 +129,9 @@ def import_robomimic(config: ImportSettings, path: Path, out_dir: Path,
 def import_lerobot(config: ImportSettings, root: Path, out_dir: Path,
                     progress: ProgressFn) -> Path:
     """``root`` (a LeRobotDataset v3.0 directory) -> ``out_dir/dataset.hdf5``; see
-    :mod:`stages.data.lerobot_import`."""
-    from stages.data import lerobot_import, lerobot_read, robomimic, schema
+    :mod:`stages.data.interop.lerobot_import`."""
+    from stages.data import schema
+    from stages.data.interop import lerobot_import, lerobot_read, robomimic
 
     obs_map = robomimic.parse_map(config.obs_map, "FEATURE", "the dataset's feature")
     source = lerobot_import.inspect(root, obs_map, config.rate_hz, config.instruction)

@@ -23,13 +23,14 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from craft_cli import pipeline
-from craft_cli.cache import Cache, Outcome
-from craft_cli.cache_files import read_manifest
+from craft_cli.cache.store import (  # noqa: F401  (resolve_artifact: re-exported)
+    DEFAULT_CACHE_DIR,
+    Cache,
+    Outcome,
+    resolve_artifact,
+)
 from stages.common.errors import BadInput, CraftError, UnknownName
 from stages.common.settings import SETTING, default, fields_of, spec_of
-
-DEFAULT_CACHE_DIR = ".craft"
-
 
 # --------------------------------------------------------------------------------------------
 # common options
@@ -176,32 +177,12 @@ def open_cache(opts: Options) -> Cache:
     return Cache(opts.cache_root)
 
 
-def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
-    """Resolve a positional artifact argument: a directory (or a file in one), a path relative
-    to the cache, or a key prefix of a ``stage`` artifact. BadInput unless it is a ``stage``
-    artifact."""
-
-    candidates = [Path(ref), cache.root / ref]
-    path = next((p for p in candidates if p.is_dir()), None)
-    if path is None and Path(ref).is_file() and read_manifest(Path(ref).parent) is not None:
-        path = Path(ref).parent
-    if path is None:
-        path = cache.find(ref, stage)
-    if path is None:
-        raise BadInput(f"{what} {ref}: no such artifact directory (expected a {stage} artifact "
-                       f"in {cache.root}/{stage}/)")
-    manifest = read_manifest(path)
-    if manifest is None:
-        raise BadInput(f"{what} {ref}: not a craft artifact (no manifest.json)")
-    if manifest.get("stage") != stage:
-        raise BadInput(f"{what} {ref}: is a {manifest.get('stage')} artifact; expected {stage}")
-    return path.absolute()
 
 
 def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
                label: str, verify_inputs: bool = False, **runtime: Any) -> Outcome:
     """Build the config of ``stage`` from ``values`` and run it through the cache
-    (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.Cache.run`)."""
+    (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.store.Cache.run`)."""
     from craft_cli.console import StageConsole
 
     impl = pipeline.load_stage(stage)

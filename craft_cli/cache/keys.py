@@ -5,9 +5,9 @@ version, ``asdict(config)``, the *keys* of its input artifacts, the package vers
 of the source the stage runs (:func:`source_digest`). An input's digest is its upstream key, so
 every key of a pipeline can be computed before anything runs (``--dry-run``); a plain file given
 as an input (a user's dataset: ``convert --from robomimic FILE``, ``train FILE.hdf5``) is keyed
-by its content instead, ``sha256:<hex>`` (:func:`craft_cli.cache_files.file_key`), and a user's
+by its content instead, ``sha256:<hex>`` (:func:`craft_cli.cache.files.file_key`), and a user's
 dataset directory (``convert --from lerobot DIR``) by the content of its files,
-``sha256-tree:<hex>`` (:func:`craft_cli.cache_files.tree_key`).
+``sha256-tree:<hex>`` (:func:`craft_cli.cache.files.tree_key`).
 
 The source a stage runs is its module and, transitively, every ``stages`` module it imports
 (read from the import statements anywhere in each file, function-local ones included); a

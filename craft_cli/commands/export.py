@@ -2,7 +2,7 @@
 ``export policy`` (a pretrain or train artifact copied out of the cache, e.g. into ``models/``).
 
 Registered on the Typer app's ``export`` group in :mod:`craft_cli.app`; the exporter
-(:mod:`stages.data.lerobot`, with pyarrow and av) is imported inside the command.
+(:mod:`stages.data.interop.lerobot`, with pyarrow and av) is imported inside the command.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Annotated
 
 import typer
 
-from craft_cli.cache_files import CACHEDIR_TAG, MANIFEST, cheap_check, read_manifest, safe_member
-from craft_cli.cli_common import (
+from craft_cli.cache.files import CACHEDIR_TAG, MANIFEST, cheap_check, read_manifest, safe_member
+from craft_cli.commands.common import (
     CacheDirOpt,
     JsonOpt,
     Options,
@@ -59,7 +59,7 @@ def export_lerobot(
     directory's path.
     """
     from craft_cli.console import StageConsole
-    from stages.data.lerobot import export_lerobot as run_export
+    from stages.data.interop.lerobot import export_lerobot as run_export
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
     source, artifact = _dataset_path(opts, dataset)

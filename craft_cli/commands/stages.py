@@ -14,9 +14,9 @@ from typing import Annotated, Any
 import typer
 
 from craft_cli import pipeline
-from craft_cli.cache import Cache
-from craft_cli.cache_files import ContentDir, read_manifest
-from craft_cli.cli_common import (
+from craft_cli.cache.files import ContentDir, read_manifest
+from craft_cli.cache.store import Cache
+from craft_cli.commands.common import (
     CacheDirOpt,
     JsonOpt,
     VerboseOpt,
@@ -154,7 +154,7 @@ def convert(
         outcome = run_stage(opts, "convert", values, {"raw": path}, "convert", verify_inputs)
         emit(opts, outcome)
         return
-    from stages.data import robomimic  # h5py: only when a file is imported
+    from stages.data.interop import robomimic  # h5py: only when a file is imported
 
     file = Path(raw)
     if from_ == "lerobot":
@@ -170,7 +170,7 @@ def convert(
     # refused before any work: a bad setting, a source craft cannot import (demo and key named)
     config = pipeline.make_config(pipeline.load_stage("convert"), values)
     if from_ == "lerobot":
-        from stages.data import lerobot_import  # pyarrow, av: only for a LeRobot directory
+        from stages.data.interop import lerobot_import  # pyarrow, av: only for a LeRobot directory
 
         source: Any = lerobot_import.inspect(file, pairs, config.rate_hz, config.instruction)
         inputs: dict[str, Any] = {lerobot_import.FORMAT: ContentDir(file.absolute())}

@@ -1,6 +1,6 @@
 """The commands that end a chain: ``craft report`` (eval artifacts -> tables and plots) and
 ``craft run`` (a whole recipe through the cache, or ``--dry-run``: every stage's key and
-hit/miss). Like the stage commands in :mod:`craft_cli.commands_stages`, each prints its
+hit/miss). Like the stage commands in :mod:`craft_cli.commands.stages`, each prints its
 artifact's path as the last line of stdout and imports the heavy modules inside.
 """
 
@@ -15,8 +15,8 @@ from typing import Annotated, Any
 import typer
 
 from craft_cli import pipeline, planning
-from craft_cli.cache_files import KEY_PREFIX_LEN, busy_seconds
-from craft_cli.cli_common import (
+from craft_cli.cache.files import KEY_PREFIX_LEN, busy_seconds
+from craft_cli.commands.common import (
     CacheDirOpt,
     JsonOpt,
     Options,

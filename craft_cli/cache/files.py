@@ -1,7 +1,7 @@
 """Files and locks of the stage cache: constants of the layout, hashing, manifest and summary I/O,
 the cheap "every file is there with its size" check and the fcntl locks.
 
-Everything here is re-exported by :mod:`craft_cli.cache`; import it from there.
+Everything here is re-exported by :mod:`craft_cli.cache.store`; import it from there.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from craft_cli.keys import json_default
+from craft_cli.cache.keys import json_default
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "craft-manifest/1"

@@ -12,13 +12,13 @@ Layout of a cache directory::
 The key of a stage run is the sha256 of the canonical JSON of :func:`key_material`: the stage
 name, its schema version, ``asdict(config)``, the *keys* of its input artifacts (read from their
 manifests; a plain file given as an input, a user's dataset, is keyed by its content:
-``sha256:<hex>``, :func:`craft_cli.cache_files.file_key`; a user's dataset directory, given as
-a :class:`~craft_cli.cache_files.ContentDir`, by the content of its files: ``sha256-tree:<hex>``,
-:func:`craft_cli.cache_files.tree_key`), the package version and a digest of
+``sha256:<hex>``, :func:`craft_cli.cache.files.file_key`; a user's dataset directory, given as
+a :class:`~craft_cli.cache.files.ContentDir`, by the content of its files: ``sha256-tree:<hex>``,
+:func:`craft_cli.cache.files.tree_key`), the package version and a digest of
 the package source. Because an input's digest is
 its upstream key, every key of a pipeline can be computed before anything runs (``--dry-run``).
 Nothing outside the root is deleted or hashed (symlinks are not followed out of it), and an
-input is checked against its manifest before a stage reads it (:mod:`craft_cli.cache_checks`).
+input is checked against its manifest before a stage reads it (:mod:`craft_cli.cache.checks`).
 
 A stage function has the signature ``run(config, inputs, out_dir, progress=None, **runtime)``;
 the cache takes it as an argument, so this module imports no stage.
@@ -36,8 +36,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from craft_cli.cache_checks import check_writable, failure_message, refuse_changed_input
-from craft_cli.cache_files import (
+from craft_cli.cache.checks import check_writable, failure_message, refuse_changed_input
+from craft_cli.cache.files import (
     CACHEDIR_TAG,
     KEY_PREFIX_LEN,
     MANIFEST,
@@ -56,8 +56,8 @@ from craft_cli.cache_files import (
     tree_key,
     write_json_atomic,
 )
-from craft_cli.cache_maintenance import CacheMaintenance
-from craft_cli.keys import canonical_json, key_material
+from craft_cli.cache.keys import canonical_json, key_material
+from craft_cli.cache.maintenance import CacheMaintenance
 from stages.common.errors import BadInput, CraftError, StageFailed
 
 StageFn = Callable[..., Any]
@@ -66,6 +66,9 @@ InputPaths = Mapping[str, "Path | Sequence[Path]"]
 
 # --------------------------------------------------------------------------------------------
 # the cache
+
+
+DEFAULT_CACHE_DIR = ".craft"  # the cache of the command line and the API, unless told
 
 
 @dataclasses.dataclass(frozen=True)
@@ -391,3 +394,25 @@ def _manifest_input_keys(manifest: Mapping[str, Any]) -> dict[str, Any]:
 
 def _changed_fields(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+
+
+def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
+    """Resolve a positional artifact argument: a directory (or a file in one), a path relative
+    to the cache, or a key prefix of a ``stage`` artifact. BadInput unless it is a ``stage``
+    artifact."""
+
+    candidates = [Path(ref), cache.root / ref]
+    path = next((p for p in candidates if p.is_dir()), None)
+    if path is None and Path(ref).is_file() and read_manifest(Path(ref).parent) is not None:
+        path = Path(ref).parent
+    if path is None:
+        path = cache.find(ref, stage)
+    if path is None:
+        raise BadInput(f"{what} {ref}: no such artifact directory (expected a {stage} artifact "
+                       f"in {cache.root}/{stage}/)")
+    manifest = read_manifest(path)
+    if manifest is None:
+        raise BadInput(f"{what} {ref}: not a craft artifact (no manifest.json)")
+    if manifest.get("stage") != stage:
+        raise BadInput(f"{what} {ref}: is a {manifest.get('stage')} artifact; expected {stage}")
+    return path.absolute()

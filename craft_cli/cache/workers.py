@@ -21,7 +21,7 @@ from stages.common.backends import _die_with_parent
 from stages.common.errors import BadInput, CraftError, StageFailed
 
 if TYPE_CHECKING:
-    from craft_cli.cache import Cache
+    from craft_cli.cache.store import Cache
 
 _QUEUE: Any = None  # the worker process's end of the parent's message queue
 
@@ -37,7 +37,7 @@ def _init(parent: int, messages: Any) -> None:
 def _run_step(root: str, step_id: str, args: tuple, kwargs: dict) -> tuple[str, Any]:
     """In a worker: ``Cache(root).run(*args, **kwargs)``; -> ("ok", outcome) or, for an error
     of craft's own, ("error", (exit code, message)) (its class need not pickle)."""
-    from craft_cli.cache import Cache
+    from craft_cli.cache.store import Cache
 
     def note(message: str) -> None:
         _QUEUE.put((step_id, "note", message))

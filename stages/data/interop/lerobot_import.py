@@ -3,7 +3,7 @@
 
 What each part of the craft dataset is taken from::
 
-    obs/<craft key>   the feature of stages.data.lerobot's FEATURES / CAMERAS
+    obs/<craft key>   the feature of stages.data.interop.lerobot's FEATURES / CAMERAS
                       (observation.state -> robot0_joint_pos, observation.effort ->
                       robot0_joint_torque, observation.images.agentview -> agentview_image, ...),
                       else a feature of the craft key's own name, or the one
@@ -27,7 +27,7 @@ What each part of the craft dataset is taken from::
 The optional streams (:mod:`stages.data.schema`) whose feature the dataset lacks are named, not
 invented. :func:`inspect` reads the metadata and the data files' index and timestamp columns
 (so that the command refuses bad input before any work); :func:`read_demo` turns one episode
-of :func:`stages.data.lerobot_read.iter_lerobot_episodes` into a demo as craft stores it.
+of :func:`stages.data.interop.lerobot_read.iter_lerobot_episodes` into a demo as craft stores it.
 """
 
 from __future__ import annotations
@@ -40,10 +40,11 @@ from typing import Any
 import numpy as np
 
 from stages.common.errors import BadInput
-from stages.data import lerobot_format, lerobot_read, schema
+from stages.data import schema
 from stages.data.files import one_line
 from stages.data.images import resize_images
-from stages.data.robomimic import Demo
+from stages.data.interop import lerobot_format, lerobot_read
+from stages.data.interop.robomimic import Demo
 
 FORMAT = "lerobot"
 NEEDS = "craft convert --from lerobot needs pyarrow and av: pip install 'craft[lerobot]'"

@@ -1,8 +1,8 @@
 """LeRobotDataset v3.0 as this project writes and reads it: the paths, limits and feature
 names of the format (LeRobot's own values), and the mapping between craft's obs keys and
-LeRobot's features. Shared by the exporter (:mod:`stages.data.lerobot`), its file writers
-(:mod:`stages.data.lerobot_files`), the reader (:mod:`stages.data.lerobot_read`) and the
-importer (:mod:`stages.data.lerobot_import`).
+LeRobot's features. Shared by the exporter (:mod:`stages.data.interop.lerobot`), its file writers
+(:mod:`stages.data.interop.lerobot_files`), the reader (:mod:`stages.data.interop.lerobot_read`) and the
+importer (:mod:`stages.data.interop.lerobot_import`).
 """
 
 from __future__ import annotations

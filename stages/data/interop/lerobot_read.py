@@ -1,7 +1,7 @@
 """Any LeRobotDataset v3.0 directory read back into numpy: :func:`read_lerobot_meta`,
 :func:`read_lerobot`, :func:`iter_lerobot_episodes` (parquet with pyarrow, video frames decoded
 with PyAV; episodes spread over any number of data and video files, located through the
-episodes parquet). The layout and the feature names are :mod:`stages.data.lerobot`'s.
+episodes parquet). The layout and the feature names are :mod:`stages.data.interop.lerobot`'s.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from stages.common.errors import BadInput
-from stages.data.lerobot_format import (
+from stages.data.interop.lerobot_format import (
     EPISODES_DIR,
     INFO_PATH,
     STATS_PATH,

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from stages.data.lerobot_format import (
+from stages.data.interop.lerobot_format import (
     ACTION,
     ACTION_NAMES,
     CHUNKS_SIZE,
