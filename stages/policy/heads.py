@@ -21,12 +21,14 @@ same on any device and lets data-parallel ranks slice one global draw.
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import torch
 from torch import nn
 
 from stages.common.schedules import diffusion_alpha_bars
+from stages.policy import variants
 from stages.policy.encoders import mlp
 from stages.policy.flow import (
     ActionExpert,
@@ -253,15 +255,40 @@ class ActionHead(Protocol):
                ) -> torch.Tensor: ...
 
 
+HeadFactory = Callable[[Any], ActionHead]  # a ModelConfig -> a fresh head (an nn.Module)
+
+
+def _shape(cfg) -> tuple[int, int, int, int, int]:
+    """What every head is built from: action_dim, horizon, d_model, attention heads, layers."""
+    return cfg.action_dim, cfg.horizon, cfg.d_model, cfg.heads, cfg.layers
+
+
+# the backbones, by the name a training's ``policy`` gives (:func:`register_head` adds one)
+HEADS: dict[str, HeadFactory] = {
+    "flow": lambda cfg: FlowHead(*_shape(cfg), steps=cfg.flow_steps),
+    "diffusion": lambda cfg: DiffusionHead(*_shape(cfg), cfg.diffusion_steps, cfg.ddim_steps,
+                                           cfg.beta_schedule),
+    "act": lambda cfg: ACTHead(*_shape(cfg), kl_weight=cfg.act_kl_weight,
+                               latent_dim=cfg.act_latent_dim),
+}
+
+
+def register_head(name: str, factory: HeadFactory) -> None:
+    """Add an action head: ``factory(model_config)`` builds it (an ``nn.Module`` with the
+    contract above); ``policy = name`` then trains, saves, loads and samples it in this process
+    (docs/ARCHITECTURE.md, "Adding an action head")."""
+    if name in HEADS:
+        raise ValueError(f"an action head called {name!r} exists")
+    HEADS[name] = factory
+    if name not in variants.POLICIES:
+        variants.POLICIES.append(name)
+
+
 def make_head(cfg) -> ActionHead:
     """The head ``cfg.head`` (a ModelConfig) names."""
-    args = (cfg.action_dim, cfg.horizon, cfg.d_model, cfg.heads, cfg.layers)
-    if cfg.head == "flow":
-        return FlowHead(*args, steps=cfg.flow_steps)
-    if cfg.head == "diffusion":
-        return DiffusionHead(*args, cfg.diffusion_steps, cfg.ddim_steps, cfg.beta_schedule)
-    if cfg.head == "act":
-        return ACTHead(*args, kl_weight=cfg.act_kl_weight, latent_dim=cfg.act_latent_dim)
-    from stages.common.errors import UnknownName
+    factory = HEADS.get(cfg.head)
+    if factory is None:
+        from stages.common.errors import UnknownName
 
-    raise UnknownName("policy", cfg.head, ("flow", "diffusion", "act"))
+        raise UnknownName("policy", cfg.head, HEADS)
+    return factory(cfg)

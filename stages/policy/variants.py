@@ -65,7 +65,8 @@ VARIANTS: dict[str, Variant] = {
 
 # backbones (action heads, stages.policy.heads): π0-style flow matching, RDT-style diffusion
 # transformer, ACT-style chunking decoder (the FACTR baseline's backbone)
-POLICIES = ("flow", "diffusion", "act")
+# the backbones (action heads); stages.policy.heads.register_head adds one
+POLICIES: list[str] = ["flow", "diffusion", "act"]
 
 
 def get_variant(name: str, proprio: str = "") -> Variant:
