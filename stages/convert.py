@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stages.common.errors import BadInput
+from stages.common.files import stale_temps
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
 from stages.common.stage import Stage
@@ -153,7 +154,7 @@ def run(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset_path = out_dir / schema.DATASET_FILE
-    for stale in out_dir.glob(f"{dataset_path.name}.tmp-*"):  # left by a killed earlier run
+    for stale in stale_temps(dataset_path):  # left by a killed earlier run
         stale.unlink()
     first = episodes[0]
     instructions = sorted({str(e.attrs["instruction"]) for e in kept})

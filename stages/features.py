@@ -57,8 +57,9 @@ def run(config: FeaturesConfig, inputs: dict, out_dir: Path,
     import h5py
     import torch
 
+    from stages.common.files import write_bytes_atomic
     from stages.data import schema
-    from stages.data.files import memory_name, write_bytes_atomic
+    from stages.data.files import memory_name
     from stages.data.validate import validate_dataset
     from stages.policy.checkpoint import load_model
     from stages.policy.dataset import random_shift

@@ -135,8 +135,9 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
            device, d, embeddings, base=None, features=None, logger: str = "jsonl") -> Path:
     import torch
 
+    from stages.common.files import write_json_atomic
     from stages.policy import monitor, trainer
-    from stages.policy.checkpoint import save_model, write_json_atomic
+    from stages.policy.checkpoint import save_model
     from stages.policy.dataset import gaussian_blur, window_batch
     from stages.policy.train_state import restore_latest
 

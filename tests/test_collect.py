@@ -8,6 +8,7 @@ import pytest
 
 from stages import collect
 from stages.common.errors import BadInput, UnknownName
+from stages.common.files import temp_name
 from stages.data import raw
 
 
@@ -51,7 +52,7 @@ def test_resume_rebuilds_only_the_missing_episode_identically(collected):
     with h5py.File(path) as f:
         before = f["follower/tau"][:]
     path.unlink()
-    (collected / "episodes" / ".episode_000001.h5.tmp-1").write_bytes(b"half a file")
+    temp_name(path).write_bytes(b"half a file")  # a writer killed mid-file
     collect.run(collect.CollectConfig(episodes=2, camera_size=32), {}, collected)
     summary = json.loads((collected / "summary.json").read_text())
     assert summary["resumed"] == 1

@@ -24,6 +24,7 @@ import pytest
 from craft_cli.cache.files import MANIFEST, read_manifest, sha256_file
 from craft_cli.cache.store import Cache
 from stages.common.errors import BadInput, StageFailed
+from stages.common.files import temp_name
 
 
 @pytest.fixture
@@ -272,14 +273,16 @@ def test_craft_run_resumes_killed_trainings_and_the_plan_says_so(tmp_path: Path)
 
 
 def test_temp_files_of_killed_writers_are_not_published(cache: Cache) -> None:
-    debris = ["episodes/.episode_000001.h5.tmp-4242", "dataset.hdf5.tmp-17",
-              "metrics.jsonl.tmp", "checkpoints/.tmp-step_0000002/model.safetensors"]
+    # what writers killed mid-file leave behind: their temp names (stages.common.files)
+    targets = ["episodes/episode_000001.h5", "dataset.hdf5", "metrics.jsonl"]
 
     def stage(config, inputs, out_dir: Path, progress=None) -> Path:
         fs.files_stage(config, inputs, out_dir)
-        for rel in debris:  # what writers killed mid-file leave behind
-            (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
-            (out_dir / rel).write_bytes(b"half")
+        debris = [temp_name(out_dir / rel) for rel in targets]
+        debris.append(temp_name(out_dir / "checkpoints" / "step_0000002") / "model.safetensors")
+        for path in debris:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(b"half")
         return out_dir
 
     out = cache.run("collect", stage, fs.Cfg(), {})
@@ -287,5 +290,5 @@ def test_temp_files_of_killed_writers_are_not_published(cache: Cache) -> None:
     assert not [p for p in out.path.rglob("*") if ".tmp" in p.name]
     assert not [f for f in files if ".tmp" in f] and "episodes/episode_000001.txt" in files
     assert cache.verify() == (1, [])
-    (out.path / "episodes" / ".episode_000007.h5.tmp-1").write_bytes(b"late")
+    temp_name(out.path / "episodes" / "episode_000007.h5").write_bytes(b"late")
     assert [why for _, _, why in cache.gc()] == ["temp file"]

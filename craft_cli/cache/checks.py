@@ -16,7 +16,6 @@ from __future__ import annotations
 import errno
 import os
 import re
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from craft_cli.cache.files import (
     walk_files,
 )
 from stages.common.errors import BadInput, StageFailed
+from stages.common.files import temp_name
 
 # errors of a full disk or a read-only file system, wherever they come from
 DISK_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS}
@@ -48,7 +48,7 @@ def check_writable(root: Path) -> None:
                        "pass a directory as --cache-dir (or CRAFT_CACHE_DIR)")
     try:
         root.mkdir(parents=True, exist_ok=True)
-        probe = root / f".write-probe.tmp-{uuid.uuid4().hex[:12]}"
+        probe = temp_name(root / "write-probe")
         fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.close(fd)
         probe.unlink()

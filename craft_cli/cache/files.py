@@ -12,8 +12,6 @@ import fcntl
 import hashlib
 import json
 import os
-import re
-import uuid
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -21,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from craft_cli.cache.keys import json_default
+from stages.common import files as common_files
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "craft-manifest/1"
@@ -108,15 +107,11 @@ def tree_key(root: Path, rehash: bool = False) -> str:
     return TREE_KEY_PREFIX + h.hexdigest()
 
 
-# the temp names of every writer in craft (``.x.h5.tmp-<pid>``, ``dataset.hdf5.tmp-<pid>``,
-# ``metrics.jsonl.tmp``, ``.manifest.json.<hex>.tmp``, ``.tmp-step_<n>/``): debris of a writer
-# that was killed, never part of an artifact
-_TEMP_NAME = re.compile(r"^\.tmp-|\.tmp(-[0-9A-Za-z]+)?$")
-
-
 def is_temp(name: str) -> bool:
-    """Whether a file or directory name is a writer's temporary name."""
-    return _TEMP_NAME.search(name) is not None
+    """Whether a file or directory name is a writer's temporary name (every writer in craft
+    names its temporary by :func:`stages.common.files.temp_name`): debris of a writer that was
+    killed, never part of an artifact."""
+    return common_files.is_temp_name(name)
 
 
 def walk_files(root: Path) -> list[Path]:
@@ -179,20 +174,9 @@ def safe_member(artifact: Path, rel: Any) -> Path | None:
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to a temp file beside ``path``, fsync, then ``os.replace``; a
-    failed write (a full disk) leaves no temp file and ``path`` as it was."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=2, sort_keys=True, default=json_default)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:  # name the file (a failed write or flush names none)
-        raise OSError(e.errno, e.strerror or str(e), str(e.filename or path)) from e
-    finally:
-        tmp.unlink(missing_ok=True)
+    """``obj`` as JSON at ``path``, atomically (:func:`stages.common.files.write_json_atomic`;
+    paths and the like as :func:`json_default` writes them)."""
+    common_files.write_json_atomic(path, obj, default=json_default)
 
 
 def read_manifest(artifact: Path) -> dict[str, Any] | None:

@@ -28,6 +28,7 @@ from craft_cli.commands.common import (
     resolve_artifact,
 )
 from stages.common.errors import BadInput
+from stages.common.files import temp_name
 
 
 @guard
@@ -136,8 +137,7 @@ def export_policy(
     if problem is not None:
         raise BadInput(f"{source}: {problem}; rebuild it (craft cache verify names the damage)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    temp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(temp, ignore_errors=True)
+    temp = temp_name(out)
     try:
         for rel in (*manifest["files"], MANIFEST):
             target = safe_member(temp, rel)

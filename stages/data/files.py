@@ -1,16 +1,17 @@
-"""Writing a finished file: bytes to a temp name beside the target, fsync, ``os.replace``.
+"""HDF5 files as craft writes and reads them, and the small helpers the formats share.
 
-HDF5 files are built in memory (h5py's ``core`` driver without a backing store) and written
-here with plain file I/O: HDF5 that hits a full disk while writing can leave its objects
-unclosable and crash the process at exit; this way a full disk is one ``OSError`` naming the
-file, and the target is either whole or absent.
+HDF5 files are built in memory (h5py's ``core`` driver without a backing store, named by
+:func:`memory_name`) and written with plain file I/O by
+:func:`stages.common.files.write_bytes_atomic`: HDF5 that hits a full disk while writing can
+leave its objects unclosable and crash the process at exit; this way a full disk is one
+``OSError`` naming the file, and the target is either whole or absent.
 """
 
 from __future__ import annotations
 
-import os
 import uuid
 from pathlib import Path
+from typing import Any
 
 
 def memory_name(path: Path) -> str:
@@ -18,25 +19,15 @@ def memory_name(path: Path) -> str:
     return f"{path.name}.in-memory-{uuid.uuid4().hex[:12]}"
 
 
-def temp_name(path: Path) -> Path:
-    """The temp name a writer of ``path`` uses (``.<name>.tmp-<pid>``, which the cache skips)."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+def attr_text(value: Any) -> str:
+    """An HDF5 attribute (or any value) as text: bytes decoded as UTF-8."""
+    return value.decode() if isinstance(value, bytes) else str(value)
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically; on failure no temp file stays and the OSError
-    names ``path``."""
-    tmp = temp_name(path)
-    try:
-        with open(tmp, "wb") as out:
-            out.write(data)
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        raise OSError(e.errno, e.strerror or str(e), str(path)) from e
-    finally:
-        tmp.unlink(missing_ok=True)
+def demo_sort_key(name: str) -> tuple[int, str]:
+    """Demos in index order (``demo_2`` before ``demo_10``), names without an index last."""
+    suffix = name.rsplit("_", 1)[-1]
+    return (int(suffix), name) if suffix.isdigit() else (1 << 62, name)
 
 
 def one_line(e: BaseException) -> str:

@@ -5,7 +5,7 @@ One HDF5 file per episode, each stream at its own rate with its own timestamps:
 ``/follower`` (500 Hz), ``/leader`` (250 Hz), ``/command`` (the policy rate: the commands a_k
 the follower executed, :mod:`stages.sim.command`), ``/camera/<name>`` (30 Hz). Every sample is
 stamped with the instant it was read at, before that physics step ran. Built in memory and written
-by :func:`stages.data.files.write_bytes_atomic`, so a file that exists is whole and a full disk
+by :func:`stages.common.files.write_bytes_atomic`, so a file that exists is whole and a full disk
 is one clean ``OSError``.
 """
 
@@ -20,8 +20,9 @@ import h5py
 import numpy as np
 
 from stages.common.errors import BadInput
+from stages.common.files import write_bytes_atomic
 from stages.data import schema, sync
-from stages.data.files import memory_name, write_bytes_atomic
+from stages.data.files import memory_name, one_line
 from stages.data.images import resize_images
 
 RAW_SCHEMA = "craft-raw/2"  # 2: the command stream; samples read before each step
@@ -201,7 +202,3 @@ def _py(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
     return v
-
-
-def one_line(e: BaseException) -> str:
-    return " ".join(str(e).split())

@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 
 from stages.common.errors import BadInput
-from stages.data.files import one_line, open_hdf5
+from stages.data.files import demo_sort_key, one_line, open_hdf5
 from stages.data.schema import (
     ACTION_DIM,
     ACTIONS,
@@ -61,11 +61,6 @@ class DatasetInfo:
     def cameras(self) -> tuple[str, ...]:
         """The image keys the dataset holds."""
         return camera_keys(self.missing_streams)
-
-
-def _demo_sort_key(name: str) -> tuple[int, str]:
-    suffix = name.rsplit("_", 1)[-1]
-    return (int(suffix), name) if suffix.isdigit() else (1 << 62, name)
 
 
 def validate_dataset(path: str | os.PathLike[str], *, check_data: bool = False) -> DatasetInfo:
@@ -127,7 +122,7 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
     if not isinstance(env_args, dict):
         raise fail(f"/{DATA} attr env_args is not a JSON object")
 
-    demos = tuple(sorted(data.keys(), key=_demo_sort_key))
+    demos = tuple(sorted(data.keys(), key=demo_sort_key))
     if not demos:
         raise fail("no demos under /data")
     image_hw: tuple[int, int] | None = None

@@ -12,7 +12,8 @@ from typing import Any, final
 import h5py
 import numpy as np
 
-from stages.data.files import memory_name, write_bytes_atomic
+from stages.common.files import write_bytes_atomic
+from stages.data.files import memory_name
 from stages.data.schema import (
     ACTION_DIM,
     ACTIONS,
@@ -77,7 +78,7 @@ class DatasetWriter:
     """Streams demos into a dataset file; publishes it atomically on a clean exit.
 
     Builds the file in memory (compressed, as it will be on disk) and writes it atomically
-    (:func:`stages.data.files.write_bytes_atomic`) when the ``with`` block ends without an
+    (:func:`stages.common.files.write_bytes_atomic`) when the ``with`` block ends without an
     exception (or on :meth:`close`); on an exception nothing is written.
 
     Example::

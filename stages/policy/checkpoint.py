@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from collections import deque
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from safetensors.torch import load_file, save_file
 
 from stages.common.chunks import ACTION_STEPS, ChunkQueue
 from stages.common.errors import BadInput, StageFailed
+from stages.common.files import atomic_file, write_json_atomic
 from stages.data.images import resize_images
 from stages.policy.dataset import JOINT_POS_KEY, to_absolute
 from stages.policy.model import ModelConfig, PolicyNet
@@ -34,25 +34,11 @@ MODEL_FILE, CONFIG_FILE = "model.safetensors", "config.json"
 LANG_KEY = "language.embeddings"
 
 
-def tmp_name(path: Path) -> Path:
-    """A temporary name beside ``path`` for an atomic write (``os.replace`` onto it)."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    tmp = tmp_name(path)
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
 def save_tensors_atomic(path: Path, tensors: dict, metadata: dict | None = None) -> None:
-    tmp = tmp_name(path)
-    save_file(
-        {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()},
-        str(tmp),
-        metadata=metadata,
-    )
-    os.replace(tmp, path)
+    """``tensors`` as a safetensors file at ``path``, written atomically."""
+    with atomic_file(path) as tmp:
+        save_file({k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()},
+                  str(tmp), metadata=metadata)
 
 
 def save_model(

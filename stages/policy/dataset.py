@@ -31,6 +31,7 @@ from torch.nn import functional as F
 
 from stages.common.errors import BadInput
 from stages.data import schema
+from stages.data.files import attr_text
 from stages.policy import actions as action_space
 from stages.policy.variants import ACTION_MODES, COMMAND_OFFSET_KEY, proprio_dim, proprio_keys
 
@@ -188,10 +189,6 @@ def demo_stats(demos: Demos, horizon: int = 1, mode: str = "absolute", norm: str
     }
 
 
-def _text(value) -> str:
-    return value.decode() if isinstance(value, bytes) else str(value)
-
-
 def load_demos(
     path: Path,
     names: tuple[str, ...],
@@ -212,7 +209,7 @@ def load_demos(
     with h5py.File(path, "r") as f:
         groups = [f[f"{schema.DATA}/{n}"] for n in names]
         lengths = [int(g.attrs["num_samples"]) for g in groups]
-        texts = [_text(g.attrs["instruction"]) for g in groups]
+        texts = [attr_text(g.attrs["instruction"]) for g in groups]
         vocab = tuple(sorted(set(texts))) if instructions is None else instructions
         n_total = sum(lengths)
         first = groups[0][schema.OBS]

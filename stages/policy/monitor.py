@@ -6,12 +6,12 @@ validation loss and the modality reliance at each checkpoint, and
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from stages.common.files import write_text_atomic
 from stages.data.validate import validate_dataset
 from stages.policy.checkpoint import load_model
 from stages.policy.config import PolicyTrainingConfig
@@ -37,9 +37,7 @@ class MetricsLog:
                         kept.append(line)
                 except (ValueError, KeyError, TypeError):  # a line cut by a kill
                     break
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(line + "\n" for line in kept))
-        os.replace(tmp, path)
+        write_text_atomic(path, "".join(line + "\n" for line in kept))
         self._file = path.open("a", buffering=1)  # line-buffered: a watcher sees each record
 
     def __enter__(self):

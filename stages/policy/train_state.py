@@ -9,7 +9,6 @@ file holds the raw ones). One is kept; each is written to a temporary directory 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 from stages.common.errors import BadInput
+from stages.common.files import atomic_dir, stale_temps
 from stages.policy.checkpoint import (
     CONFIG_FILE,
     MODEL_FILE,
@@ -70,15 +70,15 @@ def _step_dir(root: Path, step: int) -> Path:
 def save_checkpoint(root: Path, step: int, s: Setup, wall_s: float) -> Path:
     """Write ``root/step_<n>/`` atomically (temp dir + rename), then drop older ones."""
     root.mkdir(parents=True, exist_ok=True)
-    final, tmp = _step_dir(root, step), root / f".tmp-step_{step:07d}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_model(tmp, s.net, s.language, s.ckpt_config)
-    if s.ema is not None:
-        save_tensors_atomic(tmp / EMA_FILE, s.ema)
-    extra = {"step": step, "wall_s": wall_s}
-    save_optimizer(tmp / OPTIM_FILE, s.optimizer, s.generator, extra)
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
+    final = _step_dir(root, step)
+    _clear(final)
+    with atomic_dir(final) as tmp:
+        save_model(tmp, s.net, s.language, s.ckpt_config)
+        if s.ema is not None:
+            save_tensors_atomic(tmp / EMA_FILE, s.ema)
+        extra = {"step": step, "wall_s": wall_s}
+        save_optimizer(tmp / OPTIM_FILE, s.optimizer, s.generator, extra)
+        shutil.rmtree(final, ignore_errors=True)
     for old in root.glob("step_*"):
         if old != final:
             shutil.rmtree(old, ignore_errors=True)
@@ -89,12 +89,19 @@ def save_snapshot(root: Path, step: int, s: Setup) -> Path:
     """The policy as the artifact would hold it now (the EMA weights when on) in
     ``root/step_<n>/`` (temp dir + rename), kept: one point of a learning curve."""
     root.mkdir(parents=True, exist_ok=True)
-    final, tmp = _step_dir(root, step), root / f".tmp-step_{step:07d}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_model(tmp, s.net, s.language, s.ckpt_config, state=s.ema)
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
+    final = _step_dir(root, step)
+    _clear(final)
+    with atomic_dir(final) as tmp:
+        save_model(tmp, s.net, s.language, s.ckpt_config, state=s.ema)
+        shutil.rmtree(final, ignore_errors=True)
     return final
+
+
+def _clear(final: Path) -> None:
+    """Remove what a killed earlier writer of ``final`` left (the run's one writer: the cache
+    holds its key's lock)."""
+    for stale in stale_temps(final):
+        shutil.rmtree(stale, ignore_errors=True)
 
 
 def restore_latest(root: Path, s: Setup) -> tuple[int, float]:

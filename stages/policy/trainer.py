@@ -18,9 +18,10 @@ import numpy as np
 import torch
 
 from stages.common.errors import BadInput
+from stages.common.files import write_json_atomic
 from stages.data import schema
 from stages.policy.build import AUX_KEY, build_net, init_from_base, policy_meta
-from stages.policy.checkpoint import training_settings, write_json_atomic
+from stages.policy.checkpoint import training_settings
 from stages.policy.config import PolicyTrainingConfig, aux_weight, t_decay_steps
 from stages.policy.dataset import (
     Demos,

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Protocol
 
 from stages.common.errors import BadInput
+from stages.common.files import stale_temps
 from stages.common.progress import ProgressFn
 
 IMPORTED_OPERATOR = "imported"
@@ -180,7 +181,7 @@ def _write_import(config: ImportSettings, plan: _Plan, demos, out_dir: Path,
 
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset_path = out_dir / schema.DATASET_FILE
-    for stale in out_dir.glob(f"{dataset_path.name}.tmp-*"):  # left by a killed earlier run
+    for stale in stale_temps(dataset_path):  # left by a killed earlier run
         stale.unlink()
     instructions = sorted(set(plan.instructions.values()))
     env_args = {

@@ -57,8 +57,10 @@ from typing import Any
 import numpy as np
 
 from stages.common.errors import BadInput, StageFailed
+from stages.common.files import stale_temps, temp_name
 from stages.common.progress import ProgressFn, no_progress
 from stages.data import schema
+from stages.data.files import attr_text
 from stages.data.interop.lerobot_files import (
     DataFiles,
     VideoFiles,
@@ -168,9 +170,9 @@ def export_lerobot(
     _check_clock(src, order, fps)
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a killed earlier export
+    for stale in stale_temps(out):  # left by a killed earlier export
         shutil.rmtree(stale, ignore_errors=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = temp_name(out)
     tmp.mkdir()
     try:
         summary = _write(tmp, src, info, order, splits, fps, codec, crf, robot_type,
@@ -229,10 +231,6 @@ def _publish(tmp: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _text(value: Any) -> str:
-    return value.decode() if isinstance(value, bytes) else str(value)
-
-
 def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str, str], fps: int,
            codec: str, crf: int, robot_type: str, data_mb: float, video_mb: float,
            progress: ProgressFn, pa: Any, pq: Any, av: Any) -> dict[str, Any]:
@@ -259,7 +257,7 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
                 n = int(g.attrs["num_samples"])
                 t = g[schema.TIMESTAMPS][()]  # k / fps: _check_clock
                 k = np.arange(n)
-                task = _text(g.attrs["instruction"])
+                task = attr_text(g.attrs["instruction"])
                 task_index = tasks.setdefault(task, len(tasks))
                 columns: dict[str, np.ndarray] = {
                     "timestamp": t.astype(np.float32),
@@ -293,10 +291,10 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
                         row[f"stats/{key}/{stat}"] = value.tolist()
                 row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
                             "craft/demo": name, "craft/split": split_of.get(name, ""),
-                            "craft/task": _text(g.attrs["task"]),
+                            "craft/task": attr_text(g.attrs["task"]),
                             "craft/seed": int(g.attrs["seed"]),
                             "craft/success": bool(g.attrs["success"]),
-                            "craft/operator": _text(g.attrs["operator"])})
+                            "craft/operator": attr_text(g.attrs["operator"])})
                 rows.append(row)
                 for key, value in columns.items():
                     vectors.setdefault(key, []).append(value)

@@ -41,7 +41,7 @@ import numpy as np
 
 from stages.common.errors import BadInput
 from stages.data import schema
-from stages.data.files import one_line
+from stages.data.files import demo_sort_key, one_line
 from stages.data.images import resize_images
 from stages.data.interop import lerobot_format, lerobot_read
 from stages.data.interop.robomimic import Demo
@@ -89,11 +89,6 @@ class Source:
     @property
     def info(self) -> dict[str, Any]:
         return self.meta.info
-
-
-def _demo_sort_key(name: str) -> tuple[int, str]:
-    suffix = name.rsplit("_", 1)[-1]
-    return (int(suffix), name) if suffix.isdigit() else (1 << 62, name)
 
 
 
@@ -157,7 +152,7 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
     episodes = _episodes(rows, columns, meta.tasks, instruction, fail)
     splits, left_out, masks = _splits(meta.info, rows, episodes, fail)
     return Source(root=root, meta=meta, keys=keys, missing=missing,
-                  episodes=tuple(sorted(episodes.values(), key=lambda e: _demo_sort_key(e.demo))),
+                  episodes=tuple(sorted(episodes.values(), key=lambda e: demo_sort_key(e.demo))),
                   splits=splits, left_out=left_out, masks=masks, rate_hz=float(fps),
                   camera_size=camera_size, has_timestamps="timestamp" in columns["names"],
                   has_rewards=lerobot_format.REWARD in features and lerobot_format.REWARD in columns["names"],

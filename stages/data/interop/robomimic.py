@@ -31,7 +31,7 @@ import numpy as np
 
 from stages.common.errors import BadInput
 from stages.data import schema
-from stages.data.files import one_line, open_hdf5
+from stages.data.files import attr_text, demo_sort_key, one_line, open_hdf5
 from stages.data.images import resize_images
 
 FORMAT = "robomimic"
@@ -81,15 +81,6 @@ def parse_map(pairs: tuple[str, ...] | list[str] | None, value_name: str = "OBSK
     return out
 
 
-def _demo_sort_key(name: str) -> tuple[int, str]:
-    suffix = name.rsplit("_", 1)[-1]
-    return (int(suffix), name) if suffix.isdigit() else (1 << 62, name)
-
-
-def _text(value: Any) -> str:
-    return value.decode() if isinstance(value, bytes) else str(value)
-
-
 
 def inspect(path: Path, obs_map: dict[str, str], rate_hz: float | None = None,
             instruction: str | None = None) -> Source:
@@ -116,11 +107,11 @@ def _inspect(path: Path, f: h5py.File, obs_map: dict[str, str], rate_hz: float |
     env_args: dict[str, Any] = {}
     if "env_args" in data.attrs:
         try:
-            parsed = json.loads(_text(data.attrs["env_args"]))
+            parsed = json.loads(attr_text(data.attrs["env_args"]))
         except ValueError:
             parsed = None
         env_args = parsed if isinstance(parsed, dict) else {}
-    demos = tuple(sorted(data.keys(), key=_demo_sort_key))
+    demos = tuple(sorted(data.keys(), key=demo_sort_key))
     if not demos:
         raise fail(f"no demos under /{schema.DATA}")
 
@@ -241,7 +232,7 @@ def _splits(f: h5py.File, demos: tuple[str, ...], fail: Any) -> dict[str, str]:
         key = f"{schema.MASK}/{split}"
         if key not in f:
             continue
-        names = [_text(s) for s in np.asarray(f[key][()]).reshape(-1)]
+        names = [attr_text(s) for s in np.asarray(f[key][()]).reshape(-1)]
         unknown = [s for s in names if s not in demos]
         if unknown:
             raise fail(f"/{key} names demos that do not exist: {unknown[:5]}")
@@ -297,7 +288,7 @@ def read_attrs(f: h5py.File, name: str) -> dict[str, Any]:
     attrs: dict[str, Any] = {}
     for a in ("instruction", "operator"):
         if a in g.attrs:
-            attrs[a] = _text(g.attrs[a])
+            attrs[a] = attr_text(g.attrs[a])
     if "success" in g.attrs:
         attrs["success"] = bool(g.attrs["success"])
     if "seed" in g.attrs and np.issubdtype(np.asarray(g.attrs["seed"]).dtype, np.integer):
