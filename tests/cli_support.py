@@ -15,6 +15,8 @@ from craft_cli import pipeline
 from craft_cli.app import app
 from stages.common.errors import BadInput
 from stages.common.stage import Stage
+from stages.pretrain import PretrainConfig  # the real ones: every setting is an option
+from stages.train import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["collect", "convert", "train", "pretrain", "eval", "report", "run", "export", "cache",
@@ -50,20 +52,6 @@ class ConvertConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    policy: str = "flow"
-    variant: str = "craft"
-    steps: int = 100
-    seed: int = 0
-    batch_size: int = 32
-    encoder: str = "train"
-
-    def __post_init__(self) -> None:
-        if self.variant not in ("craft", "base"):
-            raise BadInput(f"unknown variant {self.variant!r}; known: base, craft")
-
-
-@dataclass(frozen=True)
 class EvalConfig:
     task: str
     variant: str = "nominal"
@@ -77,14 +65,6 @@ class EvalConfig:
     def __post_init__(self) -> None:  # train: None (the training demos' own seeds)
         if self.seed is None and self.split != "train":
             object.__setattr__(self, "seed", 5000 if self.split == "valid" else 1000)
-
-
-@dataclass(frozen=True)
-class PretrainConfig:
-    policy: str = "flow"
-    steps: int = 100
-    seed: int = 0
-    aux_pose_weight: float = 1.0
 
 
 @dataclass(frozen=True)

@@ -168,10 +168,11 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
 
 
 def test_run_validates_every_config_before_any_work(calls: Calls) -> None:
-    Path("r.toml").write_text(RECIPE.replace('["craft", "base"]', '["craft", "vib"]'))
+    Path("r.toml").write_text(RECIPE.replace('["craft", "base"]', '["craft", "vibe"]'))
     result = craft("run", "r.toml")
     assert result.exit_code == 2 and calls == []
-    assert result.stderr == "error: recipe r.toml: [train]: unknown variant 'vib'; known: base, craft\n"
+    assert result.stderr.startswith("error: recipe r.toml: 'variants' in [train]: unknown "
+                                    "variant 'vibe' (did you mean 'vib'?); known: base, craft")
 
     Path("r.toml").write_text(RECIPE + "[train.options]\nbatch_sise = 8\n")
     result = craft("run", "r.toml")
@@ -189,6 +190,29 @@ def test_run_options_reach_the_config(calls: Calls) -> None:
     trains = [s for s in plan.steps if s.stage == "train"]
     assert [s.config.batch_size for s in trains] == [8, 8]
     assert {s.config.variant for s in trains} == {"craft", "base"}
+
+
+def test_every_training_setting_is_an_option_and_keys_as_the_recipe_does(calls: Calls) -> None:
+    raw = last_line(craft("collect", "peg", "--episodes", "2").stdout)
+    dataset = last_line(craft("convert", raw).stdout)
+    trained = craft("train", dataset, "--variant", "base", "--batch-size", "64", "--lr", "3e-4",
+                    "--steps", "20", "--ema", "0", "--snapshots", "--json")
+    assert trained.exit_code == 0, trained.output
+    manifest = json.loads((Path(json.loads(trained.stdout)["artifact"]) / "manifest.json")
+                          .read_text())
+    config = manifest["config"]
+    assert (config["batch_size"], config["lr"], config["steps"]) == (64, 3e-4, 20)
+    assert config["ema"] == 0 and config["snapshots"] is True
+    Path("r.toml").write_text(RECIPE.replace('variants = ["craft", "base"]\nsteps = 5',
+                                             'variants = ["base"]\nsteps = 20')
+                              + "[train.options]\nbatch_size = 64\nlr = 3e-4\nema = 0.0\n"
+                              "snapshots = true\n")
+    plan = planning.plan_recipe(__import__("craft_cli.recipe").recipe.load_recipe("r.toml"))
+    train_step = next(s for s in plan.steps if s.stage == "train")
+    assert train_step.key == manifest["key"]  # one setting, one key, however it was given
+    help_text = craft("train", "--help").output
+    for panel in ("Optimisation", "Architecture", "Bottleneck (VIB variants)", "Diffusion head"):
+        assert panel in help_text
 
 
 def test_busy_seconds_is_the_length_of_the_union_of_the_intervals() -> None:

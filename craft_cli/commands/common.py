@@ -79,11 +79,18 @@ def merge_options(ctx: typer.Context, cache_dir: Path | None, json_: bool, verbo
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _panel(cls: type, name: str) -> str | None:
+    """The help group of the field ``name``: the ``PANEL`` of the class that declares it."""
+    owner = next((c for c in cls.__mro__ if name in vars(c).get("__annotations__", {})), cls)
+    return vars(owner).get("PANEL")
+
+
 def options_from(cls: type, *names: str, into: str) -> Callable[[F], F]:
     """Give a Typer command one ``--option`` per field ``names`` of the settings dataclass
     ``cls`` (every setting of it when none are named): the field's type, default and help, its
-    bounds in the help (the config checks them). The command gets the values as one dict
-    parameter ``into`` (field name -> value)."""
+    bounds in the help (the config checks them); grouped in ``--help`` under the ``PANEL`` of
+    the config class that declares the field (e.g. "Optimisation", stages.policy.config). The
+    command gets the values as one dict parameter ``into`` (field name -> value)."""
     fields = fields_of(cls)
     names = names or tuple(n for n, (f, _) in fields.items() if SETTING in f.metadata)
     prefix = f"{into}__"
@@ -105,7 +112,8 @@ def options_from(cls: type, *names: str, into: str) -> Callable[[F], F]:
                 words.append(f"(one of: {', '.join(map(str, spec.choices))})")
             option = typer.Option(flag, help=" ".join(words) + ".",
                                   show_default=default(cls, name) is not None,
-                                  metavar="" if hint is bool else None)  # a flag: no <bool>
+                                  metavar="" if hint is bool else None,  # a flag: no <bool>
+                                  rich_help_panel=_panel(cls, name))
             added.append(inspect.Parameter(prefix + name, inspect.Parameter.POSITIONAL_OR_KEYWORD,
                                            default=default(cls, name),
                                            annotation=Annotated[hint, option]))

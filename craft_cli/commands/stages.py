@@ -35,6 +35,7 @@ from craft_cli.commands.common import (
 from stages.collect import COUNTDOWN_S, HUMAN_OPERATORS, CollectConfig, new_session
 from stages.common.backends import Runtime
 from stages.common.errors import BadInput
+from stages.common.settings import default
 from stages.convert import ConvertConfig
 from stages.evaluate import EvalConfig
 from stages.pretrain import PretrainConfig
@@ -192,7 +193,7 @@ LoggerOpt = Annotated[str, typer.Option(
 
 
 @guard
-@options_from(TrainConfig, "policy", "variant", "steps", "seed", "encoder", into="settings")
+@options_from(TrainConfig, into="settings")
 def train(
     ctx: typer.Context,
     dataset: Annotated[str, typer.Argument(
@@ -218,11 +219,13 @@ def train(
 
     Per-step metrics (loss, task loss, KL, lambda) and the modality-reliance diagnostic go to
     files in the artifact (their paths are printed when training starts; --logger tensorboard
-    mirrors them as TensorBoard events); checkpoints load without pickle. --resume, --device and
-    --logger are not part of the cache key. With --base the action space (action_mode,
-    action_norm, chunk) and the shapes the base learned (d_model, cnn_width, keypoint_stride,
-    image_feat_dim, bottleneck_dim) are the base's. Other TrainConfig fields (ema, lr_schedule,
-    blur_*) are set in a recipe's [train.options]. Prints the checkpoint's path.
+    mirrors them as TensorBoard events); checkpoints load without pickle. Every setting of the
+    stage is an option, grouped as the training configuration is (stages/policy/config.py); a
+    recipe's [train.options] sets the same fields and reaches the same cache key. --resume,
+    --device and --logger are not part of the cache key. With --base the action space
+    (action_mode, action_norm, chunk) and the shapes the base learned (d_model, cnn_width,
+    keypoint_stride, image_feat_dim, bottleneck_dim) are the base's (another value given is
+    refused). Prints the checkpoint's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
     if base is not None and from_scratch:
@@ -238,6 +241,12 @@ def train(
         from stages.train import base_settings
 
         adopted = base_settings(inputs["base"])  # its action space and shapes: the base's
+        clash = [f"--{k.replace('_', '-')} {settings[k]} (the base's: {v})"
+                 for k, v in adopted.items()
+                 if k in settings and settings[k] != v and settings[k] != default(TrainConfig, k)]
+        if clash:
+            raise BadInput(f"--base {base}: a fine-tune takes its base's {', '.join(clash)}; "
+                           "leave them out or pretrain a base with them")
         settings = {**settings, **adopted}
         if not opts.json:
             typer.echo("from the base: " + ", ".join(f"{k}={v}" for k, v in adopted.items()),
@@ -260,7 +269,7 @@ def train(
 
 
 @guard
-@options_from(PretrainConfig, "policy", "steps", "seed", "aux_pose_weight", into="settings")
+@options_from(PretrainConfig, into="settings")
 def pretrain(
     ctx: typer.Context,
     datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,

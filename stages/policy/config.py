@@ -49,6 +49,8 @@ KEYPOINT_STRIDES = (8, 16)  # stages.policy.encoders.ConvEncoder's total stride
 class ChoiceConfig:
     """What is trained: the backbone, the variant and what the encoders do."""
 
+    PANEL: ClassVar[str] = "What is trained"  # the group of its options in --help
+
     policy: str = setting(
         "flow", "Backbone: flow (pi0-style flow matching, Euler sampling) | diffusion (RDT-style "
         "diffusion transformer, DDPM/DDIM) | act (ACT-style chunking decoder, L1).",
@@ -76,14 +78,16 @@ class ChoiceConfig:
 class OptimConfig:
     """The optimisation: AdamW, its learning-rate schedule, the weights' EMA, the seed."""
 
+    PANEL: ClassVar[str] = "Optimisation"  # the group of its options in --help
+
     steps: int = setting(2000, "Optimizer steps.", low=1, high=10_000_000)
-    batch_size: int = setting(32, low=1)
+    batch_size: int = setting(32, "Samples (windows) per optimizer step.", low=1)
     lr: float = setting(3e-4, "AdamW peak learning rate, after a linear warm-up.", above=0)
-    warmup_steps: int = setting(50, low=0)
+    warmup_steps: int = setting(50, "Steps of the learning rate's linear warm-up.", low=0)
     lr_schedule: str = setting("cosine", "After the warm-up: cosine (decay to lr_min_ratio * "
                                "lr) | constant.", choices=LR_SCHEDULES)
     lr_min_ratio: float = setting(0.1, "The cosine decay's final lr / peak lr.", low=0, high=1)
-    weight_decay: float = setting(1e-4, low=0)
+    weight_decay: float = setting(1e-4, "AdamW's decoupled weight decay.", low=0)
     grad_clip: float = setting(1.0, "Max global gradient norm.", above=0)
     seed: int = setting(0, "Training seed.", low=0, high=MAX_SEED)
     ema: float = setting(0.999, "EMA decay of the weights; 0 = off. On: the artifact's "
@@ -93,6 +97,8 @@ class OptimConfig:
 @dataclass(frozen=True)
 class DataConfig:
     """What a training sample is: the chunk, its action space, the observations, augmentation."""
+
+    PANEL: ClassVar[str] = "Samples and actions"  # the group of its options in --help
 
     chunk: int = setting(16, "H, actions predicted per observation.", low=1)
     action_mode: str = setting(
@@ -122,6 +128,8 @@ class DataConfig:
 class ArchConfig:
     """The network's widths (:class:`stages.policy.model.ModelConfig` takes them by name)."""
 
+    PANEL: ClassVar[str] = "Architecture"  # the group of its options in --help
+
     d_model: int = setting(
         128, "Width of the action head's tokens (a multiple of its 4 attention heads); the "
         "head's arithmetic, most of a cached-feature step's, grows with its square.", low=4,
@@ -139,6 +147,8 @@ class ArchConfig:
 class BottleneckConfig:
     """The variational information bottleneck and CRAFT's KL weight λ(t) (VIB variants)."""
 
+    PANEL: ClassVar[str] = "Bottleneck (VIB variants)"  # the group of its options in --help
+
     bottleneck_dim: int = setting(64, "Width of F_c.", low=1)
     lambda_init: float = setting(0.1, "λ(0), the initial KL weight (VIB variants only).", low=0)
     lambda_calibrate: float = setting(
@@ -147,7 +157,8 @@ class BottleneckConfig:
         "bottleneck's width); the value used goes to calibration.json and the summary.", low=0)
     t_decay: float | None = setting(None, "T_decay [steps]; None: t_decay_fraction · steps.",
                                     above=0)
-    t_decay_fraction: float = setting(0.2, above=0)
+    t_decay_fraction: float = setting(0.2, "T_decay as a share of the run's steps (t_decay "
+                                      "unset).", above=0)
     vib_init_sigma: float = setting(
         0.1, "σ of the fresh VIB's posterior, input-independent (log σ² weights 0): small = the "
         "bottleneck starts open, F_c ≈ μ carries the (pretrained) feature; 0: torch's default "
@@ -157,6 +168,8 @@ class BottleneckConfig:
 @dataclass(frozen=True)
 class BlurConfig:
     """FACTR's curriculum: the images blurred by a Gaussian whose σ decays (factr variant)."""
+
+    PANEL: ClassVar[str] = "Blur curriculum (factr)"  # the group of its options in --help
 
     blur_sigma: float = setting(5.0, "FACTR blur σ at the start [px at the dataset's image "
                                 "size] (factr).", low=0)
@@ -170,6 +183,8 @@ class BlurConfig:
 class SamplingConfig:
     """Inference of the generative heads (flow and diffusion)."""
 
+    PANEL: ClassVar[str] = "Sampling (flow, diffusion)"  # the group of its options in --help
+
     sample_steps: int = setting(10, "Euler (flow) / DDIM (diffusion) steps at inference.",
                                 low=1)
 
@@ -177,6 +192,8 @@ class SamplingConfig:
 @dataclass(frozen=True)
 class DiffusionConfig:
     """The diffusion head's training noise (diffusion backbone)."""
+
+    PANEL: ClassVar[str] = "Diffusion head"  # the group of its options in --help
 
     diffusion_steps: int = setting(100, "DDPM noise levels K (diffusion backbone).", low=1)
     beta_schedule: str = setting("cosine", "DDPM β schedule (diffusion backbone).",
@@ -187,6 +204,8 @@ class DiffusionConfig:
 class ActConfig:
     """ACT's conditional VAE (act backbone)."""
 
+    PANEL: ClassVar[str] = "ACT head"  # the group of its options in --help
+
     act_kl_weight: float = setting(10.0, "ACT's CVAE: weight of KL(q(z|chunk) ‖ N(0, I)); "
                                    "0: no CVAE.", low=0)
     act_latent_dim: int = setting(32, "ACT's CVAE: width of the latent z.", low=1)
@@ -195,6 +214,8 @@ class ActConfig:
 @dataclass(frozen=True)
 class MonitorConfig:
     """What a run keeps along the way."""
+
+    PANEL: ClassVar[str] = "Checkpoints and diagnostics"  # the group of its options in --help
 
     checkpoints: int = setting(10, "Periodic checkpoints over the run (every "
                                "steps/checkpoints).", low=1)
@@ -209,6 +230,8 @@ class MonitorConfig:
 @dataclass(frozen=True)
 class AuxConfig:
     """Pretraining's auxiliary loss: the camera features also learn where the object is."""
+
+    PANEL: ClassVar[str] = "Auxiliary pose loss"  # the group of its options in --help
 
     aux_pose_weight: float = setting(
         1.0, "The weight of an auxiliary head on the camera features that learns the privileged "
