@@ -13,7 +13,6 @@ from typer.testing import CliRunner
 
 from craft_cli import pipeline
 from craft_cli.app import app
-from stages.common.errors import BadInput
 from stages.common.stage import Stage
 from stages.pretrain import PretrainConfig  # the real ones: every setting is an option
 from stages.train import TrainConfig
