@@ -130,7 +130,8 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
             wall, span = build_time(read_manifest(path))
             out.append(StepStatus(step, True, path, "", wall, span))
         else:
-            note = functools.partial(resume_mod.work_note, plan.impls[step.stage])
+            note = functools.partial(resume_mod.work_note, plan.impls[step.stage],
+                                     config=step.config)
             out.append(StepStatus(step, False, cache.artifact_dir(step.stage, step.key),
                                   cache.explain(step.stage, step.key, step.material, note)))
     return out
@@ -196,7 +197,8 @@ def _call(plan: Plan, cache: Cache, step: Step, done: Mapping[str, Outcome],
     inputs = {name: (done[ref].path if isinstance(ref, str) else [done[r].path for r in ref])
               for name, ref in step.inputs.items()}
     impl = plan.impls[step.stage]
-    runtime = resume_mod.runtime_for(impl, cache.work_dir(step.stage, step.key), step.runtime)
     return ((step.stage, impl.run, step.config, inputs),
             {"schema_version": impl.schema_version, "verify_inputs": verify_inputs,
-             "live_logs": impl.logs(runtime), **runtime})
+             "live_logs": impl.logs(step.runtime), "resumes": impl.resumes, "reuse": impl.reuse,
+             "work_note": functools.partial(resume_mod.work_note, impl, config=step.config),
+             **step.runtime})

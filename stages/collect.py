@@ -15,8 +15,11 @@ id resumes a session that crashed from the episodes it had kept (each is written
 from __future__ import annotations
 
 import json
+import os
 import secrets
+import shutil
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -167,7 +170,41 @@ def run(config: CollectConfig, inputs: dict[str, Path], out_dir: Path,
     return out_dir
 
 
-STAGE = Stage("collect", CollectConfig, run)
+def reuse_episodes(config: CollectConfig, work: Path,
+                   done: Sequence[tuple[Path, Mapping[str, Any]]]) -> str:
+    """Link into ``work`` the episodes of this collect's seeds that finished collects of the
+    same config but for ``episodes`` hold (an episode is a function of its seed and the rest of
+    the config, and the cache passes only artifacts of the same code): 50 -> 100 episodes
+    records only the 50 new ones. A person's session is never reused."""
+    from stages.data import raw
+
+    if config.human:
+        return ""
+    mine = {k: v for k, v in json.loads(json.dumps(asdict(config))).items() if k != "episodes"}
+    episodes = work / "episodes"
+    seeds = range(config.seed, config.seed + config.episodes)
+    linked, sources = 0, set()
+    for artifact, theirs in done:
+        if {k: v for k, v in theirs.items() if k != "episodes"} != mine:
+            continue
+        for seed in seeds:
+            src, dst = raw.episode_path(artifact / "episodes", seed), raw.episode_path(episodes, seed)
+            if src.is_file() and not dst.exists():
+                episodes.mkdir(parents=True, exist_ok=True)
+                try:
+                    os.link(src, dst)  # read-only artifacts: one copy on disk
+                except OSError:
+                    shutil.copy2(src, dst)
+                linked += 1
+                sources.add(artifact.name[:8])
+                if seed == config.seed and (artifact / PREVIEW_FILE).is_file():
+                    shutil.copy2(artifact / PREVIEW_FILE, work / PREVIEW_FILE)
+    if not linked:
+        return ""
+    return f"{linked} episode(s) of collect {', '.join(sorted(sources))}"
+
+
+STAGE = Stage("collect", CollectConfig, run, reuse=reuse_episodes)
 
 
 def _summary(config: CollectConfig, records: list[dict[str, Any] | None], wall_s: float,

@@ -28,9 +28,9 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
     dataset = Path(summary["artifact"])
     assert summary["stage"] == "convert" and summary["inputs"] == {"raw": str(raw)}
 
-    trained = craft("train", str(dataset), "--variant", "base", "--steps", "3", "--resume")
+    trained = craft("train", str(dataset), "--variant", "base", "--steps", "3", "--restart")
     ckpt = Path(last_line(trained.stdout))
-    assert trained.exit_code == 0 and calls[-1] == ("train", {"resume": True})
+    assert trained.exit_code == 0 and calls[-1] == ("train", {})
 
     evaluated = craft("eval", ckpt.name[:8], "--workers", "3")  # a key prefix works too
     assert evaluated.exit_code == 0, evaluated.output

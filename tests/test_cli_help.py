@@ -38,7 +38,7 @@ def test_train_help_lists_the_backbones_variants_and_resume() -> None:
         assert f"{name} (" in text, name
     assert {"flow", "diffusion", "act"} <= set(POLICIES)
     assert {"craft", "base", "vib", "force", "factr"} <= set(VARIANTS)
-    assert "--resume" in text and "--device" in text
+    assert "--restart" in text and "--device" in text
 
 
 def test_pretrain_then_train_from_its_base(calls: Calls) -> None:

@@ -254,18 +254,20 @@ def test_craft_run_resumes_killed_trainings_and_the_plan_says_so(tmp_path: Path)
     (tmp_path / "r.toml").write_text(fs.RECIPE)
     calls: list = []
     plan = planning.plan_recipe(load_recipe(tmp_path / "r.toml"), fake_loader(calls), None)
-    cache = Cache(tmp_path / "cache")
+    lines: list[str] = []
+    cache = Cache(tmp_path / "cache", log=lines.append)
     steps = {s.stage: s for s in plan.steps}
     (cache.work_dir("train", steps["train"].key) / "checkpoints" / "step_0000003").mkdir(
         parents=True)  # what a training killed after its checkpoint at step 3 leaves
     (cache.work_dir("eval", steps["eval"].key) / "traces").mkdir(parents=True)
     reasons = {s.step.stage: s.reason for s in pipeline.status(plan, cache)}
-    assert reasons["train"] == "no artifact (resumes from its checkpoint at step 3)"
+    assert reasons["train"] == "no artifact (resumes from its checkpoint at step 3 of 5)"
     assert reasons["eval"] == "no artifact (partial work: starts over)"
     assert reasons["collect"] == "no artifact"
     pipeline.execute(plan, cache)
     runtime = dict(calls)
     assert runtime["train"] == {"resume": True}
+    assert any(line.endswith(": resumes from its checkpoint at step 3 of 5") for line in lines)
     assert "resume" not in runtime["eval"] and "resume" not in runtime["collect"]
 
 

@@ -59,6 +59,7 @@ from craft_cli.cache.files import (
 from craft_cli.cache.keys import canonical_json, key_material
 from craft_cli.cache.maintenance import CacheMaintenance
 from stages.common.errors import BadInput, CraftError, StageFailed
+from stages.common.stage import Reuse
 
 StageFn = Callable[..., Any]
 InputPaths = Mapping[str, "Path | Sequence[Path]"]
@@ -208,7 +209,9 @@ class Cache(CacheMaintenance):
     def run(self, stage: str, fn: StageFn, config: Any, inputs: InputPaths | None = None, *,
             progress: Callable[[int, int, str], None] | None = None,
             schema_version: int | str = 1, verify_inputs: bool = False,
-            live_logs: Sequence[str] = (), **runtime: Any) -> Outcome:
+            live_logs: Sequence[str] = (), resumes: bool = False, restart: bool = False,
+            work_note: Callable[[Path], str] | None = None, reuse: Reuse | None = None,
+            **runtime: Any) -> Outcome:
         """Run ``fn(config, inputs, out_dir, progress=..., **runtime)`` through the cache.
 
         A hit returns at once. On a miss, under the key's lock: the cache directory must be
@@ -217,7 +220,11 @@ class Cache(CacheMaintenance):
         before any work. The stage runs in the work dir; after it returns, temp files of killed
         writers are removed, its files hashed, the manifest written *into the work dir* and the
         work dir renamed into place: an artifact appears whole or not at all. Runtime keywords
-        (``resume``, ``workers``) are not part of the key. A :class:`CraftError` from the stage
+        (``resume``, ``workers``) are not part of the key. A work dir left by an earlier run of
+        the key is kept and said so (``work_note(work)``: what the stage does with it); a stage
+        that ``resumes`` then gets ``resume=True``; ``restart`` discards it first. ``live_logs``
+        are announced when the stage starts. ``reuse`` (the stage's) fills a new work dir from
+        the finished artifacts of this stage built by the same code from the same inputs. A :class:`CraftError` from the stage
         passes through; any other exception, and a failed publication (a full disk), becomes
         :class:`StageFailed` naming what was kept. Either way nothing is published and the work
         dir stays, to resume from.
@@ -240,10 +247,25 @@ class Cache(CacheMaintenance):
                 return Outcome(found, key, True, stage)
             self.check_inputs(inputs, verify=verify_inputs, keys=input_keys)
             work = self.work_dir(stage, key)
+            if restart and work.exists():
+                _remove(work)
+                self.log(f"  {short}: its partial work discarded (--restart)")
+            if work.is_dir():  # a killed or interrupted run's
+                if resumes:
+                    runtime = {**runtime, "resume": True}
+                self.log(f"  {short}: {work_note(work) if work_note else 'partial work kept'}")
             work.mkdir(parents=True, exist_ok=True)
             if not inside(work, self.root):  # it is hashed and renamed into the cache
                 raise BadInput(f"work dir {work} leads out of the cache {self.root} (a symlinked "
                                ".work?); make .work a directory of the cache")
+            if reuse is not None:
+                donors = [(e.path, e.config) for e in self.entries(stage)
+                          if all(e.manifest.get(k) == material[k] for k in
+                                 ("source_digest", "package_version", "schema_version"))
+                          and _manifest_input_keys(e.manifest) == material["inputs"]]
+                reused = reuse(config, work, donors) if donors else ""
+                if reused:
+                    self.log(f"  {short}: reuses {reused}")
             live = list(live_logs)
             if live:  # a log a person can watch while the stage runs (flushed per record)
                 self.log(f"  logging {short}: {', '.join(str(work / n) for n in live)}")

@@ -23,6 +23,7 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from craft_cli import pipeline
+from craft_cli.cache.resume import work_note
 from craft_cli.cache.store import (  # noqa: F401  (resolve_artifact: re-exported)
     DEFAULT_CACHE_DIR,
     Cache,
@@ -41,6 +42,9 @@ def flag(*decls: str, **kwargs: Any) -> Any:
     return typer.Option(*decls, metavar="", **kwargs)
 
 
+RestartOpt = Annotated[bool, flag(
+    "--restart", help="Discard the partial work an interrupted run of the same command left "
+                      "(it resumes from it by default). Not in the cache key.")]
 CacheDirOpt = Annotated[Path | None, typer.Option(
     "--cache-dir", envvar="CRAFT_CACHE_DIR", show_default=False,
     help="Stage cache directory (default: .craft/ in the working dir).")]
@@ -188,9 +192,12 @@ def open_cache(opts: Options) -> Cache:
 
 
 def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[str, Any],
-               label: str, verify_inputs: bool = False, **runtime: Any) -> Outcome:
+               label: str, verify_inputs: bool = False, restart: bool = False,
+               **runtime: Any) -> Outcome:
     """Build the config of ``stage`` from ``values`` and run it through the cache
-    (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.store.Cache.run`)."""
+    (``verify_inputs``: re-hash the inputs first, :meth:`craft_cli.cache.store.Cache.run`): a
+    run that finds its key's partial work resumes from it and says so (``restart``: discards
+    it first)."""
     from craft_cli.console import StageConsole
 
     impl = pipeline.load_stage(stage)
@@ -200,7 +207,10 @@ def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[st
         cache.log = ui.note
         outcome = cache.run(stage, impl.run, config, inputs, progress=ui.progress(label),
                             schema_version=impl.schema_version, verify_inputs=verify_inputs,
-                            live_logs=impl.logs(runtime), **runtime)
+                            live_logs=impl.logs(runtime), resumes=impl.resumes,
+                            restart=restart, reuse=impl.reuse,
+                            work_note=functools.partial(work_note, impl, config=config),
+                            **runtime)
         ui.finished(label, outcome)
     return outcome
 

@@ -19,6 +19,7 @@ from craft_cli.cache.store import Cache
 from craft_cli.commands.common import (
     CacheDirOpt,
     JsonOpt,
+    RestartOpt,
     VerboseOpt,
     VerifyInputsOpt,
     check_task_variant,
@@ -201,8 +202,7 @@ def train(
         help="A convert artifact (directory or key prefix), or a dataset .hdf5 file that "
              "passes the validator (its content hash keys the run).")],
     settings: dict[str, Any],
-    resume: Annotated[bool, flag(
-        help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
+    restart: RestartOpt = False,
     device: Annotated[str, typer.Option(
         help="auto (CUDA when present, else CPU) | cpu | cuda | cuda:N. Not in the cache key.")
     ] = "auto",
@@ -219,9 +219,11 @@ def train(
 
     Per-step metrics (loss, task loss, KL, lambda) and the modality-reliance diagnostic go to
     files in the artifact (their paths are printed when training starts; --logger tensorboard
-    mirrors them as TensorBoard events); checkpoints load without pickle. Every setting of the
+    mirrors them as TensorBoard events); checkpoints load without pickle. An interrupted run of
+    the same command resumes from its last checkpoint, and says so (--restart starts over).
+    Every setting of the
     stage is an option, grouped as the training configuration is (stages/policy/config.py); a
-    recipe's [train.options] sets the same fields and reaches the same cache key. --resume,
+    recipe's [train.options] sets the same fields and reaches the same cache key. --restart,
     --device and --logger are not part of the cache key. With --base the action space
     (action_mode, action_norm, chunk) and the shapes the base learned (d_model, cnn_width,
     keypoint_stride, image_feat_dim, bottleneck_dim) are the base's (another value given is
@@ -257,14 +259,14 @@ def train(
         inputs["features"] = run_stage(opts, "features", {}, {"dataset": path,
                                                                "base": inputs["base"]},
                                         "features", verify_inputs).path
-    runtime: dict[str, Any] = {"resume": resume}
+    runtime: dict[str, Any] = {}
     if device != "auto":  # the stage's own default
         runtime["device"] = device
     if logger != "jsonl":
         runtime["logger"] = logger
     outcome = run_stage(opts, "train", settings, inputs,
                          f"train {settings['policy']}/{settings['variant']}", verify_inputs,
-                         **runtime)
+                         restart, **runtime)
     emit(opts, outcome)
 
 
@@ -275,8 +277,7 @@ def pretrain(
     datasets: Annotated[list[str], typer.Argument(metavar="DATASET...", show_default=False,
                                                   help="Convert artifacts (or dataset .hdf5 files), one per task.")],
     settings: dict[str, Any],
-    resume: Annotated[bool, flag(
-        help="Continue from the last checkpoint of an interrupted run of the same config.")] = False,
+    restart: RestartOpt = False,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N.")] = "auto",
     logger: LoggerOpt = "jsonl",
     verify_inputs: VerifyInputsOpt = False,
@@ -291,13 +292,13 @@ def pretrain(
     from stages.train import check_logger
 
     check_logger(logger)  # before any stage runs
-    runtime: dict[str, Any] = {"resume": resume}
+    runtime: dict[str, Any] = {}
     if device != "auto":
         runtime["device"] = device
     if logger != "jsonl":
         runtime["logger"] = logger
     outcome = run_stage(opts, "pretrain", settings, {"datasets": paths},
-                         f"pretrain {settings['policy']}", verify_inputs, **runtime)
+                         f"pretrain {settings['policy']}", verify_inputs, restart, **runtime)
     emit(opts, outcome)
 
 

@@ -8,9 +8,12 @@ the recipe's tables and the layer test read them from there (the one list of sta
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
+
+Reuse = Callable[[Any, Path, Sequence[tuple[Path, Mapping[str, Any]]]], str]
 
 
 @dataclass(frozen=True)
@@ -21,7 +24,11 @@ class Stage:
     resumes: ``run(..., resume=True)`` continues a killed run from the periodic checkpoints in
     its work dir's ``checkpoints`` folder (else a killed run starts over, collect excepted: it
     keeps its finished episodes); live_logs: the files of its work dir a person can watch while
-    it runs, given the runtime switches (e.g. a TensorBoard folder with ``logger``).
+    it runs, given the runtime switches (e.g. a TensorBoard folder with ``logger``); reuse:
+    ``reuse(config, work_dir, done)`` puts into a new run's work dir what finished artifacts of
+    the same code and inputs (``done``: (directory, config as JSON) pairs) already hold of it,
+    e.g. collect's episodes of the same seeds; it returns what it reused, in words ("" for
+    nothing).
     """
 
     name: str
@@ -31,6 +38,7 @@ class Stage:
     resumes: bool = False
     checkpoints: str = ""
     live_logs: Callable[[Mapping[str, Any]], tuple[str, ...]] | None = None
+    reuse: Reuse | None = None
     schema_version: int | str = 1
 
     @property

@@ -62,7 +62,7 @@ def load_optimizer(
     return json.loads(meta["extra"])
 
 
-# --- periodic training checkpoints: checkpoints/step_<n>/ (one kept), for --resume ---------------
+# --- periodic training checkpoints: checkpoints/step_<n>/ (one kept), to resume from ---------------
 def _step_dir(root: Path, step: int) -> Path:
     return root / f"step_{step:07d}"
 
