@@ -221,10 +221,9 @@ def train(
     files in the artifact (their paths are printed when training starts; --logger tensorboard
     mirrors them as TensorBoard events); checkpoints load without pickle. An interrupted run of
     the same command resumes from its last checkpoint, and says so (--restart starts over).
-    Every setting of the
-    stage is an option, grouped as the training configuration is (stages/policy/config.py); a
-    recipe's [train.options] sets the same fields and reaches the same cache key. --restart,
-    --device and --logger are not part of the cache key. With --base the action space
+    Every setting of the stage is an option, grouped as the training configuration is
+    (stages/policy/config.py); a recipe's [train.options] sets the same fields and reaches the
+    same cache key. --restart, --device and --logger are not part of the cache key. With --base the action space
     (action_mode, action_norm, chunk) and the shapes the base learned (d_model, cnn_width,
     keypoint_stride, image_feat_dim, bottleneck_dim) are the base's (another value given is
     refused). Prints the checkpoint's path.
