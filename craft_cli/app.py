@@ -1,4 +1,4 @@
-"""The ``craft`` command line (the README's command table is its contract).
+"""The ``craft`` command line (docs/cli.md, generated from it by ``craft_cli.reference``, is its contract).
 
 Each stage command builds its stage's config, runs it through the cache and prints the artifact
 path as the last line of stdout (``--json``: the stage's summary.json plus ``"artifact"``).

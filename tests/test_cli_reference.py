@@ -17,3 +17,15 @@ def test_the_cli_reference_in_docs_is_current() -> None:
     assert "| `--batch-size` | int | `32` |" in text and "**Optimisation**" in text
     assert (ROOT / "docs" / "cli.md").read_text() == text, (
         "docs/cli.md is stale: python -m craft_cli.reference > docs/cli.md")
+
+
+def test_the_readme_is_short_and_every_link_of_the_docs_resolves() -> None:
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 220
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" in target:
+                continue
+            assert (page.parent / target).exists(), f"{page.name}: broken link {target}"

@@ -2,7 +2,7 @@
 ``check_env``; a plain gymnasium loop and ``craft eval``'s trial, driving one policy on the same
 seeds, give identical trials, torque trace included; replaying a scripted demo, the loop
 terminates with success at the tick eval's executor stops; bad names are refused with what
-exists; the README's loop runs as written."""
+exists; the guide's loops (docs/guide.md) run as written."""
 
 from __future__ import annotations
 
@@ -198,8 +198,8 @@ def test_a_success_terminates_where_craft_evals_executor_stops():
     env.close()
 
 
-def test_the_readme_loop_runs_as_written(tmp_path):
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+def test_the_guides_loop_runs_as_written(tmp_path):
+    text = (ROOT / "docs" / "guide.md").read_text(encoding="utf-8")
     section = text.split("## Gymnasium", 1)[1]
     script = tmp_path / "readme_gymnasium.py"
     script.write_text(re.search(r"```python\n(.*?)```", section, re.DOTALL).group(1))
@@ -268,10 +268,10 @@ def _publish(checkpoint: Path, root: Path):
     return Cache(root).run("train", publish, {"copy": 1})
 
 
-def test_the_readme_policy_loop_runs_as_written(checkpoint, tmp_path, monkeypatch):
+def test_the_guides_policy_loop_runs_as_written(checkpoint, tmp_path, monkeypatch):
     outcome = _publish(checkpoint, tmp_path / "cache")
     monkeypatch.setenv("CRAFT_CACHE_DIR", str(tmp_path / "cache"))
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    text = (ROOT / "docs" / "guide.md").read_text(encoding="utf-8")
     section = text.split("### A trained policy in a loop of your own", 1)[1]
     script = tmp_path / "readme_policy.py"
     script.write_text(re.search(r"```python\n(.*?)```", section, re.DOTALL).group(1))

@@ -2,7 +2,7 @@
 sent with xdotool, one episode recorded. Skipped where Xvfb or xdotool is missing (CI).
 
 ``CRAFT_TELEOP_SCREENSHOT=docs/img/teleop_viewer.png`` also saves the viewer's window
-(ImageMagick's ``import -window ID``) while the fingers press on the carton: the README's
+(ImageMagick's ``import -window ID``) while the fingers press on the carton: the guide's
 screenshot.
 """
 

@@ -68,7 +68,7 @@ def collect(
     Writes one raw episode file per demonstration (joint state and torque at 500 Hz, both
     cameras at 30 Hz, the leader at 250 Hz, the commands the follower executed at --rate). A
     killed run resumes from its finished episodes.
-    --operator keyboard: you drive the leader in the MuJoCo viewer (keys in the README), the
+    --operator keyboard: you drive the leader in the MuJoCo viewer (keys in docs/guide.md), the
     force shown as an arrow and a scope; each kept episode is written at once, esc ends the
     session and publishes what was kept; --session ID resumes a crashed session.
     Prints the operator's success rate, then the raw artifact's path.
