@@ -26,7 +26,7 @@ from craft_cli.commands.common import CacheDirOpt, JsonOpt, Options, VerboseOpt,
 from craft_cli.commands.export import export_lerobot, export_policy
 from craft_cli.commands.run import report, run
 from craft_cli.commands.stages import collect, convert, evaluate, pretrain, train
-from craft_cli.commands.utility import cache_gc, cache_ls, cache_verify, score, tasks
+from craft_cli.commands.utility import cache_gc, cache_ls, cache_verify, score, tasks, view
 from stages.common.errors import CraftError
 
 app = typer.Typer(
@@ -85,6 +85,7 @@ cache_app.command("verify")(cache_verify)
 cache_app.command("gc")(cache_gc)
 app.command()(tasks)
 app.command()(score)
+app.command()(view)
 export_app.command("lerobot")(export_lerobot)
 export_app.command("policy")(export_policy)
 

@@ -8,12 +8,14 @@ from __future__ import annotations
 import datetime as dt
 import json
 import sys
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from craft_cli import pipeline
-from craft_cli.cache.files import KEY_PREFIX_LEN
+from craft_cli.cache.files import KEY_PREFIX_LEN, read_manifest
+from craft_cli.cache.store import Cache
 from craft_cli.commands.common import (
     CacheDirOpt,
     JsonOpt,
@@ -181,3 +183,63 @@ def tasks(
              ", ".join(f"{v} {n}" for v, n in dict(t.trials).items()), t.instruction]
             for t in items]
     stdout_table(["task", "variants", "trials", "instruction"], rows)
+
+
+@guard
+def view(
+    ctx: typer.Context,
+    dataset: Annotated[str, typer.Argument(metavar="DATASET", show_default=False,
+                                           help="A convert artifact (or key prefix), or a "
+                                                "dataset .hdf5 file.")],
+    episode: Annotated[int, typer.Option(min=0, help="The episode: its index among the "
+                                                     "dataset's demos, in order.")] = 0,
+    out: Annotated[Path | None, typer.Option(
+        show_default=False, help="The HTML page to write (default: "
+                                 "view_<dataset>_<episode>.html here).")] = None,
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Look at one episode of DATASET: a self-contained HTML page (open it in a browser) with
+    the cameras under a time slider and, on the same time axis, the joint positions, the
+    torque, the external torque, the actions and the operator's phases (read from the
+    recording the dataset was converted from, when the cache holds it). Prints the page's
+    path."""
+    from craft_cli.commands.stages import resolve_dataset
+    from stages.data.schema import dataset_file
+    from stages.data.view import write_episode_page
+
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    path = dataset_file(resolve_dataset(cache, dataset, "DATASET"))
+    phases = _recorded_phases(cache, path, episode)
+    name = path.parent.name[:8] if read_manifest(path.parent) else path.stem
+    page = write_episode_page(path, out or Path(f"view_{name}_{episode}.html"), episode,
+                              phases)
+    if opts.json:
+        typer.echo(json.dumps({"page": str(page.absolute()), "phases": len(phases or [])}))
+        return
+    typer.echo(str(page.absolute()))
+
+
+def _recorded_phases(cache: Cache, dataset: Path, episode: int) -> list[tuple[float, str]] | None:
+    """The operator's phases of an episode of a convert artifact, from the raw episode of the
+    collect it was converted from (None where the cache does not hold it, or for a file)."""
+    import h5py
+
+    from stages.data import raw
+    from stages.data.view import episode_names
+
+    manifest = read_manifest(dataset.parent)
+    raw_input = ((manifest or {}).get("inputs") or {}).get("raw")
+    source = cache.find(raw_input["key"], "collect") if isinstance(raw_input, dict) else None
+    if source is None:
+        return None
+    names = episode_names(dataset)
+    if not 0 <= episode < len(names):
+        return None  # write_episode_page names the range
+    with h5py.File(dataset, "r") as f:
+        seed = int(f[f"data/{names[episode]}"].attrs["seed"])
+    attrs = raw.read_attrs(raw.episode_path(source / "episodes", seed)) or {}
+    phases = attrs.get("phases")
+    if isinstance(phases, str):
+        phases = json.loads(phases)
+    return [(float(t), str(p)) for t, p in phases] if phases else None
