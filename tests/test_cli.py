@@ -215,6 +215,22 @@ def test_every_training_setting_is_an_option_and_keys_as_the_recipe_does(calls: 
         assert panel in help_text
 
 
+def test_run_names_every_artifact_by_its_step_and_ls_reads_as_settings(calls: Calls) -> None:
+    Path("r.toml").write_text(RECIPE)
+    result = craft("run", "r.toml")
+    assert result.exit_code == 0, result.output
+    links = sorted(Path("runs/tiny").iterdir())
+    names = [p.name for p in links]
+    assert "train-peg-flow-base-s0" in names and "report-tiny" in names
+    assert all(p.is_symlink() and (p / "manifest.json").is_file() for p in links)
+    assert "eval-peg-flow-craft-s0--nominal" in names
+    again = craft("run", "r.toml", "--no-links")  # all hits; the links stay as they were
+    assert again.exit_code == 0 and sorted(p.name for p in Path("runs/tiny").iterdir()) == names
+    listed = craft("cache", "ls").stdout
+    assert "settings (not the default)" in listed and "steps=5" in listed
+    assert "convert/" in listed  # a training names the dataset it was built from
+
+
 def test_busy_seconds_is_the_length_of_the_union_of_the_intervals() -> None:
     from craft_cli.cache.files import busy_seconds
 

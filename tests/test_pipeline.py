@@ -39,9 +39,12 @@ title = "tiny"
 
 
 def craft(cache: Path, *args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "CRAFT_CACHE_DIR": str(cache), "MUJOCO_GL": "egl"}
+    root = str(Path(__file__).resolve().parents[1])  # this checkout's package, from any cwd
+    env = {**os.environ, "CRAFT_CACHE_DIR": str(cache), "MUJOCO_GL": "egl",
+           "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
     return subprocess.run([sys.executable, "-m", "craft_cli", *args], check=False,
-                          capture_output=True, text=True, env=env, timeout=600)
+                          capture_output=True, text=True, env=env, timeout=600,
+                          cwd=cache.parent)  # its runs/ links beside the cache, not in the repo
 
 
 @pytest.fixture(scope="module")

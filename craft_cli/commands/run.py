@@ -7,6 +7,7 @@ artifact's path as the last line of stdout and imports the heavy modules inside.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -62,6 +63,32 @@ def report(
     emit(opts, outcome, extra)
 
 
+def step_name(step_id: str) -> str:
+    """A step's id as a file name: "train shaft_in_hole flow/base seed 0 run frozen" ->
+    "train-shaft_in_hole-flow-base-s0-frozen"; "... @ nominal (valid scenes) at step 1600" ->
+    "...--nominal-valid-scenes-at-step-1600"."""
+    text = step_id.replace(" @ ", " -- ").replace(" seed ", " s").replace(" run ", " ")
+    text = re.sub(r"[()]", "", text.replace("/", "-").replace(" s ", " "))
+    return re.sub(r"-{3,}", "--", re.sub(r"\s+", "-", text.strip()))
+
+
+def link_steps(root: Path, steps: list, outcomes: list) -> Path:
+    """``root/<step name>`` -> each step's artifact (absolute), replacing older links; other
+    files there are left alone. Returns ``root``."""
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for step, outcome in zip(steps, outcomes, strict=True):
+            link = root / step_name(step.id)
+            if link.is_symlink():
+                link.unlink()
+            elif link.exists():
+                continue  # a person's own file: never replaced
+            link.symlink_to(outcome.path.absolute(), target_is_directory=True)
+    except OSError as exc:
+        raise BadInput(f"--links {root.parent}: cannot link the artifacts there: {exc}") from None
+    return root
+
+
 def _export(artifact: Path, out: Path) -> None:
 
     try:
@@ -83,6 +110,10 @@ def run(
         "--dry-run", help="Show each stage's key and hit/miss (with the reason); run nothing.")] = False,
     out: Annotated[Path | None, typer.Option(
         show_default=False, help="Also copy the report's files into this directory.")] = None,
+    links: Annotated[Path, typer.Option(
+        help="Name every artifact of the run by its step: DIR/<recipe>/<step> links to it in "
+             "the cache (e.g. runs/fit/train-shaft_in_hole-flow-base-s0-frozen).")] = Path("runs"),
+    no_links: Annotated[bool, flag("--no-links", help="Make no links.")] = False,
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -90,7 +121,8 @@ def run(
 
     collect (per task) -> convert -> train (per policy x variant x seed) -> eval (per checkpoint x
     eval variant) -> report. A second run of the same recipe is all cache hits; changing one
-    field re-runs exactly the stages downstream of it. Prints the report's path last.
+    field re-runs exactly the stages downstream of it. Every artifact is reachable by a name:
+    runs/<recipe>/<step> links to it (--links, --no-links). Prints the report's path last.
     """
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
@@ -110,6 +142,9 @@ def run(
              for s, o in zip(plan.steps, outcomes)]
     built = sum(not o.hit for o in outcomes)
     print(f"{len(outcomes)} stages: {built} built, {len(outcomes) - built} cached", file=sys.stderr)
+    if not no_links:
+        named = link_steps(links / loaded.name, plan.steps, outcomes)
+        print(f"named them in {named}/ (a link per step)", file=sys.stderr)
     extra: dict[str, Any] = {"steps": steps} if opts.json else {}
     if out is not None:
         _export(final.path, out)

@@ -37,7 +37,8 @@ def cache_ls(
     stage: Annotated[str | None, typer.Option(show_default=False, help="Only this stage.")] = None,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
-    """List the cache's artifacts: stage, key prefix, config, size, created."""
+    """List the cache's artifacts: stage, key prefix, the settings that differ from the stage's
+    defaults, what it was built from, size, created (--json: every field)."""
     from craft_cli.console import human_size, stdout_table
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
@@ -50,14 +51,40 @@ def cache_ls(
     if not entries:
         print(f"no artifacts in {open_cache(opts).root}", file=sys.stderr)
         return
-    rows = [[e.stage, e.key[:KEY_PREFIX_LEN], _config_summary(e.config), human_size(e.size),
-             _local_time(e.created)] for e in entries]
-    stdout_table(["stage", "key", "config", "size", "created"], rows)
+    rows = [[e.stage, e.key[:KEY_PREFIX_LEN], _config_summary(e.stage, e.config),
+             _inputs_summary(e.manifest), human_size(e.size), _local_time(e.created)]
+            for e in entries]
+    stdout_table(["stage", "key", "settings (not the default)", "from", "size", "created"], rows)
 
 
-def _config_summary(config: dict[str, Any], width: int = 70) -> str:
-    text = " ".join(f"{k}={v}" for k, v in config.items() if not isinstance(v, (dict, list)))
+def _config_summary(stage: str, config: dict[str, Any], width: int = 60) -> str:
+    """The settings of ``config`` that differ from the stage's defaults, ``k=v`` each."""
+    from stages.registry import STAGES
+
+    defaults: dict[str, Any] = {}
+    if stage in STAGES:
+        import dataclasses
+
+        for f in dataclasses.fields(STAGES[stage].config_cls):
+            if f.default is not dataclasses.MISSING:
+                defaults[f.name] = json.loads(json.dumps(f.default, default=str))
+            elif f.default_factory is not dataclasses.MISSING:
+                defaults[f.name] = json.loads(json.dumps(f.default_factory(), default=str))
+    text = " ".join(f"{k}={v}" for k, v in config.items()
+                    if k not in defaults or defaults[k] != v) or "defaults"
     return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def _inputs_summary(manifest: dict[str, Any]) -> str:
+    """What an artifact was built from: its inputs' stages and key prefixes."""
+    parts = []
+    for value in (manifest.get("inputs") or {}).values():
+        for v in (value if isinstance(value, list) else [value]):
+            if isinstance(v, dict):  # an artifact's path is <stage>/<key>; a file's its own
+                path = str(v.get("path", ""))
+                stage = path.split("/")[0] if path.count("/") == 1 else "file"
+                parts.append(f"{stage}/{str(v.get('key', '')).split(':')[-1][:8]}")
+    return ", ".join(parts)
 
 
 def _local_time(iso: str) -> str:
