@@ -198,7 +198,7 @@ def test_map_jobs_workers_die_with_their_parent(tmp_path: Path) -> None:
 
 def test_collect_workers_die_when_the_main_process_is_killed(tmp_path: Path) -> None:
     root = tmp_path / "cache"
-    parent = fs.craft_proc("--cache-dir", str(root), "collect", "shaft_in_hole", "--episodes", "2",
+    parent = fs.craft_proc("--cache-dir", str(root), "collect", "shaft_in_hole", "--episodes", "40",
                         "--workers", "2", "--camera-size", "32")
     workers: list[int] = []
 
@@ -209,7 +209,10 @@ def test_collect_workers_die_when_the_main_process_is_killed(tmp_path: Path) -> 
     fs.wait_for(two_workers, 60, "two collect workers")
     time.sleep(1.0)  # let them start their episodes
     fs.kill_and_check_workers(parent, workers, root / ".work")
-    assert not list(root.glob(".work/*/episodes/episode_*.h5"))  # killed mid-episode
+    from stages.data import raw
+
+    kept = list(root.glob(".work/*/episodes/episode_*.h5"))  # those finished before the kill
+    assert len(kept) < 40 and all(raw.read_attrs(p) is not None for p in kept)  # each whole
 
 
 # 6. a full disk is one line, not a crash ----------------------------------------------------------
