@@ -65,4 +65,5 @@ def run(
 
 
 STAGE = Stage("pretrain", PretrainConfig, run, inputs=("datasets",), resumes=True,
-              checkpoints=train.CKPT_DIR, live_logs=train.live_logs)  # as training
+              checkpoints=train.CKPT_DIR, live_logs=train.live_logs,  # as training
+              makes_policy=True)

@@ -128,7 +128,7 @@ def run(
 
 
 STAGE = Stage("train", TrainConfig, run, inputs=("dataset",), resumes=True, checkpoints=CKPT_DIR,
-              live_logs=live_logs)
+              live_logs=live_logs, makes_policy=True)
 
 
 def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resume: bool,

@@ -94,7 +94,11 @@ def _dataset_path(opts: Options, ref: str) -> tuple[Path, Path | None]:
     return artifact / DATASET_FILE, artifact
 
 
-POLICY_STAGES = ("pretrain", "train")
+def _policy_stages() -> tuple[str, ...]:
+    """The stages whose artifact is a policy (``craft export policy`` copies one)."""
+    from stages.registry import STAGES
+
+    return tuple(s.name for s in STAGES.values() if s.makes_policy)
 
 
 @guard
@@ -165,10 +169,10 @@ def _policy_artifact(opts: Options, ref: str) -> Path:
     """A pretrain or train artifact, resolved as ``craft train --base`` resolves its base."""
     manifest = read_manifest(Path(ref)) if Path(ref).is_dir() else None
     stage = manifest.get("stage") if manifest is not None else None
-    if stage in POLICY_STAGES:
+    if stage in _policy_stages():
         return Path(ref).absolute()
     errors = []
-    for stage in POLICY_STAGES:
+    for stage in _policy_stages():
         try:
             return resolve_artifact(open_cache(opts), ref, stage, "ARTIFACT")
         except BadInput as exc:

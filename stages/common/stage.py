@@ -28,7 +28,8 @@ class Stage:
     ``reuse(config, work_dir, done)`` puts into a new run's work dir what finished artifacts of
     the same code and inputs (``done``: (directory, config as JSON) pairs) already hold of it,
     e.g. collect's episodes of the same seeds; it returns what it reused, in words ("" for
-    nothing).
+    nothing); makes_policy: its artifact is a policy (a checkpoint ``craft eval`` and ``craft
+    export policy`` take).
     """
 
     name: str
@@ -39,6 +40,7 @@ class Stage:
     checkpoints: str = ""
     live_logs: Callable[[Mapping[str, Any]], tuple[str, ...]] | None = None
     reuse: Reuse | None = None
+    makes_policy: bool = False
     schema_version: int | str = 1
 
     @property
