@@ -48,6 +48,8 @@ class ConvertConfig:
     rate_hz: float | None = None
     image_size: int = 96
     seed: int = 0
+    successful_only: bool = True
+    valid_fraction: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,8 @@ class EvalConfig:
     action_steps: int = 8
     temporal_ensemble: float = 0.0
     videos: int = 2
+    max_duration_s: float = 0.0
+    snapshot: int = 0
 
     def __post_init__(self) -> None:  # train: None (the training demos' own seeds)
         if self.seed is None and self.split != "train":

@@ -105,7 +105,8 @@ SOURCES = ("collect", "robomimic", "lerobot")  # what craft convert's SOURCE is 
 
 
 @guard
-@options_from(ConvertConfig, "rate_hz", "image_size", "instruction", "task", into="settings")
+@options_from(ConvertConfig, "rate_hz", "image_size", "instruction", "task", "successful_only",
+              "valid_fraction", "seed", into="settings")
 def convert(
     ctx: typer.Context,
     raw: Annotated[str, typer.Argument(
@@ -303,7 +304,7 @@ def pretrain(
 
 @guard
 @options_from(EvalConfig, "task", "variant", "trials", "seed", "split", "action_steps",
-              "temporal_ensemble", "videos", into="settings")
+              "temporal_ensemble", "videos", "max_duration_s", "snapshot", into="settings")
 @options_from(Runtime, into="runtime")
 def evaluate(
     ctx: typer.Context,
