@@ -19,6 +19,15 @@ def _craft(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, timeout=600, check=False)
 
 
+def _start(*args: str) -> subprocess.Popen:
+    """``craft ARGS`` in a child that takes SIGINT as a terminal's Ctrl-C (a child of a
+    background job inherits SIGINT ignored: restored here)."""
+    code = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from craft_cli.app import main; main()")
+    return subprocess.Popen([sys.executable, "-c", code, *args], env=fs.env(), text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
 def _interrupt_when(proc: subprocess.Popen, predicate, what: str) -> str:
     fs.wait_for(predicate, 300, what)
     proc.send_signal(signal.SIGINT)
@@ -32,7 +41,7 @@ def test_an_interrupted_training_resumes_from_its_checkpoint_and_says_so(tmp_pat
     cache = tmp_path / "cache"
     args = ("--cache-dir", str(cache), "train", str(dataset), "--variant", "base", "--steps",
             "400", "--checkpoints", "40", "--batch-size", "4", "--chunk", "4")
-    proc = fs.craft_proc(*args)
+    proc = _start(*args)
     err = _interrupt_when(proc, lambda: any(cache.glob(".work/train-*/checkpoints/step_*")),
                           "a checkpoint")
     assert "interrupted" in err
@@ -52,7 +61,7 @@ def test_a_restart_discards_the_partial_work(tmp_path: Path) -> None:
     cache = tmp_path / "cache"
     args = ("--cache-dir", str(cache), "train", str(dataset), "--variant", "base", "--steps",
             "400", "--checkpoints", "40", "--batch-size", "4", "--chunk", "4")
-    _interrupt_when(fs.craft_proc(*args), lambda: any(
+    _interrupt_when(_start(*args), lambda: any(
         cache.glob(".work/train-*/checkpoints/step_*")), "a checkpoint")
     fresh = _craft(*args, "--restart")
     assert fresh.returncode == 0, fresh.stderr
@@ -64,7 +73,7 @@ def test_an_interrupted_collect_keeps_its_episodes_and_more_episodes_reuse_them(
         tmp_path: Path) -> None:
     cache = tmp_path / "cache"
     base = ("--cache-dir", str(cache), "collect", "shaft_in_hole", "--camera-size", "16")
-    proc = fs.craft_proc(*base, "--episodes", "4")
+    proc = _start(*base, "--episodes", "4")
     _interrupt_when(proc, lambda: len(list(cache.glob(".work/collect-*/episodes/episode_*.h5")))
                     >= 1, "a finished episode")
     kept = len(list(cache.glob(".work/collect-*/episodes/episode_*.h5")))
