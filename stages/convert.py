@@ -173,6 +173,12 @@ def run(
         "instructions": instructions,
         "raw_rates": first.env_args.get("rates"),
         "sync": SYNC_METHOD,
+        # robomimic's EnvUtils reads these three (type gym): the env the demos came from, as
+        # gymnasium.make(env_name, **env_kwargs) builds it (stages.gym_env)
+        "type": schema.GYM_ENV_TYPE,
+        "env_name": schema.env_id(str(first.attrs["task"])),
+        "env_kwargs": {"variant": str(first.attrs["variant"]),
+                       "camera_size": first.env_args.get("camera_size"), "rate_hz": rate_hz},
     }
     samples = 0
     progress(0, len(kept), "episodes")

@@ -40,6 +40,7 @@ except ImportError as e:  # the optional extra
 from stages.common.errors import BadInput, UnknownName
 from stages.common.settings import check_seed
 from stages.data import schema
+from stages.data.schema import env_id
 from stages.evaluate import FIRST_SEED, SPLITS, STREAM
 from stages.sim import scene
 from stages.sim.clocks import CAMERA_SIZE_PX, POLICY_RATE_HZ
@@ -51,11 +52,6 @@ from stages.tasks import TASKS, check_variant, get_task
 RENDER_MODES = ("rgb_array",)
 INSTRUCTION_CHARS = 256  # the Text space's longest instruction
 PRIVILEGED = "privileged_object_pose"  # in the observation only with privileged=True
-
-
-def env_id(task: str) -> str:
-    """The gymnasium id of ``task``: ``shaft_in_hole`` -> ``craft/ShaftInHole-v0``."""
-    return "craft/" + "".join(word.capitalize() for word in task.split("_")) + "-v0"
 
 
 class CraftEnv(gymnasium.Env):

@@ -293,3 +293,26 @@ def test_load_policy_takes_a_cache_key_prefix_or_a_directory(checkpoint, tmp_pat
     assert by_key.meta == by_dir.meta and by_key.meta["task"] == "shaft_in_hole"
     with pytest.raises(BadInput, match=str(root)):
         load_policy("ffffffff")
+
+
+def test_a_datasets_env_args_make_its_env_as_robomimics_env_utils_would(tmp_path):
+    """robomimic's EnvUtils reads a dataset's env_args: ``type`` 2 (EnvType.GYM_TYPE) makes an
+    EnvGym, which calls ``gym.make(env_name, **env_kwargs)``: the task's env, as collected."""
+    import json
+
+    import h5py
+
+    from stages import collect, convert
+
+    raw = collect.run(collect.CollectConfig(task="flip_carton", episodes=1, camera_size=16),
+                      {}, tmp_path / "raw")
+    out = convert.run(convert.ConvertConfig(image_size=16, valid_fraction=0.0), {"raw": raw},
+                      tmp_path / "dataset")
+    with h5py.File(out, "r") as f:  # convert.run returns the dataset file
+        env_args = json.loads(f[schema.DATA].attrs["env_args"])
+    assert env_args["type"] == 2 and env_args["env_name"] == "craft/FlipCarton-v0"
+    env = gymnasium.make(env_args["env_name"], **env_args["env_kwargs"])
+    obs, _ = env.reset(seed=0)
+    assert obs["agentview_image"].shape == (16, 16, 3)
+    assert env.unwrapped.sim.rate_hz == env_args["rate_hz"]
+    env.close()

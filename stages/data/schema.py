@@ -75,6 +75,15 @@ OBS_LOWDIM_KEYS = {
     "privileged_object_pose": 9,
 }
 ACTION_DIM = 8
+# env_args as robomimic's EnvUtils reads them: type (EnvType.GYM_TYPE), env_name (the task's
+# gymnasium id, stages.gym_env) and env_kwargs (what gymnasium.make takes beside it)
+GYM_ENV_TYPE = 2
+
+
+def env_id(task: str) -> str:
+    """The gymnasium id of ``task``: ``shaft_in_hole`` -> ``craft/ShaftInHole-v0``."""
+    return "craft/" + "".join(word.capitalize() for word in task.split("_")) + "-v0"
+
 REQUIRED_OBS_KEYS = ("robot0_joint_pos",)  # the anchor of relative actions (stages.policy.dataset)
 # what an imported dataset may lack (named in /data attr missing_streams); at most one camera
 OPTIONAL_STREAMS = (*OBS_IMAGE_KEYS, *(k for k in OBS_LOWDIM_KEYS if k not in REQUIRED_OBS_KEYS))
