@@ -159,7 +159,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
         monitor.MetricsLog(out_dir / "metrics.jsonl", keep_below=start,
                            mirror=board.scalars() if board else None),
         monitor.MetricsLog(out_dir / "reliance.jsonl", keep_below=start + 1 if start else 0,
-                           mirror=board.scalars("reliance/") if board else None),
+                           mirror=board.scalars("reliance/", -1) if board else None),
     ) if d.main else None
     try:
         for step in range(start, config.steps):

@@ -73,6 +73,9 @@ def test_tensorboard_logger_writes_the_jsonl_scalars_as_events(tmp_path):
     reliance = [json.loads(line) for line in (out / "reliance.jsonl").read_text().splitlines()]
     numeric = [k for k, v in reliance[-1].items() if k != "step" and isinstance(v, float)]
     assert numeric and all(f"reliance/{k}" in tags for k in numeric)
+    # a checkpoint after `step` steps is drawn where the loss of its last step is (step - 1)
+    got = [e.step for e in events.Scalars(f"reliance/{numeric[0]}")]
+    assert got == [r["step"] - 1 for r in reliance] and set(got) <= {r["step"] for r in records}
 
 
 def test_an_unknown_or_missing_logger_is_refused_before_training(tmp_path, monkeypatch):

@@ -70,10 +70,11 @@ class TensorBoardLog:
 
         self._writer = SummaryWriter(str(log_dir), purge_step=purge_step or None)
 
-    def scalars(self, prefix: str = ""):
-        """A :class:`MetricsLog` mirror writing each record's numbers under ``prefix``."""
+    def scalars(self, prefix: str = "", step_offset: int = 0):
+        """A :class:`MetricsLog` mirror writing each record's numbers under ``prefix``, at the
+        record's step + ``step_offset``."""
         def write(record: dict, flush: bool) -> None:
-            step = int(record["step"])
+            step = int(record["step"]) + step_offset
             for key, value in record.items():
                 if key != "step" and isinstance(value, (int, float)) and not isinstance(
                         value, bool):
