@@ -237,3 +237,17 @@ def test_busy_seconds_is_the_length_of_the_union_of_the_intervals() -> None:
     assert busy_seconds([]) == 0
     assert busy_seconds([(0, 10), (5, 12), (20, 21), (20.5, 20.7)]) == 13
     assert busy_seconds([(3, 4), (0, 10)]) == 10
+
+
+def test_eval_takes_the_task_from_the_checkpoints_own_record(tmp_path: Path) -> None:
+    """A policy trained on an imported dataset names its task in its config.json (the
+    dataset's env_args), with no collect upstream: eval needs no --task."""
+    from craft_cli.cache.store import Cache
+    from craft_cli.commands.stages import _trained_task
+
+    artifact = tmp_path / "train" / "abc"
+    artifact.mkdir(parents=True)
+    (artifact / "manifest.json").write_text(json.dumps({"stage": "train", "config": {},
+                                                         "inputs": {}}))
+    (artifact / "config.json").write_text(json.dumps({"meta": {"task": "peg"}}))
+    assert _trained_task(Cache(tmp_path), artifact) == "peg"

@@ -8,6 +8,7 @@ are imported inside them only.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -364,9 +365,16 @@ _UPSTREAM = ("checkpoint", "dataset", "raw")  # the inputs that lead to the demo
 
 
 def _trained_task(cache: Cache, artifact: Path) -> str:
-    """The collect task upstream of a checkpoint, found by walking the manifests' inputs
-    (through the dataset, never a fine-tune's base or its feature cache)."""
-
+    """The task a checkpoint was trained on: its dataset's own record (the policy's
+    ``meta.task``, from the dataset's env_args: an imported dataset names it too), else the
+    collect task upstream, found by walking the manifests' inputs (through the dataset, never
+    a fine-tune's base or its feature cache)."""
+    try:
+        recorded = json.loads((artifact / "config.json").read_text())["meta"]["task"]
+    except (OSError, ValueError, KeyError, TypeError):
+        recorded = None
+    if isinstance(recorded, str) and recorded:
+        return recorded
     path: Path | None = artifact
     for _ in range(8):
         manifest = read_manifest(path) if path is not None else None
