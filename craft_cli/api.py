@@ -11,7 +11,8 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from craft_cli.cache.store import DEFAULT_CACHE_DIR, Cache, resolve_artifact
+from craft_cli.cache.artifacts import DEFAULT_CACHE_DIR, resolve_artifact
+from craft_cli.cache.store import Cache
 
 if TYPE_CHECKING:
     from stages.policy.checkpoint import Policy

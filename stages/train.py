@@ -136,7 +136,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
     import torch
 
     from stages.common.files import write_json_atomic
-    from stages.policy import monitor, trainer
+    from stages.policy import ema, monitor, trainer
     from stages.policy.checkpoint import save_model
     from stages.policy.dataset import gaussian_blur, window_batch
     from stages.policy.train_state import restore_latest
@@ -175,7 +175,7 @@ def _train(config: TrainConfig, info, out_dir: Path, progress: ProgressFn, resum
             if sigma > 0:
                 batch["images"] = {k: gaussian_blur(v, sigma) for k, v in batch["images"].items()}
             t_compute = time.perf_counter()
-            ema_decay = trainer.ema_decay(step, config.ema)
+            ema_decay = ema.ema_decay(step, config.ema)
             losses = trainer.optimizer_step(s, batch, lam, lr, config.grad_clip, ema_decay)
             if not all(math.isfinite(v) for v in losses.values()):  # never publish a NaN model
                 raise StageFailed(f"train: the loss became non-finite at step {step} (loss "

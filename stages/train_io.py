@@ -97,11 +97,12 @@ def live_logs(runtime: Mapping[str, Any]) -> tuple[str, ...]:
 def write_checkpoint(s, config, logs, record: dict, root: Path, done: int) -> None:
     """At the checkpoint cadence: validation loss and modality reliance (with the weights the
     checkpoint stores: the EMA when on), both logs flushed, the checkpoint written."""
-    from stages.policy import monitor, trainer
+    from stages.policy import monitor
+    from stages.policy.ema import swapped_in
     from stages.policy.train_state import save_checkpoint, save_snapshot
 
     if s.valid is not None:
-        with trainer.swapped_in(s.net, s.ema):
+        with swapped_in(s.net, s.ema):
             record["valid_task_loss"] = monitor.valid_loss(s, config)
     logs[1].append({"step": done, **monitor.reliance(s, config)}, flush=True)
     logs[0].append(record, flush=True)

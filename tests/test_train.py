@@ -322,7 +322,7 @@ def test_summary_scores_the_policy_open_loop_against_holding_still(
 def test_ema_update_is_the_lerp_of_every_trained_tensor_and_leaves_frozen_ones() -> None:
     import torch
 
-    from stages.policy.trainer import update_ema
+    from stages.policy.ema import update_ema
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 2))

@@ -1,5 +1,6 @@
-"""Maintenance of the stage cache: ``verify`` (re-hash, quarantine) and ``gc`` (remove what is
-not a valid artifact), mixed into :class:`craft_cli.cache.store.Cache`.
+"""What the stage cache holds and its upkeep: listing (``entries``, ``find`` by key prefix),
+``verify`` (re-hash, quarantine) and ``gc`` (remove what is not a valid artifact), mixed into
+:class:`craft_cli.cache.store.Cache`.
 """
 
 from __future__ import annotations
@@ -43,6 +44,20 @@ class Problem:
     @property
     def entry(self) -> str:
         return f"{self.stage}/{self.key[:KEY_PREFIX_LEN]}" if self.key else str(self.path)
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One artifact of the cache, as listed by ``craft cache ls``."""
+
+    stage: str
+    key: str
+    path: Path
+    config: dict[str, Any]
+    size: int
+    created: str
+    wall_s: float | None
+    manifest: dict[str, Any]
 
 
 class CacheMaintenance:
@@ -206,6 +221,41 @@ class CacheMaintenance:
                 pass  # a read-only cache: gc() has said so already
             finally:
                 os.close(fd)
+
+    # -- listing ---------------------------------------------------------------------------------
+    def entries(self, stage: str | None = None) -> list[Entry]:
+        """Every directory with a manifest, oldest first (no hashing)."""
+        out = []
+        for stage_dir in self.stage_dirs():
+            if stage is not None and stage_dir.name != stage:
+                continue
+            for path in sorted(p for p in stage_dir.iterdir() if p.is_dir()):
+                manifest = read_manifest(path)
+                if manifest is None:
+                    continue
+                timings = manifest.get("timings") or {}
+                out.append(Entry(
+                    stage=str(manifest.get("stage", stage_dir.name)),
+                    key=str(manifest["key"]),
+                    path=path,
+                    config=manifest.get("config") or {},
+                    size=int(manifest.get("total_bytes") or 0),
+                    created=str(manifest.get("created", "")),
+                    wall_s=timings.get("wall_s"),
+                    manifest=manifest,
+                ))
+        return sorted(out, key=lambda e: (e.created, e.stage, e.key))
+
+    def find(self, prefix: str, stage: str | None = None) -> Path | None:
+        """The one artifact (of ``stage``, if given) whose key starts with ``prefix`` (>= 4 hex)."""
+        prefix = prefix.lower()
+        if len(prefix) < 4 or any(c not in "0123456789abcdef" for c in prefix):
+            return None
+        hits = [e.path for e in self.entries(stage) if e.key.startswith(prefix)]
+        if len(hits) > 1:
+            raise BadInput(f"key prefix {prefix!r} is ambiguous: {', '.join(map(str, hits))}")
+        return hits[0] if hits else None
+
 
 
 _OUTSIDE = "leads out of the cache"

@@ -69,9 +69,6 @@ InputPaths = Mapping[str, "Path | Sequence[Path]"]
 # the cache
 
 
-DEFAULT_CACHE_DIR = ".craft"  # the cache of the command line and the API, unless told
-
-
 @dataclasses.dataclass(frozen=True)
 class Outcome:
     """What :meth:`Cache.run` did: the artifact directory, its key, and whether it was a hit."""
@@ -84,20 +81,6 @@ class Outcome:
     @property
     def summary(self) -> dict[str, Any]:
         return read_summary(self.path)
-
-
-@dataclasses.dataclass(frozen=True)
-class Entry:
-    """One artifact of the cache, as listed by ``craft cache ls``."""
-
-    stage: str
-    key: str
-    path: Path
-    config: dict[str, Any]
-    size: int
-    created: str
-    wall_s: float | None
-    manifest: dict[str, Any]
 
 
 class Cache(CacheMaintenance):
@@ -365,40 +348,6 @@ class Cache(CacheMaintenance):
         os.replace(path, trash)
         shutil.rmtree(trash, ignore_errors=True)
 
-    # -- listing (verify and gc: cache_maintenance.py) -----------------------------------------
-    def entries(self, stage: str | None = None) -> list[Entry]:
-        """Every directory with a manifest, oldest first (no hashing)."""
-        out = []
-        for stage_dir in self.stage_dirs():
-            if stage is not None and stage_dir.name != stage:
-                continue
-            for path in sorted(p for p in stage_dir.iterdir() if p.is_dir()):
-                manifest = read_manifest(path)
-                if manifest is None:
-                    continue
-                timings = manifest.get("timings") or {}
-                out.append(Entry(
-                    stage=str(manifest.get("stage", stage_dir.name)),
-                    key=str(manifest["key"]),
-                    path=path,
-                    config=manifest.get("config") or {},
-                    size=int(manifest.get("total_bytes") or 0),
-                    created=str(manifest.get("created", "")),
-                    wall_s=timings.get("wall_s"),
-                    manifest=manifest,
-                ))
-        return sorted(out, key=lambda e: (e.created, e.stage, e.key))
-
-    def find(self, prefix: str, stage: str | None = None) -> Path | None:
-        """The one artifact (of ``stage``, if given) whose key starts with ``prefix`` (>= 4 hex)."""
-        prefix = prefix.lower()
-        if len(prefix) < 4 or any(c not in "0123456789abcdef" for c in prefix):
-            return None
-        hits = [e.path for e in self.entries(stage) if e.key.startswith(prefix)]
-        if len(hits) > 1:
-            raise BadInput(f"key prefix {prefix!r} is ambiguous: {', '.join(map(str, hits))}")
-        return hits[0] if hits else None
-
 
 def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
@@ -416,25 +365,3 @@ def _manifest_input_keys(manifest: Mapping[str, Any]) -> dict[str, Any]:
 
 def _changed_fields(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-
-
-def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
-    """Resolve a positional artifact argument: a directory (or a file in one), a path relative
-    to the cache, or a key prefix of a ``stage`` artifact. BadInput unless it is a ``stage``
-    artifact."""
-
-    candidates = [Path(ref), cache.root / ref]
-    path = next((p for p in candidates if p.is_dir()), None)
-    if path is None and Path(ref).is_file() and read_manifest(Path(ref).parent) is not None:
-        path = Path(ref).parent
-    if path is None:
-        path = cache.find(ref, stage)
-    if path is None:
-        raise BadInput(f"{what} {ref}: no such artifact directory (expected a {stage} artifact "
-                       f"in {cache.root}/{stage}/)")
-    manifest = read_manifest(path)
-    if manifest is None:
-        raise BadInput(f"{what} {ref}: not a craft artifact (no manifest.json)")
-    if manifest.get("stage") != stage:
-        raise BadInput(f"{what} {ref}: is a {manifest.get('stage')} artifact; expected {stage}")
-    return path.absolute()

@@ -23,13 +23,12 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from craft_cli import pipeline
-from craft_cli.cache.resume import work_note
-from craft_cli.cache.store import (  # noqa: F401  (resolve_artifact: re-exported)
+from craft_cli.cache.artifacts import (  # noqa: F401  (resolve_artifact: the commands')
     DEFAULT_CACHE_DIR,
-    Cache,
-    Outcome,
     resolve_artifact,
 )
+from craft_cli.cache.resume import work_note
+from craft_cli.cache.store import Cache, Outcome
 from stages.common.errors import BadInput, CraftError, UnknownName
 from stages.common.settings import SETTING, default, fields_of, spec_of
 

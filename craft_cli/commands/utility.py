@@ -5,7 +5,9 @@ Registered on the Typer app (and its ``cache`` group) in :mod:`craft_cli.app`.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
+import functools
 import json
 import sys
 from pathlib import Path
@@ -57,19 +59,26 @@ def cache_ls(
     stdout_table(["stage", "key", "settings (not the default)", "from", "size", "created"], rows)
 
 
-def _config_summary(stage: str, config: dict[str, Any], width: int = 60) -> str:
-    """The settings of ``config`` that differ from the stage's defaults, ``k=v`` each."""
+@functools.cache
+def _defaults(stage: str) -> dict[str, Any]:
+    """The stage's config defaults as its manifests hold them (JSON), {} for an unknown stage."""
+    from stages.common.settings import default
     from stages.registry import STAGES
 
-    defaults: dict[str, Any] = {}
-    if stage in STAGES:
-        import dataclasses
+    if stage not in STAGES:
+        return {}
+    cls = STAGES[stage].config_cls
+    out = {}
+    for f in dataclasses.fields(cls):
+        value = default(cls, f.name)
+        if value is not dataclasses.MISSING:  # a required field has none
+            out[f.name] = json.loads(json.dumps(value, default=str))
+    return out
 
-        for f in dataclasses.fields(STAGES[stage].config_cls):
-            if f.default is not dataclasses.MISSING:
-                defaults[f.name] = json.loads(json.dumps(f.default, default=str))
-            elif f.default_factory is not dataclasses.MISSING:
-                defaults[f.name] = json.loads(json.dumps(f.default_factory(), default=str))
+
+def _config_summary(stage: str, config: dict[str, Any], width: int = 60) -> str:
+    """The settings of ``config`` that differ from the stage's defaults, ``k=v`` each."""
+    defaults = _defaults(stage)
     text = " ".join(f"{k}={v}" for k, v in config.items()
                     if k not in defaults or defaults[k] != v) or "defaults"
     return text if len(text) <= width else text[: width - 1] + "…"

@@ -16,9 +16,10 @@ from stages.data.validate import validate_dataset
 from stages.policy.checkpoint import load_model
 from stages.policy.config import PolicyTrainingConfig
 from stages.policy.dataset import Demos, load_demos, to_absolute, window_batch
+from stages.policy.ema import swapped_in
 from stages.policy.model import PolicyNet
 from stages.policy.reliance import modality_reliance
-from stages.policy.trainer import Setup, swapped_in, to_device
+from stages.policy.trainer import Setup, to_device
 
 VALID_WINDOWS = 256  # fixed validation windows scored at each checkpoint
 
