@@ -251,3 +251,14 @@ def test_eval_takes_the_task_from_the_checkpoints_own_record(tmp_path: Path) -> 
                                                          "inputs": {}}))
     (artifact / "config.json").write_text(json.dumps({"meta": {"task": "peg"}}))
     assert _trained_task(Cache(tmp_path), artifact) == "peg"
+
+
+def test_an_artifact_named_by_a_runs_link_resolves_to_its_place_in_the_cache(calls: Calls) -> None:
+    Path("r.toml").write_text(RECIPE)
+    assert craft("run", "r.toml").exit_code == 0
+    link = Path("runs/tiny/train-peg-flow-base-s0")
+    evaluated = craft("eval", str(link), "--trials", "2", "--json")
+    assert evaluated.exit_code == 0, evaluated.output
+    manifest = json.loads((Path(json.loads(evaluated.stdout)["artifact"]) / "manifest.json")
+                          .read_text())
+    assert manifest["inputs"]["checkpoint"]["path"] == f"train/{link.resolve().name}"

@@ -31,4 +31,6 @@ def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
         raise BadInput(f"{what} {ref}: not a craft artifact (no manifest.json)")
     if manifest.get("stage") != stage:
         raise BadInput(f"{what} {ref}: is a {manifest.get('stage')} artifact; expected {stage}")
-    return path.absolute()
+    # an artifact reached through a link (runs/<recipe>/<step>) by its own place in the cache:
+    # what consumes it records that place (a report finds a result's checkpoint by it)
+    return path.resolve() if path.is_symlink() else path.absolute()
