@@ -6,7 +6,8 @@ stage's own per-step timers.
 
     python benchmarks/train_throughput.py [--steps 30] [--batch-size 32] [--image-size 96]
         [--dataset PATH/dataset.hdf5] [--device auto] [--threads 1] [--variant craft]
-        [--cnn-width 64] [--keypoint-stride 8] [--d-model 128] [--repeats 1] [--json]
+        [--cnn-width 64] [--keypoint-stride 8] [--d-model 128] [--precision fp32|bf16]
+        [--repeats 1] [--json]
 
 The encoder defaults to the one ``recipes/pretrained_cpu.toml`` pretrains and fine-tunes
 (width 64, a 12 x 12 keypoint map); ``--cnn-width 32`` measures the train stage's default
@@ -55,6 +56,9 @@ def main() -> None:
     parser.add_argument("--d-model", type=int, default=None,
                         help="the action head's width (default: the train stage's); most of a "
                         "cached-feature step's arithmetic")
+    parser.add_argument("--precision", default=None,
+                        help="the training forward's arithmetic, fp32 or bf16 (default: the "
+                        "train stage's), for both encoders")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs of each mode, interleaved (train, frozen, train, ...); the "
                         "figures are the medians, the spread is printed (this machine's "
@@ -83,6 +87,7 @@ def main() -> None:
         arch = {"cnn_width": args.cnn_width, "keypoint_stride": args.keypoint_stride}
         if args.d_model is not None:  # the head's width: the base's and the fine-tune's
             arch["d_model"] = args.d_model
+        speed = {"precision": args.precision} if args.precision else {}
         base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args, arch)
         rows = []
         for policy in args.policies.split(","):
@@ -92,7 +97,7 @@ def main() -> None:
                     config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
                                          batch_size=args.batch_size, chunk=args.chunk,
                                          checkpoints=1, reliance_windows=2, encoder=mode,
-                                         **arch)
+                                         **arch, **speed)
                     inputs = {"dataset": dataset}
                     if mode == "frozen":
                         inputs.update(base=base[policy], features=features[policy])
@@ -122,7 +127,7 @@ def main() -> None:
             "device": str(device), "variant": args.variant, "batch_size": args.batch_size,
             "image_size": info.image_size, "timed_steps": len(timed),
             "cnn_width": config.cnn_width, "keypoint_stride": config.keypoint_stride,
-            "d_model": config.d_model,
+            "d_model": config.d_model, "precision": config.precision,
             "backbones": {r["policy"]: {
                 "image_samples_per_s": round(r["train"]["samples_per_s"], 2),
                 "feature_samples_per_s": round(r["frozen"]["samples_per_s"], 2),
@@ -134,7 +139,8 @@ def main() -> None:
         return
     print(f"device {device}, variant {args.variant}, batch {args.batch_size}, chunk "
           f"{args.chunk}, {info.image_size} px images, encoders of width {config.cnn_width} "
-          f"and stride {config.keypoint_stride}, head width {config.d_model}, {len(timed)} "
+          f"and stride {config.keypoint_stride}, head width {config.d_model}, {config.precision}, "
+          f"{len(timed)} "
           f"timed steps per run, "
           f"{args.repeats} run(s) of each (medians; ms/step range)")
     print(f"{'backbone':<10} {'encoder':<8} {'params':>9} {'samples/s':>10} {'data %':>7} "

@@ -5,6 +5,7 @@ Python API on cached inputs, rolled out on the validation scenes only (never the
     python tools/fit_pilot.py OUT --dataset .craft/convert/<key> --base .craft/pretrain/<key>
         [--corpus .craft/convert/<key> --pretrain-shift 0] [--copies 4] [--steps 9600]
         [--variant base] [--obs-steps 1] [--proprio robot0_joint_pos+robot0_command_offset]
+        [--precision bf16] [--action-steps 4]
 
 With --corpus a new base is pretrained first (recipes/fit.toml's pretraining, its image
 shift set by --pretrain-shift) in place of --base. The fine-tune is recipes/fit.toml's (frozen
@@ -35,6 +36,8 @@ def main() -> None:
     parser.add_argument("--variant", default="base")
     parser.add_argument("--obs-steps", type=int, default=1)
     parser.add_argument("--proprio", default="", help="in place of the variant's (TrainConfig)")
+    parser.add_argument("--precision", default="fp32", help="the fine-tune's (TrainConfig)")
+    parser.add_argument("--action-steps", type=int, default=8, help="executed of each chunk")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -66,14 +69,16 @@ def main() -> None:
     if not (policy / "model.safetensors").is_file():
         config = TrainConfig(**{**ee, **base_settings(base)}, variant=args.variant,
                              steps=args.steps, encoder="frozen", snapshots=True, checkpoints=6,
-                             obs_steps=args.obs_steps, proprio=args.proprio)
+                             obs_steps=args.obs_steps, proprio=args.proprio,
+                             precision=args.precision)
         train(config, {"dataset": args.dataset, "base": base, "features": feats}, policy,
               threads=1)
     every = args.steps // 6
     for split, snapshot in (*(("valid", k * every) for k in range(1, 6)), ("valid", 0),
                             ("train", 0)):
         out = stage(f"eval_{split}_{snapshot or args.steps}")
-        evaluate.run(evaluate.EvalConfig(split=split, trials=20, videos=0, snapshot=snapshot),
+        evaluate.run(evaluate.EvalConfig(split=split, trials=20, videos=0, snapshot=snapshot,
+                                                action_steps=args.action_steps),
                      {"checkpoint": policy}, out)
         result = json.loads((out / "results.json").read_text())
         print(f"{split} scenes, step {snapshot or args.steps}: "

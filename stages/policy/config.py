@@ -41,6 +41,7 @@ from stages.common.settings import MAX_SEED, check, setting
 from stages.policy.variants import ACTION_MODES, ACTION_NORMS, check_policy, get_variant
 
 LR_SCHEDULES = ("cosine", "constant")
+PRECISIONS = ("fp32", "bf16")  # stages.policy.trainer.forward_precision
 ENCODERS = ("train", "frozen")
 KEYPOINT_STRIDES = (8, 16)  # stages.policy.encoders.ConvEncoder's total stride
 
@@ -92,6 +93,12 @@ class OptimConfig:
     seed: int = setting(0, "Training seed.", low=0, high=MAX_SEED)
     ema: float = setting(0.999, "EMA decay of the weights; 0 = off. On: the artifact's "
                          "weights are the EMA.", low=0, below=1)
+    precision: str = setting(
+        "fp32", "The training forward's arithmetic: fp32 | bf16 (torch.autocast: the matrix "
+        "products in bfloat16; the weights, gradients, optimizer state and losses stay float32; "
+        "inference stays float32). bf16 about halves a cached-feature step on a CPU with "
+        "AVX512-BF16 or AMX and on a GPU, and slows a CPU without them (emulated): measure with "
+        "benchmarks/train_throughput.py --precision bf16.", choices=PRECISIONS)
 
 
 @dataclass(frozen=True)

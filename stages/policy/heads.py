@@ -205,7 +205,7 @@ class ACTHead(nn.Module):
         if mask is not None:  # key_padding_mask: True = ignored
             pad = torch.cat([mask.new_zeros(b, prefix), ~mask.to(torch.bool)], dim=1)
         cls = self.cvae_norm(self.cvae_encoder(seq, src_key_padding_mask=pad)[:, 0])
-        mu, logvar = self.cvae_stats(cls).chunk(2, dim=-1)
+        mu, logvar = self.cvae_stats(cls).float().chunk(2, dim=-1)  # float32 under autocast
         return mu, logvar
 
     def forward(self, context: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:

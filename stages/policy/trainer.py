@@ -8,6 +8,7 @@ construction is in ``stages.policy.build``, the weights' EMA in ``stages.policy.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -142,6 +143,24 @@ class Setup:
     model: torch.nn.Module | None = None  # what the loss is called through (net, or DDP(net))
     ema: dict[str, torch.Tensor] | None = None  # EMA of net.state_dict() when config.ema > 0
     ema_pairs: EMAPairs | None = None  # ema's tensors beside the net's, paired once
+    precision: str = "fp32"  # the training forward's arithmetic (forward_precision)
+
+
+def forward_precision(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
+    """The training forward's arithmetic: nothing for fp32; for bf16 torch.autocast (matrix
+    products and convolutions in bfloat16, reductions and the losses in float32, the weights
+    and their gradients float32) and, on a CPU, attention by its plain math kernel: the fused
+    CPU attention's bfloat16 backward is ~10x slower than its float32 one at the head's 19
+    tokens (benchmarks/train_throughput.py --precision bf16 profiles it)."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.autocast(device.type, dtype=torch.bfloat16))
+    if device.type == "cpu":
+        from torch.nn.attention import SDPBackend, sdpa_kernel
+
+        stack.enter_context(sdpa_kernel(SDPBackend.MATH))
+    return stack
 
 
 def setup(
@@ -250,7 +269,7 @@ def setup(
         ckpt_config["meta"]["tasks"] = [i.env_args.get("task") for i in infos]
     generator = torch.Generator().manual_seed(config.seed)  # same on every rank: one global draw
     return Setup(train, valid, language, net, optimizer, generator, ckpt_config, device, d,
-                 model, ema)
+                 model, ema, precision=config.precision)
 
 
 def to_device(x, device: torch.device):
@@ -290,7 +309,8 @@ def optimizer_step(
     valid_steps = float(batch["mask"].sum().clamp_min(1))
     local = to_device(rank_slice(batch, s.dist), s.device)
     model = s.model if s.model is not None else s.net
-    err_sum, _, kl = model(local)
+    with forward_precision(s.precision, s.device):
+        err_sum, _, kl = model(local)
     w = s.dist.world
     task_loss = err_sum.sum() * (w / valid_steps)  # mean over ranks = global masked mean
     kl_mean = kl.sum() * (w / b)

@@ -18,8 +18,10 @@ from torch import nn
 def gaussian_kl(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     """KL(N(μ, σ²) ‖ N(0, I)) per sample, summed over the last dimension.
 
-    mu, logvar: (B, D) mean and log-variance.  Returns (B,) [nats].
+    mu, logvar: (B, D) mean and log-variance.  Returns (B,) [nats], in float32 (under a
+    bfloat16 autocast too: a sum over D in bfloat16 keeps 3 digits).
     """
+    mu, logvar = mu.float(), logvar.float()
     return 0.5 * (-logvar + mu.square() + logvar.exp() - 1.0).sum(dim=-1)
 
 
