@@ -22,10 +22,12 @@ FROM_BASE = ("action_mode", "action_norm", "chunk", "d_model", "cnn_width", "key
              "image_feat_dim", "bottleneck_dim")
 
 
-def base_settings(base: Path) -> dict:
+def base_settings(base: Path, head: bool = False) -> dict:
     """The ``FROM_BASE`` settings a pretrain (or train) artifact was trained with, from its
     config.json (a field an older base lacks is left out; none without the file: the stage
-    then says what the base lacks); BadInput if the file holds no training settings."""
+    then says what the base lacks); BadInput if the file holds no training settings. With
+    ``head``, its backbone (``policy``) first: ``craft train --base`` takes it too, where a
+    recipe plans a base per backbone."""
     from stages.policy.checkpoint import CONFIG_FILE, training_settings  # torch
 
     path = Path(base) / CONFIG_FILE
@@ -34,7 +36,8 @@ def base_settings(base: Path) -> dict:
     trained = training_settings(base)
     if trained is None:
         raise BadInput(f"{path}: no training settings to fine-tune from")
-    return {k: trained[k] for k in FROM_BASE if k in trained}
+    names = ("policy", *FROM_BASE) if head else FROM_BASE
+    return {k: trained[k] for k in names if k in trained}
 
 
 def first_demos(info, n: int):

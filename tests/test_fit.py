@@ -203,21 +203,40 @@ def test_the_heads_width_is_a_setting_a_fine_tune_takes_from_its_base(tmp_path):
         train.run(other, {"dataset": dataset, "base": base}, tmp_path / "u", threads=1)
 
 
-def test_a_fine_tune_from_the_shipped_base_takes_its_action_space(tmp_path, monkeypatch):
-    """The README's command on a fresh clone: craft train DATASET --base models/<flow base>."""
+MODELS = Path(__file__).resolve().parents[1] / "models"
+SHIPPED_BASES = sorted(p.name for p in MODELS.iterdir() if (p / "config.json").is_file()
+                       and "_base_" in p.name)
+
+
+def test_the_shipped_bases_are_one_per_backbone_and_named_in_models_readme():
+    backbones = {json.loads((MODELS / b / "config.json").read_text())["train"]["policy"]
+                 for b in SHIPPED_BASES}
+    assert backbones >= {"flow", "diffusion"}
+    readme = (MODELS / "README.md").read_text()
+    for b in SHIPPED_BASES:
+        key = json.loads((MODELS / b / "manifest.json").read_text())["key"]
+        assert f"`{b}/`" in readme and f"`{key[:16]}`" in readme, b
+
+
+@pytest.mark.parametrize("name", SHIPPED_BASES)
+def test_a_fine_tune_from_a_shipped_base_takes_its_action_space(tmp_path, monkeypatch, name):
+    """The README's command on a fresh clone: craft train DATASET --base models/<base>."""
     from typer.testing import CliRunner
 
     from craft_cli.app import app
     from stages.policy.checkpoint import load_policy
 
-    base = Path(__file__).resolve().parents[1] / "models" / "shaft_in_hole_flow_base_ee"
+    base = MODELS / name
     assert train.base_settings(base)["action_mode"] == "ee"
-    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12, size=64)
+    size = json.loads((base / "config.json").read_text())["meta"]["image_size"]
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12, size=size)
     monkeypatch.setenv("CRAFT_CACHE_DIR", str(tmp_path / "cache"))
     result = CliRunner().invoke(app, ["train", str(dataset), "--base", str(base), "--variant",
                                       "base", "--steps", "3"])
     assert result.exit_code == 0, result.output
-    assert "from the base: action_mode=ee, action_norm=per_offset" in result.stderr
+    assert "action_mode=ee, action_norm=per_offset" in result.stderr.split("from the base: ")[1]
     policy = load_policy(Path(result.stdout.strip().splitlines()[-1]))
     assert policy.action_mode == "ee" and policy.net.action_mean.shape == (16, 7)
     assert policy.config["base"]  # the base it came from, by digest
+    head = json.loads((base / "config.json").read_text())["train"]["policy"]
+    assert policy.net.cfg.head == head

@@ -225,8 +225,8 @@ def train(
     the same command resumes from its last checkpoint, and says so (--restart starts over).
     Every setting of the stage is an option, grouped as the training configuration is
     (stages/policy/config.py); a recipe's [train.options] sets the same fields and reaches the
-    same cache key. --restart, --device and --logger are not part of the cache key. With --base the action space
-    (action_mode, action_norm, chunk) and the shapes the base learned (d_model, cnn_width,
+    same cache key. --restart, --device and --logger are not part of the cache key. With --base the
+    backbone (policy), the action space (action_mode, action_norm, chunk) and the shapes the base learned (d_model, cnn_width,
     keypoint_stride, image_feat_dim, bottleneck_dim) are the base's (another value given is
     refused). Prints the checkpoint's path.
     """
@@ -243,7 +243,7 @@ def train(
         inputs["base"] = resolve_artifact(open_cache(opts), base, "pretrain", "--base")
         from stages.train import base_settings
 
-        adopted = base_settings(inputs["base"])  # its action space and shapes: the base's
+        adopted = base_settings(inputs["base"], head=True)  # its head, action space, shapes
         clash = [f"--{k.replace('_', '-')} {settings[k]} (the base's: {v})"
                  for k, v in adopted.items()
                  if k in settings and settings[k] != v and settings[k] != default(TrainConfig, k)]
