@@ -111,9 +111,11 @@ def check_round_trip(source: Path, out: Path) -> lerobot_read.LeRobotData:
         np.testing.assert_array_equal(data["frame_index"], np.arange(n))
         np.testing.assert_array_equal(data["episode_index"], np.full(n, ep))
         np.testing.assert_array_equal(data["timestamp"], demo["timestamps"].astype(np.float32))
-        for craft_key, (feature, names) in lerobot_format.FEATURES.items():
-            assert data[feature].dtype == np.float32 and data[feature].shape == (n, len(names))
-            np.testing.assert_array_equal(data[feature], demo[craft_key])
+        for feature, parts in lerobot_format.layout(lerobot_format.FEATURES).items():
+            width = len(lerobot_format.names_of(parts))
+            assert data[feature].dtype == np.float32 and data[feature].shape == (n, width)
+            np.testing.assert_array_equal(data[feature], np.concatenate(
+                [demo[craft_key] for craft_key, _ in parts], axis=1))
         np.testing.assert_array_equal(data["action"], demo["actions"])
         np.testing.assert_array_equal(data["next.reward"], demo["rewards"])
         np.testing.assert_array_equal(data["next.done"], demo["dones"].astype(bool))
@@ -160,14 +162,16 @@ def test_export_writes_lerobot_v3_and_reads_back(source: Path, exported) -> None
     assert shapes == {
         "observation.images.agentview": [SIZE, SIZE, 3],
         "observation.images.eye_in_hand": [SIZE, SIZE, 3],
-        "observation.state": [7], "observation.velocity": [7], "observation.effort": [7],
-        "observation.tau_ext": [7], "observation.gripper": [2], "observation.eef_pos": [3],
+        "observation.state": [9], "observation.velocity": [7], "observation.effort": [7],
+        "observation.tau_ext": [7], "observation.eef_pos": [3],
         "observation.privileged_object_pose": [9], "action": [8],
         "next.reward": [1], "next.done": [1],
         "timestamp": [1], "frame_index": [1], "episode_index": [1], "index": [1],
         "task_index": [1],
     }
-    assert ft["observation.state"]["names"] == [f"panda_joint{i}" for i in range(1, 8)]
+    # the arm's joints, then the fingers': LeRobot's policies read the gripper in the state
+    assert ft["observation.state"]["names"] == [*(f"panda_joint{i}" for i in range(1, 8)),
+                                                "panda_finger_joint1", "panda_finger_joint2"]
     assert ft["action"]["names"][-1] == "gripper" and ft["timestamp"]["dtype"] == "float32"
     for key in lerobot_format.CAMERAS.values():
         assert ft[key]["dtype"] == "video"
@@ -194,19 +198,21 @@ def test_export_writes_lerobot_v3_and_reads_back(source: Path, exported) -> None
         assert row["stats/action/count"] == [ends[ep + 1] - ends[ep]]
         assert np.shape(row["stats/observation.images.agentview/mean"]) == (3, 1, 1)
     data = pq.read_table(out / "data/chunk-000/file-000.parquet")
-    assert data.schema.field("observation.state").type == pa.list_(pa.float32(), 7)
+    assert data.schema.field("observation.state").type == pa.list_(pa.float32(), 9)
     assert data.column("index").to_pylist() == list(range(sum(LENGTHS)))
 
     # stats over every episode: vectors per dimension, images per channel in [0, 1]
     stats = json.loads((out / "meta/stats.json").read_text())
     with h5py.File(source) as f:
-        q = np.concatenate([f[f"data/{n}/obs/robot0_joint_pos"][()] for n in ORDER])
+        q = np.concatenate([np.concatenate([f[f"data/{n}/obs/robot0_joint_pos"][()],
+                                            f[f"data/{n}/obs/robot0_gripper_qpos"][()]], 1)
+                            for n in ORDER])
         img = np.concatenate([f[f"data/{n}/obs/agentview_image"][()] for n in ORDER])
     st = stats["observation.state"]
     np.testing.assert_allclose(st["mean"], q.astype(np.float64).mean(axis=0), rtol=1e-12)
     np.testing.assert_allclose(st["std"], q.astype(np.float64).std(axis=0), rtol=1e-12)
     np.testing.assert_array_equal(st["min"], q.min(axis=0))
-    assert st["count"] == [sum(LENGTHS)] and len(st["q50"]) == 7
+    assert st["count"] == [sum(LENGTHS)] and len(st["q50"]) == 9
     si = stats["observation.images.agentview"]
     assert np.shape(si["mean"]) == (3, 1, 1) and si["count"] == [sum(LENGTHS)]
     np.testing.assert_allclose(np.ravel(si["mean"]), (img / 255.0).mean(axis=(0, 1, 2)),

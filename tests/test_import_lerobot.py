@@ -278,7 +278,7 @@ def _edit_info(directory: Path, edit) -> None:
      "actions are 7 wide ('action' has shape [7]); craft's policies take 8"),
     ([], lambda i: i["features"].pop("observation.state"),
      "no feature 'observation.state' (robot0_joint_pos), which craft needs"),
-    ([], lambda i: i["features"]["observation.state"].update(shape=[14]),
+    ([], lambda i: i["features"]["observation.state"].update(shape=[14], names=None),
      "feature 'observation.state' (robot0_joint_pos) is float32 [14], expected numbers [7]"),
     ([], lambda i: [i["features"].pop(k) for k in lerobot_format.CAMERAS.values()], "no camera"),
     ([], lambda i: i.update(codebase_version="v2.1"), "LeRobot dataset version v2.1"),
@@ -320,3 +320,54 @@ def test_episode_tasks_and_the_instruction(exported: Path, tmp_path: Path) -> No
     with h5py.File(Path(summary["artifact"]) / schema.DATASET_FILE) as f:
         assert {f[f"data/{d}"].attrs["instruction"] for d in f["data"]} == {"insert it"}
         assert f["data/demo_0/obs/agentview_image"].shape[1:] == (32, 32, 3)  # resized
+
+
+def _split_state(directory: Path, gripper: bool) -> None:
+    """observation.state cut to the arm's 7 joints, the fingers moved to observation.gripper
+    (craft's exports before the state held them) or dropped."""
+    data = directory / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    state = np.asarray(table.column("observation.state").to_pylist(), np.float32)
+    i = table.column_names.index("observation.state")
+
+    def column(values: np.ndarray) -> pa.Array:
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.ravel(), pa.float32()),
+                                                 values.shape[1])
+
+    table = table.set_column(i, "observation.state", column(state[:, :7]))
+    info = json.loads((directory / lerobot_format.INFO_PATH).read_text())
+    ft = info["features"]
+    ft["observation.state"] = {**ft["observation.state"], "shape": [7],
+                               "names": ft["observation.state"]["names"][:7]}
+    if gripper:
+        table = table.append_column("observation.gripper", column(state[:, 7:]))
+        ft["observation.gripper"] = {"dtype": "float32", "shape": [2],
+                                     "names": list(lerobot_format.FINGER_JOINTS)}
+    pq.write_table(table, data)
+    (directory / lerobot_format.INFO_PATH).write_text(json.dumps(info))
+
+
+def test_the_fingers_come_from_the_state_or_an_older_export(
+    source: Path, exported: Path, tmp_path: Path
+) -> None:
+    """A 9-wide observation.state is q then the fingers (the round trip above); a state of the
+    arm's joints alone, with the fingers in observation.gripper (an export of before), gives
+    the same dataset; without the fingers anywhere the gripper is a missing stream."""
+    want = read(source)
+    for gripper in (True, False):
+        directory = tmp_path / f"lerobot-{gripper}"
+        shutil.copytree(exported, directory)
+        _split_state(directory, gripper)
+        code, summary, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
+        assert code == 0, err
+        got = read(Path(summary["artifact"]) / schema.DATASET_FILE)
+        if gripper:
+            assert summary["missing_streams"] == []
+            assert_same(got, want)
+        else:
+            assert summary["missing_streams"] == ["robot0_gripper_qpos"]
+            for name, (arrays, _) in want["demos"].items():
+                back = got["demos"][name][0]
+                np.testing.assert_array_equal(back["obs/robot0_joint_pos"],
+                                              arrays["obs/robot0_joint_pos"])
+                assert "obs/robot0_gripper_qpos" not in back

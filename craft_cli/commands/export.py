@@ -52,9 +52,9 @@ def export_lerobot(
 ) -> None:
     """Write DATASET as a LeRobotDataset v3.0 directory (parquet + mp4, meta/info.json).
 
-    Joint positions become observation.state, the applied torque observation.effort, tau_ext
-    observation.tau_ext, the commands action, each camera a video, each demo's instruction its
-    task (a stream the dataset lacks is left out); train demos come first, then valid
+    The joint positions and then the fingers' become observation.state (9 wide), the applied
+    torque observation.effort, tau_ext observation.tau_ext, the commands action, each camera a
+    video, each demo's instruction its task (a stream the dataset lacks is left out); train demos come first, then valid
     (info.json's splits). `craft convert --from lerobot` reads it back. Built beside --out and
     renamed into place at the end. Needs `pip install 'craft[lerobot]'`. Prints the
     directory's path.

@@ -16,11 +16,11 @@ The layout written is LeRobot's ``codebase_version`` v3.0, file for file::
 Mapping (craft key -> LeRobot feature; ``stages.data.interop.lerobot_format.FEATURES`` is the one list;
 the file writers and statistics are in :mod:`stages.data.interop.lerobot_files`):
 
-    obs/robot0_joint_pos          observation.state          float32 (7)  panda_joint1..7 [rad]
+    obs/robot0_joint_pos          observation.state[0:7]     float32 (9)  panda_joint1..7 [rad]
+    obs/robot0_gripper_qpos       observation.state[7:9]                  finger joints [m]
     obs/robot0_joint_vel          observation.velocity       float32 (7)  [rad/s]
     obs/robot0_joint_torque       observation.effort         float32 (7)  applied torque [N·m]
     obs/robot0_tau_ext            observation.tau_ext        float32 (7)  [N·m]
-    obs/robot0_gripper_qpos       observation.gripper        float32 (2)  finger joints [m]
     obs/robot0_eef_pos            observation.eef_pos        float32 (3)  [m], world frame
     obs/privileged_object_pose    observation.privileged_object_pose  float32 (9)
     actions                       action                     float32 (8)  joint targets + finger
@@ -93,6 +93,7 @@ from stages.data.interop.lerobot_format import (
     VIDEO_FILES_SIZE_IN_MB,
     VIDEO_PATH,
     deps,
+    layout,
     present,
 )
 
@@ -266,8 +267,10 @@ def _write(root: Path, src: Path, info: Any, order: list[str], splits: dict[str,
                     "index": np.arange(frames_total, frames_total + n, dtype=np.int64),
                     "task_index": np.full(n, task_index, np.int64),
                 }
-                for craft_key, (feature, _) in features.items():
-                    columns[feature] = g[f"{schema.OBS}/{craft_key}"][()].astype(np.float32)
+                for feature, parts in layout(features).items():  # observation.state: q, fingers
+                    columns[feature] = np.concatenate(
+                        [g[f"{schema.OBS}/{key}"][()].reshape(n, -1) for key, _ in parts],
+                        axis=1).astype(np.float32)
                 columns[ACTION] = g[schema.ACTIONS][()].astype(np.float32)
                 columns[REWARD] = g[schema.REWARDS][()].astype(np.float32)
                 columns[DONE] = g[schema.DONES][()].astype(bool)

@@ -25,6 +25,8 @@ from stages.data.interop.lerobot_format import (
     REWARD,
     TASKS_PATH,
     VIDEO_PATH,
+    layout,
+    names_of,
 )
 
 
@@ -192,7 +194,8 @@ def info_features(size: int, video_info: dict[str, Any],
     for key in cameras.values():
         features[key] = {"dtype": "video", "shape": [size, size, 3],
                          "names": ["height", "width", "channels"], "info": dict(video_info)}
-    for feature, names in vectors.values():
+    for feature, parts in layout(vectors).items():
+        names = names_of(parts)
         features[feature] = {"dtype": "float32", "shape": [len(names)], "names": list(names)}
     features[ACTION] = {"dtype": "float32", "shape": [len(ACTION_NAMES)],
                         "names": list(ACTION_NAMES)}
@@ -208,8 +211,8 @@ def data_schema(pa: Any, vectors: dict[str, tuple[str, tuple[str, ...]]]) -> Any
     length), a shape-(1,) feature a plain value."""
     fields = [pa.field(key, pa.float32() if dtype == "float32" else pa.int64())
               for key, dtype in INDEX_FEATURES.items()]
-    fields += [pa.field(feature, pa.list_(pa.float32(), len(names)))
-               for feature, names in vectors.values()]
+    fields += [pa.field(feature, pa.list_(pa.float32(), len(names_of(parts))))
+               for feature, parts in layout(vectors).items()]
     fields += [pa.field(ACTION, pa.list_(pa.float32(), len(ACTION_NAMES))),
                pa.field(REWARD, pa.float32()), pa.field(DONE, pa.bool_())]
     return pa.schema(fields)

@@ -29,18 +29,22 @@ NEEDS = "craft export lerobot needs pyarrow and av: pip install 'craft[lerobot]'
 
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))  # stages.sim.robot.ARM_JOINTS
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
-# craft obs key -> (LeRobot feature, the names of its dimensions)
+# craft obs key -> (LeRobot feature, the names of its dimensions). Keys that share a feature
+# are its parts, in this order: observation.state is the arm's joints then the fingers', as a
+# LeRobot robot's state holds its gripper (what LeRobot's policies read as proprioception).
 FEATURES: dict[str, tuple[str, tuple[str, ...]]] = {
     "robot0_joint_pos": ("observation.state", ARM_JOINTS),
+    "robot0_gripper_qpos": ("observation.state", FINGER_JOINTS),
     "robot0_joint_vel": ("observation.velocity", ARM_JOINTS),
     "robot0_joint_torque": ("observation.effort", ARM_JOINTS),
     "robot0_tau_ext": ("observation.tau_ext", ARM_JOINTS),
-    "robot0_gripper_qpos": ("observation.gripper", FINGER_JOINTS),
     "robot0_eef_pos": ("observation.eef_pos", ("x", "y", "z")),
     # position in the tcp frame, then the rotation's first two columns (stages.sim.env)
     "privileged_object_pose": ("observation.privileged_object_pose",
                                ("x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21")),
 }
+# where an export before the fingers joined observation.state kept them (the importer reads it)
+LEGACY_FEATURES = {"robot0_gripper_qpos": "observation.gripper"}
 ACTION = "action"
 ACTION_NAMES = (*ARM_JOINTS, "gripper")
 REWARD, DONE = "next.reward", "next.done"
@@ -76,3 +80,18 @@ def present(missing: tuple[str, ...] | list[str] = ()) -> tuple[
     export of a dataset lacking them writes."""
     return ({k: v for k, v in FEATURES.items() if k not in missing},
             {k: v for k, v in CAMERAS.items() if k not in missing})
+
+
+def layout(features: dict[str, tuple[str, tuple[str, ...]]]
+           ) -> dict[str, tuple[tuple[str, tuple[str, ...]], ...]]:
+    """LeRobot feature -> its parts, (craft key, the names of its dimensions), in order: the
+    columns an export writes (a feature is its parts' values side by side)."""
+    out: dict[str, list[tuple[str, tuple[str, ...]]]] = {}
+    for key, (feature, names) in features.items():
+        out.setdefault(feature, []).append((key, names))
+    return {feature: tuple(parts) for feature, parts in out.items()}
+
+
+def names_of(parts: tuple[tuple[str, tuple[str, ...]], ...]) -> tuple[str, ...]:
+    """The names of a feature's dimensions: its parts' one after another."""
+    return tuple(name for _, names in parts for name in names)

@@ -75,6 +75,7 @@ class Source:
     root: Path
     meta: lerobot_read.LeRobotMeta
     keys: dict[str, str]  # craft obs key -> feature, for every stream the dataset has
+    offsets: dict[str, int]  # a low-dim key -> where its values start in its feature's
     missing: tuple[str, ...]  # the optional streams it lacks (schema order)
     episodes: tuple[Episode, ...]  # every episode, in demo order
     splits: dict[str, str]  # demo -> "train" | "valid" ({}: the seeded split decides)
@@ -119,7 +120,7 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
     features = meta.features
     if not isinstance(features, dict):
         raise fail(f"{lerobot_format.INFO_PATH}: 'features' is not an object")
-    keys, missing, camera_size = _resolve(features, obs_map, fail)
+    keys, offsets, missing, camera_size = _resolve(features, obs_map, fail)
     action = features.get(lerobot_format.ACTION)
     if action is None:
         raise fail(f"no feature '{lerobot_format.ACTION}' (features: {_names(features)})")
@@ -151,7 +152,7 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
     columns = _check_data(root, meta, rows, keys, features, fail)
     episodes = _episodes(rows, columns, meta.tasks, instruction, fail)
     splits, left_out, masks = _splits(meta.info, rows, episodes, fail)
-    return Source(root=root, meta=meta, keys=keys, missing=missing,
+    return Source(root=root, meta=meta, keys=keys, offsets=offsets, missing=missing,
                   episodes=tuple(sorted(episodes.values(), key=lambda e: demo_sort_key(e.demo))),
                   splits=splits, left_out=left_out, masks=masks, rate_hz=float(fps),
                   camera_size=camera_size, has_timestamps="timestamp" in columns["names"],
@@ -175,11 +176,39 @@ def _width(shape: tuple[int, ...]) -> str:
     return str(shape[0]) if len(shape) == 1 else "x".join(map(str, shape)) or "?"
 
 
+def _start(craft_key: str, feature: str, ft: dict[str, Any], whole: bool) -> int | None:
+    """Where ``craft_key``'s values start in the feature ``ft`` (None: it does not hold them).
+    ``whole`` (a feature named by --map, or by craft's own key): the feature is the key's, as
+    wide. Else the key may be a part of a shared feature (``lerobot_format.FEATURES``: the
+    fingers in observation.state), found by the feature's names, or by its width: the whole
+    shared layout, or the first part alone (a state without the fingers)."""
+    shape, dim = _shape(ft), schema.OBS_LOWDIM_KEYS[craft_key]
+    if len(shape) != 1:
+        return None
+    if whole:
+        return 0 if shape[0] == dim else None
+    own = lerobot_format.FEATURES[craft_key][1]
+    names = ft.get("names")
+    if isinstance(names, list) and len(names) == shape[0] and all(isinstance(n, str)
+                                                                   for n in names):
+        hits = [i for i in range(len(names) - dim + 1) if tuple(names[i:i + dim]) == own]
+        if hits:
+            return hits[0]
+    parts = lerobot_format.layout(lerobot_format.FEATURES).get(feature, ())
+    full = lerobot_format.names_of(parts)
+    start = full.index(own[0]) if parts and own and own[0] in full else 0
+    if shape[0] == len(full):
+        return start
+    return 0 if shape[0] == dim and start == 0 else None
+
+
 def _resolve(features: dict[str, Any], obs_map: dict[str, str], fail: Any
-             ) -> tuple[dict[str, str], tuple[str, ...], int | None]:
-    """(craft key -> feature for the streams the dataset has, the optional ones it lacks, the
-    side of its square frames)."""
+             ) -> tuple[dict[str, str], dict[str, int], tuple[str, ...], int | None]:
+    """(craft key -> feature for the streams the dataset has, a low-dim key -> where its
+    values start in that feature, the optional ones it lacks, the side of its square
+    frames)."""
     keys: dict[str, str] = {}
+    offsets: dict[str, int] = {}
     missing = []
     sides: set[tuple[int, int]] = set()
     for craft_key in (*schema.OBS_IMAGE_KEYS, *schema.OBS_LOWDIM_KEYS):
@@ -207,17 +236,30 @@ def _resolve(features: dict[str, Any], obs_map: dict[str, str], fail: Any
             sides.add(tuple(s for i, s in enumerate(shape) if i != channels))  # type: ignore[arg-type]
         else:
             dim = schema.OBS_LOWDIM_KEYS[craft_key]
-            if dtype in (*VISUAL, "string") or shape != (dim,):
+            whole = craft_key in obs_map or feature == craft_key
+            start = None if dtype in (*VISUAL, "string") else _start(craft_key, feature, ft,
+                                                                       whole)
+            legacy = lerobot_format.LEGACY_FEATURES.get(craft_key)
+            if (start is None and not whole and legacy in features
+                    and features[legacy].get("dtype") not in (*VISUAL, "string")
+                    and _start(craft_key, legacy, features[legacy], True) == 0):
+                feature, start = legacy, 0  # an export from before it joined the state
+            if start is None:
+                shared = len(lerobot_format.layout(lerobot_format.FEATURES).get(feature, ())) > 1
+                if shared and not whole and craft_key in schema.OPTIONAL_STREAMS:
+                    missing.append(craft_key)  # e.g. a state of the arm's joints alone
+                    continue
                 raise fail(f"feature '{feature}' ({craft_key}) is {dtype} {list(shape)}, "
                            f"expected numbers [{dim}] (craft's {craft_key} is {dim} wide)")
+            offsets[craft_key] = start
         keys[craft_key] = feature
     if not any(k in keys for k in schema.OBS_IMAGE_KEYS):
         defaults = " nor ".join(repr(DEFAULT_FEATURES[k]) for k in schema.OBS_IMAGE_KEYS)
         raise fail(f"no camera: neither feature {defaults} (features: {_names(features)}); "
                    "name one with --map agentview_image=FEATURE")
     (h, w), = sides if len(sides) == 1 else [(None, None)]
-    return keys, schema.check_missing(tuple(missing)), (int(h) if h is not None and h == w
-                                                        else None)
+    return keys, offsets, schema.check_missing(tuple(missing)), (
+        int(h) if h is not None and h == w else None)
 
 
 def _check_data(root: Path, meta: lerobot_read.LeRobotMeta, rows: list[dict[str, Any]],
@@ -372,7 +414,9 @@ def read_demo(episode: lerobot_read.LeRobotEpisode, source: Source, image_size: 
         if craft_key in schema.OBS_IMAGE_KEYS:
             obs[craft_key] = resize_images(episode.frames[feature], image_size)
         else:
-            obs[craft_key] = np.asarray(data[feature], np.float32).reshape(n, -1)
+            start, dim = source.offsets[craft_key], schema.OBS_LOWDIM_KEYS[craft_key]
+            values = np.asarray(data[feature], np.float32).reshape(n, -1)
+            obs[craft_key] = values[:, start:start + dim]
     times = times_of(data.get("timestamp") if source.has_timestamps else None, n,
                      source.rate_hz)
     rewards = (np.asarray(data[lerobot_format.REWARD], np.float32).reshape(-1)
