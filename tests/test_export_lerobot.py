@@ -249,8 +249,9 @@ def test_av1_json_and_force(source: Path, exported, tmp_path: Path) -> None:
     import av
 
     codec = "av1" if "libsvtav1" in av.codecs_available else "h264"  # not in every PyAV
-    target = tmp_path / codec
-    target.mkdir()
+    target = tmp_path / codec  # a previous export (it holds meta/info.json): --force replaces it
+    (target / "meta").mkdir(parents=True)
+    (target / "meta/info.json").write_text("{}")
     (target / "stale.txt").write_text("replaced")
     result = craft("--json", "export", "lerobot", str(source), "--out", str(target),
                    "--codec", codec, "--crf", "20", "--force")
@@ -301,7 +302,7 @@ def test_bad_input_exits_2_with_one_line(source: Path, tmp_path: Path, monkeypat
     a_file = tmp_path / "a_file"
     a_file.write_text("")
     onto = craft("export", "lerobot", str(source), "--out", str(a_file))
-    assert onto.exit_code == 2 and "is a file" in onto.stderr
+    assert onto.exit_code == 2 and "exists and is not a directory" in onto.stderr
     codec = craft("export", "lerobot", str(source), "--out", str(tmp_path / "o"),
                   "--codec", "vp9")
     assert codec.exit_code == 2 and "unknown codec 'vp9'; known: h264, av1" in codec.stderr
@@ -319,7 +320,9 @@ def test_bad_input_exits_2_with_one_line(source: Path, tmp_path: Path, monkeypat
     clock = craft("export", "lerobot", str(odd), "--out", str(tmp_path / "o"))
     assert clock.exit_code == 2 and "demo_0: timestamps are not on the 10 Hz clock" in clock.stderr
     home = craft("export", "lerobot", str(odd), "--out", str(tmp_path), "--force")
-    assert home.exit_code == 2 and "holds the dataset" in home.stderr and odd.is_file()
+    assert home.exit_code == 2 and odd.is_file()
+    assert "--force replaces a previous LeRobot export (a directory holding meta/info.json)" \
+        in home.stderr
     assert not list(tmp_path.glob(".o.*")) and not (tmp_path / "o").exists()
 
     monkeypatch.setitem(sys.modules, "av", None)  # `import av` raises ImportError
@@ -359,3 +362,27 @@ def test_a_failed_write_leaves_nothing(source: Path, tmp_path: Path, monkeypatch
     assert result.exit_code == 1 and errors == [result.stderr.splitlines()[-1]]
     assert errors[0].startswith(f"error: writing {out}: ") and "No space" in errors[0]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_force_never_replaces_a_cache_or_a_directory_of_anything_else(
+    source: Path, exported, tmp_path: Path, monkeypatch
+) -> None:
+    """--force replaces a previous export, nothing else: not a cache (its root, or a stage
+    directory in it), not a directory of other files; each refusal deletes nothing."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("CRAFT_CACHE_DIR", str(cache))
+    built = craft("collect", "shaft_in_hole", "--episodes", "1", "--camera-size", "16")
+    assert built.exit_code == 0, built.output
+    before = sorted(p.relative_to(cache) for p in cache.rglob("*"))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    for out, says in ((cache, "inside the craft cache"),
+                      (cache / "collect", "inside the craft cache"),
+                      (mine, "--force replaces a previous LeRobot export")):
+        result = craft("export", "lerobot", str(source), "--out", str(out), "--force")
+        assert result.exit_code == 2 and says in result.stderr, (out, result.stderr)
+    assert sorted(p.relative_to(cache) for p in cache.rglob("*")) == before
+    assert (mine / "notes.txt").read_text() == "keep me"
+    policy = craft("export", "policy", "x", "--out", str(mine), "--force")
+    assert policy.exit_code == 2 and (mine / "notes.txt").is_file()

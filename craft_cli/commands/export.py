@@ -39,7 +39,8 @@ def export_lerobot(
         help="A convert artifact (directory or key prefix) or a dataset.hdf5 file.")],
     out: Annotated[Path, typer.Option(
         "--out", show_default=False,
-        help="The directory to write (new, or empty; --force replaces one).")],
+        help="The directory to write, outside any cache (new, or empty; --force replaces a "
+             "previous export).")],
     codec: Annotated[str, typer.Option(
         help="Video codec: h264 (libx264, plays everywhere) or av1 (libsvtav1, LeRobot's "
              "default).")] = "h264",
@@ -47,7 +48,7 @@ def export_lerobot(
         min=0, max=51, help="Video quality, lower is better (0: lossless; h264 then needs a "
                             "High 4:4:4 decoder). The default is near-lossless.")] = 10,
     force: Annotated[bool, flag(
-        "--force", help="Replace --out if it exists and is not empty.")] = False,
+        "--force", help="Replace --out if it is a previous export.")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Write DATASET as a LeRobotDataset v3.0 directory (parquet + mp4, meta/info.json).
@@ -67,6 +68,9 @@ def export_lerobot(
     if artifact is not None and out.absolute().is_relative_to(artifact):
         raise BadInput(f"--out {out}: inside the convert artifact {artifact}; choose a "
                        "directory outside the cache")
+    from stages.data.interop.lerobot_format import INFO_PATH
+
+    check_out(out, force, INFO_PATH, "LeRobot export")
     with StageConsole() as ui:
         summary = run_export(source, out, codec=codec, crf=crf, force=force,
                              progress=ui.progress("export lerobot"))
@@ -80,6 +84,27 @@ def export_lerobot(
     typer.echo(f"splits: {', '.join(f'{k} {v}' for k, v in summary.splits.items())}")
     typer.echo(f"video: {summary.codec} crf {summary.crf}")
     typer.echo(str(summary.out))
+
+
+def check_out(out: Path, force: bool, marker: str, what: str) -> None:
+    """BadInput unless ``out`` may be written: outside any craft cache (a directory with a
+    CACHEDIR.TAG, or below one), new or empty, or under ``force`` a previous export (it holds
+    ``marker``): --force replaces an export, never a directory of anything else."""
+    out = out.absolute()
+    cache = next((p for p in (out, *out.parents) if (p / CACHEDIR_TAG).is_file()), None)
+    if cache is not None:
+        raise BadInput(f"--out {out}: inside the craft cache {cache}; choose a directory "
+                       "outside it")
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out {out}: exists and is not a directory")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not force:
+        raise BadInput(f"--out {out}: exists and is not empty (--force replaces a previous "
+                       f"{what})")
+    if not (out / marker).is_file():
+        raise BadInput(f"--out {out}: --force replaces a previous {what} (a directory holding "
+                       f"{marker}), and this one holds none; choose another directory")
 
 
 def _dataset_path(opts: Options, ref: str) -> tuple[Path, Path | None]:
@@ -109,10 +134,10 @@ def export_policy(
         help="A pretrain or train artifact (directory or key prefix).")],
     out: Annotated[Path, typer.Option(
         "--out", show_default=False,
-        help="The directory to write, outside any cache (new, or empty; --force replaces "
-             "one), e.g. models/<name>.")],
+        help="The directory to write, outside any cache (new, or empty; --force replaces a "
+             "previous export), e.g. models/<name>.")],
     force: Annotated[bool, flag(
-        "--force", help="Replace --out if it exists and is not empty.")] = False,
+        "--force", help="Replace --out if it is a previous export.")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Copy a policy out of the cache: the artifact's files as its manifest lists them, the
@@ -126,14 +151,7 @@ def export_policy(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     source = _policy_artifact(opts, artifact)
     out = out.absolute()
-    cache = next((p for p in (out, *out.parents) if (p / CACHEDIR_TAG).is_file()), None)
-    if cache is not None:
-        raise BadInput(f"--out {out}: inside the craft cache {cache}; choose a directory "
-                       "outside it")
-    if out.exists() and not out.is_dir():
-        raise BadInput(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise BadInput(f"--out {out}: exists and is not empty (--force replaces it)")
+    check_out(out, force, MANIFEST, "policy export")
     manifest = read_manifest(source)
     if manifest is None:  # _policy_artifact found a manifest: it went away since
         raise BadInput(f"{source}: not a craft artifact (no manifest.json)")
