@@ -371,3 +371,51 @@ def test_the_fingers_come_from_the_state_or_an_older_export(
                 np.testing.assert_array_equal(back["obs/robot0_joint_pos"],
                                               arrays["obs/robot0_joint_pos"])
                 assert "obs/robot0_gripper_qpos" not in back
+
+
+@pytest.mark.parametrize("key, template", [
+    ("data_path", "../outside/data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"),
+    ("data_path", "/tmp/outside/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"),
+    ("video_path", "../outside/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"),
+])
+def test_a_path_out_of_the_directory_is_refused(
+    exported: Path, tmp_path: Path, key: str, template: str
+) -> None:
+    """info.json's path templates name files inside the directory: one that leads out would be
+    read from where the directory's content key does not look (a stale hit after it changed)."""
+    directory = tmp_path / "lerobot"
+    shutil.copytree(exported, directory)
+    outside = tmp_path / "outside"
+    shutil.copytree(directory / ("data" if key == "data_path" else "videos"), outside)
+    _edit_info(directory, lambda i: i.update({key: template}))
+    code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
+    assert code == 2 and f"info.json's {key}" in err and "leads outside the directory" in err
+    assert not (tmp_path / "cache" / "convert").exists() or not any(
+        (tmp_path / "cache" / "convert").iterdir())
+
+
+@pytest.mark.parametrize("fps, says", [
+    (10, "info.json's fps is 10, but its timestamps advance at 20 Hz"),
+    (20.5, "info.json's fps is 20.5, but its timestamps advance at 20 Hz"),
+    (1e12, "fps 1000000000000.0 is not a rate in (0, 500] Hz"),
+])
+def test_an_fps_the_timestamps_do_not_keep_is_refused(
+    exported: Path, tmp_path: Path, fps: float, says: str
+) -> None:
+    directory = tmp_path / "lerobot"
+    shutil.copytree(exported, directory)
+    _edit_info(directory, lambda i: i.update(fps=fps))
+    code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
+    assert code == 2 and says in err, err
+
+
+def test_frames_that_are_not_the_declared_shape_are_refused(exported: Path, tmp_path: Path
+                                                           ) -> None:
+    directory = tmp_path / "lerobot"
+    shutil.copytree(exported, directory)
+    big = 2 * SIZE
+    _edit_info(directory, lambda i: [i["features"][k].update(shape=[big, big, 3])
+                                     for k in lerobot_format.CAMERAS.values()])
+    code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
+    assert code == 2, err
+    assert f"are {SIZE}x{SIZE}x3, info.json's features say {big}x{big}x3" in err

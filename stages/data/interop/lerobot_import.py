@@ -47,6 +47,7 @@ from stages.data.interop import lerobot_format, lerobot_read
 from stages.data.interop.robomimic import Demo
 
 FORMAT = "lerobot"
+MAX_RATE_HZ = 500  # craft convert --rate's bound
 NEEDS = "craft convert --from lerobot needs pyarrow and av: pip install 'craft[lerobot]'"
 # craft obs key -> its feature in a craft export: the default mapping
 DEFAULT_FEATURES: dict[str, str] = {**lerobot_format.CAMERAS,
@@ -131,8 +132,9 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
                    "position targets [rad] + the gripper command)")
     fps = meta.info["fps"]
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) \
-            or fps <= 0:
-        raise fail(f"{lerobot_format.INFO_PATH}: fps {fps!r} is not a positive number")
+            or fps <= 0 or fps > MAX_RATE_HZ:
+        raise fail(f"{lerobot_format.INFO_PATH}: fps {fps!r} is not a rate in (0, "
+                   f"{MAX_RATE_HZ}] Hz")
     if rate_hz is not None and abs(float(rate_hz) - float(fps)) > 1e-9:
         raise fail(f"--rate {rate_hz:g}: the dataset's fps is {fps:g}, the clock of its "
                    "timestamps and videos; leave --rate out")
@@ -149,7 +151,11 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
         lacks = [c for c in need if row.get(c) is None]
         if lacks:
             raise fail(f"episode {row.get('episode_index')}: its episode row lacks {lacks[:3]}")
-    columns = _check_data(root, meta, rows, keys, features, fail)
+        for v in videos:  # inside the directory, before any work
+            lerobot_read.member(root, meta.info["video_path"].format(
+                video_key=v, chunk_index=int(row[f"videos/{v}/chunk_index"]),
+                file_index=int(row[f"videos/{v}/file_index"])), "info.json's video_path")
+    columns = _check_data(root, meta, rows, keys, features, float(fps), fail)
     episodes = _episodes(rows, columns, meta.tasks, instruction, fail)
     splits, left_out, masks = _splits(meta.info, rows, episodes, fail)
     return Source(root=root, meta=meta, keys=keys, offsets=offsets, missing=missing,
@@ -263,17 +269,20 @@ def _resolve(features: dict[str, Any], obs_map: dict[str, str], fail: Any
 
 
 def _check_data(root: Path, meta: lerobot_read.LeRobotMeta, rows: list[dict[str, Any]],
-                keys: dict[str, str], features: dict[str, Any], fail: Any) -> dict[str, Any]:
+                keys: dict[str, str], features: dict[str, Any], fps: float, fail: Any
+                ) -> dict[str, Any]:
     """Every data file an episode row names is there with the mapped columns, each episode's
-    row count is its length and its timestamps strictly increase. Returns {"names": the
-    columns of the data files, "tasks": {episode: its task indices}}."""
+    row count is its length and its timestamps strictly increase, one frame every 1 / fps
+    (LeRobot's tolerance): a rate the timestamps do not keep is refused, naming both.
+    Returns {"names": the columns of the data files, "tasks": {episode: its task indices}}."""
     _, pq, _ = lerobot_format.deps(NEEDS)
     import pyarrow.compute as pc
 
     by_file: dict[Path, list[dict[str, Any]]] = {}
     for row in rows:
-        path = root / meta.info["data_path"].format(chunk_index=int(row["data/chunk_index"]),
-                                                    file_index=int(row["data/file_index"]))
+        path = lerobot_read.member(root, meta.info["data_path"].format(
+            chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"])),
+            "info.json's data_path")
         by_file.setdefault(path, []).append(row)
     needed = [lerobot_format.ACTION, "episode_index",
               *(f for f in keys.values() if features[f].get("dtype") != "video")]
@@ -306,6 +315,13 @@ def _check_data(root: Path, meta: lerobot_read.LeRobotMeta, rows: list[dict[str,
                 if not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
                     raise fail(f"episode {ep}: timestamps are not {n} strictly increasing "
                                "times")
+                steps = np.diff(t)
+                off = np.abs(steps - 1.0 / fps) if n > 1 else np.zeros(0)
+                if off.size and off.max() > lerobot_format.TOLERANCE_S:
+                    raise fail(f"episode {ep}: info.json's fps is {fps:g}, but its timestamps "
+                               f"advance at {1.0 / float(np.median(steps)):.6g} Hz (a step of "
+                               f"{float(steps[int(off.argmax())]):.6g} s); the fps must be the "
+                               "timestamps' rate")
             if "task_index" in rows_ep.column_names:
                 tasks[ep] = {int(i) for i in rows_ep.column("task_index").to_pylist()}
     return {"names": names, "tasks": tasks}
@@ -412,7 +428,14 @@ def read_demo(episode: lerobot_read.LeRobotEpisode, source: Source, image_size: 
     obs: dict[str, np.ndarray] = {}
     for craft_key, feature in source.keys.items():
         if craft_key in schema.OBS_IMAGE_KEYS:
-            obs[craft_key] = resize_images(episode.frames[feature], image_size)
+            frames = episode.frames[feature]
+            declared = _shape(source.info["features"][feature])
+            if frames.ndim != 4 or frames.shape[3] != 3 or frames.shape[1:3] not in (
+                    declared[:2], declared[1:]):
+                raise BadInput(f"{source.root}: episode {episode.index}: the frames of "
+                               f"'{feature}' are {'x'.join(map(str, frames.shape[1:]))}, "
+                               f"info.json's features say {'x'.join(map(str, declared))}")
+            obs[craft_key] = resize_images(frames, image_size)
         else:
             start, dim = source.offsets[craft_key], schema.OBS_LOWDIM_KEYS[craft_key]
             values = np.asarray(data[feature], np.float32).reshape(n, -1)

@@ -177,8 +177,9 @@ def iter_lerobot_episodes(
             if ep not in by_index:
                 raise BadInput(f"{meta.root}: no episode {ep} (episodes: {len(by_index)})")
             row = by_index[ep]
-            path = meta.root / meta.info["data_path"].format(
-                chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+            path = member(meta.root, meta.info["data_path"].format(
+                chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"])),
+                "info.json's data_path")
             if path not in tables:
                 if not path.is_file():
                     raise BadInput(f"{meta.root}: episode {ep}: no data file {path}")
@@ -203,9 +204,10 @@ def iter_lerobot_episodes(
                       else np.arange(length) / fps)
                 for key in (k for k in features if k in visual and k not in frames
                             and (video_keys is None or k in video_keys)):
-                    vpath = meta.root / meta.info["video_path"].format(
+                    vpath = member(meta.root, meta.info["video_path"].format(
                         video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
-                        file_index=int(row[f"videos/{key}/file_index"]))
+                        file_index=int(row[f"videos/{key}/file_index"])),
+                        "info.json's video_path")
                     if key not in readers or readers[key].path != vpath:
                         if key in readers:
                             readers.pop(key).close()
@@ -241,12 +243,24 @@ def _column(col: Any) -> np.ndarray:
     return np.array(arr.to_pylist())
 
 
+def member(root: Path, rel: str, what: str) -> Path:
+    """``root / rel`` for a path the dataset's metadata names (a data or video file, an image),
+    BadInput where it leads outside the directory (absolute, or through ``..``): what is read
+    must be what the directory's content key covers."""
+    text = str(rel)
+    path = Path(os.path.normpath(root / text))
+    if os.path.isabs(text) or not path.is_relative_to(Path(os.path.normpath(root))):
+        raise BadInput(f"{root}: {what} {text!r} leads outside the directory; a LeRobot "
+                       "dataset's files lie inside it")
+    return path
+
+
 def _images(col: Any, root: Path, av: Any) -> np.ndarray:
     """An ``image`` feature (HF datasets' Image: {bytes, path}) decoded to uint8 (T, H, W, 3)."""
     out = []
     for item in col.to_pylist():
         raw = item.get("bytes") if isinstance(item, dict) else None
-        source: Any = io.BytesIO(raw) if raw else str(root / item["path"])
+        source: Any = io.BytesIO(raw) if raw else str(member(root, item["path"], "an image"))
         with av.open(source) as container:
             out.append(next(container.decode(video=0)).to_ndarray(format="rgb24"))
     return np.stack(out)
