@@ -1,3 +1,4 @@
+import json
 from pathlib import Path
 
 import h5py
@@ -154,6 +155,15 @@ def _edit(path: Path, fn) -> None:
         (lambda f: f["data"].attrs.__setitem__("schema_version", 99), "schema version 99"),
         (lambda f: f["data/demo_0"].attrs.__setitem__("num_samples", 4), "num_samples = 4"),
         (lambda f: f["data"].attrs.__setitem__("total", 3), "attr total = 3"),
+        # what eval would fail on after a fine-tune was cached (a rate of 0 divides by zero)
+        *((lambda f, r=rate: f["data"].attrs.__setitem__("env_args", json.dumps(
+            {**json.loads(f["data"].attrs["env_args"]), "rate_hz": r})), says)
+          for rate, says in ((0, "rate_hz 0 is not a rate in .0, 500. Hz"),
+                             ("fast", "rate_hz 'fast' is not a rate"),
+                             (1e12, "rate_hz 1000000000000.0 is not a rate"),
+                             (None, "env_args has no rate_hz"))),
+        (lambda f: _replace(f, "mask/valid", np.array([b"demo_0"])),
+         "mask.train and .mask.valid both name \\['demo_0'\\]"),
     ],
 )
 def test_validator_names_the_problem(tmp_path: Path, edit, message: str) -> None:

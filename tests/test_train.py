@@ -211,6 +211,14 @@ def test_windows_pad_the_end_of_a_demo_with_its_last_action(dataset: Path) -> No
         ("act_kl_weight", -1.0),
         ("act_kl_weight", float("inf")),
         ("act_latent_dim", 0),
+        # bounded: a value that would hang a step or take the machine's memory is refused
+        ("sample_steps", 10**9),
+        ("batch_size", 10**9),
+        ("chunk", 10**6),
+        ("cnn_width", 2**20),
+        ("image_feat_dim", 10**6),
+        ("bottleneck_dim", 10**6),
+        ("diffusion_steps", 10**9),
     ],
 )
 def test_config_errors_name_the_field(field: str, value) -> None:

@@ -44,7 +44,7 @@ _WATCH_S = 0.2  # [s] how often a worker looks for its parent where prctl is not
 class Runtime:
     """Where a stage's jobs run (collect's episodes, eval's trials): never in a cache key."""
 
-    workers: int = setting(1, "Parallel processes (not in the key).", low=1)
+    workers: int = setting(1, "Parallel processes (not in the key).", low=1, high=256)
     backend: str = setting("local", "Where jobs run: local (worker processes) or dask (a Dask "
                            "cluster; optional extra).", choices=BACKENDS)
     scheduler: str | None = setting(

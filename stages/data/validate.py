@@ -19,6 +19,7 @@ import numpy as np
 from stages.common.errors import BadInput
 from stages.data.files import demo_sort_key, one_line, open_hdf5
 from stages.data.schema import (
+    MAX_RATE_HZ,
     ACTION_DIM,
     ACTIONS,
     DATA,
@@ -121,6 +122,12 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
         raise fail(f"/{DATA} attr env_args is not JSON ({one_line(e)})") from None
     if not isinstance(env_args, dict):
         raise fail(f"/{DATA} attr env_args is not a JSON object")
+    rate = env_args.get("rate_hz")
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate <= MAX_RATE_HZ:
+        what = "has no rate_hz" if rate is None else f"rate_hz {rate!r} is not a rate in (0, " \
+            f"{MAX_RATE_HZ}] Hz"
+        raise fail(f"/{DATA} attr env_args {what} (the demos' command rate, which the policy "
+                   "runs at)")
 
     demos = tuple(sorted(data.keys(), key=demo_sort_key))
     if not demos:
@@ -153,6 +160,10 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
         masks[split] = names
     if not masks[TRAIN]:
         raise fail(f"/{MASK}/{TRAIN} is empty (training needs at least one demo)")
+    both = sorted(set(masks[TRAIN]) & set(masks[VALID]), key=demo_sort_key)
+    if both:
+        raise fail(f"/{MASK}/{TRAIN} and /{MASK}/{VALID} both name {both[:5]} (a validation "
+                   "demo must be one training never sees)")
 
     for k in missing:
         if f"{STATS}/{OBS}/{k}" in f:
@@ -243,8 +254,9 @@ def _validate_demo(g: h5py.Group, name: str, fail: Any,
     hw: tuple[int, int] | None = None
     for k in camera_keys(missing):
         ds = dataset(f"{OBS}/{k}", np.uint8, None)
-        if ds.ndim != 4 or ds.shape[3] != 3:
-            raise fail(f"{name}: '{OBS}/{k}' has shape {ds.shape}, expected ({n}, H, W, 3)")
+        if ds.ndim != 4 or ds.shape[3] != 3 or min(ds.shape[1:3]) < 1:
+            raise fail(f"{name}: '{OBS}/{k}' has shape {ds.shape}, expected ({n}, H, W, 3) "
+                       "with H, W >= 1")
         if hw is None:
             hw = (ds.shape[1], ds.shape[2])
         elif (ds.shape[1], ds.shape[2]) != hw:

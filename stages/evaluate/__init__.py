@@ -55,7 +55,9 @@ class EvalConfig:
         "demos' own scenes (validation demos excluded), to tell 'cannot fit' from 'cannot "
         "generalise'.", choices=SPLITS)
     action_steps: int = setting(ACTION_STEPS, "Actions of each predicted chunk executed before "
-                                "predicting again.", low=1)
+                                "predicting again (default: 8, or the whole of a shorter "
+                                "chunk; more than the policy's chunk is refused).", low=1,
+                                high=1000)
     videos: int = setting(2, "Trials (the first ones) recorded as mp4.", low=0)
     max_duration_s: float = setting(0.0, "A trial's time limit; 0: the task's.", low=0,
                                     unit="s")
@@ -100,6 +102,11 @@ def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, A
     meta = ckpt_config["meta"]
     task = get_task(config.task or meta["task"])
     check_variant(task, config.variant)
+    chunk = int(ckpt_config["train"]["chunk"])
+    if config.action_steps > chunk and config.action_steps != ACTION_STEPS \
+            and not config.temporal_ensemble:  # the default: 8, or the whole of a shorter chunk
+        raise BadInput(f"eval.action_steps = {config.action_steps}, but {checkpoint} predicts "
+                       f"chunks of {chunk} actions; give --action-steps {chunk} or fewer")
     return task.name, config.trials or task.trials[config.variant], ckpt_config
 
 

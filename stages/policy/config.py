@@ -82,7 +82,7 @@ class OptimConfig:
     PANEL: ClassVar[str] = "Optimisation"  # the group of its options in --help
 
     steps: int = setting(2000, "Optimizer steps.", low=1, high=10_000_000)
-    batch_size: int = setting(32, "Samples (windows) per optimizer step.", low=1)
+    batch_size: int = setting(32, "Samples (windows) per optimizer step.", low=1, high=65_536)
     lr: float = setting(3e-4, "AdamW peak learning rate, after a linear warm-up.", above=0)
     warmup_steps: int = setting(50, "Steps of the learning rate's linear warm-up.", low=0)
     lr_schedule: str = setting("cosine", "After the warm-up: cosine (decay to lr_min_ratio * "
@@ -107,7 +107,7 @@ class DataConfig:
 
     PANEL: ClassVar[str] = "Samples and actions"  # the group of its options in --help
 
-    chunk: int = setting(16, "H, actions predicted per observation.", low=1)
+    chunk: int = setting(16, "H, actions predicted per observation.", low=1, high=1000)
     action_mode: str = setting(
         "ee", "What a chunk is written in (stages.policy.actions): relative: joint "
         "targets minus the last command sent before the observation | measured: minus the "
@@ -142,12 +142,13 @@ class ArchConfig:
         "head's arithmetic, most of a cached-feature step's, grows with its square.", low=4,
         high=4096)
     cnn_width: int = setting(32, "Channels of the camera encoders' second stage (W/2, W, 2W, "
-                             "2W); a multiple of 16 (group norms of 8).", low=16)
+                             "2W); a multiple of 16 (group norms of 8).", low=16,
+                             high=1024)
     keypoint_stride: int = setting(8, "The camera encoders' total stride: 8 (a 12x12 keypoint "
                                    "map at 96 px, 8x8 at 64) | 16 (6x6: coarser, about half "
                                    "the arithmetic).", choices=KEYPOINT_STRIDES)
     image_feat_dim: int = setting(128, "Features per camera after the spatial-softmax "
-                                  "keypoints.", low=1)
+                                  "keypoints.", low=1, high=4096)
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ class BottleneckConfig:
 
     PANEL: ClassVar[str] = "Bottleneck (VIB variants)"  # the group of its options in --help
 
-    bottleneck_dim: int = setting(64, "Width of F_c.", low=1)
+    bottleneck_dim: int = setting(64, "Width of F_c.", low=1, high=4096)
     lambda_init: float = setting(0.1, "λ(0), the initial KL weight (VIB variants only).", low=0)
     lambda_calibrate: float = setting(
         0.0, "> 0: λ(0) is instead calibrated on the first batch so that λ(0)·KL = "
@@ -193,7 +194,7 @@ class SamplingConfig:
     PANEL: ClassVar[str] = "Sampling (flow, diffusion)"  # the group of its options in --help
 
     sample_steps: int = setting(10, "Euler (flow) / DDIM (diffusion) steps at inference.",
-                                low=1)
+                                low=1, high=1000)
 
 
 @dataclass(frozen=True)
@@ -202,7 +203,8 @@ class DiffusionConfig:
 
     PANEL: ClassVar[str] = "Diffusion head"  # the group of its options in --help
 
-    diffusion_steps: int = setting(100, "DDPM noise levels K (diffusion backbone).", low=1)
+    diffusion_steps: int = setting(100, "DDPM noise levels K (diffusion backbone).", low=1,
+                                   high=10_000)
     beta_schedule: str = setting("cosine", "DDPM β schedule (diffusion backbone).",
                                  choices=BETA_SCHEDULES)
 
@@ -215,7 +217,7 @@ class ActConfig:
 
     act_kl_weight: float = setting(10.0, "ACT's CVAE: weight of KL(q(z|chunk) ‖ N(0, I)); "
                                    "0: no CVAE.", low=0)
-    act_latent_dim: int = setting(32, "ACT's CVAE: width of the latent z.", low=1)
+    act_latent_dim: int = setting(32, "ACT's CVAE: width of the latent z.", low=1, high=4096)
 
 
 @dataclass(frozen=True)
@@ -225,13 +227,13 @@ class MonitorConfig:
     PANEL: ClassVar[str] = "Checkpoints and diagnostics"  # the group of its options in --help
 
     checkpoints: int = setting(10, "Periodic checkpoints over the run (every "
-                               "steps/checkpoints).", low=1)
+                               "steps/checkpoints).", low=1, high=10_000)
     snapshots: bool = setting(
         False, "Keep the policy of every periodic checkpoint (the weights the artifact holds: "
         "the EMA when on) in snapshots/step_<n>/, each loadable by craft eval: the points of "
         "a learning curve (success against epochs) from one run.")
     reliance_windows: int = setting(64, "Windows the modality-reliance diagnostic averages "
-                                    "over.", low=2)
+                                    "over.", low=2, high=100_000)
 
 
 @dataclass(frozen=True)

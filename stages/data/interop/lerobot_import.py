@@ -47,7 +47,7 @@ from stages.data.interop import lerobot_format, lerobot_read
 from stages.data.interop.robomimic import Demo
 
 FORMAT = "lerobot"
-MAX_RATE_HZ = 500  # craft convert --rate's bound
+MAX_RATE_HZ = schema.MAX_RATE_HZ
 NEEDS = "craft convert --from lerobot needs pyarrow and av: pip install 'craft[lerobot]'"
 # craft obs key -> its feature in a craft export: the default mapping
 DEFAULT_FEATURES: dict[str, str] = {**lerobot_format.CAMERAS,

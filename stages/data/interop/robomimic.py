@@ -216,9 +216,13 @@ def _rate(env_args: dict[str, Any], asked: float | None, fail: Any) -> float:
     kwargs = env_args.get("env_kwargs")
     for value in (env_args.get("rate_hz"),
                   kwargs.get("control_freq") if isinstance(kwargs, dict) else None):
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and \
-                math.isfinite(value) and value > 0:
-            return float(value)
+        if value is None:
+            continue
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or \
+                not 0 < value <= schema.MAX_RATE_HZ:
+            raise fail(f"env_args' rate {value!r} is not a rate in (0, {schema.MAX_RATE_HZ}] Hz; "
+                       "pass --rate HZ (the rate the actions were sent at)")
+        return float(value)
     raise fail("no policy rate: its env_args give none (rate_hz, env_kwargs.control_freq); "
                "pass --rate HZ (the rate the actions were sent at)")
 
