@@ -102,6 +102,11 @@ def test_split_train_without_a_seed_is_the_training_demos_and_valid_its_own_rang
     with pytest.raises(BadInput, match="2 training demos"):
         evaluate.run(evaluate.EvalConfig(trials=3, videos=0, split="train"),
                      {"checkpoint": ckpt}, tmp_path / "t3")
+    # more actions of a chunk than the policy predicts: refused, not cut to the chunk
+    with pytest.raises(BadInput, match="action_steps = 6, but .* predicts chunks of 4"):
+        evaluate.run(evaluate.EvalConfig(trials=1, videos=0, action_steps=6),
+                     {"checkpoint": ckpt}, tmp_path / "a6")
+    assert not (tmp_path / "a6" / "results.json").exists()
     on_valid = evaluate.EvalConfig(trials=2, videos=0, max_duration_s=0.1, split="valid")
     out = tmp_path / "v"
     assert [r["seed"] for r in _eval(ckpt, out, on_valid)] == [5000, 5001]

@@ -56,11 +56,6 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
     chunked_config = json.loads((Path(json.loads(chunked.stdout)["artifact"])
                                  / "manifest.json").read_text())["config"]
     assert (chunked_config["action_steps"], chunked_config["temporal_ensemble"]) == (4, 0.01)
-    chunk = json.loads((ckpt / "config.json").read_text())["train"]["chunk"]
-    too_long = craft("eval", ckpt.name[:8], "--action-steps", str(chunk + 3))
-    assert too_long.exit_code == 2
-    assert f"predicts chunks of {chunk} actions; give --action-steps {chunk} or fewer" in \
-        too_long.stderr
     swarm = craft("eval", ckpt.name[:8], "--workers", "100000")
     assert swarm.exit_code == 2 and "workers" in swarm.stderr
 
