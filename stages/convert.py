@@ -61,7 +61,9 @@ class ConvertConfig:
 
     rate_hz: float | None = setting(
         None, "Policy rate: the demos' command rate (the default), the only rate the action "
-        "contract allows (another one is refused, naming the demos' rate).", above=0, high=500,
+        "contract allows (another one is refused, naming the demos' rate).", low=0.1, high=500,
+        # = stages.data.schema's MIN_RATE_HZ, MAX_RATE_HZ (a test holds them equal; schema
+        # is imported when the stage runs)
         unit="Hz", name="rate")
     image_size: int = setting(96, "Side of the square dataset images.", low=8, high=1024,
                               unit="px")

@@ -291,3 +291,54 @@ def test_the_validator_holds_the_missing_streams_to_their_word(tmp_path: Path) -
         f["data"].attrs["schema_version"] = 2
         del f["data"].attrs["missing_streams"]
     assert validate_dataset(full).missing_streams == ()
+
+
+def _as_text(key: str):
+    def edit(f: h5py.File) -> None:
+        values = f[f"data/demo_0/{key}"][()]
+        del f[f"data/demo_0/{key}"]
+        f[f"data/demo_0/{key}"] = np.array([[f"{v:.6f}" for v in row] for row in values],
+                                           dtype="S12")
+    return edit
+
+
+def _zero_images(f: h5py.File) -> None:
+    for i in range(3):
+        del f[f"data/demo_{i}/obs/front_rgb"]
+        f[f"data/demo_{i}/obs/front_rgb"] = np.zeros((10, 0, 0, 3), np.uint8)
+
+
+def _not_utf8(f: h5py.File) -> None:  # the demos carry their instructions, one not UTF-8
+    for i in range(3):
+        f[f"data/demo_{i}"].attrs["instruction"] = INSTRUCTION
+    f["data/demo_1"].attrs["instruction"] = np.bytes_(b"\xff\xfe bad")
+
+
+def _rate(value: float):
+    def edit(f: h5py.File) -> None:
+        env = json.loads(f["data"].attrs["env_args"])
+        f["data"].attrs["env_args"] = json.dumps({**env, "env_kwargs": {
+            **env["env_kwargs"], "control_freq": value}})
+    return edit
+
+
+@pytest.mark.parametrize("edit, says", [
+    (_as_text("actions"), "demo_0: 'actions' holds |S12, expected numbers"),
+    (_zero_images, "expected uint8 (10, H, W, 3) with H, W >= 1"),
+    (_not_utf8, "demo_1: its instruction is not UTF-8 text (byte 0: b'\\xff')"),
+    (_rate(1e300), "env_args' rate 1e+300 is not a rate in [0.1, 500] Hz"),
+    (_rate(1e-300), "env_args' rate 1e-300 is not a rate in [0.1, 500] Hz"),
+])
+def test_import_refuses_values_it_would_have_to_guess(tmp_path: Path, capsys, edit,
+                                                      says) -> None:
+    """What the import took before and made up a value for: actions re-read from text, black
+    frames of 0 x 0 images, the repr of bytes as the instruction, a rate of 1e300 Hz."""
+    source = tmp_path / "mine.hdf5"
+    robomimic_file(source)
+    with h5py.File(source, "r+") as f:
+        edit(f)
+    instruction = [] if edit is _not_utf8 else ["--instruction", INSTRUCTION]
+    code, _, err = cli(capsys, tmp_path / "cache", "convert", "--from", "robomimic",
+                       str(source), *MAP[2:], *instruction)
+    assert code == 2 and says in fs.one_error_line(err), err
+    assert not (tmp_path / "cache").exists()

@@ -397,7 +397,7 @@ def test_a_path_out_of_the_directory_is_refused(
 @pytest.mark.parametrize("fps, says", [
     (10, "info.json's fps is 10, but its timestamps advance at 20 Hz"),
     (20.5, "info.json's fps is 20.5, but its timestamps advance at 20 Hz"),
-    (1e12, "fps 1000000000000.0 is not a rate in (0, 500] Hz"),
+    (1e12, "fps 1000000000000.0 is not a rate in [0.1, 500] Hz"),
 ])
 def test_an_fps_the_timestamps_do_not_keep_is_refused(
     exported: Path, tmp_path: Path, fps: float, says: str

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 from pathlib import Path
 
@@ -158,7 +159,7 @@ def _edit(path: Path, fn) -> None:
         # what eval would fail on after a fine-tune was cached (a rate of 0 divides by zero)
         *((lambda f, r=rate: f["data"].attrs.__setitem__("env_args", json.dumps(
             {**json.loads(f["data"].attrs["env_args"]), "rate_hz": r})), says)
-          for rate, says in ((0, "rate_hz 0 is not a rate in .0, 500. Hz"),
+          for rate, says in ((0, "rate_hz 0 is not a rate in .0.1, 500. Hz"),
                              ("fast", "rate_hz 'fast' is not a rate"),
                              (1e12, "rate_hz 1000000000000.0 is not a rate"),
                              (None, "env_args has no rate_hz"))),
@@ -225,3 +226,12 @@ def test_check_data_catches_a_flipped_byte(tmp_path: Path) -> None:
     validate_dataset(path)  # metadata is intact
     with pytest.raises(BadInput, match="truncated or corrupt"):
         validate_dataset(path, check_data=True)
+
+
+def test_convert_rate_bounds_are_the_schemas() -> None:
+    from stages.common.settings import spec_of
+    from stages.convert import ConvertConfig
+
+    field = next(f for f in dataclasses.fields(ConvertConfig) if f.name == "rate_hz")
+    spec = spec_of(field)
+    assert (spec.low, spec.high) == (schema.MIN_RATE_HZ, schema.MAX_RATE_HZ)

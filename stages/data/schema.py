@@ -86,7 +86,8 @@ def env_id(task: str) -> str:
 
 REQUIRED_OBS_KEYS = ("robot0_joint_pos",)  # the anchor of relative actions (stages.policy.dataset)
 # what an imported dataset may lack (named in /data attr missing_streams); at most one camera
-MAX_RATE_HZ = 500  # the highest command rate a dataset may have (env_args rate_hz, convert --rate)
+# the command rates a dataset may have [Hz] (env_args rate_hz, convert --rate)
+MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 500
 OPTIONAL_STREAMS = (*OBS_IMAGE_KEYS, *(k for k in OBS_LOWDIM_KEYS if k not in REQUIRED_OBS_KEYS))
 MISSING_STREAMS = "missing_streams"  # the /data attr
 PROPRIO_JOIN = "+"  # a proprioception spec names one obs key or several joined: "a+b"

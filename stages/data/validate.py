@@ -20,6 +20,7 @@ from stages.common.errors import BadInput
 from stages.data.files import demo_sort_key, one_line, open_hdf5
 from stages.data.schema import (
     MAX_RATE_HZ,
+    MIN_RATE_HZ,
     ACTION_DIM,
     ACTIONS,
     DATA,
@@ -123,9 +124,10 @@ def _validate(path: Path, f: h5py.File, check_data: bool) -> DatasetInfo:
     if not isinstance(env_args, dict):
         raise fail(f"/{DATA} attr env_args is not a JSON object")
     rate = env_args.get("rate_hz")
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate <= MAX_RATE_HZ:
-        what = "has no rate_hz" if rate is None else f"rate_hz {rate!r} is not a rate in (0, " \
-            f"{MAX_RATE_HZ}] Hz"
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or \
+            not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        what = "has no rate_hz" if rate is None else f"rate_hz {rate!r} is not a rate in " \
+            f"[{MIN_RATE_HZ}, {MAX_RATE_HZ}] Hz"
         raise fail(f"/{DATA} attr env_args {what} (the demos' command rate, which the policy "
                    "runs at)")
 

@@ -47,7 +47,7 @@ from stages.data.interop import lerobot_format, lerobot_read
 from stages.data.interop.robomimic import Demo
 
 FORMAT = "lerobot"
-MAX_RATE_HZ = schema.MAX_RATE_HZ
+MIN_RATE_HZ, MAX_RATE_HZ = schema.MIN_RATE_HZ, schema.MAX_RATE_HZ
 NEEDS = "craft convert --from lerobot needs pyarrow and av: pip install 'craft[lerobot]'"
 # craft obs key -> its feature in a craft export: the default mapping
 DEFAULT_FEATURES: dict[str, str] = {**lerobot_format.CAMERAS,
@@ -132,8 +132,8 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
                    "position targets [rad] + the gripper command)")
     fps = meta.info["fps"]
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) \
-            or fps <= 0 or fps > MAX_RATE_HZ:
-        raise fail(f"{lerobot_format.INFO_PATH}: fps {fps!r} is not a rate in (0, "
+            or not MIN_RATE_HZ <= fps <= MAX_RATE_HZ:
+        raise fail(f"{lerobot_format.INFO_PATH}: fps {fps!r} is not a rate in [{MIN_RATE_HZ}, "
                    f"{MAX_RATE_HZ}] Hz")
     if rate_hz is not None and abs(float(rate_hz) - float(fps)) > 1e-9:
         raise fail(f"--rate {rate_hz:g}: the dataset's fps is {fps:g}, the clock of its "

@@ -131,6 +131,9 @@ def _inspect(path: Path, f: h5py.File, obs_map: dict[str, str], rate_hz: float |
         if instruction is None and "instruction" not in g.attrs:
             raise fail(f"{name} carries no instruction; pass --instruction TEXT (the "
                        "policy's language encoder needs one)")
+        for a in ("instruction", "operator"):  # text, or refused here (not in the dataset)
+            if a in g.attrs and (a != "instruction" or instruction is None):
+                attr_string(g, a, name, fail)
     rate = _rate(env_args, rate_hz, fail)
     unused = tuple(sorted(set(first[schema.OBS].keys()) - set(keys.values())))
     return Source(path=path, env_args=env_args, keys=keys, missing=missing, demos=demos,
@@ -173,6 +176,9 @@ def _check_demo(g: h5py.Group, name: str, keys: dict[str, str], fail: Any) -> in
         raise fail(f"{name}: '{schema.ACTIONS}' has shape {actions.shape}, expected (T, "
                    f"{schema.ACTION_DIM})")
     n = actions.shape[0]
+    if actions.dtype.kind not in "fiu":
+        raise fail(f"{name}: '{schema.ACTIONS}' holds {actions.dtype}, expected numbers (a "
+                   "value written as text would be re-read from its digits)")
     if actions.shape[1] != schema.ACTION_DIM:
         raise fail(f"{name}: actions are {actions.shape[1]} wide; craft's policies take "
                    f"{schema.ACTION_DIM} (7 joint position targets [rad] + the gripper command)")
@@ -184,9 +190,10 @@ def _check_demo(g: h5py.Group, name: str, keys: dict[str, str], fail: Any) -> in
             raise fail(f"{name}: missing key '{key}' ({craft_key})")
         ds = g[key]
         if craft_key in schema.OBS_IMAGE_KEYS:
-            if ds.dtype != np.uint8 or ds.ndim != 4 or ds.shape[3] != 3 or ds.shape[0] != n:
+            if ds.dtype != np.uint8 or ds.ndim != 4 or ds.shape[3] != 3 or ds.shape[0] != n \
+                    or min(ds.shape[1:3]) < 1:
                 raise fail(f"{name}: '{key}' ({craft_key}) is {ds.dtype} {ds.shape}, expected "
-                           f"uint8 ({n}, H, W, 3)")
+                           f"uint8 ({n}, H, W, 3) with H, W >= 1")
         else:
             dim = schema.OBS_LOWDIM_KEYS[craft_key]
             if ds.shape != (n, dim) or ds.dtype.kind not in "fiu":
@@ -196,6 +203,28 @@ def _check_demo(g: h5py.Group, name: str, keys: dict[str, str], fail: Any) -> in
         if key in g and g[key].shape not in ((n,), (n, 1)):
             raise fail(f"{name}: '{key}' has shape {g[key].shape}, expected ({n},)")
     return n
+
+
+def attr_string(g: h5py.Group, attr: str, name: str, fail: Any) -> str:
+    """A demo's text attr (its instruction, its operator) as a str; BadInput for bytes that
+    are not UTF-8 (their repr would become the policy's instruction) or a value that is not
+    text (a number, an array)."""
+    fix = "; pass --instruction TEXT" if attr == "instruction" else ""
+    try:
+        value = g.attrs[attr]
+    except UnicodeDecodeError as e:  # h5py decodes a UTF-8 string attr as it reads it
+        raise fail(f"{name}: its {attr} is not UTF-8 text ({one_line(e)}){fix}") from None
+    if isinstance(value, np.ndarray) and value.shape in ((), (1,)):
+        value = value.reshape(-1)[0]
+    if isinstance(value, bytes):
+        try:
+            return value.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise fail(f"{name}: its {attr} is not UTF-8 text (byte {e.start}: "
+                       f"{value[e.start:e.start + 1]!r}){fix}") from None
+    if isinstance(value, str):
+        return value
+    raise fail(f"{name}: its {attr} is {type(value).__name__}, not text{fix}")
 
 
 def _check_timestamps(g: h5py.Group, name: str, n: int, fail: Any) -> bool:
@@ -219,8 +248,9 @@ def _rate(env_args: dict[str, Any], asked: float | None, fail: Any) -> float:
         if value is None:
             continue
         if not isinstance(value, (int, float)) or isinstance(value, bool) or \
-                not 0 < value <= schema.MAX_RATE_HZ:
-            raise fail(f"env_args' rate {value!r} is not a rate in (0, {schema.MAX_RATE_HZ}] Hz; "
+                not schema.MIN_RATE_HZ <= value <= schema.MAX_RATE_HZ:
+            raise fail(f"env_args' rate {value!r} is not a rate in [{schema.MIN_RATE_HZ}, "
+                       f"{schema.MAX_RATE_HZ}] Hz; "
                        "pass --rate HZ (the rate the actions were sent at)")
         return float(value)
     raise fail("no policy rate: its env_args give none (rate_hz, env_kwargs.control_freq); "
@@ -292,7 +322,7 @@ def read_attrs(f: h5py.File, name: str) -> dict[str, Any]:
     attrs: dict[str, Any] = {}
     for a in ("instruction", "operator"):
         if a in g.attrs:
-            attrs[a] = attr_text(g.attrs[a])
+            attrs[a] = attr_string(g, a, name, lambda msg: BadInput(f"{f.filename}: {msg}"))
     if "success" in g.attrs:
         attrs["success"] = bool(g.attrs["success"])
     if "seed" in g.attrs and np.issubdtype(np.asarray(g.attrs["seed"]).dtype, np.integer):
