@@ -111,7 +111,7 @@ def test_wrong_type_names_the_key_the_expected_and_the_got_type() -> None:
 
 def test_values_out_of_range_are_named() -> None:
     assert "'episodes' in [collect] must be in [1, 10000], got 0" in error(MINIMAL + "episodes = 0\n")
-    assert "'rate' in [convert] must be in (0, 500] Hz, got 0" in error(
+    assert "'rate' in [convert] must be in [0.1, 500] Hz, got 0" in error(
         MINIMAL + "[convert]\nrate = 0\n")
     assert "'seeds' in [train] must hold integers in [0, 4294967295], got [-1]" in error(
         MINIMAL + "[train]\nseeds = [-1]\n")
