@@ -419,3 +419,30 @@ def test_frames_that_are_not_the_declared_shape_are_refused(exported: Path, tmp_
     code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
     assert code == 2, err
     assert f"are {SIZE}x{SIZE}x3, info.json's features say {big}x{big}x3" in err
+
+
+@pytest.mark.parametrize("damage", ["empty mp4", "truncated mp4", "garbled mp4",
+                                    "garbled parquet"])
+def test_a_file_that_cannot_be_decoded_is_named(exported: Path, tmp_path: Path,
+                                                damage: str) -> None:
+    """Damage the metadata does not show, found when the frames or rows are read: one line
+    naming the directory and the decoder's complaint, exit 2, nothing published."""
+    directory = tmp_path / "lerobot"
+    shutil.copytree(exported, directory)
+    if damage.endswith("mp4"):
+        victim = next((directory / "videos").rglob("*.mp4"))
+        raw = victim.read_bytes()
+        victim.write_bytes({"empty mp4": b"", "truncated mp4": raw[:len(raw) // 3],
+                            "garbled mp4": raw[:64] + bytes(len(raw) - 64)}[damage])
+    else:
+        victim = directory / "data/chunk-000/file-000.parquet"
+        raw = bytearray(victim.read_bytes())
+        raw[8:len(raw) // 2] = bytes(len(raw) // 2 - 8)  # the pages; the footer stays
+        victim.write_bytes(bytes(raw))
+    code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
+    assert code == 2, err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("error: ") and str(directory) in line and "Traceback" not in err
+    convert_dir = tmp_path / "cache" / "convert"
+    assert not convert_dir.exists() or not [p for p in convert_dir.iterdir()
+                                             if (p / "manifest.json").is_file()]

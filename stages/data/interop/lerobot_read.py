@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from stages.common.errors import BadInput
+from stages.data.files import one_line
 from stages.data.interop.lerobot_format import (
     EPISODES_DIR,
     INFO_PATH,
@@ -151,6 +152,31 @@ def read_lerobot(root: str | os.PathLike[str], *, episodes: list[int] | None = N
 
 
 def iter_lerobot_episodes(
+    root: str | os.PathLike[str] | LeRobotMeta, *, episodes: list[int] | None = None,
+    decode_video: bool = True, tolerance_s: float = TOLERANCE_S,
+    video_keys: list[str] | tuple[str, ...] | None = None,
+) -> Iterator[LeRobotEpisode]:
+    """:func:`_iter_episodes`, a file that cannot be decoded (an empty, truncated or garbled
+    mp4 or parquet) a BadInput naming it, not the decoder's own error."""
+    pa, _, av = deps()
+    where = root.root if isinstance(root, LeRobotMeta) else Path(root)
+    unreadable = (OSError, ValueError, EOFError, av.error.FFmpegError, pa.lib.ArrowException)
+    episodes_ = _iter_episodes(root, episodes=episodes, decode_video=decode_video,
+                               tolerance_s=tolerance_s, video_keys=video_keys)
+    while True:
+        try:
+            episode = next(episodes_)
+        except StopIteration:
+            return
+        except BadInput:
+            raise
+        except unreadable as e:
+            raise BadInput(f"{where}: a data or video file is unreadable, truncated or corrupt "
+                           f"({type(e).__name__}: {one_line(e)})") from None
+        yield episode
+
+
+def _iter_episodes(
     root: str | os.PathLike[str] | LeRobotMeta, *, episodes: list[int] | None = None,
     decode_video: bool = True, tolerance_s: float = TOLERANCE_S,
     video_keys: list[str] | tuple[str, ...] | None = None,
