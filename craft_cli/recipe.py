@@ -226,6 +226,9 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"recipe {source}: not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise BadInput(f"recipe {source}: nested too deeply to be a recipe (arrays or tables "
+                       "within each other thousands of levels down)") from None
     top = Table(source, "", data, [*keys_of(Top), *TABLES])
     head = Top(**top.read(Top))
     if "collect" not in data:

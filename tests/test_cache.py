@@ -354,3 +354,17 @@ def test_entries_and_find(cache: Cache) -> None:
     assert cache.find(a.key[:8], "fake") == a.path
     assert cache.find(a.key[:8], "other") is None
     assert cache.find("zz") is None
+
+
+def test_a_manifest_whose_total_is_not_a_count_is_listed_and_flagged(cache: Cache) -> None:
+    """One edited manifest ("total_bytes": "lots") neither breaks `cache ls` nor passes verify."""
+    a = cache.run("fake", FakeStage(), Cfg(n=1), {})
+    b = cache.run("fake", FakeStage(), Cfg(n=2), {})
+    manifest = json.loads((a.path / "manifest.json").read_text())
+    (a.path / "manifest.json").write_text(json.dumps({**manifest, "total_bytes": "lots"}))
+    sizes = {e.key: e.size for e in cache.entries()}
+    assert sizes[a.key] == 0 and sizes[b.key] > 0
+    _, problems = cache.verify(quarantine=False)
+    assert {p.entry: p.message for p in problems} == {
+        f"fake/{a.key[:16]}": f"manifest total_bytes 'lots' != its files' "
+                              f"{manifest['total_bytes']} bytes"}

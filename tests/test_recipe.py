@@ -247,3 +247,8 @@ steps = 5
 ])
 def test_per_task_tables_name_the_bad_entry(body: str, expected: str) -> None:
     assert expected in error(MINIMAL + body)
+
+
+def test_a_recipe_nested_thousands_deep_is_named_not_a_crash() -> None:
+    deep = MINIMAL + "[train]\nsteps = " + "[" * 3000 + "]" * 3000 + "\n"
+    assert "nested too deeply to be a recipe" in error(deep)

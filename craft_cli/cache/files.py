@@ -216,7 +216,26 @@ def cheap_check(artifact: Path, manifest: Mapping[str, Any]) -> str | None:
             return f"{rel}: missing"
         if isinstance(meta, dict) and size != meta.get("size"):
             return f"{rel}: size {size} != {meta.get('size')}"
+    return total_problem(manifest)
+
+
+def total_problem(manifest: Mapping[str, Any]) -> str | None:
+    """What is wrong with a manifest's total_bytes (None: absent, or its files' sizes'
+    sum); its files' sizes are checked first."""
+    total = manifest.get("total_bytes")
+    sizes = [m.get("size") for m in (manifest.get("files") or {}).values() if isinstance(m, dict)]
+    listed = sum(x for x in sizes if isinstance(x, int) and not isinstance(x, bool))
+    if total is not None and (not isinstance(total, int) or isinstance(total, bool)
+                              or total != listed):
+        return f"manifest total_bytes {total!r} != its files' {listed} bytes"
     return None
+
+
+def manifest_bytes(manifest: Mapping[str, Any]) -> int:
+    """An artifact's size as its manifest says (total_bytes), 0 where that is not a count
+    (``cheap_check`` names such a manifest)."""
+    total = manifest.get("total_bytes")
+    return total if isinstance(total, int) and not isinstance(total, bool) and total >= 0 else 0
 
 
 def dir_size(path: Path) -> int:

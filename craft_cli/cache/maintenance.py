@@ -21,10 +21,12 @@ from craft_cli.cache.files import (
     dir_size,
     inside,
     is_temp,
+    manifest_bytes,
     read_manifest,
     safe_member,
     sha256_file,
     temp_debris,
+    total_problem,
     try_lock,
     walk_files,
 )
@@ -239,7 +241,7 @@ class CacheMaintenance:
                     key=str(manifest["key"]),
                     path=path,
                     config=manifest.get("config") or {},
-                    size=int(manifest.get("total_bytes") or 0),
+                    size=manifest_bytes(manifest),
                     created=str(manifest.get("created", "")),
                     wall_s=timings.get("wall_s"),
                     manifest=manifest,
@@ -306,4 +308,4 @@ def verify_files(path: Path, manifest: Mapping[str, Any]) -> str | None:
     extra = sorted({p.relative_to(path).as_posix() for p in walk_files(path)} - set(files))
     if extra:
         return f"{extra[0]}: not in the manifest" + (f" (and {len(extra) - 1} more)" if len(extra) > 1 else "")
-    return None
+    return total_problem(manifest)

@@ -19,8 +19,6 @@ import numpy as np
 from stages.common.errors import BadInput
 from stages.data.files import demo_sort_key, one_line, open_hdf5
 from stages.data.schema import (
-    MAX_RATE_HZ,
-    MIN_RATE_HZ,
     ACTION_DIM,
     ACTIONS,
     DATA,
@@ -28,6 +26,8 @@ from stages.data.schema import (
     DEMO_ATTRS,
     DONES,
     MASK,
+    MAX_RATE_HZ,
+    MIN_RATE_HZ,
     MISSING_STREAMS,
     OBS,
     READ_VERSIONS,

@@ -21,7 +21,6 @@ before any work); :func:`read_demo` reads one demo's arrays as craft stores them
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
