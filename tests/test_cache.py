@@ -368,3 +368,17 @@ def test_a_manifest_whose_total_is_not_a_count_is_listed_and_flagged(cache: Cach
     assert {p.entry: p.message for p in problems} == {
         f"fake/{a.key[:16]}": f"manifest total_bytes 'lots' != its files' "
                               f"{manifest['total_bytes']} bytes"}
+
+
+def test_a_stage_directory_that_is_a_link_is_refused_before_any_work(cache: Cache,
+                                                                    tmp_path: Path) -> None:
+    """Artifacts published through a linked stage directory would be flagged by verify every
+    time (they lead out of the cache); the run is refused, naming the link, and runs nothing."""
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    cache.ensure_root()
+    (cache.root / "fake").symlink_to(elsewhere, target_is_directory=True)
+    stage = FakeStage()
+    with pytest.raises(BadInput, match="a link .* not a directory of the cache"):
+        cache.run("fake", stage, Cfg(), {})
+    assert stage.calls == 0 and not any(elsewhere.iterdir())

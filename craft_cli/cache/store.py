@@ -222,6 +222,13 @@ class Cache(CacheMaintenance):
 
         check_writable(self.root)
         self.ensure_root()
+        stage_dir = self.artifact_dir(stage, key).parent
+        if stage_dir.is_symlink() or (stage_dir.exists() and not inside(stage_dir, self.root)):
+            # verify would flag every artifact published through it ("leads out of the cache")
+            raise BadInput(f"{stage_dir}: a link (to {os.path.realpath(stage_dir)}), not a "
+                           "directory of the cache; the cache keeps each stage's artifacts in "
+                           "a directory of its own: replace the link with one (move its "
+                           "contents in) or point --cache-dir at the other place")
         short = f"{stage}/{key[:KEY_PREFIX_LEN]}"
         with file_lock(self.lock_path(key),
                        on_wait=lambda: self.log(f"{short}: waiting for another run of this key")):
