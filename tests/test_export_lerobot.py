@@ -386,3 +386,21 @@ def test_force_never_replaces_a_cache_or_a_directory_of_anything_else(
     assert (mine / "notes.txt").read_text() == "keep me"
     policy = craft("export", "policy", "x", "--out", str(mine), "--force")
     assert policy.exit_code == 2 and (mine / "notes.txt").is_file()
+
+
+def test_an_out_that_cannot_be_written_is_a_named_error(source: Path, tmp_path: Path,
+                                                       monkeypatch) -> None:
+    """A read-only filesystem (or a full one) under --out: one line naming --out, exit 2, not
+    an internal error (root ignores permissions here, so the writer's error is injected)."""
+    import errno
+
+    from stages.data.interop import lerobot as exporter
+
+    def read_only(*args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(exporter, "export_lerobot", read_only)
+    result = craft("export", "lerobot", str(source), "--out", str(tmp_path / "o"))
+    assert result.exit_code == 2
+    assert result.stderr.strip() == f"error: --out {tmp_path / 'o'}: cannot write there " \
+        "(Read-only file system)"

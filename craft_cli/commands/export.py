@@ -7,9 +7,12 @@ Registered on the Typer app's ``export`` group in :mod:`craft_cli.app`; the expo
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -29,6 +32,8 @@ from craft_cli.commands.common import (
 )
 from stages.common.errors import BadInput
 from stages.common.files import temp_name
+
+WRITE_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT}
 
 
 @guard
@@ -71,7 +76,7 @@ def export_lerobot(
     from stages.data.interop.lerobot_format import INFO_PATH
 
     check_out(out, force, INFO_PATH, "LeRobot export")
-    with StageConsole() as ui:
+    with StageConsole() as ui, unwritable(out):
         summary = run_export(source, out, codec=codec, crf=crf, force=force,
                              progress=ui.progress("export lerobot"))
     if opts.json:
@@ -84,6 +89,38 @@ def export_lerobot(
     typer.echo(f"splits: {', '.join(f'{k} {v}' for k, v in summary.splits.items())}")
     typer.echo(f"video: {summary.codec} crf {summary.crf}")
     typer.echo(str(summary.out))
+
+
+def _copy_artifact(source: Path, manifest: dict, out: Path) -> None:
+    """The artifact's files as its manifest lists them, and the manifest, copied beside
+    ``out`` and renamed into place (a previous export there replaced)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    temp = temp_name(out)
+    try:
+        for rel in (*manifest["files"], MANIFEST):
+            target = safe_member(temp, rel)
+            if target is None:  # cheap_check has refused such a manifest already
+                raise BadInput(f"{source}: manifest entry {rel!r} leads out of the artifact")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source / rel, target)  # mtimes too: the manifest records them
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(temp, out)
+    finally:
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def unwritable(out: Path) -> Iterator[None]:
+    """An OSError writing the export (a read-only or full filesystem, no permission) as the
+    one-line BadInput naming --out, not an internal error; what was half-written is the
+    writer's to remove (each builds beside --out and renames)."""
+    try:
+        yield
+    except OSError as e:
+        if isinstance(e, (FileNotFoundError, IsADirectoryError)) or e.errno not in WRITE_ERRNOS:
+            raise
+        raise BadInput(f"--out {out}: cannot write there ({e.strerror or e})") from None
 
 
 def check_out(out: Path, force: bool, marker: str, what: str) -> None:
@@ -158,20 +195,8 @@ def export_policy(
     problem = cheap_check(source, manifest)
     if problem is not None:
         raise BadInput(f"{source}: {problem}; rebuild it (craft cache verify names the damage)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    temp = temp_name(out)
-    try:
-        for rel in (*manifest["files"], MANIFEST):
-            target = safe_member(temp, rel)
-            if target is None:  # cheap_check has refused such a manifest already
-                raise BadInput(f"{source}: manifest entry {rel!r} leads out of the artifact")
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(source / rel, target)  # mtimes too: the manifest records them
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(temp, out)
-    finally:
-        shutil.rmtree(temp, ignore_errors=True)
+    with unwritable(out):
+        _copy_artifact(source, manifest, out)
     size = sum(int(m["size"]) for m in manifest["files"].values())
     if opts.json:
         typer.echo(json.dumps({"path": str(out), "stage": manifest["stage"],
