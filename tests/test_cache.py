@@ -382,3 +382,21 @@ def test_a_stage_directory_that_is_a_link_is_refused_before_any_work(cache: Cach
     with pytest.raises(BadInput, match="a link .* not a directory of the cache"):
         cache.run("fake", stage, Cfg(), {})
     assert stage.calls == 0 and not any(elsewhere.iterdir())
+
+
+def test_verify_on_a_cache_it_cannot_change_still_names_every_corrupt_entry(
+        cache: Cache, monkeypatch) -> None:
+    """A read-only cache: the corrupt entry cannot be set aside, and is named with why."""
+    import errno
+
+    out = cache.run("fake", FakeStage(), Cfg(), {})
+    (out.path / "data.txt").write_text("9\n")
+
+    def read_only(src, dst):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr("craft_cli.cache.maintenance.os.replace", read_only)
+    checked, problems = cache.verify()
+    assert checked == 1 and [p.entry for p in problems] == [f"fake/{out.key[:16]}"]
+    assert problems[0].moved_to is None
+    assert problems[0].kept_because == "Read-only file system" and out.path.is_dir()

@@ -42,6 +42,7 @@ class Problem:
     path: Path
     message: str
     moved_to: Path | None = None
+    kept_because: str | None = None  # why it was not set aside (a read-only cache, ...)
 
     @property
     def entry(self) -> str:
@@ -117,8 +118,8 @@ class CacheMaintenance:
         if progress is not None:
             progress(len(candidates), len(candidates), "verify")
         if quarantine:
-            problems = [dataclasses.replace(p, moved_to=self._quarantine(p.path))
-                        if not p.message.startswith(_OUTSIDE) else p for p in problems]
+            problems = [self._set_aside(p) if not p.message.startswith(_OUTSIDE) else p
+                        for p in problems]
         return len(candidates), problems
 
     def _require_cache(self, what: str) -> None:
@@ -128,6 +129,14 @@ class CacheMaintenance:
             raise BadInput(f"{what}: {self.root} is a file, not a cache directory")
         if not self.is_cache():
             raise BadInput(f"{self.root} is not a craft cache (no {CACHEDIR_TAG}); refusing to {what}")
+
+    def _set_aside(self, p: Problem) -> Problem:
+        """``p`` moved to .corrupt/, or, where it cannot be moved (a read-only cache), named
+        with the reason: every corrupt entry is reported either way."""
+        try:
+            return dataclasses.replace(p, moved_to=self._quarantine(p.path))
+        except OSError as e:
+            return dataclasses.replace(p, kept_because=e.strerror or str(e))
 
     def _quarantine(self, path: Path) -> Path:
         dest = self.root / ".corrupt" / f"{path.parent.name}-{path.name}-{uuid.uuid4().hex[:6]}"

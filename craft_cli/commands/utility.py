@@ -117,10 +117,17 @@ def cache_verify(
     if opts.json:
         typer.echo(json.dumps({"checked": checked, "corrupt": [
             {"entry": p.entry, "path": str(p.path), "problem": p.message,
-             "moved_to": str(p.moved_to) if p.moved_to else None} for p in problems]}))
+             "moved_to": str(p.moved_to) if p.moved_to else None,
+             "kept_because": p.kept_because} for p in problems]}))
     else:
         for p in problems:
-            typer.echo(f"corrupt {p.entry}: {p.message} (moved to {p.moved_to}; it will be rebuilt)")
+            if p.moved_to is not None:
+                where = f"moved to {p.moved_to}; it will be rebuilt"
+            elif p.kept_because is not None:
+                where = f"not moved: {p.kept_because}; remove {p.path} by hand"
+            else:
+                where = "left where it is"
+            typer.echo(f"corrupt {p.entry}: {p.message} ({where})")
         typer.echo(f"verified {checked} artifacts: {checked - len(problems)} ok, "
                    f"{len(problems)} corrupt")
     if problems:
