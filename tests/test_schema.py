@@ -163,6 +163,8 @@ def _edit(path: Path, fn) -> None:
                              ("fast", "rate_hz 'fast' is not a rate"),
                              (1e12, "rate_hz 1000000000000.0 is not a rate"),
                              (None, "env_args has no rate_hz"))),
+        (lambda f: _replace(f, "data/demo_0/obs/agentview_image", np.zeros((5, 0, 0, 3), np.uint8)),
+         "demo_0: 'obs/agentview_image' has shape .5, 0, 0, 3., expected .5, H, W, 3. with H, W >= 1"),
         (lambda f: _replace(f, "mask/valid", np.array([b"demo_0"])),
          "mask.train and .mask.valid both name \\['demo_0'\\]"),
     ],

@@ -348,3 +348,16 @@ def test_ema_update_is_the_lerp_of_every_trained_tensor_and_leaves_frozen_ones()
             assert torch.allclose(ema[k], 0.9 * before[k] + 0.1 * v, atol=1e-6), k
         else:
             assert torch.equal(ema[k], v), k  # num_batches_tracked: copied
+
+
+def test_a_step_that_cannot_fit_in_memory_is_refused_naming_the_estimate(
+        dataset: Path, tmp_path: Path) -> None:
+    from stages.policy import trainer
+
+    fits = dataclasses.replace(TINY, batch_size=32, cnn_width=64)
+    assert 1e6 < trainer.step_bytes(fits, 96, 2) < 1e9  # the benchmark's step: ~150 MB
+    huge = dataclasses.replace(TINY, batch_size=65_536, cnn_width=1024)
+    with pytest.raises(BadInput, match=r"train: one step at batch_size 65536 .* needs about "
+                       r"[\d.]+ GiB of activations, more than this machine's"):
+        run(huge, {"dataset": dataset}, tmp_path / "out", threads=1)
+    assert not (tmp_path / "out" / "model.safetensors").exists()

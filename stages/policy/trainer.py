@@ -163,6 +163,42 @@ def forward_precision(precision: str, device: torch.device) -> contextlib.Abstra
     return stack
 
 
+def step_bytes(config: PolicyTrainingConfig, image_size: int, cameras: int) -> int:
+    """A rough upper estimate of one training step's activations [bytes]: what autograd keeps
+    for the backward pass (each conv's, norm's and activation's output per camera image, the
+    head's tokens through its layers), float32. Used to refuse settings that cannot fit before
+    any data is read (``check_memory``); within ~2x of what torch allocates at the defaults."""
+    b = config.batch_size * max(1, config.obs_steps)
+    floats = 0
+    if config.encoder != "frozen":
+        w, side = config.cnn_width, image_size
+        per_image = 3 * side * side  # the input, as float
+        for c, stride in zip((w // 2, w, 2 * w, 2 * w), (2, 2, 2, config.keypoint_stride // 8),
+                             strict=True):
+            side = -(-side // stride)
+            per_image += 3 * c * side * side  # conv, group norm, GELU outputs
+        floats += per_image * cameras * b
+    tokens = config.chunk + 2 * config.obs_steps + 4  # actions, context, time
+    floats += config.batch_size * tokens * config.d_model * 24 * 4  # ~24 d-wide per layer, ≤ 4
+    return 4 * floats
+
+
+def check_memory(config: PolicyTrainingConfig, image_size: int, cameras: int,
+                 stage: str = "train") -> None:
+    """BadInput naming the estimate when a step cannot fit in this machine's memory."""
+    need = step_bytes(config, image_size, cameras)
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > 0.8 * have:
+        raise BadInput(
+            f"{stage}: one step at batch_size {config.batch_size} (cnn_width {config.cnn_width}, "
+            f"d_model {config.d_model}, chunk {config.chunk}, {cameras} camera(s) at "
+            f"{image_size} px) needs about {need / 2**30:.1f} GiB of activations, more than this "
+            f"machine's {have / 2**30:.1f} GiB allow; lower batch_size or the widths")
+
+
 def setup(
     config: PolicyTrainingConfig,
     variant: Variant,
@@ -187,6 +223,7 @@ def setup(
     d = d or Dist()
     infos = list(info) if isinstance(info, (list, tuple)) else [info]
     info = infos[0]
+    check_memory(config, info.image_size, len(info.cameras), config.STAGE)
     cached = features_file(features) if features is not None else None
     aux = AUX_KEY if aux_weight(config) > 0 else None
     for i in infos:  # a stream the variant needs that an imported dataset lacks: refused here
