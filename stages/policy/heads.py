@@ -205,7 +205,8 @@ class ACTHead(nn.Module):
         if mask is not None:  # key_padding_mask: True = ignored
             pad = torch.cat([mask.new_zeros(b, prefix), ~mask.to(torch.bool)], dim=1)
         cls = self.cvae_norm(self.cvae_encoder(seq, src_key_padding_mask=pad)[:, 0])
-        mu, logvar = self.cvae_stats(cls).float().chunk(2, dim=-1)  # float32 under autocast
+        stats = self.cvae_stats(cls)  # float32 under a bfloat16 autocast: the KL is summed
+        mu, logvar = stats.to(torch.promote_types(stats.dtype, torch.float32)).chunk(2, dim=-1)
         return mu, logvar
 
     def forward(self, context: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:

@@ -21,7 +21,8 @@ def gaussian_kl(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     mu, logvar: (B, D) mean and log-variance.  Returns (B,) [nats], in float32 (under a
     bfloat16 autocast too: a sum over D in bfloat16 keeps 3 digits).
     """
-    mu, logvar = mu.float(), logvar.float()
+    wide = torch.promote_types(mu.dtype, torch.float32)  # bfloat16 -> float32; float64 stays
+    mu, logvar = mu.to(wide), logvar.to(wide)
     return 0.5 * (-logvar + mu.square() + logvar.exp() - 1.0).sum(dim=-1)
 
 
