@@ -60,6 +60,7 @@ class EvalConfig:
     seed: int | None = None  # as the real one: the split's first seed
     split: str = "eval"
     action_steps: int = 8
+    sample_steps: int = 0
     temporal_ensemble: float = 0.0
     videos: int = 2
     max_duration_s: float = 0.0

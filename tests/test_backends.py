@@ -143,3 +143,30 @@ def test_backend_checks_and_local_order():
         check_backend("ray", None)
     with pytest.raises(BadInput, match="needs --backend dask"):
         check_backend("local", "tcp://127.0.0.1:8786")
+
+
+def test_sample_steps_at_eval_set_the_heads_sampler_and_act_refuses_them(tmp_path):
+    from stages import train
+    from stages.policy.heads import DiffusionHead
+
+    head = DiffusionHead(8, 4, 16, 4, 1, train_steps=20, sample_steps=10)
+    evaluate.set_sample_steps(head, 50)
+    assert head.sample_steps == 20  # at most its noise levels
+    evaluate.set_sample_steps(head, 5)
+    assert head.sample_steps == 5
+    dataset = make_dataset(tmp_path / "d.hdf5", demos=2, steps=12)
+    flow = train.TrainConfig(steps=2, batch_size=4, chunk=4, warmup_steps=1, checkpoints=1)
+    flow_ckpt = Path(train.run(flow, {"dataset": dataset}, tmp_path / "flow", threads=1))
+    fewer = evaluate.EvalConfig(trials=1, videos=0, max_duration_s=0.1, sample_steps=3)
+    assert len(_eval(flow_ckpt, tmp_path / "s3", fewer)) == 1
+    from stages.policy.checkpoint import load_policy
+
+    flow_head = load_policy(flow_ckpt).net.expert
+    evaluate.set_sample_steps(flow_head, 3)
+    assert flow_head.steps == 3
+    act = train.TrainConfig(policy="act", steps=2, batch_size=4, chunk=4, warmup_steps=1,
+                            checkpoints=1)
+    ckpt = Path(train.run(act, {"dataset": dataset}, tmp_path / "act", threads=1))
+    with pytest.raises(BadInput, match="an act policy, which predicts in one pass"):
+        evaluate.run(evaluate.EvalConfig(trials=1, videos=0, sample_steps=5),
+                     {"checkpoint": ckpt}, tmp_path / "e")

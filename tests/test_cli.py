@@ -44,7 +44,8 @@ def test_stage_commands_chain_and_print_the_path_last(calls: Calls) -> None:
     assert craft("collect", "peg", "--backend", "ray").exit_code == 2
     manifest = json.loads((results / "manifest.json").read_text())
     assert manifest["config"] == {"task": "peg", "variant": "nominal", "trials": 4, "seed": 1000,
-                                  "split": "eval", "action_steps": 8, "temporal_ensemble": 0.0,
+                                  "split": "eval", "action_steps": 8, "sample_steps": 0,
+                                  "temporal_ensemble": 0.0,
                                   "videos": 2, "max_duration_s": 0.0, "snapshot": 0}
     on_train = craft("eval", ckpt.name[:8], "--split", "train", "--json")  # the demos' scenes
     assert on_train.exit_code == 0, on_train.output

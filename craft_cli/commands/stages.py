@@ -305,7 +305,8 @@ def pretrain(
 
 @guard
 @options_from(EvalConfig, "task", "variant", "trials", "seed", "split", "action_steps",
-              "temporal_ensemble", "videos", "max_duration_s", "snapshot", into="settings")
+              "sample_steps", "temporal_ensemble", "videos", "max_duration_s", "snapshot",
+              into="settings")
 @options_from(Runtime, into="runtime")
 def evaluate(
     ctx: typer.Context,

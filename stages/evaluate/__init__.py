@@ -65,6 +65,9 @@ class EvalConfig:
         0, "Roll out the policy kept at this training step (the train artifact's "
         "snapshots/step_<n>/, from train's snapshots option): a point of a learning curve; 0: "
         "the final policy.", low=0)
+    sample_steps: int = setting(
+        0, "Euler (flow) / DDIM (diffusion) steps of each prediction; 0: the policy's own (its "
+        "training's sample_steps). ACT predicts in one pass and refuses it.", low=0, high=1000)
     temporal_ensemble: float = setting(
         0.0, "0: off (execute action_steps of each chunk); else ACT's weight decay m: predict "
         "every step and execute the mean of every chunk's prediction for that step, weighted "
@@ -102,6 +105,10 @@ def resolve(config: EvalConfig, checkpoint: Path) -> tuple[str, int, dict[str, A
     meta = ckpt_config["meta"]
     task = get_task(config.task or meta["task"])
     check_variant(task, config.variant)
+    if config.sample_steps and ckpt_config["train"]["policy"] not in SAMPLED:
+        raise BadInput(f"eval.sample_steps: {checkpoint} is an {ckpt_config['train']['policy']} "
+                       f"policy, which predicts in one pass; sample steps are for "
+                       f"{' and '.join(SAMPLED)}")
     chunk = int(ckpt_config["train"]["chunk"])
     if config.action_steps > chunk and config.action_steps != ACTION_STEPS \
             and not config.temporal_ensemble:  # the default: 8, or the whole of a shorter chunk
@@ -217,6 +224,16 @@ def _one_thread() -> None:
 
 
 _CACHE: dict[tuple, Any] = {}
+SAMPLED = ("flow", "diffusion")  # the heads that integrate or denoise in steps
+
+
+def set_sample_steps(expert: Any, n: int) -> None:
+    """The head's steps per prediction: flow's Euler steps, diffusion's DDIM steps (at most
+    its training's noise levels)."""
+    if hasattr(expert, "sample_steps"):  # DiffusionHead
+        expert.sample_steps = min(n, expert.train_steps)
+    else:  # FlowHead
+        expert.steps = n
 
 
 def _trial(job: tuple) -> dict[str, Any]:
@@ -230,9 +247,11 @@ def _trial(job: tuple) -> dict[str, Any]:
 
     config_dict, checkpoint, task_name, seed, video, out_dir = job
     config = EvalConfig(**config_dict)
-    key = (checkpoint, task_name, config.variant)
+    key = (checkpoint, task_name, config.variant, config.sample_steps)
     if key not in _CACHE:
         policy = load_policy(Path(checkpoint))
+        if config.sample_steps:
+            set_sample_steps(policy.net.expert, config.sample_steps)
         env = Env(get_task(task_name), config.variant, int(policy.meta["camera_size"]),
                   rate_hz=float(policy.meta["rate_hz"]))
         _CACHE.clear()
