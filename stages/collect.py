@@ -61,7 +61,8 @@ class CollectConfig:
     episodes: int = setting(50, "Demonstrations to record.", low=1, high=10_000)
     seed: int = setting(0, "Collection seed: episode i has the scene seed seed + i.", low=0,
                         high=MAX_SEED)
-    variant: str = setting("nominal", "Task variant: nominal or an OOD variant.")
+    variant: str = setting("nominal", "The scene's variant: nominal or an OOD one (--scene: the "
+                           "same; train's --variant is the model's).", aliases=("--scene",))
     operator: str = setting("scripted", "Who drives the leader arm: the task's scripted "
                             "operator, or a person at the keyboard in the MuJoCo viewer.",
                             choices=OPERATORS)

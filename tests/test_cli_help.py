@@ -41,6 +41,17 @@ def test_train_help_lists_the_backbones_variants_and_resume() -> None:
     assert "--restart" in text and "--device" in text
 
 
+def test_collect_and_eval_take_the_scene_as_scene_too(calls: Calls) -> None:
+    """train's --variant is the model's; collect's and eval's is the scene's, also --scene."""
+    for command in ("collect", "eval"):
+        result = CliRunner().invoke(app, [command, "--help"], env={"COLUMNS": "250"})
+        assert result.exit_code == 0 and "--variant,--scene" in result.stdout, command
+    by_scene = craft("collect", "peg", "--episodes", "1", "--scene", "nominal", "--json")
+    by_variant = craft("collect", "peg", "--episodes", "1", "--variant", "nominal", "--json")
+    assert by_scene.exit_code == 0, by_scene.output
+    assert json.loads(by_scene.stdout)["artifact"] == json.loads(by_variant.stdout)["artifact"]
+
+
 def test_pretrain_then_train_from_its_base(calls: Calls) -> None:
     raw = Path(last_line(craft("collect", "peg", "--episodes", "2").stdout))
     dataset = Path(last_line(craft("convert", str(raw)).stdout))

@@ -113,7 +113,7 @@ def options_from(cls: type, *names: str, into: str) -> Callable[[F], F]:
                 words.append(f"({spec.bounds()})")
             if isinstance(spec.choices, tuple):
                 words.append(f"(one of: {', '.join(map(str, spec.choices))})")
-            option = typer.Option(flag, help=" ".join(words) + ".",
+            option = typer.Option(flag, *spec.aliases, help=" ".join(words) + ".",
                                   show_default=default(cls, name) is not None,
                                   metavar="" if hint is bool else None,  # a flag: no <bool>
                                   rich_help_panel=_panel(cls, name))

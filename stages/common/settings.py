@@ -41,7 +41,8 @@ class Setting:
     """The checks and the help of one field. ``low``/``high`` are inclusive bounds, ``above``/
     ``below`` exclusive ones; ``choices`` the allowed values (or a callable that raises
     ``BadInput`` naming the known ones); ``name`` the recipe key and CLI option when it is not
-    the field's name; ``unit`` goes into the help."""
+    the field's name; ``unit`` goes into the help; ``aliases`` more option names on the
+    command line (never in a recipe)."""
 
     help: str = ""
     low: float | None = None
@@ -51,6 +52,7 @@ class Setting:
     choices: tuple[Any, ...] | Callable[[Any], Any] | None = None
     unit: str = ""
     name: str = ""
+    aliases: tuple[str, ...] = ()
 
     def bounds(self) -> str:
         """The bounds in words: ">= 1", "in [1, 100]", "in (0, 500]", "" when none."""

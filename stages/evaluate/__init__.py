@@ -41,7 +41,9 @@ class EvalConfig:
 
     task: str = setting("", "Task to roll out (default: the task the checkpoint was trained "
                         "on).")
-    variant: str = setting("nominal", "Scene variant: nominal | ood-object | ood-task.")
+    variant: str = setting("nominal", "The scene's variant: nominal | ood-object | ood-task "
+                           "(--scene: the same; train's --variant is the model's).",
+                           aliases=("--scene",))
     trials: int = setting(0, "Rollouts; 0: the task's count for the variant.", low=0,
                           high=10_000)
     seed: int | None = setting(
