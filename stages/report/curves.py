@@ -119,6 +119,10 @@ ABLATION_NOTE = ("Each run's last point on the validation scenes beside the othe
                  "peaked earlier.")
 
 
+LEGEND_INSIDE = 40  # a run name longer than this puts the legends under the panels
+LEGEND_WRAP = 68  # characters a legend line holds under a panel (fontsize 7, 5.2 in wide)
+
+
 def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
     """One panel per task: each run's validation success [%] against epochs, with the Wilson
     95% band; False (nothing written) when there is no curve with two points or more."""
@@ -127,11 +131,24 @@ def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
         return False
     from stages.report.figures import _pyplot, _save
 
+    import textwrap
+
     plt = _pyplot()
     tasks = sorted({c.task for c in curves})
     cols = min(3, len(tasks))
     rows = (len(tasks) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.8 * rows), squeeze=False)
+
+    def label(c: Curve) -> str:
+        seed = "" if c.train_seed is None else f", seed {c.train_seed}"
+        return textwrap.fill(c.name + seed, LEGEND_WRAP)
+
+    # long run names (a recipe's runs, named by their settings) go under the panel, wrapped,
+    # where they cover no curve and are read whole; the figure grows by their lines
+    below = any(len(c.name) > LEGEND_INSIDE for c in curves)
+    lines = max(sum(label(c).count("\n") + 1 for c in curves if c.task == t) for t in tasks)
+    legend_in = 0.15 * lines + 0.3 if below else 0.0
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, (3.8 + legend_in) * rows),
+                             squeeze=False)
     for ax in axes.flat[len(tasks):]:
         ax.set_visible(False)
     for ax, task in zip(axes.flat, tasks):
@@ -139,8 +156,7 @@ def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
             x = [e for e, _, _ in c.points]
             y = [100 * s / max(n, 1) for _, s, n in c.points]
             band = [wilson_interval(s, n) for _, s, n in c.points]
-            seed = "" if c.train_seed is None else f", seed {c.train_seed}"
-            (line,) = ax.plot(x, y, marker="o", label=c.name + seed)
+            (line,) = ax.plot(x, y, marker="o", label=label(c))
             ax.fill_between(x, [100 * lo for lo, _ in band], [100 * hi for _, hi in band],
                             color=line.get_color(), alpha=0.15, linewidth=0)
         ax.set_title(task)
@@ -148,6 +164,9 @@ def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
         ax.set_ylabel("validation success [%]")
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+        if below:
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.16), frameon=False)
+        else:
+            ax.legend(fontsize=7, loc="upper left")
     _save(plt, fig, path)
     return True
