@@ -129,9 +129,9 @@ def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
     curves = [c for c in curves if len(c.points) >= 2]
     if not curves:
         return False
-    from stages.report.figures import _pyplot, _save
-
     import textwrap
+
+    from stages.report.figures import _pyplot, _save
 
     plt = _pyplot()
     tasks = sorted({c.task for c in curves})
