@@ -44,16 +44,18 @@ from stages.data import schema
 from stages.data.files import demo_sort_key, one_line
 from stages.data.images import resize_images
 from stages.data.interop import lerobot_format, lerobot_read
+from stages.data.interop.lerobot_features import (
+    names_of_features,
+    resolve,
+    shape_of,
+    width_of,
+)
 from stages.data.interop.robomimic import Demo
 
 FORMAT = "lerobot"
 MIN_RATE_HZ, MAX_RATE_HZ = schema.MIN_RATE_HZ, schema.MAX_RATE_HZ
 NEEDS = "craft convert --from lerobot needs pyarrow and av: pip install 'craft[lerobot]'"
-# craft obs key -> its feature in a craft export: the default mapping
-DEFAULT_FEATURES: dict[str, str] = {**lerobot_format.CAMERAS,
-                                    **{k: v[0] for k, v in lerobot_format.FEATURES.items()}}
 VALID_SPLITS = ("valid", "validation", "val")  # the names of a valid split in info.json
-VISUAL = ("video", "image")
 CRAFT_COLUMNS = {"craft/task": ("task", str), "craft/seed": ("seed", int),
                  "craft/success": ("success", bool), "craft/operator": ("operator", str)}
 
@@ -121,13 +123,13 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
     features = meta.features
     if not isinstance(features, dict):
         raise fail(f"{lerobot_format.INFO_PATH}: 'features' is not an object")
-    keys, offsets, missing, camera_size = _resolve(features, obs_map, fail)
+    keys, offsets, missing, camera_size = resolve(features, obs_map, fail)
     action = features.get(lerobot_format.ACTION)
     if action is None:
-        raise fail(f"no feature '{lerobot_format.ACTION}' (features: {_names(features)})")
-    width = _shape(action)
+        raise fail(f"no feature '{lerobot_format.ACTION}' (features: {names_of_features(features)})")
+    width = shape_of(action)
     if len(width) != 1 or width[0] != schema.ACTION_DIM:
-        raise fail(f"actions are {_width(width)} wide ('{lerobot_format.ACTION}' has shape "
+        raise fail(f"actions are {width_of(width)} wide ('{lerobot_format.ACTION}' has shape "
                    f"{list(width)}); craft's policies take {schema.ACTION_DIM} (7 joint "
                    "position targets [rad] + the gripper command)")
     fps = meta.info["fps"]
@@ -164,108 +166,6 @@ def _inspect(root: Path, meta: lerobot_read.LeRobotMeta, obs_map: dict[str, str]
                   camera_size=camera_size, has_timestamps="timestamp" in columns["names"],
                   has_rewards=lerobot_format.REWARD in features and lerobot_format.REWARD in columns["names"],
                   has_dones=lerobot_format.DONE in features and lerobot_format.DONE in columns["names"])
-
-
-def _names(features: dict[str, Any]) -> str:
-    return ", ".join(features) or "none"
-
-
-def _shape(ft: Any) -> tuple[int, ...]:
-    shape = ft.get("shape") if isinstance(ft, dict) else None
-    try:
-        return tuple(int(s) for s in shape) if shape is not None else ()
-    except (TypeError, ValueError):
-        return ()
-
-
-def _width(shape: tuple[int, ...]) -> str:
-    return str(shape[0]) if len(shape) == 1 else "x".join(map(str, shape)) or "?"
-
-
-def _start(craft_key: str, feature: str, ft: dict[str, Any], whole: bool) -> int | None:
-    """Where ``craft_key``'s values start in the feature ``ft`` (None: it does not hold them).
-    ``whole`` (a feature named by --map, or by craft's own key): the feature is the key's, as
-    wide. Else the key may be a part of a shared feature (``lerobot_format.FEATURES``: the
-    fingers in observation.state), found by the feature's names, or by its width: the whole
-    shared layout, or the first part alone (a state without the fingers)."""
-    shape, dim = _shape(ft), schema.OBS_LOWDIM_KEYS[craft_key]
-    if len(shape) != 1:
-        return None
-    if whole:
-        return 0 if shape[0] == dim else None
-    own = lerobot_format.FEATURES[craft_key][1]
-    names = ft.get("names")
-    if isinstance(names, list) and len(names) == shape[0] and all(isinstance(n, str)
-                                                                   for n in names):
-        hits = [i for i in range(len(names) - dim + 1) if tuple(names[i:i + dim]) == own]
-        if hits:
-            return hits[0]
-    parts = lerobot_format.layout(lerobot_format.FEATURES).get(feature, ())
-    full = lerobot_format.names_of(parts)
-    start = full.index(own[0]) if parts and own and own[0] in full else 0
-    if shape[0] == len(full):
-        return start
-    return 0 if shape[0] == dim and start == 0 else None
-
-
-def _resolve(features: dict[str, Any], obs_map: dict[str, str], fail: Any
-             ) -> tuple[dict[str, str], dict[str, int], tuple[str, ...], int | None]:
-    """(craft key -> feature for the streams the dataset has, a low-dim key -> where its
-    values start in that feature, the optional ones it lacks, the side of its square
-    frames)."""
-    keys: dict[str, str] = {}
-    offsets: dict[str, int] = {}
-    missing = []
-    sides: set[tuple[int, int]] = set()
-    for craft_key in (*schema.OBS_IMAGE_KEYS, *schema.OBS_LOWDIM_KEYS):
-        feature = obs_map.get(craft_key, DEFAULT_FEATURES[craft_key])
-        if craft_key not in obs_map and feature not in features and craft_key in features:
-            feature = craft_key  # a dataset that kept robomimic's names (and --map KEY=KEY)
-        ft = features.get(feature)
-        if ft is None:
-            if craft_key in obs_map:
-                raise fail(f"--map {craft_key}={feature}: no feature '{feature}' (features: "
-                           f"{_names(features)})")
-            if craft_key not in schema.OPTIONAL_STREAMS:
-                raise fail(f"no feature '{feature}' ({craft_key}), which craft needs "
-                           f"(features: {_names(features)}); name the dataset's with --map "
-                           f"{craft_key}=FEATURE")
-            missing.append(craft_key)
-            continue
-        dtype, shape = ft.get("dtype"), _shape(ft)
-        if craft_key in schema.OBS_IMAGE_KEYS:
-            names = ft.get("names") if isinstance(ft.get("names"), list) else []
-            channels = names.index("channels") if "channels" in names else len(shape) - 1
-            if dtype not in VISUAL or len(shape) != 3 or shape[channels] != 3:
-                raise fail(f"feature '{feature}' ({craft_key}) is {dtype} {list(shape)}, "
-                           "expected a video or image of shape [H, W, 3]")
-            sides.add(tuple(s for i, s in enumerate(shape) if i != channels))  # type: ignore[arg-type]
-        else:
-            dim = schema.OBS_LOWDIM_KEYS[craft_key]
-            whole = craft_key in obs_map or feature == craft_key
-            start = None if dtype in (*VISUAL, "string") else _start(craft_key, feature, ft,
-                                                                       whole)
-            legacy = lerobot_format.LEGACY_FEATURES.get(craft_key)
-            if (start is None and not whole and legacy in features
-                    and features[legacy].get("dtype") not in (*VISUAL, "string")
-                    and _start(craft_key, legacy, features[legacy], True) == 0):
-                feature, start = legacy, 0  # an export from before it joined the state
-            if start is None:
-                shared = len(lerobot_format.layout(lerobot_format.FEATURES).get(feature, ())) > 1
-                if shared and not whole and craft_key in schema.OPTIONAL_STREAMS:
-                    missing.append(craft_key)  # e.g. a state of the arm's joints alone
-                    continue
-                raise fail(f"feature '{feature}' ({craft_key}) is {dtype} {list(shape)}, "
-                           f"expected numbers [{dim}] (craft's {craft_key} is {dim} wide)")
-            offsets[craft_key] = start
-        keys[craft_key] = feature
-    if not any(k in keys for k in schema.OBS_IMAGE_KEYS):
-        defaults = " nor ".join(repr(DEFAULT_FEATURES[k]) for k in schema.OBS_IMAGE_KEYS)
-        raise fail(f"no camera: neither feature {defaults} (features: {_names(features)}); "
-                   "name one with --map agentview_image=FEATURE")
-    (h, w), = sides if len(sides) == 1 else [(None, None)]
-    return keys, offsets, schema.check_missing(tuple(missing)), (
-        int(h) if h is not None and h == w else None)
 
 
 def _check_data(root: Path, meta: lerobot_read.LeRobotMeta, rows: list[dict[str, Any]],
@@ -429,7 +329,7 @@ def read_demo(episode: lerobot_read.LeRobotEpisode, source: Source, image_size: 
     for craft_key, feature in source.keys.items():
         if craft_key in schema.OBS_IMAGE_KEYS:
             frames = episode.frames[feature]
-            declared = _shape(source.info["features"][feature])
+            declared = shape_of(source.info["features"][feature])
             if frames.ndim != 4 or frames.shape[3] != 3 or frames.shape[1:3] not in (
                     declared[:2], declared[1:]):
                 raise BadInput(f"{source.root}: episode {episode.index}: the frames of "
