@@ -19,7 +19,7 @@ SNAPSHOT_DIR = "snapshots"  # snapshots/step_<n>/: policies along the run (confi
 # ``craft train --base`` takes them from the base (stages.policy.build.init_from_base refuses
 # a mismatch)
 FROM_BASE = ("action_mode", "action_norm", "chunk", "d_model", "cnn_width", "keypoint_stride",
-             "image_feat_dim", "bottleneck_dim")
+             "image_feat_dim", "bottleneck_dim", "diffusion_prediction")
 
 
 def base_settings(base: Path, head: bool = False) -> dict:

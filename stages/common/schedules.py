@@ -97,6 +97,8 @@ def blur_sigma(
 
 
 BETA_SCHEDULES = ("cosine", "linear")
+# what a DDPM denoiser predicts: x0 ("sample"), the noise ε, or v = √ᾱ·ε − √(1−ᾱ)·x0
+DIFFUSION_PREDICTIONS = ("sample", "epsilon", "v")
 
 
 def diffusion_alpha_bars(num_steps: int, schedule: str = "cosine") -> list[float]:

@@ -44,7 +44,8 @@ def init_from_base(net: PolicyNet, base_dir: Path, action_mode: str | None = Non
         raise BadInput(f"{base_dir}: pretrained on {base_mode} actions; this training uses "
                        f"{action_mode} (set action_mode = {base_mode!r} or pretrain again)")
     mismatch = [f for f in ("head", "horizon", "d_model", "cameras", "bottleneck_dim",
-                            "action_dim", "cnn_width", "keypoint_stride", "image_feat_dim")
+                            "action_dim", "cnn_width", "keypoint_stride", "image_feat_dim",
+                            "diffusion_prediction")
                 if getattr(base.cfg, f) != getattr(net.cfg, f)]
     if mismatch:
         raise BadInput(f"{base_dir}: pretrained with other {', '.join(mismatch)} "

@@ -33,6 +33,7 @@ from stages.common.errors import BadInput
 from stages.common.schedules import (
     BETA_SCHEDULES,
     BLUR_SCHEDULES,
+    DIFFUSION_PREDICTIONS,
     blur_sigma,
     warmup_cosine_lr,
     warmup_lr,
@@ -207,6 +208,10 @@ class DiffusionConfig:
                                    high=10_000)
     beta_schedule: str = setting("cosine", "DDPM β schedule (diffusion backbone).",
                                  choices=BETA_SCHEDULES)
+    diffusion_prediction: str = setting(
+        "sample", "What the denoiser predicts (diffusion backbone): sample (x0, as RDT), "
+        "epsilon (the noise, as DDPM and Diffusion Policy) or v (√ᾱ·ε − √(1−ᾱ)·x0, "
+        "Salimans & Ho 2022).", choices=DIFFUSION_PREDICTIONS)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
-from stages.common.schedules import diffusion_alpha_bars
+from stages.common.schedules import DIFFUSION_PREDICTIONS, diffusion_alpha_bars
 from stages.policy import variants
 from stages.policy.encoders import mlp
 from stages.policy.flow import (
@@ -103,7 +103,11 @@ class DiffusionTransformer(nn.Module):
 class DiffusionHead(nn.Module):
     """DDPM over the action chunk with ``train_steps`` noise levels; DDIM in ``sample_steps``.
 
-    Training: k ~ U{0..K−1}, x_k = √ᾱ_k · A + √(1 − ᾱ_k) · ε, loss ‖x̂0(x_k, k) − A‖².
+    Training: k ~ U{0..K−1}, x_k = √ᾱ_k · A + √(1 − ᾱ_k) · ε, and the denoiser's output y is
+    regressed on its ``prediction`` target: A ("sample", x0-prediction as RDT), ε ("epsilon",
+    as DDPM and Diffusion Policy) or v = √ᾱ_k · ε − √(1 − ᾱ_k) · A ("v", Salimans & Ho 2022);
+    the loss is ‖y − target‖². Each gives both estimates (:meth:`estimates`): from ε̂,
+    x̂0 = (x − √(1 − ᾱ) ε̂) / √ᾱ; from v̂, x̂0 = √ᾱ x − √(1 − ᾱ) v̂ and ε̂ = √(1 − ᾱ) x + √ᾱ v̂.
     Sampling (DDIM, η = 0) on the evenly spaced sub-sequence K−1 = k_0 > ... > k_{S−1} = 0:
     ε̂ = (x − √ᾱ_k x̂0) / √(1 − ᾱ_k),  x ← √ᾱ_prev · x̂0 + √(1 − ᾱ_prev) · ε̂  (ᾱ_prev = 1 last).
     """
@@ -111,9 +115,13 @@ class DiffusionHead(nn.Module):
     alpha_bar: torch.Tensor  # ᾱ_k, (K,): a buffer
 
     def __init__(self, action_dim: int, horizon: int, d_model: int, heads: int, layers: int,
-                 train_steps: int = 100, sample_steps: int = 10, schedule: str = "cosine"):
+                 train_steps: int = 100, sample_steps: int = 10, schedule: str = "cosine",
+                 prediction: str = "sample"):
         super().__init__()
-        self.action_dim, self.horizon = action_dim, horizon
+        if prediction not in DIFFUSION_PREDICTIONS:
+            raise ValueError(f"prediction must be one of {', '.join(DIFFUSION_PREDICTIONS)}; "
+                             f"got {prediction!r}")
+        self.action_dim, self.horizon, self.prediction = action_dim, horizon, prediction
         self.train_steps, self.sample_steps = train_steps, min(sample_steps, train_steps)
         self.denoiser = DiffusionTransformer(action_dim, horizon, d_model, heads, layers)
         abar = torch.tensor(diffusion_alpha_bars(train_steps, schedule), dtype=torch.float32)
@@ -125,11 +133,27 @@ class DiffusionHead(nn.Module):
         return {"noise": noise, "k": k}
 
     def error(self, context: torch.Tensor, actions: torch.Tensor, draws: dict) -> torch.Tensor:
-        k = draws["k"]
+        k, noise = draws["k"], draws["noise"]
         abar = self.alpha_bar[k][:, None, None]  # (B, 1, 1)
-        x_k = abar.sqrt() * actions + (1.0 - abar).sqrt() * draws["noise"]
-        x0 = self.denoiser(x_k, k.to(actions.dtype) / self.train_steps, context)
-        return (x0 - actions).square().mean(dim=-1)  # (B, H)
+        x_k = abar.sqrt() * actions + (1.0 - abar).sqrt() * noise
+        y = self.denoiser(x_k, k.to(actions.dtype) / self.train_steps, context)
+        if self.prediction == "sample":
+            target = actions
+        elif self.prediction == "epsilon":
+            target = noise
+        else:
+            target = abar.sqrt() * noise - (1.0 - abar).sqrt() * actions
+        return (y - target).square().mean(dim=-1)  # (B, H)
+
+    def estimates(self, y: torch.Tensor, x: torch.Tensor, abar: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The denoiser's output ``y`` at x_k = ``x`` (ᾱ_k = ``abar``) -> (x̂0, ε̂)."""
+        a, s = abar.sqrt(), (1.0 - abar).sqrt()
+        if self.prediction == "sample":
+            return y, (x - a * y) / s.clamp_min(1e-6)
+        if self.prediction == "epsilon":
+            return (x - s * y) / a.clamp_min(1e-6), y
+        return a * x - s * y, s * x + a * y
 
     @torch.no_grad()
     def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
@@ -139,8 +163,7 @@ class DiffusionHead(nn.Module):
         for i, k in enumerate(ks):
             abar = self.alpha_bar[k]
             t = torch.full((b,), k / self.train_steps, device=dev)
-            x0 = self.denoiser(x, t, context)
-            eps = (x - abar.sqrt() * x0) / (1.0 - abar).sqrt().clamp_min(1e-6)
+            x0, eps = self.estimates(self.denoiser(x, t, context), x, abar)
             abar_prev = self.alpha_bar[ks[i + 1]] if i + 1 < len(ks) else abar.new_tensor(1.0)
             x = abar_prev.sqrt() * x0 + (1.0 - abar_prev).sqrt() * eps
         return x
@@ -268,7 +291,7 @@ def _shape(cfg) -> tuple[int, int, int, int, int]:
 HEADS: dict[str, HeadFactory] = {
     "flow": lambda cfg: FlowHead(*_shape(cfg), steps=cfg.flow_steps),
     "diffusion": lambda cfg: DiffusionHead(*_shape(cfg), cfg.diffusion_steps, cfg.ddim_steps,
-                                           cfg.beta_schedule),
+                                           cfg.beta_schedule, cfg.diffusion_prediction),
     "act": lambda cfg: ACTHead(*_shape(cfg), kl_weight=cfg.act_kl_weight,
                                latent_dim=cfg.act_latent_dim),
 }
