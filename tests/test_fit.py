@@ -118,6 +118,35 @@ def test_the_report_draws_learning_curves_and_the_settings_ablation(tmp_path):
     assert sum(c["eval_variant"] == "nominal (valid scenes)" for c in cells) == 5
 
 
+def test_runs_of_other_settings_are_kept_apart_in_the_bars_and_the_table(tmp_path):
+    """Two runs of one task, backbone and variant: never pooled (only training seeds are), and
+    each run's rows of the success table side by side, its snapshots in order."""
+    from stages.report.curves import with_runs
+    from stages.report.loading import load_result
+    from stages.report.tables import pooled_counts
+
+    arts = [_curve_result(tmp_path, f"{mode}{step}", mode, step, s)
+            for mode, points in (("relative", ((100, 1), (300, 2))),
+                                 ("ee", ((100, 4), (200, 9), (300, 7))))
+            for step, s in points]
+    finals = [r for r in with_runs(load_result(a) for a in arts) if r.final]
+    assert sorted(r.label for r in finals) == ["flow/base (action_mode=ee)",
+                                               "flow/base (action_mode=relative)"]
+    assert pooled_counts(finals) == {
+        ("shaft_in_hole", "nominal (valid scenes)", "flow/base (action_mode=ee)"): (7, 10),
+        ("shaft_in_hole", "nominal (valid scenes)", "flow/base (action_mode=relative)"): (2, 10)}
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    md = (out / "report.md").read_text()
+    table = md[md.index("## Success rates"):].split("\n\n")[1].splitlines()[2:]
+    order = [(row.split(" | ")[4], row.split(" | ")[6]) for row in table]
+    assert order == [("action_mode=ee", "step 100 (10.0 epochs)"),
+                     ("action_mode=ee", "step 200 (20.0 epochs)"),
+                     ("action_mode=ee", "final (30.0 epochs)"),
+                     ("action_mode=relative", "step 100 (10.0 epochs)"),
+                     ("action_mode=relative", "final (30.0 epochs)")]
+
+
 def test_max_demos_trains_on_a_nested_subset_and_says_which(tmp_path):
     """A curve against the number of demos from one dataset: the first n training demos."""
     from stages.policy.checkpoint import load_policy
@@ -201,6 +230,11 @@ def test_the_heads_width_is_a_setting_a_fine_tune_takes_from_its_base(tmp_path):
     other = train.TrainConfig(variant="base", **{**small, "d_model": 64})
     with pytest.raises(BadInput, match=r"pretrained with other d_model \(d_model=32\)"):
         train.run(other, {"dataset": dataset, "base": base}, tmp_path / "u", threads=1)
+    # what a diffusion head predicts is the base's too (its head learned that target)
+    assert train.base_settings(base)["diffusion_prediction"] == "sample"
+    other = train.TrainConfig(variant="base", **small, diffusion_prediction="v")
+    with pytest.raises(BadInput, match=r"other diffusion_prediction \(diffusion_prediction="):
+        train.run(other, {"dataset": dataset, "base": base}, tmp_path / "v", threads=1)
 
 
 MODELS = Path(__file__).resolve().parents[1] / "models"

@@ -278,6 +278,30 @@ def test_ddim_sampler_returns_the_denoisers_x0_in_one_step() -> None:
     torch.testing.assert_close(got, target)
 
 
+@pytest.mark.parametrize("prediction", ["sample", "epsilon", "v"])
+def test_each_diffusion_prediction_samples_the_chunk_its_oracle_knows(prediction) -> None:
+    """A denoiser giving the exact target of its parameterisation (x0, ε or v at the x it is
+    shown) scores zero loss in training, and DDIM (η = 0) lands on the chunk from any noise."""
+    head = DiffusionHead(8, H, 32, 2, 1, train_steps=50, sample_steps=10, prediction=prediction)
+    target = torch.randn(B, H, 8)
+
+    class Oracle(torch.nn.Module):
+        def forward(self, x, t, context):
+            abar = head.alpha_bar[(t * head.train_steps).round().long()][:, None, None]
+            eps = (x - abar.sqrt() * target) / (1 - abar).sqrt()
+            return {"sample": target, "epsilon": eps,
+                    "v": abar.sqrt() * eps - (1 - abar).sqrt() * target}[prediction]
+
+    head.denoiser = Oracle()
+    draws = head.draw(B, torch.Generator().manual_seed(1))
+    err = head.error(torch.zeros(B, 2, 32), target, draws)
+    assert err.abs().max() < 1e-4
+    got = head.sample(torch.zeros(B, 2, 32), torch.Generator().manual_seed(0))
+    torch.testing.assert_close(got, target, atol=1e-3, rtol=1e-3)
+    with pytest.raises(ValueError, match="prediction must be one of sample, epsilon, v"):
+        DiffusionHead(8, H, 32, 2, 1, prediction="x0")
+
+
 def test_diffusion_loss_noises_with_the_schedule() -> None:
     """x_k = √ᾱ A + √(1 − ᾱ) ε: at k with ᾱ ≈ 1 the denoiser sees (almost) the clean chunk."""
     head = DiffusionHead(8, H, 32, 2, 1, train_steps=100, schedule="linear")

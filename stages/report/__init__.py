@@ -41,6 +41,7 @@ from stages.report.curves import (
     learning_curves,
     plot_learning_curves,
     run_labels,
+    with_runs,
 )
 from stages.report.diagnosis import diagnose
 from stages.report.figures import (
@@ -114,8 +115,8 @@ def cells(results) -> list[dict[str, Any]]:
         cell = {"task": r.task, "eval_variant": r.variant, "policy": r.policy,
                 "train_variant": r.train_variant, "seed": r.train_seed,
                 "successes": r.successes, "trials": r.trials}
-        if labels.get(r.source):
-            cell["run"] = labels[r.source]
+        if r.run or labels.get(r.source):
+            cell["run"] = r.run or labels[r.source]
         if r.step is not None:
             cell.update(step=r.step, epochs=r.epochs)
         out.append(cell)
@@ -150,8 +151,8 @@ def run(
         sources = [sources]
     if not sources:
         raise BadInput("report needs at least one eval results artifact (inputs['results'])")
-    results = [load_result(Path(p)) for p in sources]
-    results.sort(key=lambda r: (r.task, r.variant, r.policy, r.train_variant,
+    results = with_runs(load_result(Path(p)) for p in sources)  # runs told apart, not pooled
+    results.sort(key=lambda r: (r.task, r.variant, r.policy, r.train_variant, r.run,
                                 -1 if r.train_seed is None else r.train_seed,
                                 r.step or 0, str(r.source)))
     out_dir = Path(out_dir)

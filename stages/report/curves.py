@@ -41,6 +41,17 @@ def run_labels(results: Iterable[Result]) -> dict[Path, str]:
     return labels
 
 
+def with_runs(results: Iterable[Result]) -> list[Result]:
+    """The results with their ``run`` set (:func:`run_labels`), so that runs of one task,
+    backbone and variant that differ in their settings are never pooled in a bar, a curve or a
+    table: only their training seeds are."""
+    import dataclasses
+
+    results = list(results)
+    labels = run_labels(results)
+    return [dataclasses.replace(r, run=labels.get(r.source, "")) for r in results]
+
+
 @dataclass(frozen=True)
 class Curve:
     """One training run's validation success against epochs."""

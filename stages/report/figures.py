@@ -23,6 +23,16 @@ def _pyplot() -> Any:
     return plt
 
 
+LEGEND_WRAP = 60  # characters a legend line holds: a run's settings wrap rather than widen
+
+
+def _wrapped(label: str) -> str:
+    """A legend entry: a long run name (its settings) on several lines."""
+    import textwrap
+
+    return textwrap.fill(label, LEGEND_WRAP, break_on_hyphens=False)
+
+
 def _save(plt: Any, fig: Any, path: Path, rect: tuple | None = None) -> None:
     """Lay out (within ``rect`` of the figure, if given), write the PNG (110 dpi) and free the
     figure."""
@@ -40,13 +50,21 @@ def plot_success(results: list[Result], path: Path) -> None:
     the Wilson interval is that of the pooled counts. Each run's final policy only: the
     snapshots along a run are the learning curves' (``learning_curves.png``)."""
     plt = _pyplot()
-    pooled = pooled_counts([r for r in results if r.final] or results)
+    shown = [r for r in results if r.final] or results
+    pooled = pooled_counts(shown)
     tasks = sorted({task for task, _, _ in pooled})
     labels = sorted({label for _, _, label in pooled})
     colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
     cols = min(2, len(tasks))
     rows = -(-len(tasks) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(7.0 * cols, 3.2 * rows), squeeze=False)
+    texts = [_wrapped(label) for label in labels]
+    long = any("\n" in t for t in texts)  # runs named by their settings: fewer columns
+    ncol = min(len(labels), cols if long else 4 * cols)
+    lines = sum(max(t.count("\n") + 1 for t in texts[i:i + ncol])
+                for i in range(0, len(texts), ncol))
+    legend_in = 0.35 + 0.2 * lines  # the legend's height [in], below the panels
+    height = 3.2 * rows + legend_in
+    fig, axes = plt.subplots(rows, cols, figsize=(7.0 * cols, height), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         groups = sorted({v for t, v, _ in pooled if t == task})
         present = [label for label in labels if any((task, v, label) in pooled for v in groups)]
@@ -81,13 +99,11 @@ def plot_success(results: list[Result], path: Path) -> None:
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     handles = [plt.Rectangle((0, 0), 1, 1, color=colours[label]) for label in labels]
-    shared = " pooled over training seeds" if len(pooled) < len(results) else ""
+    shared = " pooled over training seeds" if len(pooled) < len(shown) else ""
     fig.suptitle(f"success rate (Wilson 95% interval){shared}")
-    ncol = min(len(labels), 4 * cols)
-    legend_h = (0.35 + 0.22 * -(-len(labels) // ncol)) / (3.2 * rows)  # inches -> figure share
-    fig.legend(handles, labels, fontsize="small", title="policy/train variant",
+    fig.legend(handles, texts, fontsize="small", title="policy/train variant",
                title_fontsize="small", loc="lower center", ncol=ncol)
-    _save(plt, fig, path, rect=(0, legend_h, 1, 1 - 0.35 / (3.2 * rows)))
+    _save(plt, fig, path, rect=(0, legend_in / height, 1, 1 - 0.35 / height))
 
 
 TRAINING_METRIC = "task_loss"  # the loss every variant shares (without the KL term)
@@ -152,7 +168,8 @@ def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
                  fontsize="medium")
     if colours:  # one legend for every panel, outside the data
         handles = [plt.Line2D([], [], color=c, linewidth=2) for c in colours.values()]
-        fig.legend(handles, list(colours), fontsize="small", title="policy/train variant",
+        fig.legend(handles, [_wrapped(x) for x in colours], fontsize="small",
+                   title="policy/train variant",
                    title_fontsize="small", loc="center left", bbox_to_anchor=(1.0, 0.5),
                    frameon=False)
     fig.tight_layout()
@@ -171,13 +188,14 @@ def plot_reliance(runs: list[Run], path: Path) -> bool:
     panels: dict[tuple[str, str], dict[str, list[Series]]] = {}
     for r, series in runs:
         if series.get("reliance/proprio", ([], []))[0]:
-            panels.setdefault((r.task, r.policy), {}).setdefault(r.train_variant, []).append(series)
+            variant = f"{r.train_variant} ({r.run})" if r.run else r.train_variant
+            panels.setdefault((r.task, r.policy), {}).setdefault(variant, []).append(series)
     if not panels:
         return False
     tasks = sorted({t for t, _ in panels})
     policies = sorted({p for _, p in panels})
     variants = sorted({v for per in panels.values() for v in per})
-    colour = {v: f"C{i}" for i, v in enumerate(variants)}
+    colour = {v: f"C{i % 10}" for i, v in enumerate(variants)}
     plt = _pyplot()
     fig, axes = plt.subplots(len(tasks), len(policies), sharex=True, sharey=True,
                              figsize=(3.4 * len(policies) + 1.8, 2.3 * len(tasks) + 0.8),
@@ -203,7 +221,7 @@ def plot_reliance(runs: list[Run], path: Path) -> bool:
         ax.grid(alpha=0.3)
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], color=colour[v], linewidth=2, label=v) for v in variants]
+    handles = [Line2D([], [], color=colour[v], linewidth=2, label=_wrapped(v)) for v in variants]
     handles += [Line2D([], [], color="0.3", linestyle="-", label="swap proprio / torque"),
                 Line2D([], [], color="0.3", linestyle="--", label="swap images")]
     fig.legend(handles=handles, loc="center left", bbox_to_anchor=(1.0, 0.5),

@@ -53,6 +53,9 @@ class Result:
     step: int | None = None  # the training step of the policy rolled out (a snapshot's)
     epochs: float | None = None  # passes over the training samples at ``step``
     train_config: dict[str, Any] | None = None  # every training setting, where given
+    # the settings that tell this run apart from the others of its task, backbone and
+    # variant among the report's results (``curves.run_labels``; set by the report stage)
+    run: str = ""
 
     @property
     def final(self) -> bool:
@@ -65,7 +68,10 @@ class Result:
 
     @property
     def label(self) -> str:
-        return f"{self.policy}/{self.train_variant}"
+        """policy/train variant, and the run's settings where runs differ: what the report's
+        bars, curves and tables keep apart (and pool over training seeds)."""
+        name = f"{self.policy}/{self.train_variant}"
+        return f"{name} ({self.run})" if self.run else name
 
 
 def load_result(source: Path) -> Result:

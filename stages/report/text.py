@@ -23,7 +23,7 @@ def _rows(results: list[Result]) -> tuple[tuple[str, ...], list[tuple[str, ...]]
     """The success table's header and rows: one per result, with its training seed and the
     policy's point along its run (the final policy, or a snapshot's step and epochs), and a
     run column where runs differ in their settings."""
-    labels = run_labels(results)
+    labels = {r.source: r.run for r in results if r.run} or run_labels(results)
     runs = any(labels.get(r.source) for r in results)
     header = (*_HEADER[:4], "run", *_HEADER[4:]) if runs else _HEADER
     rows = []
