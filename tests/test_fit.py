@@ -48,6 +48,12 @@ def test_an_ee_policy_keeps_its_snapshots_and_acts_in_joint_space(ee_run):
     with pytest.raises(BadInput, match="robot0_joint_pos"):
         final.predict({k: v for k, v in obs.items() if k != "robot0_joint_pos"},
                       last_command=np.r_[HOME_Q, 0.04])
+    # only the executed steps: the IK solves no more, and gives the whole chunk's first rows
+    final.reset(7)
+    whole = final.predict(obs, last_command=np.r_[HOME_Q, 0.04])
+    final.reset(7)
+    first = final.predict(obs, last_command=np.r_[HOME_Q, 0.04], steps=2)
+    assert first.shape == (2, 8) and np.array_equal(first, whole[:2])
 
 
 def test_eval_rolls_out_a_snapshot_and_says_its_epochs(ee_run, tmp_path):

@@ -136,3 +136,32 @@ def test_jam_is_plain_in_tau_ext():
     truth = np.linalg.norm(geom_contact_force(env.model, env.data, env.model.geom("robot/shaft").id))
     assert force[2] > 5.0, force  # the fixture pushes the shaft up
     assert abs(np.linalg.norm(force) - truth) < 0.1 * truth, (force, truth)
+
+
+@pytest.mark.parametrize("rate_hz", [20.0, 50.0])  # 50 Hz: periods without a camera tick
+def test_frames_not_looked_at_are_not_rendered_and_the_rest_are_the_same(rate_hz, monkeypatch):
+    """``Env.step(look=False)`` skips the period's frame (unless a later observation holds it):
+    every observation that is looked at has the same images, bit for bit, as when every
+    period renders, and the state is untouched by what was not rendered."""
+    task = get_task("shaft_in_hole")
+    every, lazy = (Env(task, camera_size=32, rate_hz=rate_hz) for _ in range(2))
+    renders = []
+    monkeypatch.setattr(lazy, "render_frame", lambda: renders.append(lazy.ticks)
+                        or Env.render_frame(lazy))
+    obs = every.reset(3)
+    lazy.reset(3)
+    action = np.r_[obs["robot0_joint_pos"] + 0.05, 0.02]
+    steps = 12
+    for k in range(steps):
+        look = k % 4 == 3
+        a, b = every.step(action), lazy.step(action, look=look)
+        assert (("agentview_image" in b) == look) and ("agentview_image" in a)
+        for key in a if look else ("robot0_joint_pos", "robot0_joint_torque"):
+            assert np.array_equal(a[key], b[key]), (k, key)
+    assert np.array_equal(every.data.qpos, lazy.data.qpos)
+    if rate_hz == 20.0:  # a camera tick in every period: only the looked-at ones rendered
+        assert len(renders) == 1 + steps // 4
+    else:
+        assert 1 + steps // 4 < len(renders) < 1 + steps
+    every.close()
+    lazy.close()

@@ -259,8 +259,11 @@ def _trial(job: tuple) -> dict[str, Any]:
         _CACHE.clear()
         _CACHE[key] = (policy, env)
     policy, env = _CACHE[key]
+    # with temporal ensembling every entry of a chunk is used; else only the executed ones
+    steps = None if config.temporal_ensemble else config.action_steps
+
     def plan(k: int, obs: dict, last_command: np.ndarray) -> np.ndarray:
-        return policy.predict(policy.resized(obs), last_command=last_command)
+        return policy.predict(policy.resized(obs), last_command=last_command, steps=steps)
 
     policy.reset(seed)
     # one torch thread wherever the trial runs: a matmul's sums split over threads round

@@ -217,7 +217,7 @@ class Policy:
         return frame
 
     def predict(self, obs: dict[str, np.ndarray], instruction: str | None = None,
-                last_command: np.ndarray | None = None) -> np.ndarray:
+                last_command: np.ndarray | None = None, steps: int | None = None) -> np.ndarray:
         """One observation -> the commands a_k..a_{k+H-1}, float32 (H, 8), absolute, in dataset
         units (q_d [rad], gripper [m]); execute them under the action contract (:mod:`stages.sim.command`).
 
@@ -227,7 +227,9 @@ class Policy:
         the measured joints. last_command: the last command sent to the follower (7 or 8,),
         which a relative chunk is added to and an ee chunk's IK starts from (``Env.command``
         in the simulation). A policy with an observation history (``obs_steps`` > 1) reads
-        the frames :meth:`observe` kept before this one too.
+        the frames :meth:`observe` kept before this one too. steps: only the chunk's first
+        ``steps`` commands (those executed before the next prediction: an ee chunk's IK solves
+        no more; the same numbers as the whole chunk's first rows); None: all H.
         """
         dev = self.net.device
         if self.action_mode in ("relative", "ee") and last_command is None:
@@ -250,7 +252,7 @@ class Policy:
         proprio = stacked(PROPRIO)
         lang = self._language(instruction)[None]  # (1, 384)
         sampled = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
-        chunk = sampled[0].cpu().numpy().astype(np.float32)  # (H, A)
+        chunk = sampled[0].cpu().numpy().astype(np.float32)[:steps]  # (H or steps, A)
         return to_absolute(chunk, self.action_mode, last_command, joint_pos)
 
 

@@ -149,17 +149,27 @@ class Env:
         self.ticks += 1
         self.task.on_tick(self)
 
-    def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        """Send ``action`` (8,) and run one policy period; the observation at t_{k+1}."""
+    def step(self, action: np.ndarray, look: bool = True) -> dict[str, np.ndarray]:
+        """Send ``action`` (8,) and run one policy period; the observation at t_{k+1}.
+
+        ``look`` False: the caller will not look at this observation's images (a rollout
+        between re-plans), so the camera frame of this period is not rendered, unless it is
+        the one a later observation holds (the next period has no camera tick of its own),
+        and the observation carries no images. Every observation that is looked at has the
+        very frame it would have had: rendering reads the state and never changes it."""
         self.send(action)
         end = self.ticks + self.period_ticks
-        frame_at = (last_camera_tick(end, CAMERA_RATE_HZ, self.dt_s)
-                    if self.renderer is not None else -1)
+        frame_at = -1
+        if self.renderer is not None:
+            frame_at = last_camera_tick(end, CAMERA_RATE_HZ, self.dt_s)
+            held = last_camera_tick(end + self.period_ticks, CAMERA_RATE_HZ, self.dt_s) <= end
+            if not (look or held):
+                frame_at = -1
         for _ in range(self.period_ticks):
             self.tick()
             if self.ticks == frame_at:
                 self.render_frame()
-        return self.observe()
+        return self.observe(images=look)
 
     def move(self, action: np.ndarray, duration_s: float) -> dict[str, np.ndarray]:
         """Go to ``action`` (8,) along a minimum-jerk ramp of commands over ``duration_s``, then
@@ -209,10 +219,11 @@ class Env:
         rot = R.T @ np.asarray(W_R)
         return np.r_[p, rot[:, 0], rot[:, 1]].astype(np.float32)
 
-    def observe(self) -> dict[str, np.ndarray]:
-        """Low-dim observations plus each camera's latest frame (keys ``<camera>_image``)."""
+    def observe(self, images: bool = True) -> dict[str, np.ndarray]:
+        """Low-dim observations plus (``images``) each camera's latest frame (keys
+        ``<camera>_image``)."""
         obs = self.lowdim()
-        for name, frame in self._frames.items():
+        for name, frame in (self._frames.items() if images else ()):
             obs[f"{name}_image"] = frame
         return obs
 

@@ -68,7 +68,9 @@ def rollout(env, plan: Planner, seed: int, split: str = "eval", *, action_steps:
         if observe is not None:
             observe(obs, env.command.copy())
         action = queue.pop()
-        obs = env.step(action)
+        # the images are looked at only where a chunk is predicted next, a history is kept or
+        # the trial is filmed: the frames between re-plans are not rendered (Env.step's look)
+        obs = env.step(action, look=video or observe is not None or queue.due())
         commands.append(np.asarray(action, dtype=np.float64))
         trace["t"].append(env.time_s)
         trace["tau"].append(obs["robot0_joint_torque"])
