@@ -134,17 +134,19 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
         convert = converts[task]
         for policy in t.policies:
             features: dict[str, Step] = {}  # one cache per (base, dataset): variants, seeds share
-            for variant, seed, run in ((v, s, r) for v in t.variants
-                                       if t.trains(policy, variant=v, task=task)
-                                       for s in t.seeds_for(v, task) for r in t.runs or ("",)):
+            for variant, seed, (run, settings, base_run) in (
+                    (v, s, r) for v in t.variants if t.trains(policy, variant=v, task=task)
+                    for s in t.seeds_for(v, task) for r in t.runs_for(v)):
                     run_name = f"{task} {policy}/{variant} seed {seed}" + (
                         f" run {run}" if run else "")
                     # a run's settings win over the table's; its `pretrain` table is its base's
-                    extra = {k: x for k, x in t.runs.get(run, {}).items() if k != "pretrain"}
+                    extra = {k: x for k, x in settings.items() if k != "pretrain"}
                     values = {k: x for k, x in t.values.items() if k not in extra}
-                    where = f"recipe {src}: [train]" + (f" runs.{run}" if run else "")
+                    where = f"recipe {src}: [train]" + (
+                        "" if not run else f" runs.{run}" if run == base_run
+                        else f" grid (run '{run}')")
                     base = None if t.from_scratch else bases.get(
-                        (policy, run if run in own else ""))
+                        (policy, base_run if base_run in own else ""))
                     adopted = {} if base is None else from_base(
                         base, impls["train"].config_cls,
                         {**{k: x for k, x in values.items() if x is not None}, **t.options,
@@ -160,7 +162,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         if base.id not in features:
                             features[base.id] = Step(
                                 f"features {task} {policy}" + (
-                                    f" run {run}" if run in own else ""), "features",
+                                    f" run {base_run}" if base_run in own else ""), "features",
                                 make_config(impls["features"], {}, None, f"recipe {src}"),
                                 inputs={"dataset": convert.id, "base": base.id})
                             steps.append(features[base.id])

@@ -21,6 +21,8 @@ example)::
                policies_per_variant = {vib = ["flow"]},
                runs = {joint = {action_mode = "relative"},   # each run trains the grid once
                        coarse = {pretrain = {keypoint_stride = 16}}}  # a base of its own
+               grid = {t_decay_fraction = [0.1, 0.3]},   # each combination a run of its own
+               grid_variants = ["craft"],   # the variants the grid trains (default: all)
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
                splits = ["eval", "train"]   # also roll out on the demos' own scenes
                policies_per_variant = {ood-task = ["flow"]}  # backbones evaluated on a variant
@@ -44,6 +46,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
+from craft_cli.recipe_grid import check_grid, grid_runs
 from craft_cli.recipe_table import Table, config_keys, keys_of
 from stages.collect import CollectConfig
 from stages.common.backends import Runtime, check_backend
@@ -141,6 +144,13 @@ class TrainTable(StageTable):
         "a run's `pretrain` table gives it a base of its own (pretraining settings over "
         "[pretrain.options], e.g. { pretrain = { keypoint_stride = 16 } }); a fine-tune takes "
         "its base's action space and shapes. Default: one run.")
+    grid: Mapping[str, Any] = setting(
+        {}, "setting -> the values it takes: every combination is a run of its own (each of "
+        "`runs` once per combination), named by its values, e.g. { lambda_calibrate = [0.01, "
+        "0.1, 1.0], t_decay_fraction = [0.1, 0.3] }: six runs; the report tells them apart "
+        "(craft_cli/recipe_grid.py).")
+    grid_variants: tuple[str, ...] = setting(
+        (), "The variants the grid trains (default: every variant); the others once per run.")
     workers: int = setting(
         1, "Trainings run at once, each in a process of its own on one thread (not in the "
         "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
@@ -150,6 +160,11 @@ class TrainTable(StageTable):
         if task is not None and task in self.seeds_per_task:
             return self.seeds_per_task[task]
         return self.seeds_per_variant.get(variant, self.seeds)
+
+    def runs_for(self, variant: str) -> list[tuple[str, dict[str, Any], str]]:
+        """(run name, its training settings, the run whose base it takes) of every run
+        ``variant`` trains: ``runs`` (or one unnamed run), each once per grid combination."""
+        return grid_runs(self.runs, self.grid, self.grid_variants, variant)
 
     def trains(self, policy: str, variant: str, task: str | None = None) -> bool:
         if task is not None and variant not in self.variants_per_task.get(task, (variant,)):
@@ -262,6 +277,7 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
                           f"{', '.join(unknown)}, not in [train] variants "
                           f"({', '.join(train.variants)})")
 
+    check_grid(t, train.grid, train.grid_variants, train.variants)
     for name, run in train.runs.items():
         if not isinstance(run, Mapping):
             raise t.error(f"{t.where('runs')}: '{name}' must be a table of training settings, "

@@ -1,0 +1,81 @@
+"""A recipe's grid of training settings (``[train] grid``, craft_cli/recipe_grid.py): every
+combination a run of its own for the variants it names, beside ``runs``; bad grids named."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+from test_recipe import error, parse
+
+from stages.common.errors import BadInput
+
+TEXT = """
+[collect]
+task = "shaft_in_hole"
+[pretrain]
+steps = 5
+[train]
+variants = ["base", "craft"]
+steps = 3
+grid = { lambda_calibrate = [0.01, 0.1, 1.0], t_decay_fraction = [0.1, 0.3] }
+grid_variants = ["craft"]
+"""
+
+
+def _trains(text: str) -> list:
+    from craft_cli.pipeline import load_stage
+    from craft_cli.planning import plan_recipe
+
+    plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
+    return [s for s in plan.steps if s.stage == "train"]
+
+
+def test_every_combination_is_a_run_of_its_own_for_the_grid_variants() -> None:
+    trains = _trains(TEXT)
+    base = [s for s in trains if s.config.variant == "base"]
+    craft = [s for s in trains if s.config.variant == "craft"]
+    assert [s.id for s in base] == ["train shaft_in_hole flow/base seed 0"]
+    assert len(craft) == 6
+    assert {(s.config.lambda_calibrate, s.config.t_decay_fraction) for s in craft} == {
+        (a, b) for a in (0.01, 0.1, 1.0) for b in (0.1, 0.3)}
+    assert craft[0].id == ("train shaft_in_hole flow/craft seed 0 run lambda_calibrate=0.01 "
+                           "t_decay_fraction=0.1")
+    assert {s.inputs["base"] for s in trains} == {"pretrain flow"}  # a grid never pretrains
+    # without grid_variants every variant trains the grid
+    assert len(_trains(TEXT.replace('grid_variants = ["craft"]\n', ""))) == 12
+
+
+def test_a_grid_multiplies_the_runs_and_keeps_each_runs_base() -> None:
+    text = TEXT.replace("steps = 3\n", 'steps = 3\nruns = { a = {}, b = { pretrain = '
+                        '{ keypoint_stride = 16 }, lr = 1e-3 } }\n')
+    trains = _trains(text)
+    craft = [s for s in trains if s.config.variant == "craft"]
+    assert len(craft) == 12 and len([s for s in trains if s.config.variant == "base"]) == 2
+    b = [s for s in craft if s.id.split(" run ")[1].startswith("b ")]
+    assert len(b) == 6 and all(s.config.lr == 1e-3 for s in b)
+    assert {s.inputs["base"] for s in b} == {"pretrain flow run b"}
+    assert {s.inputs["base"] for s in craft if s not in b} == {"pretrain flow"}
+
+
+@pytest.mark.parametrize(("grid", "expected"), [
+    ('grid = { lambda_calibrate = 1.0 }',
+     r"'grid' in \[train\]: 'lambda_calibrate' must be a non-empty array of its values, got"),
+    ('grid = { lambda_calibrate = [] }', "must be a non-empty array"),
+    ('grid = { lambda_calibrate = [0.1, 0.1] }', "'lambda_calibrate' lists a value twice"),
+    ('grid = { pretrain = [1] }', "'pretrain' cannot be a grid's"),
+    ('grid = { lambda_calibrate = [0.1] }\ngrid_variants = ["vib"]',
+     r"'grid_variants' in \[train\] names 'vib', not in \[train\] variants \(base, craft\)"),
+    ('grid_variants = ["craft"]', r"'grid_variants' in \[train\] needs 'grid'"),
+])
+def test_a_bad_grid_is_named(grid: str, expected: str) -> None:
+    lines = [x for x in TEXT.splitlines() if not x.startswith("grid")]
+    text = "\n".join(lines).replace("steps = 3", f"steps = 3\n{grid}")
+    assert re.search(expected, error(text))
+
+
+def test_a_bad_value_in_the_grid_names_its_run() -> None:
+    text = TEXT.replace("[0.01, 0.1, 1.0]", '[0.01, "x"]')
+    with pytest.raises(BadInput, match=r"\[train\] grid \(run 'lambda_calibrate=x "
+                       r"t_decay_fraction=0.1'\): train.lambda_calibrate must be a number"):
+        _trains(text)
