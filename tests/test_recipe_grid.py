@@ -79,3 +79,40 @@ def test_a_bad_value_in_the_grid_names_its_run() -> None:
     with pytest.raises(BadInput, match=r"\[train\] grid \(run 'lambda_calibrate=x "
                        r"t_decay_fraction=0.1'\): train.lambda_calibrate must be a number"):
         _trains(text)
+
+
+def _result(root, name: str, train: dict, step: int, successes: int):
+    import json
+
+    art = root / name
+    art.mkdir()
+    (art / "results.json").write_text(json.dumps({
+        "task": "shaft_in_hole", "variant": "nominal", "policy": "flow", "train_variant": "craft",
+        "trials": 10, "successes": successes, "seeds": list(range(5000, 5010)), "split": "valid",
+        "seed_stream": "eval", "trial_records": [],
+        "checkpoint": {"steps": 300, "seed": 0, "step": step, "epochs": step / 10,
+                       "train": {"seed": 0, "steps": 300, **train}}}))
+    return art
+
+
+def test_the_report_tabulates_a_grid_of_two_settings(tmp_path) -> None:
+    import json
+
+    from stages import report
+
+    arts = []
+    for i, (lam, frac) in enumerate((a, b) for a in (0.01, 0.1, 1.0) for b in (0.1, 0.3)):
+        train = {"lambda_calibrate": lam, "t_decay_fraction": frac}
+        arts += [_result(tmp_path, f"r{i}a", train, 150, i), _result(tmp_path, f"r{i}b", train,
+                                                                     300, i + 1)]
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    md = (out / "report.md").read_text()
+    assert "## The grid: shaft_in_hole, flow/craft (validation scenes)" in md
+    assert ("| lambda_calibrate \\ t_decay_fraction | t_decay_fraction=0.1 | "
+            "t_decay_fraction=0.3 |") in md
+    # run 3 (λ 0.1, T 0.3): final 4/10, along its curve 3 + 4 of 20
+    assert "| lambda_calibrate=0.1 | 3/10 · 5/20 | 4/10 · 7/20 |" in md
+    (grid,) = json.loads((out / "summary.json").read_text())["grids"]
+    assert grid["settings"] == ["lambda_calibrate", "t_decay_fraction"]
+    assert {"values": ["1.0", "0.3"], "final": [6, 10], "curve": [11, 20]} in grid["cells"]

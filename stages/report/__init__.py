@@ -35,9 +35,11 @@ from stages.report.curves import (
     ABLATION_NOTE,
     CURVE_HEADER,
     CURVE_NOTE,
+    GRID_NOTE,
     Curve,
     ablation_rows,
     curve_rows,
+    grids,
     learning_curves,
     plot_learning_curves,
     run_labels,
@@ -131,7 +133,9 @@ def fit_sections(curves: list[Curve], figure: bool) -> list[tuple]:
     return [("Learning curves (validation scenes)", CURVE_NOTE, CURVE_HEADER, curve_rows(curves),
              "learning_curves.png" if figure else None),
             ("What each setting bought (validation scenes)", ABLATION_NOTE, ABLATION_HEADER,
-             ablation_rows(curves))]
+             ablation_rows(curves)),
+            *((f"The grid: {g.task}, {g.policy}/{g.train_variant} (validation scenes)",
+               GRID_NOTE, *g.table()) for g in grids(curves))]
 
 
 def run(
@@ -195,6 +199,11 @@ def run(
         "html": html_path.name,
         "figures": [f.name for f in figures],
         "tables": {t.name: {"rows": t.rows, "missing": t.missing} for t in tables},
+        "grids": [{"task": g.task, "policy": g.policy, "train_variant": g.train_variant,
+                   "settings": list(g.keys), "cells": [
+                       {"values": [r, c][:len(g.keys)], "final": list(v[:2]),
+                        "curve": list(v[2:])} for (r, c), v in g.cells.items()]}
+                  for g in grids(curves)],
         "learning_curves": [{"task": c.task, "policy": c.policy, "train_variant": c.train_variant,
                              "run": c.label, "seed": c.train_seed,
                              "points": [list(p) for p in c.points]} for c in curves],

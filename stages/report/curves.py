@@ -120,6 +120,74 @@ def ablation_rows(curves: list[Curve]) -> list[tuple[str, ...]]:
     return rows
 
 
+@dataclass(frozen=True)
+class Grid:
+    """The runs of one task, backbone and variant that differ in one or two settings (a
+    recipe's ``[train] grid``), as a table: a row per value of the first setting, a column
+    per value of the second; each cell the final policy's validation success and the sum
+    along its curve (training seeds summed)."""
+
+    task: str
+    policy: str
+    train_variant: str
+    keys: tuple[str, ...]  # the one or two settings, rows first
+    rows: tuple[str, ...]  # the first setting's values
+    columns: tuple[str, ...]  # the second's ("" with one setting)
+    cells: dict[tuple[str, str], tuple[int, int, int, int]]  # -> final s, n; curve S, N
+
+    def table(self) -> tuple[tuple[str, ...], list[tuple[str, ...]]]:
+        corner = " \\ ".join(self.keys)
+        header = (corner, *(f"{self.keys[1]}={c}" if c else "validation" for c in self.columns))
+
+        def cell(key: tuple[str, str]) -> str:
+            if key not in self.cells:
+                return "—"
+            s, n, total, trials = self.cells[key]
+            return f"{s}/{n} · {total}/{trials}"
+        return header, [(f"{self.keys[0]}={r}", *(cell((r, c)) for c in self.columns))
+                        for r in self.rows]
+
+
+def _ordered(values: Iterable[str]) -> tuple[str, ...]:
+    """Setting values in their order: numbers by value, the rest as text."""
+    def key(v: str) -> tuple[int, float, str]:
+        try:
+            return (0, float(v), "")
+        except ValueError:
+            return (1, 0.0, v)
+    return tuple(sorted(set(values), key=key))
+
+
+def grids(curves: list[Curve]) -> list[Grid]:
+    """Every (task, backbone, variant) whose two or more runs are named by the same one or two
+    settings: the grid of their validation successes."""
+    groups: dict[tuple[str, str, str], list[Curve]] = {}
+    for c in curves:
+        if c.label:
+            groups.setdefault((c.task, c.policy, c.train_variant), []).append(c)
+    out = []
+    for (task, policy, variant), members in groups.items():
+        parsed = [dict(kv.split("=", 1) for kv in c.label.split(", ")) for c in members]
+        keys = tuple(sorted({k for p in parsed for k in p}))
+        if len(members) < 2 or len(keys) > 2 or any(tuple(sorted(p)) != keys for p in parsed):
+            continue
+        cells: dict[tuple[str, str], tuple[int, int, int, int]] = {}
+        for c, p in zip(members, parsed):
+            at = (p[keys[0]], p[keys[1]] if len(keys) == 2 else "")
+            s, n, total, trials = cells.get(at, (0, 0, 0, 0))
+            cells[at] = (s + c.last[1], n + c.last[2], total + sum(x[1] for x in c.points),
+                         trials + sum(x[2] for x in c.points))
+        out.append(Grid(task, policy, variant, keys, _ordered(a for a, _ in cells),
+                        _ordered(b for _, b in cells), cells))
+    return out
+
+
+GRID_NOTE = ("The runs of a recipe's grid of settings on the validation scenes: each cell is "
+             "the final policy's successes/trials · the successes/trials summed over every "
+             "point of its learning curve (training seeds summed); a setting is chosen here, "
+             "never on the reported eval scenes.")
+
+
 CURVE_NOTE = ("Success on the validation scenes (eval seeds from 5000: every setting is chosen "
               "on these, none on the reported eval scenes) against the epochs the policy had "
               "trained: the final policy and the snapshots kept along each run. A run is named "
