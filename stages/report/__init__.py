@@ -12,7 +12,8 @@ that check the numbers: task, eval_variant, policy, train_variant, seed, success
 The stage is split by concept: :mod:`.loading` (results.json, metrics/reliance logs),
 :mod:`.tables` (the paper's Tables I–III and numbers, pooling over training seeds),
 :mod:`.figures` (the PNGs), :mod:`.reintegration` (each CRAFT run's end-of-training image
-reliance against its base run's: did vision come back?), :mod:`.diagnosis` (where each task
+reliance against its base run's: did vision come back?), :mod:`.paired` (a variant against
+base trial against trial on the same scenes, with a bootstrap interval), :mod:`.diagnosis` (where each task
 fails: base beside its training scenes, ``privileged`` and ``privileged-force``) and
 :mod:`.text` (markdown and HTML);
 this module keeps the stage's config and :func:`run`.
@@ -61,6 +62,7 @@ from stages.report.loading import (
     read_runs,
     training_runs,
 )
+from stages.report.paired import PAIRED_HEADER, PAIRED_NOTE, paired_comparisons, paired_rows
 from stages.report.reintegration import reintegration as reintegration_of
 from stages.report.tables import (
     ABLATION_ROWS,
@@ -186,7 +188,11 @@ def run(
     curves_png = out_dir / "learning_curves.png"
     if plot_learning_curves(curves, curves_png):
         figures.append(curves_png)
+    pairs = paired_comparisons(results)
     sections = fit_sections(curves, curves_png in figures)
+    if pairs:
+        sections.insert(0, ("Paired comparisons (held-out scenes)", PAIRED_NOTE, PAIRED_HEADER,
+                            paired_rows(pairs)))
     progress(2, 3, "report: markdown")
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
@@ -199,6 +205,8 @@ def run(
         "html": html_path.name,
         "figures": [f.name for f in figures],
         "tables": {t.name: {"rows": t.rows, "missing": t.missing} for t in tables},
+        "paired": [{**dataclasses.asdict(p), "reading": p.reading, "claim": p.claim}
+                   for p in pairs],
         "grids": [{"task": g.task, "policy": g.policy, "train_variant": g.train_variant,
                    "settings": list(g.keys), "cells": [
                        {"values": [r, c][:len(g.keys)], "final": list(v[:2]),

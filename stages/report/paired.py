@@ -1,0 +1,136 @@
+"""Paired comparisons: a variant against base on the same scenes, with a bootstrap interval.
+
+Every variant of a task is rolled out on the same eval scenes (seeds), so a difference in
+success between two variants is measured trial against trial: per training seed s, the
+difference d_s = mean over the scenes both rolled out of (success_a − success_b), and
+Δ = the mean of d_s over the training seeds both trained. Its 95% interval is a bootstrap
+over scenes within seeds (``BOOTSTRAP`` resamples; in each, every seed's scenes are drawn with
+replacement, the same draw for both variants — the pairing — and Δ is recomputed), the
+percentile interval. A reading says what the interval can: "holds" where it lies above 0,
+"does not hold" where below, "cannot be told" where it holds 0.
+
+Only held-out eval scenes (not the diagnostics' train or validation scenes), final policies,
+and runs of the same name (a recipe's ``runs``/``grid``) are paired.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from stages.report.loading import Result, on_eval_scenes
+
+BOOTSTRAP = 2000  # resamples of the scenes
+BOOTSTRAP_SEED = 0  # the bootstrap's own generator: the same report from the same results
+COMPARISONS = (("craft", "base"), ("vib", "base"), ("force", "base"), ("craft", "vib"),
+               ("craft", "factr"))
+# the paper's claim for a comparison on nominal trials, in points (its Tables I and III)
+PAPER_CLAIMS = {("craft", "base", "flow"): "+35.4 pp (π0, Table I, 5 tasks)",
+                ("craft", "base", "diffusion"): "+25.7 pp (RDT, Table I, 5 tasks)",
+                ("vib", "base", "flow"): "+26.7 pp (Table III, 3 tasks)",
+                ("craft", "vib", "flow"): "+10.0 pp (Table III, 3 tasks)"}
+PAPER_OOD_CLAIM = "+36.25 pp (π0, Table II: 22.5% → 58.75%)"
+
+
+@dataclass(frozen=True)
+class Paired:
+    task: str
+    eval_variant: str
+    policy: str
+    a: str  # the train variant compared ...
+    b: str  # ... against this one
+    run: str
+    seeds: tuple[int | None, ...]  # the training seeds both trained
+    scenes: int  # scenes both rolled out, summed over the seeds
+    rate_a: float
+    rate_b: float
+    delta: float  # Δ, in [-1, 1]
+    low: float
+    high: float
+
+    @property
+    def reading(self) -> str:
+        if self.low > 0:
+            return "holds"
+        if self.high < 0:
+            return "does not hold"
+        return "cannot be told"
+
+    @property
+    def claim(self) -> str:
+        if self.eval_variant != "nominal":
+            return PAPER_OOD_CLAIM if (self.a, self.b, self.policy) == ("craft", "base", "flow") \
+                else "—"
+        return PAPER_CLAIMS.get((self.a, self.b, self.policy), "—")
+
+
+def _outcomes(results: list[Result]) -> dict[tuple, dict[int | None, dict[int, float]]]:
+    """(task, eval variant, policy, train variant, run) -> training seed -> scene -> success."""
+    out: dict[tuple, dict[int | None, dict[int, float]]] = {}
+    for r in results:
+        if not r.final or r.split != "eval" or not on_eval_scenes(r.variant):
+            continue
+        key = (r.task, r.variant, r.policy, r.train_variant, r.run)
+        scenes = out.setdefault(key, {}).setdefault(r.train_seed, {})
+        for rec in r.records:
+            if isinstance(rec.get("seed"), int) and "success" in rec:
+                scenes[rec["seed"]] = float(bool(rec["success"]))
+    return out
+
+
+def paired_comparisons(results: list[Result]) -> list[Paired]:
+    """Every comparison of :data:`COMPARISONS` the results hold both sides of, per task, eval
+    variant, backbone and run, sorted by them."""
+    import numpy as np
+
+    outcomes = _outcomes(results)
+    rows = []
+    for (task, variant, policy, train_variant, run), by_seed in sorted(
+            outcomes.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        for a, b in COMPARISONS:
+            if train_variant != a or (task, variant, policy, b, run) not in outcomes:
+                continue
+            other = outcomes[(task, variant, policy, b, run)]
+            seeds = tuple(sorted((s for s in by_seed if s in other), key=str))
+            pairs = []  # per seed: (a's, b's) successes on the scenes both rolled out
+            for s in seeds:
+                scenes = sorted(set(by_seed[s]) & set(other[s]))
+                if scenes:
+                    pairs.append((np.array([by_seed[s][x] for x in scenes]),
+                                  np.array([other[s][x] for x in scenes])))
+            if not pairs:
+                continue
+            rng = np.random.default_rng(BOOTSTRAP_SEED)
+            draws = np.zeros(BOOTSTRAP)
+            for xa, xb in pairs:
+                idx = rng.integers(0, len(xa), size=(BOOTSTRAP, len(xa)))
+                draws += (xa[idx] - xb[idx]).mean(axis=1)
+            draws /= len(pairs)
+            low, high = np.percentile(draws, [2.5, 97.5])
+            rows.append(Paired(
+                task, variant, policy, a, b, run, seeds, sum(len(x) for x, _ in pairs),
+                float(np.mean([x.mean() for x, _ in pairs])),
+                float(np.mean([y.mean() for _, y in pairs])),
+                float(np.mean([(x - y).mean() for x, y in pairs])), float(low), float(high)))
+    return rows
+
+
+PAIRED_HEADER = ("task", "eval variant", "backbone", "comparison", "training seeds",
+                 "scenes × seeds", "success", "Δ", "95% CI (bootstrap)", "reading",
+                 "the paper's claim")
+PAIRED_NOTE = ("Each comparison trial against trial on the same held-out scenes: Δ is the mean "
+               "over training seeds of the per-seed difference in success over the scenes both "
+               "variants rolled out; its 95% interval a bootstrap over scenes within seeds "
+               f"({BOOTSTRAP} resamples, the same draw for both sides). The reading: holds "
+               "(interval above 0), does not hold (below), cannot be told (it holds 0). The "
+               "paper's claims are real-robot averages over its tasks, for context.")
+
+
+def paired_rows(rows: list[Paired]) -> list[tuple[str, ...]]:
+    def pp(x: float) -> str:
+        return f"{100 * x:+.1f} pp"
+
+    return [(p.task, p.eval_variant, p.policy,
+             f"{p.a} − {p.b}" + (f" ({p.run})" if p.run else ""),
+             ", ".join("—" if s is None else str(s) for s in p.seeds), str(p.scenes),
+             f"{100 * p.rate_a:.0f}% vs {100 * p.rate_b:.0f}%", pp(p.delta),
+             f"[{pp(p.low)}, {pp(p.high)}]", p.reading, p.claim) for p in rows]
