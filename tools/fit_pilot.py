@@ -67,7 +67,7 @@ def main() -> None:
                      {"dataset": args.dataset, "base": base}, feats, threads=1)
     policy = stage("train")
     if not (policy / "model.safetensors").is_file():
-        config = TrainConfig(**{**ee, **base_settings(base)}, variant=args.variant,
+        config = TrainConfig(**{**ee, **base_settings(base, head=True)}, variant=args.variant,
                              steps=args.steps, encoder="frozen", snapshots=True, checkpoints=6,
                              obs_steps=args.obs_steps, proprio=args.proprio,
                              precision=args.precision)
