@@ -237,8 +237,8 @@ def test_the_heads_width_is_a_setting_a_fine_tune_takes_from_its_base(tmp_path):
     with pytest.raises(BadInput, match=r"pretrained with other d_model \(d_model=32\)"):
         train.run(other, {"dataset": dataset, "base": base}, tmp_path / "u", threads=1)
     # what a diffusion head predicts is the base's too (its head learned that target)
-    assert train.base_settings(base)["diffusion_prediction"] == "sample"
-    other = train.TrainConfig(variant="base", **small, diffusion_prediction="v")
+    assert train.base_settings(base)["diffusion_prediction"] == "v"
+    other = train.TrainConfig(variant="base", **small, diffusion_prediction="sample")
     with pytest.raises(BadInput, match=r"other diffusion_prediction \(diffusion_prediction="):
         train.run(other, {"dataset": dataset, "base": base}, tmp_path / "v", threads=1)
 

@@ -76,7 +76,13 @@ def training_settings(ckpt_dir: Path) -> dict | None:
         trained = json.loads((Path(ckpt_dir) / CONFIG_FILE).read_text())["train"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return trained if isinstance(trained, dict) else None
+    if not isinstance(trained, dict):
+        return None
+    # what a diffusion head was trained to predict before it was a setting: x0 ("sample")
+    return {"diffusion_prediction": LEGACY_PREDICTION, **trained}
+
+
+LEGACY_PREDICTION = "sample"  # a checkpoint's diffusion_prediction where it records none
 
 
 def load_model(ckpt_dir: Path) -> tuple[PolicyNet, torch.Tensor, dict]:

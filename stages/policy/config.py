@@ -209,9 +209,10 @@ class DiffusionConfig:
     beta_schedule: str = setting("cosine", "DDPM β schedule (diffusion backbone).",
                                  choices=BETA_SCHEDULES)
     diffusion_prediction: str = setting(
-        "sample", "What the denoiser predicts (diffusion backbone): sample (x0, as RDT), "
-        "epsilon (the noise, as DDPM and Diffusion Policy) or v (√ᾱ·ε − √(1−ᾱ)·x0, "
-        "Salimans & Ho 2022).", choices=DIFFUSION_PREDICTIONS)
+        "v", "What the denoiser predicts (diffusion backbone): v (√ᾱ·ε − √(1−ᾱ)·x0, Salimans "
+        "& Ho 2022; chosen on usb_insertion's validation scenes, docs/fit.md), sample (x0, as "
+        "RDT) or epsilon (the noise, as DDPM and Diffusion Policy).",
+        choices=DIFFUSION_PREDICTIONS)
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,8 @@ class ModelConfig:
     diffusion_steps: int = 100  # DDPM noise levels K in training (diffusion)
     ddim_steps: int = 10  # DDIM steps at inference (diffusion)
     beta_schedule: str = "cosine"  # DDPM β schedule: cosine | linear (diffusion)
-    diffusion_prediction: str = "sample"  # the denoiser's target: sample | epsilon | v
+    # the denoiser's target: sample | epsilon | v (a checkpoint from before the setting: sample)
+    diffusion_prediction: str = "sample"
     act_kl_weight: float = 10.0  # weight of the CVAE's KL (act); 0: no CVAE
     act_latent_dim: int = 32  # the CVAE's latent z (act)
     # pretraining's auxiliary loss: a head on the camera features predicting aux_dim targets
