@@ -152,6 +152,12 @@ trials = 2
     assert evals == [(ee, "eval", 0), (ee, "valid", 0), (ee, "valid", 10),
                      (ee, "valid", 20), (joint, "eval", 0), (joint, "valid", 0),
                      (joint, "valid", 20), (joint, "valid", 40)]
+    # the curve's points are not filmed; the held-out trials are, unless the recipe says
+    videos = {(s.config.split, s.config.videos) for s in plan.steps if s.stage == "eval"}
+    assert videos == {("eval", 2), ("valid", 0)}
+    filmed = plan_recipe(parse(text + "[eval.options]\nvideos = 1\n"), loader=load_stage,
+                         tasks=None)
+    assert {s.config.videos for s in filmed.steps if s.stage == "eval"} == {1}
     assert "'ee' must be a table of training settings, got integer" in error(
         MINIMAL + "[train]\nruns = { ee = 3 }\n")
     with pytest.raises(BadInput, match=r"\[train\] runs.ee: TrainConfig has no field 'action_moda'"):
