@@ -28,6 +28,7 @@ from stages.common.chunks import ChunkQueue, ensemble_action
 __all__ = ["Planner", "Rollout", "ensemble_action", "rollout", "time_up"]
 
 # (tick k, observation o_k, the last command sent (8,)) -> absolute chunk (H, 8) of a_k, ...
+# (its first action_steps rows suffice without temporal ensembling: only they are executed)
 Planner = Callable[[int, dict, np.ndarray], np.ndarray]
 
 
