@@ -81,14 +81,15 @@ def test_a_bad_value_in_the_grid_names_its_run() -> None:
         _trains(text)
 
 
-def _result(root, name: str, train: dict, step: int, successes: int):
+def _result(root, name: str, train: dict, step: int, successes: int, split: str = "valid",
+            variant: str = "craft"):
     import json
 
     art = root / name
     art.mkdir()
     (art / "results.json").write_text(json.dumps({
-        "task": "shaft_in_hole", "variant": "nominal", "policy": "flow", "train_variant": "craft",
-        "trials": 10, "successes": successes, "seeds": list(range(5000, 5010)), "split": "valid",
+        "task": "shaft_in_hole", "variant": "nominal", "policy": "flow", "train_variant": variant,
+        "trials": 10, "successes": successes, "seeds": list(range(5000, 5010)), "split": split,
         "seed_stream": "eval", "trial_records": [],
         "checkpoint": {"steps": 300, "seed": 0, "step": step, "epochs": step / 10,
                        "train": {"seed": 0, "steps": 300, **train}}}))
@@ -116,3 +117,21 @@ def test_the_report_tabulates_a_grid_of_two_settings(tmp_path) -> None:
     (grid,) = json.loads((out / "summary.json").read_text())["grids"]
     assert grid["settings"] == ["lambda_calibrate", "t_decay_fraction"]
     assert {"values": ["1.0", "0.3"], "final": [6, 10], "curve": [11, 20]} in grid["cells"]
+
+
+def test_the_papers_tables_are_per_run_never_pooled_over_a_grid(tmp_path) -> None:
+    from stages.report.curves import with_runs
+    from stages.report.loading import load_result
+    from stages.report.tables import paper_tables
+
+    arts = [_result(tmp_path, "base", {"lambda_calibrate": 0.0}, 300, 2, "eval", "base")]
+    arts += [_result(tmp_path, f"c{lam}", {"lambda_calibrate": lam}, 300, s, "eval")
+             for lam, s in ((0.01, 3), (1.0, 8))]
+    tables = paper_tables(with_runs(load_result(a) for a in arts))
+    names = [t.name for t in tables]
+    assert names == ["Table I (lambda_calibrate=0.01)", "Table I (lambda_calibrate=1.0)",
+                     "Table II", "Table III"]
+    # each run's CRAFT beside the base trained once: 30% and 80% against 20%, not pooled 55%
+    assert "30.0%" in tables[0].rows[0][3] and "20.0%" in tables[0].rows[0][2]
+    assert "80.0%" in tables[1].rows[0][3] and "20.0%" in tables[1].rows[0][2]
+    assert tables[2].missing and tables[3].missing

@@ -9,6 +9,7 @@ over the tasks. Rates are printed in percent, differences in percentage points (
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from stages.common.metrics import wilson_interval
@@ -139,9 +140,31 @@ def _average_over_tasks(cells, variant: str, policy: str, train_variants: tuple[
 
 
 def paper_tables(results: list[Result]) -> list[PaperTable]:
-    """Tables I–III of the paper, from ``results`` only; missing cells are named."""
-    cells = _cells(results)
-    return [_table_i(cells), _table_ii(cells), _table_iii(cells)]
+    """Tables I–III of the paper, from ``results`` only; missing cells are named.
+
+    Runs that differ in their settings (``Result.run``: a recipe's ``runs`` or ``grid``) are
+    never pooled: each run gets its own tables, its results beside those of the variants
+    trained once (e.g. base beside every run of a CRAFT grid), named "Table I (<run>)"; a
+    table no run fills is given once, with what is missing."""
+    runs = sorted({r.run for r in results if r.run})
+    if not runs:
+        cells = _cells(results)
+        return [_table_i(cells), _table_ii(cells), _table_iii(cells)]
+    plain = [r for r in results if not r.run]
+    per_run = []
+    for run in runs:
+        own = [r for r in results if r.run == run]
+        have = {(r.task, r.variant, r.policy, r.train_variant) for r in own}
+        cells = _cells(own + [r for r in plain
+                              if (r.task, r.variant, r.policy, r.train_variant) not in have])
+        per_run.append([dataclasses.replace(t, name=f"{t.name} ({run})") for t in
+                        (_table_i(cells), _table_ii(cells), _table_iii(cells))])
+    out = []
+    for kind in range(3):
+        filled = [tables[kind] for tables in per_run if tables[kind].rows]
+        out += filled or [dataclasses.replace(per_run[0][kind],
+                                              name=per_run[0][kind].name.split(" (")[0])]
+    return out
 
 
 def _table_i(cells) -> PaperTable:
