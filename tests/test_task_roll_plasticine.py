@@ -153,3 +153,26 @@ def test_operator_keeps_a_lighter_gap_after_a_stroke_felt_too_hard():
         if k == 210:
             assert op.strokes_seen == 1 and op.gap_offset_m == pytest.approx(op.BACK_OFF_M)
     assert op.strokes_seen == 3 and op.gap_offset_m == pytest.approx(op.BACK_OFF_M)
+
+
+def test_operator_presses_into_the_log_as_thick_as_it_is_seen():
+    """The gap schedule (``SCHEDULE = "diameter"``) is the log's thickness last seen less
+    ``PRESS_INTO_M``: what the images show, not a count of strokes; a thinner log is pressed
+    lower from the same view."""
+    from stages.sim.teleop import OperatorView
+
+    assert rp.RollOperator.SCHEDULE == "diameter"
+    heights = {}
+    for scale in (1.0, 0.85):
+        clay = rp.MESH_VERTS * np.array([1.0, 1.0, scale]) + np.array([0.5, 0.0, 0.0105])
+        op = rp.RollOperator(np.array([0.5, 0.0, 0.0105]), 0.0, np.array([0.45, 0.0, 0.1]),
+                             seeds.rng("train", 0, seeds.OPERATOR), look=lambda c=clay: c)
+        op._look_at_log()
+        assert op.diameter_seen_m == pytest.approx(np.ptp(clay[:, 2]))
+        op.phase, op.t_roll, op.z_tcp = "roll", 0.0, 0.05
+        tcp = np.array([0.5, 0.0, 0.019 + rp.PALM_BOTTOM_M])  # the palm 19 mm above the table
+        for k in range(1, 51):
+            op.act(OperatorView(0.01 * k, tcp, np.zeros(3), tcp))
+        heights[scale] = op.z_tcp
+    # 20 mm thick: its goal (19.55 mm) is above the palm, so it rises; 17 mm: it presses down
+    assert heights[0.85] < 0.05 < heights[1.0]

@@ -4,7 +4,9 @@ The blob is a flex body (tetrahedra, viscoplastic: ``<elasticity yield=...>``), 
 cylinder (L/D 1.53) at a seeded pose; the robot holds a flat palm (a rigid payload). The
 operator's hand is stiff (``feedback_gain`` 0.25: the palm goes where it is told, the full force
 is felt): it lowers the palm onto the blob, rolls it back and forth across the log's axis while
-closing the palm-to-table gap stroke by stroke (by eye), eases off whenever the felt force (felt
+closing the palm-to-table gap stroke by stroke (by eye: each stroke presses PRESS_INTO_M below
+the log's thickness as last seen, so the palm's height follows what the cameras show, not a
+count of strokes), eases off whenever the felt force (felt
 a hand's lag ahead) passes a cap and keeps a lighter gap after a stroke felt too hard, stops
 once the log looks long enough, rounds it with two strokes at a light felt touch, and lifts.
 Success (after the lift, from the flex vertices): the palm clear of the log, L/D >= 2.7,
@@ -46,8 +48,10 @@ COLOURS = {"nominal": (0.85, 0.42, 0.25), "ood-object": (0.25, 0.45, 0.9)}  # cl
 
 # success: the operator stops at a seen length of 44 mm and ends at L/D 2.78-3.12, ovality
 # 1.04-1.16, quality 0.21-0.26, palm peaks 11.9-15.0 N (seeds 2000-2019 of the collection stream,
-# 19/20); rolling on inverts elements within a stroke or two (3.0 / 1.15 were tried first, for
-# plates driven without an arm)
+# 19/20, with the gap scheduled by strokes); rolling on inverts elements within a stroke or two
+# (3.0 / 1.15 were tried first, for plates driven without an arm). The gap by the thickness seen
+# (PRESS_INTO_M 0.45 mm, chosen over 0.35 mm's 19/20 on seeds 2000-2019: 20/20) succeeds 49/50
+# on seeds 3000-3049, which nothing was tuned on
 MIN_LD, MAX_OVALITY, MIN_VOLUME_RATIO, MIN_TET_QUALITY = 2.7, 1.2, 0.97, 0.1
 MAX_PALM_FORCE_N = 15.0
 LIFTED_M = 0.005  # [m] palm underside at least this far above the log's top
@@ -142,6 +146,8 @@ class RollOperator(ScriptedOperator):
     STROKE_S = 2.0  # [s] one stroke (one way)
     START_GAP_M, END_GAP_M = 0.0205, 0.0160  # [m] palm-to-table gap at the first, last stroke
     STROKES, MAX_STROKES = 13, 15  # the gap schedule's; give up (round, lift) after MAX_STROKES
+    SCHEDULE = "diameter"  # the gap's schedule: by the log's thickness seen | by strokes done
+    PRESS_INTO_M = 0.00045  # [m] (diameter schedule) the gap below the thickness last seen
     TARGET_LEN_M = 0.044  # [m] the log seen this long at a stroke's end: stop (L/D ~ 2.65)
     LEAD_S = 0.05  # [s] the cap is felt ahead by the force's rise over this long (the hand's lag)
     HARD_N = 11.0  # [N] a stroke felt this hard (a spike past the cap) ...
@@ -169,6 +175,7 @@ class RollOperator(ScriptedOperator):
         self.gap_offset_m = 0.0  # [m] added to the gap schedule after strokes felt too hard
         self.strokes_seen = 0
         self.length_seen_m = BLOB_LENGTH_M
+        self.diameter_seen_m = 2 * BLOB_RADIUS_M
 
     @property
     def fz_ahead(self) -> float:
@@ -196,6 +203,8 @@ class RollOperator(ScriptedOperator):
         yaw = (yaw - self.yaw + np.pi / 2) % np.pi - np.pi / 2 + self.yaw  # nearest to the last
         self.yaw += 0.5 * (yaw + self.yaw_err - self.yaw)
         self.length_seen_m = float(np.ptp((x - x.mean(0)) @ axis)) + self.len_err_m
+        z = np.asarray(self.look())[:, 2]
+        self.diameter_seen_m = float(np.ptp(z))  # the log's thickness, as seen
 
     def act(self, view: OperatorView) -> OperatorCommand:
         t = view.time_s
@@ -226,9 +235,14 @@ class RollOperator(ScriptedOperator):
                 self._look_at_log()
                 if self.length_seen_m >= self.TARGET_LEN_M or self.strokes_seen >= self.MAX_STROKES:
                     self.goto("round", t)
-            k = min(1.0, tau / self.STROKES)
-            gap_goal = (self.START_GAP_M + k * (self.END_GAP_M - self.START_GAP_M)
-                        + self.gap_offset_m)
+            if self.SCHEDULE == "diameter":  # a press into the log as thick as it is seen
+                gap_goal = (float(np.clip(self.diameter_seen_m - self.PRESS_INTO_M,
+                                          self.END_GAP_M, self.START_GAP_M))
+                            + self.gap_offset_m)
+            else:  # the strokes done: a clock the images do not show
+                k = min(1.0, tau / self.STROKES)
+                gap_goal = (self.START_GAP_M + k * (self.END_GAP_M - self.START_GAP_M)
+                            + self.gap_offset_m)
             if self.fz_ahead > self.CAP_N:  # crushing, not rolling: ease off at once
                 self.z_tcp += per_tick(self.EASE_M_S)
                 self.eased += 1
