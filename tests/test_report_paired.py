@@ -14,7 +14,7 @@ from stages.report.paired import paired_comparisons
 
 
 def _result(root, name: str, variant: str, seed: int, outcomes: list[int], split: str = "eval",
-            first: int = 3000):
+            first: int = 3000, train: dict | None = None):
     art = root / name
     art.mkdir()
     seeds = list(range(first, first + len(outcomes)))
@@ -23,7 +23,8 @@ def _result(root, name: str, variant: str, seed: int, outcomes: list[int], split
         "trials": len(outcomes), "successes": sum(outcomes), "seeds": seeds, "split": split,
         "seed_stream": "eval",
         "trial_records": [{"seed": s, "success": bool(o)} for s, o in zip(seeds, outcomes)],
-        "checkpoint": {"steps": 300, "seed": seed, "train": {"seed": seed, "steps": 300}}}))
+        "checkpoint": {"steps": 300, "seed": seed,
+                       "train": {"seed": seed, "steps": 300, **(train or {})}}}))
     return art
 
 
@@ -62,3 +63,12 @@ def test_only_the_scenes_and_seeds_both_rolled_out_are_paired(tmp_path) -> None:
     assert p.seeds == (0,) and p.scenes == 2
     assert (p.rate_a, p.rate_b, p.delta) == (0.5, 0.5, 0.0)
     assert p.reading == "cannot be told"
+
+
+def test_each_run_of_a_grid_is_paired_with_the_base_trained_once(tmp_path) -> None:
+    arts = [_result(tmp_path, "b0", "base", 0, [0, 0, 1, 0])]
+    arts += [_result(tmp_path, f"c{lam}", "craft", 0, outcomes, train={"lambda_calibrate": lam})
+             for lam, outcomes in ((0.1, [1, 1, 1, 0]), (1.0, [0, 0, 1, 0]))]
+    pairs = paired_comparisons(with_runs(load_result(a) for a in arts))
+    assert [(p.run, p.delta) for p in pairs] == [("lambda_calibrate=0.1", 0.5),
+                                                 ("lambda_calibrate=1.0", 0.0)]

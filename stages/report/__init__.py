@@ -43,7 +43,6 @@ from stages.report.curves import (
     grids,
     learning_curves,
     plot_learning_curves,
-    run_labels,
     with_runs,
 )
 from stages.report.diagnosis import diagnose
@@ -113,14 +112,13 @@ def cells(results) -> list[dict[str, Any]]:
     scenes)" for a rollout on the demonstrations' scenes, "<v> (valid scenes)" on the
     validation range), and where they are known ``run`` (the settings that tell the run
     apart, :func:`~stages.report.curves.run_labels`), ``step`` and ``epochs``."""
-    labels = run_labels(results)
     out = []
     for r in results:
         cell = {"task": r.task, "eval_variant": r.variant, "policy": r.policy,
                 "train_variant": r.train_variant, "seed": r.train_seed,
                 "successes": r.successes, "trials": r.trials}
-        if r.run or labels.get(r.source):
-            cell["run"] = r.run or labels[r.source]
+        if r.run:
+            cell["run"] = r.run
         if r.step is not None:
             cell.update(step=r.step, epochs=r.epochs)
         out.append(cell)

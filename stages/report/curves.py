@@ -79,14 +79,13 @@ class Curve:
 
 def learning_curves(results: Iterable[Result]) -> list[Curve]:
     """The curves of every run with results on the validation scenes of the nominal variant,
-    sorted by task, backbone, variant, label and training seed."""
-    results = list(results)
-    labels = run_labels(results)
+    sorted by task, backbone, variant, run (``Result.run``: :func:`with_runs`) and training
+    seed."""
     runs: dict[tuple, dict[float, tuple[int, int]]] = {}
     for r in results:
         if r.split != CURVE_SPLIT or r.epochs is None or not r.variant.startswith("nominal"):
             continue
-        key = (r.task, r.policy, r.train_variant, labels.get(r.source, ""), r.train_seed)
+        key = (r.task, r.policy, r.train_variant, r.run, r.train_seed)
         s, n = runs.setdefault(key, {}).get(r.epochs, (0, 0))
         runs[key][r.epochs] = (s + r.successes, n + r.trials)
     return [Curve(task, policy, variant, label, seed,

@@ -9,8 +9,9 @@ replacement, the same draw for both variants — the pairing — and Δ is recom
 percentile interval. A reading says what the interval can: "holds" where it lies above 0,
 "does not hold" where below, "cannot be told" where it holds 0.
 
-Only held-out eval scenes (not the diagnostics' train or validation scenes), final policies,
-and runs of the same name (a recipe's ``runs``/``grid``) are paired.
+Only held-out eval scenes (not the diagnostics' train or validation scenes) and final
+policies are paired, each run (a recipe's ``runs``/``grid``) with the other variant's run of
+the same name, or else with its one unnamed run (base trained once beside a CRAFT grid).
 """
 
 from __future__ import annotations
@@ -18,17 +19,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from stages.report.loading import Result, on_eval_scenes
+from stages.report.tables import PAPER_TABLE_I, PAPER_TABLE_II_AVG, PAPER_TABLE_III
 
 BOOTSTRAP = 2000  # resamples of the scenes
 BOOTSTRAP_SEED = 0  # the bootstrap's own generator: the same report from the same results
 COMPARISONS = (("craft", "base"), ("vib", "base"), ("force", "base"), ("craft", "vib"),
                ("craft", "factr"))
-# the paper's claim for a comparison on nominal trials, in points (its Tables I and III)
-PAPER_CLAIMS = {("craft", "base", "flow"): "+35.4 pp (π0, Table I, 5 tasks)",
-                ("craft", "base", "diffusion"): "+25.7 pp (RDT, Table I, 5 tasks)",
-                ("vib", "base", "flow"): "+26.7 pp (Table III, 3 tasks)",
-                ("craft", "vib", "flow"): "+10.0 pp (Table III, 3 tasks)"}
-PAPER_OOD_CLAIM = "+36.25 pp (π0, Table II: 22.5% → 58.75%)"
+# the paper's claim for a comparison on nominal trials, in points, from its Tables I and III
+PAPER_CLAIMS = {
+    **{("craft", "base", policy): f"{after - before:+.1f} pp ({name}, Table I, 5 tasks)"
+       for policy, (name, before, after) in PAPER_TABLE_I.items()},
+    **{(a, b, "flow"): f"{PAPER_TABLE_III[a] - PAPER_TABLE_III[b]:+.1f} pp (Table III, 3 tasks)"
+       for a, b in (("vib", "base"), ("craft", "vib"))}}
+PAPER_OOD_CLAIM = (f"{PAPER_TABLE_II_AVG[1] - PAPER_TABLE_II_AVG[0]:+.2f} pp (π0, Table II: "
+                   f"{PAPER_TABLE_II_AVG[0]}% → {PAPER_TABLE_II_AVG[1]}%)")
 
 
 @dataclass(frozen=True)
@@ -87,9 +91,11 @@ def paired_comparisons(results: list[Result]) -> list[Paired]:
     for (task, variant, policy, train_variant, run), by_seed in sorted(
             outcomes.items(), key=lambda kv: tuple(map(str, kv[0]))):
         for a, b in COMPARISONS:
-            if train_variant != a or (task, variant, policy, b, run) not in outcomes:
+            # b's run of the same name, else b's one unnamed run (base beside a CRAFT grid)
+            other = (outcomes.get((task, variant, policy, b, run))
+                     or outcomes.get((task, variant, policy, b, "")))
+            if train_variant != a or other is None:
                 continue
-            other = outcomes[(task, variant, policy, b, run)]
             seeds = tuple(sorted((s for s in by_seed if s in other), key=str))
             pairs = []  # per seed: (a's, b's) successes on the scenes both rolled out
             for s in seeds:

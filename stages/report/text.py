@@ -7,7 +7,6 @@ import html
 from pathlib import Path
 from typing import Any
 
-from stages.report.curves import run_labels
 from stages.report.diagnosis import HEADER as DIAGNOSIS_HEADER
 from stages.report.diagnosis import diagnose
 from stages.report.loading import CHECKPOINT_COLUMNS, Result, is_number, load_checkpoints
@@ -23,8 +22,7 @@ def _rows(results: list[Result]) -> tuple[tuple[str, ...], list[tuple[str, ...]]
     """The success table's header and rows: one per result, with its training seed and the
     policy's point along its run (the final policy, or a snapshot's step and epochs), and a
     run column where runs differ in their settings."""
-    labels = {r.source: r.run for r in results if r.run} or run_labels(results)
-    runs = any(labels.get(r.source) for r in results)
+    runs = any(r.run for r in results)
     header = (*_HEADER[:4], "run", *_HEADER[4:]) if runs else _HEADER
     rows = []
     for r in results:
@@ -32,7 +30,7 @@ def _rows(results: list[Result]) -> tuple[tuple[str, ...], list[tuple[str, ...]]
         at += f" ({r.epochs:.1f} epochs)" if r.epochs is not None else ""
         rows.append((
             r.task, r.variant, r.policy, r.train_variant,
-            *((labels.get(r.source) or "–",) if runs else ()),
+            *((r.run or "–",) if runs else ()),
             "–" if r.train_seed is None else str(r.train_seed), at,
             f"{r.successes}/{r.trials}", f"{100 * r.rate:.1f}%",
             f"[{100 * r.wilson95[0]:.1f}%, {100 * r.wilson95[1]:.1f}%]",
