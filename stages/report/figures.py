@@ -24,6 +24,8 @@ def _pyplot() -> Any:
 
 
 LEGEND_WRAP = 60  # characters a legend line holds: a run's settings wrap rather than widen
+LEGEND_CHARS_PER_IN = 12  # characters of a "small" legend line per inch (DejaVu Sans, 8 pt)
+LEGEND_HANDLE_CHARS = 6  # the colour patch and the gaps beside it, in characters
 
 
 def _wrapped(label: str) -> str:
@@ -58,8 +60,9 @@ def plot_success(results: list[Result], path: Path) -> None:
     cols = min(2, len(tasks))
     rows = -(-len(tasks) // cols)
     texts = [_wrapped(label) for label in labels]
-    long = any("\n" in t for t in texts)  # runs named by their settings: fewer columns
-    ncol = min(len(labels), cols if long else 4 * cols)
+    # as many columns as the figure's width holds of the longest line (a handle's width more)
+    widest = max(len(line) for t in texts for line in t.split("\n")) + LEGEND_HANDLE_CHARS
+    ncol = max(1, min(len(labels), 4 * cols, int(7.0 * cols * LEGEND_CHARS_PER_IN) // widest))
     lines = sum(max(t.count("\n") + 1 for t in texts[i:i + ncol])
                 for i in range(0, len(texts), ncol))
     legend_in = 0.35 + 0.2 * lines  # the legend's height [in], below the panels
