@@ -194,17 +194,18 @@ class RollOperator(ScriptedOperator):
         return np.r_[self.centre[:2] + offset_m * self.across, z]
 
     def _look_at_log(self) -> None:
-        """At a stroke's end: the log's axis (the strokes stay across it) and its length."""
+        """At a stroke's end: the log's axis (the strokes stay across it), its length and its
+        thickness."""
         if self.look is None:
             return
-        x = np.asarray(self.look())[:, :2]
+        clay = np.asarray(self.look())
+        x = clay[:, :2]
         axis = np.linalg.svd(x - x.mean(0), full_matrices=False)[2][0]
         yaw = float(np.arctan2(-axis[0], axis[1]))  # the log lies along the palm's y axis
         yaw = (yaw - self.yaw + np.pi / 2) % np.pi - np.pi / 2 + self.yaw  # nearest to the last
         self.yaw += 0.5 * (yaw + self.yaw_err - self.yaw)
         self.length_seen_m = float(np.ptp((x - x.mean(0)) @ axis)) + self.len_err_m
-        z = np.asarray(self.look())[:, 2]
-        self.diameter_seen_m = float(np.ptp(z))  # the log's thickness, as seen
+        self.diameter_seen_m = float(np.ptp(clay[:, 2]))  # the log's thickness, as seen
 
     def act(self, view: OperatorView) -> OperatorCommand:
         t = view.time_s
