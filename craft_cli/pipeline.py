@@ -97,7 +97,7 @@ class Step:
 
 @dataclass
 class Plan:
-    recipe: Recipe
+    recipe: Recipe | Any  # a Recipe, or a suite of them (craft_cli.recipe_suite): .source, .name
     steps: list[Step]
     impls: dict[str, Stage]
     skipped: list[str] = field(default_factory=list)  # what the recipe asks for but cannot run

@@ -25,7 +25,8 @@ from craft_cli.pipeline import (
     default_trials,
     make_config,
 )
-from craft_cli.recipe import Recipe, check_names
+from craft_cli.recipe import Recipe
+from craft_cli.recipe_names import check_names
 from stages.common.errors import BadInput
 from stages.common.settings import default
 from stages.common.stage import Stage
@@ -37,19 +38,24 @@ _UNSET: Any = object()
 
 
 def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
-                tasks: Mapping[str, Any] | None = _UNSET) -> Plan:
+                tasks: Mapping[str, Any] | None = _UNSET, beside: tuple[str, ...] = ()) -> Plan:
     """Expand a recipe into stage runs with their configs and keys; nothing runs.
 
     ``loader`` maps a stage name to its :class:`Stage` (default: :func:`craft_cli.pipeline.load_stage`);
-    ``tasks`` is the task registry (default: :func:`craft_cli.pipeline.load_tasks`; None skips name checks).
+    ``tasks`` is the task registry (default: :func:`craft_cli.pipeline.load_tasks`; None skips name checks);
+    ``beside``: the tasks of a suite's other recipes (:func:`craft_cli.recipe_names.check_names`).
     Every config is built here, so a bad name or value fails before any work.
     """
     if tasks is _UNSET:
         tasks = pipeline.load_tasks()
-    check_names(recipe, tasks)
+    check_names(recipe, tasks, beside)
     loader = loader or pipeline.load_stage  # looked up here: a test may patch it
     c, v, t, e, p = recipe.collect, recipe.convert, recipe.train, recipe.eval, recipe.pretrain
-    frozen = t.options.get("encoder") == "frozen"  # fine-tuning reads cached features
+    def reads_features(variant: str, extra: Mapping[str, Any]) -> bool:
+        return {**t.options_for(variant), **extra}.get("encoder") == "frozen"
+
+    frozen = any(reads_features(variant, extra) for variant in t.variants
+                 for _, extra, _ in t.runs_for(variant))  # fine-tuning reads cached features
     if frozen and (not p.enabled or t.from_scratch):
         raise BadInput(f"recipe {recipe.source}: [train.options] encoder = 'frozen' fine-tunes "
                        "a pretrained encoder: it needs a [pretrain] table (and no from_scratch)")
@@ -147,18 +153,19 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         else f" grid (run '{run}')")
                     base = None if t.from_scratch else bases.get(
                         (policy, base_run if base_run in own else ""))
+                    options = t.options_for(variant)
                     adopted = {} if base is None else from_base(
                         base, impls["train"].config_cls,
-                        {**{k: x for k, x in values.items() if x is not None}, **t.options,
+                        {**{k: x for k, x in values.items() if x is not None}, **options,
                          **extra}, where)
                     train = Step(f"train {run_name}", "train", make_config(
                         impls["train"], {"policy": policy, "variant": variant, "seed": seed,
-                                         **values}, {**adopted, **t.options, **extra}, where),
+                                         **values}, {**adopted, **options, **extra}, where),
                         inputs={"dataset": convert.id},
                         runtime={"threads": 1} if t.workers > 1 else {})
                     if base is not None:
                         train.inputs["base"] = base.id
-                    if frozen and base is not None:
+                    if base is not None and reads_features(variant, extra):
                         if base.id not in features:
                             features[base.id] = Step(
                                 f"features {task} {policy}" + (
@@ -193,7 +200,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
     steps.append(Step(f"report {recipe.name}", "report", make_config(
         impls["report"], recipe.report.values, recipe.report.options, f"recipe {src}: [report]"),
         inputs={"results": results}))
-    _assign_keys(steps, impls)
+    assign_keys(steps, impls)
     return Plan(recipe, steps, impls, skipped, workers={"train": t.workers})
 
 
@@ -220,7 +227,10 @@ def from_base(base: Step, train_cls: type, explicit: Mapping[str, Any], where: s
 def eval_points(e, variant: str, train_config: Any) -> list[tuple[str, int]]:
     """The (split, snapshot step) rollouts of one training run on ``variant``: each of the
     table's splits of the final policy (snapshot 0); with ``snapshots``, on the nominal
-    variant, also every policy the run kept along the way on the validation scenes."""
+    variant, also every policy the run kept along the way on the validation scenes. A run
+    whose seed is not one of ``diagnostic_seeds``: the eval split only."""
+    if not e.diagnoses(getattr(train_config, "seed", 0)):
+        return [("eval", 0)] if "eval" in e.splits else []
     points = [(split, 0) for split in e.splits]
     if not (e.snapshots and variant == "nominal" and getattr(train_config, "snapshots", False)):
         return points
@@ -239,8 +249,11 @@ def task_has_variant(tasks: Mapping[str, Any] | None, task: str, variant: str) -
     return not known or variant in known
 
 
-def _assign_keys(steps: Iterable[Step], impls: Mapping[str, Stage]) -> None:
-    by_id: dict[str, Step] = {}
+def assign_keys(steps: Iterable[Step], impls: Mapping[str, Stage],
+                known: Mapping[str, Step] | None = None) -> None:
+    """Every step's key from its config and its inputs' keys (an input is an earlier step of
+    ``steps`` or of ``known``, whose keys are set)."""
+    by_id: dict[str, Step] = dict(known or {})
     for step in steps:
         input_keys = {name: (by_id[ref].key if isinstance(ref, str) else [by_id[r].key for r in ref])
                       for name, ref in step.inputs.items()}

@@ -1,7 +1,7 @@
 """TOML recipes -> validated tables; every error names the key, its table and what is allowed.
 
-A recipe describes one whole run of the chain (``recipes/quickstart.toml`` is a commented
-example)::
+A recipe describes one whole run of the chain (``recipes/quickstart.toml``, commented; a
+file with ``include = [recipes]`` is a suite of them, :mod:`craft_cli.recipe_suite`)::
 
     name = "quickstart"          # optional; defaults to the file's stem
     seed = 0                     # default seed of collect, convert, pretrain and train
@@ -19,12 +19,14 @@ example)::
                seeds_per_task = {roll_plasticine = [0]},  # per-task: every variant's seeds
                variants_per_task = {roll_plasticine = ["base", "craft"]},  # a task's variants
                policies_per_variant = {vib = ["flow"]},
+               options_per_variant = {factr = {encoder = "train"}},  # a variant's own
                runs = {joint = {action_mode = "relative"},   # each run trains the grid once
                        coarse = {pretrain = {keypoint_stride = 16}}}  # a base of its own
                grid = {t_decay_fraction = [0.1, 0.3]},   # each combination a run of its own
                grid_variants = ["craft"],   # the variants the grid trains (default: all)
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
                splits = ["eval", "train"]   # also roll out on the demos' own scenes
+               diagnostic_seeds = [0]       # only seed 0's runs on the other splits and curve
                policies_per_variant = {ood-task = ["flow"]}  # backbones evaluated on a variant
                # an eval variant runs on the tasks that have it (others are skipped)
     [report]   title
@@ -39,7 +41,6 @@ below the same way. The expansion into stage runs lives in :mod:`craft_cli.pipel
 
 from __future__ import annotations
 
-import tomllib
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
@@ -47,9 +48,9 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from craft_cli.recipe_grid import check_grid, grid_runs
-from craft_cli.recipe_table import Table, config_keys, keys_of
+from craft_cli.recipe_table import Table, config_keys, keys_of, read_recipe_file, read_toml
 from stages.collect import CollectConfig
-from stages.common.backends import Runtime, check_backend
+from stages.common.backends import Runtime
 from stages.common.errors import BadInput
 from stages.common.settings import MAX_SEED, default, setting, type_name
 from stages.evaluate import SPLITS, EvalConfig
@@ -137,6 +138,10 @@ class TrainTable(StageTable):
     variants_per_task: Mapping[str, tuple[str, ...]] = setting(
         {}, "task -> the variants trained for it (default: every variant), e.g. only base, "
         "+VIB and CRAFT for a task whose trials are slow.")
+    options_per_variant: Mapping[str, Any] = setting(
+        {}, "variant -> training settings of its own, over [train.options] (e.g. { factr = { "
+        "encoder = \"train\" } }: FACTR blurs images, so it cannot read cached features); a "
+        "run's settings win over them.")
     runs: Mapping[str, Any] = setting(
         {}, "name -> training settings of one run, over [train.options] and the main keys "
         "(e.g. { joint = { action_mode = \"relative\" }, long = { steps = 20000 } }): every "
@@ -155,6 +160,10 @@ class TrainTable(StageTable):
         1, "Trainings run at once, each in a process of its own on one thread (not in the "
         "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
         "threads each.", low=1, high=64)
+
+    def options_for(self, variant: str) -> dict[str, Any]:
+        """[train.options] with ``variant``'s own settings over them."""
+        return {**self.options, **self.options_per_variant.get(variant, {})}
 
     def seeds_for(self, variant: str, task: str | None = None) -> tuple[int, ...]:
         if task is not None and task in self.seeds_per_task:
@@ -186,10 +195,19 @@ class EvalTable(StageTable):
         ("eval",), "Scene splits rolled out: eval (held-out scenes, reported), valid "
         "(held-out scenes from seed 5000, to choose settings on) and/or train (the training "
         "demonstrations' own scenes): 'cannot fit' vs 'cannot generalise'.", choices=SPLITS)
+    diagnostic_seeds: tuple[int, ...] | None = setting(
+        None, "The training seeds whose runs are also rolled out on the splits beside eval "
+        "and along their learning curves (e.g. [0]: the other seeds' runs on the eval split "
+        "only, where a comparison over seeds needs them); default: every seed.", low=0,
+        high=MAX_SEED)
     policies_per_variant: Mapping[str, tuple[str, ...]] = setting(
         {}, "eval variant -> the backbones evaluated on it (default: every trained "
         "policy), e.g. OOD trials for the pi0-style backbone only, as in the paper's Table II.")
     runtime: Runtime = field(default_factory=Runtime)
+
+    def diagnoses(self, seed: int) -> bool:
+        """Whether a run of training seed ``seed`` gets the splits beside eval and its curve."""
+        return self.diagnostic_seeds is None or seed in self.diagnostic_seeds
 
     def evaluates(self, variant: str, policy: str) -> bool:
         return policy in self.policies_per_variant.get(variant, (policy,))
@@ -216,7 +234,7 @@ TABLES: dict[str, type[StageTable]] = {
     if isinstance(hint, type) and issubclass(hint, StageTable)}
 
 
-def _table(source: str, name: str, data: Any) -> tuple[Table, dict[str, Any]]:
+def read_table(source: str, name: str, data: Any) -> tuple[Table, dict[str, Any]]:
     """The table ``name`` read: (the reader, its own keys and ``values``/``options``)."""
     cls = TABLES[name]
     config, main, plurals = STAGES[name].config_cls, cls.MAIN, cls.PLURALS
@@ -237,18 +255,21 @@ def _table(source: str, name: str, data: Any) -> tuple[Table, dict[str, Any]]:
 
 def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recipe") -> Recipe:
     """Parse and validate recipe TOML text (``source`` names it in messages)."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"recipe {source}: not valid TOML: {exc}") from None
-    except RecursionError:  # tomllib parses nested arrays and tables recursively
-        raise BadInput(f"recipe {source}: nested too deeply to be a recipe (arrays or tables "
-                       "within each other thousands of levels down)") from None
+    return recipe_from_data(read_toml(text, source), source, default_name)
+
+
+def recipe_from_data(data: Mapping[str, Any], source: str = "<recipe>",
+                     default_name: str = "recipe") -> Recipe:
+    """Validate a recipe's TOML data (a suite's, with ``include``, is read by
+    :mod:`craft_cli.recipe_suite`)."""
+    if "include" in data:  # craft_cli.recipe_suite reads it
+        raise BadInput(f"recipe {source}: 'include' makes it a suite of recipes, which "
+                       "`craft run` reads; not a recipe here")
     top = Table(source, "", data, [*keys_of(Top), *TABLES])
     head = Top(**top.read(Top))
     if "collect" not in data:
         raise top.error("missing table [collect] (it needs at least 'task')")
-    tables = {name: _table(source, name, data.get(name, {})) for name in TABLES}
+    tables = {name: read_table(source, name, data.get(name, {})) for name in TABLES}
     seeded = {name: {"seed": head.seed, **kw["values"]} for name, (_, kw) in tables.items()
               if name in ("collect", "convert", "pretrain")}
 
@@ -277,6 +298,12 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
                           f"{', '.join(unknown)}, not in [train] variants "
                           f"({', '.join(train.variants)})")
 
+    t.per_variant("options_per_variant", train.options_per_variant, train.variants,
+                  "[train] variants")
+    for name, opts in train.options_per_variant.items():
+        if not isinstance(opts, Mapping):
+            raise t.error(f"{t.where('options_per_variant')}: '{name}' must be a table of "
+                          f"training settings, got {type_name(opts)}")
     check_grid(t, train.grid, train.grid_variants, train.variants)
     for name, run in train.runs.items():
         if not isinstance(run, Mapping):
@@ -322,6 +349,12 @@ def parse_recipe(text: str, source: str = "<recipe>", default_name: str = "recip
     e.per_variant("policies_per_variant", evaluate.policies_per_variant, evaluate.variants,
                   "[eval] variants")
     _policies_known(e, evaluate.policies_per_variant, train.policies)
+    trained = {*train.seeds, *(s for v in train.seeds_per_variant.values() for s in v),
+               *(s for v in train.seeds_per_task.values() for s in v)}
+    for seed in evaluate.diagnostic_seeds or ():
+        if seed not in trained:
+            raise e.error(f"{e.where('diagnostic_seeds')} names seed {seed}, which no run "
+                          f"trains (seeds: {', '.join(map(str, sorted(trained)))})")
 
     return Recipe(source=source, name=head.name or default_name, seed=head.seed,
                   collect=collect, convert=convert, train=train, pretrain=pretrain,
@@ -341,51 +374,4 @@ def _policies_known(table: Table, per_variant: Mapping[str, tuple[str, ...]],
 def load_recipe(path: Path | str) -> Recipe:
     """Read and validate a recipe file; BadInput (exit 2) names the file and the offending key."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise BadInput(f"recipe {path}: no such file") from None
-    except IsADirectoryError:
-        raise BadInput(f"recipe {path}: is a directory, not a TOML file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BadInput(f"recipe {path}: cannot read: {exc}") from None
-    return parse_recipe(text, source=str(path), default_name=path.stem)
-
-
-def check_names(recipe: Recipe, tasks: Mapping[str, Any] | None) -> None:
-    """Check task names and the task variants the recipe asks for against the task registry.
-
-    ``tasks`` is the registry (name -> task with ``.variants``); None skips the check. Policy and training-variant names are checked by the
-    stage configs' settings.
-    """
-    for table, runtime in (("collect", recipe.collect.runtime), ("eval", recipe.eval.runtime)):
-        try:
-            check_backend(runtime.backend, runtime.scheduler)
-        except BadInput as exc:
-            raise BadInput(f"recipe {recipe.source}: [{table}] {exc}".replace(
-                "--scheduler", "'scheduler'").replace("--backend dask", "backend = \"dask\"")
-            ) from None
-    if tasks is None:
-        return
-    for table, names in (("collect", recipe.collect.tasks), ("pretrain", recipe.pretrain.tasks)):
-        for name in names:
-            if name not in tasks:
-                raise BadInput(f"recipe {recipe.source}: unknown task {name!r} in [{table}]; "
-                               f"known: {', '.join(sorted(tasks))}")
-    names = recipe.collect.tasks
-    for variant in recipe.eval.variants:  # an eval variant must exist for at least one task;
-        # the pipeline evaluates each task on the variants it has and skips the others
-        if any(variant in (tuple(getattr(tasks[n], "variants", ()) or ()) or (variant,))
-               for n in names):
-            continue
-        known = sorted({v for n in names for v in (getattr(tasks[n], "variants", ()) or ())})
-        which = (f"task {names[0]!r}" if len(names) == 1
-                 else "any of the tasks " + ", ".join(repr(n) for n in names))
-        raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in [eval] for "
-                       f"{which}; known: {', '.join(known)}")
-    variant = recipe.collect.values.get("variant", default(CollectConfig, "variant"))
-    for name in (*names, *recipe.pretrain.tasks):
-        has = tuple(getattr(tasks[name], "variants", ()) or ())
-        if has and variant not in has:
-            raise BadInput(f"recipe {recipe.source}: unknown variant {variant!r} in "
-                           f"[collect] for task {name!r}; known: {', '.join(has)}")
+    return parse_recipe(read_recipe_file(path), source=str(path), default_name=path.stem)

@@ -1,4 +1,5 @@
-"""One TOML table of a recipe, read against settings: every error names the source, table and key.
+"""One TOML table of a recipe, read against settings: every error names the source, table and key
+(and the file's text and TOML read, naming the file when they cannot be).
 
 A table's keys are fields of settings dataclasses (:func:`stages.common.settings.setting`):
 the table's own keys (``tasks``, ``workers``, ...) and the main fields of its stage's config
@@ -9,7 +10,9 @@ written once, on that field.
 from __future__ import annotations
 
 import difflib
+import tomllib
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from stages.common.errors import BadInput
@@ -103,3 +106,26 @@ def keys_of(cls: type, plurals: Mapping[str, str] | None = None) -> list[str]:
 def config_keys(config: type, keys: tuple[str, ...]) -> list[str]:
     """The recipe keys of the fields ``keys`` of a stage config."""
     return [spec_of(fields_of(config)[k][0]).name or k for k in keys]
+
+
+def read_toml(text: str, source: str) -> dict[str, Any]:
+    """TOML text -> its data; BadInput names ``source`` when it is not TOML."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"recipe {source}: not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise BadInput(f"recipe {source}: nested too deeply to be a recipe (arrays or tables "
+                       "within each other thousands of levels down)") from None
+
+
+def read_recipe_file(path: Path) -> str:
+    """A recipe file's text; BadInput (exit 2) names the file when it cannot be read."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise BadInput(f"recipe {path}: no such file") from None
+    except IsADirectoryError:
+        raise BadInput(f"recipe {path}: is a directory, not a TOML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInput(f"recipe {path}: cannot read: {exc}") from None

@@ -107,6 +107,29 @@ def test_changing_steps_reruns_exactly_downstream(tiny):
                     "report": False}
 
 
+def test_a_suite_runs_its_recipes_as_one_with_one_report(tiny):
+    """`include`: the tiny recipe and a second one on the same demos; what they share is one
+    step (cached from the tiny run), and one report holds both parts' results."""
+    root, recipe, first = tiny
+    (root / "other.toml").write_text(RECIPE.format(steps=6).replace(
+        'name = "tiny"', 'name = "other"').replace('variants = ["craft"]', 'variants = ["base"]'))
+    (root / "suite.toml").write_text(
+        f'name = "both"\ninclude = ["{recipe.name}", "other.toml"]\n'
+        '[eval.options]\nvideos = 0\n[report]\ntitle = "both parts"\n')
+    out = craft(root / "cache", "run", str(root / "suite.toml"), "--json")
+    assert out.returncode == 0, out.stderr
+    steps = json.loads(out.stdout.strip().splitlines()[-1])["steps"]
+    assert [s["stage"] for s in steps] == ["collect", "convert", "train", "eval", "train",
+                                           "eval", "report"]
+    before = {s["stage"]: s for s in first["steps"]}
+    assert steps[0]["hit"] and steps[0]["artifact"] == before["collect"]["artifact"]
+    assert steps[2]["hit"] and steps[2]["artifact"] == before["train"]["artifact"]
+    assert not steps[3]["hit"]  # the suite's [eval.options] laid over the part: a new eval
+    assert steps[-1]["id"] == "report both"
+    text = (Path(steps[-1]["artifact"]) / "report.md").read_text()
+    assert text.startswith("# both parts") and "craft" in text and "base" in text
+
+
 def test_verify_names_an_altered_file(tiny):
     root, _, result = tiny
     assert craft(root / "cache", "cache", "verify").returncode == 0

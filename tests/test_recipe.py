@@ -8,7 +8,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from craft_cli.recipe import Recipe, check_names, load_recipe, parse_recipe
+from craft_cli.recipe import Recipe, load_recipe, parse_recipe
+from craft_cli.recipe_names import check_names
 from stages.common.errors import BadInput
 
 QUICKSTART = Path(__file__).resolve().parents[1] / "recipes" / "quickstart.toml"

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 
+from craft_cli import recipe_suite
 from craft_cli.planning import plan_recipe
 from craft_cli.recipe import load_recipe
 
@@ -12,7 +13,7 @@ RECIPES = sorted((Path(__file__).parents[1] / "recipes").glob("*.toml"))
 
 @pytest.mark.parametrize("path", RECIPES, ids=[p.stem for p in RECIPES])
 def test_recipe_plans(path):
-    plan = plan_recipe(load_recipe(path))
+    plan = recipe_suite.plan(recipe_suite.load(path))  # a recipe, or a suite of them
     stages = [step.stage for step in plan.steps]
     assert stages[0] == "collect" and stages[-1] == "report"
     assert len({step.key for step in plan.steps}) == len(plan.steps)  # no two steps share a key

@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
-from craft_cli import pipeline, planning
+from craft_cli import pipeline, recipe_suite
 from craft_cli.cache.files import KEY_PREFIX_LEN, busy_seconds
 from craft_cli.commands.common import (
     CacheDirOpt,
@@ -32,7 +32,6 @@ from craft_cli.commands.common import (
     resolve_artifact,
     run_stage,
 )
-from craft_cli.recipe import load_recipe
 from stages.common.errors import BadInput
 from stages.report import ReportConfig
 
@@ -126,8 +125,8 @@ def run(
     """
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
-    loaded = load_recipe(recipe)
-    plan = planning.plan_recipe(loaded)
+    loaded = recipe_suite.load(recipe)
+    plan = recipe_suite.plan(loaded)
     cache = open_cache(opts)
     if dry_run:
         _print_dry_run(opts, plan, pipeline.status(plan, cache))
