@@ -98,6 +98,38 @@ def test_a_policy_exported_out_of_the_cache_is_the_same_base(calls: Calls, tmp_p
     assert wrong.exit_code == 2 and "not a pretrain or train artifact" in wrong.stderr
 
 
+def test_a_slim_export_leaves_out_snapshots_and_the_training_log(tmp_path) -> None:
+    """--slim: the weights, config and summaries only; the manifest lists what was copied
+    (so the copy checks whole) and names what it left out, under the same key."""
+    from craft_cli.cache.files import cheap_check, read_manifest
+
+    art = tmp_path / "train_art"
+    files = {"model.safetensors": b"w" * 64, "config.json": b"{}", "summary.json": b"{}",
+             "metrics.jsonl": b"m" * 500, "snapshots/step_10/model.safetensors": b"s" * 64}
+    listed = {}
+    for rel, data in files.items():
+        (art / rel).parent.mkdir(parents=True, exist_ok=True)
+        (art / rel).write_bytes(data)
+        listed[rel] = {"size": len(data), "sha256": "0" * 64}
+    (art / "manifest.json").write_text(json.dumps(
+        {"key": "c" * 64, "stage": "train", "files": listed,
+         "total_bytes": sum(len(d) for d in files.values())}))
+    out = craft("export", "policy", str(art), "--out", str(tmp_path / "slim"), "--slim",
+                "--json")
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.stdout)["bytes"] == 64 + 2 + 2
+    slim = tmp_path / "slim"
+    assert sorted(str(p.relative_to(slim)) for p in slim.rglob("*") if p.is_file()) == [
+        "config.json", "manifest.json", "model.safetensors", "summary.json"]
+    manifest = read_manifest(slim)
+    assert manifest is not None and manifest["key"] == "c" * 64
+    assert cheap_check(slim, manifest) is None  # its own listing: whole
+    assert manifest["left_out"] == {"metrics.jsonl": 500,
+                                    "snapshots/step_10/model.safetensors": 64}
+    full = craft("export", "policy", str(art), "--out", str(tmp_path / "full"))
+    assert full.exit_code == 0 and (tmp_path / "full" / "snapshots").is_dir()
+
+
 def test_importing_the_app_imports_no_heavy_module() -> None:
     """The options come from the stage configs, so the app imports the stage modules: those
     (and what their configs need) import nothing heavy until a stage runs."""

@@ -276,14 +276,19 @@ def _base_and_craft(tmp_path: Path, **craft_changes) -> list[Path]:
 def test_cells_json_has_one_record_per_result(tmp_path: Path) -> None:
     checkpoint = {"train_variant": "craft", "policy": "flow", "steps": 20, "seed": 3}
     arts = _base_and_craft(tmp_path, checkpoint=checkpoint)
+    key = "ab" * 32  # the eval's manifest names the policy it rolled out: the cell names it
+    (arts[1] / "manifest.json").write_text(json.dumps(
+        {"inputs": {"checkpoint": {"key": key, "path": f"train/{key[:16]}"}}}))
     out = tmp_path / "out"
     report.run(report.ReportConfig(), {"results": arts}, out)
     cells = json.loads((out / "cells.json").read_text())
     assert cells == [
         {"task": "shaft_in_hole", "eval_variant": "nominal", "policy": "flow",
-         "train_variant": "base", "seed": None, "successes": 2, "trials": 10},
+         "train_variant": "base", "seed": None, "successes": 2, "trials": 10,
+         "first_seed": 1000},
         {"task": "shaft_in_hole", "eval_variant": "nominal", "policy": "flow",
-         "train_variant": "craft", "seed": 3, "successes": 5, "trials": 10},
+         "train_variant": "craft", "seed": 3, "successes": 5, "trials": 10,
+         "checkpoint": key[:16], "first_seed": 1000},
     ]
 
 

@@ -14,7 +14,7 @@ import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -91,18 +91,41 @@ def export_lerobot(
     typer.echo(str(summary.out))
 
 
-def _copy_artifact(source: Path, manifest: dict, out: Path) -> None:
+# what --slim leaves out of a policy export: nothing a rollout or a fine-tune from it reads
+SLIM_LEFT_OUT = ("snapshots/", "metrics.jsonl")
+
+
+def slim_manifest(manifest: dict) -> dict:
+    """``manifest`` listing only the files a slim export keeps; what it leaves out (and its
+    sizes) under ``left_out``, so the copy still checks whole and says what it lacks."""
+    files: dict[str, Any] = {}
+    left: dict[str, Any] = {}
+    for rel, meta in manifest["files"].items():
+        out = any(rel == p or (p.endswith("/") and rel.startswith(p)) for p in SLIM_LEFT_OUT)
+        (left if out else files)[rel] = meta
+    slim: dict[str, Any] = {**manifest, "files": files,
+                            "left_out": {rel: m.get("size") for rel, m in left.items()}}
+    if "total_bytes" in manifest:
+        slim["total_bytes"] = sum(int(m["size"]) for m in files.values())
+    return slim
+
+
+def _copy_artifact(source: Path, manifest: dict, out: Path, slim: bool = False) -> None:
     """The artifact's files as its manifest lists them, and the manifest, copied beside
-    ``out`` and renamed into place (a previous export there replaced)."""
+    ``out`` and renamed into place (a previous export there replaced); ``slim``: without
+    :data:`SLIM_LEFT_OUT`, the manifest rewritten to list what was copied."""
     out.parent.mkdir(parents=True, exist_ok=True)
     temp = temp_name(out)
+    listed = slim_manifest(manifest) if slim else manifest
     try:
-        for rel in (*manifest["files"], MANIFEST):
+        for rel in (*listed["files"], MANIFEST):
             target = safe_member(temp, rel)
             if target is None:  # cheap_check has refused such a manifest already
                 raise BadInput(f"{source}: manifest entry {rel!r} leads out of the artifact")
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(source / rel, target)  # mtimes too: the manifest records them
+        if slim:
+            (temp / MANIFEST).write_text(json.dumps(listed, indent=2, sort_keys=True) + "\n")
         if out.exists():
             shutil.rmtree(out)
         os.replace(temp, out)
@@ -175,6 +198,11 @@ def export_policy(
              "previous export), e.g. models/<name>.")],
     force: Annotated[bool, flag(
         "--force", help="Replace --out if it is a previous export.")] = False,
+    slim: Annotated[bool, flag(
+        "--slim", help="Leave out the policies kept along training (snapshots/) and the "
+             "per-step training log (metrics.jsonl): what a rollout or a fine-tune does not "
+             "read (the manifest lists what was copied, and under left_out what was not).")
+                    ] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Copy a policy out of the cache: the artifact's files as its manifest lists them, the
@@ -196,8 +224,9 @@ def export_policy(
     if problem is not None:
         raise BadInput(f"{source}: {problem}; rebuild it (craft cache verify names the damage)")
     with unwritable(out):
-        _copy_artifact(source, manifest, out)
-    size = sum(int(m["size"]) for m in manifest["files"].values())
+        _copy_artifact(source, manifest, out, slim)
+    kept = slim_manifest(manifest) if slim else manifest
+    size = sum(int(m["size"]) for m in kept["files"].values())
     if opts.json:
         typer.echo(json.dumps({"path": str(out), "stage": manifest["stage"],
                                "key": manifest["key"], "bytes": size}))

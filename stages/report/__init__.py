@@ -111,7 +111,9 @@ def cells(results) -> list[dict[str, Any]]:
     successes, trials}`` (seed: the checkpoint's training seed; eval_variant "<v> (train
     scenes)" for a rollout on the demonstrations' scenes, "<v> (valid scenes)" on the
     validation range), and where they are known ``run`` (the settings that tell the run
-    apart, :func:`~stages.report.curves.run_labels`), ``step`` and ``epochs``."""
+    apart, :func:`~stages.report.curves.run_labels`), ``step`` and ``epochs``, ``checkpoint``
+    (the key prefix of the policy's train artifact: ``craft eval <it> --seed <first_seed>``
+    rolls the cell out again) and ``first_seed`` (the first scene's seed)."""
     out = []
     for r in results:
         cell = {"task": r.task, "eval_variant": r.variant, "policy": r.policy,
@@ -121,6 +123,10 @@ def cells(results) -> list[dict[str, Any]]:
             cell["run"] = r.run
         if r.step is not None:
             cell.update(step=r.step, epochs=r.epochs)
+        if r.checkpoint_key:
+            cell["checkpoint"] = r.checkpoint_key[:16]
+        if r.seeds and isinstance(r.seeds[0], int):
+            cell["first_seed"] = r.seeds[0]
         out.append(cell)
     return out
 

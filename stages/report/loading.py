@@ -56,6 +56,7 @@ class Result:
     # the settings that tell this run apart from the others of its task, backbone and
     # variant among the report's results (``curves.run_labels``; set by the report stage)
     run: str = ""
+    checkpoint_key: str = ""  # the policy's train artifact key, from the eval's manifest
 
     @property
     def final(self) -> bool:
@@ -138,7 +139,19 @@ def load_result(source: Path) -> Result:
         epochs=(float(ckpt["epochs"]) if isinstance(ckpt.get("epochs"), (int, float))
                 and not isinstance(ckpt.get("epochs"), bool) else None),
         train_config=_train_config(ckpt),
+        checkpoint_key=_checkpoint_key(path.parent),
     )
+
+
+def _checkpoint_key(artifact: Path) -> str:
+    """The key of the train artifact an eval artifact rolled out ("" where its manifest does
+    not say: a results file outside the cache)."""
+    try:
+        manifest = json.loads((artifact / "manifest.json").read_text())
+        key = manifest["inputs"]["checkpoint"]["key"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    return key if isinstance(key, str) else ""
 
 
 def _train_config(ckpt: dict[str, Any]) -> dict[str, Any] | None:
