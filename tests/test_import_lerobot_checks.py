@@ -10,27 +10,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot_support import (  # noqa: F401  (source, exported: fixtures, by name)
+    assert_same,
+    convert,
+    edit_info,
+    exported,
+    read,
+    source,
+)
 from test_export_lerobot import SIZE
-from test_import_lerobot import _edit_info, assert_same, convert, read, successful_dataset
 
 from stages.data import schema
-from stages.data.interop import lerobot, lerobot_format
+from stages.data.interop import lerobot_format
 
 pa = pytest.importorskip("pyarrow")  # the extra craft[lerobot] (in dev)
 pq = pytest.importorskip("pyarrow.parquet")
 pytest.importorskip("av")
 
-
-@pytest.fixture(scope="module")
-def source(tmp_path_factory) -> Path:
-    return successful_dataset(tmp_path_factory.mktemp("craft") / "dataset.hdf5")
-
-
-@pytest.fixture(scope="module")
-def exported(source: Path, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("export") / "lerobot"
-    lerobot.export_lerobot(source, out)
-    return out
 
 def _split_state(directory: Path, gripper: bool) -> None:
     """observation.state cut to the arm's 7 joints, the fingers moved to observation.gripper
@@ -97,7 +93,7 @@ def test_a_path_out_of_the_directory_is_refused(
     shutil.copytree(exported, directory)
     outside = tmp_path / "outside"
     shutil.copytree(directory / ("data" if key == "data_path" else "videos"), outside)
-    _edit_info(directory, lambda i: i.update({key: template}))
+    edit_info(directory, lambda i: i.update({key: template}))
     code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
     assert code == 2 and f"info.json's {key}" in err and "leads outside the directory" in err
     assert not (tmp_path / "cache" / "convert").exists() or not any(
@@ -114,7 +110,7 @@ def test_an_fps_the_timestamps_do_not_keep_is_refused(
 ) -> None:
     directory = tmp_path / "lerobot"
     shutil.copytree(exported, directory)
-    _edit_info(directory, lambda i: i.update(fps=fps))
+    edit_info(directory, lambda i: i.update(fps=fps))
     code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
     assert code == 2 and says in err, err
 
@@ -124,7 +120,7 @@ def test_frames_that_are_not_the_declared_shape_are_refused(exported: Path, tmp_
     directory = tmp_path / "lerobot"
     shutil.copytree(exported, directory)
     big = 2 * SIZE
-    _edit_info(directory, lambda i: [i["features"][k].update(shape=[big, big, 3])
+    edit_info(directory, lambda i: [i["features"][k].update(shape=[big, big, 3])
                                      for k in lerobot_format.CAMERAS.values()])
     code, _, err = convert(tmp_path / "cache", directory, "--image-size", str(SIZE))
     assert code == 2, err
