@@ -22,34 +22,45 @@ UNLABELLED = ("seed", "checkpoints", "snapshots", "reliance_windows", "t_decay")
 CURVE_SPLIT = "valid"
 
 
-def run_labels(results: Iterable[Result]) -> dict[Path, str]:
-    """Each result's run label: the training settings whose values differ among the results
-    of its task, backbone and variant, its base's as ``base.<name>`` (sorted ``key=value``
-    pairs; "" where none differ or results.json gives no settings)."""
+def run_settings(results: Iterable[Result]) -> dict[Path, tuple[tuple[str, str], ...]]:
+    """Each result's run: the training settings whose values differ among the results of its
+    task, backbone and variant, its base's as ``base.<name>`` (sorted ``(key, value)`` pairs,
+    values as written; () where none differ or results.json gives no settings)."""
     results = list(results)
     groups: dict[tuple[str, str, str], list[Result]] = {}
     for r in results:
         groups.setdefault((r.task, r.policy, r.train_variant), []).append(r)
-    labels: dict[Path, str] = {}
+    runs: dict[Path, tuple[tuple[str, str], ...]] = {}
     for members in groups.values():
         configs = [r.train_config or {} for r in members]
         keys = sorted(k for k in {k for c in configs for k in c}
                       if k.removeprefix("base.") not in UNLABELLED)  # base.<k>: its base's
         varying = [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]
         for r, c in zip(members, configs):
-            labels[r.source] = ", ".join(f"{k}={c.get(k)}" for k in varying)
-    return labels
+            runs[r.source] = tuple((k, str(c.get(k))) for k in varying)
+    return runs
+
+
+def label_of(settings: tuple[tuple[str, str], ...]) -> str:
+    """A run's name: its settings as ``key=value, ...`` ("" for none)."""
+    return ", ".join(f"{k}={v}" for k, v in settings)
+
+
+def run_labels(results: Iterable[Result]) -> dict[Path, str]:
+    """Each result's run label (:func:`run_settings`, named by :func:`label_of`)."""
+    return {path: label_of(settings) for path, settings in run_settings(results).items()}
 
 
 def with_runs(results: Iterable[Result]) -> list[Result]:
-    """The results with their ``run`` set (:func:`run_labels`), so that runs of one task,
-    backbone and variant that differ in their settings are never pooled in a bar, a curve or a
-    table: only their training seeds are."""
+    """The results with their ``run`` and ``run_settings`` set (:func:`run_settings`), so
+    that runs of one task, backbone and variant that differ in their settings are never pooled
+    in a bar, a curve or a table: only their training seeds are."""
     import dataclasses
 
     results = list(results)
-    labels = run_labels(results)
-    return [dataclasses.replace(r, run=labels.get(r.source, "")) for r in results]
+    runs = run_settings(results)
+    return [dataclasses.replace(r, run=label_of(runs.get(r.source, ())),
+                                run_settings=runs.get(r.source, ())) for r in results]
 
 
 @dataclass(frozen=True)
@@ -62,6 +73,7 @@ class Curve:
     label: str  # run_labels' settings, "" for the only run
     train_seed: int | None
     points: tuple[tuple[float, int, int], ...]  # (epochs, successes, trials), by epochs
+    settings: tuple[tuple[str, str], ...] = ()  # the label's (key, value) pairs
 
     @property
     def name(self) -> str:
@@ -82,14 +94,16 @@ def learning_curves(results: Iterable[Result]) -> list[Curve]:
     sorted by task, backbone, variant, run (``Result.run``: :func:`with_runs`) and training
     seed."""
     runs: dict[tuple, dict[float, tuple[int, int]]] = {}
+    settings: dict[str, tuple[tuple[str, str], ...]] = {}  # a run's label -> its settings
     for r in results:
         if r.split != CURVE_SPLIT or r.epochs is None or not r.variant.startswith("nominal"):
             continue
         key = (r.task, r.policy, r.train_variant, r.run, r.train_seed)
         s, n = runs.setdefault(key, {}).get(r.epochs, (0, 0))
         runs[key][r.epochs] = (s + r.successes, n + r.trials)
+        settings[r.run] = r.run_settings
     return [Curve(task, policy, variant, label, seed,
-                  tuple((e, s, n) for e, (s, n) in sorted(pts.items())))
+                  tuple((e, s, n) for e, (s, n) in sorted(pts.items())), settings[label])
             for (task, policy, variant, label, seed), pts
             in sorted(runs.items(), key=lambda kv: tuple(map(str, kv[0])))]
 
@@ -166,7 +180,7 @@ def grids(curves: list[Curve]) -> list[Grid]:
             groups.setdefault((c.task, c.policy, c.train_variant), []).append(c)
     out = []
     for (task, policy, variant), members in groups.items():
-        parsed = [dict(kv.split("=", 1) for kv in c.label.split(", ")) for c in members]
+        parsed = [dict(c.settings) for c in members]
         keys = tuple(sorted({k for p in parsed for k in p}))
         if len(members) < 2 or len(keys) > 2 or any(tuple(sorted(p)) != keys for p in parsed):
             continue

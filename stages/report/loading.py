@@ -56,6 +56,7 @@ class Result:
     # the settings that tell this run apart from the others of its task, backbone and
     # variant among the report's results (``curves.run_labels``; set by the report stage)
     run: str = ""
+    run_settings: tuple[tuple[str, str], ...] = ()  # the same as (key, value) pairs
     checkpoint_key: str = ""  # the policy's train artifact key, from the eval's manifest
 
     @property
