@@ -13,12 +13,11 @@ import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from craft_cli.cache import resume as resume_mod
 from craft_cli.cache.files import build_time, read_manifest
 from craft_cli.cache.store import Cache, Outcome
-from craft_cli.recipe import Recipe
 from stages.common.errors import BadInput, StageFailed
 from stages.common.stage import Stage
 from stages.registry import get_stage
@@ -95,9 +94,20 @@ class Step:
     material: dict[str, Any] = field(default_factory=dict)
 
 
+class Planned(Protocol):
+    """What a plan was made from: a recipe (``craft_cli.recipe.Recipe``) or a suite of them
+    (``craft_cli.recipe_suite.Suite``)."""
+
+    @property
+    def source(self) -> str: ...
+
+    @property
+    def name(self) -> str: ...
+
+
 @dataclass
 class Plan:
-    recipe: Recipe | Any  # a Recipe, or a suite of them (craft_cli.recipe_suite): .source, .name
+    recipe: Planned
     steps: list[Step]
     impls: dict[str, Stage]
     skipped: list[str] = field(default_factory=list)  # what the recipe asks for but cannot run

@@ -51,6 +51,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
     check_names(recipe, tasks, beside)
     loader = loader or pipeline.load_stage  # looked up here: a test may patch it
     c, v, t, e, p = recipe.collect, recipe.convert, recipe.train, recipe.eval, recipe.pretrain
+
     def reads_features(variant: str, extra: Mapping[str, Any]) -> bool:
         return {**t.options_for(variant), **extra}.get("encoder") == "frozen"
 
