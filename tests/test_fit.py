@@ -177,6 +177,24 @@ def test_the_proprioception_is_a_setting_of_its_own(tmp_path):
     assert policy.net.cfg.proprio_dim == 14
     with pytest.raises(BadInput, match=r"train.proprio: .*unknown obs keys \['robot0_speed'\]"):
         train.TrainConfig(proprio="robot0_joint_pos+robot0_speed")
+    with pytest.raises(BadInput, match=r"train.proprio: .*unknown obs keys \['robot0_speed'\]"):
+        train.TrainConfig(proprio="+robot0_speed")
+
+
+def test_a_leading_join_adds_keys_to_every_variants_proprioception() -> None:
+    """proprio = "+robot0_joint_vel": each variant keeps its own keys and gains these (a key
+    it has is not repeated), so one recipe setting reaches base, force and craft alike."""
+    from stages.policy.variants import get_variant
+
+    add = "+robot0_joint_vel"
+    assert get_variant("base", add).proprio == "robot0_joint_pos+robot0_joint_vel"
+    assert get_variant("force", add).proprio == "robot0_joint_torque+robot0_joint_vel"
+    assert get_variant("craft", add).vib and get_variant("craft", add).proprio == \
+        get_variant("craft").proprio + add
+    assert get_variant("base", "+robot0_joint_pos").proprio == "robot0_joint_pos"
+    assert get_variant("base", "robot0_joint_vel").proprio == "robot0_joint_vel"  # replaced
+    config = train.TrainConfig(variant="force", proprio=add)
+    assert config.proprio == add  # the setting as written: its key is the recipe's
 
 
 def test_the_command_offset_is_derived_in_training_and_at_every_step(tmp_path):

@@ -68,7 +68,9 @@ class ChoiceConfig:
         "", "The proprioception token's obs keys joined by '+', in place of the variant's "
         "(e.g. robot0_joint_pos+robot0_joint_vel; robot0_joint_torque is CRAFT's; "
         "robot0_command_offset, derived: the last command minus the measured joints, how far "
-        "the impedance spring is stretched); '': the variant's own.")
+        "the impedance spring is stretched); a leading '+' adds the keys to the variant's "
+        "(+robot0_joint_vel: every variant also gets the joint velocities); '': the "
+        "variant's own.")
     encoder: str = setting(
         "train", "train: the image encoders learn with the rest, on images | frozen: the base's "
         "encoders stay as pretrained; their features of the dataset are computed once and "
@@ -269,10 +271,10 @@ class PolicyTrainingConfig(MonitorConfig, ActConfig, DiffusionConfig, SamplingCo
     def __post_init__(self) -> None:
         check(self, self.STAGE)
         if self.proprio:
-            from stages.policy.variants import proprio_keys
+            from stages.policy.variants import get_variant, proprio_keys
 
             try:
-                proprio_keys(self.proprio)
+                proprio_keys(get_variant(self.variant, self.proprio).proprio)
             except BadInput as exc:
                 raise BadInput(f"{self.STAGE}.proprio: {exc}") from None
         if self.d_model % 4:

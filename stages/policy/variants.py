@@ -71,10 +71,27 @@ POLICIES: list[str] = ["flow", "diffusion", "act"]
 
 def get_variant(name: str, proprio: str = "") -> Variant:
     """The variant called ``name``, its proprioception replaced by ``proprio`` if given (a
-    training's ``proprio`` setting); UnknownName listing the variants otherwise."""
+    training's ``proprio`` setting), or extended by it where it starts with the join ("+a+b":
+    the variant's keys, then a and b); UnknownName listing the variants otherwise."""
     if name not in VARIANTS:
         raise UnknownName("variant", name, VARIANTS)
-    return dataclasses.replace(VARIANTS[name], proprio=proprio) if proprio else VARIANTS[name]
+    variant = VARIANTS[name]
+    if not proprio:
+        return variant
+    return dataclasses.replace(variant, proprio=with_proprio(variant.proprio, proprio))
+
+
+def with_proprio(own: str, proprio: str) -> str:
+    """A variant's proprioception spec ``own`` under a ``proprio`` setting: replaced by it, or
+    with its keys appended where it starts with the join ("+robot0_joint_vel"); a key the
+    variant has already is not added twice."""
+    from stages.data.schema import PROPRIO_JOIN
+
+    if not proprio.startswith(PROPRIO_JOIN):
+        return proprio
+    keys = list(own.split(PROPRIO_JOIN))
+    keys += [k for k in proprio[len(PROPRIO_JOIN):].split(PROPRIO_JOIN) if k not in keys]
+    return PROPRIO_JOIN.join(keys)
 
 
 def proprio_keys(spec: str) -> tuple[str, ...]:
