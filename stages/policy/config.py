@@ -271,7 +271,7 @@ class PolicyTrainingConfig(MonitorConfig, ActConfig, DiffusionConfig, SamplingCo
     def __post_init__(self) -> None:
         check(self, self.STAGE)
         if self.proprio:
-            from stages.policy.variants import get_variant, proprio_keys
+            from stages.policy.variants import proprio_keys
 
             try:
                 proprio_keys(get_variant(self.variant, self.proprio).proprio)
