@@ -176,3 +176,28 @@ def test_operator_presses_into_the_log_as_thick_as_it_is_seen():
         heights[scale] = op.z_tcp
     # 20 mm thick: its goal (19.55 mm) is above the palm, so it rises; 17 mm: it presses down
     assert heights[0.85] < 0.05 < heights[1.0]
+
+
+def test_the_stroke_tool_counts_reversals_and_time_on_the_log() -> None:
+    """tools/roll_strokes.py on palm paths of known strokes: ±24 mm every 2 s (the
+    demonstrator's) reverses 0.5 times a second over a span near 48 mm, on the log; the same
+    stroke with a reversal every 0.5 s counts four times as many; a palm 2 cm up is off it."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "roll_strokes", Path(__file__).parents[1] / "tools" / "roll_strokes.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    t = np.arange(0.0, 40.0, 0.05)
+    axis = np.array([np.cos(0.3), np.sin(0.3)])  # any direction in the table's plane
+
+    def path(along: np.ndarray, z: float) -> np.ndarray:
+        return np.c_[0.5 + along * axis[0], 0.1 + along * axis[1], np.full_like(t, z)]
+
+    demo = -0.024 * np.cos(np.pi * t / 2.0)  # one stroke (−A → +A) every 2 s
+    span, reversals, on = tool._strokes(path(demo, 0.034), t, z_roll=0.034)
+    assert 0.045 < span < 0.049 and abs(reversals - 0.5) < 0.05 and on == 1.0
+    jitter = -0.024 * np.cos(np.pi * t / 0.5)
+    assert abs(tool._strokes(path(jitter, 0.034), t, 0.034)[1] - 2.0) < 0.1
+    assert tool._strokes(path(demo, 0.054), t, z_roll=0.034)[2] == 0.0  # above the log
