@@ -14,12 +14,12 @@ from stages.report.paired import paired_comparisons
 
 
 def _result(root, name: str, variant: str, seed: int, outcomes: list[int], split: str = "eval",
-            first: int = 3000, train: dict | None = None):
+            first: int = 3000, train: dict | None = None, policy: str = "flow"):
     art = root / name
     art.mkdir()
     seeds = list(range(first, first + len(outcomes)))
     (art / "results.json").write_text(json.dumps({
-        "task": "shaft_in_hole", "variant": "nominal", "policy": "flow", "train_variant": variant,
+        "task": "shaft_in_hole", "variant": "nominal", "policy": policy, "train_variant": variant,
         "trials": len(outcomes), "successes": sum(outcomes), "seeds": seeds, "split": split,
         "seed_stream": "eval",
         "trial_records": [{"seed": s, "success": bool(o)} for s, o in zip(seeds, outcomes)],
@@ -72,3 +72,21 @@ def test_each_run_of_a_grid_is_paired_with_the_base_trained_once(tmp_path) -> No
     pairs = paired_comparisons(with_runs(load_result(a) for a in arts))
     assert [(p.run, p.delta) for p in pairs] == [("lambda_calibrate=0.1", 0.5),
                                                  ("lambda_calibrate=1.0", 0.0)]
+
+
+def test_craft_is_paired_with_factr_on_the_one_backbone_factr_trains(tmp_path) -> None:
+    """FACTR is ACT's (the paper's baseline row): CRAFT of each backbone against it, on the
+    same scenes and seeds, the comparison naming FACTR's backbone."""
+    arts = []
+    for seed in (0, 1):
+        arts += [_result(tmp_path, f"f{seed}", "factr", seed, [0, 1, 0, 0], policy="act"),
+                 _result(tmp_path, f"c{seed}", "craft", seed, [1, 1, 0, 1]),
+                 _result(tmp_path, f"d{seed}", "craft", seed, [0, 1, 0, 0], policy="diffusion")]
+    pairs = paired_comparisons(with_runs(load_result(a) for a in arts))
+    assert [(p.policy, p.a, p.b, p.b_policy, p.seeds, p.delta) for p in pairs] == [
+        ("diffusion", "craft", "factr", "act", (0, 1), 0.0),
+        ("flow", "craft", "factr", "act", (0, 1), 0.5)]
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    assert "| shaft_in_hole | nominal | flow | craft − factr on act | 0, 1 | 8 |" in (
+        out / "report.md").read_text()

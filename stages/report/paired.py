@@ -50,6 +50,7 @@ class Paired:
     delta: float  # Δ, in [-1, 1]
     low: float
     high: float
+    b_policy: str = ""  # b's backbone where it is not a's (FACTR on ACT against CRAFT)
 
     @property
     def reading(self) -> str:
@@ -91,10 +92,15 @@ def paired_comparisons(results: list[Result]) -> list[Paired]:
     for (task, variant, policy, train_variant, run), by_seed in sorted(
             outcomes.items(), key=lambda kv: tuple(map(str, kv[0]))):
         for a, b in COMPARISONS:
-            # b's run of the same name, else b's one unnamed run (base beside a CRAFT grid)
-            other = (outcomes.get((task, variant, policy, b, run))
-                     or outcomes.get((task, variant, policy, b, "")))
-            if train_variant != a or other is None:
+            if train_variant != a:
+                continue
+            # b's run of the same name, else b's one unnamed run (base beside a CRAFT grid);
+            # b on another backbone where it is trained on one only (FACTR's ACT)
+            b_policy = policy if any(k[:4] == (task, variant, policy, b) for k in outcomes) \
+                else _only_backbone(outcomes, task, variant, b)
+            other = (outcomes.get((task, variant, b_policy, b, run))
+                     or outcomes.get((task, variant, b_policy, b, "")))
+            if other is None:
                 continue
             seeds = tuple(sorted((s for s in by_seed if s in other), key=str))
             pairs = []  # per seed: (a's, b's) successes on the scenes both rolled out
@@ -116,8 +122,15 @@ def paired_comparisons(results: list[Result]) -> list[Paired]:
                 task, variant, policy, a, b, run, seeds, sum(len(x) for x, _ in pairs),
                 float(np.mean([x.mean() for x, _ in pairs])),
                 float(np.mean([y.mean() for _, y in pairs])),
-                float(np.mean([(x - y).mean() for x, y in pairs])), float(low), float(high)))
+                float(np.mean([(x - y).mean() for x, y in pairs])), float(low), float(high),
+                b_policy if b_policy != policy else ""))
     return rows
+
+
+def _only_backbone(outcomes: dict, task: str, variant: str, b: str) -> str:
+    """The one backbone ``b`` is trained on for ``task`` ("" when none or several)."""
+    backbones = {k[2] for k in outcomes if (k[0], k[1], k[3]) == (task, variant, b)}
+    return backbones.pop() if len(backbones) == 1 else ""
 
 
 PAIRED_HEADER = ("task", "eval variant", "backbone", "comparison", "training seeds",
@@ -136,7 +149,8 @@ def paired_rows(rows: list[Paired]) -> list[tuple[str, ...]]:
         return f"{100 * x:+.1f} pp"
 
     return [(p.task, p.eval_variant, p.policy,
-             f"{p.a} − {p.b}" + (f" ({p.run})" if p.run else ""),
+             f"{p.a} − {p.b}" + (f" on {p.b_policy}" if p.b_policy else "")
+             + (f" ({p.run})" if p.run else ""),
              ", ".join("—" if s is None else str(s) for s in p.seeds), str(p.scenes),
              f"{100 * p.rate_a:.0f}% vs {100 * p.rate_b:.0f}%", pp(p.delta),
              f"[{pp(p.low)}, {pp(p.high)}]", p.reading, p.claim) for p in rows]
