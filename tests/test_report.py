@@ -397,3 +397,25 @@ def test_the_report_says_whether_each_craft_run_reintegrated_vision(tmp_path: Pa
     lone = report.run(report.ReportConfig(), {"results": [arts[0], seeded(
         "c5", "craft", 5, 0.2)]}, tmp_path / "lone").read_text()
     assert "| shaft_in_hole | flow | 5 | — | 600 | 0.2 | 0.8 | 25% | no |" in lone
+
+
+def test_table_i_has_factr_as_the_papers_baseline_row(tmp_path: Path) -> None:
+    """FACTR (ACT) is not a backbone with and without CRAFT: its own row, its mean over the
+    tasks it was trained on, over its training seeds."""
+    from stages.report.loading import load_result
+    from stages.report.tables import paper_tables
+
+    arts = []
+    for seed, (b, c, f) in enumerate(((2, 6, 4), (4, 8, 2), (3, 7, 3))):
+        arts += [_fixture_result(tmp_path, "shaft_in_hole", "nominal", "flow", "base", b, 20,
+                                 seed),
+                 _fixture_result(tmp_path, "shaft_in_hole", "nominal", "flow", "craft", c, 20,
+                                 seed),
+                 _fixture_result(tmp_path, "shaft_in_hole", "nominal", "act", "factr", f, 20,
+                                 seed)]
+    table = {t.name: t for t in paper_tables([load_result(a) for a in arts])}["Table I"]
+    (factr,) = [r for r in table.rows if r[0].startswith("FACTR")]
+    assert factr[0] == "FACTR (act, the paper's baseline)" and factr[1] == "shaft_in_hole"
+    assert factr[2].startswith("15.0 ± 5.0% over seeds (mean of 1 tasks per seed: 0: 20.0%, "
+                               "1: 10.0%, 2: 15.0%; pooled 9/60")
+    assert table.rows[0][0].startswith("flow") and len(table.rows) == 2

@@ -178,10 +178,15 @@ def _table_i(cells) -> PaperTable:
         rows.append([f"{policy} ({paper_name}-style)", ", ".join(tasks), _average(by["base"]),
                      _average(by["craft"]), f"{delta:+.1f} pp",
                      f"{p_without:.2f}% → {p_with:.2f}% ({p_with - p_without:+.2f} pp)"])
+    factr = sorted({k[2] for k in cells if k[1] == "nominal" and k[3] == "factr"})
+    for policy in factr:  # the paper's baseline row: FACTR (ACT, torque, blurred vision)
+        tasks, by = _average_over_tasks(cells, "nominal", policy, ("factr",))
+        rows.append([f"FACTR ({policy}, the paper's baseline)", ", ".join(tasks),
+                     _average(by["factr"]), "—", "—", "bars in its Fig. 4, no number given"])
     return PaperTable(
         "Table I", "average success without and with CRAFT, per backbone",
         "Nominal trials; without CRAFT = train variant base, with CRAFT = craft; the mean over "
-        "the tasks evaluated with both.",
+        "the tasks evaluated with both. FACTR, where trained, is the mean over its own tasks.",
         ("backbone", "tasks", "without CRAFT", "with CRAFT", "Δ", "paper (real robot)"),
         rows, missing)
 
