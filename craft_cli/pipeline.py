@@ -92,6 +92,7 @@ class Step:
     runtime: dict[str, Any] = field(default_factory=dict)
     key: str = ""
     material: dict[str, Any] = field(default_factory=dict)
+    part: str = ""  # in a suite: the recipe it was planned for (the first, if shared)
 
 
 class Planned(Protocol):

@@ -177,7 +177,7 @@ def plan(loaded: Recipe | Suite, loader: StageLoader | None = None, **kw: Any) -
                 continue
             new = step.id if step.id not in by_id else f"{step.id} [{part.name}]"
             renamed[step.id] = new
-            step.id = new
+            step.id, step.part = new, part.name
             step.inputs = {name: (renamed[ref] if isinstance(ref, str)
                                   else [renamed[r] for r in ref])
                            for name, ref in step.inputs.items()}

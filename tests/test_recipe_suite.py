@@ -103,6 +103,8 @@ def test_a_suites_plan_is_its_parts_plans_joined_under_one_report(parts: Path) -
                       for p in ("flow", "diffusion") for v in ("base", "craft")}
     report = plan.final
     assert report.id == "report s" and report.config.title == "both"
+    named = {s.part for s in plan.steps if s.stage != "report"}
+    assert named == {"a", "b"} and by_id_part(plan, "pretrain flow [b]") == "b"
     evals = [s.id for s in plan.steps if s.stage == "eval"]
     assert report.inputs["results"] == evals
     by_id = {s.id: s for s in plan.steps}
@@ -121,6 +123,10 @@ def test_a_suites_plan_is_its_parts_plans_joined_under_one_report(parts: Path) -
                                                   if s.id == "pretrain flow")
 
 
+def by_id_part(plan, step_id: str) -> str:
+    return next(s.part for s in plan.steps if s.id == step_id)
+
+
 def test_a_step_two_parts_share_runs_once(parts: Path) -> None:
     write(parts, "c.toml", PART.format(name="c", task="shaft_in_hole").replace(
         "steps = 8", "steps = 10"))  # the same demonstrations and base, a longer fine-tune
@@ -131,6 +137,7 @@ def test_a_step_two_parts_share_runs_once(parts: Path) -> None:
     assert stages.count("train") == 6  # a's three and c's three
     train = next(s for s in plan.steps if s.id == "train shaft_in_hole flow/base seed 0 [c]")
     assert train.config.steps == 10 and train.inputs["base"] == "pretrain flow"
+    assert by_id_part(plan, "pretrain flow") == "a"  # shared: the part that planned it first
 
 
 def test_a_suite_within_a_suite_keeps_its_own_tables(parts: Path) -> None:

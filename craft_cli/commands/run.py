@@ -179,7 +179,8 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
                                "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
                                           "hit": s.hit, "reason": s.reason, "artifact": str(s.path),
                                           "wall_s": s.wall_s,
-                                          "span": list(s.span) if s.span else None}
+                                          "span": list(s.span) if s.span else None,
+                                          **({"part": s.step.part} if s.step.part else {})}
                                          for s in statuses],
                                "built_wall_s": {stage: sum(v) for stage, v in built.items()},
                                "built_busy_s": busy,
@@ -191,6 +192,12 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
     for skipped in getattr(plan, "skipped", []):
         typer.echo(f"skipped: {skipped}")
     misses = sum(not s.hit for s in statuses)
+    by_part: dict[str, list[bool]] = {}  # a suite's recipes: each one's stages, hit or not
+    for s in statuses:
+        if s.step.part:
+            by_part.setdefault(s.step.part, []).append(s.hit)
+    for part, hits in by_part.items():
+        typer.echo(f"  {part}: {len(hits)} stages, {hits.count(False)} would run")
     typer.echo(f"{misses} of {len(statuses)} stages would run")
     if built:
         parts = ", ".join(f"{stage} {len(v)} in {duration(sum(v))}" for stage, v in built.items())
