@@ -82,13 +82,13 @@ def test_a_bad_value_in_the_grid_names_its_run() -> None:
 
 
 def _result(root, name: str, train: dict, step: int, successes: int, split: str = "valid",
-            variant: str = "craft"):
+            variant: str = "craft", task: str = "shaft_in_hole"):
     import json
 
     art = root / name
     art.mkdir()
     (art / "results.json").write_text(json.dumps({
-        "task": "shaft_in_hole", "variant": "nominal", "policy": "flow", "train_variant": variant,
+        "task": task, "variant": "nominal", "policy": "flow", "train_variant": variant,
         "trials": 10, "successes": successes, "seeds": list(range(5000, 5010)), "split": split,
         "seed_stream": "eval", "trial_records": [],
         "checkpoint": {"steps": 300, "seed": 0, "step": step, "epochs": step / 10,
@@ -117,6 +117,32 @@ def test_the_report_tabulates_a_grid_of_two_settings(tmp_path) -> None:
     (grid,) = json.loads((out / "summary.json").read_text())["grids"]
     assert grid["settings"] == ["lambda_calibrate", "t_decay_fraction"]
     assert {"values": ["1.0", "0.3"], "final": [6, 10], "curve": [11, 20]} in grid["cells"]
+
+
+def test_the_grid_chooses_over_every_task_it_ran_on(tmp_path) -> None:
+    """Each task alone would choose differently; the choice sums the curves of both."""
+    import json
+
+    from stages import report
+
+    arts = []
+    per_task = {"shaft_in_hole": {0.01: 9, 0.1: 6, 1.0: 0}, "flip_carton": {0.01: 1, 0.1: 7,
+                                                                           1.0: 10}}
+    for task, successes in per_task.items():
+        for lam, s in successes.items():
+            train = {"lambda_calibrate": lam}
+            arts += [_result(tmp_path, f"{task}{lam}a", train, 150, s // 2, task=task),
+                     _result(tmp_path, f"{task}{lam}b", train, 300, s, task=task)]
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    md = (out / "report.md").read_text()
+    assert "## What the grid chose (validation scenes)" in md
+    # λ 0.1: 3 + 6 + 3 + 7 = 19 of 40 along the curves (0.01: 14, 1.0: 15), 13 of 20 final
+    assert ("| flow/craft | flip_carton, shaft_in_hole | lambda_calibrate=0.1 | 19/40 · 13/20 | "
+            "lambda_calibrate=1.0: 15/40 · 10/20 |") in md
+    (choice,) = json.loads((out / "summary.json").read_text())["grid_choices"]
+    assert choice["chosen"] == ["0.1"] and choice["curve"] == [19, 40]
+    assert choice["tasks"] == ["flip_carton", "shaft_in_hole"]
 
 
 def test_the_papers_tables_are_per_run_never_pooled_over_a_grid(tmp_path) -> None:

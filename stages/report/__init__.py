@@ -34,11 +34,14 @@ from stages.common.stage import Stage
 from stages.report.curves import (
     ABLATION_HEADER,
     ABLATION_NOTE,
+    CHOICE_HEADER,
+    CHOICE_NOTE,
     CURVE_HEADER,
     CURVE_NOTE,
     GRID_NOTE,
     Curve,
     ablation_rows,
+    choices,
     curve_rows,
     grids,
     learning_curves,
@@ -136,12 +139,16 @@ def fit_sections(curves: list[Curve], figure: bool) -> list[tuple]:
     figure's file])."""
     if not curves:
         return []
+    found = grids(curves)
+    chosen = choices(found)
     return [("Learning curves (validation scenes)", CURVE_NOTE, CURVE_HEADER, curve_rows(curves),
              "learning_curves.png" if figure else None),
             ("What each setting bought (validation scenes)", ABLATION_NOTE, ABLATION_HEADER,
              ablation_rows(curves)),
             *((f"The grid: {g.task}, {g.policy}/{g.train_variant} (validation scenes)",
-               GRID_NOTE, *g.table()) for g in grids(curves))]
+               GRID_NOTE, *g.table()) for g in found),
+            *((("What the grid chose (validation scenes)", CHOICE_NOTE, CHOICE_HEADER,
+                [c.row() for c in chosen]),) if chosen else ())]
 
 
 def run(
@@ -216,6 +223,11 @@ def run(
                        {"values": [r, c][:len(g.keys)], "final": list(v[:2]),
                         "curve": list(v[2:])} for (r, c), v in g.cells.items()]}
                   for g in grids(curves)],
+        "grid_choices": [{"policy": c.policy, "train_variant": c.train_variant,
+                          "settings": list(c.keys), "tasks": list(c.tasks),
+                          "chosen": list(c.ranked[0][0][:len(c.keys)]),
+                          "final": list(c.ranked[0][1][:2]), "curve": list(c.ranked[0][1][2:])}
+                         for c in choices(grids(curves))],
         "learning_curves": [{"task": c.task, "policy": c.policy, "train_variant": c.train_variant,
                              "run": c.label, "seed": c.train_seed,
                              "points": [list(p) for p in c.points]} for c in curves],

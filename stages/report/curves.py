@@ -195,6 +195,67 @@ def grids(curves: list[Curve]) -> list[Grid]:
     return out
 
 
+@dataclass(frozen=True)
+class Choice:
+    """What a grid chose for one backbone and variant over every task it ran on: the cell with
+    the most validation successes summed along the curves of every task (ties: the final
+    policies' successes, then the order of the values), beside the next best."""
+
+    policy: str
+    train_variant: str
+    keys: tuple[str, ...]
+    tasks: tuple[str, ...]
+    ranked: list[tuple[tuple[str, str], tuple[int, int, int, int]]]  # best first
+
+    def row(self) -> tuple[str, ...]:
+        def name(at: tuple[str, str]) -> str:
+            return ", ".join(f"{k}={v}" for k, v in zip(self.keys, at))
+
+        def score(v: tuple[int, int, int, int]) -> str:
+            return f"{v[2]}/{v[3]} · {v[0]}/{v[1]}"
+        (best, v), *rest = self.ranked
+        runner = f"{name(rest[0][0])}: {score(rest[0][1])}" if rest else "—"
+        return (f"{self.policy}/{self.train_variant}", ", ".join(self.tasks), name(best),
+                score(v), runner)
+
+
+CHOICE_HEADER = ("backbone/variant", "tasks", "chosen", "along the curves · final", "next best")
+
+
+def _summed(cells: Iterable[tuple[int, int, int, int]]) -> tuple[int, int, int, int]:
+    s = n = total = trials = 0
+    for a, b, c, d in cells:
+        s, n, total, trials = s + a, n + b, total + c, trials + d
+    return s, n, total, trials
+
+
+def choices(found: list[Grid]) -> list[Choice]:
+    """Per backbone, variant and settings, the grid's choice over the tasks it ran on (only
+    the cells every one of those tasks ran)."""
+    groups: dict[tuple[str, str, tuple[str, ...]], list[Grid]] = {}
+    for g in found:
+        groups.setdefault((g.policy, g.train_variant, g.keys), []).append(g)
+    out = []
+    for (policy, variant, keys), members in groups.items():
+        common = set.intersection(*(set(g.cells) for g in members))
+        order = [(r, c) for r in _ordered(r for r, _ in common) for c in
+                 _ordered(c for _, c in common) if (r, c) in common]
+        summed = {at: _summed(g.cells[at] for g in members) for at in order}
+        ranked = sorted(summed.items(), key=lambda kv: (-kv[1][2] / max(kv[1][3], 1),
+                                                        -kv[1][0] / max(kv[1][1], 1)))
+        if ranked:
+            out.append(Choice(policy, variant, keys, tuple(sorted(g.task for g in members)),
+                              ranked))
+    return out
+
+
+CHOICE_NOTE = ("What each grid chose, over every task it ran on: the settings with the most "
+               "validation successes summed along the learning curves (successes/trials along "
+               "the curves · of the final policies; ties go to the final policies). A recipe "
+               "takes the choice into its [train.options]; the reported eval scenes never "
+               "enter it.")
+
+
 GRID_NOTE = ("The runs of a recipe's grid of settings on the validation scenes: each cell is "
              "the final policy's successes/trials · the successes/trials summed over every "
              "point of its learning curve (training seeds summed); a setting is chosen here, "
