@@ -181,7 +181,8 @@ def test_operator_presses_into_the_log_as_thick_as_it_is_seen():
 def test_the_stroke_tool_counts_reversals_and_time_on_the_log() -> None:
     """tools/roll_strokes.py on palm paths of known strokes: ±24 mm every 2 s (the
     demonstrator's) reverses 0.5 times a second over a span near 48 mm, on the log; the same
-    stroke with a reversal every 0.5 s counts four times as many; a palm 2 cm up is off it."""
+    stroke with a reversal every 0.5 s counts four times as many; a palm 2 cm up is off it;
+    the lowest height is the path's."""
     import importlib.util
     from pathlib import Path
 
@@ -196,8 +197,9 @@ def test_the_stroke_tool_counts_reversals_and_time_on_the_log() -> None:
         return np.c_[0.5 + along * axis[0], 0.1 + along * axis[1], np.full_like(t, z)]
 
     demo = -0.024 * np.cos(np.pi * t / 2.0)  # one stroke (−A → +A) every 2 s
-    span, reversals, on = tool._strokes(path(demo, 0.034), t, z_roll=0.034)
+    span, reversals, on, lowest = tool._strokes(path(demo, 0.034), t, z_roll=0.034)
     assert 0.045 < span < 0.049 and abs(reversals - 0.5) < 0.05 and on == 1.0
+    assert lowest == pytest.approx(0.034)
     jitter = -0.024 * np.cos(np.pi * t / 0.5)
     assert abs(tool._strokes(path(jitter, 0.034), t, 0.034)[1] - 2.0) < 0.1
     assert tool._strokes(path(demo, 0.054), t, z_roll=0.034)[2] == 0.0  # above the log

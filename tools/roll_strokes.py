@@ -11,7 +11,9 @@ artifact) and each demonstration of the dataset, the palm's path by forward kine
 - ``reversals/s``: how often that travel changes direction (moving faster than 1 mm/s): the
   demonstrator's one stroke every ~2 s is 0.5 per second;
 - ``rolling``: the share of that time the palm is within 6 mm of its height while rolling
-  in the demos (their median), i.e. on the log rather than above it.
+  in the demos (their median), i.e. on the log rather than above it;
+- ``lowest gap``: the palm-to-table gap at its lowest (the 1st percentile of that time),
+  which sets how thin the log is pressed: the demonstrator closes it to ~16 mm.
 Prints a row per artifact (medians over its trials) and one for the demonstrations.
 """
 
@@ -38,6 +40,7 @@ def main() -> None:
 
     from stages.sim.env import Env
     from stages.tasks import get_task
+    from stages.tasks.roll_plasticine import PALM_BOTTOM_M
 
     env = Env(get_task("roll_plasticine"), "nominal", 16, render=False)
     kin = env.kinematics
@@ -61,17 +64,19 @@ def main() -> None:
         files = sorted(glob.glob(str(art / "traces" / "*.npz")))[:args.trials]
         rows[str(art)] = [_strokes(path(np.load(f)["q"]), np.load(f)["t"], z_roll)
                           for f in files]
-    print(f"{'':<60} {'span mm':>8} {'reversals/s':>12} {'rolling':>8}")
+    print(f"{'':<60} {'span mm':>8} {'reversals/s':>12} {'rolling':>8} {'lowest gap mm':>14}")
     for name, stats in rows.items():
-        span, rev, on = (float(np.median([s[i] for s in stats])) for i in range(3))
-        print(f"{name[-60:]:<60} {span * 1e3:>8.1f} {rev:>12.2f} {on:>8.0%}")
+        span, rev, on, low = (float(np.median([s[i] for s in stats])) for i in range(4))
+        print(f"{name[-60:]:<60} {span * 1e3:>8.1f} {rev:>12.2f} {on:>8.0%} "
+              f"{(low - PALM_BOTTOM_M) * 1e3:>14.1f}")
 
 
 def _window(p: np.ndarray, t: np.ndarray) -> np.ndarray:
     return p[(t > 8.0) & (t < t.max() - 3.0)]
 
 
-def _strokes(p: np.ndarray, t: np.ndarray, z_roll: float) -> tuple[float, float, float]:
+def _strokes(p: np.ndarray, t: np.ndarray,
+             z_roll: float) -> tuple[float, float, float, float]:
     sel = (t > 8.0) & (t < t.max() - 3.0)
     xy = p[sel, :2] - p[sel, :2].mean(axis=0)
     axis = np.linalg.svd(xy, full_matrices=False)[2][0]
@@ -81,7 +86,7 @@ def _strokes(p: np.ndarray, t: np.ndarray, z_roll: float) -> tuple[float, float,
     reversals = float(np.sum(np.diff(moving) != 0)) / float(np.ptp(t[sel]))
     span = float(np.subtract(*np.percentile(along, [95, 5])))
     rolling = float(np.mean(np.abs(p[sel, 2] - z_roll) < 0.006))
-    return span, reversals, rolling
+    return span, reversals, rolling, float(np.percentile(p[sel, 2], 1))
 
 
 if __name__ == "__main__":
