@@ -132,6 +132,39 @@ class StepStatus:
     span: tuple[float, float] | None = None  # its build's start and end [POSIX s], likewise
 
 
+def select(plan: Plan, patterns: list[str]) -> Plan:
+    """The part of ``plan`` that builds the steps ``patterns`` name (each a shell glob over
+    step ids, or a part of one: ``diffusion``, ``eval *@ nominal``), with every step they
+    need upstream, in plan order; the report runs only where a pattern names it.
+    Raises ``BadInput`` for a pattern that names no step, listing the plan's steps."""
+    import fnmatch
+
+    def named(step: Step, pattern: str) -> bool:
+        return pattern in step.id or fnmatch.fnmatchcase(step.id, pattern)
+
+    wanted: set[str] = set()
+    for pattern in patterns:
+        hits = [s.id for s in plan.steps if named(s, pattern)]
+        if not hits:
+            listed = "\n  ".join(s.id for s in plan.steps[:12])
+            more = f"\n  ... and {len(plan.steps) - 12} more" if len(plan.steps) > 12 else ""
+            raise BadInput(f"--only {pattern!r} names no step of {plan.recipe.source}; its "
+                           f"steps (craft run --dry-run lists them all):\n  {listed}{more}")
+        wanted.update(hits)
+    by_id = {s.id: s for s in plan.steps}
+    todo = list(wanted)
+    while todo:
+        for upstream in _input_ids(by_id[todo.pop()]):
+            if upstream not in wanted:
+                wanted.add(upstream)
+                todo.append(upstream)
+    return dataclasses.replace(plan, steps=[s for s in plan.steps if s.id in wanted])
+
+
+def _input_ids(step: Step) -> list[str]:
+    return [i for v in step.inputs.values() for i in ([v] if isinstance(v, str) else v)]
+
+
 def status(plan: Plan, cache: Cache) -> list[StepStatus]:
     """Hit or miss (and why) of every step, without running anything."""
     out = []

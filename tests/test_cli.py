@@ -170,6 +170,28 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
     assert last_line(third.stdout) == dry["artifact"] != str(report)
 
 
+def test_run_only_builds_the_steps_it_names_and_what_they_need(calls: Calls) -> None:
+    Path("r.toml").write_text(RECIPE)
+    dry = json.loads(craft("run", "r.toml", "--only", "flow/base", "--dry-run", "--json").stdout)
+    assert [s["id"] for s in dry["steps"]] == ["collect peg", "convert peg",
+                                               "train peg flow/base seed 0",
+                                               "eval peg flow/base seed 0 @ nominal"]
+    assert calls == []
+    result = craft("run", "r.toml", "--only", "eval *base*")  # a glob; craft's train left out
+    assert result.exit_code == 0, result.output
+    assert calls.stages() == ["collect", "convert", "train", "eval"]
+    calls.clear()
+    whole = craft("run", "r.toml")  # the rest: base's stages cached
+    assert whole.exit_code == 0 and calls.stages() == ["train", "eval", "report"]
+
+    missing = craft("run", "r.toml", "--only", "diffusion")
+    assert missing.exit_code == 2
+    assert "--only 'diffusion' names no step of r.toml; its steps" in missing.stderr
+    assert "train peg flow/craft seed 0" in missing.stderr
+    no_report = craft("run", "r.toml", "--only", "train", "--out", "x")
+    assert no_report.exit_code == 2 and "--only leaves the report out" in no_report.stderr
+
+
 def test_run_validates_every_config_before_any_work(calls: Calls) -> None:
     Path("r.toml").write_text(RECIPE.replace('["craft", "base"]', '["craft", "vibe"]'))
     result = craft("run", "r.toml")

@@ -113,6 +113,11 @@ def run(
         help="Name every artifact of the run by its step: DIR/<recipe>/<step> links to it in "
              "the cache (e.g. runs/fit/train-shaft_in_hole-flow-base-s0-frozen).")] = Path("runs"),
     no_links: Annotated[bool, flag("--no-links", help="Make no links.")] = False,
+    only: Annotated[list[str] | None, typer.Option(
+        "--only", show_default=False, metavar="PATTERN",
+        help="Run only the steps this names (a shell glob over step ids, or a part of one: "
+             "--only diffusion, --only 'eval *(train scenes)'; repeatable) and the steps they "
+             "need upstream; the report only if named. --dry-run shows the selection.")] = None,
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -127,6 +132,11 @@ def run(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     loaded = recipe_suite.load(recipe)
     plan = recipe_suite.plan(loaded)
+    if only:
+        plan = pipeline.select(plan, only)
+        if out is not None and plan.final.stage != "report":
+            raise BadInput("--out copies the report, and --only leaves the report out: add "
+                           "--only report, or drop --out")
     cache = open_cache(opts)
     if dry_run:
         _print_dry_run(opts, plan, pipeline.status(plan, cache))
