@@ -176,7 +176,9 @@ def test_run_only_builds_the_steps_it_names_and_what_they_need(calls: Calls) -> 
     assert [s["id"] for s in dry["steps"]] == ["collect peg", "convert peg",
                                                "train peg flow/base seed 0",
                                                "eval peg flow/base seed 0 @ nominal"]
-    assert calls == []
+    assert dry["planned"] == 7 and calls == []
+    table = craft("run", "r.toml", "--only", "flow/base", "--dry-run").stdout
+    assert "--only: 4 of the recipe's 7 stages" in table
     result = craft("run", "r.toml", "--only", "eval *base*")  # a glob; craft's train left out
     assert result.exit_code == 0, result.output
     assert calls.stages() == ["collect", "convert", "train", "eval"]

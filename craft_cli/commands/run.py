@@ -132,6 +132,7 @@ def run(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     loaded = recipe_suite.load(recipe)
     plan = recipe_suite.plan(loaded)
+    planned = len(plan.steps)
     if only:
         plan = pipeline.select(plan, only)
         if out is not None and plan.final.stage != "report":
@@ -139,7 +140,7 @@ def run(
                            "--only report, or drop --out")
     cache = open_cache(opts)
     if dry_run:
-        _print_dry_run(opts, plan, pipeline.status(plan, cache))
+        _print_dry_run(opts, plan, pipeline.status(plan, cache), planned)
         return
     from craft_cli.console import StageConsole
 
@@ -173,7 +174,7 @@ class _ConsoleReporter(pipeline.Reporter):
         self.ui.finished(step.id, outcome)
 
 
-def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
+def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) -> None:
     from craft_cli.console import duration, stdout_table
 
     final = statuses[-1]
@@ -193,7 +194,7 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
                                           **({"part": s.step.part} if s.step.part else {})}
                                          for s in statuses],
                                "built_wall_s": {stage: sum(v) for stage, v in built.items()},
-                               "built_busy_s": busy,
+                               "built_busy_s": busy, "planned": planned,
                                "artifact": str(final.path)}))
         return
     rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
@@ -208,6 +209,9 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any]) -> None:
             by_part.setdefault(s.step.part, []).append(s.hit)
     for part, hits in by_part.items():
         typer.echo(f"  {part}: {len(hits)} stages, {hits.count(False)} would run")
+    if planned != len(statuses):
+        typer.echo(f"--only: {len(statuses)} of the recipe's {planned} stages (with what they "
+                   f"need upstream)")
     typer.echo(f"{misses} of {len(statuses)} stages would run")
     if built:
         parts = ", ".join(f"{stage} {len(v)} in {duration(sum(v))}" for stage, v in built.items())
