@@ -128,6 +128,13 @@ def test_a_suite_runs_its_recipes_as_one_with_one_report(tiny):
     assert steps[-1]["id"] == "report both"
     text = (Path(steps[-1]["artifact"]) / "report.md").read_text()
     assert text.startswith("# both parts") and "craft" in text and "base" in text
+    # after the run, --dry-run gives what each part cost (its cached steps' stage time)
+    dry = craft(root / "cache", "run", str(root / "suite.toml"), "--dry-run", "--json")
+    parts = json.loads(dry.stdout)["parts"]
+    assert len(parts) == 2 and sum(p["stages"] for p in parts.values()) == len(steps) - 1
+    assert all(p["would_run"] == 0 and p["built_wall_s"]["train"] > 0 for p in parts.values())
+    table = craft(root / "cache", "run", str(root / "suite.toml"), "--dry-run").stdout
+    assert "0 would run; the cached ones took " in table
 
 
 def test_verify_names_an_altered_file(tiny):

@@ -174,6 +174,21 @@ class _ConsoleReporter(pipeline.Reporter):
         self.ui.finished(step.id, outcome)
 
 
+def _parts(statuses: list[Any]) -> dict[str, dict[str, Any]]:
+    """A suite's recipes (a step's part; a shared step counts for the first that plans it):
+    each one's stages, how many would run, and the stage time of its cached ones per stage."""
+    parts: dict[str, dict[str, Any]] = {}
+    for s in statuses:
+        if not s.step.part:
+            continue
+        p = parts.setdefault(s.step.part, {"stages": 0, "would_run": 0, "built_wall_s": {}})
+        p["stages"] += 1
+        p["would_run"] += not s.hit
+        if s.hit and s.wall_s is not None:
+            p["built_wall_s"][s.step.stage] = p["built_wall_s"].get(s.step.stage, 0.0) + s.wall_s
+    return parts
+
+
 def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) -> None:
     from craft_cli.console import duration, stdout_table
 
@@ -195,6 +210,7 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
                                          for s in statuses],
                                "built_wall_s": {stage: sum(v) for stage, v in built.items()},
                                "built_busy_s": busy, "planned": planned,
+                               "parts": _parts(statuses),
                                "artifact": str(final.path)}))
         return
     rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
@@ -203,12 +219,11 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
     for skipped in getattr(plan, "skipped", []):
         typer.echo(f"skipped: {skipped}")
     misses = sum(not s.hit for s in statuses)
-    by_part: dict[str, list[bool]] = {}  # a suite's recipes: each one's stages, hit or not
-    for s in statuses:
-        if s.step.part:
-            by_part.setdefault(s.step.part, []).append(s.hit)
-    for part, hits in by_part.items():
-        typer.echo(f"  {part}: {len(hits)} stages, {hits.count(False)} would run")
+    for part, p in _parts(statuses).items():
+        cost = ", ".join(f"{stage} {duration(t)}" for stage, t in p["built_wall_s"].items())
+        typer.echo(f"  {part}: {p['stages']} stages, {p['would_run']} would run"
+                   + (f"; the cached ones took {duration(sum(p['built_wall_s'].values()))} "
+                      f"({cost})" if cost else ""))
     if planned != len(statuses):
         typer.echo(f"--only: {len(statuses)} of the recipe's {planned} stages (with what they "
                    f"need upstream)")
