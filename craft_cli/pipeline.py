@@ -146,10 +146,10 @@ def select(plan: Plan, patterns: list[str]) -> Plan:
     for pattern in patterns:
         hits = [s.id for s in plan.steps if named(s, pattern)]
         if not hits:
-            listed = "\n  ".join(s.id for s in plan.steps[:12])
-            more = f"\n  ... and {len(plan.steps) - 12} more" if len(plan.steps) > 12 else ""
+            listed = ", ".join(repr(s.id) for s in plan.steps[:8])
+            more = f" and {len(plan.steps) - 8} more" if len(plan.steps) > 8 else ""
             raise BadInput(f"--only {pattern!r} names no step of {plan.recipe.source}; its "
-                           f"steps (craft run --dry-run lists them all):\n  {listed}{more}")
+                           f"steps: {listed}{more} (craft run --dry-run lists them all)")
         wanted.update(hits)
     by_id = {s.id: s for s in plan.steps}
     todo = list(wanted)
