@@ -31,6 +31,7 @@ from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
 from stages.common.stage import Stage
+from stages.report import reliance
 from stages.report.curves import (
     ABLATION_HEADER,
     ABLATION_NOTE,
@@ -204,6 +205,14 @@ def run(
     if pairs:
         sections.insert(0, ("Paired comparisons (held-out scenes)", PAIRED_NOTE, PAIRED_HEADER,
                             paired_rows(pairs)))
+    force_pairs, claims = reliance.section(runs)
+    if force_pairs:
+        at = 1 if pairs else 0
+        sections[at:at] = [
+            ("Force first, vision later (the reliance curves)", reliance.NOTE,
+             reliance.READING_HEADER, [c.row() for c in claims]),
+            ("Force first, vision later: each CRAFT run beside base's", reliance.PAIRS_NOTE,
+             reliance.HEADER, [p.row() for p in force_pairs])]
     progress(2, 3, "report: markdown")
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
@@ -223,6 +232,10 @@ def run(
                        {"values": [r, c][:len(g.keys)], "final": list(v[:2]),
                         "curve": list(v[2:])} for (r, c), v in g.cells.items()]}
                   for g in grids(curves)],
+        "force_first_vision_later": {
+            "pairs": [{**dataclasses.asdict(p), "force_first": p.force_first,
+                       "vision_later": p.vision_later} for p in force_pairs],
+            "readings": [dataclasses.asdict(c) for c in claims] if force_pairs else []},
         "grid_choices": [{"policy": c.policy, "train_variant": c.train_variant,
                           "settings": list(c.keys), "tasks": list(c.tasks),
                           "chosen": list(c.ranked[0][0][:len(c.keys)]),
