@@ -26,8 +26,6 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from stages.report.loading import Result, Run, Series, is_number
 from stages.report.reintegration import THRESHOLD
 
@@ -107,7 +105,7 @@ def _share(series: Series, until: float) -> float | None:
     steps, proprio = series.get("reliance/proprio", ([], []))
     _, images = series.get("reliance/images", ([], []))
     shares = [p / (p + i) for s, p, i in zip(steps, proprio, images) if s <= until and p + i > 0]
-    return float(np.mean(shares)) if shares else None
+    return sum(shares) / len(shares) if shares else None
 
 
 def _last_images(series: Series) -> float | None:
@@ -138,6 +136,8 @@ def pairs(runs: list[Run]) -> list[Pair]:
 
 
 def _interval(values: list[float]) -> tuple[float, float, float]:
+    import numpy as np  # the report's arithmetic; the CLI imports this module without it
+
     x = np.asarray(values, float)
     rng = np.random.default_rng(BOOTSTRAP_SEED)
     means = x[rng.integers(0, len(x), size=(BOOTSTRAP, len(x)))].mean(axis=1)
