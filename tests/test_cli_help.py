@@ -98,6 +98,38 @@ def test_a_policy_exported_out_of_the_cache_is_the_same_base(calls: Calls, tmp_p
     assert wrong.exit_code == 2 and "not a pretrain or train artifact" in wrong.stderr
 
 
+def test_a_policy_exported_from_its_evaluation_is_rolled_out_as_it_was(calls: Calls,
+                                                                        tmp_path) -> None:
+    """`export policy EVAL`: the policy that evaluation rolled out, and execution.json with
+    how; `craft eval` of the export takes those settings unless given, so it is the same
+    evaluation (the same key: cached here)."""
+    from craft_cli.cache.files import cheap_check, read_manifest
+
+    raw = Path(last_line(craft("collect", "peg", "--episodes", "2").stdout))
+    dataset = Path(last_line(craft("convert", str(raw)).stdout))
+    trained = Path(last_line(craft("train", str(dataset), "--steps", "3").stdout))
+    evaluated = craft("eval", str(trained), "--action-steps", "4", "--json")
+    assert evaluated.exit_code == 0, evaluated.output
+    first = json.loads(evaluated.stdout)["artifact"]
+    shipped = tmp_path / "models" / "peg-flow"
+    out = craft("export", "policy", first, "--out", str(shipped), "--json")
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.stdout)["key"].startswith(trained.name)  # the policy's key
+    execution = json.loads((shipped / "execution.json").read_text())
+    assert execution["action_steps"] == 4 and execution["evaluated"]["task"] == "peg"
+    manifest = read_manifest(shipped)
+    assert manifest is not None and "execution.json" in manifest["files"]
+    assert cheap_check(shipped, manifest) is None
+    again = craft("eval", str(shipped), "--json")
+    assert again.exit_code == 0, again.output
+    assert "as evaluated (peg-flow/execution.json): action_steps 4" in again.stderr
+    assert json.loads(again.stdout)["artifact"] == first and calls.stages().count("eval") == 1
+    other = craft("eval", str(shipped), "--action-steps", "8", "--json")
+    assert other.exit_code == 0 and json.loads(other.stdout)["artifact"] != first
+    assert "action_steps=8" in (Path(json.loads(other.stdout)["artifact"]) / "eval.txt"
+                                ).read_text()
+
+
 def test_a_slim_export_leaves_out_snapshots_and_the_training_log(tmp_path) -> None:
     """--slim: the weights, config and summaries only; the manifest lists what was copied
     (so the copy checks whole) and names what it left out, under the same key."""

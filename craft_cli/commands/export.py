@@ -18,7 +18,14 @@ from typing import Annotated, Any
 
 import typer
 
-from craft_cli.cache.files import CACHEDIR_TAG, MANIFEST, cheap_check, read_manifest, safe_member
+from craft_cli.cache.files import (
+    CACHEDIR_TAG,
+    MANIFEST,
+    cheap_check,
+    read_manifest,
+    safe_member,
+    sha256_file,
+)
 from craft_cli.commands.common import (
     CacheDirOpt,
     JsonOpt,
@@ -110,10 +117,14 @@ def slim_manifest(manifest: dict) -> dict:
     return slim
 
 
-def _copy_artifact(source: Path, manifest: dict, out: Path, slim: bool = False) -> None:
+def _copy_artifact(source: Path, manifest: dict, out: Path, slim: bool = False,
+                   execution: dict[str, Any] | None = None) -> None:
     """The artifact's files as its manifest lists them, and the manifest, copied beside
     ``out`` and renamed into place (a previous export there replaced); ``slim``: without
-    :data:`SLIM_LEFT_OUT`, the manifest rewritten to list what was copied."""
+    :data:`SLIM_LEFT_OUT`, the manifest rewritten to list what was copied; ``execution``:
+    written as :data:`EXECUTION` and listed in the manifest (so the copy still checks whole as
+    an input; the key stays the policy's: the file sets only `craft eval`'s defaults, and those
+    enter an evaluation's key as its settings)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     temp = temp_name(out)
     listed = slim_manifest(manifest) if slim else manifest
@@ -124,7 +135,16 @@ def _copy_artifact(source: Path, manifest: dict, out: Path, slim: bool = False) 
                 raise BadInput(f"{source}: manifest entry {rel!r} leads out of the artifact")
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(source / rel, target)  # mtimes too: the manifest records them
-        if slim:
+        if execution is not None:
+            target = temp / EXECUTION
+            target.write_text(json.dumps(execution, indent=2, sort_keys=True) + "\n")
+            st = target.stat()
+            files = {**listed["files"], EXECUTION: {
+                "mtime_ns": st.st_mtime_ns, "sha256": sha256_file(target), "size": st.st_size}}
+            listed = {**listed, "files": files}
+            if "total_bytes" in listed:
+                listed["total_bytes"] = sum(int(m["size"]) for m in files.values())
+        if slim or execution is not None:
             (temp / MANIFEST).write_text(json.dumps(listed, indent=2, sort_keys=True) + "\n")
         if out.exists():
             shutil.rmtree(out)
@@ -186,12 +206,69 @@ def _policy_stages() -> tuple[str, ...]:
     return tuple(s.name for s in STAGES.values() if s.makes_policy)
 
 
+# what an export from an eval artifact records of how the policy was rolled out: `craft eval`
+# of the exported directory takes these as its defaults (an option given overrides each)
+EXECUTION = "execution.json"
+EXECUTION_KEYS = ("action_steps", "sample_steps", "temporal_ensemble")
+
+
+def _evaluated(opts: Options, ref: str) -> tuple[Path, dict[str, Any]] | None:
+    """(the train artifact an eval artifact rolled out, what execution.json records) where
+    ``ref`` is an eval artifact (directory or key prefix), else None."""
+    manifest = read_manifest(Path(ref)) if Path(ref).is_dir() else None
+    if manifest is not None and manifest.get("stage") != "eval":
+        return None
+    cache = open_cache(opts)
+    if manifest is None:
+        try:
+            source = resolve_artifact(cache, ref, "eval", "ARTIFACT")
+        except BadInput:
+            return None
+        manifest = read_manifest(source)
+    else:
+        source = Path(ref).absolute()
+    if manifest is None:
+        return None
+    config = manifest.get("config") or {}
+    if config.get("snapshot"):
+        raise BadInput(f"ARTIFACT {ref}: an evaluation of the snapshot at step "
+                       f"{config['snapshot']}; export the final policy's evaluation")
+    checkpoint = (manifest.get("inputs") or {}).get("checkpoint") or {}
+    path = cache.root / str(checkpoint.get("path", ""))
+    if read_manifest(path) is None:
+        raise BadInput(f"ARTIFACT {ref}: the policy it rolled out ({checkpoint.get('path')}) "
+                       f"is not in the cache {cache.root}")
+    try:
+        results = json.loads((source / "results.json").read_text())
+    except (OSError, ValueError):
+        results = {}
+    execution = {k: config[k] for k in EXECUTION_KEYS if k in config}
+    execution["evaluated"] = {
+        "eval_key": manifest.get("key"), "task": config.get("task"),
+        "variant": config.get("variant"), "split": config.get("split"),
+        "seed": config.get("seed"), "trials": results.get("trials"),
+        "successes": results.get("successes")}
+    return path, execution
+
+
+def read_execution(policy: Path) -> dict[str, Any]:
+    """What an exported policy's execution.json records ({} where there is none)."""
+    try:
+        data = json.loads((policy / EXECUTION).read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: data[k] for k in EXECUTION_KEYS if k in data} if isinstance(data, dict) else {}
+
+
 @guard
 def export_policy(
     ctx: typer.Context,
     artifact: Annotated[str, typer.Argument(
         metavar="ARTIFACT", show_default=False,
-        help="A pretrain or train artifact (directory or key prefix).")],
+        help="A pretrain or train artifact (directory or key prefix), or an eval artifact: "
+             "the policy it rolled out, with how (execution.json: its action_steps, "
+             "sample_steps and temporal_ensemble, which `craft eval` of the export defaults "
+             "to).")],
     out: Annotated[Path, typer.Option(
         "--out", show_default=False,
         help="The directory to write, outside any cache (new, or empty; --force replaces a "
@@ -214,7 +291,8 @@ def export_policy(
     directory's path.
     """
     opts = merge_options(ctx, cache_dir, json_, verbose)
-    source = _policy_artifact(opts, artifact)
+    evaluated = _evaluated(opts, artifact)
+    source = evaluated[0] if evaluated else _policy_artifact(opts, artifact)
     out = out.absolute()
     check_out(out, force, MANIFEST, "policy export")
     manifest = read_manifest(source)
@@ -224,8 +302,8 @@ def export_policy(
     if problem is not None:
         raise BadInput(f"{source}: {problem}; rebuild it (craft cache verify names the damage)")
     with unwritable(out):
-        _copy_artifact(source, manifest, out, slim)
-    kept = slim_manifest(manifest) if slim else manifest
+        _copy_artifact(source, manifest, out, slim, evaluated[1] if evaluated else None)
+    kept = read_manifest(out) or manifest
     size = sum(int(m["size"]) for m in kept["files"].values())
     if opts.json:
         typer.echo(json.dumps({"path": str(out), "stage": manifest["stage"],
