@@ -124,6 +124,12 @@ def test_a_policy_exported_from_its_evaluation_is_rolled_out_as_it_was(calls: Ca
     assert again.exit_code == 0, again.output
     assert "as evaluated (peg-flow/execution.json): action_steps 4" in again.stderr
     assert json.loads(again.stdout)["artifact"] == first and calls.stages().count("eval") == 1
+    snap = tmp_path / "snapshot_eval"
+    snap.mkdir()
+    (snap / "manifest.json").write_text(json.dumps({"stage": "eval", "key": "e" * 64,
+                                                    "config": {"snapshot": 400}, "files": {}}))
+    refused = craft("export", "policy", str(snap), "--out", str(tmp_path / "s"))
+    assert refused.exit_code == 2 and "an evaluation of the snapshot at step 400" in refused.stderr
     other = craft("eval", str(shipped), "--action-steps", "8", "--json")
     assert other.exit_code == 0 and json.loads(other.stdout)["artifact"] != first
     assert "action_steps=8" in (Path(json.loads(other.stdout)["artifact"]) / "eval.txt"
