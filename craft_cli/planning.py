@@ -52,10 +52,11 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
     loader = loader or pipeline.load_stage  # looked up here: a test may patch it
     c, v, t, e, p = recipe.collect, recipe.convert, recipe.train, recipe.eval, recipe.pretrain
 
-    def reads_features(variant: str, extra: Mapping[str, Any]) -> bool:
-        return {**t.options_for(variant), **extra}.get("encoder") == "frozen"
+    def reads_features(variant: str, policy: str, extra: Mapping[str, Any]) -> bool:
+        return {**t.options_for(variant, policy), **extra}.get("encoder") == "frozen"
 
-    frozen = any(reads_features(variant, extra) for variant in t.variants
+    frozen = any(reads_features(variant, policy, extra) for variant in t.variants
+                 for policy in t.policies
                  for _, extra, _ in t.runs_for(variant))  # fine-tuning reads cached features
     if frozen and (not p.enabled or t.from_scratch):
         raise BadInput(f"recipe {recipe.source}: [train.options] encoder = 'frozen' fine-tunes "
@@ -154,7 +155,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         else f" grid (run '{run}')")
                     base = None if t.from_scratch else bases.get(
                         (policy, base_run if base_run in own else ""))
-                    options = t.options_for(variant)
+                    options = t.options_for(variant, policy)
                     adopted = {} if base is None else from_base(
                         base, impls["train"].config_cls,
                         {**{k: x for k, x in values.items() if x is not None}, **options,
@@ -166,7 +167,7 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                         runtime={"threads": 1} if t.workers > 1 else {})
                     if base is not None:
                         train.inputs["base"] = base.id
-                    if base is not None and reads_features(variant, extra):
+                    if base is not None and reads_features(variant, policy, extra):
                         if base.id not in features:
                             features[base.id] = Step(
                                 f"features {task} {policy}" + (

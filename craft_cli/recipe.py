@@ -140,8 +140,11 @@ class TrainTable(StageTable):
         "+VIB and CRAFT for a task whose trials are slow.")
     options_per_variant: Mapping[str, Any] = setting(
         {}, "variant -> training settings of its own, over [train.options] (e.g. { factr = { "
-        "encoder = \"train\" } }: FACTR blurs images, so it cannot read cached features); a "
-        "run's settings win over them.")
+        "encoder = \"train\" } }: FACTR blurs images, so it cannot read cached features); "
+        "a key \"policy/variant\" holds that backbone's own, over the variant's (e.g. { "
+        "\"diffusion/craft\" = { lambda_calibrate = 0.1 } }: a curriculum chosen per "
+        "backbone, leaving the other variants' trainings as they are); a run's settings win "
+        "over them.")
     runs: Mapping[str, Any] = setting(
         {}, "name -> training settings of one run, over [train.options] and the main keys "
         "(e.g. { joint = { action_mode = \"relative\" }, long = { steps = 20000 } }): every "
@@ -161,9 +164,11 @@ class TrainTable(StageTable):
         "key): on a CPU, frozen-encoder fine-tunes gain more from a core each than from two "
         "threads each.", low=1, high=64)
 
-    def options_for(self, variant: str) -> dict[str, Any]:
-        """[train.options] with ``variant``'s own settings over them."""
-        return {**self.options, **self.options_per_variant.get(variant, {})}
+    def options_for(self, variant: str, policy: str = "") -> dict[str, Any]:
+        """[train.options] with ``variant``'s own settings over them, and those of
+        ``policy/variant`` over both."""
+        return {**self.options, **self.options_per_variant.get(variant, {}),
+                **self.options_per_variant.get(f"{policy}/{variant}", {})}
 
     def seeds_for(self, variant: str, task: str | None = None) -> tuple[int, ...]:
         if task is not None and task in self.seeds_per_task:
@@ -298,8 +303,9 @@ def recipe_from_data(data: Mapping[str, Any], source: str = "<recipe>",
                           f"{', '.join(unknown)}, not in [train] variants "
                           f"({', '.join(train.variants)})")
 
-    t.per_variant("options_per_variant", train.options_per_variant, train.variants,
-                  "[train] variants")
+    pairs = tuple(f"{p}/{v}" for p in train.policies for v in train.variants)
+    t.per_variant("options_per_variant", train.options_per_variant, train.variants + pairs,
+                  "[train] variants, or policy/variant of [train] policies and variants")
     for name, opts in train.options_per_variant.items():
         if not isinstance(opts, Mapping):
             raise t.error(f"{t.where('options_per_variant')}: '{name}' must be a table of "

@@ -243,6 +243,29 @@ def test_a_variant_trains_with_options_of_its_own() -> None:
     assert "must be a table" in _error(train='options_per_variant = { factr = 3 }')
 
 
+def test_a_backbones_own_options_leave_the_other_variants_keys_alone() -> None:
+    """"policy/variant" keys: the curriculum chosen per backbone for CRAFT only; base's
+    trainings keep the keys they had without it (what ran before the choice stays cached)."""
+    both = ('policies = ["flow", "diffusion"]\n'
+            'variants = ["base", "craft"]\nseeds = [0]\nsteps = 30\n')
+    text = PROTOCOL.replace('variants = ["base", "factr"]\nseeds = [0, 1]\nsteps = 30\n', both)
+    chosen = text.replace("{train}", 'options_per_variant = { craft = { lambda_calibrate = 0.1 '
+                          '}, "diffusion/craft" = { lambda_calibrate = 1.0 } }')
+    plan = planning_of(parse_recipe(chosen.replace("{eval}", ""), "r.toml"))
+    before = planning_of(parse_recipe(text.format(train="", eval=""), "r.toml"))
+    trains = {(s.config.policy, s.config.variant): s for s in plan.steps if s.stage == "train"}
+    assert trains[("flow", "craft")].config.lambda_calibrate == 0.1
+    assert trains[("diffusion", "craft")].config.lambda_calibrate == 1.0
+    keys = {s.id: s.key for s in before.steps if s.stage == "train"}
+    for policy in ("flow", "diffusion"):
+        step = trains[(policy, "base")]
+        assert step.key == keys[step.id]  # base untouched by CRAFT's choice
+    with pytest.raises(BadInput, match="'act/craft', not in \\[train\\] variants, or "
+                                       "policy/variant"):
+        planning_of(parse_recipe(text.format(train='options_per_variant = { "act/craft" = { '
+                                             'lambda_calibrate = 1.0 } }', eval=""), "r.toml"))
+
+
 def _points(plan) -> dict:
     """(variant, seed) -> the (split, snapshot) of each of its run's evaluations."""
     trains = {s.id: s for s in plan.steps if s.stage == "train"}
