@@ -15,12 +15,10 @@ def _run(root: Path, name: str, variant: str, seed: int, proprio: list[float],
          images: list[float], split: str = "eval") -> Path:
     art = write_results(root, name, variant, successes=1)
     data = json.loads((art / "results.json").read_text())
-    data["checkpoint"]["seed"] = seed
+    data["checkpoint"].update(seed=seed, train={"t_decay": 200.0, "steps": 600})
     data["split"] = split
     (art / "results.json").write_text(json.dumps(data))
-    train = root / f"train-{name}"
-    (train / "config.json").write_text(json.dumps({"train": {"t_decay": 200.0, "steps": 600}}))
-    (train / "reliance.jsonl").write_text("\n".join(
+    (root / f"train-{name}" / "reliance.jsonl").write_text("\n".join(
         json.dumps({"step": s, "proprio": p, "images": i})
         for s, p, i in zip((100, 200, 400, 600), proprio, images)))
     return art

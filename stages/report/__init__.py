@@ -40,7 +40,9 @@ from stages.report.curves import (
     CURVE_HEADER,
     CURVE_NOTE,
     GRID_NOTE,
+    Choice,
     Curve,
+    Grid,
     ablation_rows,
     choices,
     curve_rows,
@@ -135,13 +137,12 @@ def cells(results) -> list[dict[str, Any]]:
     return out
 
 
-def fit_sections(curves: list[Curve], figure: bool) -> list[tuple]:
-    """The learning curves' and the ablation's sections: (title, text, header, rows[, the
-    figure's file])."""
+def fit_sections(curves: list[Curve], figure: bool, found: list[Grid],
+                 chosen: list[Choice]) -> list[tuple]:
+    """The learning curves', the ablation's and the grids' sections: (title, text, header,
+    rows[, the figure's file])."""
     if not curves:
         return []
-    found = grids(curves)
-    chosen = choices(found)
     return [("Learning curves (validation scenes)", CURVE_NOTE, CURVE_HEADER, curve_rows(curves),
              "learning_curves.png" if figure else None),
             ("What each setting bought (validation scenes)", ABLATION_NOTE, ABLATION_HEADER,
@@ -201,7 +202,9 @@ def run(
     if plot_learning_curves(curves, curves_png):
         figures.append(curves_png)
     pairs = paired_comparisons(results)
-    sections = fit_sections(curves, curves_png in figures)
+    found = grids(curves)
+    chosen = choices(found)
+    sections = fit_sections(curves, curves_png in figures, found, chosen)
     if pairs:
         sections.insert(0, ("Paired comparisons (held-out scenes)", PAIRED_NOTE, PAIRED_HEADER,
                             paired_rows(pairs)))
@@ -231,7 +234,7 @@ def run(
                    "settings": list(g.keys), "cells": [
                        {"values": [r, c][:len(g.keys)], "final": list(v[:2]),
                         "curve": list(v[2:])} for (r, c), v in g.cells.items()]}
-                  for g in grids(curves)],
+                  for g in found],
         "force_first_vision_later": {
             "pairs": [{**dataclasses.asdict(p), "force_first": p.force_first,
                        "vision_later": p.vision_later} for p in force_pairs],
@@ -240,7 +243,7 @@ def run(
                           "settings": list(c.keys), "tasks": list(c.tasks),
                           "chosen": list(c.ranked[0][0][:len(c.keys)]),
                           "final": list(c.ranked[0][1][:2]), "curve": list(c.ranked[0][1][2:])}
-                         for c in choices(grids(curves))],
+                         for c in chosen],
         "learning_curves": [{"task": c.task, "policy": c.policy, "train_variant": c.train_variant,
                              "run": c.label, "seed": c.train_seed,
                              "points": [list(p) for p in c.points]} for c in curves],

@@ -252,8 +252,9 @@ def choices(found: list[Grid]) -> list[Choice]:
 CHOICE_NOTE = ("What each grid chose, over every task it ran on: the settings with the most "
                "validation successes summed along the learning curves (successes/trials along "
                "the curves · of the final policies; ties go to the final policies). A recipe "
-               "takes the choice into its [train.options]; the reported eval scenes never "
-               "enter it.")
+               "takes the choice into its [train] options_per_variant under "
+               "\"<backbone>/<variant>\" (recipes/protocol.toml); the reported eval scenes "
+               "never enter it.")
 
 
 GRID_NOTE = ("The runs of a recipe's grid of settings on the validation scenes: each cell is "

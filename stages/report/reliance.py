@@ -22,9 +22,7 @@ on the reported eval scenes are read (a grid's runs on validation scenes are cho
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from typing import Any
 
 from stages.report.loading import Result, Run, Series, is_number
 from stages.report.reintegration import THRESHOLD
@@ -85,16 +83,9 @@ READING_HEADER = ("claim", "mean over the pairs", "95% bootstrap interval", "rea
 
 
 def _window_end(r: Result, series: Series) -> float:
-    """The early window: the run's T_decay [steps] from its config.json (else a third of its
-    logged steps)."""
-    train: dict[str, Any] = {}
-    if r.metrics_path is not None:
-        try:
-            data = json.loads(r.metrics_path.with_name("config.json").read_text())
-            train = data.get("train", {}) if isinstance(data, dict) else {}
-        except (OSError, ValueError):
-            train = {}
-    t_decay = train.get("t_decay") if isinstance(train, dict) else None
+    """The early window: the run's T_decay [steps] as its results record it (else a third of
+    its logged steps)."""
+    t_decay = (r.train_config or {}).get("t_decay")
     if isinstance(t_decay, (int, float)) and is_number(t_decay) and t_decay > 0:
         return float(t_decay)
     steps = series.get("reliance/proprio", ([], []))[0]
