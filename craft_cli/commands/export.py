@@ -260,6 +260,20 @@ def read_execution(policy: Path) -> dict[str, Any]:
     return {k: data[k] for k in EXECUTION_KEYS if k in data} if isinstance(data, dict) else {}
 
 
+def execution_defaults(ctx: typer.Context, policy: Path) -> dict[str, Any]:
+    """How an exported policy was evaluated (its execution.json, ``craft export policy EVAL``),
+    for the settings not given on the command line; said on stderr."""
+    def given(key: str) -> bool:  # on the command line (typer's own click: compared by name)
+        source = ctx.get_parameter_source(f"settings__{key}")
+        return getattr(source, "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")
+
+    taken = {k: v for k, v in read_execution(policy).items() if not given(k)}
+    if taken:
+        said = ", ".join(f"{k} {v}" for k, v in taken.items())
+        typer.echo(f"as evaluated ({policy.name}/{EXECUTION}): {said}", err=True)
+    return taken
+
+
 @guard
 def export_policy(
     ctx: typer.Context,

@@ -34,6 +34,7 @@ from craft_cli.commands.common import (
     resolve_artifact,
     run_stage,
 )
+from craft_cli.commands.export import execution_defaults
 from stages.collect import COUNTDOWN_S, HUMAN_OPERATORS, CollectConfig, new_session
 from stages.common.backends import Runtime
 from stages.common.errors import BadInput
@@ -325,7 +326,7 @@ def evaluate(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     cache = open_cache(opts)
     path = resolve_artifact(cache, ckpt, "train", "CKPT")
-    settings = {**settings, **_execution_defaults(ctx, path)}
+    settings = {**settings, **execution_defaults(ctx, path)}
     task = settings["task"] or _trained_task(cache, path)
     spec = registry_task(task)
     variant = settings["variant"]
@@ -335,22 +336,6 @@ def evaluate(
     outcome = run_stage(opts, "eval", settings, {"checkpoint": path},
                          f"eval {task} @ {variant}", verify_inputs, **Runtime(**runtime).kwargs())
     emit(opts, outcome)
-
-
-def _execution_defaults(ctx: typer.Context, policy: Path) -> dict[str, Any]:
-    """How an exported policy was evaluated (its execution.json, ``craft export policy EVAL``),
-    for the settings not given on the command line; said on stderr."""
-    from craft_cli.commands.export import EXECUTION, read_execution
-
-    def given(key: str) -> bool:  # on the command line (typer's own click: compared by name)
-        source = ctx.get_parameter_source(f"settings__{key}")
-        return getattr(source, "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")
-
-    taken = {k: v for k, v in read_execution(policy).items() if not given(k)}
-    if taken:
-        said = ", ".join(f"{k} {v}" for k, v in taken.items())
-        typer.echo(f"as evaluated ({policy.name}/{EXECUTION}): {said}", err=True)
-    return taken
 
 
 def resolve_dataset(cache: Cache, ref: str, what: str) -> Path:
