@@ -14,7 +14,9 @@ artifact) and each demonstration of the dataset, the palm's path by forward kine
   in the demos (their median), i.e. on the log rather than above it;
 - ``lowest gap``: the palm-to-table gap at its lowest (the 1st percentile of that time),
   which sets how thin the log is pressed: the demonstrator closes it to ~16 mm.
-Prints a row per artifact (medians over its trials) and one for the demonstrations.
+Prints a row per artifact (medians over its trials) and one for the demonstrations; with
+``--per-trial``, also each trial's lowest gap beside its outcome (success, l/d, peak palm force
+from the artifact's results.json, matched by the trace's scene seed).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, required=True)
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--demos", type=int, default=20)
+    parser.add_argument("--per-trial", action="store_true")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import h5py
@@ -60,15 +63,30 @@ def main() -> None:
             demos.append((path(g["obs/robot0_joint_pos"][()]), g["timestamps"][()]))
     z_roll = float(np.median([np.median(_window(p, t)[:, 2]) for p, t in demos]))
     rows = {"demonstrations": [_strokes(p, t, z_roll) for p, t in demos]}
+    trials: dict[str, list[tuple[int, tuple[float, float, float, float]]]] = {}
     for art in args.evals:
         files = sorted(glob.glob(str(art / "traces" / "*.npz")))[:args.trials]
-        rows[str(art)] = [_strokes(path(np.load(f)["q"]), np.load(f)["t"], z_roll)
-                          for f in files]
+        trials[str(art)] = [(int(Path(f).stem.split("_")[-1]),
+                             _strokes(path(np.load(f)["q"]), np.load(f)["t"], z_roll))
+                            for f in files]
+        rows[str(art)] = [stats for _, stats in trials[str(art)]]
     print(f"{'':<60} {'span mm':>8} {'reversals/s':>12} {'rolling':>8} {'lowest gap mm':>14}")
     for name, stats in rows.items():
         span, rev, on, low = (float(np.median([s[i] for s in stats])) for i in range(4))
         print(f"{name[-60:]:<60} {span * 1e3:>8.1f} {rev:>12.2f} {on:>8.0%} "
               f"{(low - PALM_BOTTOM_M) * 1e3:>14.1f}")
+    if args.per_trial:
+        import json
+
+        for art in args.evals:
+            records = {r["seed"]: r for r in
+                       json.loads((art / "results.json").read_text())["trial_records"]}
+            print(f"{art}: seed, lowest gap mm, success, l/d, peak palm force N")
+            for seed, stats in trials[str(art)]:
+                r = records.get(seed, {})
+                print(f"  {seed:>6} {(stats[3] - PALM_BOTTOM_M) * 1e3:>6.1f} "
+                      f"{r.get('success', '?')!s:>6} {r.get('l_over_d', float('nan')):>5.2f} "
+                      f"{r.get('peak_force_n', float('nan')):>5.1f}")
 
 
 def _window(p: np.ndarray, t: np.ndarray) -> np.ndarray:
