@@ -51,3 +51,10 @@ def test_table_i_has_factr_as_the_papers_baseline_row(tmp_path: Path) -> None:
     assert factr[2].startswith("15.0 ± 5.0% over seeds (mean of 1 tasks per seed: 0: 20.0%, "
                                "1: 10.0%, 2: 15.0%; pooled 9/60")
     assert table.rows[0][0].startswith("flow") and len(table.rows) == 2
+
+
+def test_html_cells_wrap_a_long_run_name_at_its_joins_and_keep_signs() -> None:
+    from stages.report.text import _html_table
+
+    page = _html_table(("run", "Δ"), [("proprio=robot0_joint_pos+robot0_joint_vel", "+30 pts")])
+    assert "proprio=robot0_joint_pos+<wbr>robot0_joint_vel" in page and ">+30 pts<" in page

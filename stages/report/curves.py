@@ -277,6 +277,9 @@ LEGEND_INSIDE = 40  # a run name longer than this puts the legends under the pan
 LEGEND_WRAP = 68  # characters a legend line holds under a panel (fontsize 7, 5.2 in wide)
 
 
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+
+
 def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
     """One panel per task: each run's validation success [%] against epochs, with the Wilson
     95% band; False (nothing written) when there is no curve with two points or more."""
@@ -306,11 +309,14 @@ def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
     for ax in axes.flat[len(tasks):]:
         ax.set_visible(False)
     for ax, task in zip(axes.flat, tasks):
-        for c in (c for c in curves if c.task == task):
+        for i, c in enumerate(c for c in curves if c.task == task):
             x = [e for e, _, _ in c.points]
             y = [100 * s / max(n, 1) for _, s, n in c.points]
             band = [wilson_interval(s, n) for _, s, n in c.points]
-            (line,) = ax.plot(x, y, marker="o", label=label(c))
+            # runs that score alike lie on one another (several at 0%): each its own marker,
+            # drawn smaller than the one before, so every run stays visible where they meet
+            (line,) = ax.plot(x, y, marker=MARKERS[i % len(MARKERS)],
+                              markersize=max(3.0, 9.0 - 1.5 * i), label=label(c))
             ax.fill_between(x, [100 * lo for lo, _ in band], [100 * hi for _, hi in band],
                             color=line.get_color(), alpha=0.15, linewidth=0)
         ax.set_title(task)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import html
+import re
 from pathlib import Path
 from typing import Any
 
@@ -246,8 +247,11 @@ def markdown_report(title: str, results: list[Result], notes: list[str], relianc
 def _html_table(header: tuple[str, ...] | list[str], rows) -> str:
     """One escaped HTML table (the HTML twin of :func:`_md_table`)."""
     esc = html.escape
+
+    def cell(c: object) -> str:  # long run names (a+b+c) may wrap after a '+' (not a sign's)
+        return re.sub(r"\+(?=[A-Za-z_])", "+<wbr>", esc(str(c)))
     return ("<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>"
-            + "".join("<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>"
+            + "".join("<tr>" + "".join(f"<td>{cell(c)}</td>" for c in row) + "</tr>"
                       for row in rows) + "</table>")
 
 
