@@ -6,6 +6,7 @@ Each ``_plot_*`` writes one PNG (matplotlib, Agg backend, imported lazily).
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -28,10 +29,11 @@ LEGEND_CHARS_PER_IN = 12  # characters of a "small" legend line per inch (DejaVu
 LEGEND_HANDLE_CHARS = 6  # the colour patch and the gaps beside it, in characters
 
 
+TITLE_WRAP = 60  # characters of a half-width panel's title at the small font
+
+
 def _wrapped(label: str) -> str:
     """A legend entry: a long run name (its settings) on several lines."""
-    import textwrap
-
     return textwrap.fill(label, LEGEND_WRAP, break_on_hyphens=False)
 
 
@@ -349,8 +351,9 @@ def plot_torque(results: list[Result], path: Path) -> str | None:
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
         outcome = "success" if rec.get("success") else "failure"
-        axes[0, col].set_title(f"{outcome}: {r.task}/{r.variant}, {r.label}, seed {rec.get('seed')}",
-                               fontsize="small")
+        title = f"{outcome}: {r.task}/{r.variant}, {r.label}, seed {rec.get('seed')}"
+        axes[0, col].set_title(textwrap.fill(title, TITLE_WRAP, break_on_hyphens=False),
+                               fontsize="small")  # a long run name wraps within its panel
         axes[1, col].set_xlabel("t [s]")
     axes[0, 0].legend(fontsize="x-small", ncol=2)
     _save(plt, fig, path)
