@@ -327,6 +327,6 @@ def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
         if below:
             ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.16), frameon=False)
         else:
-            ax.legend(fontsize=7, loc="upper left")
+            ax.legend(fontsize=7, loc="best")
     _save(plt, fig, path)
     return True
