@@ -11,11 +11,13 @@ Rows, each over the same scenes (seeds ``--seed`` … of the validation range):
   env                 the same with both cameras rendered once a policy period (what a
                       trial that looks at every frame pays before any policy)
   eval, before        craft eval's trial as it ran before it was made cheaper: a frame
-                      rendered every policy period, and the IK of an end-effector chunk
-                      solved for all of its H poses (the same outcomes, bit for bit)
-  eval                craft eval's trial as it runs: frames rendered only where a chunk is
-                      predicted (every ``action_steps`` periods), the IK solved for the
-                      executed poses only
+                      rendered every policy period, the IK of an end-effector chunk
+                      solved for all of its H poses, the policy eager (the same outcomes,
+                      bit for bit)
+  eval, eager         frames rendered only where a chunk is predicted (every
+                      ``action_steps`` periods), the IK solved for the executed poses only
+  eval                craft eval's trial as it runs: that, with the policy's hot modules
+                      traced (``stages.evaluate.tracing``)
   eval, filmed        a trial asked for on video (``--videos``): every frame, and the mp4
 The eval rows split their wall time into the policy (``predict``: resize, encode, sample,
 the end-effector targets' IK), rendering and the rest (the 1 kHz loop, traces). ``ratio``:
@@ -55,6 +57,7 @@ def main() -> None:
     import numpy as np
     import torch
 
+    from stages import evaluate
     from stages.evaluate import EvalConfig, _trial, resolve
 
     torch.set_num_threads(1)
@@ -66,13 +69,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "traces").mkdir()
         (Path(tmp) / "videos").mkdir()
-        _trial((asdict(config), str(args.checkpoint), task, seeds[0], False, tmp))  # warm
         for _ in range(args.repeats):
             for name in ("physics", "env"):
                 rows.setdefault(name, []).append(
                     _bare(task, ckpt["meta"], seeds, render=name == "env"))
-            for name, before, film in (("eval, before", True, False), ("eval", False, False),
-                                       ("eval, filmed", False, True)):
+            for name, before, trace, film in (("eval, before", True, False, False),
+                                              ("eval, eager", False, False, False),
+                                              ("eval", False, True, False),
+                                              ("eval, filmed", False, True, True)):
+                evaluate.TRACE = trace
+                evaluate._CACHE.clear()  # a fresh policy, traced or not on its first prediction
+                _trial((asdict(config), str(args.checkpoint), task, seeds[0], False, tmp))  # warm
                 with _timed() as t, _as_before(before):
                     start = time.perf_counter()
                     sim = sum(_trial((asdict(config), str(args.checkpoint), task, s, film,

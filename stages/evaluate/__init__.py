@@ -225,7 +225,10 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-_CACHE: dict[tuple, Any] = {}
+_CACHE: dict[tuple, Any] = {}  # a worker's policy, env and tracing state, by checkpoint
+# trace the policy's hot modules on a worker's first prediction (stages.evaluate.tracing: the
+# same outcomes bit for bit, cheaper); False: eager throughout (benchmarks/eval_trials.py)
+TRACE = True
 SAMPLED = ("flow", "diffusion")  # the heads that integrate or denoise in steps
 
 
@@ -242,6 +245,7 @@ def _trial(job: tuple) -> dict[str, Any]:
     """One closed-loop rollout; returns its record (runs in a worker, too)."""
     import numpy as np
 
+    from stages.evaluate.tracing import traced_call
     from stages.policy.checkpoint import load_policy
     from stages.sim.env import Env
     from stages.sim.rollout import rollout
@@ -257,13 +261,20 @@ def _trial(job: tuple) -> dict[str, Any]:
         env = Env(get_task(task_name), config.variant, int(policy.meta["camera_size"]),
                   rate_hz=float(policy.meta["rate_hz"]))
         _CACHE.clear()
-        _CACHE[key] = (policy, env)
-    policy, env = _CACHE[key]
+        _CACHE[key] = (policy, env, {"traced": not TRACE})
+    policy, env, state = _CACHE[key]
     # with temporal ensembling every entry of a chunk is used; else only the executed ones
     steps = None if config.temporal_ensemble else config.action_steps
 
     def plan(k: int, obs: dict, last_command: np.ndarray) -> np.ndarray:
-        return policy.predict(policy.resized(obs), last_command=last_command, steps=steps)
+        def predict() -> np.ndarray:
+            return policy.predict(policy.resized(obs), last_command=last_command, steps=steps)
+
+        if state["traced"]:
+            return predict()
+        state["traced"] = True  # the worker's first prediction: trace its hot modules
+        chunk, state["modules"] = traced_call(policy.net, predict)
+        return chunk
 
     policy.reset(seed)
     # one torch thread wherever the trial runs: a matmul's sums split over threads round
