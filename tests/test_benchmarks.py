@@ -15,10 +15,12 @@ def test_the_eval_benchmark_times_every_row_on_the_same_scenes():
                          check=True, cwd=ROOT, timeout=600)
     result = json.loads(out.stdout)
     rows = result["rows"]
-    assert list(rows) == ["physics", "env", "eval, before", "eval", "eval, filmed"]
+    assert list(rows) == ["physics", "env", "eval, before", "eval, eager", "eval",
+                          "eval, filmed"]
     assert rows["eval, before"]["ratio"] == 1.0
     # the same trial, however it is executed: the same simulated time in every eval row
-    assert rows["eval"]["sim_s"] == rows["eval, before"]["sim_s"] == rows["eval, filmed"]["sim_s"]
+    assert (rows["eval"]["sim_s"] == rows["eval, before"]["sim_s"] == rows["eval, eager"]["sim_s"]
+            == rows["eval, filmed"]["sim_s"])
     assert all(r["wall_s"] > 0 for r in rows.values())
     # frames rendered only where a chunk is predicted: far fewer renders' time
     assert rows["eval"]["render_s"] < rows["eval, before"]["render_s"]

@@ -225,7 +225,8 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-_CACHE: dict[tuple, Any] = {}  # a worker's policy, env and tracing state, by checkpoint
+_CACHE: dict[tuple, Any] = {}  # a worker's policy and its tracing state, by checkpoint
+_ENVS: dict[tuple, Any] = {}  # a worker's env, by task, variant, camera size and policy rate
 # trace the policy's hot modules on a worker's first prediction (stages.evaluate.tracing: the
 # same outcomes bit for bit, cheaper); False: eager throughout (benchmarks/eval_trials.py)
 TRACE = True
@@ -253,16 +254,23 @@ def _trial(job: tuple) -> dict[str, Any]:
 
     config_dict, checkpoint, task_name, seed, video, out_dir = job
     config = EvalConfig(**config_dict)
-    key = (checkpoint, task_name, config.variant, config.sample_steps)
+    key = (checkpoint, config.sample_steps)
     if key not in _CACHE:
         policy = load_policy(Path(checkpoint))
         if config.sample_steps:
             set_sample_steps(policy.net.expert, config.sample_steps)
-        env = Env(get_task(task_name), config.variant, int(policy.meta["camera_size"]),
-                  rate_hz=float(policy.meta["rate_hz"]))
         _CACHE.clear()
-        _CACHE[key] = (policy, env, {"traced": not TRACE})
-    policy, env, state = _CACHE[key]
+        _CACHE[key] = (policy, {"traced": not TRACE})
+    policy, state = _CACHE[key]
+    # the env outlives a policy: the next checkpoint of a run (a learning curve) reuses it
+    scene = (task_name, config.variant, int(policy.meta["camera_size"]),
+             float(policy.meta["rate_hz"]))
+    if scene not in _ENVS:
+        for old in _ENVS.values():
+            old.close()
+        _ENVS.clear()
+        _ENVS[scene] = Env(get_task(task_name), config.variant, scene[2], rate_hz=scene[3])
+    env = _ENVS[scene]
     # with temporal ensembling every entry of a chunk is used; else only the executed ones
     steps = None if config.temporal_ensemble else config.action_steps
 

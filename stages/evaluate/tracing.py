@@ -8,7 +8,9 @@ candidates (every camera's image encoder, the action expert, and the expert's ch
 a diffusion head's denoiser), traces each one that was called with tensors only
 (``torch.jit.trace``, under ``no_grad``), and keeps a trace only if it reproduces that call's
 output bit for bit; the module's ``forward`` then runs the trace for inputs of the traced
-shapes and dtypes, and the eager code for any other. A trial's outcome is the same with or
+shapes and dtypes, and the eager code for any other. The trace runs without TorchScript's
+optimizing executor (``torch.jit.optimized_execution(False)``): no fusion and no profiling
+runs, the recorded aten ops one after another. A trial's outcome is the same with or
 without it (the trace is checked equal, and it is the same aten kernels), only cheaper.
 """
 
@@ -37,7 +39,8 @@ class _Guarded:
         if (not kwargs and len(args) == len(self.signature)
                 and all(isinstance(a, torch.Tensor) and (a.shape, a.dtype, a.device) == s
                         for a, s in zip(args, self.signature))):
-            return self.traced(*args)
+            with torch.jit.optimized_execution(False):  # the graph's ops as traced: no fusion
+                return self.traced(*args)
         return self.eager(*args, **kwargs)
 
 
@@ -97,7 +100,8 @@ def _trace(module: nn.Module, args: tuple, output: torch.Tensor) -> Callable[...
         warnings.simplefilter("ignore")  # the tracer's notes on the shapes it fixes: guarded
         try:
             traced = torch.jit.trace(module, args, check_trace=False)
-            same = torch.equal(traced(*args), output)
+            with torch.jit.optimized_execution(False):
+                same = torch.equal(traced(*args), output)
         except (RuntimeError, TypeError, ValueError):
             return None
     return traced if same else None

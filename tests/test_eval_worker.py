@@ -1,6 +1,8 @@
-"""Closed-loop inference with the policy's hot modules traced (``stages.evaluate.tracing``):
-for every head the traced prediction equals the eager one bit for bit, inputs of another
-shape fall back to the eager code, and ``craft eval``'s trial gives the same trace either way."""
+"""What an eval worker keeps between trials: the policy's hot modules traced
+(``stages.evaluate.tracing``) — for every head the traced prediction equals the eager one bit
+for bit, inputs of another shape fall back to the eager code, and ``craft eval``'s trial gives
+the same trace either way — and the env, which the next checkpoint of the same scene reuses
+with the same outcome as a fresh one."""
 
 from __future__ import annotations
 
@@ -114,10 +116,43 @@ def test_an_eval_trial_is_the_same_traced_or_eager(checkpoint, tmp_path, monkeyp
                              str(out)))
         traces[trace] = [dict(np.load(out / "traces" / f"trial_{s:06d}.npz"))
                          for s in (1000, 1001)]
-        state = next(iter(evaluate._CACHE.values()))[2]
+        state = next(iter(evaluate._CACHE.values()))[1]
         assert bool(state.get("modules")) == trace
     evaluate._CACHE.clear()
     for traced, eager in zip(traces[True], traces[False]):
         assert traced.keys() == eager.keys()
         for key in traced:
             np.testing.assert_array_equal(traced[key], eager[key], err_msg=key)
+
+
+def test_the_next_checkpoint_reuses_the_env_with_the_same_outcome(checkpoint, tmp_path) -> None:
+    import shutil
+
+    from stages import evaluate
+
+    other = tmp_path / "other"  # the same policy under another name: another checkpoint
+    shutil.copytree(checkpoint, other)
+    config = evaluate.EvalConfig(task="shaft_in_hole", trials=1, seed=1000, videos=0,
+                                 max_duration_s=0.4, action_steps=2)
+
+    def trial(ckpt: Path, out: Path, seed: int = 1001) -> dict:
+        (out / "traces").mkdir(parents=True)
+        record = evaluate._trial((asdict(config), str(ckpt), "shaft_in_hole", seed, False,
+                                  str(out)))
+        return {"record": record, **np.load(out / "traces" / f"trial_{seed:06d}.npz")}
+
+    evaluate._CACHE.clear()
+    evaluate._ENVS.clear()
+    trial(checkpoint, tmp_path / "a", seed=1000)  # another scene before
+    env = next(iter(evaluate._ENVS.values()))
+    reused = trial(other, tmp_path / "b")
+    assert list(evaluate._ENVS.values()) == [env] and str(other) in next(iter(evaluate._CACHE))
+    evaluate._CACHE.clear()
+    evaluate._ENVS.clear()
+    fresh = trial(other, tmp_path / "c")
+    assert reused["record"] == fresh["record"]
+    for key in fresh:
+        if key != "record":
+            np.testing.assert_array_equal(reused[key], fresh[key], err_msg=key)
+    evaluate._CACHE.clear()
+    evaluate._ENVS.clear()
