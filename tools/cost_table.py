@@ -1,0 +1,88 @@
+"""What a recipe's run cost, per part and stage, from its dry run: the Markdown table a
+results page quotes.
+
+    craft run RECIPE --dry-run --json > plan.json
+    python tools/cost_table.py plan.json [--by part|stage|both]
+
+A row per recipe part (a suite's member recipe; ``--by stage``: per stage name; ``both``: per
+part and stage): its stages (built of planned), the stage time (each built stage's own build
+time, summed; its manifest's ``wall_s``) and the wall time (the union of their build intervals:
+stages that ran side by side count once; a run resumed over several sessions is not one
+calendar span). A last row sums the run. Stages not built yet count in "planned" only, so the
+table of an unfinished run says how much is left.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+
+def union_s(spans: Iterable[tuple[float, float]]) -> float:
+    """The length of the union of the intervals [s]: the wall time they occupied, overlaps once."""
+    total, end = 0.0, float("-inf")
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
+
+
+def group_of(step: dict[str, Any], by: str) -> str:
+    part = step.get("part") or "(the recipe's own)"
+    return {"part": part, "stage": step["stage"], "both": f"{part} · {step['stage']}"}[by]
+
+
+def rows(steps: list[dict[str, Any]], by: str) -> list[tuple[str, int, int, float, float]]:
+    """(group, built, planned, stage s, wall s) per group in the plan's order, then the total."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for s in steps:
+        groups.setdefault(group_of(s, by), []).append(s)
+
+    def row(name: str, members: list[dict[str, Any]]) -> tuple[str, int, int, float, float]:
+        built = [s for s in members if s.get("hit") and s.get("wall_s") is not None]
+        return (name, len(built), len(members), sum(float(s["wall_s"]) for s in built),
+                union_s(tuple(s["span"]) for s in built if s.get("span")))
+    return [*(row(n, m) for n, m in groups.items()), row("all", steps)]
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def markdown(table: list[tuple[str, int, int, float, float]], by: str) -> str:
+    head = {"part": "part", "stage": "stage", "both": "part · stage"}[by]
+    out = [f"| {head} | stages built / planned | stage time | wall time |", "|---|---|---|---|"]
+    for name, built, planned, stage_s, wall_s in table:
+        label = f"**{name}**" if name == "all" else name
+        out.append(f"| {label} | {built} / {planned} | {_duration(stage_s)} | "
+                   f"{_duration(wall_s)} |")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("plan", type=Path, help="craft run RECIPE --dry-run --json's output")
+    parser.add_argument("--by", choices=("part", "stage", "both"), default="part")
+    args = parser.parse_args(argv)
+    try:
+        plan = json.loads(args.plan.read_text())
+        steps = plan["steps"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"error: {args.plan}: not a dry run's JSON ({e})", file=sys.stderr)
+        return 2
+    print(markdown(rows(steps, args.by), args.by))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
