@@ -59,3 +59,39 @@ def make_dataset(
                 split="train" if i < demos else "valid",
             )
     return path
+
+
+def tiny_policy_net(head: str = "flow", horizon: int = 4):
+    """An untrained tiny policy (torch seed 0): torque proprioception, VIB, both cameras."""
+    import torch
+
+    from stages.policy.model import ModelConfig, PolicyNet
+
+    torch.manual_seed(0)
+    return PolicyNet(ModelConfig(
+        head=head, cameras=schema.OBS_IMAGE_KEYS, proprio_key="robot0_joint_torque",
+        proprio_dim=7, vib=True, horizon=horizon, d_model=32, heads=2, cnn_width=16,
+        image_feat_dim=32, fused_dim=64, bottleneck_dim=16))
+
+
+def save_shaft_policy(out: Path, image_size: int = 16, camera_size: int = 32,
+                      horizon: int = 4) -> Path:
+    """``tiny_policy_net("flow")`` saved as a shaft_in_hole checkpoint with relative actions:
+    small joint steps from the last command sent, the fingers on the shaft."""
+    import torch
+
+    from stages.policy.checkpoint import save_model
+    from stages.tasks import TASKS
+
+    net = tiny_policy_net("flow", horizon)
+    finger = TASKS["shaft_in_hole"].finger_m
+    net.set_normalization(np.r_[np.zeros(7), finger], np.r_[np.full(7, 0.01), 1e-3],
+                          np.zeros(7), np.full(7, 5.0))
+    instruction = TASKS["shaft_in_hole"].instruction
+    meta = {"rate_hz": 20, "image_size": image_size, "camera_size": camera_size,
+            "task": "shaft_in_hole", "variant": "craft", "policy": "flow", "chunk": horizon,
+            "instruction": instruction, "action_mode": "relative"}
+    save_model(out, net, torch.nn.functional.normalize(torch.randn(1, 384), dim=-1),
+               {"train": {}, "variant": {}, "env_args": {}, "instructions": [instruction],
+                "meta": meta})
+    return out

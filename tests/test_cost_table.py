@@ -1,27 +1,12 @@
 """tools/cost_table.py: a dry run's cost per part and stage, side-by-side stages counted once
-in wall time, stages not built yet only in "planned"; a file that is not a dry run refused."""
+in wall time (craft_cli.cache.files.busy_seconds), stages not built yet only in "planned";
+a file that is not a dry run refused."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
-TOOL = Path(__file__).parents[1] / "tools" / "cost_table.py"
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("cost_table", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_the_union_counts_overlaps_once() -> None:
-    union = _tool().union_s
-    assert union([]) == 0.0
-    assert union([(0, 10), (5, 15), (20, 25)]) == 20.0  # 0–15 and 20–25
-    assert union([(0, 10), (2, 3)]) == 10.0  # one inside the other
+from tools_support import load_tool
 
 
 def test_rows_per_part_and_the_total(tmp_path, capsys) -> None:
@@ -31,7 +16,7 @@ def test_rows_per_part_and_the_total(tmp_path, capsys) -> None:
         {"stage": "eval", "part": "b", "hit": True, "wall_s": 30.0, "span": [200.0, 230.0]},
         {"stage": "eval", "part": "b", "hit": False, "reason": "not built"},
     ]
-    tool = _tool()
+    tool = load_tool("cost_table")
     assert tool.rows(steps, "part") == [("a", 2, 2, 200.0, 150.0), ("b", 1, 2, 30.0, 30.0),
                                         ("all", 3, 4, 230.0, 180.0)]
     assert [r[0] for r in tool.rows(steps, "both")] == ["a · train", "b · eval", "all"]

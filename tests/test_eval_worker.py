@@ -15,19 +15,14 @@ import torch
 
 from stages.data import schema
 from stages.evaluate import tracing
-from stages.policy.model import ModelConfig, PolicyNet
-from stages.tasks import TASKS
+from stages.policy.model import PolicyNet
+from tests.policy_data import save_shaft_policy, tiny_policy_net
 
 IMAGE, H = 16, 4
 
 
-def tiny(head: str, **kw) -> PolicyNet:
-    torch.manual_seed(0)
-    net = PolicyNet(ModelConfig(
-        head=head, cameras=schema.OBS_IMAGE_KEYS, proprio_key="robot0_joint_torque",
-        proprio_dim=7, vib=True, horizon=H, d_model=32, heads=2, cnn_width=16,
-        image_feat_dim=32, fused_dim=64, bottleneck_dim=16, **kw))
-    return net.eval()
+def tiny(head: str) -> PolicyNet:
+    return tiny_policy_net(head, H).eval()
 
 
 def inputs(b: int = 1, seed: int = 1):
@@ -83,21 +78,7 @@ def test_a_module_whose_trace_differs_stays_eager(monkeypatch) -> None:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     """An untrained tiny flow policy for shaft_in_hole, relative actions."""
-    from stages.policy.checkpoint import save_model
-
-    net = tiny("flow")
-    finger = TASKS["shaft_in_hole"].finger_m
-    net.set_normalization(np.r_[np.zeros(7), finger], np.r_[np.full(7, 0.01), 1e-3],
-                          np.zeros(7), np.full(7, 5.0))
-    instruction = TASKS["shaft_in_hole"].instruction
-    meta = {"rate_hz": 20, "image_size": IMAGE, "camera_size": 32, "task": "shaft_in_hole",
-            "variant": "craft", "policy": "flow", "chunk": H, "instruction": instruction,
-            "action_mode": "relative"}
-    out = tmp_path_factory.mktemp("tracing") / "ckpt"
-    save_model(out, net, torch.nn.functional.normalize(torch.randn(1, 384), dim=-1),
-               {"train": {}, "variant": {}, "env_args": {}, "instructions": [instruction],
-                "meta": meta})
-    return out
+    return save_shaft_policy(tmp_path_factory.mktemp("tracing") / "ckpt", IMAGE, 32, H)
 
 
 def test_an_eval_trial_is_the_same_traced_or_eager(checkpoint, tmp_path, monkeypatch) -> None:

@@ -22,6 +22,7 @@ import stages.gym_env
 from stages.common.errors import BadInput, UnknownName
 from stages.data import schema
 from stages.tasks import TASKS
+from tests.policy_data import save_shaft_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 32  # [px] both cameras: check_env renders a handful of frames per env it makes
@@ -95,26 +96,7 @@ H, IMAGE = 4, 16  # the tiny policy's chunk and image side [px]
 def checkpoint(tmp_path_factory) -> Path:
     """An untrained tiny flow policy for shaft_in_hole, relative actions: small joint steps
     from the last command sent, the fingers on the shaft."""
-    from stages.policy.checkpoint import save_model
-    from stages.policy.model import ModelConfig, PolicyNet
-
-    torch.manual_seed(0)
-    net = PolicyNet(ModelConfig(
-        head="flow", cameras=schema.OBS_IMAGE_KEYS, proprio_key="robot0_joint_torque",
-        proprio_dim=7, vib=True, horizon=H, d_model=32, heads=2, cnn_width=16,
-        image_feat_dim=32, fused_dim=64, bottleneck_dim=16))
-    finger = TASKS["shaft_in_hole"].finger_m
-    net.set_normalization(np.r_[np.zeros(7), finger], np.r_[np.full(7, 0.01), 1e-3],
-                          np.zeros(7), np.full(7, 5.0))
-    instruction = TASKS["shaft_in_hole"].instruction
-    meta = {"rate_hz": 20, "image_size": IMAGE, "camera_size": SIZE, "task": "shaft_in_hole",
-            "variant": "craft", "policy": "flow", "chunk": H, "instruction": instruction,
-            "action_mode": "relative"}
-    out = tmp_path_factory.mktemp("gym") / "ckpt"
-    save_model(out, net, torch.nn.functional.normalize(torch.randn(1, 384), dim=-1),
-               {"train": {}, "variant": {}, "env_args": {}, "instructions": [instruction],
-                "meta": meta})
-    return out
+    return save_shaft_policy(tmp_path_factory.mktemp("gym") / "ckpt", IMAGE, SIZE, H)
 
 
 def test_a_gymnasium_loop_gives_craft_evals_trials(checkpoint, tmp_path):

@@ -3,20 +3,11 @@ backbone, variants and training seed asked), one per name."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-TOOL = Path(__file__).parents[1] / "tools" / "ship_models.py"
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("ship_models", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tools_support import load_tool
 
 
 def _eval(cache: Path, key: str, task: str, variant: str = "craft", policy: str = "flow",
@@ -46,11 +37,11 @@ def test_only_the_held_out_final_policies_asked_for_ship(tmp_path: Path) -> None
     report = tmp_path / "report"
     report.mkdir()
     (report / "manifest.json").write_text(json.dumps({"inputs": {"results": inputs}}))
-    chosen = _tool().picks(report, cache, "flow", ["base", "craft"], 0)
+    chosen = load_tool("ship_models").picks(report, cache, "flow", ["base", "craft"], 0)
     assert [(name, art.name) for name, art, _ in chosen] == [
         ("flip_carton-flow-craft", "c" * 16), ("shaft_in_hole-flow-base", "b" * 16),
         ("shaft_in_hole-flow-craft", "a" * 16)]
     inputs.append(_eval(cache, "j" * 16, "shaft_in_hole"))  # a second run of one name
     (report / "manifest.json").write_text(json.dumps({"inputs": {"results": inputs}}))
     with pytest.raises(SystemExit, match="two evaluations would ship as shaft_in_hole-flow-craft"):
-        _tool().picks(report, cache, "flow", ["base", "craft"], 0)
+        load_tool("ship_models").picks(report, cache, "flow", ["base", "craft"], 0)

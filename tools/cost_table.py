@@ -17,19 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-
-def union_s(spans: Iterable[tuple[float, float]]) -> float:
-    """The length of the union of the intervals [s]: the wall time they occupied, overlaps once."""
-    total, end = 0.0, float("-inf")
-    for a, b in sorted(spans):
-        if b > end:
-            total += b - max(a, end)
-            end = b
-    return total
+from craft_cli.cache.files import busy_seconds
 
 
 def group_of(step: dict[str, Any], by: str) -> str:
@@ -46,7 +37,7 @@ def rows(steps: list[dict[str, Any]], by: str) -> list[tuple[str, int, int, floa
     def row(name: str, members: list[dict[str, Any]]) -> tuple[str, int, int, float, float]:
         built = [s for s in members if s.get("hit") and s.get("wall_s") is not None]
         return (name, len(built), len(members), sum(float(s["wall_s"]) for s in built),
-                union_s(tuple(s["span"]) for s in built if s.get("span")))
+                busy_seconds(tuple(s["span"]) for s in built if s.get("span")))
     return [*(row(n, m) for n, m in groups.items()), row("all", steps)]
 
 
