@@ -36,6 +36,7 @@ import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
+from unittest import mock
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -138,15 +139,15 @@ def _as_before(on: bool):
     from stages.policy.checkpoint import Policy
     from stages.sim.env import Env
 
-    step, predict = Env.step, Policy.predict
-    if on:
-        Env.step = lambda self, action, look=True: step(self, action, True)  # type: ignore
-        Policy.predict = (lambda self, obs, instruction=None, last_command=None, steps=None:
-                          predict(self, obs, instruction, last_command, None))  # type: ignore
-    try:
+    if not on:
         yield
-    finally:
-        Env.step, Policy.predict = step, predict  # type: ignore
+        return
+    step, predict = Env.step, Policy.predict
+    with mock.patch.object(Env, "step", lambda self, action, look=True: step(self, action, True)), \
+            mock.patch.object(Policy, "predict",
+                              lambda self, obs, instruction=None, last_command=None, steps=None:
+                              predict(self, obs, instruction, last_command, None)):
+        yield
 
 
 @contextlib.contextmanager
