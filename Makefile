@@ -35,7 +35,7 @@ results: setup
 bench: setup
 	$(PY) benchmarks/control_step.py
 
-# ruff, and mypy over stages/ and craft_cli/ ([tool.mypy] in pyproject.toml)
+# ruff, and mypy over stages/, craft_cli/, benchmarks/ and tools/ ([tool.mypy] in pyproject.toml)
 lint: setup
 	$(VENV)/bin/ruff check craft_cli stages tests benchmarks tools
 	$(VENV)/bin/mypy

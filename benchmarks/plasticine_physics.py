@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from unittest import mock
 
 
 def main() -> None:
@@ -38,11 +39,11 @@ def main() -> None:
         tick()
         iterations.append(int(env.data.solver_niter[0]))
 
-    env.tick = counted_tick
     operator = task.make_operator(env, seeds.rng("train", args.seed, seeds.OPERATOR))
-    cpu = time.process_time()
-    run_episode(env, operator)
-    cpu = time.process_time() - cpu
+    with mock.patch.object(env, "tick", counted_tick):
+        cpu = time.process_time()
+        run_episode(env, operator)
+        cpu = time.process_time() - cpu
     timer = {t: env.data.timer[t].duration for t in (
         mujoco.mjtTimer.mjTIMER_STEP, mujoco.mjtTimer.mjTIMER_POSITION,
         mujoco.mjtTimer.mjTIMER_POS_COLLISION, mujoco.mjtTimer.mjTIMER_CONSTRAINT)}

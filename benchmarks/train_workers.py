@@ -21,10 +21,11 @@ import multiprocessing
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-ENCODER = {"cnn_width": 64, "keypoint_stride": 8}  # recipes/pretrained_cpu.toml's
+ENCODER: dict[str, Any] = {"cnn_width": 64, "keypoint_stride": 8}  # recipes/pretrained_cpu.toml's
 
 
 def _prepare(tmp: Path, policy: str) -> dict:

@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 
 def main() -> None:
@@ -52,7 +53,7 @@ def main() -> None:
         path.mkdir(parents=True, exist_ok=True)
         return path
 
-    ee = {"action_mode": "ee", "action_norm": "per_offset"}
+    ee: dict[str, Any] = {"action_mode": "ee", "action_norm": "per_offset"}
     base = args.base
     if args.corpus is not None:
         base = stage("base")

@@ -33,12 +33,14 @@ FACE_M = 0.001  # within this of the face: "on the face"
 def end_states(artifact: Path) -> dict:
     from stages.sim.env import Env
     from stages.tasks import get_task
+    from stages.tasks.insertion import Insertion
 
     results = json.loads((artifact / "results.json").read_text())
     if results["task"] not in INSERTIONS:
         raise SystemExit(f"{artifact}: task {results['task']!r} is not an insertion "
                          f"({', '.join(INSERTIONS)})")
     task = get_task(results["task"])
+    assert isinstance(task, Insertion)
     env = Env(task, results["variant"], render=False)
     trials = []
     for record in results["trial_records"]:

@@ -82,9 +82,9 @@ def main() -> None:
             records = {r["seed"]: r for r in
                        json.loads((art / "results.json").read_text())["trial_records"]}
             print(f"{art}: seed, lowest gap mm, success, l/d, peak palm force N")
-            for seed, stats in trials[str(art)]:
+            for seed, strokes in trials[str(art)]:
                 r = records.get(seed, {})
-                print(f"  {seed:>6} {(stats[3] - PALM_BOTTOM_M) * 1e3:>6.1f} "
+                print(f"  {seed:>6} {(strokes[3] - PALM_BOTTOM_M) * 1e3:>6.1f} "
                       f"{r.get('success', '?')!s:>6} {r.get('l_over_d', float('nan')):>5.2f} "
                       f"{r.get('peak_force_n', float('nan')):>5.1f}")
 
