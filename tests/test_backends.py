@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from policy_data import make_dataset
 
 from stages import evaluate
 from stages.common.backends import check_backend, map_jobs
 from stages.common.errors import BadInput
 from stages.sim import rollout
-from tests.policy_data import make_dataset
 
 TRIALS = 3
 EVAL = evaluate.EvalConfig(trials=TRIALS, seed=1000, videos=0, max_duration_s=0.6,

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from policy_data import save_shaft_policy, tiny_policy_net
 
 from stages.data import schema
 from stages.evaluate import tracing
 from stages.policy.model import PolicyNet
-from tests.policy_data import save_shaft_policy, tiny_policy_net
 
 IMAGE, H = 16, 4
 

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from policy_data import make_dataset
 
 from stages import evaluate, report, train
 from stages.common.errors import BadInput
-from tests.policy_data import make_dataset
 
 
 @pytest.fixture(scope="module")

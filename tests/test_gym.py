@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from policy_data import save_shaft_policy
 
 import stages.gym_env
 from stages.common.errors import BadInput, UnknownName
 from stages.data import schema
 from stages.tasks import TASKS
-from tests.policy_data import save_shaft_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 32  # [px] both cameras: check_env renders a handful of frames per env it makes

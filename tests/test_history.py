@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from policy_data import make_dataset
 
 from stages import evaluate, train
 from stages.data.validate import validate_dataset
 from stages.policy.dataset import load_demos, window_batch
-from tests.policy_data import make_dataset
 
 
 @pytest.fixture(scope="module")

@@ -183,13 +183,9 @@ def test_the_stroke_tool_counts_reversals_and_time_on_the_log() -> None:
     demonstrator's) reverses 0.5 times a second over a span near 48 mm, on the log; the same
     stroke with a reversal every 0.5 s counts four times as many; a palm 2 cm up is off it;
     the lowest height is the path's."""
-    import importlib.util
-    from pathlib import Path
+    from tools_support import load_tool
 
-    spec = importlib.util.spec_from_file_location(
-        "roll_strokes", Path(__file__).parents[1] / "tools" / "roll_strokes.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("roll_strokes")
     t = np.arange(0.0, 40.0, 0.05)
     axis = np.array([np.cos(0.3), np.sin(0.3)])  # any direction in the table's plane
 

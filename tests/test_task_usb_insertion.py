@@ -82,14 +82,11 @@ def test_the_end_state_tool_reads_where_each_trial_ended_from_its_traces(tmp_pat
     """tools/insertion_end_states.py, over an eval artifact of two trials made here: the plug
     pressed on the slot enters it; turned 5° (more than the ~2.7° the slot's clearance admits)
     it rests on the face, and the tool names the turn."""
-    import importlib.util
     import json
-    from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location(
-        "insertion_end_states", Path(__file__).parents[1] / "tools" / "insertion_end_states.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    from tools_support import load_tool
+
+    tool = load_tool("insertion_end_states")
     env = Env(TASK, render=False)
     (tmp_path / "traces").mkdir()
     records = []
