@@ -12,10 +12,10 @@ from stages import report
 
 
 def _run(root: Path, name: str, variant: str, seed: int, proprio: list[float],
-         images: list[float], split: str = "eval") -> Path:
+         images: list[float], split: str = "eval", t_decay: float = 200.0) -> Path:
     art = write_results(root, name, variant, successes=1)
     data = json.loads((art / "results.json").read_text())
-    data["checkpoint"].update(seed=seed, train={"t_decay": 200.0, "steps": 600})
+    data["checkpoint"].update(seed=seed, train={"t_decay": t_decay, "steps": 600})
     data["split"] = split
     (art / "results.json").write_text(json.dumps(data))
     (root / f"train-{name}" / "reliance.jsonl").write_text("\n".join(
@@ -57,3 +57,14 @@ def test_vision_that_never_returns_does_not_hold_and_validation_runs_are_left_ou
     assert {p["seed"] for p in found["pairs"]} == {0, 1, 2} and len(found["pairs"]) == 3
     alone = report.run(report.ReportConfig(), {"results": arts[1:2]}, tmp_path / "alone")
     assert "Force first, vision later" not in alone.read_text()  # no base run to pair with
+
+
+def test_the_early_window_reaches_the_first_logged_point_where_t_decay_comes_before_it(
+        tmp_path: Path) -> None:
+    """T_decay 50 steps, the reliance first logged at step 100: the window is that point."""
+    arts = [_run(tmp_path, "b0", "base", 0, [0.2] * 4, [0.2] * 4, t_decay=50.0),
+            _run(tmp_path, "c0", "craft", 0, [0.3, 0.2, 0.2, 0.2], [0.1, 0.2, 0.2, 0.2],
+                 t_decay=50.0)]
+    text = report.run(report.ReportConfig(), {"results": arts}, tmp_path / "out").read_text()
+    # step 100 only: 0.3 / 0.4 = 75% against base's 50%
+    assert "| shaft_in_hole | flow | 0 | 100 | 75% | 50% | +25 pts | 100% |" in text

@@ -13,7 +13,9 @@ The stage is split by concept: :mod:`.loading` (results.json, metrics/reliance l
 :mod:`.tables` (the paper's Tables I–III and numbers, pooling over training seeds),
 :mod:`.figures` (the PNGs), :mod:`.reintegration` (each CRAFT run's end-of-training image
 reliance against its base run's: did vision come back?), :mod:`.paired` (a variant against
-base trial against trial on the same scenes, with a bootstrap interval), :mod:`.diagnosis` (where each task
+base trial against trial on the same scenes, with a bootstrap interval), :mod:`.claims` (each
+of the paper's claims read from those pairs over every task it covers), :mod:`.reliance`
+("force first, vision later" from the reliance curves), :mod:`.diagnosis` (where each task
 fails: base beside its training scenes, ``privileged`` and ``privileged-force``) and
 :mod:`.text` (markdown and HTML);
 this module keeps the stage's config and :func:`run`.
@@ -31,6 +33,7 @@ from stages.common.errors import BadInput
 from stages.common.progress import ProgressFn, no_progress
 from stages.common.settings import check, setting
 from stages.common.stage import Stage
+from stages.report import claims as paper_claims
 from stages.report import reliance
 from stages.report.curves import (
     ABLATION_HEADER,
@@ -208,9 +211,13 @@ def run(
     if pairs:
         sections.insert(0, ("Paired comparisons (held-out scenes)", PAIRED_NOTE, PAIRED_HEADER,
                             paired_rows(pairs)))
+    read = paper_claims.paper_claims(results)
+    if read:
+        sections.insert(0, ("The paper's claims, read (held-out scenes)", paper_claims.NOTE,
+                            paper_claims.HEADER, paper_claims.claim_rows(read)))
     force_pairs, claims = reliance.section(runs)
     if force_pairs:
-        at = 1 if pairs else 0
+        at = int(bool(pairs)) + int(bool(read))
         sections[at:at] = [
             ("Force first, vision later (the reliance curves)", reliance.NOTE,
              reliance.READING_HEADER, [c.row() for c in claims]),
@@ -230,6 +237,8 @@ def run(
         "tables": {t.name: {"rows": t.rows, "missing": t.missing} for t in tables},
         "paired": [{**dataclasses.asdict(p), "reading": p.reading, "claim": p.claim}
                    for p in pairs],
+        "claims": [{**dataclasses.asdict(c), "reading": c.reading, "paper_size": c.paper_size}
+                   for c in read],
         "grids": [{"task": g.task, "policy": g.policy, "train_variant": g.train_variant,
                    "settings": list(g.keys), "cells": [
                        {"values": [r, c][:len(g.keys)], "final": list(v[:2]),

@@ -68,7 +68,7 @@ class Paired:
         return PAPER_CLAIMS.get((self.a, self.b, self.policy), "—")
 
 
-def _outcomes(results: list[Result]) -> dict[tuple, dict[int | None, dict[int, float]]]:
+def trial_outcomes(results: list[Result]) -> dict[tuple, dict[int | None, dict[int, float]]]:
     """(task, eval variant, policy, train variant, run) -> training seed -> scene -> success."""
     out: dict[tuple, dict[int | None, dict[int, float]]] = {}
     for r in results:
@@ -87,44 +87,71 @@ def paired_comparisons(results: list[Result]) -> list[Paired]:
     variant, backbone and run, sorted by them."""
     import numpy as np
 
-    outcomes = _outcomes(results)
+    outcomes = trial_outcomes(results)
     rows = []
     for (task, variant, policy, train_variant, run), by_seed in sorted(
             outcomes.items(), key=lambda kv: tuple(map(str, kv[0]))):
         for a, b in COMPARISONS:
             if train_variant != a:
                 continue
-            # b's run of the same name, else b's one unnamed run (base beside a CRAFT grid);
-            # b on another backbone where it is trained on one only (FACTR's ACT)
-            b_policy = policy if any(k[:4] == (task, variant, policy, b) for k in outcomes) \
-                else _only_backbone(outcomes, task, variant, b)
-            other = (outcomes.get((task, variant, b_policy, b, run))
-                     or outcomes.get((task, variant, b_policy, b, "")))
-            if other is None:
+            found = seed_pairs(outcomes, (task, variant, policy, a, run), b)
+            if found is None:
                 continue
-            seeds = tuple(sorted((s for s in by_seed if s in other), key=str))
-            pairs = []  # per seed: (a's, b's) successes on the scenes both rolled out
-            for s in seeds:
-                scenes = sorted(set(by_seed[s]) & set(other[s]))
-                if scenes:
-                    pairs.append((np.array([by_seed[s][x] for x in scenes]),
-                                  np.array([other[s][x] for x in scenes])))
-            if not pairs:
-                continue
-            rng = np.random.default_rng(BOOTSTRAP_SEED)
-            draws = np.zeros(BOOTSTRAP)
-            for xa, xb in pairs:
-                idx = rng.integers(0, len(xa), size=(BOOTSTRAP, len(xa)))
-                draws += (xa[idx] - xb[idx]).mean(axis=1)
-            draws /= len(pairs)
-            low, high = np.percentile(draws, [2.5, 97.5])
+            b_policy, seeds, pairs = found
+            low, high = bootstrap([pairs])
             rows.append(Paired(
                 task, variant, policy, a, b, run, seeds, sum(len(x) for x, _ in pairs),
                 float(np.mean([x.mean() for x, _ in pairs])),
                 float(np.mean([y.mean() for _, y in pairs])),
-                float(np.mean([(x - y).mean() for x, y in pairs])), float(low), float(high),
+                float(np.mean([(x - y).mean() for x, y in pairs])), low, high,
                 b_policy if b_policy != policy else ""))
     return rows
+
+
+def seed_pairs(outcomes: dict, key: tuple, b: str) -> tuple[str, tuple, list] | None:
+    """Train variant ``b`` against the run ``key`` = (task, eval variant, policy, train
+    variant, run) of :func:`trial_outcomes`: (b's backbone, the training seeds both trained, per
+    seed the (a's, b's) success arrays over the scenes both rolled out), or None where ``b``
+    has no run to pair with. b's run is the one of the same name, else its one unnamed run
+    (base beside a CRAFT grid), on another backbone where it is trained on one only (FACTR's
+    ACT)."""
+    import numpy as np
+
+    task, variant, policy, _, run = key
+    by_seed = outcomes[key]
+    b_policy = policy if any(k[:4] == (task, variant, policy, b) for k in outcomes) \
+        else _only_backbone(outcomes, task, variant, b)
+    other = (outcomes.get((task, variant, b_policy, b, run))
+             or outcomes.get((task, variant, b_policy, b, "")))
+    if other is None:
+        return None
+    seeds = tuple(sorted((s for s in by_seed if s in other), key=str))
+    pairs = []
+    for s in seeds:
+        scenes = sorted(set(by_seed[s]) & set(other[s]))
+        if scenes:
+            pairs.append((np.array([by_seed[s][x] for x in scenes]),
+                          np.array([other[s][x] for x in scenes])))
+    return (b_policy, seeds, pairs) if pairs else None
+
+
+def bootstrap(cells: list[list[tuple]]) -> tuple[float, float]:
+    """The 95% percentile interval of Δ = the mean over ``cells`` (tasks) of the mean over
+    each cell's seeds of the mean paired difference, every seed's scenes resampled with
+    replacement (the same draw for both sides), :data:`BOOTSTRAP` times."""
+    import numpy as np
+
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    draws = np.zeros(BOOTSTRAP)
+    for pairs in cells:
+        cell = np.zeros(BOOTSTRAP)
+        for xa, xb in pairs:
+            idx = rng.integers(0, len(xa), size=(BOOTSTRAP, len(xa)))
+            cell += (xa[idx] - xb[idx]).mean(axis=1)
+        draws += cell / len(pairs)
+    draws /= len(cells)
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return float(low), float(high)
 
 
 def _only_backbone(outcomes: dict, task: str, variant: str, b: str) -> str:

@@ -9,7 +9,9 @@ seed (:func:`pairs`), and two figures are read from the pair:
 - **force first**: over the steps up to the CRAFT run's T_decay (while λ is large), the share
   of its reliance that is the proprioception's, proprio / (proprio + images) averaged over
   those points, minus base's share over the same steps: above 0, CRAFT leans on force more
-  than base does while vision is compressed;
+  than base does while vision is compressed (where the reliance is first logged after
+  T_decay, the window ends at that first point, the earliest there is: the pair's "early
+  window" says where);
 - **vision later**: at the last logged point, CRAFT's image reliance over base's (vision
   came back where it is at least ``THRESHOLD`` of base's, as :mod:`.reintegration` says).
 
@@ -117,7 +119,8 @@ def pairs(runs: list[Run]) -> list[Pair]:
         if r.train_variant != "craft" or key not in base or (*key, r.run) in seen:
             continue
         seen.add((*key, r.run))
-        until = _window_end(r, series)
+        logged = series.get("reliance/proprio", ([], []))[0]
+        until = max(_window_end(r, series), min(logged, default=0.0))
         share, share_b = _share(series, until), _share(base[key], until)
         end, end_b = _last_images(series), _last_images(base[key])
         if share is None or share_b is None or end is None or end_b is None:
@@ -158,14 +161,16 @@ def readings(found: list[Pair]) -> list[Reading]:
 NOTE = ("The paper's \"force first, vision later\", read from the reliance curves: each CRAFT "
         "run beside the base run of its task, backbone and seed. Force first: the share of the "
         "reliance that is the proprioception's (torque for CRAFT), proprio / (proprio + "
-        "images), over the steps up to T_decay, CRAFT's minus base's (holds above 0). Vision "
+        "images), over the steps up to T_decay (or the first logged point, where that comes "
+        "later), CRAFT's minus base's (holds above 0). Vision "
         f"later: CRAFT's image reliance at the end over base's (holds above {THRESHOLD:.0%}). "
         f"Intervals: {BOOTSTRAP} bootstrap resamples of the pairs; the claim holds where both "
         "do. Runs on the reported eval scenes only.")
 
 
 PAIRS_NOTE = ("Each pair's two figures: the proprioception's share of the reliance over the "
-              "early window (up to the CRAFT run's T_decay), and the image reliance at the end "
+              "early window (up to the CRAFT run's T_decay, or its first logged point where that "
+              "comes later: the window's end is given), and the image reliance at the end "
               "of training over base's.")
 
 

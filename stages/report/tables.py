@@ -38,6 +38,7 @@ PAPER_TABLE_II = {  # (task, eval variant) -> (without, with) as (successes, tri
 }
 PAPER_TABLE_II_AVG = (22.5, 58.75)
 PAPER_TABLE_III = {"base": 20.0, "vib": 46.7, "craft": 56.7}
+PAPER_TABLE_III_TASKS = ("usb_insertion", "wipe_whiteboard", "roll_plasticine")
 ABLATION_ROWS = (("base", "base"), ("vib", "+VIB"), ("craft", "+VIB & force (CRAFT)"))
 
 
@@ -143,20 +144,34 @@ def paper_tables(results: list[Result]) -> list[PaperTable]:
     """Tables I–III of the paper, from ``results`` only; missing cells are named.
 
     Runs that differ in their settings (``Result.run``: a recipe's ``runs`` or ``grid``) are
-    never pooled: each run gets its own tables, its results beside those of the variants
-    trained once (e.g. base beside every run of a CRAFT grid), named "Table I (<run>)"; a
-    table no run fills is given once, with what is missing."""
-    runs = sorted({r.run for r in results if r.run})
+    never pooled. Only runs rolled out on the held-out eval scenes enter the tables (a grid's
+    runs on the validation scenes are its choices, tabulated by the grid's own sections). Where
+    each backbone has one such run (each backbone's choice of a grid), one set of tables holds
+    every backbone at its own run, the caption naming them; where a backbone has several, each
+    run gets its own tables, its results beside those of the variants trained once (e.g. base
+    beside every run of a CRAFT grid), named "Table I (<run>)"; a table no run fills is given
+    once, with what is missing."""
+    held_out = {(r.policy, r.run) for r in results
+                if r.run and r.split == "eval" and on_eval_scenes(r.variant)}
+    results = [r for r in results if not r.run or (r.policy, r.run) in held_out]
+    runs = sorted({run for _, run in held_out})
     if not runs:
         cells = _cells(results)
         return [_table_i(cells), _table_ii(cells), _table_iii(cells)]
     plain = [r for r in results if not r.run]
+    per_policy: dict[str, set[str]] = {}
+    for policy, run in held_out:
+        per_policy.setdefault(policy, set()).add(run)
+    if all(len(v) == 1 for v in per_policy.values()):  # one run per backbone: one set
+        chosen = {policy: next(iter(v)) for policy, v in sorted(per_policy.items())}
+        cells = _with_plain([r for r in results if r.run], plain)
+        note = (" Where a backbone's runs of a task differ in their settings, the one reported: "
+                + "; ".join(f"{policy} {run}" for policy, run in chosen.items()) + ".")
+        return [dataclasses.replace(t, caption=t.caption + note)
+                for t in (_table_i(cells), _table_ii(cells), _table_iii(cells))]
     per_run = []
     for run in runs:
-        own = [r for r in results if r.run == run]
-        have = {(r.task, r.variant, r.policy, r.train_variant) for r in own}
-        cells = _cells(own + [r for r in plain
-                              if (r.task, r.variant, r.policy, r.train_variant) not in have])
+        cells = _with_plain([r for r in results if r.run == run], plain)
         per_run.append([dataclasses.replace(t, name=f"{t.name} ({run})") for t in
                         (_table_i(cells), _table_ii(cells), _table_iii(cells))])
     out = []
@@ -165,6 +180,14 @@ def paper_tables(results: list[Result]) -> list[PaperTable]:
         out += filled or [dataclasses.replace(per_run[0][kind],
                                               name=per_run[0][kind].name.split(" (")[0])]
     return out
+
+
+def _with_plain(own: list[Result], plain: list[Result]) -> dict[tuple[str, str, str, str], _Cell]:
+    """The cells of a run's results, and of the results trained once (no run) where the run
+    has none of their task, eval variant, backbone and train variant."""
+    have = {(r.task, r.variant, r.policy, r.train_variant) for r in own}
+    return _cells(own + [r for r in plain
+                         if (r.task, r.variant, r.policy, r.train_variant) not in have])
 
 
 def _table_i(cells) -> PaperTable:
