@@ -161,3 +161,21 @@ def test_the_papers_tables_are_per_run_never_pooled_over_a_grid(tmp_path) -> Non
     assert "30.0%" in tables[0].rows[0][3] and "20.0%" in tables[0].rows[0][2]
     assert "80.0%" in tables[1].rows[0][3] and "20.0%" in tables[1].rows[0][2]
     assert tables[2].missing and tables[3].missing
+
+
+def test_the_curves_set_a_grids_other_cells_aside_once_its_choice_is_reported(tmp_path) -> None:
+    """The learning-curve figure draws a grid's unreported cells thin and grey beside the
+    choice the tables report; a grid with no run reported keeps every cell in colour."""
+    from stages.report.curves import learning_curves, plot_learning_curves, set_aside, with_runs
+    from stages.report.loading import load_result
+
+    arts = [_result(tmp_path, f"c{lam}{step}", {"lambda_calibrate": lam}, step, 3)
+            for lam in (0.01, 1.0) for step in (150, 300)]
+    arts.append(_result(tmp_path, "base", {}, 300, 2, variant="base"))
+    curves = learning_curves(with_runs(load_result(a) for a in arts))
+    reported = {("shaft_in_hole", "flow", "craft", "lambda_calibrate=0.01"),
+                ("shaft_in_hole", "flow", "base", "")}
+    assert [c.label for c in set_aside(curves, reported)] == ["lambda_calibrate=1.0"]
+    assert set_aside(curves, set()) == []
+    assert plot_learning_curves(curves, tmp_path / "curves.png", reported)
+    assert (tmp_path / "curves.png").stat().st_size > 0

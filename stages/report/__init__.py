@@ -67,6 +67,7 @@ from stages.report.loading import (
     TRAINING_CURVES,
     curriculum_runs,
     load_result,
+    on_eval_scenes,
     read_runs,
     training_runs,
 )
@@ -202,7 +203,9 @@ def run(
     tables = paper_tables(results)
     curves = learning_curves(results)
     curves_png = out_dir / "learning_curves.png"
-    if plot_learning_curves(curves, curves_png):
+    reported = {(r.task, r.policy, r.train_variant, r.run) for r in results
+                if r.split == "eval" and on_eval_scenes(r.variant)}
+    if plot_learning_curves(curves, curves_png, reported):
         figures.append(curves_png)
     pairs = paired_comparisons(results)
     found = grids(curves)

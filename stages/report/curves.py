@@ -280,9 +280,23 @@ LEGEND_WRAP = 68  # characters a legend line holds under a panel (fontsize 7, 5.
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 
 
-def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
-    """One panel per task: each run's validation success [%] against epochs, with the Wilson
-    95% band; False (nothing written) when there is no curve with two points or more."""
+def set_aside(curves: list[Curve], reported: set[tuple[str, str, str, str]]) -> list[Curve]:
+    """The curves of runs not rolled out on the held-out scenes beside a run of their task,
+    backbone and variant that is (``reported``: (task, backbone, variant, run)): a grid's other
+    cells beside its choice."""
+    has_reported = {k[:3] for k in reported}
+    return [c for c in curves if (c.task, c.policy, c.train_variant) in has_reported
+            and (c.task, c.policy, c.train_variant, c.label) not in reported]
+
+
+def plot_learning_curves(curves: list[Curve], path: Path,
+                         reported: set[tuple[str, str, str, str]] | None = None) -> bool:
+    """One panel per task and backbone: each run's validation success [%] against epochs, with
+    the Wilson 95% band; False (nothing written) when there is no curve with two points or
+    more. reported: the (task, backbone, variant, run) of the runs rolled out on the held-out
+    scenes; where some runs of a task, backbone and variant are and others are not (a grid's
+    choice beside its other cells), the others are drawn thin and grey, one legend entry for
+    them all, so the runs the tables report stand out."""
     curves = [c for c in curves if len(c.points) >= 2]
     if not curves:
         return False
@@ -291,35 +305,48 @@ def plot_learning_curves(curves: list[Curve], path: Path) -> bool:
     from stages.report.figures import _pyplot, _save
 
     plt = _pyplot()
-    tasks = sorted({c.task for c in curves})
-    cols = min(3, len(tasks))
-    rows = (len(tasks) + cols - 1) // cols
+    panels = sorted({(c.task, c.policy) for c in curves},
+                    key=lambda p: (p[0], p[1] != "flow", p[1]))
+    others = set_aside(curves, reported or set())
+
+    def aside(c: Curve) -> bool:
+        return c in others
 
     def label(c: Curve) -> str:
         seed = "" if c.train_seed is None else f", seed {c.train_seed}"
         return textwrap.fill(c.name + seed, LEGEND_WRAP)
 
+    shown = [c for c in curves if not aside(c)]
     # long run names (a recipe's runs, named by their settings) go under the panel, wrapped,
     # where they cover no curve and are read whole; the figure grows by their lines
-    below = any(len(c.name) > LEGEND_INSIDE for c in curves)
-    lines = max(sum(label(c).count("\n") + 1 for c in curves if c.task == t) for t in tasks)
+    below = any(len(c.name) > LEGEND_INSIDE for c in shown)
+    lines = max(sum(label(c).count("\n") + 1 for c in shown if (c.task, c.policy) == p) + 1
+                for p in panels)
     legend_in = 0.15 * lines + 0.3 if below else 0.0
+    cols = min(3, len({p for _, p in panels}) if len(panels) > 3 else len(panels))
+    rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, (3.8 + legend_in) * rows),
                              squeeze=False)
-    for ax in axes.flat[len(tasks):]:
+    for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
-    for ax, task in zip(axes.flat, tasks):
-        for i, c in enumerate(c for c in curves if c.task == task):
+    for ax, (task, policy) in zip(axes.flat, panels):
+        grey = False
+        for c in (c for c in curves if (c.task, c.policy) == (task, policy) and aside(c)):
+            ax.plot([e for e, _, _ in c.points], [100 * s / max(n, 1) for _, s, n in c.points],
+                    color="0.7", linewidth=0.8, zorder=1,
+                    label=None if grey else "the grid's other cells")
+            grey = True
+        for i, c in enumerate(c for c in shown if (c.task, c.policy) == (task, policy)):
             x = [e for e, _, _ in c.points]
             y = [100 * s / max(n, 1) for _, s, n in c.points]
             band = [wilson_interval(s, n) for _, s, n in c.points]
             # runs that score alike lie on one another (several at 0%): each its own marker,
             # drawn smaller than the one before, so every run stays visible where they meet
-            (line,) = ax.plot(x, y, marker=MARKERS[i % len(MARKERS)],
+            (line,) = ax.plot(x, y, marker=MARKERS[i % len(MARKERS)], zorder=2,
                               markersize=max(3.0, 9.0 - 1.5 * i), label=label(c))
             ax.fill_between(x, [100 * lo for lo, _ in band], [100 * hi for _, hi in band],
-                            color=line.get_color(), alpha=0.15, linewidth=0)
-        ax.set_title(task)
+                            color=line.get_color(), alpha=0.12, linewidth=0)
+        ax.set_title(f"{task}, {policy}")
         ax.set_xlabel("epochs of the training demos")
         ax.set_ylabel("validation success [%]")
         ax.set_ylim(-3, 103)
