@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from stages.common.metrics import wilson_interval
-from stages.report.loading import Result, Run, Series
+from stages.report.loading import Result, Run, Series, on_eval_scenes
 from stages.report.tables import pooled_counts
 
 
@@ -52,13 +52,16 @@ def plot_success(results: list[Result], path: Path) -> None:
 
     Results sharing a bar (several training seeds) are pooled: their trials are summed and
     the Wilson interval is that of the pooled counts. Each run's final policy only: the
-    snapshots along a run are the learning curves' (``learning_curves.png``)."""
+    snapshots along a run are the learning curves' (``learning_curves.png``); and where any
+    result is on the held-out eval scenes, those only (the diagnostics on the training and
+    validation scenes are in the tables and the curves)."""
     plt = _pyplot()
-    shown = [r for r in results if r.final] or results
+    final = [r for r in results if r.final] or results
+    shown = [r for r in final if on_eval_scenes(r.variant)] or final
     pooled = pooled_counts(shown)
     tasks = sorted({task for task, _, _ in pooled})
     labels = sorted({label for _, _, label in pooled})
-    colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+    colours = _colours(plt, labels)
     cols = min(2, len(tasks))
     rows = -(-len(tasks) // cols)
     texts = [_wrapped(label) for label in labels]
@@ -109,6 +112,16 @@ def plot_success(results: list[Result], path: Path) -> None:
     fig.legend(handles, texts, fontsize="small", title="policy/train variant",
                title_fontsize="small", loc="lower center", ncol=ncol)
     _save(plt, fig, path, rect=(0, legend_in / height, 1, 1 - 0.35 / height))
+
+
+def _colours(plt: Any, labels: list[str]) -> dict[str, Any]:
+    """A colour per label, none repeated up to 20: the ten default colours, then tab20's ten
+    lighter shades of them."""
+    if len(labels) <= 10:
+        return {label: f"C{i}" for i, label in enumerate(labels)}
+    cmap = plt.get_cmap("tab20")
+    order = [*range(0, 20, 2), *range(1, 20, 2)]
+    return {label: cmap(order[i % 20]) for i, label in enumerate(labels)}
 
 
 TRAINING_METRIC = "task_loss"  # the loss every variant shares (without the KL term)
