@@ -47,6 +47,7 @@ from stages.report.curves import (
     Curve,
     Grid,
     ablation_rows,
+    beside_reported,
     choices,
     curve_rows,
     grids,
@@ -183,16 +184,22 @@ def run(
     progress(0, 3, "report: results")
 
     runs, notes = read_runs(results)  # every checkpoint's metrics.jsonl, read once
+    # the runs the tables report (on the held-out scenes): the training figures draw those,
+    # not a grid's other cells beside its choice
+    reported = {(r.task, r.policy, r.train_variant, r.run) for r in results
+                if r.split == "eval" and on_eval_scenes(r.variant)}
+    drawn = [(r, s) for r, s in runs
+             if not beside_reported(r.task, r.policy, r.train_variant, r.run, reported)]
     progress(1, 3, "report: figures")
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
     plot_success(results, success_png)
-    plot_training(training_runs(runs), training_png)
+    plot_training(training_runs(drawn), training_png)
     reliance_png = out_dir / "reliance.png"
     figures = [success_png, training_png]
-    if plot_reliance(runs, reliance_png):
+    if plot_reliance(drawn, reliance_png):
         figures.append(reliance_png)
     curriculum_png = out_dir / "curriculum.png"
-    if plot_curriculum(curriculum_runs(runs), curriculum_png):
+    if plot_curriculum(curriculum_runs(drawn), curriculum_png):
         figures.append(curriculum_png)
     torque_png = out_dir / "torque.png"
     torque_note = plot_torque(results, torque_png)
@@ -203,8 +210,6 @@ def run(
     tables = paper_tables(results)
     curves = learning_curves(results)
     curves_png = out_dir / "learning_curves.png"
-    reported = {(r.task, r.policy, r.train_variant, r.run) for r in results
-                if r.split == "eval" and on_eval_scenes(r.variant)}
     if plot_learning_curves(curves, curves_png, reported):
         figures.append(curves_png)
     pairs = paired_comparisons(results)

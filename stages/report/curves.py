@@ -284,9 +284,16 @@ def set_aside(curves: list[Curve], reported: set[tuple[str, str, str, str]]) -> 
     """The curves of runs not rolled out on the held-out scenes beside a run of their task,
     backbone and variant that is (``reported``: (task, backbone, variant, run)): a grid's other
     cells beside its choice."""
-    has_reported = {k[:3] for k in reported}
-    return [c for c in curves if (c.task, c.policy, c.train_variant) in has_reported
-            and (c.task, c.policy, c.train_variant, c.label) not in reported]
+    return [c for c in curves if beside_reported(c.task, c.policy, c.train_variant, c.label,
+                                                 reported)]
+
+
+def beside_reported(task: str, policy: str, variant: str, run: str,
+                    reported: set[tuple[str, str, str, str]]) -> bool:
+    """Whether the run is not in ``reported`` but another of its task, backbone and variant is
+    (the figures of training draw only the runs the tables report where there are such)."""
+    key = (task, policy, variant)
+    return (*key, run) not in reported and any(k[:3] == key for k in reported)
 
 
 def plot_learning_curves(curves: list[Curve], path: Path,

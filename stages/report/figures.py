@@ -152,8 +152,8 @@ def plot_training(runs: dict[str, dict[str, list[dict]]], path: Path) -> None:
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.4 * rows), squeeze=False)
     for ax in axes.flat[len(tasks):]:
         ax.set_visible(False)
-    colours = {label: f"C{i % 10}"  # one colour per policy/variant across the panels
-               for i, label in enumerate(sorted({lb for t in tasks for lb in runs[t]}))}
+    # one colour per policy/variant across the panels
+    colours = _colours(plt, sorted({lb for t in tasks for lb in runs[t]}))
     if not tasks:
         axes[0, 0].set_visible(True)
         axes[0, 0].text(0.5, 0.5, "no training metrics", ha="center", va="center",
@@ -213,8 +213,8 @@ def plot_reliance(runs: list[Run], path: Path) -> bool:
     tasks = sorted({t for t, _ in panels})
     policies = sorted({p for _, p in panels})
     variants = sorted({v for per in panels.values() for v in per})
-    colour = {v: f"C{i % 10}" for i, v in enumerate(variants)}
     plt = _pyplot()
+    colour = _colours(plt, variants)
     fig, axes = plt.subplots(len(tasks), len(policies), sharex=True, sharey=True,
                              figsize=(3.4 * len(policies) + 1.8, 2.3 * len(tasks) + 0.8),
                              squeeze=False)
@@ -253,7 +253,7 @@ def plot_reliance(runs: list[Run], path: Path) -> bool:
     return True
 
 
-def _seed_band(ax: Any, seeds: list[Series], key: str, style: str, colour: str,
+def _seed_band(ax: Any, seeds: list[Series], key: str, style: str, colour: Any,
                smooth: int = 1) -> None:
     """One curve per variant: the mean over its seeds of ``key`` (moving average of
     ``smooth`` points), and the range of the seeds as a band."""
@@ -271,7 +271,8 @@ def _seed_band(ax: Any, seeds: list[Series], key: str, style: str, colour: str,
                         linewidth=0)
 
 
-CURRICULUM_PANELS = (("kl", "KL of the bottleneck [nats]"), ("lambda", "λ, the KL's weight"),
+CURRICULUM_PANELS = (("kl", "KL of the bottleneck [nats]"),
+                     ("lambda", "λ, the KL's weight (log scale)"),
                      ("reliance/images", "image reliance [normalised L2]"))
 
 
@@ -304,6 +305,8 @@ def plot_curriculum(runs: dict[tuple[str, str], dict[str, list[tuple]]], path: P
         axes[-1, col].set_xlabel("training step")
         if key == "kl":
             axes[0, col].set_yscale("symlog", linthresh=1.0)
+        elif key == "lambda":  # exp(-t / T_decay): a straight line, whatever λ(0) is
+            axes[0, col].set_yscale("log")
     from matplotlib.lines import Line2D
 
     handles = [Line2D([], [], color="C3", linestyle="-", label="craft (VIB + torque)"),
