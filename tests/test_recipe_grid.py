@@ -166,7 +166,12 @@ def test_the_papers_tables_are_per_run_never_pooled_over_a_grid(tmp_path) -> Non
 def test_the_curves_set_a_grids_other_cells_aside_once_its_choice_is_reported(tmp_path) -> None:
     """The learning-curve figure draws a grid's unreported cells thin and grey beside the
     choice the tables report; a grid with no run reported keeps every cell in colour."""
-    from stages.report.curves import learning_curves, plot_learning_curves, set_aside, with_runs
+    from stages.report.curves import (
+        beside_reported,
+        learning_curves,
+        plot_learning_curves,
+        with_runs,
+    )
     from stages.report.loading import load_result
 
     arts = [_result(tmp_path, f"c{lam}{step}", {"lambda_calibrate": lam}, step, 3)
@@ -175,7 +180,11 @@ def test_the_curves_set_a_grids_other_cells_aside_once_its_choice_is_reported(tm
     curves = learning_curves(with_runs(load_result(a) for a in arts))
     reported = {("shaft_in_hole", "flow", "craft", "lambda_calibrate=0.01"),
                 ("shaft_in_hole", "flow", "base", "")}
-    assert [c.label for c in set_aside(curves, reported)] == ["lambda_calibrate=1.0"]
-    assert set_aside(curves, set()) == []
+
+    def set_aside(reported):
+        return [c.label for c in curves
+                if beside_reported(c.task, c.policy, c.train_variant, c.label, reported)]
+    assert set_aside(reported) == ["lambda_calibrate=1.0"]
+    assert set_aside(set()) == []
     assert plot_learning_curves(curves, tmp_path / "curves.png", reported)
     assert (tmp_path / "curves.png").stat().st_size > 0

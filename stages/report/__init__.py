@@ -68,7 +68,6 @@ from stages.report.loading import (
     TRAINING_CURVES,
     curriculum_runs,
     load_result,
-    on_eval_scenes,
     read_runs,
     training_runs,
 )
@@ -186,8 +185,7 @@ def run(
     runs, notes = read_runs(results)  # every checkpoint's metrics.jsonl, read once
     # the runs the tables report (on the held-out scenes): the training figures draw those,
     # not a grid's other cells beside its choice
-    reported = {(r.task, r.policy, r.train_variant, r.run) for r in results
-                if r.split == "eval" and on_eval_scenes(r.variant)}
+    reported = {(r.task, r.policy, r.train_variant, r.run) for r in results if r.held_out}
     drawn = [(r, s) for r, s in runs
              if not beside_reported(r.task, r.policy, r.train_variant, r.run, reported)]
     progress(1, 3, "report: figures")

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from stages.report.loading import Result
+from stages.report.loading import Result, direction
 from stages.report.paired import bootstrap, seed_pairs, trial_outcomes
 from stages.report.tables import (
     PAPER_TABLE_I,
@@ -51,8 +51,7 @@ class Claim:
 
     @property
     def reading(self) -> str:
-        return "holds" if self.low > 0 else "does not hold" if self.high < 0 else \
-            "cannot be told"
+        return direction(self.low, self.high)
 
     @property
     def paper_size(self) -> str:
@@ -84,9 +83,10 @@ NOTE = ("Each of the paper's claims read over every task it covers: Δ is the me
         "ran, else every task with the three.")
 
 
-def _specs() -> list[tuple[str, str, str, str, float, str, object]]:
-    """(name, a, b, policy, the paper's Δ, its text, which cells) per claim."""
-    out: list[tuple[str, str, str, str, float, str, object]] = [
+def _specs() -> list[tuple[str, str, str, str, float, str, str]]:
+    """(name, a, b, policy, the paper's Δ, its text, which cells: nominal | ood | ablation)
+    per claim."""
+    out: list[tuple[str, str, str, str, float, str, str]] = [
         (f"Table I ({policy})", "craft", "base", policy, (after - before) / 100,
          f"{name} {before:.2f}% → {after:.2f}%", "nominal")
         for policy, (name, before, after) in PAPER_TABLE_I.items()]
@@ -141,17 +141,15 @@ def paper_claims(results: list[Result]) -> list[Claim]:
 
 def claim_rows(claims: list[Claim]) -> list[tuple[str, ...]]:
     """The rows of ``claims``, and a row for each claim of the paper they do not hold."""
-    rows = [c.row() for c in claims]
-    for name, a, b, _, paper, paper_text, _ in _specs():
-        if not any(c.name == name for c in claims):
-            rows.append((name, f"{a} − {b}", "—", "0", "—", "—", "—",
-                         "cannot be told (no paired trials)", paper_text,
-                         f"{100 * paper:+.1f} pp"))
-    order = [spec[0] for spec in _specs()]
-    return sorted(rows, key=lambda r: order.index(r[0]))
+    rows = []
+    for name, a, b, _, paper, paper_text, _ in _specs():  # in the paper's order
+        rows += [c.row() for c in claims if c.name == name] or [
+            (name, f"{a} − {b}", "—", "0", "—", "—", "—", "cannot be told (no paired trials)",
+             paper_text, f"{100 * paper:+.1f} pp")]
+    return rows
 
 
-def _in(which: object, task: str, variant: str) -> bool:
+def _in(which: str, task: str, variant: str) -> bool:
     if which == "ood":
         return (task, variant) in PAPER_TABLE_II
     return variant == "nominal"

@@ -280,14 +280,6 @@ LEGEND_WRAP = 68  # characters a legend line holds under a panel (fontsize 7, 5.
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 
 
-def set_aside(curves: list[Curve], reported: set[tuple[str, str, str, str]]) -> list[Curve]:
-    """The curves of runs not rolled out on the held-out scenes beside a run of their task,
-    backbone and variant that is (``reported``: (task, backbone, variant, run)): a grid's other
-    cells beside its choice."""
-    return [c for c in curves if beside_reported(c.task, c.policy, c.train_variant, c.label,
-                                                 reported)]
-
-
 def beside_reported(task: str, policy: str, variant: str, run: str,
                     reported: set[tuple[str, str, str, str]]) -> bool:
     """Whether the run is not in ``reported`` but another of its task, backbone and variant is
@@ -314,10 +306,10 @@ def plot_learning_curves(curves: list[Curve], path: Path,
     plt = _pyplot()
     panels = sorted({(c.task, c.policy) for c in curves},
                     key=lambda p: (p[0], p[1] != "flow", p[1]))
-    others = set_aside(curves, reported or set())
+    reported = reported or set()
 
-    def aside(c: Curve) -> bool:
-        return c in others
+    def aside(c: Curve) -> bool:  # a grid's other cell beside its reported choice
+        return beside_reported(c.task, c.policy, c.train_variant, c.label, reported)
 
     def label(c: Curve) -> str:
         seed = "" if c.train_seed is None else f", seed {c.train_seed}"

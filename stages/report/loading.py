@@ -34,6 +34,11 @@ def on_eval_scenes(variant: str) -> bool:
     return not variant.endswith(SCENES_SUFFIX)
 
 
+def direction(low: float, high: float, line: float = 0.0) -> str:
+    """What an interval [low, high] says of a claim that the value lies above ``line``."""
+    return "holds" if low > line else "does not hold" if high < line else "cannot be told"
+
+
 @dataclass(frozen=True)
 class Result:
     source: Path
@@ -63,6 +68,11 @@ class Result:
     def final(self) -> bool:
         """The run's final policy (not a snapshot kept along it)."""
         return self.step is None or self.step == self.steps
+
+    @property
+    def held_out(self) -> bool:
+        """Rolled out on the held-out eval scenes: a reported figure, not a diagnostic's."""
+        return self.split == "eval" and on_eval_scenes(self.variant)
 
     @property
     def rate(self) -> float:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from stages.report.loading import Result, on_eval_scenes
+from stages.report.loading import Result, direction
 from stages.report.tables import PAPER_TABLE_I, PAPER_TABLE_II_AVG, PAPER_TABLE_III
 
 BOOTSTRAP = 2000  # resamples of the scenes
@@ -54,11 +54,7 @@ class Paired:
 
     @property
     def reading(self) -> str:
-        if self.low > 0:
-            return "holds"
-        if self.high < 0:
-            return "does not hold"
-        return "cannot be told"
+        return direction(self.low, self.high)
 
     @property
     def claim(self) -> str:
@@ -72,7 +68,7 @@ def trial_outcomes(results: list[Result]) -> dict[tuple, dict[int | None, dict[i
     """(task, eval variant, policy, train variant, run) -> training seed -> scene -> success."""
     out: dict[tuple, dict[int | None, dict[int, float]]] = {}
     for r in results:
-        if not r.final or r.split != "eval" or not on_eval_scenes(r.variant):
+        if not r.final or not r.held_out:
             continue
         key = (r.task, r.variant, r.policy, r.train_variant, r.run)
         scenes = out.setdefault(key, {}).setdefault(r.train_seed, {})

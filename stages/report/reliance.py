@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from stages.report.loading import Result, Run, Series, is_number
+from stages.report.loading import Result, Run, Series, direction, is_number
 from stages.report.reintegration import THRESHOLD
 
 BOOTSTRAP = 2000  # resamples of the pairs
@@ -139,10 +139,6 @@ def _interval(values: list[float]) -> tuple[float, float, float]:
     return float(x.mean()), float(low), float(high)
 
 
-def _read(low: float, high: float, line: float) -> str:
-    return "holds" if low > line else "does not hold" if high < line else "cannot be told"
-
-
 def readings(found: list[Pair]) -> list[Reading]:
     """Force first, vision later, and the claim: each with its interval over the pairs."""
     if not found:
@@ -151,8 +147,8 @@ def readings(found: list[Pair]) -> list[Reading]:
                 ("force first", "vision later", "force first, vision later")]
     first = _interval([p.force_first for p in found])
     later = _interval([p.vision_later for p in found])
-    a = Reading("force first", *first, _read(first[1], first[2], 0.0))
-    b = Reading("vision later", *later, _read(later[1], later[2], THRESHOLD))
+    a = Reading("force first", *first, direction(first[1], first[2]))
+    b = Reading("vision later", *later, direction(later[1], later[2], THRESHOLD))
     both = ("holds" if a.reading == b.reading == "holds" else
             "does not hold" if "does not hold" in (a.reading, b.reading) else "cannot be told")
     return [a, b, Reading("force first, vision later", None, None, None, both)]

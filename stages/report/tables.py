@@ -151,8 +151,7 @@ def paper_tables(results: list[Result]) -> list[PaperTable]:
     run gets its own tables, its results beside those of the variants trained once (e.g. base
     beside every run of a CRAFT grid), named "Table I (<run>)"; a table no run fills is given
     once, with what is missing."""
-    held_out = {(r.policy, r.run) for r in results
-                if r.run and r.split == "eval" and on_eval_scenes(r.variant)}
+    held_out = {(r.policy, r.run) for r in results if r.run and r.held_out}
     results = [r for r in results if not r.run or (r.policy, r.run) in held_out]
     runs = sorted({run for _, run in held_out})
     if not runs:
