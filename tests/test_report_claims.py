@@ -55,7 +55,13 @@ def test_table_i_is_the_mean_over_tasks_of_the_paired_differences(tmp_path) -> N
     assert rows["Table I (flow)"][9] == "+35.4 pp: below the interval"
     out = tmp_path / "report"
     report.run(report.ReportConfig(), {"results": arts}, out)
-    assert "## The paper's claims, read (held-out scenes)" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()
+    assert "## The paper's claims, read (held-out scenes)" in md
+    # what answers the paper comes right after its tables, before every result's rows
+    assert md.index("## The paper's claims") < md.index("## Success rates")
+    assert md.index("## Paired comparisons") < md.index("## Success rates")
+    html = (out / "report.html").read_text()
+    assert html.index("The paper&#x27;s claims") < html.index("<h2>Success rates</h2>")
     (found,) = [c for c in json.loads((out / "summary.json").read_text())["claims"]
                 if c["name"] == "Table I (flow)"]
     assert found["reading"] == "holds" and found["delta"] == 0.5
@@ -106,3 +112,23 @@ def test_each_backbone_at_its_own_choice_fills_one_set_of_tables(tmp_path) -> No
     names = [t.name for t in paper_tables(_load(arts))]
     assert names[:3] == ["Table I (lambda_calibrate=0.01)", "Table I (lambda_calibrate=0.1)",
                          "Table I (lambda_calibrate=1.0)"]
+
+
+def test_a_figure_names_a_run_by_its_variant_where_it_is_its_tasks_only_one(tmp_path) -> None:
+    """flip_carton reports one CRAFT run of a grid (named by its settings), wipe_whiteboard its
+    only one (no name): the figures' legends call both flow/craft; two runs of one task keep
+    their names."""
+    from stages.report.loading import named_where_several
+
+    arts = [_result(tmp_path, "fc", "craft", 0, [1, 0], "flip_carton",
+                    train={"lambda_calibrate": 0.01}),
+            _result(tmp_path, "fv", "craft", 0, [1, 0], "flip_carton", split="valid",
+                    train={"lambda_calibrate": 1.0}),
+            _result(tmp_path, "wc", "craft", 0, [1, 1], "wipe_whiteboard")]
+    results = _load(arts)
+    assert [r.label for r in results] == ["flow/craft (lambda_calibrate=0.01)",
+                                          "flow/craft (lambda_calibrate=1.0)", "flow/craft"]
+    held = [r for r in results if r.held_out]
+    assert [r.label for r in named_where_several(held)] == ["flow/craft", "flow/craft"]
+    assert [r.label for r in named_where_several(results)][:2] == [
+        "flow/craft (lambda_calibrate=0.01)", "flow/craft (lambda_calibrate=1.0)"]

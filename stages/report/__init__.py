@@ -68,6 +68,7 @@ from stages.report.loading import (
     TRAINING_CURVES,
     curriculum_runs,
     load_result,
+    named_where_several,
     read_runs,
     training_runs,
 )
@@ -188,6 +189,7 @@ def run(
     reported = {(r.task, r.policy, r.train_variant, r.run) for r in results if r.held_out}
     drawn = [(r, s) for r, s in runs
              if not beside_reported(r.task, r.policy, r.train_variant, r.run, reported)]
+    drawn = list(zip(named_where_several([r for r, _ in drawn]), [s for _, s in drawn]))
     progress(1, 3, "report: figures")
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
     plot_success(results, success_png)
@@ -214,27 +216,28 @@ def run(
     found = grids(curves)
     chosen = choices(found)
     sections = fit_sections(curves, curves_png in figures, found, chosen)
-    if pairs:
-        sections.insert(0, ("Paired comparisons (held-out scenes)", PAIRED_NOTE, PAIRED_HEADER,
-                            paired_rows(pairs)))
+    # what answers the paper comes first, right after its tables: each claim read, the paired
+    # comparisons per task, force first and vision later
     read = paper_claims.paper_claims(results)
-    if read:
-        sections.insert(0, ("The paper's claims, read (held-out scenes)", paper_claims.NOTE,
-                            paper_claims.HEADER, paper_claims.claim_rows(read)))
     force_pairs, claims = reliance.section(runs)
+    lead: list[tuple[str, str, tuple[str, ...], list[tuple[str, ...]]]] = [
+        ("The paper's claims, read (held-out scenes)", paper_claims.NOTE,
+         paper_claims.HEADER, paper_claims.claim_rows(read))] if read else []
+    if pairs:
+        lead.append(("Paired comparisons (held-out scenes)", PAIRED_NOTE, PAIRED_HEADER,
+                     paired_rows(pairs)))
     if force_pairs:
-        at = int(bool(pairs)) + int(bool(read))
-        sections[at:at] = [
-            ("Force first, vision later (the reliance curves)", reliance.NOTE,
-             reliance.READING_HEADER, [c.row() for c in claims]),
-            ("Force first, vision later: each CRAFT run beside base's", reliance.PAIRS_NOTE,
-             reliance.HEADER, [p.row() for p in force_pairs])]
+        lead += [("Force first, vision later (the reliance curves)", reliance.NOTE,
+                  reliance.READING_HEADER, [c.row() for c in claims]),
+                 ("Force first, vision later: each CRAFT run beside base's", reliance.PAIRS_NOTE,
+                  reliance.HEADER, [p.row() for p in force_pairs])]
     progress(2, 3, "report: markdown")
 
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
     md_path.write_text(markdown_report(config.title, results, notes, reliance_png in figures, tables,
-                                 torque_png in figures, curriculum_png in figures, sections))
-    html_path.write_text(html_report(config.title, results, notes, figures, tables, sections))
+                                 torque_png in figures, curriculum_png in figures, sections, lead))
+    html_path.write_text(html_report(config.title, results, notes, figures, tables, sections,
+                                     lead))
     summary = {
         # relative to the artifact directory: the work dir is renamed when it is published
         "report": md_path.name,

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from stages.common.metrics import wilson_interval
-from stages.report.loading import Result, Run, Series
+from stages.report.loading import Result, Run, Series, named_where_several
 from stages.report.tables import pooled_counts
 
 
@@ -57,7 +57,7 @@ def plot_success(results: list[Result], path: Path) -> None:
     validation scenes are in the tables and the curves)."""
     plt = _pyplot()
     final = [r for r in results if r.final] or results
-    shown = [r for r in final if r.held_out] or final
+    shown = named_where_several([r for r in final if r.held_out] or final)
     pooled = pooled_counts(shown)
     tasks = sorted({task for task, _, _ in pooled})
     labels = sorted({label for _, _, label in pooled})

@@ -86,6 +86,21 @@ class Result:
         return f"{name} ({self.run})" if self.run else name
 
 
+def named_where_several(results: list[Result]) -> list[Result]:
+    """The results with their run's name (``Result.run``) dropped where theirs is the only run
+    of its task, backbone and variant among them: a figure's legend then names the run each
+    task reports by its variant alone, on every task (a grid's choice carries its settings on
+    the grid's tasks and none elsewhere; the tables' captions name them)."""
+    import dataclasses
+
+    runs: dict[tuple[str, str, str], set[str]] = {}
+    for r in results:
+        runs.setdefault((r.task, r.policy, r.train_variant), set()).add(r.run)
+    return [dataclasses.replace(r, run="")
+            if r.run and len(runs[(r.task, r.policy, r.train_variant)]) == 1 else r
+            for r in results]
+
+
 def load_result(source: Path) -> Result:
     path = source if source.name == "results.json" else source / "results.json"
     if not path.is_file():

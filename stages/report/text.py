@@ -183,15 +183,19 @@ def _diagnosis_md(results: list[Result]) -> list[str]:
 
 def markdown_report(title: str, results: list[Result], notes: list[str], reliance: bool = False,
               tables: list[PaperTable] | None = None, torque: bool = False,
-              curriculum: bool = False, sections: list | None = None) -> str:
+              curriculum: bool = False, sections: list | None = None,
+              lead: list | None = None) -> str:
     """The report in Markdown; ``sections``: extra (title, text, header, rows) sections after
-    the training's (the learning curves and the ablation)."""
+    the training's (the learning curves and the ablation); ``lead``: those right after the
+    paper's tables (what answers its claims)."""
     fit = [line for section in sections or [] for line in _section_md(*section)]
+    first = [line for section in lead or [] for line in _section_md(*section)]
     paper: list[str] = []
     for t in tables or []:
         paper += [f"## {t.name}: {t.title}", "", t.caption, ""]
         paper += [*_md_table(t.header, t.rows), ""] if t.rows else []
         paper += [f"- missing: {m}" for m in t.missing] + ([""] if t.missing else [])
+    paper += first
     if torque:
         paper += ["## Torque traces: a success and a failure (the paper's Fig. 5)", "",
                   "![torque traces](torque.png)", ""]
@@ -256,7 +260,8 @@ def _html_table(header: tuple[str, ...] | list[str], rows) -> str:
 
 
 def html_report(title: str, results: list[Result], notes: list[str], figures: list[Path],
-          tables: list[PaperTable] | None = None, sections: list | None = None) -> str:
+          tables: list[PaperTable] | None = None, sections: list | None = None,
+          lead: list | None = None) -> str:
     esc = html.escape
     paper = ""
     for t in tables or []:
@@ -265,6 +270,8 @@ def html_report(title: str, results: list[Result], notes: list[str], figures: li
             paper += _html_table(t.header, t.rows)
         if t.missing:
             paper += "<ul>" + "".join(f"<li>missing: {esc(m)}</li>" for m in t.missing) + "</ul>"
+    for name, text, header, rows, *_ in lead or []:
+        paper += f"<h2>{esc(name)}</h2><p>{esc(text)}</p>" + _html_table(header, rows)
     imgs = "".join(
         f'<p><img alt="{esc(p.stem)}" src="data:image/png;base64,'
         f'{base64.b64encode(p.read_bytes()).decode()}"></p>'
@@ -295,7 +302,7 @@ def html_report(title: str, results: list[Result], notes: list[str], figures: li
     return (
         "<!doctype html><html><head><meta charset='utf-8'>"
         f"<title>{esc(title)}</title><style>"
-        "body{font-family:sans-serif;max-width:60em;margin:2em auto}"
+        "body{font-family:sans-serif;max-width:80em;margin:2em auto}"
         "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.3em .6em}"
         "img{max-width:100%}</style></head><body>"
         f"<h1>{esc(title)}</h1>{paper}<h2>Success rates</h2>{_html_table(*_rows(results))}"
