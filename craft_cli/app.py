@@ -26,7 +26,16 @@ from craft_cli.commands.common import CacheDirOpt, JsonOpt, Options, VerboseOpt,
 from craft_cli.commands.export import export_lerobot, export_policy
 from craft_cli.commands.run import report, run
 from craft_cli.commands.stages import collect, convert, evaluate, pretrain, train
-from craft_cli.commands.utility import cache_gc, cache_ls, cache_verify, score, tasks, view
+from craft_cli.commands.utility import (
+    cache_gc,
+    cache_ls,
+    cache_pack,
+    cache_unpack,
+    cache_verify,
+    score,
+    tasks,
+    view,
+)
 from stages.common.errors import CraftError
 
 app = typer.Typer(
@@ -40,7 +49,7 @@ app = typer.Typer(
     rich_markup_mode="markdown",
     context_settings={"help_option_names": ["-h", "--help"]},
 )
-cache_app = typer.Typer(help="Inspect and maintain the stage cache (ls, verify, gc).",
+cache_app = typer.Typer(help="Inspect and maintain the stage cache (ls, verify, gc, pack, unpack).",
                         no_args_is_help=True, rich_markup_mode="markdown")
 app.add_typer(cache_app, name="cache")
 export_app = typer.Typer(help="Write a dataset in another project's format (lerobot), or copy a "
@@ -83,6 +92,8 @@ app.command()(run)
 cache_app.command("ls")(cache_ls)
 cache_app.command("verify")(cache_verify)
 cache_app.command("gc")(cache_gc)
+cache_app.command("pack")(cache_pack)
+cache_app.command("unpack")(cache_unpack)
 app.command()(tasks)
 app.command()(score)
 app.command()(view)

@@ -113,6 +113,7 @@ class Plan:
     impls: dict[str, Stage]
     skipped: list[str] = field(default_factory=list)  # what the recipe asks for but cannot run
     workers: dict[str, int] = field(default_factory=dict)  # stage -> its steps run at once
+    targets: list[str] | None = None  # the steps asked for (select's); None: those none reads
 
     def step(self, step_id: str) -> Step:
         return next(s for s in self.steps if s.id == step_id)
@@ -130,6 +131,12 @@ class StepStatus:
     reason: str  # "" for a hit
     wall_s: float | None = None  # a hit's build time, from its manifest (None: not recorded)
     span: tuple[float, float] | None = None  # its build's start and end [POSIX s], likewise
+    needed: bool = True  # False: a miss that a run skips, what it is built for being cached
+
+    @property
+    def runs(self) -> bool:
+        """Whether a run of the plan builds this step."""
+        return not self.hit and self.needed
 
 
 def select(plan: Plan, patterns: list[str]) -> Plan:
@@ -151,6 +158,7 @@ def select(plan: Plan, patterns: list[str]) -> Plan:
             raise BadInput(f"--only {pattern!r} names no step of {plan.recipe.source}; its "
                            f"steps: {listed}{more} (craft run --dry-run lists them all)")
         wanted.update(hits)
+    asked = set(wanted)
     by_id = {s.id: s for s in plan.steps}
     todo = list(wanted)
     while todo:
@@ -158,21 +166,57 @@ def select(plan: Plan, patterns: list[str]) -> Plan:
             if upstream not in wanted:
                 wanted.add(upstream)
                 todo.append(upstream)
-    return dataclasses.replace(plan, steps=[s for s in plan.steps if s.id in wanted])
+    return dataclasses.replace(plan, steps=[s for s in plan.steps if s.id in wanted],
+                               targets=[s.id for s in plan.steps if s.id in asked])
 
 
 def _input_ids(step: Step) -> list[str]:
     return [i for v in step.inputs.values() for i in ([v] if isinstance(v, str) else v)]
 
 
+def targets(plan: Plan) -> list[str]:
+    """The steps a run of ``plan`` is for: those ``--only`` named, else every step no other
+    step of the plan reads (the report, for a whole recipe)."""
+    if plan.targets is not None:
+        return list(plan.targets)
+    read = {i for s in plan.steps for i in _input_ids(s)}
+    return [s.id for s in plan.steps if s.id not in read]
+
+
+def needed(plan: Plan, cache: Cache) -> set[str]:
+    """The steps a run of ``plan`` visits: its :func:`targets` and, upstream of every one the
+    cache lacks, the inputs it is built from, and theirs where those are missing too. A step
+    whose output is cached reads nothing, so nothing upstream is built for it (a cache that
+    holds a run's evaluations, unpacked from a bundle, :mod:`craft_cli.cache.bundle`, without
+    their datasets or policies, rebuilds neither)."""
+    by_id = {s.id: s for s in plan.steps}
+    seen: set[str] = set()
+    todo = targets(plan)
+    while todo:
+        step = by_id[todo.pop()]
+        if step.id in seen:
+            continue
+        seen.add(step.id)
+        if cache.lookup(step.stage, step.key) is None:
+            todo += _input_ids(step)
+    return seen
+
+
 def status(plan: Plan, cache: Cache) -> list[StepStatus]:
-    """Hit or miss (and why) of every step, without running anything."""
+    """Hit or miss (and why) of every step, and whether a run would build it (a miss that
+    only cached steps read is skipped, :func:`needed`), without running anything."""
     out = []
+    visit = needed(plan, cache)
     for step in plan.steps:
         path = cache.lookup(step.stage, step.key)
         if path is not None:
             wall, span = build_time(read_manifest(path))
             out.append(StepStatus(step, True, path, "", wall, span))
+        elif step.id not in visit:
+            path = cache.artifact_dir(step.stage, step.key)
+            wall, span = build_time(read_manifest(path))  # the logs a bundle kept say it
+            out.append(StepStatus(step, False, path, "not needed: what reads it is cached",
+                                  wall, span, needed=False))
         else:
             note = functools.partial(resume_mod.work_note, plan.impls[step.stage],
                                      config=step.config)
@@ -193,7 +237,9 @@ class Reporter:
 
 def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
             verify_inputs: bool = False) -> list[Outcome]:
-    """Run every step of the plan through the cache, in order; the last outcome is the report.
+    """Run the steps of the plan a run needs (:func:`needed`: every step, unless some are
+    cached with what they would be built for) through the cache, in order; their outcomes,
+    in plan order, the last the report's (or the last step's).
 
     A train or pretrain step whose work dir exists (a killed run) resumes from its last
     checkpoint (:mod:`craft_cli.cache.resume`); ``verify_inputs`` re-hashes every input first.
@@ -203,16 +249,24 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     from craft_cli.cache.workers import StepPool
 
     reporter = reporter or Reporter()
+    visit = needed(plan, cache)
     done: dict[str, Outcome] = {}
     with StepPool(max(plan.workers.values(), default=1)) as pool:
         for i, step in enumerate(plan.steps):
-            if step.id in done:
+            if step.id in done or step.id not in visit:
+                continue
+            if not _ready(step, done):  # cached, its upstream not visited: it reads nothing
+                found = cache.lookup(step.stage, step.key)
+                if found is None:
+                    raise StageFailed(f"{step.id}: its artifact left the cache during the run")
+                done[step.id] = Outcome(found, step.key, True, step.stage)
+                reporter.done(step, done[step.id])
                 continue
             n = plan.workers.get(step.stage, 1)
             batch = [step]
             if n > 1 and cache.lookup(step.stage, step.key) is None:
                 batch += [s for s in plan.steps[i + 1:] if s.stage == step.stage
-                          and s.id not in done and _ready(s, done)
+                          and s.id in visit and s.id not in done and _ready(s, done)
                           and cache.lookup(s.stage, s.key) is None][:n - 1]
             calls = [_call(plan, cache, s, done, verify_inputs) for s in batch]
             if len(batch) == 1:
@@ -227,7 +281,7 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
                 done[s.id] = outcome
                 if len(batch) == 1:
                     reporter.done(s, outcome)
-    return [done[s.id] for s in plan.steps]
+    return [done[s.id] for s in plan.steps if s.id in done]
 
 
 def _ready(step: Step, done: Mapping[str, Outcome]) -> bool:

@@ -90,7 +90,7 @@ def test_second_run_is_all_hits(tiny):
     again = craft(root / "cache", "run", str(recipe), "--json", "--out", str(root / "exported"))
     assert again.returncode == 0, again.stderr
     steps = json.loads(again.stdout.strip().splitlines()[-1])["steps"]
-    assert all(s["hit"] for s in steps)
+    assert [(s["stage"], s["hit"]) for s in steps] == [("report", True)]  # nothing upstream
     assert steps[-1]["artifact"] == result["artifact"]
     exported = (root / "exported" / "report.md").read_text()  # --out: the report's files, copied
     assert exported == (Path(result["artifact"]) / "report.md").read_text()
@@ -119,19 +119,21 @@ def test_a_suite_runs_its_recipes_as_one_with_one_report(tiny):
     out = craft(root / "cache", "run", str(root / "suite.toml"), "--json")
     assert out.returncode == 0, out.stderr
     steps = json.loads(out.stdout.strip().splitlines()[-1])["steps"]
-    assert [s["stage"] for s in steps] == ["collect", "convert", "train", "eval", "train",
-                                           "eval", "report"]
+    # the demos' collection is not visited: the dataset made from it is cached
+    assert [s["stage"] for s in steps] == ["convert", "train", "eval", "train", "eval",
+                                           "report"]
+    assert "1 not needed (what reads them is cached)" in out.stderr
     before = {s["stage"]: s for s in first["steps"]}
-    assert steps[0]["hit"] and steps[0]["artifact"] == before["collect"]["artifact"]
-    assert steps[2]["hit"] and steps[2]["artifact"] == before["train"]["artifact"]
-    assert not steps[3]["hit"]  # the suite's [eval.options] laid over the part: a new eval
+    assert steps[0]["hit"] and steps[0]["artifact"] == before["convert"]["artifact"]
+    assert steps[1]["hit"] and steps[1]["artifact"] == before["train"]["artifact"]
+    assert not steps[2]["hit"]  # the suite's [eval.options] laid over the part: a new eval
     assert steps[-1]["id"] == "report both"
     text = (Path(steps[-1]["artifact"]) / "report.md").read_text()
     assert text.startswith("# both parts") and "craft" in text and "base" in text
     # after the run, --dry-run gives what each part cost (its cached steps' stage time)
     dry = craft(root / "cache", "run", str(root / "suite.toml"), "--dry-run", "--json")
     parts = json.loads(dry.stdout)["parts"]
-    assert len(parts) == 2 and sum(p["stages"] for p in parts.values()) == len(steps) - 1
+    assert len(parts) == 2 and sum(p["stages"] for p in parts.values()) == 6  # report aside
     assert all(p["would_run"] == 0 and p["built_wall_s"]["train"] > 0 for p in parts.values())
     table = craft(root / "cache", "run", str(root / "suite.toml"), "--dry-run").stdout
     assert "0 would run; the cached ones took " in table

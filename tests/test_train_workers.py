@@ -121,8 +121,8 @@ def test_trainings_run_two_at_once_on_one_thread_each(tmp_path: Path) -> None:
         ("done", s.id) for s in p.steps)  # every step reported done once
     assert {sid for kind, sid in heard.events if kind == "progress"} >= {
         s.id for s in p.steps if s.stage == "train"}  # the workers' progress reaches the parent
-    again = pipeline.execute(p, Cache(tmp_path / "cache"))
-    assert all(o.hit for o in again) and [o.path for o in again] == [o.path for o in outcomes]
+    again = pipeline.execute(p, Cache(tmp_path / "cache"))  # the report cached: nothing else
+    assert [(o.hit, o.path) for o in again] == [(True, outcomes[-1].path)]
 
 
 def test_one_worker_runs_every_step_in_this_process_with_its_default_threads(

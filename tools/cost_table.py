@@ -35,7 +35,7 @@ def rows(steps: list[dict[str, Any]], by: str) -> list[tuple[str, int, int, floa
         groups.setdefault(group_of(s, by), []).append(s)
 
     def row(name: str, members: list[dict[str, Any]]) -> tuple[str, int, int, float, float]:
-        built = [s for s in members if s.get("hit") and s.get("wall_s") is not None]
+        built = [s for s in members if s.get("wall_s") is not None]  # a hit, or its record
         return (name, len(built), len(members), sum(float(s["wall_s"]) for s in built),
                 busy_seconds(tuple(s["span"]) for s in built if s.get("span")))
     return [*(row(n, m) for n, m in groups.items()), row("all", steps)]

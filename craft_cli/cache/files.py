@@ -191,6 +191,14 @@ def read_manifest(artifact: Path) -> dict[str, Any] | None:
     return manifest if isinstance(manifest, dict) and "key" in manifest else None
 
 
+def is_whole(manifest: Mapping[str, Any]) -> bool:
+    """Whether a manifest describes the stage's output: every artifact a stage built, and a
+    slim one (unpacked from a bundle, :mod:`craft_cli.cache.bundle`) that kept all of its
+    results; not one that kept only its logs."""
+    slim = manifest.get("slim")
+    return not isinstance(slim, Mapping) or slim.get("whole") is True
+
+
 def read_summary(artifact: Path) -> dict[str, Any]:
     """The stage's ``summary.json`` of an artifact ({} when it wrote none)."""
     try:

@@ -21,6 +21,7 @@ from craft_cli.cache.files import (
     dir_size,
     inside,
     is_temp,
+    is_whole,
     manifest_bytes,
     read_manifest,
     safe_member,
@@ -262,7 +263,8 @@ class CacheMaintenance:
         prefix = prefix.lower()
         if len(prefix) < 4 or any(c not in "0123456789abcdef" for c in prefix):
             return None
-        hits = [e.path for e in self.entries(stage) if e.key.startswith(prefix)]
+        hits = [e.path for e in self.entries(stage)
+                if e.key.startswith(prefix) and is_whole(e.manifest)]
         if len(hits) > 1:
             raise BadInput(f"key prefix {prefix!r} is ambiguous: {', '.join(map(str, hits))}")
         return hits[0] if hits else None

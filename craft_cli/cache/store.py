@@ -49,6 +49,7 @@ from craft_cli.cache.files import (
     file_lock,
     hash_tree,
     inside,
+    is_whole,
     read_manifest,
     read_summary,
     temp_debris,
@@ -142,10 +143,11 @@ class Cache(CacheMaintenance):
 
     # -- lookup --------------------------------------------------------------------------------
     def lookup(self, stage: str, key: str) -> Path | None:
-        """The artifact directory of ``key`` if it is a valid artifact (cheap check), else None."""
+        """The artifact directory of ``key`` if it is a valid artifact (cheap check) and the
+        stage's whole output (not the logs a bundle kept of it), else None."""
         path = self.artifact_dir(stage, key)
         manifest = read_manifest(path)
-        if manifest is None or manifest.get("key") != key:
+        if manifest is None or manifest.get("key") != key or not is_whole(manifest):
             return None
         if cheap_check(path, manifest) is not None:
             return None
@@ -332,6 +334,14 @@ class Cache(CacheMaintenance):
             else:
                 out[name] = [{"key": k, "path": self._rel(Path(p))} for k, p in zip(keys[name], value)]
         return out
+
+    def install(self, stage: str, key: str, directory: Path) -> Path:
+        """Move ``directory`` (of this cache's root, its manifest written) into place as the
+        artifact of ``key``: what :mod:`craft_cli.cache.bundle` unpacks."""
+        if not inside(directory, self.root):
+            raise BadInput(f"{directory}: not in the cache {self.root}")
+        with file_lock(self.lock_path(key)):
+            return self._publish(stage, key, directory)
 
     def _publish(self, stage: str, key: str, work: Path) -> Path:
         final = self.artifact_dir(stage, key)

@@ -148,12 +148,17 @@ def run(
         cache.log = ui.note
         outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui), verify_inputs=verify_inputs)
     final = outcomes[-1]
+    by_key = {(o.stage, o.key) for o in outcomes}
+    visited = [s for s in plan.steps if (s.stage, s.key) in by_key]  # the steps it needed
     steps = [{"id": s.id, "stage": s.stage, "key": o.key, "hit": o.hit, "artifact": str(o.path)}
-             for s, o in zip(plan.steps, outcomes)]
+             for s, o in zip(visited, outcomes)]
     built = sum(not o.hit for o in outcomes)
-    print(f"{len(outcomes)} stages: {built} built, {len(outcomes) - built} cached", file=sys.stderr)
+    skipped = len(plan.steps) - len(outcomes)
+    print(f"{len(outcomes)} stages: {built} built, {len(outcomes) - built} cached"
+          + (f"; {skipped} not needed (what reads them is cached)" if skipped else ""),
+          file=sys.stderr)
     if not no_links:
-        named = link_steps(links / loaded.name, plan.steps, outcomes)
+        named = link_steps(links / loaded.name, visited, outcomes)
         print(f"named them in {named}/ (a link per step)", file=sys.stderr)
     extra: dict[str, Any] = {"steps": steps} if opts.json else {}
     if out is not None:
@@ -183,8 +188,8 @@ def _parts(statuses: list[Any]) -> dict[str, dict[str, Any]]:
             continue
         p = parts.setdefault(s.step.part, {"stages": 0, "would_run": 0, "built_wall_s": {}})
         p["stages"] += 1
-        p["would_run"] += not s.hit
-        if s.hit and s.wall_s is not None:
+        p["would_run"] += s.runs
+        if s.wall_s is not None:  # a hit, or a record a bundle kept
             p["built_wall_s"][s.step.stage] = p["built_wall_s"].get(s.step.stage, 0.0) + s.wall_s
     return parts
 
@@ -195,15 +200,16 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
     final = statuses[-1]
     built: dict[str, list[float]] = {}  # stage -> the build times of its cached steps
     for s in statuses:
-        if s.hit and s.wall_s is not None:
+        if s.wall_s is not None:
             built.setdefault(s.step.stage, []).append(s.wall_s)
     total = sum(sum(v) for v in built.values())
-    busy = busy_seconds(s.span for s in statuses if s.hit and s.span is not None)
+    busy = busy_seconds(s.span for s in statuses if s.span is not None)
     if opts.json:
         typer.echo(json.dumps({"dry_run": True, "recipe": plan.recipe.source,
                                "skipped": list(getattr(plan, "skipped", [])),
                                "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
-                                          "hit": s.hit, "reason": s.reason, "artifact": str(s.path),
+                                          "hit": s.hit, "runs": s.runs, "reason": s.reason,
+                                          "artifact": str(s.path),
                                           "wall_s": s.wall_s,
                                           "span": list(s.span) if s.span else None,
                                           **({"part": s.step.part} if s.step.part else {})}
@@ -213,12 +219,13 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
                                "parts": _parts(statuses),
                                "artifact": str(final.path)}))
         return
-    rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN], "hit" if s.hit else "miss",
+    rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN],
+             "hit" if s.hit else "miss" if s.runs else "skip",
              duration(s.wall_s) if s.wall_s is not None else "", s.reason] for s in statuses]
     stdout_table(["stage", "step", "key", "status", "built in", "reason"], rows)
     for skipped in getattr(plan, "skipped", []):
         typer.echo(f"skipped: {skipped}")
-    misses = sum(not s.hit for s in statuses)
+    misses = sum(s.runs for s in statuses)
     for part, p in _parts(statuses).items():
         cost = ", ".join(f"{stage} {duration(t)}" for stage, t in p["built_wall_s"].items())
         typer.echo(f"  {part}: {p['stages']} stages, {p['would_run']} would run"

@@ -1,4 +1,5 @@
-"""The utility commands of ``craft``: ``cache ls``, ``cache verify``, ``cache gc`` and ``tasks``.
+"""The utility commands of ``craft``: ``cache ls``, ``verify``, ``gc``, ``pack``, ``unpack`` and
+``tasks``.
 
 Registered on the Typer app (and its ``cache`` group) in :mod:`craft_cli.app`.
 """
@@ -162,6 +163,58 @@ def cache_gc(
         typer.echo(f"{'would remove' if dry_run else 'removed'} {path} ({human_size(size)}, {why})")
     typer.echo(f"{'would free' if dry_run else 'freed'} {human_size(total)} "
                f"in {len(doomed)} item(s)")
+
+
+@guard
+def cache_pack(
+    ctx: typer.Context,
+    recipe: Annotated[Path, typer.Argument(metavar="RECIPE.toml", show_default=False,
+                                           help="The recipe whose run to pack.")],
+    bundle: Annotated[Path, typer.Argument(metavar="DIR", show_default=False,
+                                           help="The bundle: created, or added to.")],
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Pack what a recipe's run built into DIR, without the bytes: its evaluations (not their
+    videos), the training logs of its policies and the record of every other stage; no
+    dataset, no policy, no report. Packing again adds what was built since. `craft cache
+    unpack DIR` puts it into another cache, where `craft run RECIPE` builds only the rest."""
+    from craft_cli import recipe_suite
+    from craft_cli.cache import bundle as bundle_mod
+    from craft_cli.console import human_size
+
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    cache = open_cache(opts)
+    plan = recipe_suite.plan(recipe_suite.load(recipe))
+    built = [cache.artifact_dir(s.stage, s.key) for s in plan.steps]
+    built = [p for p, s in zip(built, plan.steps) if (read_manifest(p) or {}).get("key") == s.key]
+    done = bundle_mod.pack(built, bundle)
+    if opts.json:
+        typer.echo(json.dumps({"bundle": str(bundle.absolute()), "added": len(done.added),
+                               "present": len(done.present), "added_bytes": done.added_bytes}))
+        return
+    typer.echo(f"packed {len(done.added)} artifact(s) into {bundle} ({human_size(done.added_bytes)}"
+               f"); {len(done.present)} were there; {len(plan.steps) - len(built)} of the "
+               f"recipe's {len(plan.steps)} steps are not built")
+
+
+@guard
+def cache_unpack(
+    ctx: typer.Context,
+    bundle: Annotated[Path, typer.Argument(metavar="DIR", show_default=False,
+                                           help="A bundle `craft cache pack` wrote.")],
+    cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Put a bundle's artifacts into the cache, each checked against its manifest first (a
+    truncated or altered archive is refused by name); what the cache has is kept."""
+    from craft_cli.cache import bundle as bundle_mod
+
+    opts = merge_options(ctx, cache_dir, json_, verbose)
+    done = bundle_mod.unpack(open_cache(opts), bundle)
+    if opts.json:
+        typer.echo(json.dumps({"added": done.added, "present": done.present}))
+        return
+    typer.echo(f"unpacked {len(done.added)} artifact(s) into {open_cache(opts).root}; "
+               f"{len(done.present)} were there")
 
 
 # --------------------------------------------------------------------------------------------
