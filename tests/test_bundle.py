@@ -167,6 +167,8 @@ def test_the_real_chain_packed_and_unpacked_rebuilds_the_report_alone(tmp_path: 
     assert packed.returncode == 0, packed.stderr
     assert json.loads(packed.stdout)["added"] == 4  # collect, convert, train, eval
     assert craft(tmp_path / "c2", "cache", "unpack", str(tmp_path / "b")).returncode == 0
+    listed = craft(tmp_path / "c2", "cache", "ls").stdout
+    assert "(no videos)" in listed and "(logs only)" in listed and "(record only)" in listed
     dry = craft(tmp_path / "c2", "run", str(recipe), "--dry-run", "--json")
     runs = {s["stage"]: (s["hit"], s["runs"]) for s in json.loads(dry.stdout)["steps"]}
     assert runs == {"collect": (False, False), "convert": (False, False),

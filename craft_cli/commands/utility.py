@@ -17,7 +17,7 @@ from typing import Annotated, Any
 import typer
 
 from craft_cli import pipeline
-from craft_cli.cache.files import KEY_PREFIX_LEN, read_manifest
+from craft_cli.cache.files import KEY_PREFIX_LEN, is_whole, read_manifest
 from craft_cli.cache.store import Cache
 from craft_cli.commands.common import (
     CacheDirOpt,
@@ -49,15 +49,24 @@ def cache_ls(
     if opts.json:
         typer.echo(json.dumps([{"stage": e.stage, "key": e.key, "path": str(e.path),
                                 "config": e.config, "size": e.size, "created": e.created,
-                                "wall_s": e.wall_s} for e in entries]))
+                                "wall_s": e.wall_s, "slim": e.manifest.get("slim") is not None,
+                                "whole": is_whole(e.manifest)} for e in entries]))
         return
     if not entries:
         print(f"no artifacts in {open_cache(opts).root}", file=sys.stderr)
         return
     rows = [[e.stage, e.key[:KEY_PREFIX_LEN], _config_summary(e.stage, e.config),
-             _inputs_summary(e.manifest), human_size(e.size), _local_time(e.created)]
-            for e in entries]
+             _inputs_summary(e.manifest), human_size(e.size) + _slim_note(e.manifest),
+             _local_time(e.created)] for e in entries]
     stdout_table(["stage", "key", "settings (not the default)", "from", "size", "created"], rows)
+
+
+def _slim_note(manifest: dict[str, Any]) -> str:
+    """What an artifact unpacked from a bundle lacks, in the size column ("" for a built one)."""
+    if manifest.get("slim") is None:
+        return ""
+    return " (no videos)" if is_whole(manifest) else " (logs only)" if manifest.get(
+        "files") else " (record only)"
 
 
 @functools.cache
