@@ -19,6 +19,7 @@ from test_pipeline import RECIPE, craft
 
 from craft_cli import pipeline, planning
 from craft_cli.cache import bundle
+from craft_cli.cache.files import hash_tree
 from craft_cli.cache.store import Cache
 from craft_cli.recipe import parse_recipe
 from stages.common.errors import BadInput
@@ -95,6 +96,28 @@ def test_pack_keeps_results_and_logs_and_unpacks_them_checked(tmp_path: Path) ->
     checked, problems = fresh.verify(quarantine=False)
     assert checked == 4 and not problems
     assert bundle.unpack(fresh, tmp_path / "bundle").present  # what it has stays
+
+
+def test_a_lean_bundle_leaves_out_traces_and_the_per_step_log(tmp_path: Path) -> None:
+    plan, paths = built(tmp_path)
+    (paths["eval"] / "traces").mkdir()
+    (paths["eval"] / "traces" / "trial_0.npz").write_bytes(b"t" * 100)
+    (paths["train"] / "reliance.jsonl").write_text('{"step": 1, "images": 0.1}\n')
+    for stage in ("eval", "train"):  # as built: these files in their manifests
+        manifest = json.loads((paths[stage] / "manifest.json").read_text())
+        manifest["files"] = hash_tree(paths[stage])
+        manifest["total_bytes"] = sum(m["size"] for m in manifest["files"].values())
+        (paths[stage] / "manifest.json").write_text(json.dumps(manifest))
+    bundle.pack(paths.values(), tmp_path / "lean", lean=True)
+    fresh = Cache(tmp_path / "fresh")
+    bundle.unpack(fresh, tmp_path / "lean")
+    ev = next(s for s in plan.steps if s.stage == "eval")
+    tr = next(s for s in plan.steps if s.stage == "train")
+    hit = fresh.lookup("eval", ev.key)
+    assert hit is not None and not (hit / "traces").exists()
+    logs = fresh.artifact_dir("train", tr.key)
+    assert sorted(p.name for p in logs.iterdir()) == ["manifest.json", "reliance.jsonl",
+                                                      "summary.json"]
 
 
 def test_a_cached_step_needs_nothing_upstream(tmp_path: Path) -> None:

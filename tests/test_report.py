@@ -374,3 +374,20 @@ def test_the_report_says_whether_each_craft_run_reintegrated_vision(tmp_path: Pa
     lone = report.run(report.ReportConfig(), {"results": [arts[0], seeded(
         "c5", "craft", 5, 0.2)]}, tmp_path / "lone").read_text()
     assert "| shaft_in_hole | flow | 5 | — | 600 | 0.2 | 0.8 | 25% | no |" in lone
+
+
+def test_a_policy_without_its_per_step_log_keeps_its_reliance_curve(tmp_path: Path) -> None:
+    """A lean bundle keeps a policy's reliance.jsonl, not its metrics.jsonl: the reliance
+    series (the force-first reading) is still read, and the missing log is said."""
+    from stages.report.loading import load_result, read_runs
+
+    art = write_results(tmp_path, "craft", "craft", 7)
+    train = tmp_path / "train-craft"
+    (train / "reliance.jsonl").write_text("\n".join(
+        json.dumps({"step": s, "proprio": 0.1, "images": 0.02 * s}) for s in (5, 10)))
+    (train / "metrics.jsonl").unlink()
+    (run,), notes = read_runs([load_result(art)])
+    assert run[1]["reliance/images"][1] == [0.1, 0.2] and "task_loss" not in run[1]
+    assert any("reliance log read alone" in n for n in notes)
+    (train / "reliance.jsonl").unlink()
+    assert read_runs([load_result(art)])[0] == []  # neither log: no run

@@ -78,28 +78,36 @@ RESULTS = "eval"  # the stage whose artifacts are a run's results (the report's 
 RECORD = Slim(keep=(), whole=False)  # the manifest alone: what was built, from what, how long
 
 
-def slim(stage: str) -> Slim | None:
+PER_STEP_LOG = "metrics.jsonl"  # a policy's log of every training step: its largest log
+ATTACHMENTS = ("videos",)  # what no bundle keeps of an evaluation
+LEAN_ATTACHMENTS = (*ATTACHMENTS, "traces")  # ... and what a lean one leaves out too
+
+
+def slim(stage: str, lean: bool = False) -> Slim | None:
     """What an artifact of ``stage`` keeps in a bundle (None: it is not packed): the results
     all but their videos; a policy (a stage that ``makes_policy``) its logs, its summary and
     its config; the report nothing (it is rebuilt from the results); any other stage its
-    manifest, a :data:`RECORD`."""
+    manifest, a :data:`RECORD`. ``lean``: only what the report's tables, claims and
+    learning curves read: no torque traces of the trials, no per-step training log (the
+    report's loss and λ curves and its torque figure then draw the rest)."""
     from stages.registry import get_stage
 
     impl = get_stage(stage)
     if stage == RESULTS:
-        return Slim(leave_out=("videos",))
+        return Slim(leave_out=LEAN_ATTACHMENTS if lean else ATTACHMENTS)
     if "results" in impl.inputs:
         return None
     if impl.makes_policy:
-        return Slim(keep=(*impl.logs({}), "summary.json", "config.json"), whole=False)
+        logs = tuple(log for log in impl.logs({}) if not (lean and log == PER_STEP_LOG))
+        return Slim(keep=(*logs, "summary.json", "config.json"), whole=False)
     return RECORD
 
 
-def slim_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
+def slim_manifest(manifest: Mapping[str, Any], lean: bool = False) -> dict[str, Any]:
     """``manifest`` as a bundle stores it: its files only those :func:`slim` keeps, the
     others under ``slim.left_out`` (with what an earlier packing left out), the total
     recounted. The same for an artifact packed twice."""
-    rule = slim(str(manifest["stage"]))
+    rule = slim(str(manifest["stage"]), lean)
     if rule is None:
         raise BadInput(f"{manifest['stage']} artifacts are not packed")
     files = manifest.get("files") or {}
@@ -132,33 +140,35 @@ class Packed:
         return sum(p.stat().st_size for p in self.added)
 
 
-def pack(artifacts: Iterable[Path], bundle: Path) -> Packed:
+def pack(artifacts: Iterable[Path], bundle: Path, lean: bool = False) -> Packed:
     """Pack the artifact directories ``artifacts`` into ``bundle``, each as its stage's
-    :func:`slim` says (the report is left out); archives already there are kept."""
+    :func:`slim` says (the report is left out; ``lean``: the lean rule); archives already
+    there are kept."""
     done = Packed()
     for path in artifacts:
         manifest = read_manifest(path)
         if manifest is None:
             raise BadInput(f"{path}: not an artifact of a craft cache (no {MANIFEST})")
         if slim(str(manifest.get("stage"))) is not None:
-            _pack_one(path, manifest, bundle, done)
+            _pack_one(path, manifest, bundle, done, lean)
     return done
 
 
-def _pack_one(path: Path, manifest: Mapping[str, Any], bundle: Path, done: Packed) -> None:
+def _pack_one(path: Path, manifest: Mapping[str, Any], bundle: Path, done: Packed,
+              lean: bool) -> None:
     target = archive_path(bundle, str(manifest["stage"]), str(manifest["key"]))
     if target.is_file():
         done.present.append(target)
         return
-    slim = slim_manifest(manifest)
+    stored = slim_manifest(manifest, lean)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         with open(tmp, "wb") as raw, \
                 gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz, \
                 tarfile.open(fileobj=gz, mode="w", format=tarfile.PAX_FORMAT) as tar:
-            _add_bytes(tar, MANIFEST, json.dumps(slim, indent=2, sort_keys=True).encode())
-            for rel in sorted(slim["files"]):
+            _add_bytes(tar, MANIFEST, json.dumps(stored, indent=2, sort_keys=True).encode())
+            for rel in sorted(stored["files"]):
                 source = safe_member(path, rel)
                 if source is None or not source.is_file():
                     raise BadInput(f"{path}: {rel} is in its manifest but not there; run "

@@ -181,6 +181,10 @@ def cache_pack(
                                            help="The recipe whose run to pack.")],
     bundle: Annotated[Path, typer.Argument(metavar="DIR", show_default=False,
                                            help="The bundle: created, or added to.")],
+    lean: Annotated[bool, flag(
+        "--lean", help="Only what the report's tables, claims and learning curves read: no "
+                       "torque traces of the trials, no per-step training log (megabytes for "
+                       "a run of a thousand stages).")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Pack what a recipe's run built into DIR, without the bytes: its evaluations (not their
@@ -196,7 +200,7 @@ def cache_pack(
     plan = recipe_suite.plan(recipe_suite.load(recipe))
     built = [cache.artifact_dir(s.stage, s.key) for s in plan.steps]
     built = [p for p, s in zip(built, plan.steps) if (read_manifest(p) or {}).get("key") == s.key]
-    done = bundle_mod.pack(built, bundle)
+    done = bundle_mod.pack(built, bundle, lean=lean)
     if opts.json:
         typer.echo(json.dumps({"bundle": str(bundle.absolute()), "added": len(done.added),
                                "present": len(done.present), "added_bytes": done.added_bytes}))

@@ -237,13 +237,18 @@ def read_runs(results: list[Result]) -> tuple[list[Run], list[str]]:
         if r.metrics_path is None or r.metrics_path in seen:
             continue
         seen.add(r.metrics_path)
+        reliance = _load_reliance(r.metrics_path.with_name("reliance.jsonl"))
+        logged = any(steps for steps, _ in reliance.values())
         if not r.metrics_path.is_file():
-            notes.append(f"training metrics of {r.label} not found at `{r.metrics_path}`")
+            notes.append(f"training metrics of {r.label} not found at `{r.metrics_path}`"
+                         + ("; its reliance log read alone" if logged else ""))
+            if logged:  # a lean bundle's policy keeps the reliance log, not every step's
+                runs.append((r, reliance))
             continue
         series, bad = _read_metrics(r.metrics_path)
         if bad:
             notes.append(f"{bad} unreadable line(s) skipped in `{r.metrics_path}`")
-        series.update(_load_reliance(r.metrics_path.with_name("reliance.jsonl")))
+        series.update(reliance)
         runs.append((r, series))
     return runs, notes
 
