@@ -183,8 +183,8 @@ def cache_pack(
                                            help="The bundle: created, or added to.")],
     lean: Annotated[bool, flag(
         "--lean", help="Only what the report's tables, claims and learning curves read: no "
-                       "torque traces of the trials, no per-step training log (megabytes for "
-                       "a run of a thousand stages).")] = False,
+                       "torque traces of the trials, no per-step training log (a few KB an "
+                       "artifact).")] = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Pack what a recipe's run built into DIR, without the bytes: its evaluations (not their
