@@ -19,6 +19,7 @@ from test_pipeline import RECIPE, craft
 
 from craft_cli import pipeline, planning
 from craft_cli.cache import bundle
+from craft_cli.cache.artifacts import resolve_artifact
 from craft_cli.cache.files import hash_tree
 from craft_cli.cache.store import Cache
 from craft_cli.recipe import parse_recipe
@@ -87,8 +88,8 @@ def test_pack_keeps_results_and_logs_and_unpacks_them_checked(tmp_path: Path) ->
     hit = fresh.lookup("eval", ev.key)
     assert hit is not None and (hit / "results.json").read_text() == '{"successes": 1}'
     assert not (hit / "videos").exists()  # left out, and said so
-    assert "videos/trial_0.mp4" in json.loads((hit / "manifest.json").read_text())["slim"][
-        "left_out"]
+    assert json.loads((hit / "manifest.json").read_text())["left_out"] == {
+        "videos/trial_0.mp4": 8192}
     assert fresh.lookup("train", tr.key) is None  # its logs are no policy
     logs = fresh.artifact_dir("train", tr.key)
     assert (logs / "metrics.jsonl").is_file() and not (logs / "model.safetensors").exists()
@@ -96,6 +97,8 @@ def test_pack_keeps_results_and_logs_and_unpacks_them_checked(tmp_path: Path) ->
     checked, problems = fresh.verify(quarantine=False)
     assert checked == 4 and not problems
     assert bundle.unpack(fresh, tmp_path / "bundle").present  # what it has stays
+    with pytest.raises(BadInput, match="only the logs"):
+        resolve_artifact(fresh, str(logs), "train", "CKPT")
 
 
 def test_a_lean_bundle_leaves_out_traces_and_the_per_step_log(tmp_path: Path) -> None:
@@ -191,6 +194,11 @@ def test_the_real_chain_packed_and_unpacked_rebuilds_the_report_alone(tmp_path: 
     assert json.loads(packed.stdout)["added"] == 4  # collect, convert, train, eval
     assert craft(tmp_path / "c2", "cache", "unpack", str(tmp_path / "b")).returncode == 0
     listed = craft(tmp_path / "c2", "cache", "ls").stdout
+    ev = next(s for s in json.loads(first.stdout.strip().splitlines()[-1])["steps"]
+              if s["stage"] == "eval")
+    refused = craft(tmp_path / "c2", "export", "policy", ev["key"][:12], "--out",
+                    str(tmp_path / "p"))
+    assert refused.returncode == 2 and "only its logs" in refused.stderr
     assert "(no videos)" in listed and "(logs only)" in listed and "(record only)" in listed
     dry = craft(tmp_path / "c2", "run", str(recipe), "--dry-run", "--json")
     runs = {s["stage"]: (s["hit"], s["runs"]) for s in json.loads(dry.stdout)["steps"]}

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from craft_cli.cache.files import read_manifest
+from craft_cli.cache.files import is_whole, read_manifest
 from craft_cli.cache.store import Cache
 from stages.common.errors import BadInput
 
@@ -31,6 +31,9 @@ def resolve_artifact(cache: Cache, ref: str, stage: str, what: str) -> Path:
         raise BadInput(f"{what} {ref}: not a craft artifact (no manifest.json)")
     if manifest.get("stage") != stage:
         raise BadInput(f"{what} {ref}: is a {manifest.get('stage')} artifact; expected {stage}")
+    if not is_whole(manifest):
+        raise BadInput(f"{what} {ref}: only the logs of this {stage} artifact are here (a "
+                       "bundle's, `craft cache unpack`); `craft run` of its recipe builds it")
     # an artifact reached through a link (runs/<recipe>/<step>) by its own place in the cache:
     # what consumes it records that place (a report finds a result's checkpoint by it)
     return path.resolve() if path.is_symlink() else path.absolute()

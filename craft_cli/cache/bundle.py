@@ -51,6 +51,7 @@ from craft_cli.cache.files import (
     read_manifest,
     safe_member,
     sha256_file,
+    without,
 )
 from craft_cli.cache.store import Cache
 from stages.common.errors import BadInput
@@ -104,20 +105,13 @@ def slim(stage: str, lean: bool = False) -> Slim | None:
 
 
 def slim_manifest(manifest: Mapping[str, Any], lean: bool = False) -> dict[str, Any]:
-    """``manifest`` as a bundle stores it: its files only those :func:`slim` keeps, the
-    others under ``slim.left_out`` (with what an earlier packing left out), the total
-    recounted. The same for an artifact packed twice."""
+    """``manifest`` as a bundle stores it (:func:`craft_cli.cache.files.without`): its files
+    only those :func:`slim` keeps, the others under ``left_out``, ``partial`` where what is
+    kept is no longer the stage's output. The same for an artifact packed twice."""
     rule = slim(str(manifest["stage"]), lean)
     if rule is None:
         raise BadInput(f"{manifest['stage']} artifacts are not packed")
-    files = manifest.get("files") or {}
-    earlier = manifest.get("slim")
-    left_out = dict(earlier.get("left_out") or {}) if isinstance(earlier, Mapping) else {}
-    left_out.update({rel: meta for rel, meta in files.items() if not rule.kept(rel)})
-    kept = {rel: meta for rel, meta in files.items() if rule.kept(rel)}
-    return {**manifest, "files": kept,
-            "total_bytes": sum(int(m["size"]) for m in kept.values()),
-            "slim": {"whole": rule.whole, "left_out": dict(sorted(left_out.items()))}}
+    return without(manifest, rule.kept, partial=not rule.whole)
 
 
 def archive_path(bundle: Path, stage: str, key: str) -> Path:

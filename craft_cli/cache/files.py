@@ -191,12 +191,29 @@ def read_manifest(artifact: Path) -> dict[str, Any] | None:
     return manifest if isinstance(manifest, dict) and "key" in manifest else None
 
 
+def without(manifest: Mapping[str, Any], kept: Callable[[str], bool],
+            partial: bool = False) -> dict[str, Any]:
+    """``manifest`` listing only the files ``kept`` keeps: the others, with what an earlier
+    copy left out, under ``left_out`` ({path: size}), the total recounted, so the copy still
+    checks whole and says what it lacks (a slim policy export, a bundle's artifact).
+    ``partial``: what is kept is no longer the stage's output (:func:`is_whole`)."""
+    files = manifest.get("files") or {}
+    left_out = dict(manifest.get("left_out") or {})
+    left_out.update({rel: meta.get("size") for rel, meta in files.items() if not kept(rel)})
+    out: dict[str, Any] = {**manifest, "files": {r: m for r, m in files.items() if kept(r)},
+                           "left_out": dict(sorted(left_out.items()))}
+    if "total_bytes" in manifest:
+        out["total_bytes"] = sum(int(m["size"]) for m in out["files"].values())
+    if partial or manifest.get("partial"):
+        out["partial"] = True
+    return out
+
+
 def is_whole(manifest: Mapping[str, Any]) -> bool:
     """Whether a manifest describes the stage's output: every artifact a stage built, and a
-    slim one (unpacked from a bundle, :mod:`craft_cli.cache.bundle`) that kept all of its
-    results; not one that kept only its logs."""
-    slim = manifest.get("slim")
-    return not isinstance(slim, Mapping) or slim.get("whole") is True
+    copy that left out only what no consumer reads (:func:`without`); not one that kept only
+    its logs (``partial``: a bundle's policy, :mod:`craft_cli.cache.bundle`)."""
+    return manifest.get("partial") is not True
 
 
 def read_summary(artifact: Path) -> dict[str, Any]:

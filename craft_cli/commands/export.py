@@ -22,9 +22,11 @@ from craft_cli.cache.files import (
     CACHEDIR_TAG,
     MANIFEST,
     cheap_check,
+    is_whole,
     read_manifest,
     safe_member,
     sha256_file,
+    without,
 )
 from craft_cli.commands.common import (
     CacheDirOpt,
@@ -105,16 +107,8 @@ SLIM_LEFT_OUT = ("snapshots/", "metrics.jsonl")
 def slim_manifest(manifest: dict) -> dict:
     """``manifest`` listing only the files a slim export keeps; what it leaves out (and its
     sizes) under ``left_out``, so the copy still checks whole and says what it lacks."""
-    files: dict[str, Any] = {}
-    left: dict[str, Any] = {}
-    for rel, meta in manifest["files"].items():
-        out = any(rel == p or (p.endswith("/") and rel.startswith(p)) for p in SLIM_LEFT_OUT)
-        (left if out else files)[rel] = meta
-    slim: dict[str, Any] = {**manifest, "files": files,
-                            "left_out": {rel: m.get("size") for rel, m in left.items()}}
-    if "total_bytes" in manifest:
-        slim["total_bytes"] = sum(int(m["size"]) for m in files.values())
-    return slim
+    return without(manifest, lambda rel: not any(
+        rel == p or (p.endswith("/") and rel.startswith(p)) for p in SLIM_LEFT_OUT))
 
 
 def _copy_artifact(source: Path, manifest: dict, out: Path, slim: bool = False,
@@ -235,9 +229,12 @@ def _evaluated(opts: Options, ref: str) -> tuple[Path, dict[str, Any]] | None:
                        f"{config['snapshot']}; export the final policy's evaluation")
     checkpoint = (manifest.get("inputs") or {}).get("checkpoint") or {}
     path = cache.root / str(checkpoint.get("path", ""))
-    if read_manifest(path) is None:
+    policy = read_manifest(path)
+    if policy is None or not is_whole(policy):
         raise BadInput(f"ARTIFACT {ref}: the policy it rolled out ({checkpoint.get('path')}) "
-                       f"is not in the cache {cache.root}")
+                       f"is not in the cache {cache.root}" + (
+                           " (only its logs, unpacked from a bundle: `craft run` of its "
+                           "recipe trains it again)" if policy is not None else ""))
     try:
         results = json.loads((source / "results.json").read_text())
     except (OSError, ValueError):

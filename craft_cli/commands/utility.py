@@ -49,7 +49,8 @@ def cache_ls(
     if opts.json:
         typer.echo(json.dumps([{"stage": e.stage, "key": e.key, "path": str(e.path),
                                 "config": e.config, "size": e.size, "created": e.created,
-                                "wall_s": e.wall_s, "slim": e.manifest.get("slim") is not None,
+                                "wall_s": e.wall_s, "left_out": sorted(e.manifest.get("left_out")
+                                                                       or {}),
                                 "whole": is_whole(e.manifest)} for e in entries]))
         return
     if not entries:
@@ -63,10 +64,11 @@ def cache_ls(
 
 def _slim_note(manifest: dict[str, Any]) -> str:
     """What an artifact unpacked from a bundle lacks, in the size column ("" for a built one)."""
-    if manifest.get("slim") is None:
+    if not manifest.get("left_out"):
         return ""
-    return " (no videos)" if is_whole(manifest) else " (logs only)" if manifest.get(
-        "files") else " (record only)"
+    return " (record only)" if not manifest.get("files") else " (logs only)" if not is_whole(
+        manifest) else " (no " + ", ".join(sorted({r.split("/")[0] for r in manifest[
+            "left_out"]})) + ")"
 
 
 @functools.cache
