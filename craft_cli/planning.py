@@ -187,8 +187,10 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                             if split != "eval":  # train: the training demos' own seeds;
                                 values["split"] = split  # valid: its range (5000...)
                                 values.pop("seed", None)
-                            if split == "valid" and "videos" not in e.options:
-                                values["videos"] = 0  # a learning curve's points: not filmed
+                            if "videos" not in e.options and (
+                                    split == "valid" or not e.diagnoses(seed)):
+                                values["videos"] = 0  # a learning curve's points, and the
+                                # other seeds' runs where diagnostic seeds are named: unfilmed
                             if snapshot:
                                 values["snapshot"] = snapshot
                                 where += f" at step {snapshot}"

@@ -26,7 +26,8 @@ file with ``include = [recipes]`` is a suite of them, :mod:`craft_cli.recipe_sui
                grid_variants = ["craft"],   # the variants the grid trains (default: all)
     [eval]     variant | variants, trials, seed, workers, backend, scheduler,
                splits = ["eval", "train"]   # also roll out on the demos' own scenes
-               diagnostic_seeds = [0]       # only seed 0's runs on the other splits and curve
+               diagnostic_seeds = [0]       # only seed 0's runs on the other splits and curve,
+                                            # and filmed
                policies_per_variant = {ood-task = ["flow"]}  # backbones evaluated on a variant
                # an eval variant runs on the tasks that have it (others are skipped)
     [report]   title
@@ -202,9 +203,9 @@ class EvalTable(StageTable):
         "demonstrations' own scenes): 'cannot fit' vs 'cannot generalise'.", choices=SPLITS)
     diagnostic_seeds: tuple[int, ...] | None = setting(
         None, "The training seeds whose runs are also rolled out on the splits beside eval "
-        "and along their learning curves (e.g. [0]: the other seeds' runs on the eval split "
-        "only, where a comparison over seeds needs them); default: every seed.", low=0,
-        high=MAX_SEED)
+        "and along their learning curves, and filmed (e.g. [0]: the other seeds' runs on the "
+        "eval split only, where a comparison over seeds needs them, and unless "
+        "[eval.options] sets videos, unfilmed); default: every seed.", low=0, high=MAX_SEED)
     policies_per_variant: Mapping[str, tuple[str, ...]] = setting(
         {}, "eval variant -> the backbones evaluated on it (default: every trained "
         "policy), e.g. OOD trials for the pi0-style backbone only, as in the paper's Table II.")

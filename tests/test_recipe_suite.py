@@ -289,3 +289,13 @@ def test_only_the_diagnostic_seeds_runs_get_the_other_splits_and_the_curve() -> 
         assert points[(variant, 1)] == [("eval", 0)]  # seed 1: the held-out figure only
     assert "names seed 2, which no run trains" in _error(train=factr,
                                                          eval="diagnostic_seeds = [2]")
+    # filmed: the diagnostic seeds' runs, off the learning curve; the rest unless told
+    plan = _plan(train=factr, eval="diagnostic_seeds = [0]")
+    runs = {s.id: s.config for s in plan.steps if s.stage == "train"}
+    films = {(runs[s.inputs["checkpoint"]].seed, s.config.split): s.config.videos
+             for s in plan.steps if s.stage == "eval" and not s.config.snapshot}
+    assert films == {(0, "eval"): 2, (0, "train"): 2, (0, "valid"): 0, (1, "eval"): 0}
+    told = _plan(train=factr, eval="diagnostic_seeds = [0]\n[eval.options]\nvideos = 1")
+    assert {s.config.videos for s in told.steps if s.stage == "eval"} == {1}
+    assert {s.config.videos for s in _plan(train=factr).steps  # no diagnostic seeds: as before
+            if s.stage == "eval" and s.config.split == "eval"} == {2}
