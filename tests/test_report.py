@@ -387,7 +387,8 @@ def test_a_policy_without_its_per_step_log_keeps_its_reliance_curve(tmp_path: Pa
         json.dumps({"step": s, "proprio": 0.1, "images": 0.02 * s}) for s in (5, 10)))
     (train / "metrics.jsonl").unlink()
     (run,), notes = read_runs([load_result(art)])
-    assert run[1]["reliance/images"][1] == [0.1, 0.2] and "task_loss" not in run[1]
+    assert run[1]["reliance/images"][1] == [0.1, 0.2] and run[1]["task_loss"] == ([], [])
     assert any("reliance log read alone" in n for n in notes)
+    report.run(report.ReportConfig(), {"results": [art]}, tmp_path / "out")  # every section
     (train / "reliance.jsonl").unlink()
     assert read_runs([load_result(art)])[0] == []  # neither log: no run

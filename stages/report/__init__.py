@@ -57,6 +57,7 @@ from stages.report.curves import (
 )
 from stages.report.diagnosis import diagnose
 from stages.report.figures import (
+    TRAINING_METRIC,
     plot_curriculum,
     plot_reliance,
     plot_success,
@@ -193,7 +194,8 @@ def run(
     progress(1, 3, "report: figures")
     success_png, training_png = out_dir / "success.png", out_dir / "training.png"
     plot_success(results, success_png)
-    plot_training(training_runs(drawn), training_png)
+    plot_training(training_runs([(r, s) for r, s in drawn if s[TRAINING_METRIC][0]]),
+                  training_png)  # the runs whose per-step log is here
     reliance_png = out_dir / "reliance.png"
     figures = [success_png, training_png]
     if plot_reliance(drawn, reliance_png):

@@ -243,7 +243,7 @@ def read_runs(results: list[Result]) -> tuple[list[Run], list[str]]:
             notes.append(f"training metrics of {r.label} not found at `{r.metrics_path}`"
                          + ("; its reliance log read alone" if logged else ""))
             if logged:  # a lean bundle's policy keeps the reliance log, not every step's
-                runs.append((r, reliance))
+                runs.append((r, {**{k: ([], []) for k, _ in TRAINING_CURVES}, **reliance}))
             continue
         series, bad = _read_metrics(r.metrics_path)
         if bad:
