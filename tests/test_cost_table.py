@@ -28,3 +28,13 @@ def test_rows_per_part_and_the_total(tmp_path, capsys) -> None:
     plan.write_text("{}")
     assert tool.main([str(plan)]) == 2
     assert "not a dry run's JSON" in capsys.readouterr().err
+
+
+def test_a_step_skipped_with_its_record_counts_as_built() -> None:
+    """A train a lean bundle kept the manifest of (not needed, not a hit) was built: its
+    recorded time counts; a step never built counts in "planned" only."""
+    steps = [
+        {"stage": "train", "hit": False, "runs": False, "wall_s": 60.0, "span": [0.0, 60.0]},
+        {"stage": "train", "hit": False, "runs": True, "wall_s": None, "span": None},
+    ]
+    assert load_tool("cost_table").rows(steps, "stage")[-1] == ("all", 1, 2, 60.0, 60.0)

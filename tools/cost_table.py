@@ -8,8 +8,10 @@ A row per recipe part (a suite's member recipe; ``--by stage``: per stage name; 
 part and stage): its stages (built of planned), the stage time (each built stage's own build
 time, summed; its manifest's ``wall_s``) and the wall time (the union of their build intervals:
 stages that ran side by side count once; a run resumed over several sessions is not one
-calendar span). A last row sums the run. Stages not built yet count in "planned" only, so the
-table of an unfinished run says how much is left.
+calendar span). A last row sums the run. A step counts as built where the cache holds its
+record: a hit, or a step skipped because what reads it is cached, whose manifest a bundle kept
+(`craft cache pack`). Stages not built yet count in "planned" only, so the table of an
+unfinished run says how much is left.
 """
 
 from __future__ import annotations
