@@ -97,6 +97,9 @@ def test_pack_keeps_results_and_logs_and_unpacks_them_checked(tmp_path: Path) ->
     checked, problems = fresh.verify(quarantine=False)
     assert checked == 4 and not problems
     assert bundle.unpack(fresh, tmp_path / "bundle").present  # what it has stays
+    other = fresh.root / ".work" / "late"  # one built while unpacking: never replaced
+    other.mkdir(parents=True)
+    assert not fresh.install("eval", ev.key, other) and fresh.lookup("eval", ev.key) == hit
     with pytest.raises(BadInput, match="only the logs"):
         resolve_artifact(fresh, str(logs), "train", "CKPT")
 

@@ -221,11 +221,11 @@ def unpack(cache: Cache, bundle: Path) -> Unpacked:
                 raise BadInput(f"{archive}: its manifest is of {manifest.get('stage')}/"
                                f"{str(manifest.get('key'))[:KEY_PREFIX_LEN]}, not {name}")
             _check_files(archive, work, manifest)
-            cache.install(stage, str(manifest["key"]), work)
+            installed = cache.install(stage, str(manifest["key"]), work)
         finally:
             if work.exists():
                 shutil.rmtree(work, ignore_errors=True)
-        done.added.append(name)
+        (done.added if installed else done.present).append(name)
     return done
 
 

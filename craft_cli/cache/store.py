@@ -335,13 +335,17 @@ class Cache(CacheMaintenance):
                 out[name] = [{"key": k, "path": self._rel(Path(p))} for k, p in zip(keys[name], value)]
         return out
 
-    def install(self, stage: str, key: str, directory: Path) -> Path:
+    def install(self, stage: str, key: str, directory: Path) -> bool:
         """Move ``directory`` (of this cache's root, its manifest written) into place as the
-        artifact of ``key``: what :mod:`craft_cli.cache.bundle` unpacks."""
+        artifact of ``key``, what :mod:`craft_cli.cache.bundle` unpacks, unless the cache has
+        one there (a run may have built it meanwhile): whether it was moved."""
         if not inside(directory, self.root):
             raise BadInput(f"{directory}: not in the cache {self.root}")
         with file_lock(self.lock_path(key)):
-            return self._publish(stage, key, directory)
+            if read_manifest(self.artifact_dir(stage, key)) is not None:
+                return False
+            self._publish(stage, key, directory)
+            return True
 
     def _publish(self, stage: str, key: str, work: Path) -> Path:
         final = self.artifact_dir(stage, key)
