@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from stages.policy.encoders import mlp
+from stages.policy.noise import Generators, normal
 
 
 def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -114,11 +115,12 @@ def euler_sample(
     context: torch.Tensor,
     action_dim: int,
     steps: int = 10,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
 ) -> torch.Tensor:
-    """Integrate the learned flow from noise (t=0) to actions (t=1): -> (B, H, A)."""
+    """Integrate the learned flow from noise (t=0) to actions (t=1): -> (B, H, A).
+    generator: one for the batch, or one per row (:mod:`stages.policy.noise`)."""
     b = context.shape[0]
-    x = torch.randn((b, expert.horizon, action_dim), generator=generator, dtype=context.dtype)
+    x = normal((b, expert.horizon, action_dim), generator, context.dtype)
     x = x.to(context.device)  # drawn on the CPU: the same noise on every device
     dt = 1.0 / steps
     for k in range(steps):
