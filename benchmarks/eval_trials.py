@@ -1,33 +1,29 @@
 """The cost of an evaluation trial: simulated seconds per wall second of ``craft eval``'s trials
-(``stages.evaluate._trials``, the function its workers run) against the bare env in the same
+(``stages.evaluate._trial``, the function its workers run) against the bare env in the same
 run, with where each trial's time goes.
 
     python benchmarks/eval_trials.py [--checkpoint models/shaft_in_hole_flow_base_ee_96]
-        [--task shaft_in_hole] [--trials 8] [--seed 5000] [--batch-sizes 1,2,4,8] [--repeats 1]
-        [--json]
+        [--task shaft_in_hole] [--trials 4] [--seed 5000] [--repeats 1] [--json]
 
 Rows, each over the same scenes (seeds ``--seed`` … of the validation range):
   physics             the env alone without cameras: the follower at 1 kHz holding its start
                       command (Pinocchio's impedance law, MuJoCo's step, the task's checks)
   env                 the same with both cameras rendered once a policy period (what a
                       trial that looks at every frame pays before any policy)
-  eval, before        craft eval's trial as it ran before it was made cheaper: one trial at a
-                      time, a frame rendered every policy period, the IK of an end-effector
-                      chunk solved for all of its H poses, the policy eager
-  eval, eager         one trial at a time, frames rendered only where a chunk is predicted
-                      (every ``action_steps`` periods), the IK solved for the executed poses
-                      only (the same outcomes as ``before``, bit for bit)
-  eval, batch 1       that, with the policy's hot modules traced (``stages.evaluate.tracing``)
-  eval, batch N       N trials in lockstep, the policy's predictions one batch of N rows
-                      (``[eval] batch_size``; ``stages.evaluate.lockstep``), for each N of
-                      ``--batch-sizes``; craft eval's default is marked ``*``
-  eval, filmed        at the default batch size, every trial asked for on video
-                      (``--videos``): every frame, and the mp4
+  eval, before        craft eval's trial as it ran before it was made cheaper: a frame
+                      rendered every policy period, the IK of an end-effector chunk
+                      solved for all of its H poses, the policy eager (the same outcomes,
+                      bit for bit)
+  eval, eager         frames rendered only where a chunk is predicted (every
+                      ``action_steps`` periods), the IK solved for the executed poses only
+  eval                craft eval's trial as it runs: that, with the policy's hot modules
+                      traced (``stages.evaluate.tracing``)
+  eval, filmed        a trial asked for on video (``--videos``): every frame, and the mp4
 The eval rows split their wall time into the policy (``predict``: resize, encode, sample,
 the end-effector targets' IK), rendering and the rest (the 1 kHz loop, traces). ``ratio``:
 each row's simulated seconds per wall second over ``eval, before``'s. One torch thread,
 as every trial runs. ``--json`` prints one object: ``{"rows": {name: {"sim_s", "wall_s",
-"sim_per_wall", "ratio", "policy_s", "render_s"}}, "default_batch_size": N, ...}``.
+"sim_per_wall", "ratio", "policy_s", "render_s"}}, ...}``.
 """
 
 from __future__ import annotations
@@ -40,7 +36,6 @@ import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 from unittest import mock
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,9 +48,7 @@ def main() -> None:
                         default=ROOT / "models" / "shaft_in_hole_flow_base_ee_96",
                         help="a policy (a train or pretrain artifact; default: a shipped base)")
     parser.add_argument("--task", default="", help="default: the policy's")
-    parser.add_argument("--trials", type=int, default=8)
-    parser.add_argument("--batch-sizes", default="1,2,4,8",
-                        help="the lockstep batch sizes to time (craft eval's default is added)")
+    parser.add_argument("--trials", type=int, default=4)
     parser.add_argument("--seed", type=int, default=5000, help="first scene (validation range)")
     parser.add_argument("--repeats", type=int, default=1,
                         help="passes over the rows, interleaved; the figures are the medians")
@@ -66,17 +59,13 @@ def main() -> None:
     import torch
 
     from stages import evaluate
-    from stages.evaluate import EvalConfig, _trials, resolve
+    from stages.evaluate import EvalConfig, _trial, resolve
 
     torch.set_num_threads(1)
-    default = EvalConfig().batch_size
-    sizes = sorted({int(b) for b in args.batch_sizes.split(",") if b} | {default})
     config = EvalConfig(trials=args.trials, seed=args.seed, split="valid", videos=0)
     task, _, ckpt = resolve(config if not args.task else
                             EvalConfig(**{**asdict(config), "task": args.task}), args.checkpoint)
     seeds = [args.seed + i for i in range(args.trials)]
-    runs = [("eval, before", True, False, 1, False), ("eval, eager", False, False, 1, False),
-            *((f"eval, batch {b}", False, True, b, False) for b in sizes), ("eval, filmed", False, True, default, True)]
     rows: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "traces").mkdir()
@@ -85,16 +74,17 @@ def main() -> None:
             for name in ("physics", "env"):
                 rows.setdefault(name, []).append(
                     _bare(task, ckpt["meta"], seeds, render=name == "env"))
-            for name, before, trace, b, film in runs:
+            for name, before, trace, film in (("eval, before", True, False, False),
+                                              ("eval, eager", False, False, False),
+                                              ("eval", False, True, False),
+                                              ("eval, filmed", False, True, True)):
                 evaluate.TRACE = trace
                 evaluate._CACHE.clear()  # a fresh policy, traced or not on its first prediction
-                job = {**asdict(config), "batch_size": b}
-                _trials((job, str(args.checkpoint), task, seeds[:b], [False] * b, tmp))  # warm
+                _trial((asdict(config), str(args.checkpoint), task, seeds[0], False, tmp))  # warm
                 with _timed() as t, _as_before(before):
                     start = time.perf_counter()
-                    sim = sum(r["time_s"] for i in range(0, len(seeds), b)
-                              for r in _trials((job, str(args.checkpoint), task, seeds[i:i + b],
-                                                [film] * len(seeds[i:i + b]), tmp)))
+                    sim = sum(_trial((asdict(config), str(args.checkpoint), task, s, film,
+                                      tmp))["time_s"] for s in seeds)
                     wall = time.perf_counter() - start
                 rows.setdefault(name, []).append({"sim_s": sim, "wall_s": wall, **t})
     table = {name: {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
@@ -106,7 +96,6 @@ def main() -> None:
     if args.json:
         print(json.dumps({"checkpoint": str(args.checkpoint), "task": task,
                           "policy": ckpt["train"]["policy"], "trials": args.trials,
-                          "default_batch_size": default,
                           "seeds": seeds, "repeats": args.repeats,
                           "rows": {k: {x: round(y, 3) for x, y in v.items()}
                                    for k, v in table.items()}}))
@@ -116,7 +105,6 @@ def main() -> None:
     print(f"{'':<18} {'sim s':>7} {'wall s':>7} {'sim/wall':>9} {'ratio':>6} {'policy s':>9} "
           f"{'render s':>9}")
     for name, r in table.items():
-        name += " *" if name == f"eval, batch {default}" else ""
         print(f"{name:<18} {r['sim_s']:>7.1f} {r['wall_s']:>7.2f} {r['sim_per_wall']:>9.1f} "
               f"{r['ratio']:>6.2f} {r.get('policy_s', float('nan')):>9.2f} "
               f"{r.get('render_s', float('nan')):>9.2f}")
@@ -148,27 +136,24 @@ def _bare(task_name: str, meta: dict, seeds: list[int], render: bool) -> dict:
 def _as_before(on: bool):
     """With ``on``, the executor as it was: every ``Env.step`` renders its period's frame
     (``look`` forced True) and every prediction solves its whole chunk (``steps`` None)."""
-    from stages.policy import checkpoint
+    from stages.policy.checkpoint import Policy
     from stages.sim.env import Env
 
     if not on:
         yield
         return
-    step, predict = Env.step, checkpoint.predict_batch
-
-    def whole_chunks(*args: Any, **kwargs: Any) -> Any:
-        kwargs["steps"] = None
-        return predict(*args, **kwargs)
-
+    step, predict = Env.step, Policy.predict
     with mock.patch.object(Env, "step", lambda self, action, look=True: step(self, action, True)), \
-            mock.patch.object(checkpoint, "predict_batch", whole_chunks):
+            mock.patch.object(Policy, "predict",
+                              lambda self, obs, instruction=None, last_command=None, steps=None:
+                              predict(self, obs, instruction, last_command, None)):
         yield
 
 
 @contextlib.contextmanager
 def _timed():
-    """Time spent in the policy (``predict_batch``) and in ``Env.render_frame`` meanwhile [s]."""
-    from stages.policy import checkpoint
+    """Time spent in the policy's ``predict`` and in ``Env.render_frame`` meanwhile [s]."""
+    from stages.policy.checkpoint import Policy
     from stages.sim.env import Env
 
     spent = {"policy_s": 0.0, "render_s": 0.0}
@@ -186,7 +171,7 @@ def _timed():
                 spent[key] += time.perf_counter() - start
         setattr(cls, name, timed)
 
-    wrap(checkpoint, "predict_batch", "policy_s")
+    wrap(Policy, "predict", "policy_s")
     wrap(Env, "render_frame", "render_s")
     try:
         yield spent

@@ -18,7 +18,7 @@ from stages.sim import rollout
 
 TRIALS = 3
 EVAL = evaluate.EvalConfig(trials=TRIALS, seed=1000, videos=0, max_duration_s=0.6,
-                           action_steps=4, batch_size=2)  # two batches: two jobs
+                           action_steps=4)
 
 
 @pytest.fixture(scope="module")

@@ -11,19 +11,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_the_eval_benchmark_times_every_row_on_the_same_scenes():
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "eval_trials.py"),
-                          "--trials", "2", "--batch-sizes", "1,2", "--json"],
-                         capture_output=True, text=True, check=True, cwd=ROOT, timeout=600)
+                          "--trials", "1", "--json"], capture_output=True, text=True,
+                         check=True, cwd=ROOT, timeout=600)
     result = json.loads(out.stdout)
     rows = result["rows"]
-    default = result["default_batch_size"]
-    sizes = sorted({1, 2, default})
-    assert list(rows) == ["physics", "env", "eval, before", "eval, eager",
-                          *(f"eval, batch {b}" for b in sizes), "eval, filmed"]
+    assert list(rows) == ["physics", "env", "eval, before", "eval, eager", "eval",
+                          "eval, filmed"]
     assert rows["eval, before"]["ratio"] == 1.0
-    # the same trials, bit for bit, one at a time however they are executed: the same
-    # simulated time (batched trials round apart and may end at another tick)
-    assert (rows["eval, batch 1"]["sim_s"] == rows["eval, before"]["sim_s"]
-            == rows["eval, eager"]["sim_s"])
-    assert all(r["wall_s"] > 0 and r["sim_s"] > 0 for r in rows.values())
+    # the same trial, however it is executed: the same simulated time in every eval row
+    assert (rows["eval"]["sim_s"] == rows["eval, before"]["sim_s"] == rows["eval, eager"]["sim_s"]
+            == rows["eval, filmed"]["sim_s"])
+    assert all(r["wall_s"] > 0 for r in rows.values())
     # frames rendered only where a chunk is predicted: far fewer renders' time
-    assert rows["eval, batch 1"]["render_s"] < rows["eval, before"]["render_s"]
+    assert rows["eval"]["render_s"] < rows["eval, before"]["render_s"]

@@ -104,9 +104,8 @@ def test_a_gymnasium_loop_gives_craft_evals_trials(checkpoint, tmp_path):
     from stages.data.images import resize_images
     from stages.policy.checkpoint import load_policy
 
-    # batch_size 1: eval's predictions are Policy.predict's (a batch of 4 rounds apart)
     config = evaluate.EvalConfig(task="shaft_in_hole", trials=2, seed=1000, videos=0,
-                                 max_duration_s=0.4, action_steps=3, batch_size=1)
+                                 max_duration_s=0.4, action_steps=3)
     (tmp_path / "traces").mkdir()
     records = [evaluate._trial((asdict(config), str(checkpoint), "shaft_in_hole", seed, False,
                                 str(tmp_path))) for seed in (1000, 1001)]
@@ -199,7 +198,7 @@ def test_select_action_in_a_gymnasium_loop_gives_craft_evals_trial(checkpoint, t
     from stages.policy.checkpoint import load_policy
 
     config = evaluate.EvalConfig(task="shaft_in_hole", trials=1, seed=1000, videos=0,
-                                 max_duration_s=0.4, action_steps=3, batch_size=1,
+                                 max_duration_s=0.4, action_steps=3,
                                  temporal_ensemble=temporal_ensemble)
     (tmp_path / "traces").mkdir()
     evaluate._trial((asdict(config), str(checkpoint), "shaft_in_hole", 1000, False,

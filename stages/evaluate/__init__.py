@@ -6,11 +6,8 @@ demonstration's; ``split = "train"`` replays the demonstrations' own scenes inst
 in training: the same cameras on the same clock at the same raw size, resized by the same
 function, and the same low-dim keys; its chunks are executed by :func:`stages.sim.rollout.rollout`
 under the action contract of :mod:`stages.sim.command`. Each trial runs until the task's own
-success check holds or the task's time is up. Trials run ``batch_size`` at a time in
-lockstep, their policy's predictions one batch (:mod:`stages.evaluate.lockstep`); they are
-independent and seeded, and a batch's rows do not mix (trial i of the list in row i mod
-``batch_size``), so a trial's outcome is the same in any company and for any trial count, and
-worker processes give the outcomes of a serial run.
+success check holds or the task's time is up. Trials are independent and seeded, so worker
+processes give the same outcomes as a serial run.
 """
 
 from __future__ import annotations
@@ -73,11 +70,6 @@ class EvalConfig:
     sample_steps: int = setting(
         0, "Euler (flow) / DDIM (diffusion) steps of each prediction; 0: the policy's own (its "
         "training's sample_steps). ACT predicts in one pass and refuses it.", low=0, high=1000)
-    batch_size: int = setting(
-        4, "Trials rolled out together in one worker, in lockstep, the policy's predictions "
-        "one batch of this many rows (padded when fewer trials are left): cheaper per trial. A "
-        "trial's outcome depends on its scene and this size, not on which trials share its "
-        "batch nor on the trial count; sizes differ by rounding, as thread counts do.", low=1, high=64)
     temporal_ensemble: float = setting(
         0.0, "0: off (execute action_steps of each chunk); else ACT's weight decay m: predict "
         "every step and execute the mean of every chunk's prediction for that step, weighted "
@@ -140,16 +132,14 @@ def run(config: EvalConfig, inputs: dict[str, Path], out_dir: Path,
     seeds = trial_seeds(config, trials, ckpt_config["meta"])
     (out_dir / "traces").mkdir(parents=True, exist_ok=True)
     (out_dir / "videos").mkdir(exist_ok=True)
-    films = [i < config.videos for i in range(len(seeds))]
-    b = config.batch_size
-    jobs = [(asdict(config), str(checkpoint), task_name, seeds[i:i + b], films[i:i + b],
-             str(out_dir)) for i in range(0, len(seeds), b)]
+    jobs = [(asdict(config), str(checkpoint), task_name, s, i < config.videos, str(out_dir))
+            for i, s in enumerate(seeds)]
     start = time.perf_counter()
     records: list[dict[str, Any]] = []
     progress(0, trials, "trials")
     alone = where.workers <= 1 and where.backend == "local"
-    for batch in map_jobs(_trials, jobs, where, initializer=None if alone else _one_thread):
-        records += batch
+    for record in map_jobs(_trial, jobs, where, initializer=None if alone else _one_thread):
+        records.append(record)
         progress(len(records), trials, _progress_text(records))
     results = _results(config, task_name, ckpt_config, checkpoint, records,
                        time.perf_counter() - start)
@@ -235,8 +225,8 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-_CACHE: dict[tuple, Any] = {}  # a worker's network and its tracing state, by checkpoint
-_ENVS: dict[tuple, list] = {}  # a worker's envs, by task, variant, camera size and policy rate
+_CACHE: dict[tuple, Any] = {}  # a worker's policy and its tracing state, by checkpoint
+_ENVS: dict[tuple, Any] = {}  # a worker's env, by task, variant, camera size and policy rate
 # trace the policy's hot modules on a worker's first prediction (stages.evaluate.tracing: the
 # same outcomes bit for bit, cheaper); False: eager throughout (benchmarks/eval_trials.py)
 TRACE = True
@@ -253,113 +243,71 @@ def set_sample_steps(expert: Any, n: int) -> None:
 
 
 def _trial(job: tuple) -> dict[str, Any]:
-    """One closed-loop rollout, alone in a batch of ``batch_size`` (its rows padding);
-    -> its record. ``job``: as :func:`_trials`'s, with one seed and one video flag."""
-    config_dict, checkpoint, task_name, seed, video, out_dir = job
-    return _trials((config_dict, checkpoint, task_name, [seed], [video], out_dir))[0]
-
-
-def _trials(job: tuple) -> list[dict[str, Any]]:
-    """Closed-loop rollouts of up to ``batch_size`` scenes in lockstep
-    (:mod:`stages.evaluate.lockstep`), their predictions one batch, trial i in row i (a group
-    of the stage's list starts at a multiple of ``batch_size``: a trial's row is its index in
-    the list modulo the size); -> their records, in the seeds' order (runs in a worker, too)."""
+    """One closed-loop rollout; returns its record (runs in a worker, too)."""
     import numpy as np
-    import torch
 
-    from stages.evaluate.lockstep import lockstep
     from stages.evaluate.tracing import traced_call
-    from stages.policy.checkpoint import Policy, load_model, predict_batch
+    from stages.policy.checkpoint import load_policy
+    from stages.sim.env import Env
     from stages.sim.rollout import rollout
+    from stages.tasks import get_task
 
-    config_dict, checkpoint, task_name, seeds, videos, out_dir = job
+    config_dict, checkpoint, task_name, seed, video, out_dir = job
     config = EvalConfig(**config_dict)
     key = (checkpoint, config.sample_steps)
     if key not in _CACHE:
-        loaded = load_model(Path(checkpoint))
+        policy = load_policy(Path(checkpoint))
         if config.sample_steps:
-            set_sample_steps(loaded[0].expert, config.sample_steps)
+            set_sample_steps(policy.net.expert, config.sample_steps)
         _CACHE.clear()
-        _CACHE[key] = (loaded, {"traced": not TRACE})
-    (net, embeddings, ckpt_config), state = _CACHE[key]
-    policies = [Policy(net, embeddings, ckpt_config) for _ in seeds]  # one episode each
-    envs = _envs(task_name, config.variant, policies[0].meta, len(seeds))
+        _CACHE[key] = (policy, {"traced": not TRACE})
+    policy, state = _CACHE[key]
+    # the env outlives a policy: the next checkpoint of a run (a learning curve) reuses it
+    scene = (task_name, config.variant, int(policy.meta["camera_size"]),
+             float(policy.meta["rate_hz"]))
+    if scene not in _ENVS:
+        for old in _ENVS.values():
+            old.close()
+        _ENVS.clear()
+        _ENVS[scene] = Env(get_task(task_name), config.variant, scene[2], rate_hz=scene[3])
+    env = _ENVS[scene]
     # with temporal ensembling every entry of a chunk is used; else only the executed ones
     steps = None if config.temporal_ensemble else config.action_steps
 
-    def predict(rows: list[int], asked: list[tuple[dict, np.ndarray]]) -> list[np.ndarray]:
-        def call() -> list[np.ndarray]:
-            return predict_batch([policies[i] for i in rows],
-                                 [policies[i].resized(obs) for i, (obs, _) in zip(rows, asked)],
-                                 [last for _, last in asked], steps=steps,
-                                 rows=config.batch_size, at=rows)
+    def plan(k: int, obs: dict, last_command: np.ndarray) -> np.ndarray:
+        def predict() -> np.ndarray:
+            return policy.predict(policy.resized(obs), last_command=last_command, steps=steps)
 
         if state["traced"]:
-            return call()
+            return predict()
         state["traced"] = True  # the worker's first prediction: trace its hot modules
-        chunks, state["modules"] = traced_call(net, call)
-        return chunks
+        chunk, state["modules"] = traced_call(policy.net, predict)
+        return chunk
 
-    def body(i: int):
-        def run(ask) -> dict[str, Any]:
-            torch.set_num_threads(1)  # OpenMP's thread count is each thread's own
-            policy, env = policies[i], envs[i]
-            policy.reset(seeds[i])
-            result = rollout(env, lambda k, obs, last: ask((obs, last)), seeds[i],
-                             STREAM[config.split], action_steps=config.action_steps,
-                             temporal_ensemble=config.temporal_ensemble,
-                             limit_s=config.max_duration_s, video=videos[i],
-                             observe=policy.observe if policy.obs_steps > 1 else None)
-            trace: dict[str, Any] = result.trace
-            np.savez(Path(out_dir) / "traces" / f"trial_{seeds[i]:06d}.npz", **trace)
-            if videos[i] and result.frames:
-                _write_video(Path(out_dir) / "videos" / f"trial_{seeds[i]:06d}.mp4",
-                             result.frames, env.rate_hz)
-            return {"seed": seeds[i], "success": result.success,
-                    "time_s": round(result.time_s, 3),
-                    "time_to_success_s": (None if result.time_to_success_s is None
-                                          else round(result.time_to_success_s, 3)),
-                    **{k: round(float(v), 5) for k, v in env.metrics().items() if k != "time_s"}}
-        return run
-
-    # one torch thread wherever the trials run: a matmul's sums split over threads round
+    policy.reset(seed)
+    # one torch thread wherever the trial runs: a matmul's sums split over threads round
     # differently, and a 1e-7 difference in an action grows in contact (serial = workers = Dask)
+    import torch
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return lockstep([body(i) for i in range(len(seeds))], predict, release_gl)
+        result = rollout(env, plan, seed, STREAM[config.split], action_steps=config.action_steps,
+                         temporal_ensemble=config.temporal_ensemble,
+                         limit_s=config.max_duration_s, video=video,
+                         observe=policy.observe if policy.obs_steps > 1 else None)
     finally:
         torch.set_num_threads(threads)
-
-
-def release_gl() -> None:
-    """Release the OpenGL context current in this thread, so that another thread can make it
-    current (an EGL context is current in one thread at a time; a lockstep batch's envs render
-    each in its own thread). MuJoCo's renderer makes its context current before each render."""
-    import os
-
-    if os.environ.get("MUJOCO_GL", "").lower() == "egl":
-        from mujoco.egl import EGL
-
-        EGL.eglReleaseThread()
-
-
-def _envs(task_name: str, variant: str, meta: dict[str, Any], n: int) -> list[Any]:
-    """``n`` envs of the task's scene at the policy's cameras and rate: a worker's, kept for
-    its next batch (the next checkpoint of a run, a learning curve, reuses them)."""
-    from stages.sim.env import Env
-    from stages.tasks import get_task
-
-    scene = (task_name, variant, int(meta["camera_size"]), float(meta["rate_hz"]))
-    if scene not in _ENVS:
-        for old in (env for envs in _ENVS.values() for env in envs):
-            old.close()
-        _ENVS.clear()
-        _ENVS[scene] = []
-    envs = _ENVS[scene]
-    while len(envs) < n:
-        envs.append(Env(get_task(task_name), variant, scene[2], rate_hz=scene[3]))
-    return envs[:n]
+    trace: dict[str, Any] = result.trace
+    np.savez(Path(out_dir) / "traces" / f"trial_{seed:06d}.npz", **trace)
+    if video and result.frames:
+        _write_video(Path(out_dir) / "videos" / f"trial_{seed:06d}.mp4", result.frames,
+                     env.rate_hz)
+    return {"seed": seed, "success": result.success,
+            "time_s": round(result.time_s, 3),
+            "time_to_success_s": (None if result.time_to_success_s is None
+                                  else round(result.time_to_success_s, 3)),
+            **{k: round(float(v), 5) for k, v in env.metrics().items() if k != "time_s"}}
 
 
 def _write_video(path: Path, frames: list, fps: float) -> None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections import deque
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -237,77 +236,30 @@ class Policy:
         the frames :meth:`observe` kept before this one too. steps: only the chunk's first
         ``steps`` commands (those executed before the next prediction: an ee chunk's IK solves
         no more; the same numbers as the whole chunk's first rows); None: all H.
-        Several episodes at once: :func:`predict_batch`.
         """
-        return predict_batch([self], [obs], [last_command], instructions=[instruction],
-                             steps=steps)[0]
-
-    def _frames(self, obs: dict[str, np.ndarray],
-                last_command: np.ndarray | None) -> list[dict[str, np.ndarray]]:
-        """The frames one prediction reads, oldest first: this observation's, after the
-        history :meth:`observe` kept (its oldest repeated back to ``obs_steps`` frames)."""
+        dev = self.net.device
         if self.action_mode in ("relative", "ee") and last_command is None:
             raise BadInput(f"this policy predicts {self.action_mode} actions: pass "
                            "last_command, the last command sent to the follower")
-        if self.action_mode in ("measured", "ee") and JOINT_POS_KEY not in obs:
+        joint_pos = obs.get(JOINT_POS_KEY)
+        if self.action_mode in ("measured", "ee") and joint_pos is None:
             raise BadInput(f"this policy predicts {self.action_mode} actions: the observation "
                            f"needs {JOINT_POS_KEY!r}, the measured joint positions")
         frames = [self._frame(obs, last_command)]
-        if self.obs_steps > 1:
+        if self.obs_steps > 1:  # the history before it, its oldest repeated back to n frames
             frames = [*self._history, *frames][-self.obs_steps:]
             frames = [frames[0]] * (self.obs_steps - len(frames)) + frames
-        return frames
 
+        def stacked(key: str) -> torch.Tensor:  # (1, ...) or (1, n, ...) with a history
+            x = torch.from_numpy(np.stack([f[key] for f in frames]))
+            return (x[None] if self.obs_steps > 1 else x).to(dev)
 
-def predict_batch(policies: Sequence[Policy], observations: Sequence[dict[str, np.ndarray]],
-                  last_commands: Sequence[np.ndarray | None], *,
-                  instructions: Sequence[str | None] | None = None, steps: int | None = None,
-                  rows: int = 0, at: Sequence[int] | None = None) -> list[np.ndarray]:
-    """:meth:`Policy.predict` for several episodes at once, in one pass of the network they
-    share: policy i (its own episode: noise generator, history) sees ``observations[i]`` and
-    gets its chunk back, element i of the list.
-
-    rows: the batch the network computes; at: each policy's row in it (default 0, 1, ...).
-    The other rows are padding (a copy of the first policy's inputs, noise from a generator of
-    their own), so that the batch keeps its size and every episode its row while episodes
-    end. A row's numbers depend on its own inputs, the batch's size and its place in the
-    batch, not on what the other rows hold: ``craft eval`` puts trial i of its list in row
-    i mod ``batch_size``, so a trial gives the same in any company. A batch of one is
-    :meth:`Policy.predict`. Sizes and places differ by rounding (a matmul sums in another
-    order), as thread counts do."""
-    n = len(policies)
-    if not n:
-        return []
-    net = policies[0].net
-    if any(p.net is not net for p in policies):
-        raise ValueError("predict_batch: the policies must share one network")
-    instructions = list(instructions) if instructions is not None else [None] * n
-    if not len(observations) == len(last_commands) == len(instructions) == n:
-        raise ValueError(f"predict_batch: {n} policies, {len(observations)} observations, "
-                         f"{len(last_commands)} last commands, {len(instructions)} instructions")
-    at = list(range(n)) if at is None else [int(r) for r in at]
-    if len(at) != n or len(set(at)) != n or min(at) < 0:
-        raise ValueError(f"predict_batch: rows {at} for {n} policies: one distinct row each")
-    size = max(rows, max(at) + 1)
-    owner = [at.index(r) if r in at else None for r in range(size)]  # row -> policy, or pad
-    frames = [p._frames(o, c) for p, o, c in zip(policies, observations, last_commands)]
-    history = policies[0].obs_steps > 1
-    dev = net.device
-
-    def stacked(key: str) -> torch.Tensor:  # (rows, ...), or (rows, n, ...) with a history
-        x = torch.from_numpy(np.stack([np.stack([f[key] for f in frames[k or 0]])
-                                       for k in owner]))
-        return (x if history else x[:, 0]).to(dev)
-
-    images = {key: stacked(key) for key in net.cfg.cameras}
-    lang = torch.stack([policies[k or 0]._language(instructions[k or 0]) for k in owner])
-    generators = [policies[k]._generator if k is not None else torch.Generator().manual_seed(0)
-                  for k in owner]
-    sampled = net.sample(images, lang.to(dev), stacked(PROPRIO),
-                         generators if size > 1 else generators[0])  # (rows, H, A)
-    out = sampled[at].cpu().numpy().astype(np.float32)[:, :steps]  # (n, H or steps, A)
-    return [to_absolute(chunk, p.action_mode, c, o.get(JOINT_POS_KEY))
-            for chunk, p, o, c in zip(out, policies, observations, last_commands)]
+        images = {key: stacked(key) for key in self.net.cfg.cameras}
+        proprio = stacked(PROPRIO)
+        lang = self._language(instruction)[None]  # (1, 384)
+        sampled = self.net.sample(images, lang.to(dev), proprio.to(dev), self._generator)
+        chunk = sampled[0].cpu().numpy().astype(np.float32)[:steps]  # (H or steps, A)
+        return to_absolute(chunk, self.action_mode, last_command, joint_pos)
 
 
 PROPRIO = "proprio"  # a frame's proprioception vector (Policy._frame)

@@ -17,7 +17,6 @@ import torch
 from torch import nn
 
 from stages.policy.encoders import mlp
-from stages.policy.noise import Generators, normal
 
 
 def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -115,12 +114,11 @@ def euler_sample(
     context: torch.Tensor,
     action_dim: int,
     steps: int = 10,
-    generator: Generators = None,
+    generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """Integrate the learned flow from noise (t=0) to actions (t=1): -> (B, H, A).
-    generator: one for the batch, or one per row (:mod:`stages.policy.noise`)."""
+    """Integrate the learned flow from noise (t=0) to actions (t=1): -> (B, H, A)."""
     b = context.shape[0]
-    x = normal((b, expert.horizon, action_dim), generator, context.dtype)
+    x = torch.randn((b, expert.horizon, action_dim), generator=generator, dtype=context.dtype)
     x = x.to(context.device)  # drawn on the CPU: the same noise on every device
     dt = 1.0 / steps
     for k in range(steps):

@@ -4,8 +4,7 @@ Each head is a module with one contract, so the training loop never branches on 
 
     draw(b, generator)               -> dict of the loss's random draws, on the CPU, batch first
     error(context, actions, draws)   -> per-step task error (B, H), before masking
-    sample(context, generator)       -> normalised action chunk (B, H, A); generator: one for
-                                        the batch or one per row (noise.py)
+    sample(context, generator)       -> normalised action chunk (B, H, A)
 
 context: (B, N, d) tokens [F_c, proprio]; actions: (B, H, A) normalised. The caller adds
 "mask" (B, H) bool (False on end-of-demo padding) to the draws for heads that read the whole
@@ -38,7 +37,6 @@ from stages.policy.flow import (
     flow_matching_error,
     time_embedding,
 )
-from stages.policy.noise import Generators, normal
 
 
 def _encoder_layer(d_model: int, heads: int) -> nn.TransformerEncoderLayer:
@@ -72,7 +70,7 @@ class FlowHead(ActionExpert):
         return flow_matching_error(self, context, actions, draws["noise"], draws["t"])
 
     @torch.no_grad()
-    def sample(self, context: torch.Tensor, generator: Generators) -> torch.Tensor:
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         return euler_sample(self, context, self.action_dim, self.steps, generator)
 
 
@@ -158,9 +156,9 @@ class DiffusionHead(nn.Module):
         return a * x - s * y, s * x + a * y
 
     @torch.no_grad()
-    def sample(self, context: torch.Tensor, generator: Generators) -> torch.Tensor:
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         b, dev = context.shape[0], context.device
-        x = normal((b, self.horizon, self.action_dim), generator).to(dev)
+        x = torch.randn((b, self.horizon, self.action_dim), generator=generator).to(dev)
         ks = torch.linspace(self.train_steps - 1, 0, self.sample_steps).round().long().tolist()
         for i, k in enumerate(ks):
             abar = self.alpha_bar[k]
@@ -263,7 +261,7 @@ class ACTHead(nn.Module):
         return l1 + self.kl_weight * kl[:, None]
 
     @torch.no_grad()
-    def sample(self, context: torch.Tensor, generator: Generators) -> torch.Tensor:
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         return self(context)  # z = 0
 
 
@@ -277,7 +275,8 @@ class ActionHead(Protocol):
     def error(self, context: torch.Tensor, actions: torch.Tensor, draws: dict
               ) -> torch.Tensor: ...
 
-    def sample(self, context: torch.Tensor, generator: Generators) -> torch.Tensor: ...
+    def sample(self, context: torch.Tensor, generator: torch.Generator | None
+               ) -> torch.Tensor: ...
 
 
 HeadFactory = Callable[[Any], ActionHead]  # a ModelConfig -> a fresh head (an nn.Module)

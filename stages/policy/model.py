@@ -21,7 +21,6 @@ from torch import nn
 
 from stages.policy.encoders import ConvEncoder, mlp
 from stages.policy.heads import ActionHead, make_head
-from stages.policy.noise import Generators
 from stages.policy.vib import VIB, NoBottleneck
 
 
@@ -243,13 +242,10 @@ class PolicyNet(nn.Module):
         images: dict[str, torch.Tensor],
         language: torch.Tensor,
         proprio: torch.Tensor,
-        generator: Generators = None,
+        generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """-> action chunk (B, H, A) in dataset units (the VIB uses μ outside training).
-        generator: the sampling noise's, one for the batch or one per row
-        (:mod:`stages.policy.noise`; outside training nothing else draws)."""
-        context, _ = self.encode(images, language, proprio,
-                                 generator if isinstance(generator, torch.Generator) else None)
+        """-> action chunk (B, H, A) in dataset units (the VIB uses μ outside training)."""
+        context, _ = self.encode(images, language, proprio, generator)
         a = self.expert.sample(context, generator)  # (B, H, A) normalised
         return a * self.action_std + self.action_mean
 
