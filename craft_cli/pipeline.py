@@ -170,6 +170,40 @@ def select(plan: Plan, patterns: list[str]) -> Plan:
                                targets=[s.id for s in plan.steps if s.id in asked])
 
 
+PARALLEL = ("collect", "train", "eval")  # the stages whose steps take a worker count
+
+
+def with_workers(plan: Plan, workers: Mapping[str, int]) -> Plan:
+    """``plan`` with the worker counts of ``workers`` (stage -> N; ``"*"``: every stage in
+    :data:`PARALLEL`) in place of its recipe's: collect's episodes and eval's trials over N
+    processes, N trainings side by side. Runtime only: no key changes, so the same artifacts
+    (the outcomes are the same however many workers run them). BadInput for another stage
+    or a count out of 1..256."""
+    counts = {stage: n for stage, n in workers.items() if stage != "*"}
+    for stage in PARALLEL if "*" in workers else ():
+        counts.setdefault(stage, workers["*"])
+    unknown = sorted(set(counts) - set(PARALLEL))
+    if unknown:
+        raise BadInput(f"--workers {unknown[0]}=...: {unknown[0]!r} has no workers; the stages "
+                       f"that run in parallel: {', '.join(PARALLEL)}")
+    bad = {stage: n for stage, n in counts.items() if not 1 <= n <= 256}
+    if bad:
+        stage, n = next(iter(bad.items()))
+        raise BadInput(f"--workers {stage}={n}: a worker count is 1 to 256")
+    steps = []
+    for step in plan.steps:
+        if step.stage == "train" and "train" in counts:  # one thread each when side by side
+            runtime = {k: v for k, v in step.runtime.items() if k != "threads"}
+            step = dataclasses.replace(
+                step, runtime={**runtime, **({"threads": 1} if counts["train"] > 1 else {})})
+        elif step.stage in counts:
+            step = dataclasses.replace(step, runtime={**step.runtime,
+                                                      "workers": counts[step.stage]})
+        steps.append(step)
+    pool = {**plan.workers, **({"train": counts["train"]} if "train" in counts else {})}
+    return dataclasses.replace(plan, steps=steps, workers=pool)
+
+
 def _input_ids(step: Step) -> list[str]:
     return [i for v in step.inputs.values() for i in ([v] if isinstance(v, str) else v)]
 

@@ -170,6 +170,19 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
     assert last_line(third.stdout) == dry["artifact"] != str(report)
 
 
+def test_run_workers_override_the_recipes_and_build_the_same_artifacts(calls: Calls) -> None:
+    Path("r.toml").write_text(RECIPE)
+    first = craft("run", "r.toml", "--workers", "eval=1")
+    assert first.exit_code == 0, first.output
+    assert ("eval", {"workers": 1}) in calls and ("eval", {"workers": 2}) not in calls
+    calls.clear()
+    again = craft("run", "r.toml")  # the recipe's own workers: the same keys, all cached
+    assert again.exit_code == 0 and calls == [] and last_line(again.stdout) == last_line(
+        first.stdout)
+    bad = craft("run", "r.toml", "--workers", "report=2")
+    assert bad.exit_code != 0 and "'report' has no workers" in bad.output
+
+
 def test_run_only_builds_the_steps_it_names_and_what_they_need(calls: Calls) -> None:
     Path("r.toml").write_text(RECIPE)
     dry = json.loads(craft("run", "r.toml", "--only", "flow/base", "--dry-run", "--json").stdout)

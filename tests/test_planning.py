@@ -219,3 +219,41 @@ encoder = "frozen"
     with pytest.raises(BadInput, match=r"encoder = 'frozen'.*\[pretrain\] table"):
         plan_recipe(parse(text.replace("[pretrain]\nsteps = 5\n", "")), loader=load_stage,
                     tasks=None)
+
+
+def test_workers_given_to_a_run_change_its_runtime_and_no_key() -> None:
+    from craft_cli.commands.run import parse_workers
+    from craft_cli.pipeline import load_stage, with_workers
+    from craft_cli.planning import plan_recipe
+
+    text = """
+[collect]
+task = "shaft_in_hole"
+workers = 2
+[train]
+variants = ["base", "craft"]
+steps = 3
+workers = 2
+[eval]
+workers = 2
+"""
+    plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
+    runtime = {s.stage: s.runtime for s in plan.steps}
+    assert runtime["eval"]["workers"] == 2 and runtime["train"] == {"threads": 1}
+    serial = with_workers(plan, parse_workers(["eval=1", "train=1"]))
+    assert [(s.id, s.key) for s in serial.steps] == [(s.id, s.key) for s in plan.steps]
+    by_stage = {s.stage: s for s in serial.steps}
+    assert by_stage["eval"].runtime["workers"] == 1 and by_stage["train"].runtime == {}
+    assert by_stage["collect"].runtime == next(s for s in plan.steps
+                                               if s.stage == "collect").runtime
+    assert serial.workers["train"] == 1 and plan.workers["train"] == 2  # plan left as it was
+    every = with_workers(plan, parse_workers(["4", "eval=1"]))  # a stage's own count wins
+    counts = {s.stage: s.runtime.get("workers") for s in every.steps}
+    assert counts["collect"] == 4 and counts["eval"] == 1 and every.workers["train"] == 4
+    with pytest.raises(BadInput, match="'report' has no workers; the stages that run in "
+                                       "parallel: collect, train, eval"):
+        with_workers(plan, parse_workers(["report=2"]))
+    with pytest.raises(BadInput, match="a worker count is 1 to 256"):
+        with_workers(plan, {"eval": 0})
+    with pytest.raises(BadInput, match="give N or STAGE=N"):
+        parse_workers(["eval=two"])

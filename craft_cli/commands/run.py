@@ -118,6 +118,11 @@ def run(
         help="Run only the steps this names (a shell glob over step ids, or a part of one: "
              "--only diffusion, --only 'eval *(train scenes)'; repeatable) and the steps they "
              "need upstream; the report only if named. --dry-run shows the selection.")] = None,
+    workers: Annotated[list[str] | None, typer.Option(
+        "--workers", show_default=False, metavar="[STAGE=]N",
+        help="Worker processes in place of the recipe's (runtime only: the same keys and "
+             "artifacts): N for collect, train and eval, or STAGE=N for one of them "
+             "(repeatable): --workers eval=1 rolls the trials out in this process.")] = None,
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -132,6 +137,8 @@ def run(
     opts = merge_options(ctx, cache_dir, json_, verbose)
     loaded = recipe_suite.load(recipe)
     plan = recipe_suite.plan(loaded)
+    if workers:
+        plan = pipeline.with_workers(plan, parse_workers(workers))
     planned = len(plan.steps)
     if only:
         plan = pipeline.select(plan, only)
@@ -166,6 +173,19 @@ def run(
         extra["exported"] = str(out.absolute())
         print(f"copied the report to {out}", file=sys.stderr)
     emit(opts, final, extra or None)
+
+
+def parse_workers(values: list[str]) -> dict[str, int]:
+    """``--workers`` values (``N`` or ``STAGE=N``) -> stage -> N (``"*"`` for a bare N)."""
+    out: dict[str, int] = {}
+    for value in values:
+        stage, _, count = value.rpartition("=")
+        try:
+            out[stage.strip() or "*"] = int(count)
+        except ValueError:
+            raise BadInput(f"--workers {value!r}: give N or STAGE=N (e.g. --workers eval=1), "
+                           "N a whole number") from None
+    return out
 
 
 class _ConsoleReporter(pipeline.Reporter):
