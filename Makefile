@@ -28,9 +28,10 @@ test: setup
 
 # the measurement behind docs/results.md (about 8 h on 2 cores, 3 h of them the pretraining
 # corpus and the bases; a killed run resumes: every finished stage is cached); the report's
-# files go to docs/results/
+# files go to docs/results/ and its report.md below docs/results.md's preamble
 results: setup
 	$(VENV)/bin/craft run recipes/pretrained_cpu.toml --out docs/results
+	$(PY) tools/results_doc.py docs/results docs/results.md
 
 bench: setup
 	$(PY) benchmarks/control_step.py
