@@ -298,3 +298,21 @@ def test_a_fine_tune_from_a_shipped_base_takes_its_action_space(tmp_path, monkey
     assert policy.config["base"]  # the base it came from, by digest
     head = json.loads((base / "config.json").read_text())["train"]["policy"]
     assert policy.net.cfg.head == head
+
+
+SHIPPED_RUNS = sorted(p.name for p in MODELS.iterdir() if (p / "execution.json").is_file())
+
+
+def test_every_shipped_fine_tune_names_its_evaluation_in_models_readme():
+    """models/<task>-<policy>-<variant>/ (tools/ship_models.py): the held-out evaluation it was
+    exported from, in execution.json and in the README's row, with its successes."""
+    readme = (MODELS / "README.md").read_text()
+    for name in SHIPPED_RUNS:
+        evaluated = json.loads((MODELS / name / "execution.json").read_text())["evaluated"]
+        key = json.loads((MODELS / name / "manifest.json").read_text())["key"]
+        row = next((line for line in readme.splitlines() if line.startswith(f"| `{name}/`")),
+                   None)
+        assert row is not None, name
+        assert f"`{evaluated['eval_key'][:16]}`" in row and f"`{key[:16]}`" in row, name
+        assert f"| {evaluated['successes']}/{evaluated['trials']} |" in row, name
+        assert evaluated["split"] == "eval" and evaluated["seed"] == 3000, name
