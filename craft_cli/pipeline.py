@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from craft_cli.cache import resume as resume_mod
-from craft_cli.cache.files import build_time, read_manifest
+from craft_cli.cache.files import build_time, cpu_time, read_manifest
 from craft_cli.cache.store import Cache, Outcome
 from stages.common.errors import BadInput, StageFailed
 from stages.common.stage import Stage
@@ -132,6 +132,7 @@ class StepStatus:
     wall_s: float | None = None  # a hit's build time, from its manifest (None: not recorded)
     span: tuple[float, float] | None = None  # its build's start and end [POSIX s], likewise
     needed: bool = True  # False: a miss that a run skips, what it is built for being cached
+    cpu_s: float | None = None  # its build's CPU time, likewise (None: built before it was kept)
 
     @property
     def runs(self) -> bool:
@@ -244,13 +245,15 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
     for step in plan.steps:
         path = cache.lookup(step.stage, step.key)
         if path is not None:
-            wall, span = build_time(read_manifest(path))
-            out.append(StepStatus(step, True, path, "", wall, span))
+            manifest = read_manifest(path)
+            out.append(StepStatus(step, True, path, "", *build_time(manifest),
+                                  cpu_s=cpu_time(manifest)))
         elif step.id not in visit:
             path = cache.artifact_dir(step.stage, step.key)
-            wall, span = build_time(read_manifest(path))  # the logs a bundle kept say it
+            manifest = read_manifest(path)  # the logs a bundle kept say it
             out.append(StepStatus(step, False, path, "not needed: what reads it is cached",
-                                  wall, span, needed=False))
+                                  *build_time(manifest), needed=False,
+                                  cpu_s=cpu_time(manifest)))
         else:
             note = functools.partial(resume_mod.work_note, plan.impls[step.stage],
                                      config=step.config)

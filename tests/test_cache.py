@@ -66,6 +66,30 @@ def test_miss_then_hit(cache: Cache) -> None:
     assert second.hit and stage.calls == 1 and second.path == first.path
 
 
+def test_the_manifest_keeps_what_a_stage_ran_apart_from_how_long_it_took(cache: Cache) -> None:
+    """``timings.cpu_s``: a stage that waits costs wall time and next to no CPU; one that
+    computes costs both (a child process's CPU counts once it has ended)."""
+    import subprocess
+    import sys
+
+    def waits(config, inputs, out_dir, progress=None, **runtime):
+        time.sleep(0.4)
+        (out_dir / "x").write_text("waited")
+
+    def computes(config, inputs, out_dir, progress=None, **runtime):
+        end = time.process_time() + 0.3
+        while time.process_time() < end:
+            pass
+        spin = "import time\nend = time.process_time() + 0.3\nwhile time.process_time() < end: pass"
+        subprocess.run([sys.executable, "-c", spin], check=True)
+        (out_dir / "x").write_text("computed")
+
+    waited = read_manifest(cache.run("wait", waits, Cfg(), {}).path)["timings"]
+    computed = read_manifest(cache.run("compute", computes, Cfg(), {}).path)["timings"]
+    assert waited["wall_s"] >= 0.4 and waited["cpu_s"] < 0.2
+    assert computed["cpu_s"] >= 0.55  # its own 0.3 s and the child's
+
+
 def test_key_changes_with_config_inputs_schema_and_code(cache: Cache, monkeypatch) -> None:
     base = compute_key("fake", Cfg(), {})
     assert compute_key("fake", Cfg(), {}) == base

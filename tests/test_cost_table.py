@@ -11,20 +11,25 @@ from tools_support import load_tool
 
 def test_rows_per_part_and_the_total(tmp_path, capsys) -> None:
     steps = [
-        {"stage": "train", "part": "a", "hit": True, "wall_s": 100.0, "span": [0.0, 100.0]},
-        {"stage": "train", "part": "a", "hit": True, "wall_s": 100.0, "span": [50.0, 150.0]},
+        {"stage": "train", "part": "a", "hit": True, "wall_s": 100.0, "span": [0.0, 100.0],
+         "cpu_s": 90.0},
+        {"stage": "train", "part": "a", "hit": True, "wall_s": 100.0, "span": [50.0, 150.0],
+         "cpu_s": 80.0},
         {"stage": "eval", "part": "b", "hit": True, "wall_s": 30.0, "span": [200.0, 230.0]},
         {"stage": "eval", "part": "b", "hit": False, "reason": "not built"},
     ]
     tool = load_tool("cost_table")
-    assert tool.rows(steps, "part") == [("a", 2, 2, 200.0, 150.0), ("b", 1, 2, 30.0, 30.0),
-                                        ("all", 3, 4, 230.0, 180.0)]
+    assert tool.rows(steps, "part") == [("a", 2, 2, 200.0, 150.0, 170.0, 2),
+                                        ("b", 1, 2, 30.0, 30.0, 0.0, 0),
+                                        ("all", 3, 4, 230.0, 180.0, 170.0, 2)]
     assert [r[0] for r in tool.rows(steps, "both")] == ["a · train", "b · eval", "all"]
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps({"dry_run": True, "steps": steps}))
     assert tool.main([str(plan), "--by", "stage"]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert out[2] == "| train | 2 / 2 | 3 min | 2 min |" and out[-1].startswith("| **all** | 3 / 4")
+    assert out[2] == "| train | 2 / 2 | 3 min | 2 min | 3 min |"
+    assert out[3] == "| eval | 1 / 2 | 30 s | 30 s | — |"  # built before CPU time was kept
+    assert out[-1] == "| **all** | 3 / 4 | 4 min | 3 min | 3 min (2 of 3) |"
     plan.write_text("{}")
     assert tool.main([str(plan)]) == 2
     assert "not a dry run's JSON" in capsys.readouterr().err
@@ -37,4 +42,4 @@ def test_a_step_skipped_with_its_record_counts_as_built() -> None:
         {"stage": "train", "hit": False, "runs": False, "wall_s": 60.0, "span": [0.0, 60.0]},
         {"stage": "train", "hit": False, "runs": True, "wall_s": None, "span": None},
     ]
-    assert load_tool("cost_table").rows(steps, "stage")[-1] == ("all", 1, 2, 60.0, 60.0)
+    assert load_tool("cost_table").rows(steps, "stage")[-1] == ("all", 1, 2, 60.0, 60.0, 0.0, 0)

@@ -6,9 +6,11 @@ results page quotes.
 
 A row per recipe part (a suite's member recipe; ``--by stage``: per stage name; ``both``: per
 part and stage): its stages (built of planned), the stage time (each built stage's own build
-time, summed; its manifest's ``wall_s``) and the wall time (the union of their build intervals:
+time, summed; its manifest's ``wall_s``), the wall time (the union of their build intervals:
 stages that ran side by side count once; a run resumed over several sessions is not one
-calendar span). A last row sums the run. A step counts as built where the cache holds its
+calendar span) and the CPU time (``cpu_s``: what the stages ran, not their waits beside other
+work or while stopped; "(n of m)" where only n of the m built stages recorded it, those built
+before it was kept having none). A last row sums the run. A step counts as built where the cache holds its
 record: a hit, or a step skipped because what reads it is cached, whose manifest a bundle kept
 (`craft cache pack`). Stages not built yet count in "planned" only, so the table of an
 unfinished run says how much is left.
@@ -30,16 +32,22 @@ def group_of(step: dict[str, Any], by: str) -> str:
     return {"part": part, "stage": step["stage"], "both": f"{part} · {step['stage']}"}[by]
 
 
-def rows(steps: list[dict[str, Any]], by: str) -> list[tuple[str, int, int, float, float]]:
-    """(group, built, planned, stage s, wall s) per group in the plan's order, then the total."""
+Row = tuple[str, int, int, float, float, float, int]
+
+
+def rows(steps: list[dict[str, Any]], by: str) -> list[Row]:
+    """(group, built, planned, stage s, wall s, CPU s, built with a CPU time) per group in the
+    plan's order, then the total."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for s in steps:
         groups.setdefault(group_of(s, by), []).append(s)
 
-    def row(name: str, members: list[dict[str, Any]]) -> tuple[str, int, int, float, float]:
+    def row(name: str, members: list[dict[str, Any]]) -> Row:
         built = [s for s in members if s.get("wall_s") is not None]  # a hit, or its record
+        cpu = [float(s["cpu_s"]) for s in built if s.get("cpu_s") is not None]
         return (name, len(built), len(members), sum(float(s["wall_s"]) for s in built),
-                busy_seconds(tuple(s["span"]) for s in built if s.get("span")))
+                busy_seconds(tuple(s["span"]) for s in built if s.get("span")), sum(cpu),
+                len(cpu))
     return [*(row(n, m) for n, m in groups.items()), row("all", steps)]
 
 
@@ -51,13 +59,16 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def markdown(table: list[tuple[str, int, int, float, float]], by: str) -> str:
+def markdown(table: list[Row], by: str) -> str:
     head = {"part": "part", "stage": "stage", "both": "part · stage"}[by]
-    out = [f"| {head} | stages built / planned | stage time | wall time |", "|---|---|---|---|"]
-    for name, built, planned, stage_s, wall_s in table:
+    out = [f"| {head} | stages built / planned | stage time | wall time | CPU time |",
+           "|---|---|---|---|---|"]
+    for name, built, planned, stage_s, wall_s, cpu_s, with_cpu in table:
         label = f"**{name}**" if name == "all" else name
+        cpu = "—" if not with_cpu else _duration(cpu_s) + (
+            f" ({with_cpu} of {built})" if with_cpu < built else "")
         out.append(f"| {label} | {built} / {planned} | {_duration(stage_s)} | "
-                   f"{_duration(wall_s)} |")
+                   f"{_duration(wall_s)} | {cpu} |")
     return "\n".join(out)
 
 

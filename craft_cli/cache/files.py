@@ -350,6 +350,26 @@ def build_time(manifest: dict | None) -> tuple[float | None, tuple[float, float]
     return wall, ((start, end) if end >= start else None)
 
 
+def cpu_seconds() -> float:
+    """User + system CPU time [s] of this process (every thread) and of its children that have
+    ended and been waited for (a stage's worker pools, once shut down). A stage's difference of
+    two readings is its CPU cost: what it ran, not how long it waited beside other work or was
+    stopped (SIGSTOP); a remote Dask cluster's work is not in it."""
+    import resource
+
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def cpu_time(manifest: dict | None) -> float | None:
+    """An artifact's CPU time [s] from its manifest's ``timings`` (None where not recorded:
+    artifacts built before it was)."""
+    timings = (manifest or {}).get("timings")
+    cpu = timings.get("cpu_s") if isinstance(timings, dict) else None
+    return float(cpu) if isinstance(cpu, (int, float)) and not isinstance(cpu, bool) else None
+
+
 def busy_seconds(spans) -> float:
     """The length of the union of the intervals: the wall time they occupied, overlaps once."""
     total, end = 0.0, float("-inf")

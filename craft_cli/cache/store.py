@@ -45,6 +45,7 @@ from craft_cli.cache.files import (
     TAG_TEXT,
     ContentDir,
     cheap_check,
+    cpu_seconds,
     file_key,
     file_lock,
     hash_tree,
@@ -261,7 +262,7 @@ class Cache(CacheMaintenance):
             live = list(live_logs)
             if live:  # a log a person can watch while the stage runs (flushed per record)
                 self.log(f"  logging {short}: {', '.join(str(work / n) for n in live)}")
-            start, t0 = timestamp_now(), time.perf_counter()
+            start, t0, cpu0 = timestamp_now(), time.perf_counter(), cpu_seconds()
             call_inputs = {name: (Path(v) if isinstance(v, (str, os.PathLike))
                                   else [Path(p) for p in v]) for name, v in inputs.items()}
             try:
@@ -270,7 +271,7 @@ class Cache(CacheMaintenance):
                 raise
             except Exception as exc:
                 raise StageFailed(failure_message(stage, exc, work)) from exc
-            wall_s = time.perf_counter() - t0
+            wall_s, cpu_s = time.perf_counter() - t0, cpu_seconds() - cpu0
             try:
                 for debris in temp_debris(work):  # a writer killed mid-file left it
                     _remove(debris)
@@ -287,7 +288,8 @@ class Cache(CacheMaintenance):
                     "source_digest": material["source_digest"],
                     "files": files,
                     "total_bytes": sum(f["size"] for f in files.values()),
-                    "timings": {"start": start, "end": end, "wall_s": round(wall_s, 6)},
+                    "timings": {"start": start, "end": end, "wall_s": round(wall_s, 6),
+                                "cpu_s": round(cpu_s, 3)},
                     "created": end,
                 })
                 final = self._publish(stage, key, work)

@@ -230,7 +230,7 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
                                "steps": [{"id": s.step.id, "stage": s.step.stage, "key": s.step.key,
                                           "hit": s.hit, "runs": s.runs, "reason": s.reason,
                                           "artifact": str(s.path),
-                                          "wall_s": s.wall_s,
+                                          "wall_s": s.wall_s, "cpu_s": s.cpu_s,
                                           "span": list(s.span) if s.span else None,
                                           **({"part": s.step.part} if s.step.part else {})}
                                          for s in statuses],
