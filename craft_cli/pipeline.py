@@ -171,38 +171,32 @@ def select(plan: Plan, patterns: list[str]) -> Plan:
                                targets=[s.id for s in plan.steps if s.id in asked])
 
 
-PARALLEL = ("collect", "train", "eval")  # the stages whose steps take a worker count
+PARALLEL = ("collect", "eval")  # the stages whose outcomes do not depend on their workers
 
 
 def with_workers(plan: Plan, workers: Mapping[str, int]) -> Plan:
     """``plan`` with the worker counts of ``workers`` (stage -> N; ``"*"``: every stage in
     :data:`PARALLEL`) in place of its recipe's: collect's episodes and eval's trials over N
-    processes, N trainings side by side. Runtime only: no key changes, so the same artifacts
-    (the outcomes are the same however many workers run them). BadInput for another stage
-    or a count out of 1..256."""
+    processes. Runtime only, and the same artifacts: a trial's or an episode's outcome is the
+    same however many workers run them (tests/test_backends.py). Not trainings: the recipe's
+    ``[train] workers`` also gives each training one torch thread, and a training's thread
+    count changes how its sums round. BadInput for another stage or a count out of 1..256."""
     counts = {stage: n for stage, n in workers.items() if stage != "*"}
     for stage in PARALLEL if "*" in workers else ():
         counts.setdefault(stage, workers["*"])
     unknown = sorted(set(counts) - set(PARALLEL))
     if unknown:
-        raise BadInput(f"--workers {unknown[0]}=...: {unknown[0]!r} has no workers; the stages "
-                       f"that run in parallel: {', '.join(PARALLEL)}")
+        why = (": a training's thread count changes its rounding, so it stays the recipe's "
+               "([train] workers)" if unknown[0] == "train" else "")
+        raise BadInput(f"--workers {unknown[0]}=...: {unknown[0]!r} takes no worker count here"
+                       f"{why}; the stages that do: {', '.join(PARALLEL)}")
     bad = {stage: n for stage, n in counts.items() if not 1 <= n <= 256}
     if bad:
         stage, n = next(iter(bad.items()))
         raise BadInput(f"--workers {stage}={n}: a worker count is 1 to 256")
-    steps = []
-    for step in plan.steps:
-        if step.stage == "train" and "train" in counts:  # one thread each when side by side
-            runtime = {k: v for k, v in step.runtime.items() if k != "threads"}
-            step = dataclasses.replace(
-                step, runtime={**runtime, **({"threads": 1} if counts["train"] > 1 else {})})
-        elif step.stage in counts:
-            step = dataclasses.replace(step, runtime={**step.runtime,
-                                                      "workers": counts[step.stage]})
-        steps.append(step)
-    pool = {**plan.workers, **({"train": counts["train"]} if "train" in counts else {})}
-    return dataclasses.replace(plan, steps=steps, workers=pool)
+    steps = [dataclasses.replace(s, runtime={**s.runtime, "workers": counts[s.stage]})
+             if s.stage in counts else s for s in plan.steps]
+    return dataclasses.replace(plan, steps=steps)
 
 
 def _input_ids(step: Step) -> list[str]:
@@ -273,7 +267,7 @@ class Reporter:
 
 
 def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
-            verify_inputs: bool = False) -> list[Outcome]:
+            verify_inputs: bool = False, jobs: int = 1) -> list[Outcome]:
     """Run the steps of the plan a run needs (:func:`needed`: every step, unless some are
     cached with what they would be built for) through the cache, in order; their outcomes,
     in plan order, the last the report's (or the last step's).
@@ -282,9 +276,12 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     checkpoint (:mod:`craft_cli.cache.resume`); ``verify_inputs`` re-hashes every input first.
     With ``plan.workers[stage]`` = N > 1, a step of that stage runs together with the next
     N − 1 steps of the same stage whose inputs are ready (cache misses only), each in a process
-    of its own (:mod:`craft_cli.cache.workers`); every other step runs alone, in plan order."""
+    of its own (:mod:`craft_cli.cache.workers`); every other step runs alone, in plan order.
+    ``jobs`` > 1: :func:`execute_jobs` instead."""
     from craft_cli.cache.workers import StepPool
 
+    if jobs > 1:
+        return execute_jobs(plan, cache, jobs, reporter, verify_inputs)
     reporter = reporter or Reporter()
     visit = needed(plan, cache)
     done: dict[str, Outcome] = {}
@@ -318,6 +315,58 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
                 done[s.id] = outcome
                 if len(batch) == 1:
                     reporter.done(s, outcome)
+    return [done[s.id] for s in plan.steps if s.id in done]
+
+
+def execute_jobs(plan: Plan, cache: Cache, jobs: int, reporter: Reporter | None = None,
+                 verify_inputs: bool = False) -> list[Outcome]:
+    """:func:`execute` with up to ``jobs`` steps building at once, each in a worker process of
+    its own (:mod:`craft_cli.cache.workers`), like ``make -j``: a step starts once the steps it
+    reads are built, the first in plan order among those ready, so a finished training's
+    evaluations run beside the next training. The cached steps a run visits are taken first.
+    Each step runs with the runtime the plan gives it, so the artifacts are :func:`execute`'s:
+    a training keeps its thread count (the recipe's ``[train] workers`` > 1 gives it one; its
+    rounding depends on it), and a step's own worker processes (``[eval] workers``) come on
+    top of the jobs. When a step fails, the others already building finish (and are cached),
+    none starts after it, and its error is raised."""
+    from craft_cli.cache.workers import StepPool
+
+    reporter = reporter or Reporter()
+    visit = needed(plan, cache)
+    done: dict[str, Outcome] = {}
+    waiting: list[Step] = []
+    for step in plan.steps:
+        if step.id not in visit:
+            continue
+        found = cache.lookup(step.stage, step.key)
+        if found is not None:
+            done[step.id] = Outcome(found, step.key, True, step.stage)
+            reporter.done(step, done[step.id])
+        else:
+            waiting.append(step)
+    failure: Exception | None = None
+    with StepPool(jobs) as pool:
+        while waiting or pool.running:
+            for step in [s for s in waiting if _ready(s, done)] if failure is None else []:
+                if len(pool.running) >= jobs:
+                    break
+                pool.submit(cache, step, _call(plan, cache, step, done, verify_inputs),
+                            reporter)
+                waiting.remove(step)
+            if not pool.running:
+                if waiting and failure is None:  # nothing builds and nothing can start
+                    raise StageFailed(f"{waiting[0].id}: its inputs were never built")
+                break
+            for step, outcome, error in pool.finished(cache, reporter):
+                if error is not None:
+                    failure = failure or error
+                elif outcome.key != step.key:
+                    failure = failure or StageFailed(
+                        f"{step.id}: planned key {step.key[:16]} != cache key {outcome.key[:16]}")
+                else:
+                    done[step.id] = outcome
+    if failure is not None:
+        raise failure
     return [done[s.id] for s in plan.steps if s.id in done]
 
 

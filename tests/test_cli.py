@@ -180,7 +180,7 @@ def test_run_workers_override_the_recipes_and_build_the_same_artifacts(calls: Ca
     assert again.exit_code == 0 and calls == [] and last_line(again.stdout) == last_line(
         first.stdout)
     bad = craft("run", "r.toml", "--workers", "report=2")
-    assert bad.exit_code != 0 and "'report' has no workers" in bad.output
+    assert bad.exit_code != 0 and "'report' takes no worker count" in bad.output
 
 
 def test_run_only_builds_the_steps_it_names_and_what_they_need(calls: Calls) -> None:

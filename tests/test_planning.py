@@ -240,18 +240,20 @@ workers = 2
     plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
     runtime = {s.stage: s.runtime for s in plan.steps}
     assert runtime["eval"]["workers"] == 2 and runtime["train"] == {"threads": 1}
-    serial = with_workers(plan, parse_workers(["eval=1", "train=1"]))
+    serial = with_workers(plan, parse_workers(["eval=1"]))
     assert [(s.id, s.key) for s in serial.steps] == [(s.id, s.key) for s in plan.steps]
     by_stage = {s.stage: s for s in serial.steps}
-    assert by_stage["eval"].runtime["workers"] == 1 and by_stage["train"].runtime == {}
-    assert by_stage["collect"].runtime == next(s for s in plan.steps
-                                               if s.stage == "collect").runtime
-    assert serial.workers["train"] == 1 and plan.workers["train"] == 2  # plan left as it was
+    assert by_stage["eval"].runtime["workers"] == 1
+    assert by_stage["collect"].runtime == runtime["collect"]
+    assert by_stage["train"].runtime == {"threads": 1}  # a training's threads stay the recipe's
     every = with_workers(plan, parse_workers(["4", "eval=1"]))  # a stage's own count wins
     counts = {s.stage: s.runtime.get("workers") for s in every.steps}
-    assert counts["collect"] == 4 and counts["eval"] == 1 and every.workers["train"] == 4
-    with pytest.raises(BadInput, match="'report' has no workers; the stages that run in "
-                                       "parallel: collect, train, eval"):
+    assert counts["collect"] == 4 and counts["eval"] == 1 and counts["train"] is None
+    with pytest.raises(BadInput, match="'train' takes no worker count here: a training's "
+                                       "thread count changes its rounding"):
+        with_workers(plan, parse_workers(["train=1"]))
+    with pytest.raises(BadInput, match="'report' takes no worker count here; the stages that "
+                                       "do: collect, eval"):
         with_workers(plan, parse_workers(["report=2"]))
     with pytest.raises(BadInput, match="a worker count is 1 to 256"):
         with_workers(plan, {"eval": 0})

@@ -58,6 +58,8 @@ class StepPool:
         self.size = size
         self._pool: ProcessPoolExecutor | None = None
         self._messages: Any = None
+        self._running: dict[Future, Any] = {}
+        self._updates: dict[str, Any] = {}
 
     def __enter__(self) -> Self:
         return self
@@ -80,30 +82,51 @@ class StepPool:
         -> their outcomes in the order of ``steps``. The reporter hears each step's progress
         and its end as it happens; when one fails, the others still finish (and are cached),
         then its error is raised."""
-        pool = self._start()
-        updates = {s.id: reporter.progress(s) for s in steps}
-        futures: dict[Future, Any] = {
-            pool.submit(_run_step, str(Path(cache.root)), s.id, args, kwargs): s
-            for s, (args, kwargs) in zip(steps, calls)}
+        for step, call in zip(steps, calls):
+            self.submit(cache, step, call, reporter)
         outcomes: dict[str, Any] = {}
         failure: CraftError | None = None
-        pending = set(futures)
-        while pending:
-            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-            self._drain(cache, updates)
-            for future in finished:
-                step = futures[future]
-                status, value = future.result()
-                if status == "ok":
-                    outcomes[step.id] = value
-                    reporter.done(step, value)
+        while self.running:
+            for step, outcome, error in self.finished(cache, reporter):
+                if error is None:
+                    outcomes[step.id] = outcome
                 elif failure is None:
-                    code, message = value
-                    failure = (BadInput if code == BadInput.exit_code else StageFailed)(message)
-        self._drain(cache, updates)
+                    failure = error
         if failure is not None:
             raise failure
         return [outcomes[s.id] for s in steps]
+
+    def submit(self, cache: Cache, step: Any, call: tuple[tuple, dict], reporter: Any) -> None:
+        """Start ``cache.run(*args, **kwargs)`` of ``call`` for ``step`` in a worker."""
+        args, kwargs = call
+        self._updates[step.id] = reporter.progress(step)
+        future = self._start().submit(_run_step, str(Path(cache.root)), step.id, args, kwargs)
+        self._running[future] = step
+
+    @property
+    def running(self) -> list:
+        """The steps started and not yet finished."""
+        return list(self._running.values())
+
+    def finished(self, cache: Cache, reporter: Any, timeout: float = 0.2) -> list:
+        """Wait up to ``timeout`` s for a step to end; -> (step, outcome, None) or (step, None,
+        its error) of each that did. The reporter hears progress meanwhile and each success."""
+        done, _ = wait(set(self._running), timeout=timeout, return_when=FIRST_COMPLETED)
+        self._drain(cache, self._updates)
+        out: list[tuple[Any, Any, CraftError | None]] = []
+        for future in done:
+            step = self._running.pop(future)
+            status, value = future.result()
+            if status == "ok":
+                reporter.done(step, value)
+                out.append((step, value, None))
+            else:
+                code, message = value
+                out.append((step, None,
+                            (BadInput if code == BadInput.exit_code else StageFailed)(message)))
+        if done:
+            self._drain(cache, self._updates)
+        return out
 
     def _drain(self, cache: Cache, updates: dict[str, Any]) -> None:
         while True:

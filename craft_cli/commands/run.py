@@ -118,11 +118,17 @@ def run(
         help="Run only the steps this names (a shell glob over step ids, or a part of one: "
              "--only diffusion, --only 'eval *(train scenes)'; repeatable) and the steps they "
              "need upstream; the report only if named. --dry-run shows the selection.")] = None,
+    jobs: Annotated[int, typer.Option(
+        "--jobs", "-j", min=1, max=256,
+        help="Steps built at once, each in a process of its own, a step starting once what "
+             "it reads is built (as make -j; runtime only: the same artifacts). Each keeps its "
+             "threads and workers: [train] workers = N gives trainings one thread each, "
+             "--workers eval=1 one process an evaluation.")] = 1,
     workers: Annotated[list[str] | None, typer.Option(
         "--workers", show_default=False, metavar="[STAGE=]N",
-        help="Worker processes in place of the recipe's (runtime only: the same keys and "
-             "artifacts): N for collect, train and eval, or STAGE=N for one of them "
-             "(repeatable): --workers eval=1 rolls the trials out in this process.")] = None,
+        help="Worker processes of collect and eval in place of the recipe's (runtime only: "
+             "the same keys and artifacts): N for both, or STAGE=N (repeatable): --workers "
+             "eval=1 rolls the trials out in the step's own process.")] = None,
     verify_inputs: VerifyInputsOpt = False,
     cache_dir: CacheDirOpt = None, json_: JsonOpt = False, verbose: VerboseOpt = False,
 ) -> None:
@@ -153,7 +159,8 @@ def run(
 
     with StageConsole() as ui:
         cache.log = ui.note
-        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui), verify_inputs=verify_inputs)
+        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui), verify_inputs=verify_inputs,
+                                    jobs=jobs)
     final = outcomes[-1]
     by_key = {(o.stage, o.key) for o in outcomes}
     visited = [s for s in plan.steps if (s.stage, s.key) in by_key]  # the steps it needed

@@ -1,0 +1,98 @@
+"""``craft run --jobs N`` (``pipeline.execute_jobs``): up to N steps build at once, each in a
+worker process, a step once what it reads is built, each with the runtime the plan gives it
+(the artifacts of a run one step at a time); a failure lets the steps already building finish
+and starts nothing after it."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+from faults_support import fake_stage
+
+from craft_cli import pipeline, planning
+from craft_cli.cache.store import Cache
+from craft_cli.recipe import parse_recipe
+from stages.common.errors import BadInput
+from stages.common.stage import Stage
+
+RECIPE = """
+[collect]
+task = "shaft_in_hole"
+episodes = 2
+[train]
+variants = ["base", "craft", "force"]
+steps = {steps}
+[eval]
+trials = 1
+"""
+
+
+def fake(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
+    """Records when, where and with which runtime it ran; the craft training takes 1.2 s, the
+    others 0.6 s, anything else 0.3 s; the craft training fails when steps = 13."""
+    start = time.time()
+    if progress:
+        progress(0, 1, "working")
+    variant = getattr(config, "variant", None)
+    time.sleep(0.3 if variant is None else 1.2 if variant == "craft" else 0.6)
+    if getattr(config, "steps", 0) == 13 and getattr(config, "variant", "") == "craft":
+        raise BadInput("bad data for craft")
+    (out_dir / "ran.json").write_text(json.dumps(
+        {"pid": os.getpid(), "start": start, "end": time.time(), "runtime": runtime}))
+    return out_dir
+
+
+def loader(name: str) -> Stage:
+    return fake_stage(name, fake)
+
+
+def plan(steps: int = 5) -> pipeline.Plan:
+    return planning.plan_recipe(parse_recipe(RECIPE.format(steps=steps), "j.toml"), loader, None)
+
+
+def ran(path: Path) -> dict:
+    return json.loads((path / "ran.json").read_text())
+
+
+def test_steps_build_side_by_side_once_what_they_read_is_built(tmp_path: Path) -> None:
+    p = plan()
+    outcomes = pipeline.execute(p, Cache(tmp_path / "cache"), jobs=2)
+    assert [o.key for o in outcomes] == [s.key for s in p.steps]  # every step, plan order
+    runs = {s.id: ran(o.path) for s, o in zip(p.steps, outcomes)}
+    assert os.getpid() not in {r["pid"] for r in runs.values()}  # each in a worker
+    by_id = {s.id: s for s in p.steps}
+    for sid, r in runs.items():  # a step starts after what it reads has been built
+        for ref in pipeline._input_ids(by_id[sid]):
+            assert r["start"] >= runs[ref]["end"]
+    edges = sorted([(r["start"], 1) for r in runs.values()] + [(r["end"], -1)
+                                                                 for r in runs.values()])
+    at_once, most = 0, 0
+    for _, change in edges:
+        at_once += change
+        most = max(most, at_once)
+    assert most == 2  # side by side, never more than --jobs
+    for step in p.steps:  # the runtime the plan gives: the artifacts a run in order makes
+        assert runs[step.id]["runtime"] == step.runtime
+    base_eval = runs["eval shaft_in_hole flow/base seed 0 @ nominal"]
+    craft = runs["train shaft_in_hole flow/craft seed 0"]  # base's evaluation beside it
+    assert base_eval["start"] < craft["end"] and craft["start"] < base_eval["end"]
+    again = pipeline.execute(p, Cache(tmp_path / "cache"), jobs=2)  # cached: nothing runs
+    assert [(o.hit, o.path) for o in again] == [(True, outcomes[-1].path)]
+
+
+def test_a_failing_step_lets_the_others_finish_and_starts_nothing_after_it(
+        tmp_path: Path) -> None:
+    p = plan(steps=13)
+    cache = Cache(tmp_path / "cache")
+    with pytest.raises(BadInput, match="bad data for craft"):
+        pipeline.execute(p, cache, jobs=2)
+    built = {s.id for s in p.steps if cache.lookup(s.stage, s.key) is not None}
+    assert "train shaft_in_hole flow/base seed 0" in built  # beside the failure: finished
+    assert not any(sid.startswith("train") and "craft" in sid for sid in built)
+    assert "report j" not in built and not any("force" in sid and sid.startswith("eval")
+                                               for sid in built)
+
