@@ -181,6 +181,11 @@ def test_run_workers_override_the_recipes_and_build_the_same_artifacts(calls: Ca
         first.stdout)
     bad = craft("run", "r.toml", "--workers", "report=2")
     assert bad.exit_code != 0 and "'report' takes no worker count" in bad.output
+    calls.clear()
+    jobs = craft("run", "r.toml", "--jobs", "2")  # all cached: the report, no worker started
+    assert jobs.exit_code == 0 and calls == [] and last_line(jobs.stdout) == last_line(
+        first.stdout)
+    assert craft("run", "r.toml", "--jobs", "0").exit_code != 0  # at least one
 
 
 def test_run_only_builds_the_steps_it_names_and_what_they_need(calls: Calls) -> None:
