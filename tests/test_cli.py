@@ -151,6 +151,8 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
     assert json.loads(dry.stdout)["built_wall_s"]["train"] == pytest.approx(
         built["train peg flow/craft seed 0"] + built["train peg flow/base seed 0"])
     assert "the cached ones took " in craft("run", "r.toml", "--dry-run").stdout
+    assert "of CPU time" in craft("run", "r.toml", "--dry-run").stdout  # each build's, kept
+    assert all(s["cpu_s"] is not None for s in json.loads(dry.stdout)["steps"])
     assert json.loads(dry.stdout)["built_busy_s"] > 0
 
     Path("r.toml").write_text(RECIPE.replace("steps = 5", "steps = 6"))

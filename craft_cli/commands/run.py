@@ -264,6 +264,11 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
     typer.echo(f"{misses} of {len(statuses)} stages would run")
     if built:
         parts = ", ".join(f"{stage} {len(v)} in {duration(sum(v))}" for stage, v in built.items())
+        cpu = [s.cpu_s for s in statuses if s.wall_s is not None and s.cpu_s is not None]
+        count = sum(len(v) for v in built.values())
+        cpu_note = "" if not cpu else f"; {duration(sum(cpu))} of CPU time" + (
+            f" ({len(cpu)} of them recorded it)" if len(cpu) < count else "")
         typer.echo(f"the cached ones took {duration(total)} of stage time (summed: {parts}) "
-                   f"and {duration(busy)} of wall time (their builds' intervals merged)")
+                   f"and {duration(busy)} of wall time (their builds' intervals merged)"
+                   f"{cpu_note}")
     typer.echo(str(final.path))
