@@ -212,12 +212,20 @@ def targets(plan: Plan) -> list[str]:
     return [s.id for s in plan.steps if s.id not in read]
 
 
-def needed(plan: Plan, cache: Cache) -> set[str]:
+def cached(plan: Plan, cache: Cache) -> dict[str, Path]:
+    """The artifact of every step of ``plan`` the cache holds (step id -> its directory), each
+    looked up once."""
+    found = {s.id: cache.lookup(s.stage, s.key) for s in plan.steps}
+    return {step_id: path for step_id, path in found.items() if path is not None}
+
+
+def needed(plan: Plan, cache: Cache, found: Mapping[str, Path] | None = None) -> set[str]:
     """The steps a run of ``plan`` visits: its :func:`targets` and, upstream of every one the
     cache lacks, the inputs it is built from, and theirs where those are missing too. A step
     whose output is cached reads nothing, so nothing upstream is built for it (a cache that
     holds a run's evaluations, unpacked from a bundle, :mod:`craft_cli.cache.bundle`, without
-    their datasets or policies, rebuilds neither)."""
+    their datasets or policies, rebuilds neither). ``found``: :func:`cached`'s, if known."""
+    found = cached(plan, cache) if found is None else found
     by_id = {s.id: s for s in plan.steps}
     seen: set[str] = set()
     todo = targets(plan)
@@ -226,7 +234,7 @@ def needed(plan: Plan, cache: Cache) -> set[str]:
         if step.id in seen:
             continue
         seen.add(step.id)
-        if cache.lookup(step.stage, step.key) is None:
+        if step.id not in found:
             todo += _input_ids(step)
     return seen
 
@@ -235,9 +243,10 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
     """Hit or miss (and why) of every step, and whether a run would build it (a miss that
     only cached steps read is skipped, :func:`needed`), without running anything."""
     out = []
-    visit = needed(plan, cache)
+    found = cached(plan, cache)
+    visit = needed(plan, cache, found)
     for step in plan.steps:
-        path = cache.lookup(step.stage, step.key)
+        path = found.get(step.id)
         if path is not None:
             manifest = read_manifest(path)
             out.append(StepStatus(step, True, path, "", *build_time(manifest),
@@ -283,25 +292,26 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     if jobs > 1:
         return execute_jobs(plan, cache, jobs, reporter, verify_inputs)
     reporter = reporter or Reporter()
-    visit = needed(plan, cache)
+    found = cached(plan, cache)
+    visit = needed(plan, cache, found)
     done: dict[str, Outcome] = {}
     with StepPool(max(plan.workers.values(), default=1)) as pool:
         for i, step in enumerate(plan.steps):
             if step.id in done or step.id not in visit:
                 continue
             if not _ready(step, done):  # cached, its upstream not visited: it reads nothing
-                found = cache.lookup(step.stage, step.key)
-                if found is None:
+                path = cache.lookup(step.stage, step.key)
+                if path is None:
                     raise StageFailed(f"{step.id}: its artifact left the cache during the run")
-                done[step.id] = Outcome(found, step.key, True, step.stage)
+                done[step.id] = Outcome(path, step.key, True, step.stage)
                 reporter.done(step, done[step.id])
                 continue
             n = plan.workers.get(step.stage, 1)
             batch = [step]
-            if n > 1 and cache.lookup(step.stage, step.key) is None:
+            if n > 1 and step.id not in found:
                 batch += [s for s in plan.steps[i + 1:] if s.stage == step.stage
                           and s.id in visit and s.id not in done and _ready(s, done)
-                          and cache.lookup(s.stage, s.key) is None][:n - 1]
+                          and s.id not in found][:n - 1]
             calls = [_call(plan, cache, s, done, verify_inputs) for s in batch]
             if len(batch) == 1:
                 outcomes = [cache.run(*calls[0][0], progress=reporter.progress(step),
@@ -309,9 +319,8 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
             else:
                 outcomes = pool.run(cache, batch, calls, reporter)
             for s, outcome in zip(batch, outcomes):
-                if outcome.key != s.key:  # the plan's keys and the cache's must be one function
-                    raise StageFailed(f"{s.id}: planned key {s.key[:16]} != cache key "
-                                      f"{outcome.key[:16]}")
+                if (mismatch := _key_mismatch(s, outcome)) is not None:
+                    raise mismatch
                 done[s.id] = outcome
                 if len(batch) == 1:
                     reporter.done(s, outcome)
@@ -332,15 +341,15 @@ def execute_jobs(plan: Plan, cache: Cache, jobs: int, reporter: Reporter | None 
     from craft_cli.cache.workers import StepPool
 
     reporter = reporter or Reporter()
-    visit = needed(plan, cache)
+    found = cached(plan, cache)
+    visit = needed(plan, cache, found)
     done: dict[str, Outcome] = {}
     waiting: list[Step] = []
     for step in plan.steps:
         if step.id not in visit:
             continue
-        found = cache.lookup(step.stage, step.key)
-        if found is not None:
-            done[step.id] = Outcome(found, step.key, True, step.stage)
+        if step.id in found:
+            done[step.id] = Outcome(found[step.id], step.key, True, step.stage)
             reporter.done(step, done[step.id])
         else:
             waiting.append(step)
@@ -358,16 +367,22 @@ def execute_jobs(plan: Plan, cache: Cache, jobs: int, reporter: Reporter | None 
                     raise StageFailed(f"{waiting[0].id}: its inputs were never built")
                 break
             for step, outcome, error in pool.finished(cache, reporter):
+                error = error or _key_mismatch(step, outcome)
                 if error is not None:
                     failure = failure or error
-                elif outcome.key != step.key:
-                    failure = failure or StageFailed(
-                        f"{step.id}: planned key {step.key[:16]} != cache key {outcome.key[:16]}")
                 else:
                     done[step.id] = outcome
     if failure is not None:
         raise failure
     return [done[s.id] for s in plan.steps if s.id in done]
+
+
+def _key_mismatch(step: Step, outcome: Outcome) -> StageFailed | None:
+    """The error when the cache built ``step`` under another key than the plan's (the two
+    must be one function of the recipe); None when they agree."""
+    if outcome.key == step.key:
+        return None
+    return StageFailed(f"{step.id}: planned key {step.key[:16]} != cache key {outcome.key[:16]}")
 
 
 def _ready(step: Step, done: Mapping[str, Outcome]) -> bool:

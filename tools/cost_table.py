@@ -27,6 +27,18 @@ from typing import Any
 from craft_cli.cache.files import busy_seconds
 
 
+def load_steps(path: Path) -> list[dict[str, Any]]:
+    """The steps of the dry run's JSON at ``path``; ValueError naming the file when it is not
+    one."""
+    try:
+        steps = json.loads(path.read_text())["steps"]
+        if not isinstance(steps, list):
+            raise TypeError(f"'steps' is a {type(steps).__name__}, not a list")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a dry run's JSON ({e})") from None
+    return steps
+
+
 def group_of(step: dict[str, Any], by: str) -> str:
     part = step.get("part") or "(the recipe's own)"
     return {"part": part, "stage": step["stage"], "both": f"{part} · {step['stage']}"}[by]
@@ -52,6 +64,8 @@ def rows(steps: list[dict[str, Any]], by: str) -> list[Row]:
 
 
 def _duration(seconds: float) -> str:
+    """A table's coarse duration: ``45 s``, ``13 min``, ``2.5 h`` (the console's
+    ``craft_cli.console.duration`` gives minutes and seconds, too fine for a table)."""
     if seconds < 90:
         return f"{seconds:.0f} s"
     if seconds < 90 * 60:
@@ -79,10 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--by", choices=("part", "stage", "both"), default="part")
     args = parser.parse_args(argv)
     try:
-        plan = json.loads(args.plan.read_text())
-        steps = plan["steps"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        print(f"error: {args.plan}: not a dry run's JSON ({e})", file=sys.stderr)
+        steps = load_steps(args.plan)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     print(markdown(rows(steps, args.by), args.by))
     return 0

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import os
 import re
 import sys
@@ -100,11 +99,11 @@ def main(argv: list[str] | None = None) -> int:
                          f"{args.report_dir} writes it)")
     table = None
     if args.plan is not None:
-        try:
-            steps = json.loads(args.plan.read_text())["steps"]
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise SystemExit(f"--plan {args.plan}: not a dry run's JSON ({e})") from None
         costs = _cost_table()
+        try:
+            steps = costs.load_steps(args.plan)
+        except ValueError as e:
+            raise SystemExit(f"--plan {e}") from None
         table = costs.markdown(costs.rows(steps, args.by), args.by)
     new = page(args.page.read_text(), report_md.read_text(), args.report_dir,
                args.page.parent, table)

@@ -112,11 +112,13 @@ class StepPool:
         """Wait up to ``timeout`` s for a step to end; -> (step, outcome, None) or (step, None,
         its error) of each that did. The reporter hears progress meanwhile and each success."""
         done, _ = wait(set(self._running), timeout=timeout, return_when=FIRST_COMPLETED)
-        self._drain(cache, self._updates)
+        self._drain(cache)
         out: list[tuple[Any, Any, CraftError | None]] = []
         for future in done:
             step = self._running.pop(future)
             status, value = future.result()
+            self._drain(cache)  # its last progress first, then its end
+            self._updates.pop(step.id, None)
             if status == "ok":
                 reporter.done(step, value)
                 out.append((step, value, None))
@@ -124,11 +126,10 @@ class StepPool:
                 code, message = value
                 out.append((step, None,
                             (BadInput if code == BadInput.exit_code else StageFailed)(message)))
-        if done:
-            self._drain(cache, self._updates)
         return out
 
-    def _drain(self, cache: Cache, updates: dict[str, Any]) -> None:
+    def _drain(self, cache: Cache) -> None:
+        """Hand the queued notes to the cache's log and progress to its step's callback."""
         while True:
             try:
                 step_id, kind, payload = self._messages.get_nowait()
@@ -136,5 +137,5 @@ class StepPool:
                 return
             if kind == "note":
                 cache.log(payload)
-            elif updates.get(step_id) is not None:
-                updates[step_id](*payload)
+            elif self._updates.get(step_id) is not None:
+                self._updates[step_id](*payload)
