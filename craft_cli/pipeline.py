@@ -300,10 +300,9 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
             if step.id in done or step.id not in visit:
                 continue
             if not _ready(step, done):  # cached, its upstream not visited: it reads nothing
-                path = cache.lookup(step.stage, step.key)
-                if path is None:
-                    raise StageFailed(f"{step.id}: its artifact left the cache during the run")
-                done[step.id] = Outcome(path, step.key, True, step.stage)
+                if step.id not in found:
+                    raise StageFailed(f"{step.id}: its inputs were never built")
+                done[step.id] = Outcome(found[step.id], step.key, True, step.stage)
                 reporter.done(step, done[step.id])
                 continue
             n = plan.workers.get(step.stage, 1)

@@ -96,3 +96,29 @@ def test_a_failing_step_lets_the_others_finish_and_starts_nothing_after_it(
     assert "report j" not in built and not any("force" in sid and sid.startswith("eval")
                                                for sid in built)
 
+
+
+class CountingCache(Cache):
+    """A cache that counts its lookups per key."""
+
+    def __init__(self, root: Path):
+        super().__init__(root)
+        self.lookups: dict[str, int] = {}
+
+    def lookup(self, stage: str, key: str):
+        self.lookups[key] = self.lookups.get(key, 0) + 1
+        return super().lookup(stage, key)
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_status_and_a_cached_run_look_each_step_up_once(tmp_path: Path, jobs: int) -> None:
+    p = plan()
+    pipeline.execute(p, Cache(tmp_path / "cache"), jobs=jobs)
+    cache = CountingCache(tmp_path / "cache")
+    assert all(s.hit for s in pipeline.status(p, cache))
+    assert sorted(cache.lookups) == sorted(s.key for s in p.steps)
+    assert set(cache.lookups.values()) == {1}
+    cache.lookups.clear()
+    outcomes = pipeline.execute(p, cache, jobs=jobs)
+    assert all(o.hit for o in outcomes) and outcomes[-1].key == p.final.key
+    assert set(cache.lookups.values()) == {1}
