@@ -42,7 +42,8 @@ def fake(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:
     if getattr(config, "steps", 0) == 13 and getattr(config, "variant", "") == "craft":
         raise BadInput("bad data for craft")
     (out_dir / "ran.json").write_text(json.dumps(
-        {"pid": os.getpid(), "start": start, "end": time.time(), "runtime": runtime}))
+        {"pid": os.getpid(), "start": start, "end": time.time(), "runtime": runtime,
+         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}))
     return out_dir
 
 
@@ -122,3 +123,19 @@ def test_a_status_and_a_cached_run_look_each_step_up_once(tmp_path: Path, jobs: 
     outcomes = pipeline.execute(p, cache, jobs=jobs)
     assert all(o.hit for o in outcomes) and outcomes[-1].key == p.final.key
     assert set(cache.lookups.values()) == {1}
+
+
+@pytest.mark.parametrize("user", [None, "ACTIVE"])
+def test_job_processes_wait_passively_unless_the_user_says(tmp_path: Path, monkeypatch,
+                                                           user: str | None) -> None:
+    """Steps side by side share the cores: their OpenMP threads sleep while they wait
+    (benchmarks/train_workers.py), unless the environment already names a policy; the
+    parent's environment is left as it was."""
+    if user is None:
+        monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    else:
+        monkeypatch.setenv("OMP_WAIT_POLICY", user)
+    p = plan()
+    outcomes = pipeline.execute(p, Cache(tmp_path / "cache"), jobs=2)
+    assert {ran(o.path)["omp_wait_policy"] for o in outcomes} == {user or "PASSIVE"}
+    assert os.environ.get("OMP_WAIT_POLICY") == user

@@ -6,6 +6,14 @@ core each finish sooner than N trainings one after another on every core. Each s
 through the same cache (``Cache.run``: a lock per key, an artifact published whole), its
 progress and the cache's notes forwarded to the parent's reporter through a queue.
 Processes are spawned (no forked torch or MuJoCo state) and started on the first batch.
+
+They start with ``OMP_WAIT_POLICY=PASSIVE`` unless the user's environment sets it
+(:func:`passive_waits`): steps side by side share the cores, and OpenMP threads that spin while
+they wait (the default) take the cores from the threads they wait for. On 2 cores, two
+trainings at once on 2 threads each (``craft run --jobs 2``) took 632 ms a step with a frozen
+encoder under the default and 32 ms so, 1188 and 189 ms with the encoders learning
+(``benchmarks/train_workers.py``); a training alone runs as fast either way, and its weights
+are the same bytes (the policy changes how threads wait, not how work is split).
 """
 
 from __future__ import annotations
@@ -13,7 +21,9 @@ from __future__ import annotations
 import multiprocessing
 import os
 import queue
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
@@ -24,6 +34,23 @@ if TYPE_CHECKING:
     from craft_cli.cache.store import Cache
 
 _QUEUE: Any = None  # the worker process's end of the parent's message queue
+WAIT_POLICY = "OMP_WAIT_POLICY"
+
+
+@contextmanager
+def passive_waits() -> Iterator[None]:
+    """Within the block, processes started get ``OMP_WAIT_POLICY=PASSIVE`` (OpenMP threads
+    that wait sleep instead of spinning) unless the environment sets the variable already.
+    It must be there when a process loads torch's OpenMP runtime, so it goes into the
+    environment they inherit; the parent's own, loaded already, does not change."""
+    if WAIT_POLICY in os.environ:
+        yield
+        return
+    os.environ[WAIT_POLICY] = "PASSIVE"
+    try:
+        yield
+    finally:
+        os.environ.pop(WAIT_POLICY, None)
 
 
 def _init(parent: int, messages: Any) -> None:
@@ -100,7 +127,9 @@ class StepPool:
         """Start ``cache.run(*args, **kwargs)`` of ``call`` for ``step`` in a worker."""
         args, kwargs = call
         self._updates[step.id] = reporter.progress(step)
-        future = self._start().submit(_run_step, str(Path(cache.root)), step.id, args, kwargs)
+        with passive_waits():  # the executor starts its processes as steps are submitted
+            future = self._start().submit(_run_step, str(Path(cache.root)), step.id, args,
+                                          kwargs)
         self._running[future] = step
 
     @property
