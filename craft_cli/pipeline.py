@@ -212,20 +212,28 @@ def targets(plan: Plan) -> list[str]:
     return [s.id for s in plan.steps if s.id not in read]
 
 
-def cached(plan: Plan, cache: Cache) -> dict[str, Path]:
-    """The artifact of every step of ``plan`` the cache holds (step id -> its directory), each
-    looked up once."""
-    found = {s.id: cache.lookup(s.stage, s.key) for s in plan.steps}
-    return {step_id: path for step_id, path in found.items() if path is not None}
+class Found:
+    """A run's view of the cache: each step's artifact (None: a miss), looked up the first
+    time it is asked for and remembered, so a step is looked up once however often it is
+    asked about."""
+
+    def __init__(self, cache: Cache):
+        self.cache = cache
+        self._paths: dict[str, Path | None] = {}
+
+    def __call__(self, step: Step) -> Path | None:
+        if step.id not in self._paths:
+            self._paths[step.id] = self.cache.lookup(step.stage, step.key)
+        return self._paths[step.id]
 
 
-def needed(plan: Plan, cache: Cache, found: Mapping[str, Path] | None = None) -> set[str]:
+def needed(plan: Plan, cache: Cache, found: Found | None = None) -> set[str]:
     """The steps a run of ``plan`` visits: its :func:`targets` and, upstream of every one the
     cache lacks, the inputs it is built from, and theirs where those are missing too. A step
     whose output is cached reads nothing, so nothing upstream is built for it (a cache that
     holds a run's evaluations, unpacked from a bundle, :mod:`craft_cli.cache.bundle`, without
-    their datasets or policies, rebuilds neither). ``found``: :func:`cached`'s, if known."""
-    found = cached(plan, cache) if found is None else found
+    their datasets or policies, rebuilds neither). ``found``: the run's :class:`Found`."""
+    found = found or Found(cache)
     by_id = {s.id: s for s in plan.steps}
     seen: set[str] = set()
     todo = targets(plan)
@@ -234,7 +242,7 @@ def needed(plan: Plan, cache: Cache, found: Mapping[str, Path] | None = None) ->
         if step.id in seen:
             continue
         seen.add(step.id)
-        if step.id not in found:
+        if found(step) is None:
             todo += _input_ids(step)
     return seen
 
@@ -243,10 +251,10 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
     """Hit or miss (and why) of every step, and whether a run would build it (a miss that
     only cached steps read is skipped, :func:`needed`), without running anything."""
     out = []
-    found = cached(plan, cache)
+    found = Found(cache)
     visit = needed(plan, cache, found)
     for step in plan.steps:
-        path = found.get(step.id)
+        path = found(step)
         if path is not None:
             manifest = read_manifest(path)
             out.append(StepStatus(step, True, path, "", *build_time(manifest),
@@ -292,7 +300,7 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     if jobs > 1:
         return execute_jobs(plan, cache, jobs, reporter, verify_inputs)
     reporter = reporter or Reporter()
-    found = cached(plan, cache)
+    found = Found(cache)
     visit = needed(plan, cache, found)
     done: dict[str, Outcome] = {}
     with StepPool(max(plan.workers.values(), default=1)) as pool:
@@ -300,17 +308,18 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
             if step.id in done or step.id not in visit:
                 continue
             if not _ready(step, done):  # cached, its upstream not visited: it reads nothing
-                if step.id not in found:
+                path = found(step)
+                if path is None:
                     raise StageFailed(f"{step.id}: its inputs were never built")
-                done[step.id] = Outcome(found[step.id], step.key, True, step.stage)
+                done[step.id] = Outcome(path, step.key, True, step.stage)
                 reporter.done(step, done[step.id])
                 continue
             n = plan.workers.get(step.stage, 1)
             batch = [step]
-            if n > 1 and step.id not in found:
+            if n > 1 and found(step) is None:
                 batch += [s for s in plan.steps[i + 1:] if s.stage == step.stage
                           and s.id in visit and s.id not in done and _ready(s, done)
-                          and s.id not in found][:n - 1]
+                          and found(s) is None][:n - 1]
             calls = [_call(plan, cache, s, done, verify_inputs) for s in batch]
             if len(batch) == 1:
                 outcomes = [cache.run(*calls[0][0], progress=reporter.progress(step),
@@ -340,15 +349,16 @@ def execute_jobs(plan: Plan, cache: Cache, jobs: int, reporter: Reporter | None 
     from craft_cli.cache.workers import StepPool
 
     reporter = reporter or Reporter()
-    found = cached(plan, cache)
+    found = Found(cache)
     visit = needed(plan, cache, found)
     done: dict[str, Outcome] = {}
     waiting: list[Step] = []
     for step in plan.steps:
         if step.id not in visit:
             continue
-        if step.id in found:
-            done[step.id] = Outcome(found[step.id], step.key, True, step.stage)
+        path = found(step)
+        if path is not None:
+            done[step.id] = Outcome(path, step.key, True, step.stage)
             reporter.done(step, done[step.id])
         else:
             waiting.append(step)

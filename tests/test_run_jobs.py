@@ -121,8 +121,8 @@ def test_a_status_and_a_cached_run_look_each_step_up_once(tmp_path: Path, jobs: 
     assert set(cache.lookups.values()) == {1}
     cache.lookups.clear()
     outcomes = pipeline.execute(p, cache, jobs=jobs)
-    assert all(o.hit for o in outcomes) and outcomes[-1].key == p.final.key
-    assert set(cache.lookups.values()) == {1}
+    assert [o.key for o in outcomes] == [p.final.key] and outcomes[0].hit
+    assert cache.lookups == {p.final.key: 1}  # the report is cached: nothing else is asked
 
 
 @pytest.mark.parametrize("user", [None, "ACTIVE"])
