@@ -93,7 +93,9 @@ class StageConsole:
             self._plain_at[label] = now
             self.note(f"  working  {text}  {done}/{total or '?'}")
 
-    def finished(self, label: str, outcome: Outcome) -> None:
+    def finished(self, label: str, outcome: Outcome, tally: str = "") -> None:
+        """A step's line: cached, or built and in how long (``tally``: how far the run is,
+        e.g. "3 of 12", in parentheses after it)."""
         self._plain_at.pop(label, None)
         task = self._tasks.pop(label, None)
         if task is not None:
@@ -103,7 +105,8 @@ class StageConsole:
             self.note(f"  cached  {label}  [{where}]")
         else:
             wall = time.perf_counter() - self._started.get(label, time.perf_counter())
-            self.note(f"  built   {label}  [{where}] in {duration(wall)}")
+            self.note(f"  built   {label}  [{where}] in {duration(wall)}"
+                      + (f" ({tally})" if tally else ""))
 
 
 def duration(seconds: float) -> str:

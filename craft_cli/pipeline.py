@@ -276,6 +276,9 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
 class Reporter:
     """What :func:`execute` tells the user; the CLI's console implements it."""
 
+    def planned(self, builds: int) -> None:
+        """Before the first step starts: how many steps the run builds (its misses)."""
+
     def progress(self, step: Step) -> Callable[[int, int, str], None] | None:
         return None
 
@@ -302,6 +305,7 @@ def execute(plan: Plan, cache: Cache, reporter: Reporter | None = None,
     reporter = reporter or Reporter()
     found = Found(cache)
     visit = needed(plan, cache, found)
+    reporter.planned(sum(found(s) is None for s in plan.steps if s.id in visit))
     done: dict[str, Outcome] = {}
     with StepPool(max(plan.workers.values(), default=1)) as pool:
         for i, step in enumerate(plan.steps):
@@ -362,6 +366,7 @@ def execute_jobs(plan: Plan, cache: Cache, jobs: int, reporter: Reporter | None 
             reporter.done(step, done[step.id])
         else:
             waiting.append(step)
+    reporter.planned(len(waiting))
     failure: Exception | None = None
     with StepPool(jobs) as pool:
         while waiting or pool.running:

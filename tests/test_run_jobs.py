@@ -139,3 +139,43 @@ def test_job_processes_wait_passively_unless_the_user_says(tmp_path: Path, monke
     outcomes = pipeline.execute(p, Cache(tmp_path / "cache"), jobs=2)
     assert {ran(o.path)["omp_wait_policy"] for o in outcomes} == {user or "PASSIVE"}
     assert os.environ.get("OMP_WAIT_POLICY") == user
+
+
+class Tally(pipeline.Reporter):
+    def __init__(self):
+        self.builds: list[int] = []
+        self.hits: list[bool] = []
+
+    def planned(self, builds: int) -> None:
+        self.builds.append(builds)
+
+    def done(self, step, outcome) -> None:
+        self.hits.append(outcome.hit)
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_run_says_how_many_steps_it_builds_before_the_first(tmp_path: Path, jobs: int) -> None:
+    p = plan()
+    first = pipeline.select(p, ["train shaft_in_hole flow/base seed 0"])
+    pipeline.execute(first, Cache(tmp_path / "cache"))
+    assert len(first.steps) == 3  # collect, convert, base's training: cached
+    heard = Tally()
+    pipeline.execute(p, Cache(tmp_path / "cache"), heard, jobs=jobs)
+    assert heard.builds == [len(p.steps) - 3]
+    assert heard.hits.count(False) == heard.builds[0]
+    again = Tally()
+    pipeline.execute(p, Cache(tmp_path / "cache"), again, jobs=jobs)
+    assert again.builds == [0] and again.hits == [True]
+
+
+def test_a_built_steps_line_says_how_far_the_run_is(capsys) -> None:
+    from craft_cli.console import StageConsole
+    from craft_cli.cache.store import Outcome
+
+    with StageConsole() as ui:
+        ui.progress("train x")
+        ui.finished("train x", Outcome(Path("/c/train/ab"), "ab" * 32, False, "train"), "3 of 12")
+        ui.finished("eval y", Outcome(Path("/c/eval/cd"), "cd" * 32, True, "eval"))
+    err = capsys.readouterr().err
+    assert "  built   train x  [train/abababababababab] in " in err and err.count("(3 of 12)") == 1
+    assert "  cached  eval y  [eval/cdcdcdcdcdcdcdcd]" in err

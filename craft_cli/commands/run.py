@@ -196,14 +196,24 @@ def parse_workers(values: list[str]) -> dict[str, int]:
 
 
 class _ConsoleReporter(pipeline.Reporter):
+    """The console's lines; a built step's says how far the run is ("(3 of 12)")."""
+
     def __init__(self, ui: Any):
         self.ui = ui
+        self.builds = 0
+        self.built = 0
+
+    def planned(self, builds: int) -> None:
+        self.builds = builds
 
     def progress(self, step: Any) -> Any:
         return self.ui.progress(step.id)
 
     def done(self, step: Any, outcome: Any) -> None:
-        self.ui.finished(step.id, outcome)
+        if not outcome.hit:
+            self.built += 1
+        tally = f"{self.built} of {self.builds}" if not outcome.hit and self.builds else ""
+        self.ui.finished(step.id, outcome, tally)
 
 
 def _parts(statuses: list[Any]) -> dict[str, dict[str, Any]]:
