@@ -169,8 +169,8 @@ def test_a_run_says_how_many_steps_it_builds_before_the_first(tmp_path: Path, jo
 
 
 def test_a_built_steps_line_says_how_far_the_run_is(capsys) -> None:
-    from craft_cli.console import StageConsole
     from craft_cli.cache.store import Outcome
+    from craft_cli.console import StageConsole
 
     with StageConsole() as ui:
         ui.progress("train x")
