@@ -65,7 +65,7 @@ class Slim:
 
     keep: tuple[str, ...] | None = None  # the files kept (relative paths); None: all but ...
     leave_out: tuple[str, ...] = ()  # ... the files under these directories
-    whole: bool = True  # whether what is kept is still the stage's output (a cache hit)
+    partial: bool = False  # True: what is kept is no longer the stage's output (no cache hit)
 
     def kept(self, rel: str) -> bool:
         if rel == MANIFEST:
@@ -76,7 +76,7 @@ class Slim:
 
 
 RESULTS = "eval"  # the stage whose artifacts are a run's results (the report's inputs)
-RECORD = Slim(keep=(), whole=False)  # the manifest alone: what was built, from what, how long
+RECORD = Slim(keep=(), partial=True)  # the manifest alone: what was built, from what, how long
 
 
 PER_STEP_LOG = "metrics.jsonl"  # a policy's log of every training step: its largest log
@@ -100,7 +100,7 @@ def slim(stage: str, lean: bool = False) -> Slim | None:
         return None
     if impl.makes_policy:
         logs = tuple(log for log in impl.logs({}) if not (lean and log == PER_STEP_LOG))
-        return Slim(keep=(*logs, "summary.json", "config.json"), whole=False)
+        return Slim(keep=(*logs, "summary.json", "config.json"), partial=True)
     return RECORD
 
 
@@ -111,7 +111,7 @@ def slim_manifest(manifest: Mapping[str, Any], lean: bool = False) -> dict[str, 
     rule = slim(str(manifest["stage"]), lean)
     if rule is None:
         raise BadInput(f"{manifest['stage']} artifacts are not packed")
-    return without(manifest, rule.kept, partial=not rule.whole)
+    return without(manifest, rule.kept, partial=rule.partial)
 
 
 def archive_path(bundle: Path, stage: str, key: str) -> Path:
