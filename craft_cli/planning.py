@@ -15,9 +15,9 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from craft_cli import pipeline
+from craft_cli import plans
 from craft_cli.cache.keys import compute_key, key_material
-from craft_cli.pipeline import (
+from craft_cli.plans import (
     Plan,
     StageLoader,
     Step,
@@ -41,15 +41,15 @@ def plan_recipe(recipe: Recipe, loader: StageLoader | None = None,
                 tasks: Mapping[str, Any] | None = _UNSET, beside: tuple[str, ...] = ()) -> Plan:
     """Expand a recipe into stage runs with their configs and keys; nothing runs.
 
-    ``loader`` maps a stage name to its :class:`Stage` (default: :func:`craft_cli.pipeline.load_stage`);
-    ``tasks`` is the task registry (default: :func:`craft_cli.pipeline.load_tasks`; None skips name checks);
+    ``loader`` maps a stage name to its :class:`Stage` (default: :func:`craft_cli.plans.load_stage`);
+    ``tasks`` is the task registry (default: :func:`craft_cli.plans.load_tasks`; None skips name checks);
     ``beside``: the tasks of a suite's other recipes (:func:`craft_cli.recipe_names.check_names`).
     Every config is built here, so a bad name or value fails before any work.
     """
     if tasks is _UNSET:
-        tasks = pipeline.load_tasks()
+        tasks = plans.load_tasks()
     check_names(recipe, tasks, beside)
-    loader = loader or pipeline.load_stage  # looked up here: a test may patch it
+    loader = loader or plans.load_stage  # looked up here: a test may patch it
     c, v, t, e, p = recipe.collect, recipe.convert, recipe.train, recipe.eval, recipe.pretrain
 
     def reads_features(variant: str, policy: str, extra: Mapping[str, Any]) -> bool:

@@ -37,7 +37,7 @@ Every table but ``[collect]`` is optional; singular and plural forms (``task``/`
 alternatives. A key that sets a stage config's field (``episodes``) is that field: its type,
 default and bounds are the config's (:mod:`stages.common.settings`), so a recipe and a command
 line mean the same thing; the tables' own keys (``tasks``, ``from_scratch``, ...) are declared
-below the same way. The expansion into stage runs lives in :mod:`craft_cli.pipeline`.
+below the same way. The expansion into stage runs lives in :mod:`craft_cli.planning`.
 """
 
 from __future__ import annotations

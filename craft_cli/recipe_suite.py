@@ -33,8 +33,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from craft_cli import planning
-from craft_cli.pipeline import Plan, StageLoader, Step, make_config
+from craft_cli import planning, plans
+from craft_cli.plans import Plan, StageLoader, Step, make_config
 from craft_cli.recipe import (
     TABLES,
     Recipe,
@@ -185,7 +185,7 @@ def plan(loaded: Recipe | Suite, loader: StageLoader | None = None, **kw: Any) -
             by_id[new] = by_key[(step.stage, step.key)] = step
         results += [renamed[r] for r in sub.final.inputs["results"]]
     if "report" not in impls:
-        impls["report"] = (loader or planning.pipeline.load_stage)("report")
+        impls["report"] = (loader or plans.load_stage)("report")
     report = Step(f"report {loaded.name}", "report", make_config(
         impls["report"], loaded.report.values, loaded.report.options,
         f"recipe {loaded.source}: [report]"), inputs={"results": list(dict.fromkeys(results))})

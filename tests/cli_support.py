@@ -11,7 +11,7 @@ from types import SimpleNamespace
 from faults_support import fake_stage
 from typer.testing import CliRunner
 
-from craft_cli import pipeline
+from craft_cli import plans
 from craft_cli.app import app
 from stages.common.stage import Stage
 from stages.pretrain import PretrainConfig  # the real ones: every setting is an option
@@ -114,8 +114,8 @@ def install_fake_stages(monkeypatch, tmp_path: Path) -> Calls:
     """The fake stages and tasks in place of the real ones, a cache in tmp_path (the ``calls``
     fixture of conftest.py)."""
     calls = Calls()
-    monkeypatch.setattr(pipeline, "load_stage", fake_stages(calls))
-    monkeypatch.setattr(pipeline, "load_tasks", lambda: TASKS)
+    monkeypatch.setattr(plans, "load_stage", fake_stages(calls))
+    monkeypatch.setattr(plans, "load_tasks", lambda: TASKS)
     monkeypatch.setenv("CRAFT_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.chdir(tmp_path)
     return calls

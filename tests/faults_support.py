@@ -67,7 +67,7 @@ def fake_stage(name: str, run, config_cls: type = AnyConfig) -> Stage:
 
 
 def fake_loader(calls: list):
-    """A stage loader for ``craft_cli.pipeline`` whose stages record (stage, runtime)."""
+    """A stage loader for ``craft_cli.plans`` whose stages record (stage, runtime)."""
 
     def load(name: str) -> Stage:
         def run(config, inputs, out_dir: Path, progress=None, **runtime) -> Path:

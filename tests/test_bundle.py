@@ -17,7 +17,7 @@ import pytest
 from faults_support import fake_stage
 from test_pipeline import RECIPE, craft
 
-from craft_cli import pipeline, planning
+from craft_cli import pipeline, planning, plans
 from craft_cli.cache import bundle
 from craft_cli.cache.artifacts import resolve_artifact
 from craft_cli.cache.files import hash_tree
@@ -58,11 +58,11 @@ def loader(name: str) -> Stage:
                       fake_run(name, out_dir))
 
 
-def fake_plan() -> pipeline.Plan:
+def fake_plan() -> plans.Plan:
     return planning.plan_recipe(parse_recipe(FAKE_RECIPE, "b.toml"), loader, None)
 
 
-def built(tmp_path: Path) -> tuple[pipeline.Plan, dict[str, Path]]:
+def built(tmp_path: Path) -> tuple[plans.Plan, dict[str, Path]]:
     """The fake recipe run into a cache: its plan and each stage's artifact."""
     plan = fake_plan()
     outcomes = pipeline.execute(plan, Cache(tmp_path / "cache"))

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from cli_support import COMMANDS, RECIPE, ROOT, Calls, craft, fake_stages, last_line  # noqa: F401
 
-from craft_cli import pipeline, planning
+from craft_cli import planning, plans
 
 # --------------------------------------------------------------------------------------------
 # stage commands over fake stages
@@ -81,7 +81,7 @@ def test_wrong_artifact_kind_exits_2(calls: Calls) -> None:
 
 
 def test_a_failing_stage_exits_1_and_leaves_no_artifact(monkeypatch, calls: Calls) -> None:
-    monkeypatch.setattr(pipeline, "load_stage", fake_stages(calls, fail="collect"))
+    monkeypatch.setattr(plans, "load_stage", fake_stages(calls, fail="collect"))
     result = craft("collect", "peg")
     assert result.exit_code == 1
     assert result.stderr.startswith("error: stage collect failed: RuntimeError: collect broke")

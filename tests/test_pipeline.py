@@ -199,8 +199,10 @@ def test_a_pretrain_table_fine_tunes_from_the_base_model(tiny, tmp_path):
     assert out.returncode == 0, out.stderr
     steps = {s["stage"]: s for s in json.loads(out.stdout.strip().splitlines()[-1])["steps"]}
     before = {s["stage"]: s for s in first["steps"]}
-    for stage in ("collect", "convert"):  # the same data as the tiny run (cached unless an
-        assert steps[stage]["artifact"] == before[stage]["artifact"]  # earlier test altered it)
+    # the same data as the tiny run: its dataset (cached unless an earlier test altered it),
+    # and the demonstrations only where the dataset was rebuilt (a cached one reads nothing)
+    assert steps["convert"]["artifact"] == before["convert"]["artifact"]
+    assert steps.get("collect", before["collect"])["artifact"] == before["collect"]["artifact"]
     assert not steps["pretrain"]["hit"] and not steps["train"]["hit"]
     config = json.loads((Path(steps["train"]["artifact"]) / "config.json").read_text())
     assert config["base"]  # the digest of the pretrain checkpoint it started from

@@ -13,8 +13,8 @@ from stages.common.errors import BadInput
 
 
 def test_pretrain_table_adds_a_base_per_policy_that_training_starts_from() -> None:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     text = """
 [collect]
@@ -45,8 +45,8 @@ steps = 3
 
 
 def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     text = MINIMAL + ('[collect.options]\n[eval]\nsplits = ["eval", "train", "valid"]\n'
                       'trials = 3\nseed = 3000\n')
@@ -63,8 +63,8 @@ def test_eval_splits_add_rollouts_on_the_demonstrations_scenes() -> None:
 
 def test_the_default_rate_written_out_gives_the_same_keys() -> None:
     """`rate = 20` (the default) sets the demos' command rate; convert takes theirs."""
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     plain = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"')
     keys = [[(s.id, s.key) for s in plan_recipe(parse(text), loader=load_stage, tasks=None).steps
@@ -76,8 +76,8 @@ def test_the_default_rate_written_out_gives_the_same_keys() -> None:
 
 
 def test_a_fine_tune_takes_its_base_s_shapes_and_a_run_may_pretrain_its_own() -> None:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     text = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"') + """
 [pretrain]
@@ -126,8 +126,8 @@ encoder = "frozen"
 
 
 def test_runs_train_each_setting_and_snapshots_add_the_learning_curve() -> None:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     text = MINIMAL.replace('task = "peg"', 'task = "shaft_in_hole"') + """
 [train]
@@ -167,8 +167,8 @@ trials = 2
 
 
 def test_a_pretraining_corpus_is_collected_apart_over_every_variant() -> None:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     registry = {"usb_insertion": SimpleNamespace(variants=("nominal", "ood-task")),
                 "shaft_in_hole": SimpleNamespace(variants=("nominal",))}
@@ -194,8 +194,8 @@ steps = 5
 
 
 def test_a_frozen_encoder_plans_one_feature_cache_per_task_and_backbone() -> None:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     text = """
 [collect]
@@ -223,8 +223,8 @@ encoder = "frozen"
 
 def test_workers_given_to_a_run_change_its_runtime_and_no_key() -> None:
     from craft_cli.commands.run import parse_workers
-    from craft_cli.pipeline import load_stage, with_workers
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage, with_workers
 
     text = """
 [collect]

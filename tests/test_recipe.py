@@ -46,8 +46,8 @@ def test_quickstart_loads_and_has_a_plain_steps_line() -> None:
 
 def test_defaults_are_the_stage_configs() -> None:
     """A recipe holds what it sets; every other field is its config's default (one source)."""
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
     from stages.collect import CollectConfig
     from stages.convert import ConvertConfig
     from stages.evaluate import EvalConfig
@@ -181,8 +181,8 @@ def test_per_variant_tables_name_the_bad_entry(body: str, expected: str) -> None
 
 
 def test_per_task_overrides_of_seeds_and_corpus() -> None:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     text = """
 [collect]

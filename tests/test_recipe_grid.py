@@ -24,8 +24,8 @@ grid_variants = ["craft"]
 
 
 def _trains(text: str) -> list:
-    from craft_cli.pipeline import load_stage
     from craft_cli.planning import plan_recipe
+    from craft_cli.plans import load_stage
 
     plan = plan_recipe(parse(text), loader=load_stage, tasks=None)
     return [s for s in plan.steps if s.stage == "train"]

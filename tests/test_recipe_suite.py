@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from craft_cli import recipe_suite
-from craft_cli.pipeline import load_stage
 from craft_cli.planning import plan_recipe
+from craft_cli.plans import load_stage
 from craft_cli.recipe import load_recipe, parse_recipe
 from craft_cli.recipe_suite import Suite, overlay
 from stages.common.errors import BadInput

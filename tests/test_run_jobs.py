@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from faults_support import fake_stage
 
-from craft_cli import pipeline, planning
+from craft_cli import pipeline, planning, plans
 from craft_cli.cache.store import Cache
 from craft_cli.recipe import parse_recipe
 from stages.common.errors import BadInput
@@ -51,7 +51,7 @@ def loader(name: str) -> Stage:
     return fake_stage(name, fake)
 
 
-def plan(steps: int = 5) -> pipeline.Plan:
+def plan(steps: int = 5) -> plans.Plan:
     return planning.plan_recipe(parse_recipe(RECIPE.format(steps=steps), "j.toml"), loader, None)
 
 
@@ -67,7 +67,7 @@ def test_steps_build_side_by_side_once_what_they_read_is_built(tmp_path: Path) -
     assert os.getpid() not in {r["pid"] for r in runs.values()}  # each in a worker
     by_id = {s.id: s for s in p.steps}
     for sid, r in runs.items():  # a step starts after what it reads has been built
-        for ref in pipeline._input_ids(by_id[sid]):
+        for ref in plans.input_ids(by_id[sid]):
             assert r["start"] >= runs[ref]["end"]
     edges = sorted([(r["start"], 1) for r in runs.values()] + [(r["end"], -1)
                                                                  for r in runs.values()])
@@ -156,7 +156,7 @@ class Tally(pipeline.Reporter):
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_a_run_says_how_many_steps_it_builds_before_the_first(tmp_path: Path, jobs: int) -> None:
     p = plan()
-    first = pipeline.select(p, ["train shaft_in_hole flow/base seed 0"])
+    first = plans.select(p, ["train shaft_in_hole flow/base seed 0"])
     pipeline.execute(first, Cache(tmp_path / "cache"))
     assert len(first.steps) == 3  # collect, convert, base's training: cached
     heard = Tally()

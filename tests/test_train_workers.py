@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from faults_support import fake_stage
 
-from craft_cli import pipeline, planning
+from craft_cli import pipeline, planning, plans
 from craft_cli.cache.store import Cache
 from craft_cli.recipe import parse_recipe
 from stages.common.errors import BadInput
@@ -81,7 +81,7 @@ def loader(name: str) -> Stage:
     return fake_stage(name, fake_train if name == "train" else fake_other)
 
 
-def plan(workers: int, steps: int = 5) -> pipeline.Plan:
+def plan(workers: int, steps: int = 5) -> plans.Plan:
     recipe = parse_recipe(RECIPE.format(workers=workers, steps=steps), "w.toml")
     return planning.plan_recipe(recipe, loader, None)
 

@@ -22,7 +22,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
-from craft_cli import pipeline
+from craft_cli import plans
 from craft_cli.cache.artifacts import (  # noqa: F401  (resolve_artifact: the commands')
     DEFAULT_CACHE_DIR,
     resolve_artifact,
@@ -199,8 +199,8 @@ def run_stage(opts: Options, stage: str, values: dict[str, Any], inputs: dict[st
     it first)."""
     from craft_cli.console import StageConsole
 
-    impl = pipeline.load_stage(stage)
-    config = pipeline.make_config(impl, values)
+    impl = plans.load_stage(stage)
+    config = plans.make_config(impl, values)
     cache = open_cache(opts)
     with StageConsole() as ui:
         cache.log = ui.note
@@ -233,7 +233,7 @@ def emit(opts: Options, outcome: Outcome, extra: dict[str, Any] | None = None) -
 def registry_task(name: str) -> Any:
     """The registry's task ``name`` (UnknownName lists those that exist)."""
 
-    registry = pipeline.load_tasks()
+    registry = plans.load_tasks()
     if name not in registry:
         raise UnknownName("task", name, registry)
     return registry[name]

@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
-from craft_cli import pipeline, recipe_suite
+from craft_cli import pipeline, plans, recipe_suite
 from craft_cli.cache.files import KEY_PREFIX_LEN, busy_seconds
 from craft_cli.commands.common import (
     CacheDirOpt,
@@ -144,10 +144,10 @@ def run(
     loaded = recipe_suite.load(recipe)
     plan = recipe_suite.plan(loaded)
     if workers:
-        plan = pipeline.with_workers(plan, parse_workers(workers))
+        plan = plans.with_workers(plan, parse_workers(workers))
     planned = len(plan.steps)
     if only:
-        plan = pipeline.select(plan, only)
+        plan = plans.select(plan, only)
         if out is not None and plan.final.stage != "report":
             raise BadInput("--out copies the report, and --only leaves the report out: add "
                            "--only report, or drop --out")

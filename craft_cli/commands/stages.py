@@ -14,7 +14,7 @@ from typing import Annotated, Any
 
 import typer
 
-from craft_cli import pipeline
+from craft_cli import plans
 from craft_cli.cache.files import ContentDir, read_manifest
 from craft_cli.cache.store import Cache
 from craft_cli.commands.common import (
@@ -173,7 +173,7 @@ def convert(
         pairs = robomimic.parse_map(obs_map)
     values = {**settings, "obs_map": [f"{k}={v}" for k, v in pairs.items()] or None}
     # refused before any work: a bad setting, a source craft cannot import (demo and key named)
-    config = pipeline.make_config(pipeline.load_stage("convert"), values)
+    config = plans.make_config(plans.load_stage("convert"), values)
     if from_ == "lerobot":
         from stages.data.interop import lerobot_import  # pyarrow, av: only for a LeRobot directory
 
@@ -332,7 +332,7 @@ def evaluate(
     variant = settings["variant"]
     check_task_variant(spec, variant)
     settings = {**settings, "task": task,
-                "trials": settings["trials"] or pipeline.default_trials({task: spec}, task, variant)}
+                "trials": settings["trials"] or plans.default_trials({task: spec}, task, variant)}
     outcome = run_stage(opts, "eval", settings, {"checkpoint": path},
                          f"eval {task} @ {variant}", verify_inputs, **Runtime(**runtime).kwargs())
     emit(opts, outcome)

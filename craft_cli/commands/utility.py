@@ -16,7 +16,7 @@ from typing import Annotated, Any
 
 import typer
 
-from craft_cli import pipeline
+from craft_cli import plans
 from craft_cli.cache.files import KEY_PREFIX_LEN, is_whole, read_manifest
 from craft_cli.cache.store import Cache
 from craft_cli.commands.common import (
@@ -282,7 +282,7 @@ def tasks(
     from craft_cli.console import stdout_table
 
     opts = merge_options(ctx, cache_dir, json_, verbose)
-    registry = pipeline.load_tasks()
+    registry = plans.load_tasks()
     items = [registry[name] for name in sorted(registry)]
     if opts.json:
         typer.echo(json.dumps({"tasks": [
