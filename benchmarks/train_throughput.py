@@ -18,6 +18,8 @@ little from a second thread while the convolutions do, so ``--threads 2`` shows 
 Without --dataset it writes a synthetic one (the tests' generator) of --demos demos at
 --image-size px. The frozen runs start from a base pretrained for a few steps on that dataset
 (its weights do not change the cost). The first steps of each run are dropped as warm-up.
+A variant that blurs the images its encoder learns from (``--variant factr``) has only the
+image row: it cannot run on frozen features.
 ``--json``: ``{"backbones": {policy: {"image_samples_per_s": x, "feature_samples_per_s": y,
 "ratio": y / x}}, ...}``.
 """
@@ -67,7 +69,11 @@ def main() -> None:
     args = parser.parse_args()
 
     from stages.policy.trainer import resolve_device
+    from stages.policy.variants import get_variant
     from stages.train import TrainConfig, run
+
+    # a variant that blurs the images its encoder learns from (factr) has no frozen row
+    modes = ("train",) if get_variant(args.variant).blur else ("train", "frozen")
 
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset
@@ -88,12 +94,13 @@ def main() -> None:
         if args.d_model is not None:  # the head's width: the base's and the fine-tune's
             arch["d_model"] = args.d_model
         speed = {"precision": args.precision} if args.precision else {}
-        base, features = _frozen_inputs(dataset, Path(tmp), embeddings, args, arch)
+        base, features = (_frozen_inputs(dataset, Path(tmp), embeddings, args, arch)
+                          if "frozen" in modes else ({}, {}))
         rows = []
         for policy in args.policies.split(","):
-            runs: dict[str, list[dict]] = {"train": [], "frozen": []}
+            runs: dict[str, list[dict]] = {mode: [] for mode in modes}
             for repeat in range(args.repeats):
-                for mode in ("train", "frozen"):
+                for mode in modes:
                     config = TrainConfig(policy=policy, variant=args.variant, steps=args.steps,
                                          batch_size=args.batch_size, chunk=args.chunk,
                                          checkpoints=1, reliance_windows=2, encoder=mode,
@@ -128,14 +135,7 @@ def main() -> None:
             "image_size": info.image_size, "timed_steps": len(timed),
             "cnn_width": config.cnn_width, "keypoint_stride": config.keypoint_stride,
             "d_model": config.d_model, "precision": config.precision,
-            "backbones": {r["policy"]: {
-                "image_samples_per_s": round(r["train"]["samples_per_s"], 2),
-                "feature_samples_per_s": round(r["frozen"]["samples_per_s"], 2),
-                "ratio": round(r["frozen"]["samples_per_s"] / r["train"]["samples_per_s"], 2),
-                "image_ms_per_step": [round(x, 1) for x in r["train"]["ms_range"]],
-                "feature_ms_per_step": [round(x, 1) for x in r["frozen"]["ms_range"]],
-                "image_data_share": round(r["train"]["data_share"], 3),
-                "feature_data_share": round(r["frozen"]["data_share"], 3)} for r in rows}}))
+            "backbones": {r["policy"]: _json_row(r) for r in rows}}))
         return
     print(f"device {device}, variant {args.variant}, batch {args.batch_size}, chunk "
           f"{args.chunk}, {info.image_size} px images, encoders of width {config.cnn_width} "
@@ -146,13 +146,25 @@ def main() -> None:
     print(f"{'backbone':<10} {'encoder':<8} {'params':>9} {'samples/s':>10} {'data %':>7} "
           f"{'ms/step':>8} {'range':>13} {'ratio':>6}")
     for r in rows:
-        for encoder in ("train", "frozen"):
+        for encoder in modes:
             x = r[encoder]
             ratio = x["samples_per_s"] / r["train"]["samples_per_s"]
             spread = f"{x['ms_range'][0]:.1f}–{x['ms_range'][1]:.1f}"
             print(f"{r['policy']:<10} {encoder:<8} {x['params']:>9,} {x['samples_per_s']:>10.1f} "
                   f"{100 * x['data_share']:>7.1f} {x['ms_per_step']:>8.1f} {spread:>13} "
                   f"{ratio:>6.1f}")
+
+
+def _json_row(r: dict) -> dict:
+    out = {"image_samples_per_s": round(r["train"]["samples_per_s"], 2),
+           "image_ms_per_step": [round(x, 1) for x in r["train"]["ms_range"]],
+           "image_data_share": round(r["train"]["data_share"], 3)}
+    if "frozen" in r:
+        out.update(feature_samples_per_s=round(r["frozen"]["samples_per_s"], 2),
+                   ratio=round(r["frozen"]["samples_per_s"] / r["train"]["samples_per_s"], 2),
+                   feature_ms_per_step=[round(x, 1) for x in r["frozen"]["ms_range"]],
+                   feature_data_share=round(r["frozen"]["data_share"], 3))
+    return out
 
 
 def _frozen_inputs(dataset: Path, tmp: Path, embeddings, args,

@@ -4,6 +4,7 @@ and bad input in a real subprocess: test_cli_help.py."""
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 
 import pytest
@@ -154,6 +155,7 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
     assert "of CPU time" in craft("run", "r.toml", "--dry-run").stdout  # each build's, kept
     assert all(s["cpu_s"] is not None for s in json.loads(dry.stdout)["steps"])
     assert json.loads(dry.stdout)["built_busy_s"] > 0
+    assert json.loads(dry.stdout)["estimate"]["cpu_s"] == 0  # nothing left to cost
 
     Path("r.toml").write_text(RECIPE.replace("steps = 5", "steps = 6"))
     dry = json.loads(craft("run", "r.toml", "--dry-run", "--json").stdout)
@@ -165,11 +167,25 @@ def test_run_is_cached_and_reruns_exactly_what_is_downstream(calls: Calls) -> No
     table = craft("run", "r.toml", "--dry-run")
     assert "config changed: steps" in table.stdout and calls == []
     assert last_line(table.stdout) == dry["artifact"]
+    # every step that would run has a new key and no cached like (craft_cli.estimate)
+    assert "the 5 that would run: no cached stage is like any of them" in table.stdout
+    assert sum(map(len, dry["estimate"]["unknown"].values())) == 5
 
     third = craft("run", "r.toml")
     assert third.exit_code == 0
     assert calls.stages() == ["train", "eval", "train", "eval", "report"]
     assert last_line(third.stdout) == dry["artifact"] != str(report)
+
+    # a second seed: its trainings and evaluations are costed at the first seed's rates
+    Path("r.toml").write_text(RECIPE.replace("steps = 5", "steps = 6\nseeds = [0, 1]"))
+    dry = json.loads(craft("run", "r.toml", "--dry-run", "--json").stdout)
+    cpu = {s["id"]: s["cpu_s"] for s in dry["steps"]}
+    left = {s["id"]: s["estimate_s"] for s in dry["steps"] if s["runs"]}
+    assert left["train peg flow/craft seed 1"] == pytest.approx(
+        statistics.median([cpu["train peg flow/craft seed 0"], cpu["train peg flow/base seed 0"]]))
+    assert dry["estimate"]["costed"] == {"train": 2, "eval": 2}
+    assert dry["estimate"]["unknown"] == {"report": ["report tiny"]}
+    assert "the 5 that would run: about " in craft("run", "r.toml", "--dry-run").stdout
 
 
 def test_run_workers_override_the_recipes_and_build_the_same_artifacts(calls: Calls) -> None:

@@ -13,7 +13,9 @@ work or while stopped; "(n of m)" where only n of the m built stages recorded it
 before it was kept having none). A last row sums the run. A step counts as built where the cache holds its
 record: a hit, or a step skipped because what reads it is cached, whose manifest a bundle kept
 (`craft cache pack`). Stages not built yet count in "planned" only, so the table of an
-unfinished run says how much is left.
+unfinished run says how much is left; where the dry run costed them (``estimate_s``,
+``craft_cli.estimate``: the CPU time of the cached stages like them), a last column sums that
+estimate: "~6.2 h (40 of 45)" where 5 of the 45 a run would build have nothing cached alike.
 """
 
 from __future__ import annotations
@@ -44,12 +46,12 @@ def group_of(step: dict[str, Any], by: str) -> str:
     return {"part": part, "stage": step["stage"], "both": f"{part} · {step['stage']}"}[by]
 
 
-Row = tuple[str, int, int, float, float, float, int]
+Row = tuple[str, int, int, float, float, float, int, int, float, int]
 
 
 def rows(steps: list[dict[str, Any]], by: str) -> list[Row]:
-    """(group, built, planned, stage s, wall s, CPU s, built with a CPU time) per group in the
-    plan's order, then the total."""
+    """(group, built, planned, stage s, wall s, CPU s, built with a CPU time, to build, their
+    estimated CPU s, those costed) per group in the plan's order, then the total."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for s in steps:
         groups.setdefault(group_of(s, by), []).append(s)
@@ -57,9 +59,11 @@ def rows(steps: list[dict[str, Any]], by: str) -> list[Row]:
     def row(name: str, members: list[dict[str, Any]]) -> Row:
         built = [s for s in members if s.get("wall_s") is not None]  # a hit, or its record
         cpu = [float(s["cpu_s"]) for s in built if s.get("cpu_s") is not None]
+        left = [s for s in members if s.get("runs")]
+        costed = [float(s["estimate_s"]) for s in left if s.get("estimate_s") is not None]
         return (name, len(built), len(members), sum(float(s["wall_s"]) for s in built),
                 busy_seconds(tuple(s["span"]) for s in built if s.get("span")), sum(cpu),
-                len(cpu))
+                len(cpu), len(left), sum(costed), len(costed))
     return [*(row(n, m) for n, m in groups.items()), row("all", steps)]
 
 
@@ -75,14 +79,18 @@ def _duration(seconds: float) -> str:
 
 def markdown(table: list[Row], by: str) -> str:
     head = {"part": "part", "stage": "stage", "both": "part · stage"}[by]
-    out = [f"| {head} | stages built / planned | stage time | wall time | CPU time |",
-           "|---|---|---|---|---|"]
-    for name, built, planned, stage_s, wall_s, cpu_s, with_cpu in table:
+    estimated = any(row[9] for row in table)  # a dry run that costed what is left
+    out = [f"| {head} | stages built / planned | stage time | wall time | CPU time |"
+           + (" left: estimated CPU |" if estimated else ""),
+           "|---|---|---|---|---|" + ("---|" if estimated else "")]
+    for name, built, planned, stage_s, wall_s, cpu_s, with_cpu, left, est_s, costed in table:
         label = f"**{name}**" if name == "all" else name
         cpu = "—" if not with_cpu else _duration(cpu_s) + (
             f" ({with_cpu} of {built})" if with_cpu < built else "")
+        more = "" if not estimated else " — |" if not costed else (
+            f" ~{_duration(est_s)}" + (f" ({costed} of {left})" if costed < left else "") + " |")
         out.append(f"| {label} | {built} / {planned} | {_duration(stage_s)} | "
-                   f"{_duration(wall_s)} | {cpu} |")
+                   f"{_duration(wall_s)} | {cpu} |{more}")
     return "\n".join(out)
 
 

@@ -231,10 +231,29 @@ def _parts(statuses: list[Any]) -> dict[str, dict[str, Any]]:
     return parts
 
 
+def _estimate_line(left: Any, misses: int) -> str:
+    """The dry run's line on what the stages that would run will cost (craft_cli.estimate)."""
+    from craft_cli.console import duration
+
+    if not left.per_step:
+        return (f"the {misses} that would run: no cached stage is like any of them, so no "
+                "estimate of their cost")
+    parts = ", ".join(f"{stage} {left.steps[stage]} ~{duration(s)}"
+                      for stage, s in left.cpu_s.items())
+    apart = "" if not left.unknown else (
+        f"; {sum(map(len, left.unknown.values()))} with none cached alike, not counted ("
+        + ", ".join(f"{stage} {len(ids)}" for stage, ids in left.unknown.items()) + ")")
+    return (f"the {misses} that would run: about {duration(left.total_s)} of CPU time at the "
+            f"rates of the cached stages like them ({parts}){apart}; an estimate, not a "
+            "measurement (craft_cli/estimate.py)")
+
+
 def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) -> None:
     from craft_cli.console import duration, stdout_table
+    from craft_cli.estimate import estimate
 
     final = statuses[-1]
+    left = estimate(statuses)
     built: dict[str, list[float]] = {}  # stage -> the build times of its cached steps
     for s in statuses:
         if s.wall_s is not None:
@@ -249,11 +268,12 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
                                           "artifact": str(s.path),
                                           "wall_s": s.wall_s, "cpu_s": s.cpu_s,
                                           "span": list(s.span) if s.span else None,
+                                          "estimate_s": left.per_step.get(s.step.id),
                                           **({"part": s.step.part} if s.step.part else {})}
                                          for s in statuses],
                                "built_wall_s": {stage: sum(v) for stage, v in built.items()},
                                "built_busy_s": busy, "planned": planned,
-                               "parts": _parts(statuses),
+                               "parts": _parts(statuses), "estimate": left.as_json(),
                                "artifact": str(final.path)}))
         return
     rows = [[s.step.stage, s.step.id, s.step.key[:KEY_PREFIX_LEN],
@@ -281,4 +301,6 @@ def _print_dry_run(opts: Options, plan: Any, statuses: list[Any], planned: int) 
         typer.echo(f"the cached ones took {duration(total)} of stage time (summed: {parts}) "
                    f"and {duration(busy)} of wall time (their builds' intervals merged)"
                    f"{cpu_note}")
+    if misses:
+        typer.echo(_estimate_line(left, misses))
     typer.echo(str(final.path))
