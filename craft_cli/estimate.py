@@ -3,7 +3,8 @@
 Each step has an amount of work (a training's or a pretraining's steps, an evaluation's
 trials, a collection's episodes; one for the other stages) and a kind, from the finest to the
 coarsest (a training: its task, backbone, whether its encoder learns and whether it blurs its
-images; then the same without the task; an evaluation: its task and backbone, then its task).
+images; then the same without the task; an evaluation: its task and backbone, then its task,
+an evaluation's cost being mostly its task's simulation; another stage: its task, then any).
 A step to build is costed at the median CPU
 seconds per unit of work of the cached steps of its finest kind that has any (their manifests'
 ``cpu_s``; the build time where a stage was built before CPU time was kept), times its own
@@ -38,9 +39,8 @@ def _task(step: Step, by_id: dict[str, Step]) -> str:
         task = getattr(s.config, "task", None)
         if task:
             return str(task)
-        todo += [by_id[i] for i in input_ids(s) if i in by_id]
-        if s.stage == "pretrain":
-            return ""
+        if s.stage != "pretrain":  # a base (a fine-tune's too) reads every task's corpus
+            todo += [by_id[i] for i in input_ids(s) if i in by_id]
     return ""
 
 
@@ -64,7 +64,7 @@ def kinds(step: Step, by_id: dict[str, Step]) -> list[Kind]:
         policy = str(getattr(checkpoint.config, "policy", "")) if checkpoint else ""
         task = _task(step, by_id)
         return [(stage, task, policy), (stage, task)]
-    return [(stage, _task(step, by_id))]
+    return [(stage, _task(step, by_id)), (stage,)]
 
 
 @dataclass

@@ -35,10 +35,13 @@ def plan() -> dict[str, Step]:
     def train(task: str, policy: str, variant: str, seed: int, steps: int,
               encoder: str = "frozen") -> Step:
         return step(f"train {task} {policy}/{variant} seed {seed}", "train",
-                    {"dataset": f"convert {task}"}, policy=policy, variant=variant,
-                    encoder=encoder, steps=steps)
+                    {"dataset": f"convert {task}", "base": f"pretrain {policy}"},
+                    policy=policy, variant=variant, encoder=encoder, steps=steps)
 
-    steps = [*collect.values(), *convert.values(),
+    # a base pretrained on every task's corpus (its inputs first: it names no one task)
+    pretrain = [step(f"pretrain {p}", "pretrain", {"datasets": ["convert usb", "convert shaft"]},
+                     policy=p, variant="base", encoder="train", steps=100) for p in ("flow", "act")]
+    steps = [*collect.values(), *convert.values(), *pretrain,
              train("shaft", "flow", "base", 0, 1000), train("shaft", "flow", "base", 1, 1000),
              train("shaft", "flow", "base", 2, 1000), train("shaft", "flow", "craft", 0, 2000),
              train("usb", "flow", "base", 0, 3000), train("shaft", "act", "factr", 0, 1000,
@@ -53,6 +56,8 @@ def test_work_and_kinds_come_from_the_configs() -> None:
     assert work(by_id["train shaft flow/craft seed 0"]) == 2000
     assert work(by_id["eval usb"]) == 10 and work(by_id["collect usb"]) == 50
     assert work(by_id["convert usb"]) == 1
+    assert kinds(by_id["pretrain flow"], by_id)[0] == ("pretrain", "", "flow", "train", "")
+    assert kinds(by_id["convert usb"], by_id) == [("convert", "usb"), ("convert",)]
     assert kinds(by_id["train usb flow/base seed 0"], by_id) == [
         ("train", "usb", "flow", "frozen", ""), ("train", "flow", "frozen", "")]
     assert kinds(by_id["train shaft act/factr seed 0"], by_id)[-1] == ("train", "act", "train",
