@@ -50,7 +50,9 @@ def test_table_i_is_the_mean_over_tasks_of_the_paired_differences(tmp_path) -> N
     rows = {r[0]: r for r in claim_rows(paper_claims(_load(arts)))}
     # every claim has its row, those without paired trials said so
     assert list(rows) == ["Table I (flow)", "Table I (diffusion)", "Table II (flow, OOD)",
-                          "Table III (+VIB − base)", "Table III (CRAFT − +VIB)"]
+                          "Table III (+VIB − base)", "Table III (CRAFT − +VIB)",
+                          "the bottleneck over torque (flow)",
+                          "the bottleneck over torque (diffusion)"]
     assert rows["Table I (diffusion)"][7] == "cannot be told (no paired trials)"
     assert rows["Table I (flow)"][9] == "+35.4 pp: below the interval"
     out = tmp_path / "report"
@@ -65,6 +67,28 @@ def test_table_i_is_the_mean_over_tasks_of_the_paired_differences(tmp_path) -> N
     (found,) = [c for c in json.loads((out / "summary.json").read_text())["claims"]
                 if c["name"] == "Table I (flow)"]
     assert found["reading"] == "holds" and found["delta"] == 0.5
+
+
+def test_the_bottleneck_over_torque_is_read_beside_the_papers_claims(tmp_path) -> None:
+    """CRAFT − +force over every task with both: a reading of ours, no figure of the paper's
+    beside it (the paper has no +force row)."""
+    arts = []
+    for seed in (0, 1):
+        arts += [_result(tmp_path, f"uf{seed}", "force", seed, [1, 1, 1, 0], "usb_insertion"),
+                 _result(tmp_path, f"uc{seed}", "craft", seed, [0, 0, 1, 0], "usb_insertion"),
+                 _result(tmp_path, f"sf{seed}", "force", seed, [1, 0, 0, 0], "shaft_in_hole"),
+                 _result(tmp_path, f"sc{seed}", "craft", seed, [1, 0, 0, 0], "shaft_in_hole")]
+    (claim,) = [c for c in paper_claims(_load(arts))
+                if c.name == "the bottleneck over torque (flow)"]
+    assert (claim.a, claim.b, claim.delta) == ("craft", "force", -0.25)
+    assert claim.reading == "does not hold" and claim.paper is None
+    row = {r[0]: r for r in claim_rows([claim])}["the bottleneck over torque (flow)"]
+    assert row[8:] == ("— (no +force row)", "—")
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    (found,) = [c for c in json.loads((out / "summary.json").read_text())["claims"]
+                if c["name"] == "the bottleneck over torque (flow)"]
+    assert found["paper"] is None and found["reading"] == "does not hold"
 
 
 def test_table_ii_reads_the_papers_ood_cells_and_table_iii_its_ablation_tasks(tmp_path) -> None:

@@ -90,3 +90,19 @@ def test_craft_is_paired_with_factr_on_the_one_backbone_factr_trains(tmp_path) -
     report.run(report.ReportConfig(), {"results": arts}, out)
     assert "| shaft_in_hole | nominal | flow | craft − factr on act | 0, 1 | 8 |" in (
         out / "report.md").read_text()
+
+
+def test_craft_is_paired_with_force_the_bottleneck_over_torque_alone(tmp_path) -> None:
+    """CRAFT − force reads what the bottleneck adds to torque as proprioception (the paper has
+    no +force row: no claim beside it); +force − base, what torque adds."""
+    arts = [_result(tmp_path, "b0", "base", 0, [0, 0, 0, 1]),
+            _result(tmp_path, "f0", "force", 0, [1, 1, 0, 1]),
+            _result(tmp_path, "c0", "craft", 0, [1, 0, 0, 1])]
+    pairs = paired_comparisons(with_runs(load_result(a) for a in arts))
+    assert [(p.a, p.b, p.delta) for p in pairs] == [("craft", "base", 0.25),
+                                                     ("craft", "force", -0.25),
+                                                     ("force", "base", 0.5)]
+    out = tmp_path / "report"
+    report.run(report.ReportConfig(), {"results": arts}, out)
+    md = (out / "report.md").read_text()
+    assert "| shaft_in_hole | nominal | flow | craft − force | 0 | 4 |" in md

@@ -11,7 +11,10 @@ paper's own difference lies: inside the interval, above it or below it.
 - Table I: CRAFT − base on nominal trials, per backbone, over every task with both;
 - Table II: CRAFT − base, flow, over the paper's OOD cells (``PAPER_TABLE_II``) that ran;
 - Table III: +VIB − base and CRAFT − +VIB, flow, nominal, over the paper's ablation tasks
-  (``PAPER_TABLE_III_TASKS``) where any ran, else every task with both.
+  (``PAPER_TABLE_III_TASKS``) where any ran, else every task with both;
+- beside them, one the paper has no row for: CRAFT − +force (torque as proprioception without
+  the bottleneck, λ = 0), nominal, per backbone, over every task with both: what the
+  bottleneck's curriculum adds to torque.
 
 Where a task has several runs of the compared variant (a recipe's ``runs``), each gets a row
 of its own, the tasks with one run in every row.
@@ -46,7 +49,7 @@ class Claim:
     delta: float
     low: float
     high: float
-    paper: float  # the paper's difference, in [-1, 1]
+    paper: float | None  # the paper's difference, in [-1, 1]; None: no figure of the paper's
     paper_text: str
 
     @property
@@ -55,6 +58,8 @@ class Claim:
 
     @property
     def paper_size(self) -> str:
+        if self.paper is None:
+            return "—"
         if self.paper > self.high:
             return "above the interval"
         return "below the interval" if self.paper < self.low else "inside the interval"
@@ -68,7 +73,8 @@ class Claim:
         return (self.name, f"{self.a} − {self.b}" + (f" ({self.run})" if self.run else ""),
                 tasks, str(self.scenes), f"{100 * self.rate_a:.1f}% vs {100 * self.rate_b:.1f}%",
                 pp(self.delta), f"[{pp(self.low)}, {pp(self.high)}]", self.reading,
-                self.paper_text, f"{pp(self.paper)}: {self.paper_size}")
+                self.paper_text,
+                "—" if self.paper is None else f"{pp(self.paper)}: {self.paper_size}")
 
 
 HEADER = ("claim", "comparison", "cells", "scenes × seeds", "success", "Δ",
@@ -80,13 +86,14 @@ NOTE = ("Each of the paper's claims read over every task it covers: Δ is the me
         "holds 0); the last column says where the paper's own difference lies against the "
         "interval. Table I: every task with both; Table II: the paper's OOD cells; Table III: "
         "the paper's ablation tasks (usb_insertion, wipe_whiteboard, roll_plasticine) where any "
-        "ran, else every task with the three.")
+        "ran, else every task with the three. CRAFT − +force (every task with both) is not the "
+        "paper's: it reads what the bottleneck adds to torque as proprioception.")
 
 
-def _specs() -> list[tuple[str, str, str, str, float, str, str]]:
-    """(name, a, b, policy, the paper's Δ, its text, which cells: nominal | ood | ablation)
-    per claim."""
-    out: list[tuple[str, str, str, str, float, str, str]] = [
+def _specs() -> list[tuple[str, str, str, str, float | None, str, str]]:
+    """(name, a, b, policy, the paper's Δ (None: it has none), its text, which cells:
+    nominal | ood | ablation) per claim."""
+    out: list[tuple[str, str, str, str, float | None, str, str]] = [
         (f"Table I ({policy})", "craft", "base", policy, (after - before) / 100,
          f"{name} {before:.2f}% → {after:.2f}%", "nominal")
         for policy, (name, before, after) in PAPER_TABLE_I.items()]
@@ -97,6 +104,8 @@ def _specs() -> list[tuple[str, str, str, str, float, str, str]]:
         out.append((f"Table III ({'+VIB − base' if a == 'vib' else 'CRAFT − +VIB'})", a, b,
                     "flow", (PAPER_TABLE_III[a] - PAPER_TABLE_III[b]) / 100,
                     f"π0 {PAPER_TABLE_III[b]}% → {PAPER_TABLE_III[a]}%", "ablation"))
+    out += [(f"the bottleneck over torque ({policy})", "craft", "force", policy, None,
+             "— (no +force row)", "nominal") for policy in PAPER_TABLE_I]
     return out
 
 
@@ -145,7 +154,7 @@ def claim_rows(claims: list[Claim]) -> list[tuple[str, ...]]:
     for name, a, b, _, paper, paper_text, _ in _specs():  # in the paper's order
         rows += [c.row() for c in claims if c.name == name] or [
             (name, f"{a} − {b}", "—", "0", "—", "—", "—", "cannot be told (no paired trials)",
-             paper_text, f"{100 * paper:+.1f} pp")]
+             paper_text, "—" if paper is None else f"{100 * paper:+.1f} pp")]
     return rows
 
 

@@ -23,8 +23,10 @@ from stages.report.tables import PAPER_TABLE_I, PAPER_TABLE_II_AVG, PAPER_TABLE_
 
 BOOTSTRAP = 2000  # resamples of the scenes
 BOOTSTRAP_SEED = 0  # the bootstrap's own generator: the same report from the same results
+# (a, b): a − b. CRAFT − force: the bottleneck over torque alone (λ = 0), the limit of the
+# curriculum's weakest start; the paper has no +force row, so no claim of its stands beside it
 COMPARISONS = (("craft", "base"), ("vib", "base"), ("force", "base"), ("craft", "vib"),
-               ("craft", "factr"))
+               ("craft", "force"), ("craft", "factr"))
 # the paper's claim for a comparison on nominal trials, in points, from its Tables I and III
 PAPER_CLAIMS = {
     **{("craft", "base", policy): f"{after - before:+.1f} pp ({name}, Table I, 5 tasks)"
