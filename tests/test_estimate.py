@@ -85,3 +85,21 @@ def test_a_step_is_costed_at_the_median_rate_of_its_finest_kind_cached() -> None
     assert left.cpu_s == {"train": pytest.approx(1000.0)} and left.steps == {"train": 2}
     assert left.unknown == {"train": ["train shaft act/factr seed 0"], "eval": ["eval usb"]}
     assert left.as_json()["cpu_s"] == 1000.0
+
+
+def test_estimate_check_holds_out_the_last_builds_and_costs_them_from_the_others() -> None:
+    """tools/estimate_check.py: the latest builds taken as not built, their estimate against
+    the CPU time they took."""
+    from tools_support import load_tool
+
+    s = plan()
+    statuses = [StepStatus(s[f"train shaft flow/base seed {i}"], True, Path("/c"), "",
+                           100.0, (float(i), 100.0 + i), cpu_s=cpu)
+                for i, cpu in enumerate((100.0, 200.0, 300.0))]
+    statuses.append(StepStatus(s["eval shaft"], True, Path("/c"), "", 9.0, (5.0, 14.0),
+                               cpu_s=8.0))
+    since, per_stage, missing = load_tool("estimate_check").check(statuses, last=2)
+    # held out: seed 2's training (costed at the median of seeds 0 and 1: 150 s) and the eval,
+    # which nothing else is like
+    assert since == 2.0 and missing == 1
+    assert per_stage == {"train": (1, pytest.approx(150.0), 300.0)}
