@@ -44,11 +44,16 @@ def _task(step: Step, by_id: dict[str, Step]) -> str:
     return ""
 
 
+WORK = ("steps", "trials", "episodes")  # a config's count of what it does, where it has one
+
+
 def work(step: Step) -> float:
-    """The step's amount of work: training steps, trials, episodes; 1 for the others."""
-    amount = {"train": "steps", "pretrain": "steps", "eval": "trials",
-              "collect": "episodes"}.get(step.stage)
-    return float(max(int(getattr(step.config, amount, 0) or 0), 1)) if amount else 1.0
+    """The step's amount of work: its config's training steps, trials or episodes (the first
+    of :data:`WORK` it has); 1 for a stage whose config counts none."""
+    for name in WORK:
+        if hasattr(step.config, name):
+            return float(max(int(getattr(step.config, name) or 0), 1))
+    return 1.0
 
 
 def kinds(step: Step, by_id: dict[str, Step]) -> list[Kind]:
