@@ -73,9 +73,10 @@ def needed(plan: Plan, cache: Cache, found: Found | None = None) -> set[str]:
     return seen
 
 
-def status(plan: Plan, cache: Cache) -> list[StepStatus]:
-    """Hit or miss (and why) of every step, and whether a run would build it (a miss that
-    only cached steps read is skipped, :func:`needed`), without running anything."""
+def status(plan: Plan, cache: Cache, why: bool = True) -> list[StepStatus]:
+    """Hit or miss (and why: ``why``, else no reason) of every step, and whether a run would
+    build it (a miss that only cached steps read is skipped, :func:`needed`), without running
+    anything."""
     out = []
     found = Found(cache)
     visit = needed(plan, cache, found)
@@ -91,6 +92,8 @@ def status(plan: Plan, cache: Cache) -> list[StepStatus]:
             out.append(StepStatus(step, False, path, "not needed: what reads it is cached",
                                   *build_time(manifest), needed=False,
                                   cpu_s=cpu_time(manifest)))
+        elif not why:
+            out.append(StepStatus(step, False, cache.artifact_dir(step.stage, step.key), ""))
         else:
             note = functools.partial(resume_mod.work_note, plan.impls[step.stage],
                                      config=step.config)

@@ -9,6 +9,7 @@ import json
 import os
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from faults_support import fake_stage
@@ -179,3 +180,41 @@ def test_a_built_steps_line_says_how_far_the_run_is(capsys) -> None:
     err = capsys.readouterr().err
     assert "  built   train x  [train/abababababababab] in " in err and err.count("(3 of 12)") == 1
     assert "  cached  eval y  [eval/cdcdcdcdcdcdcdcd]" in err
+
+
+def test_a_built_steps_line_says_what_is_left_at_the_cached_stages_rates() -> None:
+    """`craft run`'s reporter: after each build, the estimated CPU time of the steps still to
+    build (craft_cli.estimate), and how many it could not cost; none left, no estimate."""
+    from craft_cli.cache.store import Outcome
+    from craft_cli.commands.run import _ConsoleReporter
+    from craft_cli.estimate import Estimate
+
+    lines: list[tuple[str, str]] = []
+    ui = SimpleNamespace(finished=lambda sid, outcome, tally="": lines.append((sid, tally)))
+    left = Estimate(per_step={"train a": 3600.0, "train b": 1800.0},
+                    unknown={"eval c": ["eval c"]})
+    reporter = _ConsoleReporter(ui, left)
+    reporter.planned(3)
+
+    def built(sid: str) -> None:
+        reporter.done(SimpleNamespace(id=sid), Outcome(Path("/c"), "k", False, "train"))
+
+    built("train a")
+    built("eval c")
+    built("train b")
+    assert lines == [("train a", "1 of 3, ~30 min 00 s of CPU left + 1 uncosted"),
+                     ("eval c", "2 of 3, ~30 min 00 s of CPU left"),
+                     ("train b", "3 of 3")]
+
+
+def test_status_without_reasons_has_the_same_hits_and_costs(tmp_path: Path) -> None:
+    """`craft run` asks the cache for its hits' costs only (the estimate's rates), not why
+    each miss misses: the same statuses, no reasons."""
+    p = plan()
+    pipeline.execute(plans.select(p, ["train shaft_in_hole flow/base seed 0"]),
+                     Cache(tmp_path / "cache"))
+    full = pipeline.status(p, Cache(tmp_path / "cache"))
+    quick = pipeline.status(p, Cache(tmp_path / "cache"), why=False)
+    assert [(s.hit, s.runs, s.wall_s, s.cpu_s) for s in quick] == [
+        (s.hit, s.runs, s.wall_s, s.cpu_s) for s in full]
+    assert any(s.reason for s in full) and not any(s.reason for s in quick)

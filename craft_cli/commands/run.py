@@ -156,11 +156,13 @@ def run(
         _print_dry_run(opts, plan, pipeline.status(plan, cache), planned)
         return
     from craft_cli.console import StageConsole
+    from craft_cli.estimate import estimate
 
+    left = estimate(pipeline.status(plan, cache, why=False))  # what each build may cost
     with StageConsole() as ui:
         cache.log = ui.note
-        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui), verify_inputs=verify_inputs,
-                                    jobs=jobs)
+        outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui, left),
+                                    verify_inputs=verify_inputs, jobs=jobs)
     final = outcomes[-1]
     by_key = {(o.stage, o.key) for o in outcomes}
     visited = [s for s in plan.steps if (s.stage, s.key) in by_key]  # the steps it needed
@@ -196,12 +198,16 @@ def parse_workers(values: list[str]) -> dict[str, int]:
 
 
 class _ConsoleReporter(pipeline.Reporter):
-    """The console's lines; a built step's says how far the run is ("(3 of 12)")."""
+    """The console's lines; a built step's says how far the run is ("(3 of 12)") and, where
+    ``left`` (craft_cli.estimate) costed the steps still to build, their CPU time ("~2 h 10 min
+    of CPU left", "+ 4 uncosted" for those with nothing cached alike)."""
 
-    def __init__(self, ui: Any):
+    def __init__(self, ui: Any, left: Any = None):
         self.ui = ui
         self.builds = 0
         self.built = 0
+        self.left = dict(left.per_step) if left is not None else {}
+        self.uncosted = {i for ids in left.unknown.values() for i in ids} if left else set()
 
     def planned(self, builds: int) -> None:
         self.builds = builds
@@ -210,9 +216,16 @@ class _ConsoleReporter(pipeline.Reporter):
         return self.ui.progress(step.id)
 
     def done(self, step: Any, outcome: Any) -> None:
+        from craft_cli.console import duration
+
         if not outcome.hit:
             self.built += 1
+        self.left.pop(step.id, None)
+        self.uncosted.discard(step.id)
         tally = f"{self.built} of {self.builds}" if not outcome.hit and self.builds else ""
+        if tally and self.built < self.builds and self.left:
+            tally += f", ~{duration(sum(self.left.values()))} of CPU left" + (
+                f" + {len(self.uncosted)} uncosted" if self.uncosted else "")
         self.ui.finished(step.id, outcome, tally)
 
 
