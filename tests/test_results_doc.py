@@ -28,6 +28,19 @@ REPORT = """# the report's own title
 
 ![torque traces](torque.png) and [the cells](cells.json), [a site](https://example.org),
 [a section](#table-i), [gone](missing.png)
+
+## Trials (every trial)
+
+| trial | success |
+|---|---|
+| 3000 | yes |
+| 3001 | no |
+
+- a note on trial 3001
+
+## Reading
+
+the end
 """
 
 
@@ -81,4 +94,19 @@ def test_a_page_it_cannot_rebuild_is_left_as_it_was(layout) -> None:
     page.write_text(before)
     with pytest.raises(SystemExit, match="not a dry run's JSON"):
         tool.main([str(report), str(page), "--plan", str(plan)])
+    assert page.read_text() == before
+
+
+def test_a_long_section_is_left_out_with_a_pointer_at_the_full_report(layout) -> None:
+    report, page, _ = layout
+    tool = load_tool("results_doc")
+    assert tool.main([str(report), str(page), "--leave-out", "Trials"]) == 0
+    body = page.read_text().split("\n---\n")[1]
+    assert "## Trials (every trial)" in body and "| 3000 | yes |" not in body
+    assert ("Left out here (3 rows and items): see the full report, [report.md](results/report.md)."
+            in body)
+    assert "## Reading\n\nthe end" in body and "](results/torque.png)" in body
+    before = page.read_text()
+    with pytest.raises(SystemExit, match="no section whose heading starts so"):
+        tool.main([str(report), str(page), "--leave-out", "Tables"])
     assert page.read_text() == before
