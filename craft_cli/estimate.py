@@ -5,10 +5,10 @@ trials, a collection's episodes; one for the other stages) and a kind, from the 
 coarsest (a training: its task, backbone, whether its encoder learns and whether it blurs its
 images; then the same without the task; an evaluation: its task and backbone, then its task,
 an evaluation's cost being mostly its task's simulation; another stage: its task, then any).
-A step to build is costed at the median CPU
-seconds per unit of work of the cached steps of its finest kind that has any (their manifests'
-``cpu_s``; the build time where a stage was built before CPU time was kept), times its own
-amount. A step of a kind none of whose like is cached is not costed, and counted apart.
+A step to build is costed at the median CPU seconds per unit of work of the cached steps of
+its finest kind that has any (their manifests' ``cpu_s``; the build time where a stage was
+built before CPU time was kept), times its own amount. A step of a kind none of whose like is
+cached is not costed, and counted apart.
 
 CPU time is what the stages compute: on C cores, a run with ``--jobs`` >= C that keeps them
 busy takes about CPU / C of wall time. The figure is an estimate from the rates of the cached
