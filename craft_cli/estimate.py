@@ -56,13 +56,20 @@ def work(step: Step) -> float:
     return 1.0
 
 
+def _blurs(config: Any) -> bool:
+    """Whether a training's variant blurs the images its encoder learns from (FACTR's)."""
+    from stages.policy.variants import VARIANTS
+
+    variant = VARIANTS.get(str(getattr(config, "variant", "")))
+    return bool(variant and variant.blur)
+
+
 def kinds(step: Step, by_id: dict[str, Step]) -> list[Kind]:
     """The step's kinds, finest first."""
     c, stage = step.config, step.stage
     policy = str(getattr(c, "policy", ""))
     if stage in ("train", "pretrain"):
-        learns = (str(getattr(c, "encoder", "")), str(getattr(c, "variant", "")) == "factr")
-        how = (policy, learns[0], "blurred" if learns[1] else "")
+        how = (policy, str(getattr(c, "encoder", "")), "blurred" if _blurs(c) else "")
         return [(stage, _task(step, by_id), *how), (stage, *how)]
     if stage == "eval":
         checkpoint = by_id.get(str(step.inputs.get("checkpoint", "")))
@@ -86,6 +93,11 @@ class Estimate:
     def total_s(self) -> float:
         return sum(self.cpu_s.values())
 
+    @property
+    def uncosted(self) -> set[str]:
+        """The ids of the steps to build that nothing cached is like."""
+        return {i for ids in self.unknown.values() for i in ids}
+
     def as_json(self) -> dict[str, Any]:
         return {"cpu_s": round(self.total_s, 1),
                 "by_stage": {k: round(v, 1) for k, v in self.cpu_s.items()},
@@ -96,19 +108,19 @@ def estimate(statuses: Sequence[StepStatus]) -> Estimate:
     """The cost of the steps of ``statuses`` (a plan's, :func:`craft_cli.pipeline.status`) a
     run builds, from those the cache holds or keeps the records of (a bundle's)."""
     by_id = {st.step.id: st.step for st in statuses}
+    kind = {st.step.id: kinds(st.step, by_id) for st in statuses}
     rates: dict[Kind, list[float]] = {}
     for st in statuses:
         seconds = st.cpu_s if st.cpu_s is not None else st.wall_s
         if seconds is None:
             continue
-        for kind in kinds(st.step, by_id):
-            rates.setdefault(kind, []).append(seconds / work(st.step))
+        for k in kind[st.step.id]:
+            rates.setdefault(k, []).append(seconds / work(st.step))
     out = Estimate()
     for st in statuses:
         if not st.runs:
             continue
-        rate = next((statistics.median(rates[k]) for k in kinds(st.step, by_id) if k in rates),
-                    None)
+        rate = next((statistics.median(rates[k]) for k in kind[st.step.id] if k in rates), None)
         if rate is None:
             out.unknown.setdefault(st.step.stage, []).append(st.step.id)
             continue

@@ -193,7 +193,7 @@ def test_a_built_steps_line_says_what_is_left_at_the_cached_stages_rates() -> No
     ui = SimpleNamespace(finished=lambda sid, outcome, tally="": lines.append((sid, tally)))
     left = Estimate(per_step={"train a": 3600.0, "train b": 1800.0},
                     unknown={"eval c": ["eval c"]})
-    reporter = _ConsoleReporter(ui, left)
+    reporter = _ConsoleReporter(ui, lambda: left)
     reporter.planned(3)
 
     def built(sid: str) -> None:
@@ -218,3 +218,22 @@ def test_status_without_reasons_has_the_same_hits_and_costs(tmp_path: Path) -> N
     assert [(s.hit, s.runs, s.wall_s, s.cpu_s) for s in quick] == [
         (s.hit, s.runs, s.wall_s, s.cpu_s) for s in full]
     assert any(s.reason for s in full) and not any(s.reason for s in quick)
+
+
+def test_a_run_with_nothing_to_build_asks_for_no_estimate() -> None:
+    """A cached re-run looks up its report alone: the reporter's estimate (which reads every
+    cached step's manifest) is asked for only when the run builds."""
+    from craft_cli.commands.run import _ConsoleReporter
+    from craft_cli.estimate import Estimate
+
+    asked: list[int] = []
+
+    def left() -> Estimate:
+        asked.append(1)
+        return Estimate()
+
+    reporter = _ConsoleReporter(SimpleNamespace(), left)
+    reporter.planned(0)
+    assert asked == []
+    reporter.planned(2)
+    assert asked == [1]

@@ -34,7 +34,7 @@ def check(statuses: list, last: int) -> tuple[float | None, dict[str, tuple[int,
         if s.step.id in left.per_step:
             n, est, actual = out.get(s.step.stage, (0, 0.0, 0.0))
             out[s.step.stage] = (n + 1, est + left.per_step[s.step.id], actual + s.cpu_s)
-    missing = sum(i in held for ids in left.unknown.values() for i in ids)
+    missing = len(left.uncosted & held)
     return (built[0].span[0] if built else None), out, missing
 
 
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     from craft_cli.cache.store import Cache
 
     plan = recipe_suite.plan(recipe_suite.load(args.recipe))
-    statuses = pipeline.status(plan, Cache(cache_root(args.cache_dir)))
+    statuses = pipeline.status(plan, Cache(cache_root(args.cache_dir)), why=False)
     since, per_stage, missing = check(statuses, args.last)
     if since is None:
         print("no cached stage of the recipe records its CPU time", file=sys.stderr)

@@ -10,8 +10,9 @@ import json
 import re
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -34,6 +35,9 @@ from craft_cli.commands.common import (
 )
 from stages.common.errors import BadInput
 from stages.report import ReportConfig
+
+if TYPE_CHECKING:
+    from craft_cli.estimate import Estimate
 
 
 @guard
@@ -158,7 +162,9 @@ def run(
     from craft_cli.console import StageConsole
     from craft_cli.estimate import estimate
 
-    left = estimate(pipeline.status(plan, cache, why=False))  # what each build may cost
+    def left() -> Any:  # what each build may cost; asked only by a run that builds
+        return estimate(pipeline.status(plan, cache, why=False))
+
     with StageConsole() as ui:
         cache.log = ui.note
         outcomes = pipeline.execute(plan, cache, _ConsoleReporter(ui, left),
@@ -199,18 +205,24 @@ def parse_workers(values: list[str]) -> dict[str, int]:
 
 class _ConsoleReporter(pipeline.Reporter):
     """The console's lines; a built step's says how far the run is ("(3 of 12)") and, where
-    ``left`` (craft_cli.estimate) costed the steps still to build, their CPU time ("~2 h 10 min
-    of CPU left", "+ 4 uncosted" for those with nothing cached alike)."""
+    ``left`` (it gives a craft_cli.estimate.Estimate, asked once the run is known to build)
+    costed the steps still to build, their CPU time ("~2 h 10 min of CPU left", "+ 4
+    uncosted" for those with nothing cached alike). A run with nothing to build asks nothing:
+    its cached steps are not looked up for it."""
 
-    def __init__(self, ui: Any, left: Any = None):
+    def __init__(self, ui: Any, left: Callable[[], Estimate] | None = None):
         self.ui = ui
         self.builds = 0
         self.built = 0
-        self.left = dict(left.per_step) if left is not None else {}
-        self.uncosted = {i for ids in left.unknown.values() for i in ids} if left else set()
+        self._estimate = left
+        self.left: dict[str, float] = {}
+        self.uncosted: set[str] = set()
 
     def planned(self, builds: int) -> None:
         self.builds = builds
+        if builds and self._estimate is not None:
+            estimate = self._estimate()
+            self.left, self.uncosted = dict(estimate.per_step), estimate.uncosted
 
     def progress(self, step: Any) -> Any:
         return self.ui.progress(step.id)
@@ -254,7 +266,7 @@ def _estimate_line(left: Any, misses: int) -> str:
     parts = ", ".join(f"{stage} {left.steps[stage]} ~{duration(s)}"
                       for stage, s in left.cpu_s.items())
     apart = "" if not left.unknown else (
-        f"; {sum(map(len, left.unknown.values()))} with none cached alike, not counted ("
+        f"; {len(left.uncosted)} with none cached alike, not counted ("
         + ", ".join(f"{stage} {len(ids)}" for stage, ids in left.unknown.items()) + ")")
     return (f"the {misses} that would run: about {duration(left.total_s)} of CPU time at the "
             f"rates of the cached stages like them ({parts}){apart}; an estimate, not a "
