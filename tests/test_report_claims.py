@@ -33,15 +33,24 @@ def _load(arts):
     return with_runs(load_result(a) for a in arts)
 
 
+def _two_tasks(tmp_path, a: str, b: str, usb: tuple[list[int], list[int]],
+               shaft: tuple[list[int], list[int]]) -> list:
+    """Variants a and b on usb_insertion and shaft_in_hole at training seeds 0 and 1, each
+    seed with the same outcomes (a's, b's) per task."""
+    arts = []
+    for seed in (0, 1):
+        for task, outcomes in (("usb_insertion", usb), ("shaft_in_hole", shaft)):
+            for variant, trials in zip((a, b), outcomes):
+                arts.append(_result(tmp_path, f"{task[0]}{variant[0]}{seed}", variant, seed,
+                                    trials, task))
+    return arts
+
+
 def test_table_i_is_the_mean_over_tasks_of_the_paired_differences(tmp_path) -> None:
     """usb: CRAFT wins every scene (+100 pp), shaft: the same trials (0): Δ = +50 pp with no
     spread, above 0 (holds) and above the paper's +35.4 pp."""
-    arts = []
-    for seed in (0, 1):
-        arts += [_result(tmp_path, f"ub{seed}", "base", seed, [0, 0, 0, 0], "usb_insertion"),
-                 _result(tmp_path, f"uc{seed}", "craft", seed, [1, 1, 1, 1], "usb_insertion"),
-                 _result(tmp_path, f"sb{seed}", "base", seed, [1, 1, 0, 0], "shaft_in_hole"),
-                 _result(tmp_path, f"sc{seed}", "craft", seed, [1, 1, 0, 0], "shaft_in_hole")]
+    arts = _two_tasks(tmp_path, "craft", "base", usb=([1, 1, 1, 1], [0, 0, 0, 0]),
+                      shaft=([1, 1, 0, 0], [1, 1, 0, 0]))
     (claim,) = [c for c in paper_claims(_load(arts)) if c.name == "Table I (flow)"]
     assert claim.cells == (("shaft_in_hole", "nominal"), ("usb_insertion", "nominal"))
     assert claim.scenes == 16 and (claim.rate_a, claim.rate_b) == (0.75, 0.25)
@@ -72,12 +81,8 @@ def test_table_i_is_the_mean_over_tasks_of_the_paired_differences(tmp_path) -> N
 def test_the_bottleneck_over_torque_is_read_beside_the_papers_claims(tmp_path) -> None:
     """CRAFT − +force over every task with both: a reading of ours, no figure of the paper's
     beside it (the paper has no +force row)."""
-    arts = []
-    for seed in (0, 1):
-        arts += [_result(tmp_path, f"uf{seed}", "force", seed, [1, 1, 1, 0], "usb_insertion"),
-                 _result(tmp_path, f"uc{seed}", "craft", seed, [0, 0, 1, 0], "usb_insertion"),
-                 _result(tmp_path, f"sf{seed}", "force", seed, [1, 0, 0, 0], "shaft_in_hole"),
-                 _result(tmp_path, f"sc{seed}", "craft", seed, [1, 0, 0, 0], "shaft_in_hole")]
+    arts = _two_tasks(tmp_path, "craft", "force", usb=([0, 0, 1, 0], [1, 1, 1, 0]),
+                      shaft=([1, 0, 0, 0], [1, 0, 0, 0]))
     (claim,) = [c for c in paper_claims(_load(arts))
                 if c.name == "the bottleneck over torque (flow)"]
     assert (claim.a, claim.b, claim.delta) == ("craft", "force", -0.25)

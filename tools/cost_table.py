@@ -24,7 +24,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from craft_cli.cache.files import busy_seconds
 
@@ -46,12 +46,21 @@ def group_of(step: dict[str, Any], by: str) -> str:
     return {"part": part, "stage": step["stage"], "both": f"{part} · {step['stage']}"}[by]
 
 
-Row = tuple[str, int, int, float, float, float, int, int, float, int]
+class Row(NamedTuple):
+    group: str
+    built: int
+    planned: int
+    stage_s: float
+    wall_s: float
+    cpu_s: float
+    with_cpu: int  # built stages that recorded their CPU time
+    left: int  # stages a run would build
+    estimate_s: float  # their estimated CPU time
+    costed: int  # those the estimate covers
 
 
 def rows(steps: list[dict[str, Any]], by: str) -> list[Row]:
-    """(group, built, planned, stage s, wall s, CPU s, built with a CPU time, to build, their
-    estimated CPU s, those costed) per group in the plan's order, then the total."""
+    """A :class:`Row` per group in the plan's order, then the total."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for s in steps:
         groups.setdefault(group_of(s, by), []).append(s)
@@ -61,9 +70,9 @@ def rows(steps: list[dict[str, Any]], by: str) -> list[Row]:
         cpu = [float(s["cpu_s"]) for s in built if s.get("cpu_s") is not None]
         left = [s for s in members if s.get("runs")]
         costed = [float(s["estimate_s"]) for s in left if s.get("estimate_s") is not None]
-        return (name, len(built), len(members), sum(float(s["wall_s"]) for s in built),
-                busy_seconds(tuple(s["span"]) for s in built if s.get("span")), sum(cpu),
-                len(cpu), len(left), sum(costed), len(costed))
+        return Row(name, len(built), len(members), sum(float(s["wall_s"]) for s in built),
+                   busy_seconds(tuple(s["span"]) for s in built if s.get("span")), sum(cpu),
+                   len(cpu), len(left), sum(costed), len(costed))
     return [*(row(n, m) for n, m in groups.items()), row("all", steps)]
 
 
@@ -79,7 +88,7 @@ def _duration(seconds: float) -> str:
 
 def markdown(table: list[Row], by: str) -> str:
     head = {"part": "part", "stage": "stage", "both": "part · stage"}[by]
-    estimated = any(row[9] for row in table)  # a dry run that costed what is left
+    estimated = any(row.costed for row in table)  # a dry run that costed what is left
     out = [f"| {head} | stages built / planned | stage time | wall time | CPU time |"
            + (" left: estimated CPU |" if estimated else ""),
            "|---|---|---|---|---|" + ("---|" if estimated else "")]
